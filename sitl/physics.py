@@ -1,0 +1,275 @@
+"""Multirotor physics for the emulator: one pure, vectorised step for all vehicles.
+
+The model is what a ground station sees of a PX4 multicopter, not its rotors: the
+vehicle's velocity follows the velocity setpoint of PX4's cascaded controller as a
+first-order lag with clipped acceleration, and in the position-controlled modes (HOLD,
+TAKEOFF, LAND, RTL) a proportional position loop produces that setpoint, as
+``MPC_XY_P`` / ``MPC_Z_P`` do. On top sit a wind/gust process, downwash below other
+vehicles, ground contact, motor failure (free fall) and the measurement noise of an
+indoor position system.
+
+All arrays are over vehicles: ``(N, 3)`` vectors are in one common NED world frame
+(x north, y east, z down) [m, m/s, m/s^2]; ``(N,)`` arrays are per vehicle. Nothing
+here reads a clock or does I/O; randomness comes from the ``numpy.random.Generator``
+that the caller passes in, so a seed fixes a whole run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+GRAVITY = 9.80665  # [m/s^2]
+
+
+@dataclass(frozen=True)
+class PhysicsParams:
+    """Vehicle and environment parameters (PX4 names in brackets where one exists)."""
+
+    vel_tau: float = 0.25
+    """Time constant of velocity tracking [s] (the closed velocity loop of PX4)."""
+    xy_vel_max: float = 12.0
+    """Horizontal speed limit [m/s] (``MPC_XY_VEL_MAX``)."""
+    z_vel_max_up: float = 3.0
+    """Climb speed limit [m/s] (``MPC_Z_VEL_MAX_UP``)."""
+    z_vel_max_dn: float = 1.5
+    """Descent speed limit [m/s] (``MPC_Z_VEL_MAX_DN``)."""
+    acc_hor_max: float = 5.0
+    """Horizontal acceleration limit [m/s^2] (``MPC_ACC_HOR_MAX``)."""
+    acc_up_max: float = 4.0
+    """Upward acceleration limit [m/s^2] (``MPC_ACC_UP_MAX``)."""
+    acc_down_max: float = 3.0
+    """Downward acceleration limit [m/s^2] (``MPC_ACC_DOWN_MAX``)."""
+    xy_p: float = 0.95
+    """Horizontal position gain [1/s] (``MPC_XY_P``)."""
+    z_p: float = 1.0
+    """Vertical position gain [1/s] (``MPC_Z_P``)."""
+    yaw_p: float = 2.8
+    """Yaw gain [1/s] (``MC_YAW_P``)."""
+    yaw_rate_max: float = np.deg2rad(200.0)
+    """Yaw rate limit [rad/s] (``MC_YAWRATE_MAX``)."""
+    drag: float = 0.35
+    """Linear air drag [1/s]: wind enters as ``drag * (wind - velocity)``."""
+    wind_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Steady wind [m/s, NED]."""
+    gust_sigma: float = 0.0
+    """Standard deviation of each gust component [m/s]."""
+    gust_tau: float = 2.0
+    """Correlation time of gusts [s] (Ornstein-Uhlenbeck process)."""
+    downwash_radius: float = 0.0
+    """Radius of the downwash cylinder below every flying vehicle [m]; 0 disables it."""
+    downwash_depth: float = 1.5
+    """Depth of the downwash cylinder [m]."""
+    downwash_accel: float = 3.0
+    """Downward push at the top of the cylinder [m/s^2]; fades linearly with depth."""
+    pos_noise: float = 0.05
+    """Standard deviation of reported position [m] (indoor positioning, paper App. A.2)."""
+    vel_noise: float = 0.05
+    """Standard deviation of reported velocity [m/s]."""
+    max_substep: float = 0.02
+    """Longest internal integration step [s]; longer steps are subdivided."""
+
+
+@dataclass(frozen=True)
+class State:
+    """True state of N vehicles."""
+
+    pos: np.ndarray
+    """Position [m, world NED], (N, 3)."""
+    vel: np.ndarray
+    """Velocity [m/s, world NED], (N, 3)."""
+    yaw: np.ndarray
+    """Heading [rad], (N,), 0 = north, positive clockwise seen from above."""
+    acc: np.ndarray
+    """Last acceleration [m/s^2, NED], (N, 3), without gravity (tilt of the thrust)."""
+    ground_z: np.ndarray
+    """Ground height under each vehicle [m, world NED down], (N,)."""
+    gust: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """Gust state [m/s, NED], (N, 3)."""
+
+    @property
+    def n(self) -> int:
+        return int(self.pos.shape[0])
+
+    @property
+    def on_ground(self) -> np.ndarray:
+        """True where a vehicle rests on the ground, (N,)."""
+        return (self.pos[:, 2] >= self.ground_z - 1e-3) & (np.abs(self.vel[:, 2]) < 0.05)
+
+    @property
+    def height(self) -> np.ndarray:
+        """Height above the ground under each vehicle [m], (N,)."""
+        return self.ground_z - self.pos[:, 2]
+
+
+@dataclass(frozen=True)
+class Command:
+    """What each vehicle's controller is asked to do for the next step.
+
+    A finite ``pos_sp`` component is tracked by the position loop with ``vel_sp`` as
+    feed-forward; a NaN component leaves that axis to ``vel_sp`` alone (PX4's
+    ``type_mask`` semantics). A finite ``yaw_sp`` overrides ``yaw_rate_sp``.
+    """
+
+    vel_sp: np.ndarray
+    """Velocity setpoint / feed-forward [m/s, NED], (N, 3); NaN counts as 0."""
+    pos_sp: np.ndarray
+    """Position setpoint [m, world NED], (N, 3); NaN per axis = not controlled."""
+    yaw_sp: np.ndarray
+    """Heading setpoint [rad], (N,); NaN = use the yaw rate."""
+    yaw_rate_sp: np.ndarray
+    """Yaw rate setpoint [rad/s], (N,)."""
+    motors_on: np.ndarray
+    """Motors spinning (armed and not failed), (N,) bool; off means free fall."""
+
+
+def initial_state(positions: np.ndarray, yaw: np.ndarray | None = None) -> State:
+    """Vehicles at rest on the ground at ``positions`` (N, 3); the ground is their z."""
+    pos = np.array(positions, dtype=float).reshape(-1, 3)
+    n = pos.shape[0]
+    return State(
+        pos=pos,
+        vel=np.zeros((n, 3)),
+        yaw=np.zeros(n) if yaw is None else np.asarray(yaw, dtype=float).copy(),
+        acc=np.zeros((n, 3)),
+        ground_z=pos[:, 2].copy(),
+        gust=np.zeros((n, 3)),
+    )
+
+
+def idle_command(n: int) -> Command:
+    """Motors off, nothing commanded."""
+    nan3 = np.full((n, 3), np.nan)
+    return Command(
+        vel_sp=np.zeros((n, 3)),
+        pos_sp=nan3,
+        yaw_sp=np.full(n, np.nan),
+        yaw_rate_sp=np.zeros(n),
+        motors_on=np.zeros(n, dtype=bool),
+    )
+
+
+def velocity_target(state: State, cmd: Command, params: PhysicsParams) -> np.ndarray:
+    """Velocity the controller aims for, after the position loop and speed limits, (N, 3)."""
+    gains = np.array([params.xy_p, params.xy_p, params.z_p])
+    err = cmd.pos_sp - state.pos  # NaN where the axis is not position-controlled
+    target = np.nan_to_num(cmd.vel_sp) + np.where(np.isfinite(err), gains * np.nan_to_num(err), 0.0)
+    horiz = np.linalg.norm(target[:, :2], axis=1)
+    scale = np.minimum(1.0, params.xy_vel_max / np.maximum(horiz, 1e-12))
+    target[:, :2] *= scale[:, None]
+    target[:, 2] = np.clip(target[:, 2], -params.z_vel_max_up, params.z_vel_max_dn)
+    return target
+
+
+def _clip_acc(acc: np.ndarray, params: PhysicsParams) -> np.ndarray:
+    horiz = np.linalg.norm(acc[:, :2], axis=1)
+    scale = np.minimum(1.0, params.acc_hor_max / np.maximum(horiz, 1e-12))
+    out = acc.copy()
+    out[:, :2] *= scale[:, None]
+    out[:, 2] = np.clip(acc[:, 2], -params.acc_up_max, params.acc_down_max)
+    return out
+
+
+def downwash_accel(pos: np.ndarray, active: np.ndarray, params: PhysicsParams) -> np.ndarray:
+    """Downward acceleration on each vehicle from flying vehicles above it, (N,) [m/s^2].
+
+    Vehicle j is pushed when it lies in the cylinder of radius ``downwash_radius`` and
+    depth ``downwash_depth`` under an active vehicle i; the push fades linearly with the
+    depth below i. Contributions of several vehicles above add up.
+    """
+    n = pos.shape[0]
+    if params.downwash_radius <= 0.0 or n < 2:
+        return np.zeros(n)
+    d = pos[None, :, :] - pos[:, None, :]  # (i, j, 3): from i to j
+    dz = d[:, :, 2]  # > 0 when j is below i
+    horiz = np.hypot(d[:, :, 0], d[:, :, 1])
+    inside = (
+        (horiz < params.downwash_radius)
+        & (dz > 0.0)
+        & (dz < params.downwash_depth)
+        & active[:, None]
+    )
+    push = np.where(inside, params.downwash_accel * (1.0 - dz / params.downwash_depth), 0.0)
+    return push.sum(axis=0)
+
+
+def _substep(
+    state: State, cmd: Command, dt: float, params: PhysicsParams, rng: np.random.Generator
+) -> State:
+    n = state.n
+    on = np.asarray(cmd.motors_on, dtype=bool)
+
+    # Gusts: exact discretisation of an Ornstein-Uhlenbeck process per component.
+    gust = state.gust if state.gust.shape == (n, 3) else np.zeros((n, 3))
+    if params.gust_sigma > 0.0:
+        decay = np.exp(-dt / params.gust_tau)
+        gust = gust * decay + params.gust_sigma * np.sqrt(1.0 - decay**2) * rng.standard_normal(
+            (n, 3)
+        )
+    air = np.asarray(params.wind_mean, dtype=float) + gust - state.vel
+    drag = params.drag * air  # (N, 3)
+
+    target = velocity_target(state, cmd, params)
+    control = _clip_acc((target - state.vel) / params.vel_tau, params)
+    # The controller cancels the drag it expects at the current speed (feed-forward of the
+    # hover thrust tilt); wind and gusts remain as disturbance.
+    control = _clip_acc(control + params.drag * state.vel, params)
+    acc = np.where(on[:, None], control, 0.0) + drag
+    acc[:, 2] += downwash_accel(state.pos, on & ~state.on_ground, params)
+    # Unpowered vehicles fall.
+    acc[:, 2] += np.where(on, 0.0, GRAVITY)
+
+    vel = state.vel + acc * dt
+    pos = state.pos + vel * dt
+
+    # Yaw.
+    yaw_err = np.angle(np.exp(1j * (np.nan_to_num(cmd.yaw_sp) - state.yaw)))
+    rate = np.where(np.isfinite(cmd.yaw_sp), params.yaw_p * yaw_err, cmd.yaw_rate_sp)
+    rate = np.clip(rate, -params.yaw_rate_max, params.yaw_rate_max)
+    yaw = np.angle(np.exp(1j * (state.yaw + np.where(on, rate, 0.0) * dt)))
+
+    # Ground contact: nothing goes below the ground; resting vehicles do not slide.
+    below = pos[:, 2] >= state.ground_z
+    pos[:, 2] = np.minimum(pos[:, 2], state.ground_z)
+    vel[:, 2] = np.where(below, np.minimum(vel[:, 2], 0.0), vel[:, 2])
+    resting = below & (~on | (target[:, 2] >= 0.0))
+    vel[resting] = 0.0
+    acc[resting] = 0.0
+
+    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust)
+
+
+def step(
+    state: State, cmd: Command, dt: float, params: PhysicsParams, rng: np.random.Generator
+) -> State:
+    """Advance all vehicles by ``dt`` seconds under ``cmd``; returns the new true state."""
+    if dt <= 0.0:
+        return state
+    k = max(1, int(np.ceil(dt / params.max_substep)))
+    h = dt / k
+    for _ in range(k):
+        state = _substep(state, cmd, h, params, rng)
+    return state
+
+
+def measure(
+    state: State, params: PhysicsParams, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Position and velocity as the positioning system reports them, each (N, 3)."""
+    n = state.n
+    pos = state.pos + params.pos_noise * rng.standard_normal((n, 3))
+    vel = state.vel + params.vel_noise * rng.standard_normal((n, 3))
+    return pos, vel
+
+
+def attitude(state: State) -> tuple[np.ndarray, np.ndarray]:
+    """Roll and pitch [rad], (N,) each, of the thrust vector producing ``state.acc``."""
+    c, s = np.cos(state.yaw), np.sin(state.yaw)
+    ax, ay = state.acc[:, 0], state.acc[:, 1]
+    fwd = c * ax + s * ay
+    right = -s * ax + c * ay
+    thrust_z = GRAVITY - state.acc[:, 2]
+    pitch = -np.arctan2(fwd, thrust_z)
+    roll = np.arctan2(right, thrust_z)
+    return roll, pitch
