@@ -122,6 +122,8 @@ class Command:
     """Yaw rate setpoint [rad/s], (N,)."""
     motors_on: np.ndarray
     """Motors spinning (armed and not failed), (N,) bool; off means free fall."""
+    vel_limits: np.ndarray | None = None
+    """Per-vehicle speed limits [m/s], (N, 3): horizontal, climb, descent; None = params."""
 
 
 def initial_state(positions: np.ndarray, yaw: np.ndarray | None = None) -> State:
@@ -155,10 +157,14 @@ def velocity_target(state: State, cmd: Command, params: PhysicsParams) -> np.nda
     gains = np.array([params.xy_p, params.xy_p, params.z_p])
     err = cmd.pos_sp - state.pos  # NaN where the axis is not position-controlled
     target = np.nan_to_num(cmd.vel_sp) + np.where(np.isfinite(err), gains * np.nan_to_num(err), 0.0)
+    if cmd.vel_limits is None:
+        xy_max, up, dn = params.xy_vel_max, params.z_vel_max_up, params.z_vel_max_dn
+    else:
+        xy_max, up, dn = cmd.vel_limits[:, 0], cmd.vel_limits[:, 1], cmd.vel_limits[:, 2]
     horiz = np.linalg.norm(target[:, :2], axis=1)
-    scale = np.minimum(1.0, params.xy_vel_max / np.maximum(horiz, 1e-12))
+    scale = np.minimum(1.0, xy_max / np.maximum(horiz, 1e-12))
     target[:, :2] *= scale[:, None]
-    target[:, 2] = np.clip(target[:, 2], -params.z_vel_max_up, params.z_vel_max_dn)
+    target[:, 2] = np.clip(target[:, 2], -up, dn)
     return target
 
 

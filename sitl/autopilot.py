@@ -1,0 +1,966 @@
+"""A PX4-like autopilot as a sans-IO state machine, one per emulated vehicle.
+
+The autopilot speaks MAVLink 2 the way PX4 does towards a ground station or an offboard
+computer: heartbeats with PX4's ``custom_mode`` encoding, the command protocol with
+COMMAND_ACK to the sender, the parameter protocol, offboard control with PX4's setpoint
+timeouts and failsafe, and telemetry streams whose rates can be changed with
+SET_MESSAGE_INTERVAL.
+
+It does no I/O and reads no clock. The owner (``sitl.fleet``, or a test) feeds it:
+
+- ``receive_datagram(data, addr, now)``: bytes from a peer; ``addr`` is an opaque token
+  that comes back with the replies meant only for that peer;
+- ``update(now, sense)``: the vehicle's sensed state, once per physics step;
+
+and collects ``datagrams_to_send()``: ``(bytes, addr)`` pairs where ``addr is None``
+means every peer (telemetry), and the setpoint for the physics (``setpoint()``).
+``next_deadline()`` says when the autopilot next wants ``update`` for its streams.
+
+Positions handled here are in the vehicle's own local NED frame: its origin is where the
+vehicle booted (as PX4's estimator), unless the fleet gives it another origin.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .codec import Codec, mavlink
+
+# PX4 custom_mode: main mode in bits 16..23, sub mode in bits 24..31.
+PX4_MAIN_MANUAL = 1
+PX4_MAIN_ALTCTL = 2
+PX4_MAIN_POSCTL = 3
+PX4_MAIN_AUTO = 4
+PX4_MAIN_ACRO = 5
+PX4_MAIN_OFFBOARD = 6
+PX4_MAIN_STABILIZED = 7
+PX4_AUTO_READY = 1
+PX4_AUTO_TAKEOFF = 2
+PX4_AUTO_LOITER = 3
+PX4_AUTO_MISSION = 4
+PX4_AUTO_RTL = 5
+PX4_AUTO_LAND = 6
+
+FORCE_DISARM_MAGIC = 21196
+EARTH_RADIUS = 6378137.0  # [m], WGS-84 equatorial, for the local tangent plane
+
+
+class Mode(enum.Enum):
+    """Flight modes the emulator flies, with their PX4 (main, sub) mode."""
+
+    POSCTL = (PX4_MAIN_POSCTL, 0)
+    HOLD = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+    TAKEOFF = (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF)
+    LAND = (PX4_MAIN_AUTO, PX4_AUTO_LAND)
+    RTL = (PX4_MAIN_AUTO, PX4_AUTO_RTL)
+    OFFBOARD = (PX4_MAIN_OFFBOARD, 0)
+
+    @property
+    def custom_mode(self) -> int:
+        main, sub = self.value
+        return (main << 16) | (sub << 24)
+
+    @classmethod
+    def from_px4(cls, main: int, sub: int) -> Mode | None:
+        for m in cls:
+            if m.value[0] == main and (m.value[1] == sub or (main != PX4_MAIN_AUTO and sub == 0)):
+                return m
+        return None
+
+
+def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
+    """PX4 ``custom_mode`` -> (main mode, sub mode)."""
+    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+
+
+# --- parameters ----------------------------------------------------------------------
+
+REAL32 = mavlink.MAV_PARAM_TYPE_REAL32
+INT32 = mavlink.MAV_PARAM_TYPE_INT32
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One PX4 parameter the emulator honours."""
+
+    default: float
+    type: int = REAL32
+    minimum: float = -math.inf
+    maximum: float = math.inf
+    doc: str = ""
+
+
+PARAMS: dict[str, ParamSpec] = {
+    "MAV_SYS_ID": ParamSpec(1, INT32, 1, 250, "System id (takes effect on restart)"),
+    "MIS_TAKEOFF_ALT": ParamSpec(2.5, REAL32, 0.1, 500.0, "Default takeoff height [m]"),
+    "COM_OF_LOSS_T": ParamSpec(1.0, REAL32, 0.05, 60.0, "Offboard setpoint timeout [s]"),
+    "COM_OBL_RC_ACT": ParamSpec(
+        0, INT32, 0, 7,
+        "Offboard-loss action: 0 Position, 1 Altitude, 2 Manual (no RC: Land), 3 RTL, "
+        "4 Land, 5 Hold, 6 Terminate, 7 Disarm",
+    ),
+    "COM_FAIL_ACT_T": ParamSpec(5.0, REAL32, 0.0, 60.0, "Hold before a failsafe action [s]"),
+    "COM_DISARM_LAND": ParamSpec(2.0, REAL32, -1.0, 20.0, "Auto-disarm after landing [s]"),
+    "COM_DISARM_PRFLT": ParamSpec(10.0, REAL32, -1.0, 60.0, "Auto-disarm without takeoff [s]"),
+    "MPC_XY_VEL_MAX": ParamSpec(12.0, REAL32, 0.0, 20.0, "Horizontal speed limit [m/s]"),
+    "MPC_Z_VEL_MAX_UP": ParamSpec(3.0, REAL32, 0.5, 8.0, "Climb speed limit [m/s]"),
+    "MPC_Z_VEL_MAX_DN": ParamSpec(1.5, REAL32, 0.5, 4.0, "Descent speed limit [m/s]"),
+    "MPC_XY_CRUISE": ParamSpec(5.0, REAL32, 0.5, 20.0, "Horizontal speed in auto modes [m/s]"),
+    "MPC_TKO_SPEED": ParamSpec(1.5, REAL32, 0.2, 5.0, "Takeoff climb speed [m/s]"),
+    "MPC_LAND_SPEED": ParamSpec(0.7, REAL32, 0.2, 3.0, "Landing descent speed [m/s]"),
+    "RTL_RETURN_ALT": ParamSpec(10.0, REAL32, 0.0, 150.0, "RTL return height [m] (PX4: 60)"),
+    "BAT_CRIT_THR": ParamSpec(0.07, REAL32, 0.0, 0.5, "Critical battery level [0..1]"),
+}
+
+
+def param_to_wire(value: float, ptype: int) -> float:
+    """PX4 sends integer parameters bytewise: the int32's bytes read as a float."""
+    if ptype == INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def param_from_wire(value: float, ptype: int) -> float:
+    if ptype == INT32:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+# --- configuration and inputs ----------------------------------------------------------
+
+DEFAULT_RATES: dict[str, float] = {
+    "HEARTBEAT": 1.0,
+    "LOCAL_POSITION_NED": 50.0,
+    "GLOBAL_POSITION_INT": 10.0,
+    "ATTITUDE": 10.0,
+    "EXTENDED_SYS_STATE": 2.0,
+    "SYS_STATUS": 1.0,
+    "BATTERY_STATUS": 0.5,
+    "HOME_POSITION": 0.5,
+    "GPS_GLOBAL_ORIGIN": 0.2,
+}
+"""Telemetry stream rates [Hz] by message name."""
+
+
+@dataclass(frozen=True)
+class GeoPoint:
+    lat: float
+    """Latitude [deg]."""
+    lon: float
+    """Longitude [deg]."""
+    alt: float
+    """Altitude AMSL [m]."""
+
+    def offset(self, north: float, east: float, down: float) -> GeoPoint:
+        """The point ``(north, east, down)`` metres away (local tangent plane)."""
+        lat = self.lat + math.degrees(north / EARTH_RADIUS)
+        lon = self.lon + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(self.lat))))
+        return GeoPoint(lat, lon, self.alt - down)
+
+
+@dataclass
+class AutopilotConfig:
+    """How one emulated vehicle is set up."""
+
+    system_id: int
+    """MAVLink system id (1 + vehicle index)."""
+    origin: GeoPoint
+    """Geographic point of the local frame's origin (GPS_GLOBAL_ORIGIN)."""
+    home_local: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Home position in the local frame [m, NED] (where the vehicle starts)."""
+    rates: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_RATES))
+    """Stream rates [Hz]; 0 disables a stream."""
+    params: dict[str, float] = field(default_factory=dict)
+    """Parameter overrides by PX4 name."""
+    battery_cells: int = 4
+    battery_flight_time: float = 1200.0
+    """Flight time from full to empty with motors spinning [s]."""
+    offboard_arm_window: float = 0.5
+    """Setpoints must have arrived this recently to enter OFFBOARD [s] (PX4)."""
+    component_id: int = 1
+
+
+@dataclass
+class Sense:
+    """What the vehicle's estimator knows of itself, in its local frame."""
+
+    pos: np.ndarray
+    """Position [m, local NED], (3,)."""
+    vel: np.ndarray
+    """Velocity [m/s, NED], (3,)."""
+    yaw: float
+    """Heading [rad]."""
+    roll: float = 0.0
+    pitch: float = 0.0
+    yaw_rate: float = 0.0
+    on_ground: bool = True
+    """Land detector output."""
+
+
+@dataclass
+class Setpoint:
+    """The autopilot's demand on the physics for the next step (local frame)."""
+
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    pos: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    yaw: float = math.nan
+    yaw_rate: float = 0.0
+    motors_on: bool = False
+    vel_limits: np.ndarray = field(default_factory=lambda: np.array([12.0, 3.0, 1.5]))
+
+
+# MAVLink command results, by short name.
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+FAILED = mavlink.MAV_RESULT_FAILED
+
+TM_POS = 0b111  # type_mask bits that ignore x, y, z
+TM_VEL = 0b111000
+TM_YAW = 1 << 10
+TM_YAW_RATE = 1 << 11
+
+SENSORS = (
+    mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_AHRS
+    | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+    | mavlink.MAV_SYS_STATUS_PREARM_CHECK
+)
+
+CAPABILITIES = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+)
+
+
+class Autopilot:
+    """PX4-like flight logic and MAVLink endpoint of one vehicle."""
+
+    def __init__(self, config: AutopilotConfig, now: float = 0.0):
+        self.config = config
+        self.sysid = config.system_id
+        self.compid = config.component_id
+        self.codec = Codec(self.sysid, self.compid)
+        self._mav = self.codec.mav
+        self.boot_time = now
+        self.now = now
+        self._last_update = now
+        self.params: dict[str, float] = {k: float(v.default) for k, v in PARAMS.items()}
+        self.params["MAV_SYS_ID"] = float(self.sysid)
+        for name, value in config.params.items():
+            if name not in PARAMS:
+                raise ValueError(f"unknown parameter {name!r}")
+            self.params[name] = float(value)
+        self.home_local = np.asarray(config.home_local, dtype=float)
+        self.home_geo = config.origin.offset(*self.home_local)
+
+        self.mode = Mode.HOLD
+        self.armed = False
+        self.failed = False
+        self.failsafe: str | None = None
+        self._failsafe_since = 0.0
+        self.landed = True
+        self._landed_since = now
+        self._armed_since = now
+        self._airborne_since_arming = False
+        self.battery = 1.0
+        self._sense = Sense(pos=self.home_local.copy(), vel=np.zeros(3), yaw=0.0)
+        self._sp = Setpoint()
+        self._hold_pos = self.home_local.copy()
+        self._hold_yaw = 0.0
+        self._takeoff_target_z = 0.0
+        self._rtl_phase = ""
+        self._last_offboard_sp = -math.inf
+        self._offboard_sp: mavlink.MAVLink_set_position_target_local_ned_message | None = None
+        self.last_gcs_heartbeat = -math.inf
+        self.counters = {"commands": 0, "setpoints": 0, "foreign": 0}
+        self._out: list[tuple[bytes, Hashable | None]] = []
+        self.events: list[tuple[float, str]] = []
+        """(time, text) of state changes, also sent as STATUSTEXT."""
+
+        self._intervals: dict[int, float] = {}
+        self._next_due: dict[int, float] = {}
+        for name, hz in config.rates.items():
+            self._set_rate(self._msg_id(name), hz, now)
+        self._builders: dict[int, Callable[[], mavlink.MAVLink_message]] = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+        }
+        self._handlers: dict[str, Callable[[mavlink.MAVLink_message, Hashable], None]] = {
+            "HEARTBEAT": self._on_heartbeat,
+            "COMMAND_LONG": self._on_command_long,
+            "COMMAND_INT": self._on_command_int,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_set_position_target,
+            "SET_MODE": self._on_set_mode,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read,
+            "PARAM_SET": self._on_param_set,
+            "TIMESYNC": self._on_timesync,
+            "PING": self._on_ping,
+        }
+        self._enter_hold(now)
+
+    # --- public interface -----------------------------------------------------------
+
+    @property
+    def custom_mode(self) -> int:
+        return self.mode.custom_mode
+
+    def receive_datagram(self, data: bytes, addr: Hashable, now: float) -> None:
+        """Handle one datagram from ``addr``; replies are queued for ``datagrams_to_send``."""
+        self.now = now
+        for msg in self.codec.decode(data):
+            handler = self._handlers.get(msg.get_type())
+            if handler is not None:
+                handler(msg, addr)
+
+    def receive_message(self, msg: mavlink.MAVLink_message, addr: Hashable, now: float) -> None:
+        """Handle an already decoded message (in-memory pairing)."""
+        self.now = now
+        handler = self._handlers.get(msg.get_type())
+        if handler is not None:
+            handler(msg, addr)
+
+    def update(self, now: float, sense: Sense) -> None:
+        """Advance flight logic to ``now`` with the vehicle's sensed state; queue streams."""
+        dt = max(0.0, now - self._last_update)
+        self._last_update = now
+        self.now = now
+        self._sense = sense
+        self._update_landed(now, sense)
+        self._update_battery(dt)
+        self._update_flight(now, dt)
+        self._emit_streams(now)
+
+    def datagrams_to_send(self) -> list[tuple[bytes, Hashable | None]]:
+        out, self._out = self._out, []
+        return out
+
+    def next_deadline(self) -> float:
+        return min(self._next_due.values(), default=math.inf)
+
+    def setpoint(self) -> Setpoint:
+        return self._sp
+
+    def fail(self, now: float) -> None:
+        """Motors stop (injected failure): the vehicle falls and reports an emergency."""
+        if not self.failed:
+            self.failed = True
+            self._event(now, "motor failure: motors stopped", mavlink.MAV_SEVERITY_EMERGENCY)
+            self._update_setpoint()
+
+    def time_boot_ms(self) -> int:
+        return int((self.now - self.boot_time) * 1000.0) & 0xFFFFFFFF
+
+    # --- outgoing ---------------------------------------------------------------------
+
+    def _send(self, msg: mavlink.MAVLink_message, addr: Hashable | None = None) -> None:
+        self._out.append((self.codec.encode(msg), addr))
+
+    def _event(self, now: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
+        self.events.append((now, text))
+        self._send(self._mav.statustext_encode(severity, text[:50].encode()))
+
+    @staticmethod
+    def _msg_id(name: str) -> int:
+        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+        if msg_id is None:
+            raise ValueError(f"unknown MAVLink message {name!r}")
+        return int(msg_id)
+
+    def _set_rate(self, msg_id: int, hz: float, now: float) -> None:
+        if hz <= 0:
+            self._intervals.pop(msg_id, None)
+            self._next_due.pop(msg_id, None)
+        else:
+            self._intervals[msg_id] = 1.0 / hz
+            self._next_due[msg_id] = now
+
+    def _emit_streams(self, now: float) -> None:
+        for msg_id, due in self._next_due.items():
+            if now + 1e-9 >= due:
+                interval = self._intervals[msg_id]
+                nxt = due + interval
+                self._next_due[msg_id] = nxt if nxt > now else now + interval
+                self._send(self._builders[msg_id]())
+
+    def _heartbeat(self) -> mavlink.MAVLink_message:
+        base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        if self.armed:
+            base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if self.mode is Mode.OFFBOARD or self.mode.value[0] == PX4_MAIN_AUTO:
+            base |= mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+        base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED
+        if self.failed:
+            status = mavlink.MAV_STATE_EMERGENCY
+        elif self.failsafe:
+            status = mavlink.MAV_STATE_CRITICAL
+        elif self.armed:
+            status = mavlink.MAV_STATE_ACTIVE
+        else:
+            status = mavlink.MAV_STATE_STANDBY
+        return self._mav.heartbeat_encode(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, self.custom_mode, status
+        )
+
+    def _local_position_ned(self) -> mavlink.MAVLink_message:
+        p, v = self._sense.pos, self._sense.vel
+        return self._mav.local_position_ned_encode(
+            self.time_boot_ms(), float(p[0]), float(p[1]), float(p[2]),
+            float(v[0]), float(v[1]), float(v[2]),
+        )
+
+    def _geo(self) -> GeoPoint:
+        return self.config.origin.offset(*(float(c) for c in self._sense.pos))
+
+    def _global_position_int(self) -> mavlink.MAVLink_message:
+        g = self._geo()
+        v = self._sense.vel
+        hdg = int(round(math.degrees(self._sense.yaw) % 360.0 * 100.0)) % 36000
+        return self._mav.global_position_int_encode(
+            self.time_boot_ms(), int(round(g.lat * 1e7)), int(round(g.lon * 1e7)),
+            int(round(g.alt * 1000.0)), int(round((g.alt - self.home_geo.alt) * 1000.0)),
+            int(round(v[0] * 100)), int(round(v[1] * 100)), int(round(v[2] * 100)), hdg,
+        )
+
+    def _attitude(self) -> mavlink.MAVLink_message:
+        s = self._sense
+        return self._mav.attitude_encode(
+            self.time_boot_ms(), s.roll, s.pitch, s.yaw, 0.0, 0.0, s.yaw_rate
+        )
+
+    def landed_state(self) -> int:
+        if self.landed:
+            return mavlink.MAV_LANDED_STATE_ON_GROUND
+        if self.mode is Mode.TAKEOFF:
+            return mavlink.MAV_LANDED_STATE_TAKEOFF
+        if self.mode is Mode.LAND or (self.mode is Mode.RTL and self._rtl_phase == "land"):
+            return mavlink.MAV_LANDED_STATE_LANDING
+        return mavlink.MAV_LANDED_STATE_IN_AIR
+
+    def _extended_sys_state(self) -> mavlink.MAVLink_message:
+        return self._mav.extended_sys_state_encode(
+            mavlink.MAV_VTOL_STATE_UNDEFINED, self.landed_state()
+        )
+
+    def _battery_voltage(self) -> float:
+        # Per-cell 4.2 V full to 3.5 V empty, roughly linear in the middle of a LiPo's curve.
+        return self.config.battery_cells * (3.5 + 0.7 * self.battery)
+
+    def _battery_current(self) -> float:
+        return 12.0 if (self.armed and not self.failed) else 0.3
+
+    def _sys_status(self) -> mavlink.MAVLink_message:
+        health = SENSORS
+        if self.failed:
+            health &= ~mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        st = self.codec.stats
+        errors = st.rx_bad + st.rx_truncated
+        return self._mav.sys_status_encode(
+            SENSORS, SENSORS, health, 150,
+            int(self._battery_voltage() * 1000), int(self._battery_current() * 100),
+            int(round(self.battery * 100)), 0, min(errors, 0xFFFF), 0, 0, 0, 0,
+        )
+
+    def _battery_status(self) -> mavlink.MAVLink_message:
+        cell_mv = int(self._battery_voltage() / self.config.battery_cells * 1000)
+        volts = [cell_mv] * self.config.battery_cells + [0xFFFF] * (10 - self.config.battery_cells)
+        return self._mav.battery_status_encode(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 2500, volts,
+            int(self._battery_current() * 100), -1, -1, int(round(self.battery * 100)),
+        )
+
+    def _home_position(self) -> mavlink.MAVLink_message:
+        h, g = self.home_local, self.home_geo
+        return self._mav.home_position_encode(
+            int(round(g.lat * 1e7)), int(round(g.lon * 1e7)), int(round(g.alt * 1000)),
+            float(h[0]), float(h[1]), float(h[2]), [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0,
+            int((self.now - self.boot_time) * 1e6),
+        )
+
+    def _gps_global_origin(self) -> mavlink.MAVLink_message:
+        o = self.config.origin
+        return self._mav.gps_global_origin_encode(
+            int(round(o.lat * 1e7)), int(round(o.lon * 1e7)), int(round(o.alt * 1000)),
+            int((self.now - self.boot_time) * 1e6),
+        )
+
+    def _autopilot_version(self) -> mavlink.MAVLink_message:
+        # Flight software 1.15.0 release (PX4 encodes major.minor.patch.type in bytes).
+        version = (1 << 24) | (15 << 16) | (0 << 8) | 255
+        return self._mav.autopilot_version_encode(
+            CAPABILITIES, version, version, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
+            0x4000 + self.sysid,
+        )
+
+    # --- incoming ---------------------------------------------------------------------
+
+    def _for_me(self, target_system: int, target_component: int) -> bool:
+        return target_system in (0, self.sysid) and target_component in (0, self.compid)
+
+    def _on_heartbeat(self, msg, addr) -> None:
+        if msg.type == mavlink.MAV_TYPE_GCS:
+            self.last_gcs_heartbeat = self.now
+
+    def _on_timesync(self, msg, addr) -> None:
+        if msg.tc1 == 0:
+            now_ns = int((self.now - self.boot_time) * 1e9)
+            self._send(self._mav.timesync_encode(now_ns, msg.ts1), addr)
+
+    def _on_ping(self, msg, addr) -> None:
+        if msg.target_system == 0:
+            hdr = msg.get_header()
+            self._send(self._mav.ping_encode(msg.time_usec, msg.seq, hdr.srcSystem,
+                                             hdr.srcComponent), addr)
+
+    def _ack(self, msg, addr, command: int, result: int) -> None:
+        hdr = msg.get_header()
+        self._send(
+            self._mav.command_ack_encode(command, result, 0, 0, hdr.srcSystem, hdr.srcComponent),
+            addr,
+        )
+
+    def _on_command_long(self, msg, addr) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6, msg.param7)
+        self._command(msg, addr, msg.command, p)
+
+    def _on_command_int(self, msg, addr) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+        self._command(msg, addr, msg.command, p)
+
+    def _command(self, msg, addr, command: int, p: tuple[float, ...]) -> None:
+        self.counters["commands"] += 1
+        handler = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: self._cmd_land,
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: self._cmd_rtl,
+            mavlink.MAV_CMD_NAV_LOITER_UNLIM: self._cmd_loiter,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_autopilot_capabilities,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
+        }.get(command)
+        if handler is None:
+            self._ack(msg, addr, command, UNSUPPORTED)
+            return
+        result, after = handler(p)
+        self._ack(msg, addr, command, result)
+        if after is not None:
+            after(addr)
+
+    # Each command handler returns (result, optional follow-up sending to the requester).
+
+    def _cmd_arm_disarm(self, p):
+        now = self.now
+        if p[0] >= 0.5:
+            if self.armed:
+                return ACCEPTED, None
+            if self.failed or not self.landed:
+                return DENIED, None
+            if self.battery <= self.params["BAT_CRIT_THR"]:
+                return DENIED, None
+            self.armed = True
+            self._armed_since = now
+            self._airborne_since_arming = False
+            if self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
+                self._enter_hold(now)
+            self._event(now, "Armed by external command")
+            self._update_setpoint()
+            return ACCEPTED, None
+        if not self.armed:
+            return ACCEPTED, None
+        forced = int(round(p[1])) == FORCE_DISARM_MAGIC
+        if not self.landed and not forced:
+            return DENIED, None
+        self._disarm(now, "Disarmed by external command" + (" (forced)" if forced else ""))
+        return ACCEPTED, None
+
+    def _cmd_set_mode(self, p):
+        base, main, sub = int(p[0]), int(round(p[1])), int(round(p[2]))
+        if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return DENIED, None
+        mode = Mode.from_px4(main, sub)
+        if mode is None:
+            return DENIED, None
+        return self._request_mode(mode), None
+
+    def _request_mode(self, mode: Mode) -> int:
+        now = self.now
+        if self.failed:
+            return DENIED
+        if mode is self.mode and not self.failsafe:
+            return ACCEPTED
+        if mode is Mode.OFFBOARD:
+            if now - self._last_offboard_sp > self.config.offboard_arm_window:
+                return TEMP_REJECTED
+            self._set_mode(Mode.OFFBOARD, now)
+        elif mode is Mode.TAKEOFF:
+            if not self.armed:
+                return DENIED
+            self._enter_takeoff(now, self._hold_target_height())
+        elif mode is Mode.LAND:
+            self._enter_land(now)
+        elif mode is Mode.RTL:
+            self._enter_rtl(now)
+        elif mode is Mode.POSCTL:
+            self._enter_hold(now, Mode.POSCTL)
+        else:
+            self._enter_hold(now)
+        self.failsafe = None
+        return ACCEPTED
+
+    def _hold_target_height(self) -> float:
+        return self.params["MIS_TAKEOFF_ALT"]
+
+    def _cmd_takeoff(self, p):
+        if not self.armed or self.failed:
+            return DENIED, None
+        alt_amsl = p[6]
+        if math.isfinite(alt_amsl):
+            height = alt_amsl - self.home_geo.alt
+            if height <= 0.0:
+                return DENIED, None
+        else:
+            height = self.params["MIS_TAKEOFF_ALT"]
+        self.failsafe = None
+        self._enter_takeoff(self.now, height)
+        return ACCEPTED, None
+
+    def _cmd_land(self, p):
+        if not self.armed or self.failed:
+            return DENIED, None
+        self.failsafe = None
+        self._enter_land(self.now)
+        return ACCEPTED, None
+
+    def _cmd_rtl(self, p):
+        if not self.armed or self.failed:
+            return DENIED, None
+        self.failsafe = None
+        self._enter_rtl(self.now)
+        return ACCEPTED, None
+
+    def _cmd_loiter(self, p):
+        return self._request_mode(Mode.HOLD), None
+
+    def _cmd_request_message(self, p):
+        msg_id = int(round(p[0]))
+        builder = self._builders.get(msg_id)
+        if builder is None:
+            return UNSUPPORTED, None
+        return ACCEPTED, lambda addr: self._send(builder(), addr)
+
+    def _cmd_autopilot_capabilities(self, p):
+        return ACCEPTED, lambda addr: self._send(self._autopilot_version(), addr)
+
+    def _cmd_get_home(self, p):
+        return ACCEPTED, lambda addr: self._send(self._home_position(), addr)
+
+    def _cmd_set_message_interval(self, p):
+        msg_id, interval_us = int(round(p[0])), p[1]
+        if msg_id not in self._builders or msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return UNSUPPORTED, None
+        if interval_us < -0.5:
+            self._set_rate(msg_id, 0.0, self.now)
+        elif interval_us < 0.5:
+            name = mavlink.mavlink_map[msg_id].msgname
+            self._set_rate(msg_id, self.config.rates.get(name, 0.0), self.now)
+        else:
+            self._set_rate(msg_id, 1e6 / interval_us, self.now)
+        return ACCEPTED, None
+
+    def _cmd_get_message_interval(self, p):
+        msg_id = int(round(p[0]))
+        if msg_id not in self._builders:
+            return UNSUPPORTED, None
+        interval = self._intervals.get(msg_id)
+        us = -1 if interval is None else int(round(interval * 1e6))
+        return ACCEPTED, lambda addr: self._send(self._mav.message_interval_encode(msg_id, us),
+                                                 addr)
+
+    def _on_set_mode(self, msg, addr) -> None:
+        if msg.target_system != self.sysid:
+            return
+        main, sub = decode_custom_mode(msg.custom_mode)
+        mode = Mode.from_px4(main, sub)
+        if mode is not None:
+            self._request_mode(mode)
+
+    def _on_set_position_target(self, msg, addr) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        if msg.coordinate_frame not in (
+            mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+            mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
+        ):
+            self.counters["foreign"] += 1
+            return
+        self.counters["setpoints"] += 1
+        self._last_offboard_sp = self.now
+        self._offboard_sp = msg
+        if self.mode is Mode.OFFBOARD:
+            self._update_setpoint()
+
+    # --- parameters -------------------------------------------------------------------
+
+    def _param_value(self, name: str, addr) -> None:
+        names = list(PARAMS)
+        spec = PARAMS[name]
+        self._send(
+            self._mav.param_value_encode(
+                name.encode(), param_to_wire(self.params[name], spec.type), spec.type,
+                len(names), names.index(name),
+            ),
+            addr,
+        )
+
+    def _on_param_request_list(self, msg, addr) -> None:
+        if self._for_me(msg.target_system, msg.target_component):
+            for name in PARAMS:
+                self._param_value(name, addr)
+
+    def _on_param_request_read(self, msg, addr) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        names = list(PARAMS)
+        if msg.param_index >= 0:
+            if msg.param_index < len(names):
+                self._param_value(names[msg.param_index], addr)
+            return
+        name = _param_name(msg.param_id)
+        if name in PARAMS:
+            self._param_value(name, addr)
+
+    def _on_param_set(self, msg, addr) -> None:
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        name = _param_name(msg.param_id)
+        spec = PARAMS.get(name)
+        if spec is None:
+            return  # PX4 stays silent on unknown parameters; the client times out
+        value = param_from_wire(msg.param_value, spec.type)
+        if spec.minimum <= value <= spec.maximum and math.isfinite(value):
+            self.params[name] = float(int(value)) if spec.type == INT32 else value
+            self._update_setpoint()
+        self._param_value(name, addr)
+
+    # --- flight logic -----------------------------------------------------------------
+
+    def _set_mode(self, mode: Mode, now: float) -> None:
+        if mode is not self.mode:
+            self.mode = mode
+            self._event(now, f"mode {mode.name}")
+        self._update_setpoint()
+
+    def _enter_hold(self, now: float, mode: Mode = Mode.HOLD) -> None:
+        s = self._sense
+        self._hold_pos = s.pos.copy()
+        self._hold_yaw = s.yaw
+        self._set_mode(mode, now)
+
+    def _enter_takeoff(self, now: float, height: float) -> None:
+        s = self._sense
+        self._hold_pos = s.pos.copy()
+        self._hold_yaw = s.yaw
+        self._takeoff_target_z = self.home_local[2] - height
+        self._set_mode(Mode.TAKEOFF, now)
+
+    def _enter_land(self, now: float) -> None:
+        self._hold_pos = self._sense.pos.copy()
+        self._hold_yaw = self._sense.yaw
+        self._set_mode(Mode.LAND, now)
+
+    def _enter_rtl(self, now: float) -> None:
+        self._hold_pos = self._sense.pos.copy()
+        self._hold_yaw = self._sense.yaw
+        self._rtl_phase = "climb"
+        self._set_mode(Mode.RTL, now)
+
+    def _disarm(self, now: float, why: str) -> None:
+        self.armed = False
+        self._event(now, why)
+        if self.mode is Mode.OFFBOARD or self.mode is Mode.TAKEOFF:
+            self._enter_hold(now)
+        self._update_setpoint()
+
+    def _update_landed(self, now: float, sense: Sense) -> None:
+        if sense.on_ground != self.landed:
+            self.landed = sense.on_ground
+            self._landed_since = now
+            if self.landed:
+                self._event(now, "Landing detected")
+            else:
+                self._airborne_since_arming = True
+                self._event(now, "Takeoff detected")
+
+    def _update_battery(self, dt: float) -> None:
+        if self.armed and not self.failed:
+            self.battery = max(0.0, self.battery - dt / self.config.battery_flight_time)
+        else:
+            self.battery = max(0.0, self.battery - dt / (50.0 * self.config.battery_flight_time))
+
+    def _update_flight(self, now: float, dt: float) -> None:
+        p = self.params
+        if self.armed and self.landed and not self.failed:
+            if self._airborne_since_arming:
+                limit = p["COM_DISARM_LAND"]
+                if limit >= 0 and now - self._landed_since >= limit:
+                    self._disarm(now, "Disarmed by landing")
+            else:
+                limit = p["COM_DISARM_PRFLT"]
+                if (limit >= 0 and now - self._armed_since >= limit
+                        and self.mode not in (Mode.TAKEOFF, Mode.OFFBOARD)):
+                    self._disarm(now, "Disarmed by auto preflight disarming")
+
+        if self.mode is Mode.OFFBOARD and now - self._last_offboard_sp > p["COM_OF_LOSS_T"]:
+            self.failsafe = "offboard lost"
+            self._failsafe_since = now
+            self._event(now, "Failsafe: no offboard signal, hold", mavlink.MAV_SEVERITY_WARNING)
+            self._enter_hold(now)
+        if self.failsafe and self.mode is Mode.HOLD:
+            if now - self._failsafe_since >= p["COM_FAIL_ACT_T"]:
+                self._failsafe_action(now)
+
+        if self.mode is Mode.TAKEOFF:
+            z = self._sense.pos[2]
+            if abs(z - self._takeoff_target_z) < 0.1 and not self.landed:
+                self._hold_pos[2] = self._takeoff_target_z
+                self._set_mode(Mode.HOLD, now)
+            else:
+                step = p["MPC_TKO_SPEED"] * dt
+                target = self._takeoff_target_z
+                ramp = self._hold_pos[2]
+                self._hold_pos[2] = max(target, ramp - step) if target < ramp else min(
+                    target, ramp + step)
+        elif self.mode is Mode.RTL:
+            self._rtl_step(now, dt)
+        self._update_setpoint()
+
+    def _failsafe_action(self, now: float) -> None:
+        action = int(self.params["COM_OBL_RC_ACT"])
+        self.failsafe = None
+        if action == 3 and self.armed:
+            self._event(now, "Failsafe action: RTL", mavlink.MAV_SEVERITY_WARNING)
+            self._enter_rtl(now)
+        elif action == 5:
+            self._event(now, "Failsafe action: hold", mavlink.MAV_SEVERITY_WARNING)
+        elif action in (6, 7):
+            self._event(now, "Failsafe action: terminate", mavlink.MAV_SEVERITY_CRITICAL)
+            self._disarm(now, "Disarmed by failsafe")
+        elif self.armed:
+            # Position/altitude/manual need RC, which an emulated vehicle never has: land.
+            self._event(now, "Failsafe action: land", mavlink.MAV_SEVERITY_WARNING)
+            self._enter_land(now)
+
+    def _rtl_step(self, now: float, dt: float) -> None:
+        p = self.params
+        s = self._sense
+        return_z = self.home_local[2] - p["RTL_RETURN_ALT"]
+        if self._rtl_phase == "climb":
+            if s.pos[2] <= return_z + 0.2:
+                self._rtl_phase = "return"
+            else:
+                self._hold_pos[2] = max(return_z, self._hold_pos[2] - p["MPC_TKO_SPEED"] * dt)
+        if self._rtl_phase == "return":
+            delta = self.home_local[:2] - self._hold_pos[:2]
+            dist = float(np.hypot(*delta))
+            stepd = p["MPC_XY_CRUISE"] * dt
+            if dist <= stepd:
+                self._hold_pos[:2] = self.home_local[:2]
+                if float(np.hypot(*(self.home_local[:2] - s.pos[:2]))) < 0.3:
+                    self._rtl_phase = "land"
+                    self._event(now, "RTL: landing at home")
+            else:
+                self._hold_pos[:2] += delta / dist * stepd
+
+    def _update_setpoint(self) -> None:
+        sp = self._sp
+        p = self.params
+        sp.motors_on = self.armed and not self.failed
+        sp.vel_limits = np.array([p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
+                                  p["MPC_Z_VEL_MAX_DN"]])
+        sp.yaw_rate = 0.0
+        mode = self.mode
+        if mode is Mode.OFFBOARD and self._offboard_sp is not None:
+            self._offboard_setpoint(sp, self._offboard_sp)
+            return
+        sp.vel = np.zeros(3)
+        sp.pos = self._hold_pos.copy()
+        sp.yaw = self._hold_yaw
+        if mode is Mode.LAND or (mode is Mode.RTL and self._rtl_phase == "land"):
+            sp.pos[2] = np.nan
+            sp.vel[2] = p["MPC_LAND_SPEED"]
+        if not sp.motors_on:
+            sp.pos = np.full(3, np.nan)
+            sp.vel = np.zeros(3)
+
+    def _offboard_setpoint(self, sp: Setpoint, msg) -> None:
+        tm = msg.type_mask
+        frame = msg.coordinate_frame
+        yaw_now = self._sense.yaw
+        body = frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
+        c, s = math.cos(yaw_now), math.sin(yaw_now)
+
+        def rot(x: float, y: float) -> tuple[float, float]:
+            return (c * x - s * y, s * x + c * y) if body else (x, y)
+
+        vel = np.zeros(3)
+        if not tm & TM_VEL:
+            vx, vy = rot(msg.vx, msg.vy)
+            vel[:] = (vx, vy, msg.vz)
+        pos = np.full(3, np.nan)
+        if not tm & TM_POS:
+            px, py = rot(msg.x, msg.y)
+            pos[:] = (px, py, msg.z)
+            if frame in (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+                pos += self._sense.pos
+        sp.vel, sp.pos = vel, pos
+        if not tm & TM_YAW:
+            sp.yaw = float(msg.yaw)
+        elif not tm & TM_YAW_RATE:
+            sp.yaw = math.nan
+            sp.yaw_rate = float(msg.yaw_rate)
+        else:
+            sp.yaw = math.nan
+        if not sp.motors_on:
+            sp.pos = np.full(3, np.nan)
+            sp.vel = np.zeros(3)
+
+
+def _param_name(param_id: str | bytes) -> str:
+    if isinstance(param_id, bytes):
+        param_id = param_id.decode(errors="replace")
+    return param_id.rstrip("\x00")

@@ -1,0 +1,210 @@
+"""Command line of the emulator fleet: ``python -m sitl`` and ``swarm sitl``."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import sys
+
+from .autopilot import DEFAULT_RATES, PARAMS, GeoPoint
+from .faults import FaultSpecError, faults_from_flags, load_faults, parse_faults
+from .fleet import DEFAULT_HOME, Fleet, FleetConfig
+from .physics import PhysicsParams
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The fleet's options (shared by ``python -m sitl`` and ``swarm sitl``)."""
+    g = p.add_argument_group("fleet")
+    g.add_argument("-n", "--count", type=int, default=1, help="number of vehicles (default 1)")
+    g.add_argument("--host", default="127.0.0.1", help="address the vehicles send to")
+    g.add_argument("--base-port", type=int, default=14540,
+                   help="vehicle i sends to BASE_PORT+i (default 14540)")
+    g.add_argument("--bind-port", type=int, default=14580,
+                   help="vehicle i listens on BIND_PORT+i (default 14580; 0 = any free port)")
+    g.add_argument("--shared-port", action="store_true",
+                   help="all vehicles on one socket, sending to BASE_PORT")
+    g.add_argument("--spacing", type=float, default=2.0, help="grid spacing [m] (default 2)")
+    g.add_argument("--columns", type=int, default=None, help="grid columns (default sqrt(N))")
+    g.add_argument("--positions", metavar="FILE",
+                   help="YAML/JSON list of start positions [north, east, down] in metres")
+    g.add_argument("--home", default=f"{DEFAULT_HOME.lat},{DEFAULT_HOME.lon},{DEFAULT_HOME.alt}",
+                   help="LAT,LON,ALT of the home point (default PX4 SITL's)")
+    g.add_argument("--shared-origin", action="store_true",
+                   help="one local NED origin (home) for all vehicles, like a mocap room")
+    g.add_argument("--speed", type=float, default=None,
+                   help="simulation speed factor (default $PX4_SIM_SPEED_FACTOR or 1)")
+    g.add_argument("--seed", type=int, default=0, help="random seed (noise, gusts, faults)")
+    g.add_argument("--rate", action="append", default=[], metavar="MSG=HZ",
+                   help="stream rate, e.g. LOCAL_POSITION_NED=30 (repeatable)")
+    g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="PX4 parameter, e.g. COM_OF_LOSS_T=0.5 (repeatable)")
+    g = p.add_argument_group("environment")
+    g.add_argument("--pos-noise", type=float, default=0.05, help="position noise sigma [m]")
+    g.add_argument("--vel-noise", type=float, default=0.05, help="velocity noise sigma [m/s]")
+    g.add_argument("--wind", default="0,0,0", help="steady wind N,E,D [m/s]")
+    g.add_argument("--gust", type=float, default=0.0, help="gust sigma [m/s]")
+    g.add_argument("--downwash", type=float, default=0.0,
+                   help="downwash cylinder radius [m] (0 = off)")
+    g = p.add_argument_group("faults")
+    g.add_argument("--faults", metavar="FILE", help="YAML fault list (see sitl/faults.py)")
+    g.add_argument("--loss", type=float, default=0.0, help="datagram loss share, all vehicles")
+    g.add_argument("--latency", type=float, default=0.0, help="one-way latency [s]")
+    g.add_argument("--jitter", type=float, default=0.0, help="latency jitter sigma [s]")
+    g.add_argument("--duplicate", type=float, default=0.0, help="duplicated datagram share")
+    g.add_argument("--cut", action="append", default=[], metavar="VEH:T1:T2",
+                   help="cut the link of vehicles VEH (index, list or 'all') from T1 to T2 [s]")
+    g.add_argument("--fail", action="append", default=[], metavar="VEH:T",
+                   help="stop the motors of vehicles VEH at time T [s]")
+    g = p.add_argument_group("output")
+    g.add_argument("-q", "--quiet", action="store_true", help="only warnings")
+    g.add_argument("--duration", type=float, default=None,
+                   help="stop after this many simulated seconds")
+    g.add_argument("--stats", metavar="FILE", help="write counters as JSON on exit")
+
+
+class UsageError(ValueError):
+    pass
+
+
+def _pairs(items: list[str], flag: str) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            if not sep:
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise UsageError(f"{flag}: expected NAME=NUMBER (got {item!r})") from None
+    return out
+
+
+def config_from_args(args: argparse.Namespace) -> FleetConfig:
+    """Validated FleetConfig from parsed arguments; raises UsageError or FaultSpecError."""
+    import yaml
+
+    if args.count < 1:
+        raise UsageError(f"--count: must be >= 1 (got {args.count})")
+    speed = args.speed
+    if speed is None:
+        env = os.environ.get("PX4_SIM_SPEED_FACTOR", "1")
+        try:
+            speed = float(env)
+        except ValueError:
+            raise UsageError(f"PX4_SIM_SPEED_FACTOR: not a number (got {env!r})") from None
+    if not speed > 0:
+        raise UsageError(f"--speed: must be > 0 (got {speed})")
+    try:
+        lat, lon, alt = (float(x) for x in args.home.split(","))
+    except ValueError:
+        raise UsageError(f"--home: expected LAT,LON,ALT (got {args.home!r})") from None
+    try:
+        wind = tuple(float(x) for x in args.wind.split(","))
+        if len(wind) != 3:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"--wind: expected N,E,D (got {args.wind!r})") from None
+    rates = dict(DEFAULT_RATES)
+    for name, hz in _pairs(args.rate, "--rate").items():
+        if name not in DEFAULT_RATES:
+            raise UsageError(f"--rate: unknown stream {name!r} (streams: "
+                             f"{', '.join(DEFAULT_RATES)})")
+        if hz < 0:
+            raise UsageError(f"--rate: {name} must be >= 0 Hz (got {hz})")
+        rates[name] = hz
+    params = _pairs(args.param, "--param")
+    for name in params:
+        if name not in PARAMS:
+            raise UsageError(f"--param: unknown parameter {name!r} (known: {', '.join(PARAMS)})")
+    positions = None
+    if args.positions:
+        try:
+            with open(args.positions, encoding="utf-8") as f:
+                positions = yaml.safe_load(f)
+        except (OSError, yaml.YAMLError) as e:
+            raise UsageError(f"--positions: cannot read {args.positions}: {e}") from None
+    entries = faults_from_flags(args.count, loss=args.loss, latency=args.latency,
+                                jitter=args.jitter, duplicate=args.duplicate,
+                                cuts=args.cut, failures=args.fail)
+    faults = parse_faults(entries, args.count, path="flags")
+    if args.faults:
+        from_file = load_faults(args.faults, args.count)
+        faults = [_combine(a, b) for a, b in zip(faults, from_file, strict=True)]
+    phys = PhysicsParams(pos_noise=args.pos_noise, vel_noise=args.vel_noise, wind_mean=wind,
+                         gust_sigma=args.gust, downwash_radius=args.downwash)
+    cfg = FleetConfig(count=args.count, host=args.host, base_port=args.base_port,
+                      bind_base_port=args.bind_port, shared_port=args.shared_port,
+                      spacing=args.spacing, columns=args.columns, positions=positions,
+                      home=GeoPoint(lat, lon, alt), shared_origin=args.shared_origin,
+                      speed=speed, rates=rates, params=params, physics=phys, faults=faults,
+                      seed=args.seed)
+    try:
+        cfg.start_positions()
+    except ValueError as e:
+        raise UsageError(f"--positions: {e}") from None
+    return cfg
+
+
+def _combine(a, b):
+    from .faults import _merge
+
+    _merge(a, b)
+    return a
+
+
+async def main(cfg: FleetConfig, duration: float | None = None, stats_file: str | None = None
+               ) -> int:
+    """Run the fleet until SIGINT/SIGTERM (or ``duration`` simulated seconds)."""
+    fleet = Fleet(cfg)
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, stop.set)
+    try:
+        await fleet.start()
+    except OSError as e:
+        logging.getLogger("sitl").error("cannot open UDP ports: %s", e)
+        return 1
+    logging.getLogger("sitl").info("fleet of %d running at %.2gx real time; Ctrl-C stops",
+                                   cfg.count, cfg.speed)
+    try:
+        if duration is None:
+            await stop.wait()
+        else:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), timeout=duration / cfg.speed)
+    finally:
+        await fleet.stop()
+        stats = fleet.stats()
+        bad = sum(v["rx_bad"] + v["rx_truncated"] for v in stats["vehicles"])
+        logging.getLogger("sitl").info(
+            "stopped at t=%.1f s: %d ticks, %d overruns, %d malformed datagrams dropped",
+            stats["sim_time"], stats["ticks"], stats["overruns"], bad)
+        if stats_file:
+            with open(stats_file, "w", encoding="utf-8") as f:
+                json.dump(stats, f, indent=1)
+    return 0
+
+
+def run_args(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.WARNING if args.quiet else logging.INFO,
+                        format="%(asctime)s %(name)s %(message)s", datefmt="%H:%M:%S")
+    try:
+        cfg = config_from_args(args)
+    except (UsageError, FaultSpecError) as e:
+        print(f"swarm sitl: {e}", file=sys.stderr)
+        return 2
+    return asyncio.run(main(cfg, args.duration, args.stats))
+
+
+def run(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sitl",
+                                description="Emulated PX4 multicopter fleet over MAVLink/UDP.")
+    add_arguments(p)
+    return run_args(p.parse_args(argv))

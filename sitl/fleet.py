@@ -1,0 +1,372 @@
+"""The emulator fleet: N autopilots, one physics, one UDP endpoint per vehicle, in asyncio.
+
+Like PX4 multi-vehicle SITL, vehicle ``i`` (system id ``1 + i``) sends its MAVLink stream
+to ``host:base_port + i`` (default ``127.0.0.1:14540 + i``) from its own UDP port
+(``bind_base_port + i``, default 14580 + i) and answers whoever talks to it, so a client
+listening with ``udpin://0.0.0.0:14540`` (MAVSDK) or ``udpin:0.0.0.0:14540`` (pymavlink)
+sees it. With ``shared_port`` all vehicles use one socket and one remote port, and
+clients tell them apart by system id.
+
+This module is the thin I/O shell: the flight logic is ``sitl.autopilot`` and the
+dynamics ``sitl.physics``; here are sockets, the clock, fault injection and logging.
+Simulated time runs ``speed`` times faster than the clock (``PX4_SIM_SPEED_FACTOR``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable, Hashable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import physics
+from .autopilot import DEFAULT_RATES, Autopilot, AutopilotConfig, GeoPoint, Sense
+from .faults import VehicleFaults
+
+log = logging.getLogger("sitl")
+
+DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
+"""PX4 SITL's default home (Zurich)."""
+
+
+@dataclass
+class FleetConfig:
+    """How the emulated fleet is laid out, connected and run."""
+
+    count: int = 1
+    host: str = "127.0.0.1"
+    """Where the vehicles send their streams."""
+    base_port: int = 14540
+    """Vehicle i sends to ``host:base_port + i`` (with ``shared_port``: all to base_port)."""
+    bind_host: str = "0.0.0.0"
+    bind_base_port: int = 14580
+    """Vehicle i listens on ``bind_base_port + i``; 0 picks free ports."""
+    shared_port: bool = False
+    """All vehicles on one socket (``bind_base_port``) sending to ``base_port``."""
+    spacing: float = 2.0
+    """Grid spacing of the initial layout [m]."""
+    columns: int | None = None
+    """Grid columns (east); default: ceil(sqrt(count))."""
+    positions: Sequence[Sequence[float]] | None = None
+    """Explicit start positions [m, NED from home] instead of the grid, one per vehicle."""
+    home: GeoPoint = DEFAULT_HOME
+    """Geographic point the layout is placed around (vehicle 0 of the grid starts here)."""
+    shared_origin: bool = False
+    """One local origin (home) for all vehicles, as a motion-capture room gives."""
+    speed: float = 1.0
+    """Simulated seconds per wall-clock second."""
+    rate: float = 50.0
+    """Physics and autopilot update rate [Hz, simulated time]."""
+    rates: dict[str, float] = field(default_factory=lambda: dict(DEFAULT_RATES))
+    params: dict[str, float] = field(default_factory=dict)
+    """PX4 parameter overrides for every vehicle."""
+    physics: physics.PhysicsParams = field(default_factory=physics.PhysicsParams)
+    faults: Sequence[VehicleFaults] | None = None
+    seed: int = 0
+
+    def start_positions(self) -> np.ndarray:
+        """Initial positions [m, NED relative to home], (N, 3)."""
+        if self.positions is not None:
+            pos = np.asarray(self.positions, dtype=float)
+            if pos.shape != (self.count, 3):
+                raise ValueError(f"positions: need {self.count} rows of [north, east, down] "
+                                 f"(got shape {pos.shape})")
+            return pos
+        cols = self.columns or math.ceil(math.sqrt(self.count))
+        idx = np.arange(self.count)
+        return np.stack([(idx // cols) * self.spacing, (idx % cols) * self.spacing,
+                         np.zeros(self.count)], axis=1)
+
+
+class _Endpoint(asyncio.DatagramProtocol):
+    """One UDP socket serving one vehicle (or all of them with ``shared_port``)."""
+
+    def __init__(self, fleet: Fleet, indices: list[int], remote: tuple[str, int]):
+        self.fleet = fleet
+        self.indices = indices
+        self.peers: list[tuple[str, int]] = [remote]
+        self.transport: asyncio.DatagramTransport | None = None
+        self.errors = 0
+
+    @property
+    def local_port(self) -> int:
+        assert self.transport is not None
+        return self.transport.get_extra_info("sockname")[1]
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        for i in self.indices:
+            self.fleet._inbound(i, self, data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable when nobody listens yet: normal for a vehicle before its GCS.
+        self.errors += 1
+
+    def learn(self, addr) -> None:
+        if addr not in self.peers:
+            self.peers.append(addr)
+            log.info("endpoint %d: new peer %s:%d", self.local_port, addr[0], addr[1])
+
+    def sendto(self, data: bytes, addr) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(data, addr)
+
+
+class Fleet:
+    """N emulated PX4 vehicles over UDP."""
+
+    def __init__(self, config: FleetConfig, *, clock: Callable[[], float] | None = None):
+        self.config = config
+        n = config.count
+        if n < 1:
+            raise ValueError("count must be >= 1")
+        self._clock = clock
+        seeds = np.random.SeedSequence(config.seed).spawn(2)
+        self._rng = np.random.default_rng(seeds[0])
+        self._fault_rng = np.random.default_rng(seeds[1])
+        self.start_positions = config.start_positions()
+        self.state = physics.initial_state(self.start_positions)
+        self.origins = (np.zeros((n, 3)) if config.shared_origin else self.start_positions.copy())
+        """Each vehicle's local-frame origin [m, NED from home], (N, 3)."""
+        self.faults = list(config.faults) if config.faults else [VehicleFaults() for _ in range(n)]
+        if len(self.faults) != n:
+            raise ValueError(f"faults: need one entry per vehicle ({n})")
+        self.autopilots = [
+            Autopilot(AutopilotConfig(
+                system_id=1 + i,
+                origin=config.home.offset(*self.origins[i]),
+                home_local=tuple(self.start_positions[i] - self.origins[i]),
+                rates=dict(config.rates),
+                params=dict(config.params),
+            ), now=0.0)
+            for i in range(n)
+        ]
+        self.endpoints: list[_Endpoint] = []
+        self._endpoint_of: list[_Endpoint] = []
+        self.sim_time = 0.0
+        self.ticks = 0
+        self.overruns = 0
+        self.dropped = {"loss": 0, "cut": 0}
+        self._task: asyncio.Task | None = None
+        self._t0 = 0.0
+        self._cpu0 = 0.0
+        self._wall0 = 0.0
+
+    # --- lifecycle --------------------------------------------------------------------
+
+    def now(self) -> float:
+        """Current simulated time [s]."""
+        if self._task is None:
+            return self.sim_time
+        return max(self.sim_time, (self._clock_now() - self._t0) * self.config.speed)
+
+    def _clock_now(self) -> float:
+        return self._clock() if self._clock is not None else asyncio.get_running_loop().time()
+
+    async def start(self) -> None:
+        loop = asyncio.get_running_loop()
+        cfg = self.config
+        n = cfg.count
+        if cfg.shared_port:
+            groups = [(list(range(n)), cfg.bind_base_port, cfg.base_port)]
+        else:
+            groups = [([i], cfg.bind_base_port + i if cfg.bind_base_port else 0, cfg.base_port + i)
+                      for i in range(n)]
+        try:
+            for indices, bind_port, remote_port in groups:
+                _, proto = await loop.create_datagram_endpoint(
+                    lambda ix=indices, rp=remote_port: _Endpoint(self, ix, (cfg.host, rp)),
+                    local_addr=(cfg.bind_host, bind_port),
+                )
+                self.endpoints.append(proto)
+        except OSError:
+            await self.stop()
+            raise
+        self._endpoint_of = [None] * n  # type: ignore[list-item]
+        for ep in self.endpoints:
+            for i in ep.indices:
+                self._endpoint_of[i] = ep
+        self._t0 = self._clock_now() - self.sim_time / cfg.speed
+        self._cpu0 = time.process_time()
+        self._wall0 = time.perf_counter()
+        self._task = asyncio.create_task(self._run(), name="sitl-fleet")
+        for i in range(n):
+            log.info("%s", self.status_line(i))
+
+    async def stop(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            try:
+                await task
+            except asyncio.CancelledError:
+                pass
+        for ep in self.endpoints:
+            if ep.transport is not None:
+                ep.transport.close()
+        self.endpoints = []
+
+    async def __aenter__(self) -> Fleet:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc) -> None:
+        await self.stop()
+
+    def status_line(self, i: int) -> str:
+        ap = self.autopilots[i]
+        ep = self._endpoint_of[i] if self._endpoint_of else None
+        port = ep.local_port if ep is not None else 0
+        remote = ep.peers[0] if ep is not None else (self.config.host, 0)
+        o = ap.config.origin
+        return (f"vehicle {i} sysid {ap.sysid}: udp :{port} -> {remote[0]}:{remote[1]}  "
+                f"home {ap.home_geo.lat:.7f},{ap.home_geo.lon:.7f},{ap.home_geo.alt:.1f}  "
+                f"local origin {o.lat:.7f},{o.lon:.7f}  mode {ap.mode.name} "
+                f"{'armed' if ap.armed else 'disarmed'}")
+
+    def local_port(self, i: int) -> int:
+        """UDP port vehicle i listens on."""
+        return self._endpoint_of[i].local_port
+
+    def cpu_share(self) -> float:
+        """Process CPU time per wall second since start (all threads of the process)."""
+        wall = time.perf_counter() - self._wall0
+        return (time.process_time() - self._cpu0) / wall if wall > 0 else 0.0
+
+    # --- the loop ---------------------------------------------------------------------
+
+    async def _run(self) -> None:
+        cfg = self.config
+        dt = 1.0 / cfg.rate
+        while True:
+            target_wall = self._t0 + (self.sim_time + dt) / cfg.speed
+            delay = target_wall - self._clock_now()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            elif delay < -0.25:
+                # Far behind (machine busy): re-anchor rather than burst to catch up.
+                self.overruns += 1
+                self._t0 -= delay
+            self.tick(dt)
+
+    def tick(self, dt: float) -> None:
+        """One physics/autopilot step of ``dt`` simulated seconds (public for lockstep use)."""
+        now = self.sim_time + dt
+        aps = self.autopilots
+        for i, f in enumerate(self.faults):
+            if f.fail_at is not None and now >= f.fail_at and not aps[i].failed:
+                aps[i].fail(now)
+        sps = [ap.setpoint() for ap in aps]
+        cmd = physics.Command(
+            vel_sp=np.array([sp.vel for sp in sps]),
+            pos_sp=np.array([sp.pos for sp in sps]) + self.origins,
+            yaw_sp=np.array([sp.yaw for sp in sps]),
+            yaw_rate_sp=np.array([sp.yaw_rate for sp in sps]),
+            motors_on=np.array([sp.motors_on for sp in sps]),
+            vel_limits=np.array([sp.vel_limits for sp in sps]),
+        )
+        self.state = physics.step(self.state, cmd, dt, self.config.physics, self._rng)
+        self.sim_time = now
+        self.ticks += 1
+        pos, vel = physics.measure(self.state, self.config.physics, self._rng)
+        pos -= self.origins
+        roll, pitch = physics.attitude(self.state)
+        ground = self.state.on_ground
+        yaw = self.state.yaw
+        for i, ap in enumerate(aps):
+            ap.update(now, Sense(pos=pos[i], vel=vel[i], yaw=float(yaw[i]), roll=float(roll[i]),
+                                 pitch=float(pitch[i]), on_ground=bool(ground[i])))
+            for t, text in ap.events:
+                log.info("vehicle %d [t=%.2f]: %s", i, t, text)
+            ap.events.clear()
+            self._flush(i)
+
+    # --- datagrams --------------------------------------------------------------------
+
+    def _flush(self, i: int) -> None:
+        ep = self._endpoint_of[i] if self._endpoint_of else None
+        out = self.autopilots[i].datagrams_to_send()
+        if ep is None:
+            return
+        for data, addr in out:
+            for dest in (ep.peers if addr is None else (addr,)):
+                self._outbound(i, ep, data, dest)
+
+    def _link_passes(self, f: VehicleFaults, now: float) -> bool:
+        if f.cuts and f.link_cut(now):
+            self.dropped["cut"] += 1
+            return False
+        if f.loss and self._fault_rng.random() < f.loss:
+            self.dropped["loss"] += 1
+            return False
+        return True
+
+    def _delays(self, f: VehicleFaults) -> list[float]:
+        copies = 2 if f.duplicate and self._fault_rng.random() < f.duplicate else 1
+        out = []
+        for _ in range(copies):
+            d = f.latency + (f.jitter * self._fault_rng.standard_normal() if f.jitter else 0.0)
+            out.append(max(0.0, d) / self.config.speed)
+        return out
+
+    def _outbound(self, i: int, ep: _Endpoint, data: bytes, dest) -> None:
+        f = self.faults[i]
+        if not f.any_link_fault:
+            ep.sendto(data, dest)
+            return
+        if not self._link_passes(f, self.now()):
+            return
+        loop = asyncio.get_running_loop()
+        for d in self._delays(f):
+            if d > 0:
+                loop.call_later(d, ep.sendto, data, dest)
+            else:
+                ep.sendto(data, dest)
+
+    def _inbound(self, i: int, ep: _Endpoint, data: bytes, addr: Hashable) -> None:
+        f = self.faults[i]
+        if not f.any_link_fault:
+            self._deliver(i, ep, data, addr)
+            return
+        if not self._link_passes(f, self.now()):
+            return
+        loop = asyncio.get_running_loop()
+        for d in self._delays(f):
+            if d > 0:
+                loop.call_later(d, self._deliver, i, ep, data, addr)
+            else:
+                self._deliver(i, ep, data, addr)
+
+    def _deliver(self, i: int, ep: _Endpoint, data: bytes, addr) -> None:
+        ap = self.autopilots[i]
+        good_before = ap.codec.stats.rx_messages
+        ap.receive_datagram(data, addr, self.now())
+        if ap.codec.stats.rx_messages > good_before:
+            ep.learn(addr)
+        for t, text in ap.events:
+            log.info("vehicle %d [t=%.2f]: %s", i, t, text)
+        ap.events.clear()
+        self._flush(i)
+
+    # --- reporting --------------------------------------------------------------------
+
+    def stats(self) -> dict:
+        """Counters per vehicle and for the fleet."""
+        vehicles = []
+        for i, ap in enumerate(self.autopilots):
+            st = ap.codec.stats
+            vehicles.append({
+                "sysid": ap.sysid, "mode": ap.mode.name, "armed": ap.armed,
+                "rx_messages": st.rx_messages, "rx_bad": st.rx_bad,
+                "rx_truncated": st.rx_truncated, "rx_unknown": st.rx_unknown,
+                "tx_messages": st.tx_messages, **ap.counters,
+                "position": [round(float(c), 3) for c in self.state.pos[i]],
+            })
+        return {"sim_time": self.sim_time, "ticks": self.ticks, "overruns": self.overruns,
+                "dropped": dict(self.dropped), "vehicles": vehicles}
