@@ -152,6 +152,8 @@ class Fleet:
         self.sim_time = 0.0
         self.ticks = 0
         self.overruns = 0
+        self.outbox: list[tuple[int, bytes, Hashable | None]] = []
+        """Datagrams (vehicle index, bytes, addr) sent while no sockets are open."""
         self.dropped = {"loss": 0, "cut": 0}
         self._task: asyncio.Task | None = None
         self._t0 = 0.0
@@ -293,6 +295,8 @@ class Fleet:
         ep = self._endpoint_of[i] if self._endpoint_of else None
         out = self.autopilots[i].datagrams_to_send()
         if ep is None:
+            # No sockets (lockstep use): keep the datagrams for the caller.
+            self.outbox.extend((i, data, addr) for data, addr in out)
             return
         for data, addr in out:
             for dest in (ep.peers if addr is None else (addr,)):
@@ -343,11 +347,15 @@ class Fleet:
             else:
                 self._deliver(i, ep, data, addr)
 
-    def _deliver(self, i: int, ep: _Endpoint, data: bytes, addr) -> None:
+    def receive(self, i: int, data: bytes, addr: Hashable = "memory") -> None:
+        """Hand vehicle i a datagram without sockets (lockstep use); replies go to outbox."""
+        self._deliver(i, None, data, addr)
+
+    def _deliver(self, i: int, ep: _Endpoint | None, data: bytes, addr) -> None:
         ap = self.autopilots[i]
         good_before = ap.codec.stats.rx_messages
         ap.receive_datagram(data, addr, self.now())
-        if ap.codec.stats.rx_messages > good_before:
+        if ep is not None and ap.codec.stats.rx_messages > good_before:
             ep.learn(addr)
         for t, text in ap.events:
             log.info("vehicle %d [t=%.2f]: %s", i, t, text)
