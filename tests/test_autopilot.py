@@ -80,7 +80,8 @@ class Harness:
         return self.fleet.state.pos[i] - self.fleet.origins[i]
 
     def arm(self, i: int = 0) -> None:
-        assert self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, i=i) == mavlink.MAV_RESULT_ACCEPTED
+        result = self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, i=i)
+        assert result == mavlink.MAV_RESULT_ACCEPTED
 
     def takeoff(self, i: int = 0) -> None:
         self.arm(i)
