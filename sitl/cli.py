@@ -180,8 +180,10 @@ async def main(cfg: FleetConfig, duration: float | None = None, stats_file: str 
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(stop.wait(), timeout=duration / cfg.speed)
     finally:
+        cpu = fleet.cpu_share()
         await fleet.stop()
         stats = fleet.stats()
+        stats["cpu_share"] = cpu
         bad = sum(v["rx_bad"] + v["rx_truncated"] for v in stats["vehicles"])
         logging.getLogger("sitl").info(
             "stopped at t=%.1f s: %d ticks, %d overruns, %d malformed datagrams dropped",
