@@ -36,9 +36,11 @@ class CodecStats:
 class Codec:
     """Encoder/decoder for one MAVLink system/component (sequence numbers are per endpoint)."""
 
-    def __init__(self, system_id: int, component_id: int):
+    def __init__(self, system_id: int, component_id: int, *, stream: bool = False):
+        """``stream=True`` for byte streams (TCP, serial): frames may span reads."""
         self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._mav.robust_parsing = True
+        self._stream = stream
         self.stats = CodecStats()
 
     @property
@@ -77,7 +79,7 @@ class Codec:
                 st.rx_unknown += 1
             else:
                 out.append(m)
-        if self._mav.buf_len() > 0:
+        if not self._stream and self._mav.buf_len() > 0:
             st.rx_truncated += 1
             self._reset_parser()
         st.rx_messages += len(out)

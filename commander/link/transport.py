@@ -1,0 +1,307 @@
+"""The thin asyncio shell around ``Station``: sockets, timers, routing by system id.
+
+One ``Transport`` serves every connection of a run (UDP listen/connect, TCP, serial when
+pyserial is installed). Messages from any connection are demultiplexed by system id;
+each vehicle is answered on the connection and address it was last heard from.
+Every frame in and out can be tapped (the run's ``flight.tlog``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from sitl.codec import Codec, mavlink
+
+from .protocol import GCS_COMPONENT_ID, GCS_SYSTEM_ID, CommandError, PendingCommand, Station
+from .urls import ConnectionStringError, Endpoint
+
+
+@dataclass
+class ConnectionStats:
+    rx_bytes: int = 0
+    tx_bytes: int = 0
+    rx_datagrams: int = 0
+    tx_datagrams: int = 0
+    send_errors: int = 0
+
+
+class _Conn:
+    """One open endpoint."""
+
+    def __init__(self, transport: Transport, endpoint: Endpoint):
+        self.t = transport
+        self.endpoint = endpoint
+        self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, stream=endpoint.kind in
+                           ("tcpout", "serial"))
+        self.stats = ConnectionStats()
+        self.peers: list = []
+
+    def received(self, data: bytes, addr) -> None:
+        self.stats.rx_bytes += len(data)
+        self.stats.rx_datagrams += 1
+        self.t._received(self, self.codec.decode(data), addr)
+
+    def send(self, data: bytes, addr) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        raise NotImplementedError
+
+
+class _UdpConn(_Conn, asyncio.DatagramProtocol):
+    def __init__(self, transport: Transport, endpoint: Endpoint):
+        _Conn.__init__(self, transport, endpoint)
+        self.dt: asyncio.DatagramTransport | None = None
+        if endpoint.kind == "udpout":
+            self.peers = [(endpoint.host, endpoint.port)]
+
+    def connection_made(self, transport) -> None:
+        self.dt = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        if addr not in self.peers and self.endpoint.kind == "udpin":
+            self.peers.append(addr)
+        self.received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:
+        self.stats.send_errors += 1
+
+    def send(self, data: bytes, addr) -> None:
+        if self.dt is not None and not self.dt.is_closing():
+            self.dt.sendto(data, addr)
+            self.stats.tx_bytes += len(data)
+            self.stats.tx_datagrams += 1
+
+    def close(self) -> None:
+        if self.dt is not None:
+            self.dt.close()
+
+
+class _StreamConn(_Conn):
+    def __init__(self, transport: Transport, endpoint: Endpoint, reader, writer):
+        super().__init__(transport, endpoint)
+        self.reader, self.writer = reader, writer
+        self.peers = [endpoint.host or endpoint.device]
+        self.task = asyncio.create_task(self._read())
+
+    async def _read(self) -> None:
+        while True:
+            data = await self.reader.read(4096)
+            if not data:
+                self.t._connection_lost(self)
+                return
+            self.received(data, self.peers[0])
+
+    def send(self, data: bytes, addr) -> None:
+        if not self.writer.is_closing():
+            self.writer.write(data)
+            self.stats.tx_bytes += len(data)
+            self.stats.tx_datagrams += 1
+
+    def close(self) -> None:
+        self.task.cancel()
+        self.writer.close()
+
+
+class Transport:
+    """Connections + the station's timers, on the running event loop."""
+
+    def __init__(self, endpoints: list[Endpoint], station: Station, *,
+                 clock: Callable[[], float], speed: float = 1.0,
+                 tap: Callable[[str, bytes], None] | None = None):
+        """``clock()``: commander time [s] (scaled by ``speed`` from the wall clock);
+        ``tap(direction, frame)``: sees every frame, direction ``"rx"`` or ``"tx"``."""
+        self.endpoints = endpoints
+        self.station = station
+        self.clock = clock
+        self.speed = speed
+        self.tap = tap
+        self.conns: list[_Conn] = []
+        self.routes: dict[int, tuple[_Conn, object]] = {}
+        self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        self._waiters: list[tuple[Callable[[], bool], asyncio.Future]] = []
+        self._timer_task: asyncio.Task | None = None
+        self.lost_connections: list[str] = []
+        self.on_message: Callable[[int, object, float], None] | None = None
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            for ep in self.endpoints:
+                if ep.kind in ("udpin", "udpout"):
+                    local = (ep.host, ep.port) if ep.kind == "udpin" else ("0.0.0.0", 0)
+                    _, conn = await loop.create_datagram_endpoint(
+                        lambda ep=ep: _UdpConn(self, ep), local_addr=local)
+                elif ep.kind == "tcpout":
+                    reader, writer = await asyncio.open_connection(ep.host, ep.port)
+                    conn = _StreamConn(self, ep, reader, writer)
+                else:
+                    conn = await self._open_serial(ep)
+                self.conns.append(conn)
+        except OSError as e:
+            self.close()
+            raise ConnectionStringError(f"cannot open {ep}: {e.strerror or e}") from e
+        self._timer_task = asyncio.create_task(self._timers(), name="mavlink-timers")
+
+    async def _open_serial(self, ep: Endpoint) -> _Conn:
+        try:
+            import serial_asyncio  # type: ignore[import-not-found]
+        except ImportError:
+            raise ConnectionStringError(
+                f"{ep}: serial links need the pyserial-asyncio package "
+                "(pip install pyserial-asyncio)") from None
+        reader, writer = await serial_asyncio.open_serial_connection(url=ep.device,
+                                                                     baudrate=ep.port)
+        return _StreamConn(self, ep, reader, writer)
+
+    def close(self) -> None:
+        if self._timer_task is not None:
+            self._timer_task.cancel()
+            self._timer_task = None
+        for c in self.conns:
+            c.close()
+        self.conns = []
+        for _, fut in self._waiters:
+            if not fut.done():
+                fut.cancel()
+        self._waiters = []
+
+    # --- rx ---------------------------------------------------------------------------
+
+    def _received(self, conn: _Conn, msgs: list, addr) -> None:
+        now = self.clock()
+        for msg in msgs:
+            if self.tap is not None:
+                self.tap("rx", bytes(msg.get_msgbuf()))
+            link = self.station.receive(msg, now)
+            if link is not None:
+                self.routes[link.sysid] = (conn, addr)
+                if self.on_message is not None:
+                    self.on_message(link.sysid, msg, now)
+        if msgs:
+            self._check_waiters()
+
+    def _connection_lost(self, conn: _Conn) -> None:
+        self.lost_connections.append(str(conn.endpoint))
+
+    def _check_waiters(self) -> None:
+        if not self._waiters:
+            return
+        keep = []
+        for pred, fut in self._waiters:
+            if fut.done():
+                continue
+            try:
+                ok = pred()
+            except Exception as e:  # a broken predicate must not kill the receive path
+                fut.set_exception(e)
+                continue
+            if ok:
+                fut.set_result(True)
+            else:
+                keep.append((pred, fut))
+        self._waiters = keep
+
+    # --- tx ---------------------------------------------------------------------------
+
+    def flush(self) -> None:
+        """Send everything the station has due now."""
+        now = self.clock()
+        for msg, sysid in self.station.messages_to_send(now):
+            data = self._encoder.encode(msg)
+            if self.tap is not None:
+                self.tap("tx", data)
+            if sysid is None:
+                for c in self.conns:
+                    for peer in c.peers:
+                        c.send(data, peer)
+            else:
+                route = self.routes.get(sysid)
+                if route is not None:
+                    route[0].send(data, route[1])
+                else:
+                    # Not heard yet: try every peer we know (e.g. udpout to a vehicle).
+                    for c in self.conns:
+                        for peer in c.peers:
+                            c.send(data, peer)
+
+    async def _timers(self) -> None:
+        # Retries, setpoint repeats and heartbeats; new commands and setpoints are sent at
+        # once by flush(), so a short poll bounds only the lateness of repeats.
+        while True:
+            now = self.clock()
+            self.station.handle_timer(now)
+            self.flush()
+            nxt = self.station.next_timer()
+            await asyncio.sleep(min(max(0.0, (nxt - self.clock()) / self.speed), 0.02))
+
+    # --- awaiting ---------------------------------------------------------------------
+
+    async def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        """Wait until ``predicate()`` holds (checked on every message), at most ``timeout``
+        commander seconds. Returns False on timeout."""
+        if predicate():
+            return True
+        fut = asyncio.get_running_loop().create_future()
+        self._waiters.append((predicate, fut))
+        try:
+            await asyncio.wait_for(fut, timeout=timeout / self.speed)
+            return True
+        except TimeoutError:
+            return False
+
+    async def run(self, pc: PendingCommand) -> None:
+        """Await a command; raises its CommandError when refused or not acknowledged."""
+        self.flush()
+        if not pc.done:
+            fut = asyncio.get_running_loop().create_future()
+
+            def done(_pc: PendingCommand) -> None:
+                if not fut.done():
+                    fut.set_result(None)
+
+            pc.on_done.append(done)
+            await fut
+        if pc.error is not None:
+            raise pc.error
+
+    async def run_all(self, pcs: list[PendingCommand]) -> dict[int, CommandError | None]:
+        """Await several commands; result per system id (None = accepted)."""
+        out: dict[int, CommandError | None] = {}
+
+        async def one(pc: PendingCommand) -> None:
+            try:
+                await self.run(pc)
+                out[pc.sysid] = None
+            except CommandError as e:
+                out[pc.sysid] = e
+
+        await asyncio.gather(*(one(pc) for pc in pcs))
+        return out
+
+    def stats(self) -> dict:
+        rx_bad = sum(c.codec.stats.rx_bad for c in self.conns)
+        return {
+            "connections": [str(c.endpoint) for c in self.conns],
+            "rx_bytes": sum(c.stats.rx_bytes for c in self.conns),
+            "tx_bytes": sum(c.stats.tx_bytes for c in self.conns),
+            "rx_messages": sum(c.codec.stats.rx_messages for c in self.conns),
+            "tx_messages": self._encoder.stats.tx_messages,
+            "malformed": rx_bad + sum(c.codec.stats.rx_truncated for c in self.conns),
+            "unknown_messages": sum(c.codec.stats.rx_unknown for c in self.conns),
+            "send_errors": sum(c.stats.send_errors for c in self.conns),
+            "unknown_systems": dict(self.station.unknown_systems),
+            "command_retries": sum(lk.counters.command_retries
+                                   for lk in self.station.links.values()),
+            "command_timeouts": sum(lk.counters.command_timeouts
+                                    for lk in self.station.links.values()),
+            "setpoints": sum(lk.counters.setpoints for lk in self.station.links.values()),
+        }
+
+
+def mav_factory() -> mavlink.MAVLink:
+    """A pymavlink object used only to build messages for the station (system 255/190)."""
+    return mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
+
