@@ -1,0 +1,212 @@
+"""The total controller (DESIGN §5.5): from the solver's and the avoider's velocities to the
+setpoints actually sent.
+
+One tick, vectorised over vehicles:
+
+1. blend  ``u = sat(alpha v_form + (1 - alpha) v_obs, v_max)`` (seed eq. 19);
+2. smooth ``v_cmd = a_s u + (1 - a_s) v_cmd_prev`` (seed eq. 4), so the setpoint stream has
+   bounded jumps whatever the solver returns from one tick to the next;
+3. geofence: no vehicle is commanded through the fence within the prediction horizon;
+4. separation safety filter: any pair predicted closer than ``min_separation`` after the
+   horizon and still closing has its closing speed along the line of centres cut, half by
+   each vehicle, to what brings it exactly to ``min_separation``. This is the last guard
+   against solver or avoider mistakes, so every intervention is counted and reported.
+
+Inactive vehicles (landed, failed, out of the game) get a zero command, are forgotten by the
+smoothing and are ignored by the filter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from commander.avoidance import sat
+
+_TINY = 1e-12
+
+Geofence = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Blend, smoothing and safety limits of the total controller."""
+
+    alpha: float = 0.7
+    """Weight of the formation (game) velocity against the avoidance velocity [0, 1]."""
+    smoothing: float = 0.5
+    """a_s of seed eq. 4 (0, 1]: 1 = no smoothing, small = heavy low-pass."""
+    v_max: float = 1.0
+    """Speed limit of the blended command [m/s]."""
+    dt: float = 0.05
+    """Control period [s]."""
+    min_separation: float = 0.5
+    """Centre-to-centre distance [m] the safety filter keeps between vehicles (contact of two
+    0.15 m vehicles is at 0.3 m)."""
+    geofence: Geofence | None = None
+    """Box (lo, hi) [m, NED] the vehicles must stay in; None = no fence."""
+    horizon: float | None = None
+    """Prediction horizon [s] of the geofence and the separation filter; None = ``dt``. The
+    vehicles follow a command with a lag (PX4's velocity loop, ~0.25 s), so a horizon of
+    ``dt`` + that lag keeps the margin at higher closing speeds."""
+    filter_iterations: int = 5
+    """Passes of the separation filter (it stops early once no pair needs a fix); fixing one
+    pair can make another one close."""
+
+    def __post_init__(self) -> None:
+        problems = []
+        if not 0.0 <= self.alpha <= 1.0:
+            problems.append(f"alpha must be in [0, 1] (got {self.alpha})")
+        if not 0.0 < self.smoothing <= 1.0:
+            problems.append(f"smoothing must be in (0, 1] (got {self.smoothing})")
+        for name in ("v_max", "dt"):
+            if getattr(self, name) <= 0.0:
+                problems.append(f"{name} must be > 0 (got {getattr(self, name)})")
+        if self.min_separation < 0.0:
+            problems.append(f"min_separation must be >= 0 (got {self.min_separation})")
+        if self.horizon is not None and self.horizon <= 0.0:
+            problems.append(f"horizon must be > 0 (got {self.horizon})")
+        if self.filter_iterations < 1:
+            problems.append(f"filter_iterations must be >= 1 (got {self.filter_iterations})")
+        if self.geofence is not None:
+            lo, hi = np.asarray(self.geofence[0], float), np.asarray(self.geofence[1], float)
+            if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
+                problems.append(f"geofence must be (lo, hi) with lo < hi (got {self.geofence})")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+    @property
+    def lookahead(self) -> float:
+        """The prediction horizon in effect [s]."""
+        return self.dt if self.horizon is None else self.horizon
+
+
+def geofence_clamp(
+    positions: np.ndarray, v: np.ndarray, lo: np.ndarray, hi: np.ndarray, horizon: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Limit each velocity component so the vehicle reaches at most the fence in ``horizon``.
+
+    positions, v (N, 3); lo, hi (3,). A vehicle at or beyond a face loses its whole outward
+    component on that axis; one that would cross it within the horizon is slowed to arrive
+    exactly on it. Inward components are never touched. Returns (v (N, 3), clamped (N,) bool).
+    """
+    up = np.maximum(0.0, (hi - positions) / horizon)  # (N, 3) largest allowed outward speed
+    down = np.minimum(0.0, (lo - positions) / horizon)
+    out = np.clip(v, down, up)
+    return out, np.any(out != v, axis=-1)
+
+
+def separation_filter(
+    positions: np.ndarray,
+    v: np.ndarray,
+    min_separation: float,
+    horizon: float,
+    active: np.ndarray | None = None,
+    iterations: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Cut the closing speed of every pair that would be closer than ``min_separation``.
+
+    positions, v (N, 3); active (N,) bool. A pair (i, j) is corrected when its predicted
+    distance |p_ij + horizon v_ij| < min_separation and it is closing along the line of
+    centres n = (p_j - p_i)/|p_j - p_i|. The closing speed c = (v_i - v_j).n is cut to
+    c_ok = max(0, (|p_ij| - min_separation)/horizon), each vehicle taking half. Pairs are
+    found with a k-d tree over the active vehicles within min_separation plus the distance
+    the pair can close in the horizon, so the cost follows the number of close pairs.
+    Returns (v (N, 3), affected (N,) bool).
+    """
+    v = np.array(v, dtype=float)
+    n = v.shape[0]
+    affected = np.zeros(n, dtype=bool)
+    idx = np.arange(n) if active is None else np.flatnonzero(active)
+    if idx.size < 2 or min_separation <= 0.0:
+        return v, affected
+    p = positions[idx]  # (M, 3)
+    tree = cKDTree(p)
+    for _ in range(iterations):
+        speed = np.linalg.norm(v[idx], axis=-1).max()
+        pairs = tree.query_pairs(min_separation + 2.0 * speed * horizon, output_type="ndarray")
+        if pairs.size == 0:
+            break
+        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]  # (K,)
+        rel = positions[j] - positions[i]  # (K, 3)
+        dist = np.linalg.norm(rel, axis=-1)
+        pred = np.linalg.norm(rel + horizon * (v[j] - v[i]), axis=-1)
+        # Coincident vehicles: the line of centres is undefined; use north for determinism.
+        unit = np.where(
+            (dist > _TINY)[:, None], rel / np.maximum(dist, _TINY)[:, None], [1.0, 0.0, 0.0]
+        )
+        closing = ((v[i] - v[j]) * unit).sum(-1)  # > 0: i moves towards j faster than j away
+        allowed = np.maximum(0.0, dist - min_separation) / horizon
+        cut = np.where((pred < min_separation) & (closing > allowed), closing - allowed, 0.0)
+        hit = cut > 0.0
+        if not np.any(hit):
+            break
+        half = 0.5 * cut[hit, None] * unit[hit]  # (H, 3)
+        np.add.at(v, i[hit], -half)
+        np.add.at(v, j[hit], half)
+        affected[i[hit]] = True
+        affected[j[hit]] = True
+    return v, affected
+
+
+class Controller:
+    """Stateful total controller for a fixed set of N vehicles (state: the last command)."""
+
+    def __init__(self, n: int, params: ControllerParams = ControllerParams()):
+        self.params = params
+        self.interventions = 0
+        """Vehicles affected by the separation filter, summed over all steps."""
+        self.last_interventions = 0
+        """Vehicles affected by the separation filter in the last step."""
+        self.geofence_clamps = 0
+        """Vehicles whose command the geofence limited, summed over all steps."""
+        self.last_geofence_clamps = 0
+        self.reset(n)
+
+    def reset(self, n: int) -> None:
+        """Start over for ``n`` vehicles (the vehicle set changed): no previous command.
+
+        The counters are kept; they describe the whole run.
+        """
+        self.n = int(n)
+        self.v_prev = np.zeros((self.n, 3))
+
+    def step(
+        self,
+        positions: np.ndarray,
+        v_formation: np.ndarray,
+        v_obs: np.ndarray,
+        active: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """One control tick: positions, v_formation, v_obs (N, 3); active (N,) bool.
+
+        Returns the velocity setpoints v_cmd (N, 3) [m/s, NED]; zero for inactive vehicles.
+        """
+        prm = self.params
+        p = np.asarray(positions, dtype=float).reshape(self.n, 3)
+        vf = np.asarray(v_formation, dtype=float).reshape(self.n, 3)
+        vo = np.asarray(v_obs, dtype=float).reshape(self.n, 3)
+        on = np.ones(self.n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
+
+        u = sat(prm.alpha * vf + (1.0 - prm.alpha) * vo, prm.v_max)  # (N, 3)
+        v = prm.smoothing * u + (1.0 - prm.smoothing) * self.v_prev
+        v[~on] = 0.0
+
+        clamped = np.zeros(self.n, dtype=bool)
+        if prm.geofence is not None:
+            lo = np.asarray(prm.geofence[0], dtype=float)
+            hi = np.asarray(prm.geofence[1], dtype=float)
+            v, clamped = geofence_clamp(p, v, lo, hi, prm.lookahead)
+            clamped &= on
+        v, affected = separation_filter(
+            p, v, prm.min_separation, prm.lookahead, on, prm.filter_iterations
+        )
+
+        self.last_geofence_clamps = int(clamped.sum())
+        self.geofence_clamps += self.last_geofence_clamps
+        self.last_interventions = int(affected.sum())
+        self.interventions += self.last_interventions
+        self.v_prev = v.copy()
+        return v
