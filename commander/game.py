@@ -1,0 +1,483 @@
+"""The per-tick formation game (DESIGN §5.2): costs J_i, the potential Phi, the Nash gap.
+
+Every control tick the active vehicles play a one-shot game. Player i chooses its next
+velocity ``v_i`` in the ball ``|v_i| <= v_max``; over the tick it moves to
+``q_i = p_i + dt v_i`` and pays
+
+    J_i = (eta1/N) w_i |v_i - v_prev_i|^2          action change (smoothness)
+        + (eta2/N) w_i |P_i - q_i|^2               distance to its own slot
+        + eta3 sum_{j != i} phi(|q_i - q_j|)       separation, phi(d) = max(0, d_sep - d)^2
+        + eta4 sum_o phi_o(dist(q_i, o))           clearance, phi_o(d) = max(0, d_obs - d)^2
+
+The separation term is symmetric, so the game is an exact potential game with
+``Phi = sum_i own_i + eta3 sum_{i<j} phi``: a minimiser of Phi is a pure Nash equilibrium,
+and Phi is what the solvers minimise (``fitness``). ``nash_gap`` measures how far a
+profile is from equilibrium (Nikaido-Isoda), independently of how it was found.
+
+Why the evaluation is shaped the way it is (2000 evaluations per tick on a 2-core machine):
+
+* The two "own" terms are one isotropic quadratic in v_i, expanded once per game:
+  ``own_i(v) = a_i |v - c_i|^2 + k_i`` with ``c_i`` the closed-form best response of
+  DESIGN §5.2 (before projection). A whole population costs three numpy calls.
+* Two vehicles can only interact within the tick if ``|p_i - p_j| <= d_sep + 2 v_max dt``
+  (each moves at most ``v_max dt``), so the pair list is pruned once per game with a k-d
+  tree and the pair term is evaluated only over it, vectorised over pairs and population.
+  The pruning is exact for strategies inside the ball.
+* Signed distance is 1-Lipschitz, so only (vehicle, obstacle) pairs with
+  ``dist(p_i) <= d_obs + v_max dt`` can pay a clearance cost; they are found once per game
+  and evaluated with closed-form signed distances (checked against ``ObstacleSet``).
+
+Default weights (``GameParams()``), at dt = 0.05 s: the closed-form best response is
+``y* = (eta1 v_prev + eta2 dt (P - p)) / (eta1 + eta2 dt^2)``, i.e. a weight
+``eta1/(eta1 + eta2 dt^2) = 0.926`` on the previous command plus a position gain
+``eta2 dt/(eta1 + eta2 dt^2) = 1.48 /s`` on the slot error (eta1 = 1, eta2 = 32). Fed back
+tick after tick (v_prev = last command, ignoring vehicle lag) this is a second-order loop
+with natural frequency ``sqrt(gain/dt) = 5.4 rad/s`` and damping ``sqrt(gain dt)/2 = 0.14``:
+the smoothness term acts like momentum, so the controller's blend and smoothing (§5.5), not
+the game alone, must supply the damping.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from commander.obstacles import Cylinder, Obstacle, ObstacleSet, Sphere, as_obstacle_set
+
+_TINY = 1e-300
+
+
+@dataclass(frozen=True)
+class GameParams:
+    """Weights and distances of the per-tick game (DESIGN §5.2)."""
+
+    eta1: float = 1.0
+    """Action-change (smoothness) weight [s^2/m^2 per vehicle, scaled by 1/N]."""
+    eta2: float = 32.0
+    """Slot-tracking weight [1/m^2, scaled by 1/N]; with eta1 = 1 and dt = 0.05 s the best
+    response closes the slot error with a gain of 1.48 /s."""
+    eta3: float = 2.0
+    """Inter-vehicle separation weight [1/m^2] (not scaled by N: each pair matters alone)."""
+    eta4: float = 5.0
+    """Obstacle clearance weight [1/m^2]; above eta3 because a surface does not move aside."""
+    d_sep: float = 0.6
+    """Separation distance [m]: phi(d) = max(0, d_sep - d)^2. Two vehicle radii (0.15 m) plus
+    0.3 m margin; neighbours 1 m apart in the paper's formation do not feel each other."""
+    d_obs: float = 0.5
+    """Obstacle clearance margin [m]: phi_o(d) = max(0, d_obs - d)^2, d = signed distance
+    from the vehicle centre to the surface."""
+    v_max: float = 1.0
+    """Speed bound [m/s]: strategies live in the ball |v_i| <= v_max."""
+    spread: float = 0.0
+    """lambda of the optional spread term: fitness = Phi + lambda * Var_i(J_i)."""
+
+    def __post_init__(self) -> None:
+        problems = []
+        for name in ("eta1", "eta2", "eta3", "eta4", "d_sep", "d_obs", "spread"):
+            if not getattr(self, name) >= 0.0:
+                problems.append(f"{name} must be >= 0 (got {getattr(self, name)})")
+        if not self.v_max > 0.0:
+            problems.append(f"v_max must be > 0 (got {self.v_max})")
+        if not self.eta1 + self.eta2 > 0.0:
+            problems.append("eta1 + eta2 must be > 0 (the own cost must be a proper quadratic)")
+        if problems:
+            raise ValueError("; ".join(problems))
+
+
+def project_ball(v: np.ndarray, v_max: float) -> np.ndarray:
+    """Radial projection of every 3-vector onto the ball |v| <= v_max, (..., 3) -> (..., 3)."""
+    norm = np.sqrt(np.einsum("...k,...k->...", v, v))
+    scale = v_max / np.maximum(norm, v_max)
+    return v * scale[..., None]
+
+
+class _ObstacleGeometry:
+    """Closed-form signed distances for a list of (vehicle, obstacle) pairs, grouped by shape.
+
+    The pairs are sorted sphere, cylinder, box, so each shape works on one contiguous slice
+    of the last-but-one axis; ``sdf(q)`` maps q (..., K, 3) -> signed distance (..., K).
+    """
+
+    def __init__(self, shapes: Sequence[Obstacle]):
+        kinds = np.array([0 if isinstance(s, Sphere) else 1 if isinstance(s, Cylinder) else 2
+                          for s in shapes], dtype=int)
+        self.order = np.argsort(kinds, kind="stable")  # pair -> slot in the grouped layout
+        ordered = [shapes[i] for i in self.order]
+        self.n_sphere = int(np.sum(kinds == 0))
+        self.n_cyl = int(np.sum(kinds == 1))
+        sph = ordered[: self.n_sphere]
+        cyl = ordered[self.n_sphere : self.n_sphere + self.n_cyl]
+        box = ordered[self.n_sphere + self.n_cyl :]
+        self.sc = np.array([s.center for s in sph], dtype=float).reshape(-1, 3)
+        self.sr = np.array([s.radius for s in sph], dtype=float)
+        self.cc = np.array([s.center_xy for s in cyl], dtype=float).reshape(-1, 2)
+        self.cr = np.array([s.radius for s in cyl], dtype=float)
+        self.czmin = np.array([s.z_min for s in cyl], dtype=float)
+        self.czmax = np.array([s.z_max for s in cyl], dtype=float)
+        lo = np.array([s.lo for s in box], dtype=float).reshape(-1, 3)
+        hi = np.array([s.hi for s in box], dtype=float).reshape(-1, 3)
+        self.bc = 0.5 * (lo + hi)
+        self.bh = 0.5 * (hi - lo)
+        self.n = len(shapes)
+
+    def sdf(self, q: np.ndarray) -> np.ndarray:
+        """Signed distance of each q (..., K, 3) to its own obstacle, (..., K)."""
+        parts = []
+        a, b = 0, self.n_sphere
+        if b > a:
+            u = q[..., a:b, :] - self.sc
+            parts.append(np.sqrt(np.einsum("...k,...k->...", u, u)) - self.sr)
+        a, b = b, b + self.n_cyl
+        if b > a:
+            qc = q[..., a:b, :]
+            h = qc[..., :2] - self.cc
+            dx = np.sqrt(np.einsum("...k,...k->...", h, h)) - self.cr
+            z = qc[..., 2]
+            dz = np.maximum(self.czmin - z, z - self.czmax)
+            out = np.hypot(np.maximum(dx, 0.0), np.maximum(dz, 0.0))
+            parts.append(out + np.minimum(np.maximum(dx, dz), 0.0))
+        a, b = b, self.n
+        if b > a:
+            u = np.abs(q[..., a:b, :] - self.bc) - self.bh
+            up = np.maximum(u, 0.0)
+            out = np.sqrt(np.einsum("...k,...k->...", up, up))
+            parts.append(out + np.minimum(u.max(axis=-1), 0.0))
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts, axis=-1)
+
+
+class _ResponseView:
+    """Precomputed indices to evaluate J_i(y_i, v_-i) for a subset of vehicles.
+
+    ``rows`` (K,) are the vehicles whose candidates are evaluated; the candidates come as
+    y (B, K, 3). Directed pairs (src in rows, dst anywhere) and near obstacle pairs are
+    remapped to positions within ``rows``.
+    """
+
+    def __init__(self, game: FormationGame, rows: np.ndarray):
+        self.rows = rows
+        k = rows.shape[0]
+        self.k = k
+        self.a = game._own_a[rows]  # (K,)
+        self.c = game._own_c[rows]  # (K, 3)
+        self.const = game._own_k[rows]  # (K,)
+        local = np.full(game.n, -1, dtype=int)
+        local[rows] = np.arange(k)
+        src, dst, dp = game._dir_src, game._dir_dst, game._dir_dp
+        keep = local[src] >= 0
+        self.p_src = local[src[keep]]  # (E,) position within rows
+        self.p_dst = dst[keep]  # (E,) global index of the other vehicle
+        self.p_dp = dp[keep]  # (E, 3) p_src - p_dst
+        keep_o = local[game._obs_vehicle] >= 0 if game._obs_geom is not None else None
+        if keep_o is not None and keep_o.any():
+            sel = np.nonzero(keep_o)[0]
+            self.o_src = local[game._obs_vehicle[sel]]  # (Ko,) position within rows
+            self.o_p = game.positions[game._obs_vehicle[sel]]  # (Ko, 3)
+            self.o_geom = _ObstacleGeometry([game._obs_shapes[i] for i in sel])
+            # The geometry regroups its pairs by shape; keep the vehicle map in that order.
+            self.o_src = self.o_src[self.o_geom.order]
+            self.o_p = self.o_p[self.o_geom.order]
+        else:
+            self.o_src = np.zeros(0, dtype=int)
+            self.o_p = np.zeros((0, 3))
+            self.o_geom = None
+        self._flat: dict[tuple[str, int], np.ndarray] = {}
+
+    def flat_index(self, kind: str, b: int) -> np.ndarray:
+        """Bin of every (batch, pair) entry in a (B*K,) accumulator, cached per batch size."""
+        key = (kind, b)
+        idx = self._flat.get(key)
+        if idx is None:
+            src = self.p_src if kind == "pair" else self.o_src
+            idx = (src[None, :] + self.k * np.arange(b)[:, None]).ravel()
+            self._flat[key] = idx
+        return idx
+
+
+class FormationGame:
+    """One tick's game, built from the measured state; cheap to build, fast to evaluate.
+
+    positions (N, 3) measured p_i [m, NED]; velocities (N, 3) previous command v_prev_i
+    [m/s]; slots (N, 3) slot targets P_i(t + dt) [m]; obstacles: ObstacleSet or shapes;
+    weights (N,) w_i (default ones).
+    """
+
+    def __init__(
+        self,
+        positions: np.ndarray,
+        velocities: np.ndarray,
+        slots: np.ndarray,
+        obstacles: ObstacleSet | Sequence[Obstacle] | None = (),
+        dt: float = 0.05,
+        params: GameParams = GameParams(),
+        weights: np.ndarray | None = None,
+    ):
+        p = np.asarray(positions, dtype=float).reshape(-1, 3)
+        n = p.shape[0]
+        vp = np.asarray(velocities, dtype=float).reshape(n, 3)
+        slot = np.asarray(slots, dtype=float).reshape(n, 3)
+        w = np.ones(n) if weights is None else np.asarray(weights, dtype=float).reshape(n)
+        if not dt > 0.0:
+            raise ValueError(f"dt must be > 0 (got {dt})")
+        self.n = n
+        self.dt = float(dt)
+        self.params = params
+        self.positions = p
+        self.velocities = vp
+        self.slots = slot
+        self.weights = w
+        self.obstacles = as_obstacle_set(obstacles)
+        e1, e2 = params.eta1, params.eta2
+        g = e1 + e2 * dt * dt
+        err = slot - p  # (N, 3)
+        scale = w / max(n, 1)
+        # own_i(v) = a_i |v - c_i|^2 + k_i (expanded once: two quadratics in v_i)
+        self._own_a = scale * g  # (N,)
+        self._own_c = (e1 * vp + (e2 * dt) * err) / g  # (N, 3)
+        self._own_k = scale * (e1 * np.einsum("nk,nk->n", vp, vp)
+                               + e2 * np.einsum("nk,nk->n", err, err)) \
+            - self._own_a * np.einsum("nk,nk->n", self._own_c, self._own_c)  # (N,)
+        self._own_a3 = np.repeat(self._own_a, 3)  # (3N,) for a flat matmul
+        self._own_ksum = float(self._own_k.sum())
+        self._build_pairs()
+        self._build_obstacles()
+        self._full_view: _ResponseView | None = None
+
+    # -- construction ---------------------------------------------------------------------
+    def _build_pairs(self) -> None:
+        prm = self.params
+        self.interaction_radius = prm.d_sep + 2.0 * prm.v_max * self.dt
+        if prm.eta3 > 0.0 and prm.d_sep > 0.0 and self.n > 1:
+            pairs = cKDTree(self.positions).query_pairs(self.interaction_radius,
+                                                        output_type="ndarray")
+            pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
+        else:
+            pairs = np.zeros((0, 2), dtype=int)
+        self.pairs = pairs.astype(int).reshape(-1, 2)  # (P, 2), i < j
+        self._pi = self.pairs[:, 0]
+        self._pj = self.pairs[:, 1]
+        self._dp = self.positions[self._pi] - self.positions[self._pj]  # (P, 3)
+        self._dir_src = np.concatenate([self._pi, self._pj])  # (2P,)
+        self._dir_dst = np.concatenate([self._pj, self._pi])
+        self._dir_dp = np.concatenate([self._dp, -self._dp])  # p_src - p_dst
+
+    def _build_obstacles(self) -> None:
+        prm = self.params
+        self._obs_geom: _ObstacleGeometry | None = None
+        self._obs_vehicle = np.zeros(0, dtype=int)
+        self._obs_shapes: list[Obstacle] = []
+        if not (prm.eta4 > 0.0 and prm.d_obs > 0.0 and len(self.obstacles) and self.n):
+            return
+        dist, _ = self.obstacles.distance(self.positions)  # (N, K) columns in obstacles.order
+        reach = prm.d_obs + prm.v_max * self.dt + 1e-9
+        veh, col = np.nonzero(dist <= reach)
+        if veh.size == 0:
+            return
+        columns = [self.obstacles.obstacles[i] for i in self.obstacles.order]
+        shapes = [columns[c] for c in col]
+        geom = _ObstacleGeometry(shapes)  # regroups the pairs by shape
+        self._obs_geom = geom
+        self._obs_shapes = [shapes[i] for i in geom.order]
+        self._obs_vehicle = veh[geom.order]  # (Ko,) vehicle of each near pair, grouped
+        self._obs_p = self.positions[self._obs_vehicle]  # (Ko, 3)
+
+    # -- basic API --------------------------------------------------------------------------
+    @property
+    def v_max(self) -> float:
+        return self.params.v_max
+
+    @property
+    def near_obstacle(self) -> np.ndarray:
+        """Vehicles that can reach an obstacle's clearance margin within the tick, (N,) bool."""
+        out = np.zeros(self.n, dtype=bool)
+        out[self._obs_vehicle] = True
+        return out
+
+    def project(self, v: np.ndarray) -> np.ndarray:
+        """Radial projection onto |v_i| <= v_max, any (..., N, 3)."""
+        return project_ball(np.asarray(v, dtype=float), self.params.v_max)
+
+    def free_response(self) -> np.ndarray:
+        """Closed-form best response with separation and clearance off, (N, 3) (DESIGN §5.2).
+
+        The own cost is an isotropic quadratic, so projecting its unconstrained minimiser
+        onto the ball is exact.
+        """
+        return self.project(self._own_c)
+
+    # -- population evaluation ------------------------------------------------------------
+    def _pair_phi(self, pop: np.ndarray) -> np.ndarray:
+        """phi of every pruned pair, pop (M, N, 3) -> (M, P)."""
+        dq = self._dp + self.dt * (pop[:, self._pi] - pop[:, self._pj])  # (M, P, 3)
+        d = np.sqrt(np.einsum("mpk,mpk->mp", dq, dq))
+        h = np.maximum(self.params.d_sep - d, 0.0)
+        return h * h
+
+    def _obstacle_phi(self, pop: np.ndarray) -> np.ndarray:
+        """phi_o of every near (vehicle, obstacle) pair, pop (M, N, 3) -> (M, Ko)."""
+        q = self._obs_p + self.dt * pop[:, self._obs_vehicle]  # (M, Ko, 3)
+        h = np.maximum(self.params.d_obs - self._obs_geom.sdf(q), 0.0)
+        return h * h
+
+    def potential_batch(self, pop: np.ndarray) -> np.ndarray:
+        """Phi of every profile, pop (M, N, 3) -> (M,)."""
+        pop = np.asarray(pop, dtype=float)
+        m = pop.shape[0]
+        diff = pop - self._own_c
+        out = (diff * diff).reshape(m, -1) @ self._own_a3 + self._own_ksum  # (M,)
+        if self._pi.size:
+            out += self.params.eta3 * self._pair_phi(pop).sum(axis=1)
+        if self._obs_geom is not None:
+            out += self.params.eta4 * self._obstacle_phi(pop).sum(axis=1)
+        return out
+
+    def costs_batch(self, pop: np.ndarray) -> np.ndarray:
+        """J_i of every vehicle in every profile, pop (M, N, 3) -> (M, N)."""
+        pop = np.asarray(pop, dtype=float)
+        m, n = pop.shape[0], self.n
+        diff = pop - self._own_c
+        out = np.einsum("mnk,mnk->mn", diff, diff) * self._own_a + self._own_k  # (M, N)
+        offs = n * np.arange(m)[:, None]
+        if self._pi.size:
+            phi = self._pair_phi(pop)  # (M, P) each pair charges both ends
+            w = np.concatenate([phi, phi], axis=1).ravel()
+            idx = (self._dir_src[None, :] + offs).ravel()
+            out += self.params.eta3 * np.bincount(idx, w, m * n).reshape(m, n)
+        if self._obs_geom is not None:
+            phi = self._obstacle_phi(pop)  # (M, Ko)
+            idx = (self._obs_vehicle[None, :] + offs).ravel()
+            out += self.params.eta4 * np.bincount(idx, phi.ravel(), m * n).reshape(m, n)
+        return out
+
+    def fitness(self, pop: np.ndarray) -> np.ndarray:
+        """What the joint solvers minimise: Phi (+ spread * Var_i J_i), (M, N, 3) -> (M,).
+
+        Defined for profiles inside the ball (the pair/obstacle pruning is exact there);
+        solvers project before they evaluate.
+        """
+        if self.params.spread > 0.0:
+            pop = np.asarray(pop, dtype=float)
+            return self.potential_batch(pop) + self.params.spread * self.costs_batch(pop).var(1)
+        return self.potential_batch(pop)
+
+    def costs(self, v: np.ndarray) -> np.ndarray:
+        """J_i of every vehicle at profile v, (N, 3) -> (N,)."""
+        return self.costs_batch(np.asarray(v, dtype=float)[None])[0]
+
+    def potential(self, v: np.ndarray) -> float:
+        """Phi at profile v, (N, 3) -> float."""
+        return float(self.potential_batch(np.asarray(v, dtype=float)[None])[0])
+
+    # -- unilateral deviations ------------------------------------------------------------
+    def response_view(self, rows: np.ndarray | None = None) -> _ResponseView:
+        """Index set to evaluate unilateral deviations of ``rows`` (default: every vehicle)."""
+        if rows is None:
+            if self._full_view is None:
+                self._full_view = _ResponseView(self, np.arange(self.n))
+            return self._full_view
+        return _ResponseView(self, np.asarray(rows, dtype=int))
+
+    def response_costs(self, y: np.ndarray, v: np.ndarray,
+                       view: _ResponseView | None = None) -> np.ndarray:
+        """J_i(y_i, v_-i): each vehicle's cost of candidate y with the others held at v.
+
+        y (B, K, 3) candidates for the view's K vehicles (all N by default), v (N, 3) the
+        profile the others play -> (B, K). Row b of vehicle i is a candidate for vehicle i
+        alone, so one call scores B candidates for every vehicle at once.
+        """
+        vw = self.response_view() if view is None else view
+        b = y.shape[0]
+        diff = y - vw.c
+        out = np.einsum("bnk,bnk->bn", diff, diff) * vw.a + vw.const  # (B, K)
+        if vw.p_src.size:
+            base = vw.p_dp - self.dt * v[vw.p_dst]  # (E, 3) fixed by the others' strategies
+            dq = base + self.dt * y[:, vw.p_src]  # (B, E, 3)
+            d = np.sqrt(np.einsum("bek,bek->be", dq, dq))
+            h = np.maximum(self.params.d_sep - d, 0.0)
+            acc = np.bincount(vw.flat_index("pair", b), (h * h).ravel(), b * vw.k)
+            out += self.params.eta3 * acc.reshape(b, vw.k)
+        if vw.o_geom is not None:
+            q = vw.o_p + self.dt * y[:, vw.o_src]  # (B, Ko, 3)
+            h = np.maximum(self.params.d_obs - vw.o_geom.sdf(q), 0.0)
+            acc = np.bincount(vw.flat_index("obs", b), (h * h).ravel(), b * vw.k)
+            out += self.params.eta4 * acc.reshape(b, vw.k)
+        return out
+
+    def best_response(self, v: np.ndarray, *, steps: int = 40) -> np.ndarray:
+        """Each vehicle's best response to v_-i over |y| <= v_max, (N, 3) -> (N, 3).
+
+        The closed form of the own quadratic is exact wherever the coupling costs nothing
+        there (coupling terms are >= 0). For the remaining vehicles a vectorised multi-start
+        projected gradient search (central-difference gradients, adaptive step) refines the
+        closed form, the current strategy and six axis-offset starts; all vehicles at once.
+        """
+        v = self.project(np.asarray(v, dtype=float).reshape(self.n, 3))
+        y0 = self.free_response()
+        if self.n == 0:
+            return y0
+        j0 = self.response_costs(y0[None], v)[0]
+        own0 = self._own_a * np.einsum("nk,nk->n", y0 - self._own_c, y0 - self._own_c) \
+            + self._own_k
+        coupled = np.nonzero(j0 - own0 > 0.0)[0]
+        if coupled.size == 0:
+            return y0
+        y = y0.copy()
+        y[coupled] = self._refine(coupled, v, y0[coupled], steps)
+        return y
+
+    def _refine(self, rows: np.ndarray, v: np.ndarray, y0: np.ndarray, steps: int) -> np.ndarray:
+        """Multi-start projected gradient descent on J_i(., v_-i) for ``rows``, -> (K, 3)."""
+        vw = self.response_view(rows)
+        k = rows.shape[0]
+        vm = self.params.v_max
+        eye = np.eye(3)
+        offsets = np.concatenate([eye, -eye]) * (0.5 * vm)  # (6, 3)
+        starts = np.concatenate([y0[None], v[rows][None], y0[None] + offsets[:, None, :]])
+        y = self.project(starts)  # (S, K, 3)
+        s = y.shape[0]
+        f = self.response_costs(y, v, vw)  # (S, K)
+        # Upper curvature bound of each J_i along any direction (phi'' <= 2 radially, the
+        # tangential and obstacle-curvature parts are <= 0): a safe first step 1/L.
+        n_pair = np.bincount(vw.p_src, minlength=k)
+        n_obs = np.bincount(vw.o_src, minlength=k)
+        lip = 2.0 * vw.a + 2.0 * self.dt**2 * (self.params.eta3 * n_pair
+                                               + self.params.eta4 * n_obs)
+        alpha = np.broadcast_to(1.0 / lip, (s, k)).copy()  # (S, K)
+        h = 1e-6 * vm
+        probe = np.concatenate([eye, -eye]) * h  # (6, 3)
+        quiet = 0
+        for _ in range(steps):
+            yp = (y[None] + probe[:, None, None, :]).reshape(6 * s, k, 3)
+            fp = self.response_costs(yp, v, vw).reshape(2, 3, s, k)
+            grad = np.moveaxis((fp[0] - fp[1]) / (2.0 * h), 0, -1)  # (S, K, 3)
+            trial = self.project(y - alpha[..., None] * grad)
+            ft = self.response_costs(trial, v, vw)
+            better = ft < f
+            gain = float(np.max(np.where(better, f - ft, 0.0)))
+            quiet = quiet + 1 if gain <= 1e-14 * float(np.max(np.abs(f))) else 0
+            if quiet >= 3:
+                break
+            y = np.where(better[..., None], trial, y)
+            f = np.where(better, ft, f)
+            alpha = np.where(better, alpha * 1.5, alpha * 0.5)
+        best = np.argmin(f, axis=0)  # (K,)
+        return y[best, np.arange(k)]
+
+    def nash_gap(self, v: np.ndarray, *, steps: int = 40) -> float:
+        """Nikaido-Isoda epsilon: max_i [J_i(v) - min_y J_i(y, v_-i)], |y| <= v_max.
+
+        Exact where the coupling is inactive at the closed-form response; elsewhere the
+        inner minimum comes from ``best_response``'s local search, so the figure is a lower
+        bound up to that search's accuracy (the current strategy is one of its starts, so
+        it is never negative).
+        """
+        if self.n == 0:
+            return 0.0
+        v = self.project(np.asarray(v, dtype=float).reshape(self.n, 3))
+        y = self.best_response(v, steps=steps)
+        j = self.response_costs(np.stack([v, y]), v)  # (2, N)
+        return float(max(0.0, np.max(j[0] - j[1])))

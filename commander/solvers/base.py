@@ -1,0 +1,319 @@
+"""What every solver shares: the result, the registry, and the population machinery.
+
+A solver is an object where one ``step()`` is one generation (the shape of
+``scipy.optimize.differential_evolution``); ``solve()`` runs the budget, calling a
+callback after every generation that can stop the run. Every solver takes an explicit
+``numpy.random.Generator`` so a tick is repeatable bit for bit.
+
+Two search modes over the same game:
+
+* ``joint`` (the paper): one search over all 3N coordinates; an individual is a whole
+  profile (N, 3) and its fitness is ``game.fitness`` (the potential Phi).
+* ``per-vehicle``: every vehicle best-responds in 3-D to the others' current strategies
+  (the *context*), all vehicles at once. Row m of vehicle i is a candidate for vehicle i
+  alone, scored by ``game.response_costs`` (J_i with the others held at the context).
+  The budget is split into ``rounds``; after each round the context becomes every
+  vehicle's best candidate (simultaneous iterated best response in the potential game),
+  the stored population is re-scored against it, and the search goes on. The result is
+  the round profile with the lowest Phi, so a round that overshoots cannot make it worse.
+
+Both modes store the population as (M, N, 3). Selection works on fitness of shape (M, G):
+G = 1 in joint mode (one fitness per profile), G = N per vehicle; the same indexing
+``X[order, arange(N)]`` sorts whole profiles (G = 1 broadcasts) or each vehicle's column.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from commander.game import FormationGame
+
+MODES = ("joint", "per-vehicle")
+
+
+@dataclass
+class SolverResult:
+    """Outcome of one tick's solve."""
+
+    x: np.ndarray
+    """(N, 3) velocity profile [m/s], |x_i| <= v_max."""
+    fun: float
+    """game.fitness of x (Phi, plus the spread term if enabled)."""
+    nit: int
+    """Generations run."""
+    nfev: int
+    """Profile evaluations: one per individual scored (a per-vehicle row of N candidates
+    counts as one, since it costs about one evaluation of Phi)."""
+    history: np.ndarray
+    """(nit,) best fitness after each generation. Joint mode: Phi of the best individual;
+    per-vehicle mode: sum over vehicles of the best J_i against the current context."""
+    nash_gap: float
+    """Nikaido-Isoda epsilon of x (NaN if not computed)."""
+    method: str
+    mode: str
+    warm_started: bool = False
+    """True if one individual was seeded with the caller's warm start (DESIGN §5.3)."""
+    rounds: int = 1
+    """Best-response rounds (per-vehicle mode); 1 in joint mode."""
+    round_potential: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Per-vehicle mode: Phi of the starting context and after each round."""
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class SolverSpec:
+    """A registry entry."""
+
+    name: str
+    factory: Callable[..., Solver]
+    uses_game: bool = True
+    """False for solvers that do not minimise the game's fitness (apf)."""
+    modes: tuple[str, ...] = MODES
+    default_mode: str = "joint"
+    description: str = ""
+
+
+REGISTRY: dict[str, SolverSpec] = {}
+"""Solvers by the name a mission or the CLI uses."""
+
+
+def register(name: str, *, uses_game: bool = True, modes: tuple[str, ...] = MODES,
+             default_mode: str = "joint", description: str = ""):
+    """Class decorator: add a solver to :data:`REGISTRY` under ``name``."""
+
+    def deco(cls):
+        cls.name = name
+        cls.modes = modes
+        cls.default_mode = default_mode
+        REGISTRY[name] = SolverSpec(name, cls, uses_game, modes, default_mode, description)
+        return cls
+
+    return deco
+
+
+class Solver:
+    """Base of every solver: validation, rng, warm start, result."""
+
+    name = ""
+    modes: tuple[str, ...] = MODES
+    default_mode = "joint"
+
+    def __init__(self, game: FormationGame, rng: np.random.Generator | None = None, *,
+                 population: int = 20, iterations: int = 100,
+                 warm_start: np.ndarray | None = None, mode: str | None = None,
+                 callback: Callable[[SolverResult], bool | None] | None = None,
+                 compute_gap: bool = True):
+        if rng is None:
+            rng = np.random.default_rng(0)
+        if not isinstance(rng, np.random.Generator):
+            raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
+        if int(population) < 2:
+            raise ValueError(f"population must be >= 2 (got {population})")
+        if int(iterations) < 0:
+            raise ValueError(f"iterations must be >= 0 (got {iterations})")
+        mode = self.default_mode if mode is None else mode
+        if mode not in self.modes:
+            raise ValueError(f"{self.name}: mode must be one of {self.modes} (got {mode!r})")
+        self.game = game
+        self.rng = rng
+        self.m = int(population)
+        self.iterations = int(iterations)
+        self.mode = mode
+        self.callback = callback
+        self.compute_gap = compute_gap
+        self.n = game.n
+        self.vmax = game.v_max
+        self.span = 2.0 * self.vmax  # I_max - I_min of the search box [-v_max, v_max]
+        self.warm = None
+        if warm_start is not None:
+            self.warm = game.project(np.asarray(warm_start, dtype=float).reshape(self.n, 3))
+        self.nfev = 0
+        self.nit = 0
+
+    def _result(self, x: np.ndarray, fun: float, history: np.ndarray, **extra) -> SolverResult:
+        gap = self.game.nash_gap(x) if self.compute_gap else float("nan")
+        return SolverResult(x=x, fun=float(fun), nit=self.nit, nfev=self.nfev,
+                            history=history, nash_gap=gap, method=self.name, mode=self.mode,
+                            warm_started=self.warm is not None, **extra)
+
+    def solve(self) -> SolverResult:  # pragma: no cover - every solver overrides
+        raise NotImplementedError
+
+
+class PopulationSolver(Solver):
+    """A population search over the ball, in either mode (see the module docstring).
+
+    Subclasses implement ``_init()`` (build and score the first population),
+    ``_step(t)`` (one generation, t = 0-based generation index), ``_best()`` (the current
+    best profile (N, 3) and its fitness (G,)) and ``_rescore()`` (score the stored
+    population again after the context changed).
+    """
+
+    def __init__(self, game: FormationGame, rng: np.random.Generator | None = None, *,
+                 population: int = 20, iterations: int = 100,
+                 warm_start: np.ndarray | None = None, mode: str | None = None,
+                 callback: Callable[[SolverResult], bool | None] | None = None,
+                 compute_gap: bool = True, rounds: int | None = None, **options):
+        super().__init__(game, rng, population=population, iterations=iterations,
+                         warm_start=warm_start, mode=mode, callback=callback,
+                         compute_gap=compute_gap)
+        self.per_vehicle = self.mode == "per-vehicle"
+        self.g = self.n if self.per_vehicle else 1
+        self.cols = np.arange(self.n)  # (N,) vehicle column of X[order, cols]
+        self.gcols = np.arange(self.g)  # (G,) column of F[order, gcols]
+        if self.per_vehicle:
+            r = 4 if rounds is None else int(rounds)
+            self.rounds = max(1, min(r, max(self.iterations, 1)))
+            start = self.warm if self.warm is not None else game.project(game.velocities)
+            self.context = start.copy()  # (N, 3) what the others play
+        else:
+            if rounds not in (None, 1):
+                raise ValueError("rounds applies to per-vehicle mode only")
+            self.rounds = 1
+            self.context = None
+        self._draw_end = 0
+        self._draw_start = 0
+        self._draw_cache: dict[str, np.ndarray] = {}
+        self._options(**options)
+
+    def _options(self, **options) -> None:
+        if options:
+            raise TypeError(f"{self.name}: unknown option(s) {sorted(options)}")
+
+    # -- evaluation ------------------------------------------------------------------------
+    def evaluate(self, x: np.ndarray) -> np.ndarray:
+        """Fitness of candidates x (K, N, 3) in this mode, (K, G)."""
+        self.nfev += x.shape[0]
+        if self.per_vehicle:
+            return self.game.response_costs(x, self.context)
+        return self.game.fitness(x)[:, None]
+
+    def project(self, x: np.ndarray) -> np.ndarray:
+        return self.game.project(x)
+
+    def uniform_population(self, k: int) -> np.ndarray:
+        """k profiles uniform in the box [-v_max, v_max]^3N, projected; warm start in row 0."""
+        x = self.project(self.rng.uniform(-self.vmax, self.vmax, (k, self.n, 3)))
+        if self.warm is not None:
+            x[0] = self.warm
+        return x
+
+    def rank(self, f: np.ndarray, k: int) -> np.ndarray:
+        """Row order (k, G) of the k best by f (K, G), ascending per group."""
+        if self.g == 1:
+            return np.argsort(f[:, 0], kind="stable")[:k, None]
+        # One short contiguous sort per vehicle is much cheaper than sorting along axis 0,
+        # and introsort beats the stable sort on rows this short (ties are still resolved
+        # deterministically).
+        return np.ascontiguousarray(np.argsort(f.T, axis=1)[:, :k].T)
+
+    def take(self, x: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """x[rows, cols]: row rows[m, g] of every group, x (K, N, 3), rows (k, G) -> (k, N, 3)."""
+        if self.g == 1:
+            return x[rows[:, 0]]
+        return np.take(x.reshape(-1, 3), rows * self.n + self.cols, axis=0)
+
+    def take_f(self, f: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """f[rows, gcols], f (K, G), rows (k, G) -> (k, G)."""
+        if self.g == 1:
+            return f[rows[:, 0]]
+        return np.take(f.ravel(), rows * self.n + self.cols)
+
+    def select(self, x: np.ndarray, f: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """The k best of x (K, N, 3) by f (K, G), sorted ascending per group."""
+        order = self.rank(f, k)
+        return self.take(x, order), self.take_f(f, order)
+
+    def draws(self, t: int) -> dict[str, np.ndarray]:
+        """This generation's random numbers, drawn in blocks of generations.
+
+        One call per block instead of several per generation keeps the per-generation
+        overhead down; the block layout depends only on the budget and the sizes, so the
+        stream, and the result, is the same for the same seed.
+        """
+        if t >= self._draw_end:
+            spec = self._draw_spec()
+            per = sum(int(np.prod(shape)) for _, shape in spec.values())
+            b = max(1, min(self.iterations - t, (1 << 20) // max(per, 1)))
+            self._draw_cache = {
+                key: (self.rng.random((b, *shape)) if kind == "u"
+                      else self.rng.standard_normal((b, *shape)))
+                for key, (kind, shape) in spec.items()
+            }
+            self._draw_start, self._draw_end = t, t + b
+        i = t - self._draw_start
+        return {key: arr[i] for key, arr in self._draw_cache.items()}
+
+    def _draw_spec(self) -> dict[str, tuple[str, tuple[int, ...]]]:
+        """Per-generation draws: name -> ("u" uniform [0, 1) | "n" standard normal, shape)."""
+        return {}
+
+    # -- subclass hooks --------------------------------------------------------------------
+    def _init(self) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+    def _step(self, t: int) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+    def _best(self) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
+        raise NotImplementedError
+
+    def _rescore(self) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+    # -- driver ----------------------------------------------------------------------------
+    def _schedule(self) -> list[int]:
+        """Generations in each round (as equal as possible)."""
+        base, extra = divmod(self.iterations, self.rounds)
+        return [base + (1 if r < extra else 0) for r in range(self.rounds)]
+
+    def solve(self) -> SolverResult:
+        """Run the whole budget (or until the callback returns True)."""
+        self._init()
+        history = np.empty(self.iterations)
+        profiles: list[np.ndarray] = []
+        potentials: list[float] = []
+        if self.per_vehicle:
+            profiles.append(self.context)
+            potentials.append(float(self.game.fitness(self.context[None])[0]))
+            self.nfev += 1
+        stop = False
+        t = 0
+        for r, gens in enumerate(self._schedule()):
+            if r > 0:
+                self._rescore()
+            for _ in range(gens):
+                self._step(t)
+                t += 1
+                self.nit = t
+                _, fbest = self._best()
+                history[t - 1] = fbest.sum()
+                if self.callback is not None:
+                    x, _ = self._best()
+                    interim = SolverResult(x=x, fun=float(history[t - 1]), nit=t,
+                                           nfev=self.nfev, history=history[:t].copy(),
+                                           nash_gap=float("nan"), method=self.name,
+                                           mode=self.mode, warm_started=self.warm is not None)
+                    if self.callback(interim):
+                        stop = True
+                        break
+            if self.per_vehicle:
+                x, _ = self._best()
+                self.context = x.copy()
+                profiles.append(self.context)
+                potentials.append(float(self.game.fitness(self.context[None])[0]))
+                self.nfev += 1
+            if stop:
+                break
+        history = history[: self.nit]
+        if self.per_vehicle:
+            k = int(np.argmin(potentials))
+            return self._result(profiles[k], potentials[k], history, rounds=self.rounds,
+                                round_potential=np.array(potentials),
+                                message="stopped by callback" if stop else "")
+        x, f = self._best()
+        return self._result(x.copy(), f[0], history,
+                            message="stopped by callback" if stop else "")

@@ -1,0 +1,215 @@
+"""One contract for every solver in the registry, plus pinned IVYA-C operators."""
+
+import numpy as np
+import pytest
+
+from commander.avoidance import AvoidanceParams, movf
+from commander.game import FormationGame, GameParams
+from commander.obstacles import Cylinder
+from commander.solvers import REGISTRY, SolverResult, available, make_solver, solve
+
+GAME_SOLVERS = [name for name in available() if REGISTRY[name].uses_game]
+CASES = [(name, mode) for name in GAME_SOLVERS for mode in REGISTRY[name].modes]
+
+# Max |x - closed form| [m/s] reached with population 20 x 100 iterations, 3 vehicles, no
+# coupling. Per-vehicle mode is a 3-D search per vehicle and near-exact for the
+# swarm-type searchers. IVYA-C as specified (DESIGN §5.3) collapses: every move is
+# proportional to I_i - I_best and the best's own child is an exact copy, so after a few
+# generations only the chaotic kick (0.1 of the box along the diagonal) explores; ACO_R's
+# archive contracts in the same way. Their bounds record that measured behaviour.
+CLOSED_FORM_TOL = {
+    ("ivya-nash", "per-vehicle"): 0.3, ("ivya-nash", "joint"): 0.6,
+    ("ivya", "per-vehicle"): 1e-4, ("ivya", "joint"): 0.3,
+    ("ipso", "per-vehicle"): 1e-5, ("ipso", "joint"): 2e-2,
+    ("ga", "per-vehicle"): 5e-3, ("ga", "joint"): 0.1,
+    ("aco", "per-vehicle"): 0.15, ("aco", "joint"): 0.6,
+}
+
+
+DEFAULT = GameParams()
+
+
+def tick_game(n, rng, params=DEFAULT, obstacle=True):
+    """A formation near its slots with a leader moving north and a pillar ahead."""
+    cols = int(np.ceil(np.sqrt(n)))
+    idx = np.arange(n)
+    offsets = np.stack([-(idx // cols) * 1.2, (idx % cols) * 1.0, np.full(n, -2.0)], axis=1)
+    lead = np.array([4.0, 0.0, 0.0])
+    vel = np.array([0.3, 0.0, 0.0])
+    p = lead + offsets + rng.normal(0.0, 0.1, (n, 3))
+    obs = [Cylinder((4.5, 0.2), 0.3, -5.0, 0.0)] if obstacle else []
+    return FormationGame(p, vel + rng.normal(0.0, 0.05, (n, 3)), lead + offsets + 0.05 * vel,
+                         obs, params=params)
+
+
+@pytest.fixture(scope="module")
+def game():
+    return tick_game(6, np.random.default_rng(11))
+
+
+@pytest.mark.parametrize("method,mode", CASES)
+def test_bounds_and_result_fields(game, method, mode):
+    r = solve(game, method, np.random.default_rng(1), mode=mode)
+    assert isinstance(r, SolverResult) and r.method == method and r.mode == mode
+    assert r.x.shape == (game.n, 3)
+    assert np.all(np.linalg.norm(r.x, axis=-1) <= game.v_max + 1e-9)
+    assert r.fun == pytest.approx(game.fitness(r.x[None])[0], rel=1e-12)
+    assert r.nit == 100 and r.history.shape == (100,)
+    assert r.nfev >= 20 * 100 and not r.warm_started
+    assert 0.0 <= r.nash_gap < np.inf
+    if mode == "joint":
+        assert np.all(np.diff(r.history) <= 1e-12)  # elitist: the best never gets worse
+        assert r.history[-1] == pytest.approx(r.fun)
+
+
+@pytest.mark.parametrize("method,mode", CASES)
+def test_same_seed_same_result(game, method, mode):
+    a = solve(game, method, np.random.default_rng(5), mode=mode, iterations=30)
+    b = solve(game, method, np.random.default_rng(5), mode=mode, iterations=30)
+    c = solve(game, method, np.random.default_rng(6), mode=mode, iterations=30)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.history, b.history)
+    assert a.fun == b.fun and a.nfev == b.nfev
+    assert not np.array_equal(a.x, c.x)
+
+
+@pytest.mark.parametrize("method,mode", CASES)
+def test_improves_on_the_warm_start(game, method, mode):
+    bad = game.project(np.tile([-1.0, 0.5, 0.3], (game.n, 1)))  # away from every slot
+    r = solve(game, method, np.random.default_rng(2), mode=mode, warm_start=bad)
+    assert r.warm_started
+    assert r.fun < game.potential(bad) - 1e-3
+
+
+@pytest.mark.parametrize("method,mode", CASES)
+def test_finds_closed_form_without_coupling(method, mode):
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-1, 1, (3, 3))
+    g = FormationGame(p, rng.normal(0, 0.3, (3, 3)), p + rng.normal(0, 0.5, (3, 3)),
+                      params=GameParams(eta3=0.0, eta4=0.0))
+    r = solve(g, method, np.random.default_rng(0), mode=mode)
+    err = np.abs(r.x - g.free_response()).max()
+    assert err <= CLOSED_FORM_TOL[(method, mode)]
+    assert r.fun >= g.potential(g.free_response()) - 1e-12  # the closed form is optimal
+
+
+@pytest.mark.parametrize("method,mode", CASES)
+@pytest.mark.parametrize("n", [1, 200])
+def test_handles_one_and_many_vehicles(method, mode, n):
+    g = tick_game(n, np.random.default_rng(n))
+    r = solve(g, method, np.random.default_rng(0), mode=mode, iterations=8)
+    assert r.x.shape == (n, 3) and np.all(np.isfinite(r.x)) and np.isfinite(r.fun)
+    assert np.all(np.linalg.norm(r.x, axis=-1) <= g.v_max + 1e-9)
+    assert np.isfinite(r.nash_gap) and r.nit == 8
+
+
+def test_per_vehicle_mode_reaches_a_small_nash_gap(game):
+    joint = solve(game, "ivya", np.random.default_rng(0), mode="joint")
+    per = solve(game, "ivya", np.random.default_rng(0), mode="per-vehicle")
+    assert per.nash_gap < joint.nash_gap
+    assert per.rounds == 4 and per.round_potential.shape == (5,)
+    assert per.fun == pytest.approx(per.round_potential.min())
+
+
+def test_callback_stops_the_run(game):
+    seen = []
+
+    def cb(interim):
+        seen.append(interim.nit)
+        return interim.nit >= 7
+
+    r = solve(game, "ivya-nash", np.random.default_rng(0), callback=cb)
+    assert r.nit == 7 and seen == list(range(1, 8)) and r.history.shape == (7,)
+    assert "callback" in r.message
+
+
+def test_registry_and_argument_checks(game):
+    assert available() == ["ivya-nash", "ivya", "ipso", "ga", "aco", "apf"]
+    assert not REGISTRY["apf"].uses_game and REGISTRY["ivya-nash"].uses_game
+    assert REGISTRY["ivya-nash"].default_mode == "per-vehicle"
+    with pytest.raises(ValueError, match="unknown solver"):
+        solve(game, "simplex")
+    with pytest.raises(ValueError, match="mode"):
+        solve(game, "ga", mode="sideways")
+    with pytest.raises(TypeError, match="Generator"):
+        solve(game, "ga", rng=42)
+    with pytest.raises(TypeError, match="p_chaos"):
+        solve(game, "ipso", p_chaos=0.1)
+    r = solve(game, "ipso", iterations=5, compute_gap=False)
+    assert np.isnan(r.nash_gap)
+
+
+def test_apf_returns_the_movf_velocity(game):
+    prm = AvoidanceParams(k_a=0.8)
+    r = solve(game, "apf", np.random.default_rng(0), avoidance=prm, vehicle_radius=0.2)
+    expect = movf(game.positions, game.slots, game.obstacles, prm, neighbours=True,
+                  vehicle_radius=0.2)
+    np.testing.assert_allclose(r.x, game.project(expect))
+    assert r.nit == 0 and r.nfev == 1 and r.history.shape == (0,)
+    assert r.fun == pytest.approx(game.potential(r.x))
+
+
+# -- IVYA-C operators, pinned by hand ---------------------------------------------------
+def test_ivya_c_generation_by_hand():
+    g = FormationGame(np.zeros((1, 3)), np.zeros((1, 3)), np.array([[0.02, 0.0, 0.0]]),
+                      params=GameParams(eta3=0.0, eta4=0.0))
+    s = make_solver(g, "ivya-nash", np.random.default_rng(0), population=3, iterations=1,
+                    mode="joint", p_chaos=0.5, compute_gap=False)
+    s._init()
+    x = np.array([[[0.1, 0.0, 0.0]], [[0.3, -0.2, 0.1]], [[-0.4, 0.5, 0.2]]])  # (3, 1, 3)
+    f = g.fitness(x)[:, None]
+    assert np.all(np.diff(f[:, 0]) > 0)  # ranked
+    s.X, s.F, s.C = x.copy(), f.copy(), np.array([0.2, 0.6, 0.9]).reshape(3, 1, 1)
+    u = np.array([[0.5, 0.9], [0.25, 0.1], [0.8, 0.6]]).reshape(3, 1, 2)
+    z = np.array([[0.3, -1.0, 2.0], [1.5, 0.5, -0.5], [-0.2, 0.4, 1.0]]).reshape(3, 1, 3)
+    draws = {"h": np.array([0.1, 0.9, 0.2]), "u": u, "z": z}  # rows 0 and 2 drawn; 0 exempt
+    s.draws = lambda t: draws
+    seen = []
+    evaluate = s.evaluate
+    s.evaluate = lambda y: seen.append(y.copy()) or evaluate(y)
+    s._step(0)
+
+    span = 2.0
+    c2 = 4 * 0.9 * 0.1  # logistic step of row 2's chaotic state
+    x2 = x[2, 0] + 0.1 * span * (c2 - 0.5)
+    np.testing.assert_allclose(seen[0], x2[None, None], atol=1e-15)  # only row 2 kicked
+    np.testing.assert_allclose(s.C[:, 0, 0], [0.2, 0.6, c2])
+    xs = np.array([x[0, 0], x[1, 0], x2])
+    fs = np.array([f[0, 0], f[1, 0], g.potential(x2[None])])
+    best = xs[0]
+    kids = []
+    for i, c in enumerate([0.2, 0.6, c2]):
+        dgv = u[i, 0, 0] * z[i, 0] * (xs[i] - best)
+        nb = (i + 1 + int(u[i, 0, 1] * 2)) % 3
+        if fs[nb] < fs[i]:
+            kid = xs[i] + (2 + c) / 2 * dgv * (xs[nb] - xs[i])
+        else:
+            kid = xs[i] + dgv * (c - 0.5) * span
+        kids.append(kid)
+    kids = np.array(kids)
+    np.testing.assert_allclose(seen[1][:, 0], kids, atol=1e-15)
+    # Elitist merge: the best three of parents and children, ascending.
+    pool = np.concatenate([xs, kids])
+    fpool = g.fitness(pool[:, None])
+    keep = np.argsort(fpool, kind="stable")[:3]
+    np.testing.assert_allclose(s.X[:, 0], pool[keep], atol=1e-15)
+    np.testing.assert_allclose(s.F[:, 0], fpool[keep])
+
+
+def test_ivya_c_chaotic_initialisation():
+    g = FormationGame(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)),
+                      params=GameParams(v_max=10.0))
+    s = make_solver(g, "ivya-nash", np.random.default_rng(4), population=4, mode="joint")
+    seeds = 0.01 + 0.98 * np.random.default_rng(4).random((4, 1))
+    s._init()
+    x = seeds[:, 0].copy()
+    expect = []
+    for _ in range(6):  # D = 3N = 6 coordinates along one logistic orbit
+        x = 4.0 * x * (1.0 - x)
+        expect.append(-10.0 + 20.0 * x)
+    expect = np.stack(expect, axis=1).reshape(4, 2, 3)  # in the box [-10, 10]^6
+    norm = np.linalg.norm(expect, axis=-1, keepdims=True)
+    expect = np.where(norm > 10.0, expect * 10.0 / norm, expect)  # then onto the ball
+    order = np.argsort(g.fitness(expect), kind="stable")
+    np.testing.assert_allclose(s.X, expect[order], atol=1e-12)
+    np.testing.assert_allclose(s.C[:, 0, 0], x)  # chaotic state of each rank slot
