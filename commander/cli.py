@@ -1,15 +1,194 @@
-"""``swarm``: the command line of the swarm commander."""
+"""``swarm``: the command line of the swarm commander.
+
+    swarm run MISSION.yaml [--connect URL ...] [--speed K] [--solver NAME] [--out DIR]
+    swarm check MISSION.yaml
+    swarm plot RUN_DIR
+    swarm sitl [fleet options]
+
+Exit codes: 0 mission completed (or check passed), 1 mission failed or aborted,
+2 bad input (mission, connection string, arguments).
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import json
+import sys
+from pathlib import Path
 
 from sitl import cli as sitl_cli
+
+
+def _load(path: str):
+    from .mission import MissionError, load_mission
+
+    try:
+        return load_mission(path)
+    except MissionError as e:
+        print(f"swarm: {e}", file=sys.stderr)
+        return None
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    m = _load(args.mission)
+    if m is None:
+        return 2
+    import numpy as np
+
+    path = m.leader.waypoints_ned()
+    length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+    print(f"mission {m.name}: OK")
+    if m.description:
+        print(f"  {m.description}")
+    print(f"  vehicles     {m.n} (radius {m.vehicles.radius:g} m, layout "
+          f"{m.vehicles.layout.type})")
+    for k, f in enumerate(m.formations):
+        when = "start" if f.at.is_start else (f"waypoint {f.at.waypoint}"
+                                             if f.at.waypoint is not None else f"t={f.at.time:g} s")
+        print(f"  formation {k}  {f.shape}, spacing {f.spacing:g} m, from {when}")
+    print(f"  leader path  {len(path)} waypoints, {length:.1f} m at {m.leader.speed:g} m/s, "
+          f"arrival at t = {m.arrival_time:.1f} s, altitude {-path[0, 2]:g} m")
+    print(f"  obstacles    {len(m.obstacles)}"
+          + "".join(f"\n    - {type(o.shape()).__name__.lower()}" for o in m.obstacles))
+    print(f"  solver       {m.solver.name} (population {m.solver.population}, "
+          f"{m.solver.iterations} iterations), control {m.controller.rate:g} Hz, "
+          f"v_max {m.controller.v_max:g} m/s")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from sitl.faults import FaultSpecError, faults_from_flags, parse_faults
+
+    from .link.urls import ConnectionStringError, parse_all
+    from .mission import available_solvers
+    from .swarm import RunOptions, main, speed_from_env
+
+    m = _load(args.mission)
+    if m is None:
+        return 2
+    if args.solver is not None and args.solver not in available_solvers():
+        print(f"swarm: --solver: unknown solver {args.solver!r} (choose from "
+              f"{', '.join(available_solvers())})", file=sys.stderr)
+        return 2
+    try:
+        speed = speed_from_env(args.speed)
+        if not speed > 0:
+            raise ValueError
+    except ValueError:
+        print("swarm: --speed / PX4_SIM_SPEED_FACTOR: must be a number > 0", file=sys.stderr)
+        return 2
+    if args.connect:
+        try:
+            parse_all(args.connect)
+        except ConnectionStringError as e:
+            print(f"swarm: --connect: {e}", file=sys.stderr)
+            return 2
+    faults = None
+    if args.cut or args.fail or args.loss:
+        if args.connect:
+            print("swarm: --cut/--fail/--loss inject faults into the bundled emulator; "
+                  "they cannot be used with --connect", file=sys.stderr)
+            return 2
+        try:
+            faults = parse_faults(faults_from_flags(m.n, loss=args.loss, cuts=args.cut,
+                                                    failures=args.fail), m.n, path="flags")
+        except FaultSpecError as e:
+            print(f"swarm: {e}", file=sys.stderr)
+            return 2
+    display = "json" if args.json else "quiet" if args.quiet else "live"
+    opts = RunOptions(connect=args.connect or None, speed=speed, solver=args.solver,
+                      out_dir=Path(args.out or m.recording.output_dir), display=display,
+                      abort_action=args.abort_action, kill_on_abort=args.kill_on_abort,
+                      connect_timeout=args.connect_timeout, faults=faults, seed=args.seed,
+                      plots=not args.no_plots)
+    result = asyncio.run(main(m, opts))
+    met = result.summary.get("metrics", {})
+    if display == "json":
+        print(json.dumps({"outcome": result.outcome, "reason": result.reason,
+                          "run_dir": str(result.run_dir), "metrics": met}, default=str))
+    else:
+        print(f"{result.outcome}: {result.reason}")
+        if met:
+            rec = met.get("recovery_time_s")
+            print(f"  formation accuracy {met.get('formation_accuracy_invariant_pct', 0):.1f} % "
+                  f"(frame-invariant), terminal error {met.get('terminal_error_mean_m', 0):.3f} m,"
+                  f" recovery {'not recovered' if rec is None else f'{rec:.1f} s'}, "
+                  f"collisions {met.get('collisions')}, min separation "
+                  f"{met.get('min_separation_m') or float('nan'):.2f} m")
+        print(f"  results in {result.run_dir}")
+    return result.exit_code
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from . import plot
+    from .mission import MissionError, load_mission
+    from .record import read_telemetry
+
+    run_dir = Path(args.run_dir)
+    try:
+        mission = load_mission(run_dir / "mission.yaml")
+        tel = read_telemetry(run_dir)
+    except (OSError, ValueError, MissionError) as e:
+        print(f"swarm plot: {run_dir}: {e}", file=sys.stderr)
+        return 2
+    mask = tel["phase"] == "mission"
+    t = tel["t"][mask]
+    true = np.stack([tel["true_x"], tel["true_y"], tel["true_z"]], axis=-1)[mask]
+    rep = np.stack([tel["x"], tel["y"], tel["z"]], axis=-1)[mask]
+    pos = true if np.isfinite(true).any() else rep
+    slots = np.stack([tel["slot_x"], tel["slot_y"], tel["slot_z"]], axis=-1)[mask]
+    active = tel["active"][mask] > 0.5
+    ms = np.nanmax(tel["solver_ms"][mask], axis=1) if mask.any() else np.zeros(0)
+    paths = plot.run_figures(run_dir, t, pos, slots, active, mission.obstacle_set(), ms,
+                             mission.vehicles.radius, title=mission.name)
+    for p in paths:
+        print(p)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swarm", description="IVYA-Nash swarm commander for PX4.")
     sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("run", help="fly a mission (bundled emulator unless --connect)")
+    r.add_argument("mission", help="mission YAML file")
+    r.add_argument("--connect", nargs="+", metavar="URL",
+                   help="vehicle connections, e.g. udpin://0.0.0.0:14540+20 (default: start "
+                        "the bundled emulator)")
+    r.add_argument("--speed", type=float, default=None,
+                   help="time scale (default $PX4_SIM_SPEED_FACTOR or 1)")
+    r.add_argument("--solver", help="solver name, overriding the mission")
+    r.add_argument("--out", help="parent directory of the run directory (default: the "
+                                 "mission's recording.output_dir)")
+    r.add_argument("--seed", type=int, default=None, help="seed for the emulator and solver")
+    r.add_argument("--abort-action", choices=["land", "hold"], default="land",
+                   help="what Ctrl-C / SIGTERM commands (default land)")
+    r.add_argument("--kill-on-abort", action="store_true",
+                   help="force-disarm on abort: motors stop in the air. Dangerous.")
+    r.add_argument("--connect-timeout", type=float, default=10.0, metavar="S")
+    r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("-q", "--quiet", action="store_true", help="only the final result")
+    g.add_argument("--json", action="store_true", help="JSON lines on stdout")
+    f = r.add_argument_group("fault injection (bundled emulator only)")
+    f.add_argument("--cut", action="append", default=[], metavar="VEH:T1:T2",
+                   help="cut vehicles' links (0-based indices) from T1 to T2 [s]")
+    f.add_argument("--fail", action="append", default=[], metavar="VEH:T",
+                   help="stop vehicles' motors at T [s]")
+    f.add_argument("--loss", type=float, default=0.0, help="datagram loss share")
+    r.set_defaults(func=cmd_run)
+
+    c = sub.add_parser("check", help="validate a mission and print a summary")
+    c.add_argument("mission")
+    c.set_defaults(func=cmd_check)
+
+    pl = sub.add_parser("plot", help="draw the figures of a run directory")
+    pl.add_argument("run_dir")
+    pl.set_defaults(func=cmd_plot)
+
     s = sub.add_parser("sitl", help="run the bundled emulated PX4 fleet",
                        description="Emulated PX4 multicopter fleet over MAVLink/UDP.")
     sitl_cli.add_arguments(s)

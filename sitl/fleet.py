@@ -255,7 +255,11 @@ class Fleet:
                 # Far behind (machine busy): re-anchor rather than burst to catch up.
                 self.overruns += 1
                 self._t0 -= delay
-            self.tick(dt)
+            try:
+                self.tick(dt)
+            except Exception:
+                log.exception("emulator tick failed at t=%.3f; the fleet stops", self.sim_time)
+                raise
 
     def tick(self, dt: float) -> None:
         """One physics/autopilot step of ``dt`` simulated seconds (public for lockstep use)."""

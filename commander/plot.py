@@ -1,0 +1,173 @@
+"""Figures of a run (matplotlib, written as PNG): the same for a flight and a simulation.
+
+Every function takes plain arrays: ``t`` (T,), ``pos``/``slots`` (T, N, 3) in the mission
+frame (NED), ``active`` (T, N), and the mission's obstacles, so ``swarm plot RUN_DIR``
+(from telemetry.csv) and the benchmark (from ``simulate``) draw identical figures.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.patches import Circle, Rectangle
+from scipy.spatial import cKDTree
+
+from .obstacles import Box, Cylinder, ObstacleSet, Sphere
+
+
+def _draw_obstacles_top(ax, obstacles: ObstacleSet) -> None:
+    for o in obstacles.obstacles:
+        style = {"facecolor": "0.75", "edgecolor": "0.3", "alpha": 0.8, "zorder": 1}
+        if isinstance(o, Sphere):
+            ax.add_patch(Circle((o.center[1], o.center[0]), o.radius, **style))
+        elif isinstance(o, Cylinder):
+            ax.add_patch(Circle((o.center_xy[1], o.center_xy[0]), o.radius, **style))
+        elif isinstance(o, Box):
+            ax.add_patch(Rectangle((o.lo[1], o.lo[0]), o.hi[1] - o.lo[1], o.hi[0] - o.lo[0],
+                                   **style))
+
+
+def separation_over_time(pos: np.ndarray, active: np.ndarray) -> np.ndarray:
+    """Minimum distance between active vehicles at each sample, (T,) (inf if < 2)."""
+    out = np.full(pos.shape[0], np.inf)
+    for k in range(pos.shape[0]):  # one KD-tree query per sample, vectorised over pairs
+        p = pos[k][active[k] & np.all(np.isfinite(pos[k]), axis=1)]
+        if len(p) >= 2:
+            d, _ = cKDTree(p).query(p, k=2)
+            out[k] = float(d[:, 1].min())
+    return out
+
+
+def trajectories(path: Path, t, pos, slots, active, obstacles: ObstacleSet,
+                 title: str = "") -> Path:
+    fig, ax = plt.subplots(figsize=(8, 7))
+    _draw_obstacles_top(ax, obstacles)
+    n = pos.shape[1]
+    cmap = plt.get_cmap("viridis", max(n, 2))
+    for i in range(n):
+        m = active[:, i] & np.isfinite(pos[:, i, 0])
+        ax.plot(pos[m, i, 1], pos[m, i, 0], lw=0.9, color=cmap(i), zorder=2)
+    for frac, marker in ((0.0, "s"), (0.5, "o"), (1.0, "^")):
+        k = min(int(frac * (len(t) - 1)), len(t) - 1) if len(t) else 0
+        if len(t):
+            ax.scatter(slots[k, :, 1], slots[k, :, 0], marker=marker, s=18, facecolor="none",
+                       edgecolor="crimson", zorder=3, label=f"slots t={t[k]:.1f} s")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or "Trajectories (top view)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def trajectories_3d(path: Path, t, pos, active, obstacles: ObstacleSet, title: str = "") -> Path:
+    fig = plt.figure(figsize=(8, 6))
+    ax = fig.add_subplot(projection="3d")
+    n = pos.shape[1]
+    cmap = plt.get_cmap("viridis", max(n, 2))
+    for i in range(n):
+        m = active[:, i] & np.isfinite(pos[:, i, 0])
+        ax.plot(pos[m, i, 1], pos[m, i, 0], -pos[m, i, 2], lw=0.8, color=cmap(i))
+    for o in obstacles.obstacles:
+        if isinstance(o, Cylinder):
+            th = np.linspace(0, 2 * np.pi, 30)
+            z = np.array([-o.z_max, -o.z_min])
+            th_g, z_g = np.meshgrid(th, z)
+            ax.plot_surface(o.center_xy[1] + o.radius * np.sin(th_g),
+                            o.center_xy[0] + o.radius * np.cos(th_g), z_g, color="0.6",
+                            alpha=0.4)
+        elif isinstance(o, Sphere):
+            u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 20), np.linspace(0, np.pi, 12))
+            ax.plot_surface(o.center[1] + o.radius * np.cos(u) * np.sin(v),
+                            o.center[0] + o.radius * np.sin(u) * np.sin(v),
+                            -o.center[2] + o.radius * np.cos(v), color="0.6", alpha=0.4)
+        elif isinstance(o, Box):
+            (x0, y0, z0), (x1, y1, z1) = o.lo, o.hi
+            for zz in (-z0, -z1):
+                ax.plot([y0, y1, y1, y0, y0], [x0, x0, x1, x1, x0], [zz] * 5, color="0.4")
+    ax.set_xlabel("east [m]")
+    ax.set_ylabel("north [m]")
+    ax.set_zlabel("height [m]")
+    ax.set_title(title or "Trajectories (3-D)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def formation_error(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]],
+                    title: str = "") -> Path:
+    """``series``: label -> (t (T,), mean error (T,)); several methods on one axes."""
+    fig, ax = plt.subplots(figsize=(8, 4))
+    for label, (t, err) in series.items():
+        ax.plot(t, err, lw=1.1, label=label)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("mean |p - P| [m]")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    if len(series) > 1:
+        ax.legend(fontsize=8)
+    ax.set_title(title or "Formation error")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def separation(path: Path, t, sep, radius: float, title: str = "") -> Path:
+    fig, ax = plt.subplots(figsize=(8, 4))
+    ax.plot(t, sep, lw=1.1, label="minimum separation")
+    ax.axhline(2 * radius, color="crimson", ls="--", lw=1,
+               label=f"collision (2r = {2 * radius:g} m)")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("distance [m]")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title or "Minimum separation between vehicles")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def solver_time(path: Path, t, ms, title: str = "") -> Path:
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    ax.plot(t, ms, lw=0.8)
+    if np.isfinite(ms).any():
+        ax.axhline(float(np.nanmedian(ms)), color="crimson", ls="--", lw=1,
+                   label=f"median {np.nanmedian(ms):.2f} ms")
+        ax.legend(fontsize=8)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("solver time per tick [ms]")
+    ax.grid(alpha=0.3)
+    ax.set_title(title or "Solver time per control tick")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def run_figures(out_dir: Path, t, pos, slots, active, obstacles: ObstacleSet, solver_ms,
+                radius: float, title: str = "") -> list[Path]:
+    """All figures of one run into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    err = np.linalg.norm(pos - slots, axis=2)
+    err = np.where(active, err, np.nan)
+    mean_err = np.nanmean(np.where(np.isfinite(err), err, np.nan), axis=1) if err.size else err
+    sep = separation_over_time(pos, active)
+    return [
+        trajectories(out_dir / "trajectories.png", t, pos, slots, active, obstacles, title),
+        trajectories_3d(out_dir / "trajectories_3d.png", t, pos, active, obstacles, title),
+        formation_error(out_dir / "formation_error.png", {"mean": (t, mean_err)}, title),
+        separation(out_dir / "separation.png", t, sep, radius, title),
+        solver_time(out_dir / "solver_time.png", t, solver_ms, title),
+    ]

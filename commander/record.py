@@ -1,0 +1,211 @@
+"""The run directory: what a flight leaves behind for the people who study it.
+
+``runs/<mission>-<timestamp>/`` holds
+
+- ``mission.yaml``: the mission as flown (after CLI overrides);
+- ``telemetry.csv``: one row per vehicle per control tick (time, reported and commanded
+  state, slot, true state when the emulator is in-process, solver statistics);
+- ``events.jsonl``: phases, failsafes, lost vehicles, errors, one JSON object a line;
+- ``flight.tlog``: every MAVLink frame in and out, each after an 8-byte big-endian
+  microsecond UNIX timestamp (the format of pymavlink's ``mavlogdump.py`` and MAVExplorer);
+- ``summary.json``: ``metrics`` (the same keys as ``commander.sim.simulate``), ``outcome``,
+  ``vehicles``, ``link``; and the PNG figures of ``commander.plot``.
+
+Ticks are buffered in memory and written in batches by ``flush()``, which the caller runs
+outside its control tick; every file is flushed on close, including after an abort.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import struct
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+TELEMETRY_COLUMNS = [
+    "t", "phase", "sysid", "active", "mode", "armed",
+    "x", "y", "z", "vx", "vy", "vz",
+    "cmd_vx", "cmd_vy", "cmd_vz",
+    "slot_x", "slot_y", "slot_z",
+    "true_x", "true_y", "true_z",
+    "solver_ms", "nash_gap", "fitness", "interventions",
+]
+
+
+def run_dir_name(mission_name: str, when: float | None = None) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(when if when is not None else
+                                                          time.time()))
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in mission_name)
+    return f"{safe}-{stamp}"
+
+
+@dataclass
+class TickRecord:
+    """Arrays of one control tick (shapes (N, 3) / (N,)), kept for metrics and plots."""
+
+    t: float
+    phase: str
+    active: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    cmd: np.ndarray
+    slots: np.ndarray
+    true_pos: np.ndarray | None
+    solver_ms: float
+    nash_gap: float
+    fitness: float
+    interventions: int
+    modes: list[str] = field(default_factory=list)
+    armed: np.ndarray | None = None
+
+
+class Recorder:
+    """Writes one run directory."""
+
+    def __init__(self, out_dir: Path, sysids: list[int], mission_yaml: str):
+        self.dir = Path(out_dir)
+        self.dir.mkdir(parents=True, exist_ok=False)
+        self.sysids = list(sysids)
+        (self.dir / "mission.yaml").write_text(mission_yaml, encoding="utf-8")
+        self._csv_file = open(self.dir / "telemetry.csv", "w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._csv_file)
+        self._csv.writerow(TELEMETRY_COLUMNS)
+        self._events = open(self.dir / "events.jsonl", "w", encoding="utf-8")
+        self._tlog = open(self.dir / "flight.tlog", "wb")
+        self._tlog_buf = io.BytesIO()
+        self.ticks: list[TickRecord] = []
+        self._unwritten = 0
+        self.closed = False
+        self.t0_wall = time.time()
+
+    # --- streams ----------------------------------------------------------------------
+
+    def tlog_tap(self, direction: str, frame: bytes) -> None:
+        """Transport tap: one timestamped frame (both directions share the file)."""
+        self._tlog_buf.write(struct.pack(">Q", int(time.time() * 1e6)))
+        self._tlog_buf.write(frame)
+
+    def event(self, t: float, kind: str, **fields: Any) -> None:
+        """An event is written and flushed at once: it must survive a crash."""
+        rec = {"t": round(t, 4), "wall": round(time.time(), 3), "event": kind, **fields}
+        self._events.write(json.dumps(rec, default=_jsonable) + "\n")
+        self._events.flush()
+
+    def tick(self, rec: TickRecord) -> None:
+        self.ticks.append(rec)
+        self._unwritten += 1
+
+    def flush(self) -> None:
+        """Write buffered ticks and tlog frames (call outside the control tick)."""
+        if self.closed:
+            return
+        for rec in self.ticks[len(self.ticks) - self._unwritten:]:
+            self._write_tick(rec)
+        self._unwritten = 0
+        self._csv_file.flush()
+        data = self._tlog_buf.getvalue()
+        if data:
+            self._tlog.write(data)
+            self._tlog.flush()
+            self._tlog_buf = io.BytesIO()
+
+    def _write_tick(self, r: TickRecord) -> None:
+        n = len(self.sysids)
+        true = r.true_pos if r.true_pos is not None else np.full((n, 3), np.nan)
+        num = np.concatenate([r.pos, r.vel, r.cmd, r.slots, true], axis=1)  # (N, 15)
+        num = np.round(num, 4).tolist()
+        armed = r.armed if r.armed is not None else np.zeros(n, bool)
+        modes = r.modes or [""] * n
+        for i, sysid in enumerate(self.sysids):
+            self._csv.writerow([
+                f"{r.t:.3f}", r.phase, sysid, int(r.active[i]), modes[i], int(armed[i]),
+                *(_cell(v) for v in num[i]),
+                _cell(r.solver_ms), _cell(r.nash_gap), _cell(r.fitness), r.interventions,
+            ])
+
+    def write_summary(self, summary: dict) -> None:
+        with open(self.dir / "summary.json", "w", encoding="utf-8") as f:
+            json.dump(summary, f, indent=2, default=_jsonable)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.flush()
+        self.closed = True
+        for f in (self._csv_file, self._events, self._tlog):
+            f.close()
+
+    # --- arrays for metrics and plots -------------------------------------------------
+
+    def arrays(self, phase: str | None = "mission") -> dict[str, np.ndarray]:
+        """Stacked tick arrays of one phase (all phases with ``None``)."""
+        recs = [r for r in self.ticks if phase is None or r.phase == phase]
+        n = len(self.sysids)
+        if not recs:
+            empty3 = np.zeros((0, n, 3))
+            return {"t": np.zeros(0), "pos": empty3, "vel": empty3, "cmd": empty3,
+                    "slots": empty3, "true_pos": empty3, "active": np.zeros((0, n), bool),
+                    "solver_ms": np.zeros(0), "nash_gap": np.zeros(0),
+                    "interventions": np.zeros(0, int)}
+        return {
+            "t": np.array([r.t for r in recs]),
+            "pos": np.stack([r.pos for r in recs]),
+            "vel": np.stack([r.vel for r in recs]),
+            "cmd": np.stack([r.cmd for r in recs]),
+            "slots": np.stack([r.slots for r in recs]),
+            "true_pos": np.stack([r.true_pos if r.true_pos is not None
+                                  else np.full((n, 3), np.nan) for r in recs]),
+            "active": np.stack([r.active for r in recs]),
+            "solver_ms": np.array([r.solver_ms for r in recs]),
+            "nash_gap": np.array([r.nash_gap for r in recs]),
+            "interventions": np.array([r.interventions for r in recs]),
+        }
+
+
+def _cell(v: float) -> str:
+    return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:g}"
+
+
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def read_telemetry(run_dir: Path) -> dict[str, np.ndarray]:
+    """telemetry.csv back into arrays: t (T,), and (T, N, ...) per column, by sysid order."""
+    path = Path(run_dir) / "telemetry.csv"
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{path}: no telemetry rows")
+    sysids = sorted({int(r["sysid"]) for r in rows})
+    col = {s: k for k, s in enumerate(sysids)}
+    times = sorted({float(r["t"]) for r in rows})
+    row_of = {t: k for k, t in enumerate(times)}
+    T, N = len(times), len(sysids)
+    out: dict[str, np.ndarray] = {"t": np.array(times), "sysids": np.array(sysids)}
+    num_cols = [c for c in TELEMETRY_COLUMNS if c not in ("t", "phase", "sysid", "mode")]
+    for c in num_cols:
+        out[c] = np.full((T, N), np.nan)
+    phase = np.full(T, "", dtype=object)
+    for r in rows:
+        k, i = row_of[float(r["t"])], col[int(r["sysid"])]
+        phase[k] = r["phase"]
+        for c in num_cols:
+            v = r[c]
+            if v != "":
+                out[c][k, i] = float(v)
+    out["phase"] = phase
+    return out

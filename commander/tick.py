@@ -1,0 +1,123 @@
+"""The control tick, shared by the in-process simulator and the MAVLink commander.
+
+One call turns the positions the ground station sees into one velocity setpoint per
+vehicle (DESIGN 3):
+
+    leader pose and formation stage -> slots P_i(t + dt) -> FormationGame -> solve
+      -> v_formation;  movf -> v_obs;  Controller.step -> v_cmd
+
+``commander.sim`` feeds it the emulator physics in lockstep and ``commander.swarm`` the
+telemetry of real (or emulated) vehicles, so both fly exactly the same law.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .avoidance import movf
+from .controller import Controller
+from .formation import VirtualStructure
+from .game import FormationGame
+from .mission import Mission
+from .solvers import solve
+
+
+@dataclass
+class TickOutput:
+    """What one tick decided; arrays are (N, 3) over all vehicles, NaN where inactive."""
+
+    v_cmd: np.ndarray
+    v_formation: np.ndarray
+    v_obs: np.ndarray
+    slots_next: np.ndarray
+    """Slots P_i(t + dt) the game aimed at."""
+    fun: float = math.nan
+    nit: float = math.nan
+    nfev: float = math.nan
+    nash_gap: float = math.nan
+    solver_ms: float = math.nan
+    interventions: int = 0
+    events: list[str] = field(default_factory=list)
+
+
+class FormationControl:
+    """The formation law of one mission, with the state it carries between ticks."""
+
+    def __init__(self, mission: Mission, method: str, rng: np.random.Generator):
+        self.mission = mission
+        self.method = method
+        self.rng = rng
+        self.n = mission.n
+        self.dt = 1.0 / mission.controller.rate
+        self.game_params = mission.game_params()
+        self.avoidance = mission.avoidance_params()
+        self.controller = Controller(self.n, mission.controller_params())
+        self.obstacles = mission.obstacle_set()
+        self.leader = mission.leader_path()
+        self.structure = VirtualStructure(self.leader, mission.formation_schedule(), self.n)
+        options = mission.solver_options(method)
+        if method == "apf":
+            options = {**options, "avoidance": self.avoidance}
+            options.pop("mode", None)
+        self.options = {k: v for k, v in options.items() if v is not None}
+        self.uses_game = method != "apf"
+        self.radius = mission.vehicles.radius
+        self.v_prev = np.zeros((self.n, 3))  # (N, 3) last command, the game's v_prev
+        self._warm: np.ndarray | None = None
+        self._was_active = np.ones(self.n, dtype=bool)
+        self._stage: int | None = None
+
+    def slots(self, t: float) -> np.ndarray:
+        """Slots of every vehicle at mission time ``t``, (N, 3)."""
+        return self.structure.slots(t)
+
+    def step(self, t: float, positions: np.ndarray, active: np.ndarray) -> TickOutput:
+        """One tick at mission time ``t`` from measured ``positions`` (N, 3)."""
+        n = self.n
+        events: list[str] = []
+        newly_lost = self._was_active & ~active
+        for i in np.flatnonzero(newly_lost):
+            events.append(f"vehicle {i} leaves the formation")
+        if self.structure.update(t, positions, active):
+            self._warm = None
+            if self.structure.stage != self._stage:
+                self._stage = self.structure.stage
+                spec = self.structure.schedule.stages[self._stage].spec
+                events.append(f"formation {self._stage}: {spec.shape}")
+        if newly_lost.any():
+            self.v_prev = np.where(active[:, None], self.v_prev, 0.0)
+            self._warm = None
+        self._was_active = active.copy()
+
+        slots_next = self.structure.slots(t + self.dt)  # (N, 3)
+        idx = np.flatnonzero(active)
+        vf = np.full((n, 3), np.nan)
+        vo = np.full((n, 3), np.nan)
+        out = TickOutput(v_cmd=np.zeros((n, 3)), v_formation=vf, v_obs=vo,
+                         slots_next=slots_next, events=events)
+        if idx.size:
+            game = FormationGame(positions[idx], self.v_prev[idx], slots_next[idx],
+                                 self.obstacles, dt=self.dt, params=self.game_params)
+            warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
+                                  and self._warm.shape[0] == idx.size) else None
+            t0 = time.perf_counter()
+            res = solve(game, self.method, self.rng, warm_start=warm, **self.options)
+            out.solver_ms = (time.perf_counter() - t0) * 1e3
+            out.fun, out.nit, out.nfev = float(res.fun), res.nit, res.nfev
+            out.nash_gap = float(res.nash_gap)
+            self._warm = np.asarray(res.x, dtype=float)
+            vf[idx] = self._warm
+            if self.uses_game:
+                vo[idx] = movf(positions[idx], slots_next[idx], self.obstacles,
+                               self.avoidance, vehicle_radius=self.radius)
+            else:
+                vo[idx] = self._warm
+        v_cmd = self.controller.step(positions, np.nan_to_num(vf), np.nan_to_num(vo), active)
+        self.v_prev = v_cmd
+        out.v_cmd = v_cmd
+        out.interventions = self.controller.last_interventions
+        return out
