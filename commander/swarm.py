@@ -552,7 +552,9 @@ class SwarmRun:
         assert self.transport is not None
         self.phase = "land"
         now = self.now()
-        links = [lk for i, lk in enumerate(self.links()) if not self.lost[i]]
+        # Every vehicle we still hear, including one whose link came back.
+        stale = self.mission.safety.stale_timeout
+        links = [lk for lk in self.links() if now - lk.telemetry.t_position <= stale]
         if action == "hold":
             pcs = [lk.set_mode("HOLD", now) for lk in links]
         else:

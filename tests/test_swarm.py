@@ -1,0 +1,218 @@
+"""The commander end to end: `swarm run` against the bundled emulator over real UDP."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pymavlink import mavutil
+
+from commander.mission import load_mission
+from commander.sim import simulate
+from commander.swarm import RunOptions, main
+from sitl.faults import parse_faults
+
+MISSION = Path(__file__).parent / "missions" / "quick_3.yaml"
+SPEED = 4.0
+SWARM = [sys.executable, "-m", "commander.cli"]
+
+
+def fly(tmp_path: Path, **opts):
+    import asyncio
+
+    mission = load_mission(MISSION)
+    options = RunOptions(speed=SPEED, display="quiet", out_dir=tmp_path, plots=True, **opts)
+    return mission, asyncio.run(main(mission, options))
+
+
+@pytest.fixture(scope="module")
+def completed_run(tmp_path_factory):
+    return fly(tmp_path_factory.mktemp("runs"))
+
+
+def test_mission_completes_and_the_run_directory_is_complete(completed_run):
+    mission, res = completed_run
+    assert res.outcome == "completed", res.reason
+    assert res.exit_code == 0
+    m = res.summary["metrics"]
+    assert m["collisions"] == 0
+    assert m["formation_accuracy_invariant_pct"] > 85.0
+    assert m["terminal_error_mean_m"] < 0.15
+    assert m["min_separation_m"] > 2 * mission.vehicles.radius
+    for name in ("mission.yaml", "telemetry.csv", "events.jsonl", "flight.tlog", "summary.json",
+                 "trajectories.png", "trajectories_3d.png", "formation_error.png",
+                 "separation.png", "solver_time.png"):
+        assert (res.run_dir / name).stat().st_size > 0, name
+    summary = json.loads((res.run_dir / "summary.json").read_text())
+    assert summary["outcome"]["status"] == "completed"
+    assert summary["metrics_source"] == "emulator true state"
+    assert all(v["landed"] and not v["armed"] and not v["lost"] for v in summary["vehicles"])
+    assert summary["link"]["malformed"] == 0 and summary["link"]["command_timeouts"] == 0
+    events = [json.loads(line)["event"] for line in
+              (res.run_dir / "events.jsonl").read_text().splitlines()]
+    for phase in ("connect", "preflight", "arm", "takeoff", "offboard", "mission", "arrived",
+                  "landed", "end"):
+        assert phase in events, phase
+    # The mission as flown parses back.
+    assert load_mission(res.run_dir / "mission.yaml").n == 3
+
+
+def test_tlog_parses_and_holds_setpoints_for_every_vehicle(completed_run):
+    _, res = completed_run
+    log = mavutil.mavlink_connection(str(res.run_dir / "flight.tlog"))
+    targets, heartbeats = {}, set()
+    while (msg := log.recv_match()) is not None:
+        if msg.get_type() == "SET_POSITION_TARGET_LOCAL_NED":
+            targets[msg.target_system] = targets.get(msg.target_system, 0) + 1
+        elif msg.get_type() == "HEARTBEAT":
+            heartbeats.add(msg.get_srcSystem())
+    assert set(targets) == {1, 2, 3} and min(targets.values()) > 100
+    assert heartbeats == {1, 2, 3, 255}  # the vehicles' and our own
+
+
+def test_telemetry_csv_has_a_row_per_vehicle_per_tick(completed_run):
+    from commander.record import read_telemetry
+
+    _, res = completed_run
+    tel = read_telemetry(res.run_dir)
+    assert tel["x"].shape[1] == 3
+    mission = tel["phase"] == "mission"
+    assert mission.sum() > 100
+    assert np.all(np.isfinite(tel["true_x"][mission]))
+    dt = np.diff(tel["t"][mission])
+    assert np.median(dt) == pytest.approx(0.05, abs=1e-3)
+
+
+def test_swarm_plot_redraws_the_figures(completed_run):
+    _, res = completed_run
+    (res.run_dir / "trajectories.png").unlink()
+    out = subprocess.run([*SWARM, "plot", str(res.run_dir)], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert (res.run_dir / "trajectories.png").stat().st_size > 0
+
+
+def test_simulate_and_the_mavlink_run_agree(completed_run):
+    """Same mission and seed, in-process lockstep vs MAVLink: metrics within tolerance.
+
+    Stated tolerance: mean formation error over the mission within 4 cm, average path
+    length within 15 %, terminal error of both below the arrival tolerance, the same
+    collision count (0), both complete. (The runs differ in timing: the MAVLink run has a
+    real takeoff, UDP scheduling and 1 Hz mode reporting, so single samples such as the
+    last one are not comparable, but the run as a whole is.)
+    """
+    mission, res = completed_run
+    sim = simulate(mission, seed=mission.simulation.seed).metrics
+    net = res.summary["metrics"]
+    assert sim["completed"] and net["completed"]
+    assert sim["collisions"] == net["collisions"] == 0
+    assert net["mean_formation_error_m"] == pytest.approx(sim["mean_formation_error_m"],
+                                                          abs=0.04)
+    tol = mission.simulation.arrival_tolerance
+    assert net["terminal_error_mean_m"] < tol and sim["terminal_error_mean_m"] < tol
+    assert net["avg_path_length_m"] == pytest.approx(sim["avg_path_length_m"], rel=0.15)
+
+
+def test_link_cut_drops_one_vehicle_and_the_rest_finish(tmp_path):
+    # Vehicle index 1 (system id 2) loses its link for 4 s in the middle of the mission.
+    faults = parse_faults([{"vehicles": [1], "cut": [7.0, 11.0]}], 3)
+    _, res = fly(tmp_path, faults=faults)
+    assert res.outcome == "completed", res.reason
+    v2 = next(v for v in res.summary["vehicles"] if v["sysid"] == 2)
+    assert v2["lost"]
+    assert v2["out_of_formation"] == "link returned"
+    # Back in contact, it was sent to hold, and landed with the others at the end.
+    assert all(v["landed"] and not v["armed"] for v in res.summary["vehicles"])
+    events = (res.run_dir / "events.jsonl").read_text()
+    assert '"event": "lost"' in events and "vehicle 2" in events
+
+
+def test_sigint_lands_every_vehicle_and_exits_nonzero(tmp_path):
+    proc = subprocess.Popen(
+        [*SWARM, "run", str(MISSION), "--speed", str(SPEED), "--json", "--out", str(tmp_path),
+         "--no-plots"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 60
+        for line in proc.stdout:
+            if '"event": "mission"' in line:
+                break
+            assert time.monotonic() < deadline, "mission loop never started"
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, err
+    final = json.loads(out.strip().splitlines()[-1])
+    assert final["outcome"] == "aborted"
+    run_dir = Path(final["run_dir"])
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["outcome"]["status"] == "aborted"
+    assert all(v["landed"] and not v["armed"] for v in summary["vehicles"])
+    events = [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+    kinds = [e["event"] for e in events]
+    assert "abort" in kinds and kinds[-1] == "end"
+    abort_t = next(e["t"] for e in events if e["event"] == "abort")
+    log = mavutil.mavlink_connection(str(run_dir / "flight.tlog"))
+    landed_cmd = set()
+    while (msg := log.recv_match(type="COMMAND_LONG")) is not None:
+        if msg.command == mavutil.mavlink.MAV_CMD_NAV_LAND:
+            landed_cmd.add(msg.target_system)
+    assert landed_cmd == {1, 2, 3}
+    assert abort_t > 0
+
+
+BAD_MISSIONS = [
+    ("vehicles:\n  count: -3\n", "vehicles.count"),
+    ("formations:\n  - {shape: hexagon, spacing: 1.0}\n", "formations[0].shape"),
+    ("formations:\n  - {shape: line, spacing: -1.0}\n", "formations[0].spacing"),
+    ("solver:\n  name: simplex\n", "solver"),
+    ("leader:\n  waypoints: [[0, 0]]\n  speed: fast\n", "leader.speed"),
+    ("colour: blue\n", "colour"),
+]
+
+
+@pytest.mark.parametrize("patch, field", BAD_MISSIONS)
+def test_bad_missions_exit_2_naming_the_field(tmp_path, patch, field):
+    import yaml
+
+    data = yaml.safe_load(MISSION.read_text())
+    data.update(yaml.safe_load(patch))
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    for cmd in ("check", "run"):
+        out = subprocess.run([*SWARM, cmd, str(bad)], capture_output=True, text=True,
+                             timeout=60)
+        assert out.returncode == 2, (cmd, out.stdout, out.stderr)
+        assert field in out.stderr, out.stderr
+
+
+def test_yaml_syntax_error_names_the_line(tmp_path):
+    bad = tmp_path / "broken.yaml"
+    bad.write_text("name: x\nvehicles: [\n")
+    out = subprocess.run([*SWARM, "check", str(bad)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "line" in out.stderr
+
+
+def test_bad_connection_string_exits_2(tmp_path):
+    out = subprocess.run([*SWARM, "run", str(MISSION), "--connect", "carrier-pigeon://x"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "--connect" in out.stderr
+
+
+def test_unreachable_vehicles_fail_within_the_connect_timeout(tmp_path, udp_ports):
+    port = udp_ports(1)
+    t0 = time.monotonic()
+    out = subprocess.run([*SWARM, "run", str(MISSION), "--connect", f"udpin://127.0.0.1:{port}",
+                          "--connect-timeout", "1.5", "--out", str(tmp_path), "-q"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1
+    assert "no heartbeat from system id(s) [1, 2, 3]" in out.stdout
+    assert time.monotonic() - t0 < 20
