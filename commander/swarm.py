@@ -487,6 +487,7 @@ class SwarmRun:
         dt = control.dt
         loop = asyncio.get_running_loop()
         self.mission_t0 = self.now()
+        self._sp0 = np.array([lk.counters.setpoints for lk in self.links()])
         arrived_since: float | None = None
         links = self.links()
         k = 0
@@ -527,6 +528,7 @@ class SwarmRun:
                 interventions=out.interventions, modes=[lk.telemetry.mode for lk in links],
                 armed=np.array([lk.telemetry.armed for lk in links])))
             self._interventions = control.controller.interventions
+            self._t_last_tick = self.now()
             err = np.linalg.norm(pos - control.slots(t), axis=1)
             self.display.status(time.monotonic(), phase="mission", t=t,
                                 healthy=int(active.sum()), n=self.n,
@@ -679,6 +681,11 @@ class SwarmRun:
             metrics = compute_metrics(record)
         link = self.transport.stats() if self.transport is not None else {}
         jit = np.array(self.jitter_ms) if self.jitter_ms else np.zeros(1)
+        sp_rate = None
+        if hasattr(self, "_sp0") and hasattr(self, "_t_last_tick"):
+            span = max(self._t_last_tick - self.mission_t0, 1e-9)
+            sent = np.array([lk.counters.setpoints for lk in self.links()]) - self._sp0
+            sp_rate = {"min": float(sent.min() / span), "median": float(np.median(sent) / span)}
         vehicles = []
         for i, s in enumerate(self.sysids):
             lk = self.station.links.get(s) if self.station is not None else None
@@ -706,7 +713,9 @@ class SwarmRun:
             "timing": {"control_rate_hz": m.controller.rate, "speed_factor": self.opt.speed,
                        "overruns": self.overruns,
                        "tick_jitter_ms_p50": float(np.percentile(jit, 50)),
-                       "tick_jitter_ms_p99": float(np.percentile(jit, 99))},
+                       "tick_jitter_ms_p99": float(np.percentile(jit, 99)),
+                       "mission_ticks": len(self.jitter_ms),
+                       "setpoint_rate_hz": sp_rate},
             "emulator": self.fleet.stats() if self.fleet is not None else None,
         }
         rec.write_summary(summary)
