@@ -602,14 +602,14 @@ class Autopilot:
             return ACCEPTED, None
         if not self.armed:
             return ACCEPTED, None
-        forced = int(round(p[1])) == FORCE_DISARM_MAGIC
+        forced = _int_param(p[1]) == FORCE_DISARM_MAGIC
         if not self.landed and not forced:
             return DENIED, None
         self._disarm(now, "Disarmed by external command" + (" (forced)" if forced else ""))
         return ACCEPTED, None
 
     def _cmd_set_mode(self, p):
-        base, main, sub = int(p[0]), int(round(p[1])), int(round(p[2]))
+        base, main, sub = _int_param(p[0]), _int_param(p[1]), _int_param(p[2])
         if not base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             return DENIED, None
         mode = Mode.from_px4(main, sub)
@@ -677,7 +677,7 @@ class Autopilot:
         return self._request_mode(Mode.HOLD), None
 
     def _cmd_request_message(self, p):
-        msg_id = int(round(p[0]))
+        msg_id = _int_param(p[0], -1)
         builder = self._builders.get(msg_id)
         if builder is None:
             return UNSUPPORTED, None
@@ -690,9 +690,11 @@ class Autopilot:
         return ACCEPTED, lambda addr: self._send(self._home_position(), addr)
 
     def _cmd_set_message_interval(self, p):
-        msg_id, interval_us = int(round(p[0])), p[1]
+        msg_id, interval_us = _int_param(p[0], -1), p[1]
         if msg_id not in self._builders or msg_id == mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return UNSUPPORTED, None
+        if not math.isfinite(interval_us):
+            return DENIED, None
         if interval_us < -0.5:
             self._set_rate(msg_id, 0.0, self.now)
         elif interval_us < 0.5:
@@ -703,11 +705,12 @@ class Autopilot:
         return ACCEPTED, None
 
     def _cmd_get_message_interval(self, p):
-        msg_id = int(round(p[0]))
+        msg_id = _int_param(p[0], -1)
         if msg_id not in self._builders:
             return UNSUPPORTED, None
         interval = self._intervals.get(msg_id)
-        us = -1 if interval is None else int(round(interval * 1e6))
+        # MESSAGE_INTERVAL's field is an int32 [us]; an absurdly slow stream reports its limit.
+        us = -1 if interval is None else min(int(round(interval * 1e6)), 0x7FFFFFFF)
         return ACCEPTED, lambda addr: self._send(self._mav.message_interval_encode(msg_id, us),
                                                  addr)
 
@@ -812,7 +815,9 @@ class Autopilot:
     def _disarm(self, now: float, why: str) -> None:
         self.armed = False
         self._event(now, why)
-        if self.mode is Mode.OFFBOARD or self.mode is Mode.TAKEOFF:
+        # PX4 (UserModeIntention::onDisarm) leaves the modes that prevent arming (LAND, RTL,
+        # TAKEOFF) on disarm: a vehicle that landed reports HOLD again, as MAVSDK sees.
+        if self.mode in (Mode.OFFBOARD, Mode.TAKEOFF, Mode.LAND, Mode.RTL):
             self._enter_hold(now)
         self._update_setpoint()
 
@@ -958,6 +963,11 @@ class Autopilot:
         if not sp.motors_on:
             sp.pos = np.full(3, np.nan)
             sp.vel = np.zeros(3)
+
+
+def _int_param(value: float, default: int = 0) -> int:
+    """A command's integer parameter; MAVLink clients send NaN for "unused" (MAVSDK does)."""
+    return int(round(value)) if math.isfinite(value) else default
 
 
 def _param_name(param_id: str | bytes) -> str:

@@ -1,0 +1,604 @@
+"""The emulator fleet over real UDP sockets, with pymavlink as the ground station.
+
+Each test starts a fleet on free ports (``start_fleet`` in conftest) at several times real
+speed; waits are in wall time, vehicle behaviour is checked in vehicle (simulated) time,
+read from the messages' ``time_boot_ms``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+import socket
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import armed, free_udp_ports, geo_offset, px4_mode, sim_time
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common
+
+from sitl import cli
+from sitl.autopilot import (
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_AUTO_TAKEOFF,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+)
+from sitl.faults import VehicleFaults
+
+mav = mavutil.mavlink
+HOLD = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
+VEL_ONLY = 0b110111000111  # type_mask: ignore position, acceleration, yaw and yaw rate
+TAKEOFF_DEFAULT = (math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan)
+"""MAV_CMD_NAV_TAKEOFF params as MAVSDK sends them: NaN altitude = MIS_TAKEOFF_ALT."""
+
+
+def _param_float(value: float) -> float:
+    return float(np.float32(value))
+
+
+def _int_to_wire(value: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", value))[0]
+
+
+def _int_from_wire(value: float) -> int:
+    return struct.unpack("<i", struct.pack("<f", value))[0]
+
+
+# --- heartbeats, ports and frames -----------------------------------------------------
+
+
+async def test_heartbeats_px4_encoding_one_port_per_vehicle(start_fleet):
+    rig = await start_fleet(3)
+    for i, client in enumerate(rig.clients):
+        hbs = await client.collect("HEARTBEAT", 2, since=0, timeout=rig.wall(2.0))
+        for hb in hbs:
+            assert hb.get_srcSystem() == 1 + i and hb.get_srcComponent() == 1
+            assert hb.autopilot == mav.MAV_AUTOPILOT_PX4
+            assert hb.type == mav.MAV_TYPE_QUADROTOR
+            assert hb.base_mode & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            assert not armed(hb)
+            assert px4_mode(hb) == HOLD
+            assert hb.system_status == mav.MAV_STATE_STANDBY
+            assert hb.custom_mode == (PX4_MAIN_AUTO << 16) | (PX4_AUTO_LOITER << 24)
+        # Only vehicle i reaches port base+i, and it sends from the port it listens on.
+        assert {m.get_srcSystem() for _, m in client.received} == {1 + i}
+        assert client.conn.clients == {("127.0.0.1", rig.fleet.local_port(i))}
+
+
+async def test_shared_port_carries_all_systems_and_demuxes_commands(start_fleet):
+    rig = await start_fleet(3, shared_port=True)
+    (client,) = rig.clients
+    for sysid in (1, 2, 3):
+        await client.heartbeat(sysid, timeout=rig.wall(2.0))
+    assert len({rig.fleet.local_port(i) for i in range(3)}) == 1
+    assert await client.command(2, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    await client.heartbeat(2, armed, what="armed")
+    for sysid in (1, 3):
+        hb = await client.heartbeat(sysid)
+        assert not armed(hb)
+    # Every vehicle got the datagram; only the addressed one acted and answered.
+    assert [m.get_srcSystem() for m in client.messages("COMMAND_ACK")] == [2]
+    assert [ap.armed for ap in rig.fleet.autopilots] == [False, True, False]
+
+
+async def test_a_second_ground_station_that_talks_gets_the_streams_too(start_fleet):
+    rig = await start_fleet(1)
+    (c,) = rig.clients
+    await c.heartbeat(1, timeout=rig.wall(1.0))
+    loop = asyncio.get_running_loop()
+    gcs2 = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs2.setblocking(False)
+    gcs2.bind(("127.0.0.1", 0))
+    enc = common.MAVLink(None, srcSystem=254, srcComponent=190)
+    parser = common.MAVLink(None)
+    try:
+        gcs2.sendto(bytes(enc.heartbeat_encode(mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID,
+                                               0, 0, 0).pack(enc)),
+                    ("127.0.0.1", rig.fleet.local_port(0)))
+        seen: set[str] = set()
+        while "HEARTBEAT" not in seen or "LOCAL_POSITION_NED" not in seen:
+            data, addr = await asyncio.wait_for(loop.sock_recvfrom(gcs2, 65536), 3.0)
+            assert addr == ("127.0.0.1", rig.fleet.local_port(0))
+            msgs = parser.parse_buffer(data) or []
+            assert all(m.get_srcSystem() == 1 for m in msgs)
+            seen.update(m.get_type() for m in msgs)
+    finally:
+        gcs2.close()
+    assert rig.fleet.autopilots[0].last_gcs_heartbeat > 0
+    # The first ground station still gets everything.
+    await c.wait_for("LOCAL_POSITION_NED")
+
+
+async def test_own_origins_local_near_zero_global_on_grid(start_fleet):
+    spacing = 3.0
+    rig = await start_fleet(4, spacing=spacing)  # 2 x 2 grid
+    local, geo = [], []
+    for i, c in enumerate(rig.clients):
+        lp = await c.collect("LOCAL_POSITION_NED", 10, sysid=1 + i, since=0,
+                             timeout=rig.wall(1.0))
+        gp = await c.collect("GLOBAL_POSITION_INT", 10, sysid=1 + i, since=0,
+                             timeout=rig.wall(2.0))
+        local.append(np.mean([[m.x, m.y, m.z] for m in lp], axis=0))
+        geo.append(np.mean([[m.lat * 1e-7, m.lon * 1e-7] for m in gp], axis=0))
+    local = np.array(local)  # (4, 3)
+    np.testing.assert_allclose(local, 0.0, atol=0.1)
+    grid = np.array([[0, 0], [0, spacing], [spacing, 0], [spacing, spacing]])
+    ne = np.array([geo_offset(*geo[0], *g) for g in geo])  # (4, 2)
+    np.testing.assert_allclose(ne, grid, atol=0.1)
+
+
+async def test_shared_origin_local_equals_grid(start_fleet):
+    spacing = 2.5
+    rig = await start_fleet(4, spacing=spacing, shared_origin=True, shared_port=True)
+    (client,) = rig.clients
+    grid = np.array([[0, 0], [0, spacing], [spacing, 0], [spacing, spacing]])
+    for i in range(4):
+        lp = await client.collect("LOCAL_POSITION_NED", 10, sysid=1 + i, timeout=rig.wall(1.0))
+        xy = np.mean([[m.x, m.y] for m in lp], axis=0)
+        np.testing.assert_allclose(xy, grid[i], atol=0.1)
+        origin = await client.wait_for("GPS_GLOBAL_ORIGIN", sysid=1 + i, since=0)
+        assert (origin.latitude, origin.longitude) == (
+            round(rig.fleet.config.home.lat * 1e7), round(rig.fleet.config.home.lon * 1e7))
+
+
+# --- flying -----------------------------------------------------------------------------
+
+
+async def test_arm_takeoff_offboard_land(start_fleet):
+    rig = await start_fleet(2)
+    c = rig.clients[1]
+    sysid = 2
+    hb = await c.heartbeat(sysid, timeout=rig.wall(1.0))
+    assert not armed(hb)
+
+    since = c.mark()
+    c.mav.param_request_read_send(sysid, 1, b"MIS_TAKEOFF_ALT", -1)
+    pv = await c.wait_for("PARAM_VALUE", lambda m: m.param_id == "MIS_TAKEOFF_ALT", since=since)
+    takeoff_alt = pv.param_value
+    assert takeoff_alt == pytest.approx(2.5)
+
+    # No setpoint stream yet: PX4 refuses offboard.
+    assert await c.set_mode(sysid, PX4_MAIN_OFFBOARD) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+
+    assert await c.command(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    await c.heartbeat(sysid, armed, what="armed")
+    result = await c.command(sysid, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT)
+    assert result == mav.MAV_RESULT_ACCEPTED
+    await c.heartbeat(sysid, lambda m: px4_mode(m) == (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
+                      what="in TAKEOFF", timeout=rig.wall(1.0))
+    # TAKEOFF ends in HOLD at the takeoff altitude.
+    await c.heartbeat(sysid, lambda m: px4_mode(m) == HOLD, what="back in HOLD",
+                      timeout=rig.wall(8.0))
+    lps = await c.collect("LOCAL_POSITION_NED", 25, sysid=sysid)
+    assert np.mean([m.z for m in lps]) == pytest.approx(-takeoff_alt, abs=0.15)
+    ext = await c.wait_for("EXTENDED_SYS_STATE", sysid=sysid, timeout=rig.wall(1.0))
+    assert ext.landed_state == mav.MAV_LANDED_STATE_IN_AIR
+    # The other vehicle never moved.
+    assert rig.fleet.autopilots[0].landed and not rig.fleet.autopilots[0].armed
+
+    # Offboard: stream a velocity setpoint (paced by the vehicle's ATTITUDE stream, 10 Hz),
+    # then switch.
+    def send_setpoint(_msg) -> None:
+        c.mav.set_position_target_local_ned_send(
+            0, sysid, 1, mav.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0)
+
+    stop_stream = c.on("ATTITUDE", send_setpoint)
+    await c.until(lambda: rig.fleet.autopilots[1].counters["setpoints"] >= 3,
+                  timeout=rig.wall(1.0), what="setpoints arriving")
+    x0 = (await c.wait_for("LOCAL_POSITION_NED", sysid=sysid)).x
+    assert await c.set_mode(sysid, PX4_MAIN_OFFBOARD) == mav.MAV_RESULT_ACCEPTED
+    await c.heartbeat(sysid, lambda m: px4_mode(m) == (PX4_MAIN_OFFBOARD, 0),
+                      what="in OFFBOARD")
+    lp = await c.wait_for("LOCAL_POSITION_NED", lambda m: m.x > x0 + 2.0, sysid=sysid,
+                          timeout=rig.wall(5.0), what="2 m north")
+    assert lp.vx == pytest.approx(1.0, abs=0.25)
+    assert abs(lp.y) < 0.3 and lp.z == pytest.approx(-takeoff_alt, abs=0.3)
+    assert await c.set_mode(sysid, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == mav.MAV_RESULT_ACCEPTED
+    stop_stream()
+    await c.heartbeat(sysid, lambda m: px4_mode(m) == HOLD, what="HOLD after offboard")
+
+    assert await c.command(sysid, mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
+    await c.heartbeat(sysid, lambda m: px4_mode(m) == (PX4_MAIN_AUTO, PX4_AUTO_LAND),
+                      what="in LAND")
+    await c.wait_for("EXTENDED_SYS_STATE",
+                     lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND,
+                     sysid=sysid, timeout=rig.wall(8.0), what="on the ground")
+    # COM_DISARM_LAND (2 s) after touchdown.
+    hb = await c.heartbeat(sysid, lambda m: not armed(m), what="disarmed",
+                           timeout=rig.wall(4.0))
+    assert px4_mode(hb) == HOLD  # as PX4, disarming leaves LAND
+    z = (await c.wait_for("LOCAL_POSITION_NED", sysid=sysid)).z
+    assert abs(z) < 0.2
+
+
+async def test_param_set_and_read_float_and_int32_bytewise(start_fleet):
+    rig = await start_fleet(2)
+    c = rig.clients[1]
+    sysid = 2
+    await c.heartbeat(sysid, timeout=rig.wall(1.0))
+
+    async def param_value(name: str, since: int):
+        return await c.wait_for("PARAM_VALUE", lambda m: m.param_id == name, sysid=sysid,
+                                since=since, what=name)
+
+    # REAL32: set, echoed, read back.
+    since = c.mark()
+    c.mav.param_set_send(sysid, 1, b"MIS_TAKEOFF_ALT", 4.25, mav.MAV_PARAM_TYPE_REAL32)
+    pv = await param_value("MIS_TAKEOFF_ALT", since)
+    assert pv.param_value == _param_float(4.25) and pv.param_type == mav.MAV_PARAM_TYPE_REAL32
+    since = c.mark()
+    c.mav.param_request_read_send(sysid, 1, b"MIS_TAKEOFF_ALT", -1)
+    assert (await param_value("MIS_TAKEOFF_ALT", since)).param_value == _param_float(4.25)
+    assert rig.fleet.autopilots[1].params["MIS_TAKEOFF_ALT"] == pytest.approx(4.25)
+
+    # INT32: PX4 encodes the integer's bytes in the float field.
+    since = c.mark()
+    c.mav.param_set_send(sysid, 1, b"COM_OBL_RC_ACT", _int_to_wire(5), mav.MAV_PARAM_TYPE_INT32)
+    pv = await param_value("COM_OBL_RC_ACT", since)
+    assert pv.param_type == mav.MAV_PARAM_TYPE_INT32 and _int_from_wire(pv.param_value) == 5
+    since = c.mark()
+    c.mav.param_request_read_send(sysid, 1, b"COM_OBL_RC_ACT", -1)
+    assert _int_from_wire((await param_value("COM_OBL_RC_ACT", since)).param_value) == 5
+    assert rig.fleet.autopilots[1].params["COM_OBL_RC_ACT"] == 5
+
+    # Out of range: refused, the current value comes back.
+    since = c.mark()
+    c.mav.param_set_send(sysid, 1, b"COM_OBL_RC_ACT", _int_to_wire(99), mav.MAV_PARAM_TYPE_INT32)
+    assert _int_from_wire((await param_value("COM_OBL_RC_ACT", since)).param_value) == 5
+
+    # By index, and the system id as an INT32.
+    since = c.mark()
+    c.mav.param_request_read_send(sysid, 1, b"", 0)
+    pv = await c.wait_for("PARAM_VALUE", sysid=sysid, since=since)
+    assert pv.param_index == 0 and pv.param_id == "MAV_SYS_ID"
+    assert _int_from_wire(pv.param_value) == sysid and pv.param_count >= 10
+    # The untouched vehicle keeps its defaults.
+    assert rig.fleet.autopilots[0].params["MIS_TAKEOFF_ALT"] == pytest.approx(2.5)
+
+
+async def test_set_message_interval_changes_local_position_rate(start_fleet):
+    rig = await start_fleet(1, speed=8.0)
+    (c,) = rig.clients
+    lpn = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
+    async def measured_rate(count: int) -> float:
+        msgs = await c.collect("LOCAL_POSITION_NED", count, timeout=rig.wall(count / 5.0))
+        t = np.array([sim_time(m) for m in msgs])
+        return (len(t) - 1) / (t[-1] - t[0])
+
+    assert await measured_rate(40) == pytest.approx(50.0, rel=0.05)
+    for hz in (10.0, 25.0):
+        result = await c.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, 1e6 / hz)
+        assert result == mav.MAV_RESULT_ACCEPTED
+        assert await measured_rate(int(2 * hz)) == pytest.approx(hz, rel=0.05)
+    since = c.mark()
+    assert await c.command(1, mav.MAV_CMD_GET_MESSAGE_INTERVAL, lpn) == mav.MAV_RESULT_ACCEPTED
+    mi = await c.wait_for("MESSAGE_INTERVAL", since=since)
+    assert mi.message_id == lpn and mi.interval_us == 40000
+    # -1 stops the stream.
+    assert (await c.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, lpn, -1)
+            == mav.MAV_RESULT_ACCEPTED)
+    since = c.mark()
+    await c.collect("ATTITUDE", 20, timeout=rig.wall(2.0))
+    assert not c.messages("LOCAL_POSITION_NED", since=since)
+
+
+# --- faults -----------------------------------------------------------------------------
+
+
+async def test_loss_drops_about_the_configured_share(start_fleet):
+    rig = await start_fleet(2, speed=8.0, faults=[VehicleFaults(loss=0.3), VehicleFaults()])
+    t0, t1 = 0.5, 5.5  # window [s, simulated]: 250 LOCAL_POSITION_NED at 50 Hz
+    for c in rig.clients:
+        await c.wait_for("LOCAL_POSITION_NED", lambda m: sim_time(m) >= t1, since=0,
+                         timeout=rig.wall(t1))
+
+    def share(c) -> float:
+        t = np.array([sim_time(m) for m in c.messages("LOCAL_POSITION_NED")])
+        return ((t >= t0) & (t < t1)).sum() / ((t1 - t0) * 50.0)
+
+    lossy, clean = (share(c) for c in rig.clients)
+    # 250 Bernoulli(0.7) draws: the share's sigma is 0.03.
+    assert 0.58 < lossy < 0.82, lossy
+    assert clean > 0.97, clean
+    assert rig.fleet.dropped["loss"] > 0
+
+
+async def test_cut_silences_a_vehicle_which_returns_afterwards(start_fleet):
+    t_cut, t_back = 1.0, 4.0
+    rig = await start_fleet(2, faults=[VehicleFaults(cuts=[(t_cut, t_back)]), VehicleFaults()])
+    cut, other = rig.clients
+    # In the middle of the cut (read from the other vehicle's clock), a command gets no answer.
+    await other.wait_for("LOCAL_POSITION_NED", lambda m: sim_time(m) >= t_cut + 0.5,
+                         timeout=rig.wall(t_cut + 0.5))
+    since = cut.mark()
+    cut.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    with pytest.raises(AssertionError, match="no COMMAND_ACK"):
+        await cut.wait_for("COMMAND_ACK", since=since, timeout=0.15)
+    # The vehicle comes back after the cut ...
+    await cut.wait_for("LOCAL_POSITION_NED", lambda m: sim_time(m) >= t_back + 0.5,
+                       timeout=rig.wall(t_back))
+    assert not rig.fleet.autopilots[0].armed
+    times = np.array([sim_time(m) for m in cut.messages("LOCAL_POSITION_NED")])
+    assert (times < t_cut).any() and (times > t_back).any()
+    # ... and sent nothing in it; the other vehicle never stopped.
+    assert not ((times > t_cut + 0.05) & (times < t_back - 0.05)).any()
+    other_times = np.array([sim_time(m) for m in other.messages("LOCAL_POSITION_NED")])
+    assert ((other_times > t_cut) & (other_times < t_back)).sum() > 100
+    assert rig.fleet.dropped["cut"] > 0
+    # Commands work again.
+    assert (await cut.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            == mav.MAV_RESULT_ACCEPTED)
+
+
+async def test_fail_at_makes_the_vehicle_fall(start_fleet):
+    t_fail = 6.0
+    rig = await start_fleet(1, faults=[VehicleFaults(fail_at=t_fail)])
+    (c,) = rig.clients
+    await c.heartbeat(1, timeout=rig.wall(1.0))
+    assert await c.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert await c.command(1, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT) == mav.MAV_RESULT_ACCEPTED
+    lp = await c.wait_for("LOCAL_POSITION_NED", lambda m: m.z < -2.0, timeout=rig.wall(t_fail))
+    assert sim_time(lp) < t_fail
+    await c.wait_for(
+        "EXTENDED_SYS_STATE",
+        lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND, timeout=rig.wall(t_fail),
+        what="on the ground")
+    lp = await c.wait_for("LOCAL_POSITION_NED")
+    assert abs(lp.z) < 0.1 and sim_time(lp) > t_fail
+    # It fell, it did not land: down faster than any landing.
+    falling = [m.vz for m in c.messages("LOCAL_POSITION_NED") if sim_time(m) > t_fail]
+    assert max(falling) > 3.0
+    hb = await c.heartbeat(1)
+    assert hb.system_status == mav.MAV_STATE_EMERGENCY
+    texts = [m.text for m in c.messages("STATUSTEXT")]
+    assert any("motor failure" in t for t in texts), texts
+    assert (await c.command(1, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT)
+            == mav.MAV_RESULT_DENIED)
+
+
+async def test_latency_delays_the_round_trip(start_fleet):
+    latency = 0.2  # one way [s, simulated]
+    rig = await start_fleet(2, faults=[VehicleFaults(latency=latency), VehicleFaults()])
+    slow, fast = rig.clients
+    await slow.heartbeat(1, timeout=rig.wall(1.0))
+    await fast.heartbeat(2, timeout=rig.wall(1.0))
+    bound = 2 * latency / rig.speed  # [s, wall]
+    slow_rtt = [await slow.ping_rtt(1, seq) for seq in range(5)]
+    fast_rtt = [await fast.ping_rtt(2, seq) for seq in range(5)]
+    assert min(slow_rtt) >= bound, slow_rtt
+    assert max(slow_rtt) < bound + 1.0, slow_rtt
+    assert min(fast_rtt) < bound, fast_rtt
+    # TIMESYNC is answered through the same delayed link.
+    since = slow.mark()
+    slow.mav.timesync_send(0, 123456789)
+    ts = await slow.wait_for("TIMESYNC", lambda m: m.ts1 == 123456789, since=since)
+    assert ts.tc1 > 0
+
+
+# --- bad input --------------------------------------------------------------------------
+
+
+async def test_bad_input_is_counted_and_survived(start_fleet):
+    rig = await start_fleet(1)
+    (c,) = rig.clients
+    ap = rig.fleet.autopilots[0]
+    st = ap.codec.stats
+    await c.heartbeat(1, timeout=rig.wall(1.0))
+    assert await c.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    assert await c.command(1, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT) == mav.MAV_RESULT_ACCEPTED
+    await c.heartbeat(1, lambda m: px4_mode(m) == HOLD, timeout=rig.wall(8.0), what="HOLD")
+
+    junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    junk.bind(("127.0.0.1", 0))
+    vehicle = ("127.0.0.1", rig.fleet.local_port(0))
+    enc = common.MAVLink(None, srcSystem=255, srcComponent=190)
+
+    def frame(msg) -> bytes:
+        return bytes(msg.pack(enc))
+
+    async def send_all(datagrams: list[bytes]) -> None:
+        # In bursts the vehicle's socket buffer holds, each delivered before the next.
+        for k in range(0, len(datagrams), 20):
+            burst = datagrams[k:k + 20]
+            n0 = st.rx_datagrams
+            for d in burst:
+                junk.sendto(d, vehicle)
+            await c.until(lambda n0=n0, burst=burst: st.rx_datagrams >= n0 + len(burst),
+                          timeout=3.0, what="junk delivered")
+
+    try:
+        good = st.rx_messages
+        # Bad CRC: each frame counted as bad, none delivered.
+        bad0 = st.rx_bad
+        arm = frame(enc.command_long_encode(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                            0, 21196, 0, 0, 0, 0, 0))
+        corrupted = [arm[:-2] + bytes([arm[-2] ^ 0x5A, arm[-1]]) for _ in range(20)]
+        await send_all(corrupted)
+        assert st.rx_bad - bad0 == 20
+        # Truncated frames, and the halves of a frame in separate datagrams: never glued.
+        trunc0 = st.rx_truncated
+        req = frame(enc.param_request_read_encode(1, 1, b"MIS_TAKEOFF_ALT", -1))
+        await send_all([arm[:k] for k in range(3, 23)] + [req[:12], req[12:]])
+        assert st.rx_truncated - trunc0 == 21
+        # Random bytes.
+        rng = np.random.default_rng(7)
+        noise = [rng.integers(0, 256, size=int(rng.integers(1, 600)), dtype=np.uint8).tobytes()
+                 for _ in range(200)]
+        before = st.rx_bad + st.rx_truncated + st.rx_unknown
+        await send_all([b"", *noise])
+        assert st.rx_bad + st.rx_truncated + st.rx_unknown - before >= 150
+        assert st.rx_messages == good, "junk decoded as messages"
+        assert ap.armed and not ap.landed, "the corrupted disarm went through"
+        assert junk.getsockname() not in rig.fleet.endpoints[0].peers
+        assert ap.counters["commands"] == 2
+
+        # A foreign dialect (ardupilotmega's MEMINFO, id 152) from the ground station.
+        unknown0 = st.rx_unknown
+        for _ in range(5):
+            c.mav.meminfo_send(1000, 2000)
+        await c.until(lambda: st.rx_unknown >= unknown0 + 5, timeout=3.0, what="MEMINFO")
+        assert st.rx_messages == good
+    finally:
+        junk.close()
+
+    # Still flying, still streaming, still answering.
+    lp = await c.wait_for("LOCAL_POSITION_NED")
+    assert lp.z == pytest.approx(-2.5, abs=0.3)
+    hb = await c.heartbeat(1)
+    assert armed(hb) and px4_mode(hb) == HOLD
+    sys_status = await c.wait_for("SYS_STATUS", timeout=rig.wall(1.5))
+    assert sys_status.errors_comm == min(st.rx_bad + st.rx_truncated, 0xFFFF) > 0
+    since = c.mark()
+    assert (await c.command(1, mav.MAV_CMD_REQUEST_MESSAGE,
+                            mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == mav.MAV_RESULT_ACCEPTED)
+    av = await c.wait_for("AUTOPILOT_VERSION", since=since)
+    assert av.capabilities & mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    # MEMINFO got no answer of any kind.
+    assert not [m for m in c.messages("COMMAND_ACK", since=0)
+                if m.command not in (mav.MAV_CMD_COMPONENT_ARM_DISARM, mav.MAV_CMD_NAV_TAKEOFF,
+                                     mav.MAV_CMD_REQUEST_MESSAGE)]
+
+
+async def test_commands_with_nan_or_extreme_parameters_are_answered(start_fleet):
+    """MAVLink clients (MAVSDK among them) send NaN for unused parameters."""
+    rig = await start_fleet(1)
+    (c,) = rig.clients
+    await c.heartbeat(1, timeout=rig.wall(1.0))
+    nan = [math.nan] * 7
+    for command in (mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND,
+                    mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, mav.MAV_CMD_NAV_LOITER_UNLIM,
+                    mav.MAV_CMD_REQUEST_MESSAGE, mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+                    mav.MAV_CMD_GET_MESSAGE_INTERVAL, mav.MAV_CMD_GET_HOME_POSITION,
+                    mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES):
+        result = await c.command(1, command, *nan)
+        assert result in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED,
+                          mav.MAV_RESULT_UNSUPPORTED), (command, result)
+    # Arm, then disarm as MAVSDK does it (param2, the force flag, NaN).
+    arm = mav.MAV_CMD_COMPONENT_ARM_DISARM
+    assert await c.command(1, arm, 1, *nan[1:]) == mav.MAV_RESULT_ACCEPTED
+    assert await c.command(1, arm, 0, *nan[1:]) == mav.MAV_RESULT_ACCEPTED
+    assert not rig.fleet.autopilots[0].armed
+    # A stream slowed beyond MESSAGE_INTERVAL's int32 still reports its interval.
+    battery = mav.MAVLINK_MSG_ID_BATTERY_STATUS
+    assert (await c.command(1, mav.MAV_CMD_SET_MESSAGE_INTERVAL, battery, 1e30)
+            == mav.MAV_RESULT_ACCEPTED)
+    since = c.mark()
+    assert (await c.command(1, mav.MAV_CMD_GET_MESSAGE_INTERVAL, battery)
+            == mav.MAV_RESULT_ACCEPTED)
+    mi = await c.wait_for("MESSAGE_INTERVAL", since=since)
+    assert mi.message_id == battery and mi.interval_us == 2**31 - 1
+    # The NaN SET_MESSAGE_INTERVAL left the streams alone.
+    msgs = await c.collect("LOCAL_POSITION_NED", 20, timeout=rig.wall(1.0))
+    t = np.array([sim_time(m) for m in msgs])
+    assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(50.0, rel=0.05)
+
+
+# --- the command line ---------------------------------------------------------------------
+
+SWARM = Path(sys.executable).with_name("swarm")
+COMMANDS = {"python -m sitl": [sys.executable, "-m", "sitl"], "swarm sitl": [str(SWARM), "sitl"]}
+
+
+def _listen(port: int) -> socket.socket:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    s.settimeout(15.0)
+    return s
+
+
+def _wait_heartbeat(sock: socket.socket) -> int:
+    """System id of the first HEARTBEAT on ``sock`` (blocking, with the socket's timeout)."""
+    parser = common.MAVLink(None)
+    parser.robust_parsing = True
+    while True:
+        data, _ = sock.recvfrom(65536)
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "HEARTBEAT":
+                return m.get_srcSystem()
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_cli_runs_for_a_duration_and_writes_stats(command, tmp_path):
+    base = free_udp_ports(2)
+    socks = [_listen(base), _listen(base + 1)]
+    stats = tmp_path / "stats.json"
+    try:
+        proc = subprocess.Popen(
+            [*COMMANDS[command], "-n", "2", "--base-port", str(base), "--bind-port", "0",
+             "--duration", "2", "--speed", "2", "--stats", str(stats), "-q"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert [_wait_heartbeat(s) for s in socks] == [1, 2]
+        _, err = proc.communicate(timeout=30)
+    finally:
+        for s in socks:
+            s.close()
+    assert proc.returncode == 0, err
+    data = json.loads(stats.read_text())
+    assert data["sim_time"] == pytest.approx(2.0, abs=0.1)
+    assert data["ticks"] == pytest.approx(100, abs=5)
+    assert [v["sysid"] for v in data["vehicles"]] == [1, 2]
+    assert all(v["tx_messages"] > 100 for v in data["vehicles"])
+
+
+@pytest.mark.parametrize(("argv", "field"), [
+    (["--loss", "2"], "loss"),
+    (["--count", "0"], "--count"),
+    (["--rate", "FOO=3"], "FOO"),
+    (["--rate", "LOCAL_POSITION_NED"], "--rate"),
+    (["--speed", "0"], "--speed"),
+    (["--cut", "0:5"], "--cut"),
+    (["--param", "NOPE=1"], "NOPE"),
+])
+def test_cli_bad_argument_exits_2_naming_the_field(argv, field, capsys):
+    assert cli.run(["--bind-port", "0", *argv]) == 2
+    err = capsys.readouterr().err
+    assert field in err, err
+
+
+def test_cli_parse_error_exits_2():
+    proc = subprocess.run([*COMMANDS["swarm sitl"], "--loss", "2"], capture_output=True,
+                          text=True, timeout=30)
+    assert proc.returncode == 2
+    assert "loss" in proc.stderr
+    proc = subprocess.run([*COMMANDS["python -m sitl"], "--count", "two"], capture_output=True,
+                          text=True, timeout=30)
+    assert proc.returncode == 2
+    assert "--count" in proc.stderr
+
+
+def test_cli_sigint_stops_cleanly(tmp_path):
+    base = free_udp_ports(1)
+    sock = _listen(base)
+    stats = tmp_path / "stats.json"
+    try:
+        proc = subprocess.Popen(
+            [*COMMANDS["python -m sitl"], "-n", "1", "--base-port", str(base), "--bind-port",
+             "0", "--speed", "4", "--stats", str(stats)],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            assert _wait_heartbeat(sock) == 1
+        except BaseException:
+            proc.kill()
+            raise
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=15)
+    finally:
+        sock.close()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
+    assert "stopped at" in err
+    data = json.loads(stats.read_text())
+    assert data["sim_time"] > 0 and data["ticks"] > 0
+    (vehicle,) = data["vehicles"]
+    assert vehicle["sysid"] == 1 and vehicle["tx_messages"] > 0
