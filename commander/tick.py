@@ -23,7 +23,7 @@ from .controller import Controller
 from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
-from .solvers import solve
+from .solvers import REGISTRY, solve
 
 
 @dataclass
@@ -64,8 +64,15 @@ class FormationControl:
             options = {**options, "avoidance": self.avoidance}
             options.pop("mode", None)
         self.options = {k: v for k, v in options.items() if v is not None}
-        self.uses_game = method != "apf"
+        self.uses_game = REGISTRY[method].uses_game
         self.radius = mission.vehicles.radius
+        if not self.uses_game:
+            # The improved-APF baseline treats the other vehicles as spheres of this radius.
+            self.options["vehicle_radius"] = self.radius
+        # The Nash gap is measured below, outside the solver's timing, every k-th tick.
+        self.options["compute_gap"] = False
+        self.gap_every = mission.recording.nash_gap_every
+        self.ticks = 0
         self.v_prev = np.zeros((self.n, 3))  # (N, 3) last command, the game's v_prev
         self._warm: np.ndarray | None = None
         self._was_active = np.ones(self.n, dtype=bool)
@@ -108,9 +115,10 @@ class FormationControl:
             res = solve(game, self.method, self.rng, warm_start=warm, **self.options)
             out.solver_ms = (time.perf_counter() - t0) * 1e3
             out.fun, out.nit, out.nfev = float(res.fun), res.nit, res.nfev
-            out.nash_gap = float(res.nash_gap)
             self._warm = np.asarray(res.x, dtype=float)
             vf[idx] = self._warm
+            if self.gap_every and self.ticks % self.gap_every == 0:
+                out.nash_gap = float(game.nash_gap(self._warm))
             if self.uses_game:
                 vo[idx] = movf(positions[idx], slots_next[idx], self.obstacles,
                                self.avoidance, vehicle_radius=self.radius)
@@ -120,4 +128,5 @@ class FormationControl:
         self.v_prev = v_cmd
         out.v_cmd = v_cmd
         out.interventions = self.controller.last_interventions
+        self.ticks += 1
         return out

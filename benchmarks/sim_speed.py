@@ -1,0 +1,110 @@
+"""Speed of the in-process simulator: mission time against wall time (real-time factor).
+
+    python benchmarks/sim_speed.py                       # paper mission, its default solver
+    python benchmarks/sim_speed.py --methods             # every registry method
+    python benchmarks/sim_speed.py --methods ipso apf --iterations 30 --json out.json
+
+The target is a real-time factor of at least 30 (a mission simulated 30x faster than it
+would fly). Each figure is the wall time of one whole ``simulate`` call, measured around
+it with ``time.perf_counter``; the simulation itself never reads a clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from commander.mission import load_mission  # noqa: E402
+from commander.sim import simulate  # noqa: E402
+from commander.solvers import available  # noqa: E402
+
+TARGET_RTF = 30.0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--mission", default=str(ROOT / "missions" / "paper_20.yaml"))
+    ap.add_argument("--methods", nargs="*", default=None,
+                    help="methods to time (no names: every registry method); "
+                         "default: the mission's solver only")
+    ap.add_argument("--seeds", type=int, default=1, help="runs per method (seeds 0..k-1)")
+    ap.add_argument("--iterations", type=int, default=None, help="override the solver budget")
+    ap.add_argument("--population", type=int, default=None)
+    ap.add_argument("--time-limit", type=float, default=None, help="override [s]")
+    ap.add_argument("--no-gap", action="store_true",
+                    help="skip the per-tick Nash gap (a diagnostic, not part of control)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = ap.parse_args(argv)
+
+    mission = load_mission(args.mission)
+    if args.methods is None:
+        methods = [mission.solver.name]
+    else:
+        methods = args.methods or available()
+    overrides = {k: v for k, v in (("iterations", args.iterations),
+                                   ("population", args.population),
+                                   ("time_limit", args.time_limit)) if v is not None}
+    if args.no_gap:
+        overrides["nash_gap_every"] = 0
+    budget = mission.with_overrides(**overrides).solver if overrides else mission.solver
+
+    print(f"mission {mission.name}: {mission.n} vehicles, control {mission.controller.rate:g} Hz, "
+          f"physics {mission.simulation.physics_rate:g} Hz, budget population "
+          f"{budget.population} x {budget.iterations} iterations"
+          f"{', no Nash gap' if args.no_gap else ''}")
+    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}")
+    head = (f"{'method':<10} {'mission s':>9} {'wall s':>8} {'RTF':>7} {'tick ms':>8} "
+            f"{'solver p50':>10} {'p90':>7} {'done':>5} {'coll':>5} {'err cm':>7}")
+    print(head)
+    print("-" * len(head))
+    rows = []
+    for method in methods:
+        for seed in range(args.seeds):
+            t0 = time.perf_counter()
+            run = simulate(mission, seed=seed, solver=method, **overrides)
+            wall = time.perf_counter() - t0
+            m = run.metrics
+            row = {
+                "method": method,
+                "seed": seed,
+                "mission_time_s": run.mission_time,
+                "wall_time_s": wall,
+                "real_time_factor": run.mission_time / wall,
+                "ticks": len(run.t),
+                "tick_ms": wall / len(run.t) * 1e3,
+                "solver_ms_p50": m["solver_ms_p50"],
+                "solver_ms_p90": m["solver_ms_p90"],
+                "completed": m["completed"],
+                "collisions": m["collisions"],
+                "terminal_error_mean_m": m["terminal_error_mean_m"],
+            }
+            rows.append(row)
+            print(f"{method:<10} {row['mission_time_s']:>9.1f} {wall:>8.2f} "
+                  f"{row['real_time_factor']:>6.1f}x {row['tick_ms']:>8.2f} "
+                  f"{row['solver_ms_p50']:>10.2f} {row['solver_ms_p90']:>7.2f} "
+                  f"{'yes' if row['completed'] else 'no':>5} {row['collisions']:>5} "
+                  f"{100 * row['terminal_error_mean_m']:>7.1f}", flush=True)
+    print()
+    for method in methods:
+        rtf = np.array([r["real_time_factor"] for r in rows if r["method"] == method])
+        verdict = "meets" if rtf.mean() >= TARGET_RTF else "misses"
+        spread = f" +- {rtf.std():.1f}" if len(rtf) > 1 else ""
+        print(f"{method}: real-time factor {rtf.mean():.1f}x{spread} "
+              f"({verdict} the {TARGET_RTF:g}x target)")
+    if args.json:
+        args.json.write_text(json.dumps({"mission": mission.name, "overrides": overrides,
+                                         "no_gap": args.no_gap, "runs": rows}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,42 @@
+# Small demo: five vehicles take off in a line, form a V behind the leader, pass a pillar,
+# turn right at the corner (the V turns with the path) and stop. About 40 s of mission time.
+name: demo_5
+description: five vehicles in a V around a pillar and a corner
+vehicles:
+  count: 5
+  radius: 0.15
+  layout:
+    type: explicit
+    positions: [[0.0, -3.0], [0.0, -1.5], [0.0, 0.0], [0.0, 1.5], [0.0, 3.0]]
+formations:
+  - {shape: v, spacing: 1.0, angle: 50.0, at: start}
+leader:
+  waypoints: [[0.0, 0.0], [8.0, 0.0], [8.0, 6.0]]
+  altitude: 1.5
+  speed: 0.4
+  heading: path
+  start_delay: 4.0      # the line closes into the V before the leader moves
+obstacles:
+  - {type: pillar, center: [4.5, 0.2], radius: 0.3, height: 3.0}
+solver:
+  name: ivya-nash
+  population: 20
+  iterations: 100
+controller:
+  rate: 20.0
+  # As in paper_20.yaml: a stronger obstacle term of the game than the library default
+  # (which lets the slot term press a vehicle into an obstacle on its path) and a
+  # separation filter that looks one tick plus the vehicles' velocity lag ahead.
+  eta4: 50.0
+  d_obs: 0.6
+  horizon: 0.3
+safety:
+  geofence: {north: [-3.0, 12.0], east: [-5.0, 10.0], alt: [0.0, 3.0]}
+metrics:
+  eps_rec: 0.15          # above the noise floor of the slot error, as in paper_20.yaml
+simulation:
+  pos_noise: 0.05
+  vel_noise: 0.05
+  delay: 0.02
+  seed: 0
+  time_limit: 90.0

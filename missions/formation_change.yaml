@@ -1,0 +1,36 @@
+# Formation changes without obstacles: eight vehicles go grid -> circle (at a time) ->
+# line abreast (at a waypoint) -> V (at the next waypoint); each change reassigns vehicles
+# to slots by minimum total distance.
+name: formation_change
+description: grid, circle, line and V in sequence around a square path
+vehicles:
+  count: 8
+  radius: 0.15
+  layout: {type: grid, rows: 2, columns: 4, spacing: 1.2, origin: [0.0, 0.0]}
+formations:
+  - {shape: grid, rows: 2, columns: 4, spacing: 1.2, at: start}
+  - {shape: circle, spacing: 1.2, at: {time: 8.0}}
+  - {shape: line, spacing: 1.0, at: {waypoint: 1}}
+  - {shape: v, spacing: 1.0, angle: 40.0, at: {waypoint: 2}}
+leader:
+  waypoints: [[0.0, 0.0], [6.0, 0.0], [6.0, 6.0], [0.0, 6.0]]
+  altitude: 2.0
+  speed: 0.5
+  start_delay: 1.0
+solver:
+  name: ivya-nash
+  population: 20
+  iterations: 100
+controller:
+  rate: 20.0
+  # As in paper_20.yaml: a stronger obstacle term of the game than the library default
+  # (which lets the slot term press a vehicle into an obstacle on its path) and a
+  # separation filter that looks one tick plus the vehicles' velocity lag ahead.
+  eta4: 50.0
+  d_obs: 0.6
+  horizon: 0.3
+safety:
+  geofence: {north: [-5.0, 11.0], east: [-5.0, 11.0], alt: [0.0, 4.0]}
+simulation:
+  seed: 0
+  time_limit: 90.0
