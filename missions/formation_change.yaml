@@ -1,16 +1,16 @@
-# Formation changes without obstacles: eight vehicles go grid -> circle (at a time) ->
-# line abreast (at a waypoint) -> V (at the next waypoint); each change reassigns vehicles
-# to slots by minimum total distance.
+# Formation changes without obstacles: eight vehicles go grid -> triangle (at a time) ->
+# circle (at a waypoint) -> V (at the next waypoint); each change reassigns vehicles to
+# slots by minimum total distance.
 name: formation_change
-description: grid, circle, line and V in sequence around a square path
+description: grid, triangle, circle and V in sequence around a square path
 vehicles:
   count: 8
   radius: 0.15
   layout: {type: grid, rows: 2, columns: 4, spacing: 1.2, origin: [0.0, 0.0]}
 formations:
   - {shape: grid, rows: 2, columns: 4, spacing: 1.2, at: start}
-  - {shape: circle, spacing: 1.2, at: {time: 8.0}}
-  - {shape: line, spacing: 1.0, at: {waypoint: 1}}
+  - {shape: triangle, spacing: 1.2, at: {time: 8.0}}
+  - {shape: circle, spacing: 1.2, at: {waypoint: 1}}
   - {shape: v, spacing: 1.0, angle: 40.0, at: {waypoint: 2}}
 leader:
   waypoints: [[0.0, 0.0], [6.0, 0.0], [6.0, 6.0], [0.0, 6.0]]
