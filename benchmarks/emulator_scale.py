@@ -17,12 +17,13 @@ import asyncio
 import json
 import os
 import signal
-import socket
 import statistics
 import sys
 import tempfile
 import time
 from collections import Counter
+
+from commander.swarm import free_port_base
 
 LPN = 32  # LOCAL_POSITION_NED
 
@@ -39,25 +40,8 @@ class Counting(asyncio.DatagramProtocol):
                 self.counts[data[5]] += 1
 
 
-def free_base(n: int) -> int:
-    for base in range(20000, 60000, 1000):
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
-
-
 async def measure(n: int, seconds: float, warmup: float) -> dict:
-    base = free_base(n)
+    base = free_port_base(n)
     loop = asyncio.get_running_loop()
     counts: Counter = Counter()
     window = [False]
