@@ -223,11 +223,16 @@ def movf(
     *,
     neighbours: bool = False,
     vehicle_radius: float = 0.0,
+    slot_velocity: np.ndarray | None = None,
 ) -> np.ndarray:
     """Obstacle-avoiding velocity of every vehicle, v_obs = k_v * Phi_movf, (N, 3).
 
     positions (N, 3) q_i and slots (N, 3) P_i [m, NED]; obstacles: the static obstacles.
     With ``neighbours`` the other vehicles are spheres of ``vehicle_radius`` as well.
+    ``slot_velocity`` (N, 3) [m/s], when given, is fed forward into the attraction
+    (Phi_a = -k_a (q - P) + dP/dt / k_v): a purely proportional pull trails a moving slot by
+    |dP/dt| / k_a, which the blend with the game turns into a steady formation error
+    (about 7 cm at 0.3 m/s with the defaults). This is an addition to DESIGN 5.4.
     """
     q = np.asarray(positions, dtype=float).reshape(-1, 3)  # (N, 3)
     slot = np.asarray(slots, dtype=float).reshape(-1, 3)  # (N, 3)
@@ -235,6 +240,8 @@ def movf(
     n = q.shape[0]
 
     a = -params.k_a * (q - slot)  # (N, 3) attraction
+    if slot_velocity is not None:
+        a = a + np.asarray(slot_velocity, dtype=float).reshape(-1, 3) / params.k_v
     r = np.zeros((n, 3))  # summed repulsion
     dmin = np.full(n, np.inf)  # distance to the nearest surface of anything
     nmin = np.zeros((n, 3))  # outward normal there

@@ -402,6 +402,8 @@ class Controller(_Model):
     """Width of the blend out of the hard zone [m]."""
     tie_break: NonNeg = 0.3
     """Minimum sideways push head-on, as a fraction of the removed push."""
+    feedforward: bool = True
+    """Feed each slot's velocity forward into the avoidance field's attraction."""
     horizon: Pos | None = None
     """Prediction horizon of the geofence and separation filter [s] (default: 1 / rate)."""
     filter_iterations: PosInt | None = None

@@ -111,8 +111,12 @@ class FormationControl:
                                  self.obstacles, dt=self.dt, params=self.game_params)
             warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
                                   and self._warm.shape[0] == idx.size) else None
+            ff = None
+            if self.mission.controller.feedforward:
+                ff = (slots_next[idx] - self.structure.slots(t)[idx]) / self.dt  # (n, 3)
+            extra = {} if self.uses_game else {"slot_velocity": ff}
             t0 = time.perf_counter()
-            res = solve(game, self.method, self.rng, warm_start=warm, **self.options)
+            res = solve(game, self.method, self.rng, warm_start=warm, **self.options, **extra)
             out.solver_ms = (time.perf_counter() - t0) * 1e3
             out.fun, out.nit, out.nfev = float(res.fun), res.nit, res.nfev
             self._warm = np.asarray(res.x, dtype=float)
@@ -121,7 +125,7 @@ class FormationControl:
                 out.nash_gap = float(game.nash_gap(self._warm))
             if self.uses_game:
                 vo[idx] = movf(positions[idx], slots_next[idx], self.obstacles,
-                               self.avoidance, vehicle_radius=self.radius)
+                               self.avoidance, vehicle_radius=self.radius, slot_velocity=ff)
             else:
                 vo[idx] = self._warm
         v_cmd = self.controller.step(positions, np.nan_to_num(vf), np.nan_to_num(vo), active)

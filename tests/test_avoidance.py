@@ -288,3 +288,15 @@ def test_influence_marks_vehicles_within_d_safe():
     np.testing.assert_array_equal(influence(q, obs, AvoidanceParams(d_safe=1.0)),
                                   [True, False, True])
     assert not influence(q, ObstacleSet()).any()
+
+
+def test_slot_velocity_feed_forward_removes_the_lag_of_a_moving_slot():
+    # On its slot and far from anything, the pull alone is zero; the feed-forward makes
+    # the vehicle move with the slot instead of trailing it by |v| / k_a.
+    q = np.array([[0.0, 0.0, -1.5], [3.0, 0.0, -1.5]])
+    v = np.array([[0.3, 0.0, 0.0], [0.0, -0.2, 0.0]])
+    params = AvoidanceParams()
+    np.testing.assert_allclose(movf(q, q, [], params), 0.0)
+    np.testing.assert_allclose(movf(q, q, [], params, slot_velocity=v), v)
+    lagging = q - v / params.k_a  # where a pure pull settles behind the slot
+    np.testing.assert_allclose(movf(lagging, q, [], params), v, atol=1e-12)

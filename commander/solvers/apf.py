@@ -16,17 +16,19 @@ from commander.solvers.base import Solver, SolverResult, register
           description="improved APF: MOVF towards the slots, vehicles as obstacles")
 class Apf(Solver):
     """Options: ``avoidance`` (AvoidanceParams; default AvoidanceParams()),
-    ``vehicle_radius`` (0.15 m). Population, iterations, rng, warm start and mode are
-    accepted for a uniform call and ignored."""
+    ``vehicle_radius`` (0.15 m), ``slot_velocity`` ((N, 3) feed-forward of the slots'
+    motion, as the game methods' avoider gets it; None = none). Population, iterations,
+    rng, warm start and mode are accepted for a uniform call and ignored."""
 
     def __init__(self, game, rng=None, *, population=20, iterations=100, warm_start=None,
                  mode=None, callback=None, compute_gap=True, rounds=None,
-                 avoidance=None, vehicle_radius: float = 0.15):
+                 avoidance=None, vehicle_radius: float = 0.15, slot_velocity=None):
         super().__init__(game, rng, population=population, iterations=iterations,
                          warm_start=None, mode=None, callback=callback,
                          compute_gap=compute_gap)
         self.avoidance = avoidance
         self.vehicle_radius = float(vehicle_radius)
+        self.slot_velocity = slot_velocity
 
     def solve(self) -> SolverResult:
         from commander.avoidance import AvoidanceParams, movf
@@ -34,7 +36,8 @@ class Apf(Solver):
         params = self.avoidance if self.avoidance is not None else AvoidanceParams()
         g = self.game
         x = g.project(movf(g.positions, g.slots, g.obstacles, params, neighbours=True,
-                           vehicle_radius=self.vehicle_radius))
+                           vehicle_radius=self.vehicle_radius,
+                           slot_velocity=self.slot_velocity))
         self.nfev = 1
         fun = float(g.fitness(x[None])[0])
         return self._result(x, fun, np.zeros(0))
