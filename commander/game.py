@@ -26,6 +26,12 @@ Why the evaluation is shaped the way it is (2000 evaluations per tick on a 2-cor
 * Signed distance is 1-Lipschitz, so only (vehicle, obstacle) pairs with
   ``dist(p_i) <= d_obs + v_max dt`` can pay a clearance cost; they are found once per game
   and evaluated with closed-form signed distances (checked against ``ObstacleSet``).
+* With numba installed (``ACCEL``), evaluation, best responses and the Nash gap run as
+  compiled scalar loops over a flattened copy of the game (``GameTables``): a numpy call
+  costs microseconds whatever its size, and a tick of small swarms is made of thousands
+  of them. The numpy code stays as the reference path (and the fallback); the tests hold
+  the two to rounding. The Nash gap of a 20-vehicle tick costs ~0.2 ms compiled
+  (1.8 ms in numpy), so it can be computed every tick.
 
 Default weights (``GameParams()``), at dt = 0.05 s: the closed-form best response is
 ``y* = (eta1 v_prev + eta2 dt (P - p)) / (eta1 + eta2 dt^2)``, i.e. a weight
@@ -39,6 +45,7 @@ the game alone, must supply the damping.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -47,7 +54,24 @@ from scipy.spatial import cKDTree
 
 from commander.obstacles import Cylinder, Obstacle, ObstacleSet, Sphere, as_obstacle_set
 
-_TINY = 1e-300
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a full path
+    numba = None
+
+ACCEL = numba is not None and not os.environ.get("IVYSWARM_NO_NUMBA")
+"""True: evaluations, best responses and the IVYA-C per-vehicle search run as compiled
+loops (numba). False (numba missing, or IVYSWARM_NO_NUMBA set): the numpy path, which
+computes the same values to rounding and is what the tests compare the compiled one with.
+Read at call time, so it can be switched per test."""
+
+
+def _k():
+    """The compiled kernels (``commander.solvers._kernels``), imported on first use: that
+    module lives in ``commander.solvers``, whose package imports this one."""
+    from commander.solvers import _kernels
+
+    return _kernels
 
 
 @dataclass(frozen=True)
@@ -148,6 +172,35 @@ class _ObstacleGeometry:
         if len(parts) == 1:
             return parts[0]
         return np.concatenate(parts, axis=-1)
+
+
+@dataclass(frozen=True)
+class GameTables:
+    """The game flattened for the compiled kernels (built once per game, on demand)."""
+
+    a: np.ndarray  # (N,) own quadratic weight
+    c: np.ndarray  # (N, 3) own quadratic centre (unprojected closed-form response)
+    k: np.ndarray  # (N,) own quadratic constant
+    pptr: np.ndarray  # (N+1,) CSR over directed pairs, by source vehicle
+    pdst: np.ndarray  # (E,) other vehicle of each directed pair
+    pdp: np.ndarray  # (E, 3) p_src - p_dst
+    optr: np.ndarray  # (N+1,) CSR over near (vehicle, obstacle) entries, by vehicle
+    okind: np.ndarray  # (Ko,) shape kind of each entry, vehicle-major
+    oprm: np.ndarray  # (Ko, 6)
+    ov: np.ndarray  # (Ko,) vehicle of each entry, grouped by shape (potential order)
+    okind_g: np.ndarray  # (Ko,) kinds in that grouped order
+    oprm_g: np.ndarray  # (Ko, 6)
+    pos: np.ndarray  # (N, 3) measured positions
+    sc: np.ndarray  # [dt, d_sep, d_obs, eta3, eta4]
+
+    def pair_base(self, v: np.ndarray) -> np.ndarray:
+        """p_src - p_dst - dt v_dst of every directed pair, (E, 3), for context v (N, 3)."""
+        return self.pdp - self.sc[0] * v[self.pdst]
+
+    def args(self, v: np.ndarray) -> tuple:
+        """The game arguments of ``vehicle_cost`` (after i, y) with the others at v (N, 3)."""
+        return (self.a, self.c, self.k, self.pptr, self.pair_base(v), self.optr, self.okind,
+                self.oprm, self.pos, self.sc)
 
 
 class _ResponseView:
@@ -285,6 +338,35 @@ class FormationGame:
         self._obs_vehicle = veh[geom.order]  # (Ko,) vehicle of each near pair, grouped
         self._obs_p = self.positions[self._obs_vehicle]  # (Ko, 3)
 
+    @property
+    def tables(self) -> GameTables:
+        """The game flattened for the compiled kernels, built on first use."""
+        t = self.__dict__.get("_tables")
+        if t is None:
+            n = self.n
+            order = np.argsort(self._dir_src, kind="stable")  # keeps each vehicle's pair order
+            pptr = np.zeros(n + 1, dtype=np.int64)
+            np.cumsum(np.bincount(self._dir_src, minlength=n), out=pptr[1:])
+            kind_g, prm_g = _k().obstacle_table(self._obs_shapes)
+            ov = np.ascontiguousarray(self._obs_vehicle, dtype=np.int64)
+            oorder = np.argsort(ov, kind="stable")
+            optr = np.zeros(n + 1, dtype=np.int64)
+            np.cumsum(np.bincount(ov, minlength=n), out=optr[1:])
+            prm = self.params
+            t = GameTables(
+                a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
+                pptr=pptr, pdst=np.ascontiguousarray(self._dir_dst[order], dtype=np.int64),
+                pdp=np.ascontiguousarray(self._dir_dp[order]).reshape(-1, 3),
+                optr=optr, okind=kind_g[oorder], oprm=np.ascontiguousarray(prm_g[oorder]),
+                ov=ov, okind_g=kind_g, oprm_g=prm_g,
+                pos=np.ascontiguousarray(self.positions),
+                sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
+            self._tables = t
+            self._pairs_c = (np.ascontiguousarray(self._pi, dtype=np.int64),
+                             np.ascontiguousarray(self._pj, dtype=np.int64),
+                             np.ascontiguousarray(self._dp).reshape(-1, 3))
+        return t
+
     # -- basic API --------------------------------------------------------------------------
     @property
     def v_max(self) -> float:
@@ -327,6 +409,14 @@ class FormationGame:
         """Phi of every profile, pop (M, N, 3) -> (M,)."""
         pop = np.asarray(pop, dtype=float)
         m = pop.shape[0]
+        if ACCEL:
+            t = self.tables
+            out = np.empty(m)
+            pi, pj, dp = self._pairs_c
+            _k().potential_kernel(np.ascontiguousarray(pop).reshape(m, self.n, 3), out, t.a, t.c,
+                              self._own_ksum, pi, pj, dp, t.ov, t.okind_g, t.oprm_g, t.pos,
+                              t.sc)
+            return out
         diff = pop - self._own_c
         out = (diff * diff).reshape(m, -1) @ self._own_a3 + self._own_ksum  # (M,)
         if self._pi.size:
@@ -389,6 +479,13 @@ class FormationGame:
         profile the others play -> (B, K). Row b of vehicle i is a candidate for vehicle i
         alone, so one call scores B candidates for every vehicle at once.
         """
+        if ACCEL and (view is None or view is self._full_view):
+            b = y.shape[0]
+            out = np.empty((b, self.n))
+            v = np.asarray(v, dtype=float).reshape(self.n, 3)
+            _k().response_costs_kernel(np.ascontiguousarray(y, dtype=float).reshape(b, self.n, 3),
+                                   out, *self.tables.args(v))
+            return out
         vw = self.response_view() if view is None else view
         b = y.shape[0]
         diff = y - vw.c
@@ -419,6 +516,8 @@ class FormationGame:
         y0 = self.free_response()
         if self.n == 0:
             return y0
+        if ACCEL:
+            return self._best_response_compiled(v, y0, steps)[0]
         j0 = self.response_costs(y0[None], v)[0]
         own0 = self._own_a * np.einsum("nk,nk->n", y0 - self._own_c, y0 - self._own_c) \
             + self._own_k
@@ -428,6 +527,14 @@ class FormationGame:
         y = y0.copy()
         y[coupled] = self._refine(coupled, v, y0[coupled], steps)
         return y
+
+    def _best_response_compiled(self, v: np.ndarray, y0: np.ndarray, steps: int
+                                ) -> tuple[np.ndarray, float]:
+        """Best responses (N, 3) and the Nash gap of v in one compiled pass."""
+        out = np.empty((self.n, 3))
+        gap = _k().best_response_kernel(v, np.ascontiguousarray(y0), int(steps),
+                                    self.params.v_max, out, *self.tables.args(v))
+        return out, max(0.0, float(gap))
 
     def _refine(self, rows: np.ndarray, v: np.ndarray, y0: np.ndarray, steps: int) -> np.ndarray:
         """Multi-start projected gradient descent on J_i(., v_-i) for ``rows``, -> (K, 3)."""
@@ -478,6 +585,8 @@ class FormationGame:
         if self.n == 0:
             return 0.0
         v = self.project(np.asarray(v, dtype=float).reshape(self.n, 3))
+        if ACCEL:
+            return self._best_response_compiled(v, self.free_response(), steps)[1]
         y = self.best_response(v, steps=steps)
         j = self.response_costs(np.stack([v, y]), v)  # (2, N)
         return float(max(0.0, np.max(j[0] - j[1])))

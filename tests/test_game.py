@@ -171,3 +171,23 @@ def test_single_vehicle_and_empty_obstacles():
     assert len(g.pairs) == 0
     y = g.best_response(np.zeros((1, 3)))
     assert y[0, 0] > 0 and g.nash_gap(y) == 0.0
+
+
+def test_compiled_kernels_equal_numpy_path(monkeypatch):
+    import commander.game as game_module
+
+    rng = np.random.default_rng(7)
+    g = random_game(rng, n=30, spread=0.8, params=GameParams(eta3=40.0, eta4=40.0, d_sep=0.7))
+    assert len(g.pairs) > 30 and g.near_obstacle.sum() > 5  # every term is exercised
+    pop = g.project(rng.uniform(-1.0, 1.0, (7, g.n, 3)))
+    v = pop[0]
+    fast = (g.response_costs(pop, v), g.fitness(pop), g.best_response(v), g.nash_gap(v))
+    monkeypatch.setattr(game_module, "ACCEL", False)
+    ref = (g.response_costs(pop, v), g.fitness(pop), g.best_response(v), g.nash_gap(v))
+    np.testing.assert_allclose(fast[0], ref[0], rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(fast[1], ref[1], rtol=1e-13)
+    # The compiled search stops each vehicle on its own, the numpy one all together: the
+    # responses agree to the search's accuracy, and neither is worse than the other by more.
+    jf, jr = g.response_costs(np.stack([fast[2], ref[2]]), v)
+    np.testing.assert_allclose(jf, jr, rtol=1e-9, atol=1e-12)
+    assert fast[3] == pytest.approx(ref[3], rel=1e-8)

@@ -2,23 +2,27 @@
 
 import numpy as np
 import pytest
+from scipy.special import ndtri
 
+from commander import game as game_module
 from commander.avoidance import AvoidanceParams, movf
 from commander.game import FormationGame, GameParams
-from commander.obstacles import Cylinder
+from commander.obstacles import Box, Cylinder, Sphere
 from commander.solvers import REGISTRY, SolverResult, available, make_solver, solve
+from commander.solvers.ivya import inverse_normal, logistic_seed, word_uniform
 
 GAME_SOLVERS = [name for name in available() if REGISTRY[name].uses_game]
 CASES = [(name, mode) for name in GAME_SOLVERS for mode in REGISTRY[name].modes]
 
 # Max |x - closed form| [m/s] reached with population 20 x 100 iterations, 3 vehicles, no
 # coupling. Per-vehicle mode is a 3-D search per vehicle and near-exact for the
-# swarm-type searchers. IVYA-C as specified (DESIGN §5.3) collapses: every move is
-# proportional to I_i - I_best and the best's own child is an exact copy, so after a few
-# generations only the chaotic kick (0.1 of the box along the diagonal) explores; ACO_R's
-# archive contracts in the same way. Their bounds record that measured behaviour.
+# swarm-type searchers. IVYA-C moves every individual in proportion to I_i - I_best and
+# keeps an exact copy of the best, so its precision comes from the chaotic kicks (0.1 of
+# the box); with one chaotic state per coordinate it reaches ~0.004 (0.012 at worst over
+# eight seeds) per vehicle. ACO_R's archive contracts in the same way; its bounds record
+# that measured behaviour.
 CLOSED_FORM_TOL = {
-    ("ivya-nash", "per-vehicle"): 0.3, ("ivya-nash", "joint"): 0.6,
+    ("ivya-nash", "per-vehicle"): 0.03, ("ivya-nash", "joint"): 0.15,
     ("ivya", "per-vehicle"): 1e-4, ("ivya", "joint"): 0.3,
     ("ipso", "per-vehicle"): 1e-5, ("ipso", "joint"): 2e-2,
     ("ga", "per-vehicle"): 5e-3, ("ga", "joint"): 0.1,
@@ -159,34 +163,34 @@ def test_ivya_c_generation_by_hand():
     x = np.array([[[0.1, 0.0, 0.0]], [[0.3, -0.2, 0.1]], [[-0.4, 0.5, 0.2]]])  # (3, 1, 3)
     f = g.fitness(x)[:, None]
     assert np.all(np.diff(f[:, 0]) > 0)  # ranked
-    s.X, s.F, s.C = x.copy(), f.copy(), np.array([0.2, 0.6, 0.9]).reshape(3, 1, 1)
+    c = np.array([[0.2, 0.7, 0.4], [0.6, 0.1, 0.35], [0.9, 0.3, 0.55]])  # per coordinate
+    s.X, s.F, s.C = x.copy(), f.copy(), c.reshape(3, 1, 3).copy()
     u = np.array([[0.5, 0.9], [0.25, 0.1], [0.8, 0.6]]).reshape(3, 1, 2)
     z = np.array([[0.3, -1.0, 2.0], [1.5, 0.5, -0.5], [-0.2, 0.4, 1.0]]).reshape(3, 1, 3)
-    draws = {"h": np.array([0.1, 0.9, 0.2]), "u": u, "z": z}  # rows 0 and 2 drawn; 0 exempt
-    s.draws = lambda t: draws
+    h = np.array([0.1, 0.9, 0.2])  # rows 0 and 2 drawn for the kick; row 0 is exempt
     seen = []
     evaluate = s.evaluate
     s.evaluate = lambda y: seen.append(y.copy()) or evaluate(y)
-    s._step(0)
+    s._generation(h, u, z)
 
     span = 2.0
-    c2 = 4 * 0.9 * 0.1  # logistic step of row 2's chaotic state
+    c2 = 4 * c[2] * (1 - c[2])  # one logistic step of each of row 2's coordinates
     x2 = x[2, 0] + 0.1 * span * (c2 - 0.5)
     np.testing.assert_allclose(seen[0], x2[None, None], atol=1e-15)  # only row 2 kicked
-    np.testing.assert_allclose(s.C[:, 0, 0], [0.2, 0.6, c2])
+    np.testing.assert_allclose(s.C[:, 0], [c[0], c[1], c2])
     xs = np.array([x[0, 0], x[1, 0], x2])
     fs = np.array([f[0, 0], f[1, 0], g.potential(x2[None])])
     best = xs[0]
     kids = []
-    for i, c in enumerate([0.2, 0.6, c2]):
+    for i, ci in enumerate([c[0], c[1], c2]):
         dgv = u[i, 0, 0] * z[i, 0] * (xs[i] - best)
         nb = (i + 1 + int(u[i, 0, 1] * 2)) % 3
         if fs[nb] < fs[i]:
-            kid = xs[i] + (2 + c) / 2 * dgv * (xs[nb] - xs[i])
+            kid = xs[i] + (2 + ci) / 2 * dgv * (xs[nb] - xs[i])
         else:
-            kid = xs[i] + dgv * (c - 0.5) * span
+            kid = xs[i] + dgv * (ci - 0.5) * span
         kids.append(kid)
-    kids = np.array(kids)
+    kids = g.project(np.array(kids))
     np.testing.assert_allclose(seen[1][:, 0], kids, atol=1e-15)
     # Elitist merge: the best three of parents and children, ascending.
     pool = np.concatenate([xs, kids])
@@ -200,7 +204,9 @@ def test_ivya_c_chaotic_initialisation():
     g = FormationGame(np.zeros((2, 3)), np.zeros((2, 3)), np.zeros((2, 3)),
                       params=GameParams(v_max=10.0))
     s = make_solver(g, "ivya-nash", np.random.default_rng(4), population=4, mode="joint")
-    seeds = 0.01 + 0.98 * np.random.default_rng(4).random((4, 1))
+    rng = np.random.default_rng(4)
+    seeds = 0.01 + 0.98 * rng.random((4, 1))
+    chaos = logistic_seed(rng.random((4, 2, 3)))
     s._init()
     x = seeds[:, 0].copy()
     expect = []
@@ -212,4 +218,79 @@ def test_ivya_c_chaotic_initialisation():
     expect = np.where(norm > 10.0, expect * 10.0 / norm, expect)  # then onto the ball
     order = np.argsort(g.fitness(expect), kind="stable")
     np.testing.assert_allclose(s.X, expect[order], atol=1e-12)
-    np.testing.assert_allclose(s.C[:, 0, 0], x)  # chaotic state of each rank slot
+    # One independent chaotic state per coordinate of each rank slot.
+    np.testing.assert_array_equal(s.C, chaos)
+    assert np.all((s.C > 0.0) & (s.C < 1.0)) and len(np.unique(s.C)) == s.C.size
+
+
+def test_ivya_c_kicks_explore_every_direction():
+    # With one chaotic state per coordinate the kicks fill the cube; a single scalar
+    # state per individual would move it along (1, 1, 1) only.
+    g = FormationGame(np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)),
+                      params=GameParams(eta3=0.0, eta4=0.0, v_max=5.0))
+    s = make_solver(g, "ivya-nash", np.random.default_rng(0), population=20, iterations=1,
+                    mode="joint", p_chaos=1.0, compute_gap=False)
+    s._init()
+    seen = []
+    evaluate = s.evaluate
+    s.evaluate = lambda y: seen.append(y.copy()) or evaluate(y)
+    kicks = []
+    for _ in range(20):
+        s.X = np.zeros((20, 1, 3))
+        s.F = g.fitness(s.X)[:, None]
+        seen.clear()
+        s._generation(np.zeros(20), np.full((20, 1, 2), 0.5), np.zeros((20, 1, 3)))
+        kicks.append(seen[0].reshape(-1, 3) / (0.1 * 2 * g.v_max))  # = C - 0.5, rows 1..19
+    kicks = np.concatenate(kicks)
+    assert np.all(np.abs(kicks) <= 0.5)
+    sv = np.linalg.svd(kicks - kicks.mean(0), compute_uv=False)
+    assert sv[-1] > 0.5 * sv[0]  # no dominant direction
+
+
+def test_random_words_and_normal_quantile():
+    w = np.array([0, 1, 2**31, 2**32 - 1], dtype=np.uint32)
+    u = word_uniform(w)
+    assert np.all((u > 0.0) & (u < 1.0)) and u[0] == 2.0**-33 and u[-1] == 1.0 - 2.0**-33
+    grid = np.concatenate([np.geomspace(2.0**-33, 0.5, 4000), 1.0 - np.geomspace(2.0**-33,
+                                                                                 0.5, 4000)])
+    assert np.abs(inverse_normal(grid) - ndtri(grid)).max() < 1e-8  # Acklam: < 4e-9
+    z = inverse_normal(word_uniform(np.random.default_rng(0).integers(
+        0, 2**32, 200_000, dtype=np.uint32)))
+    assert abs(z.mean()) < 0.01 and abs(z.std() - 1.0) < 0.01
+
+
+def coupled_game(n=24, seed=4):
+    """Vehicles close enough to interact, near all three obstacle kinds."""
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-0.8, 0.8, (n, 3)) + np.array([0.0, 0.0, -1.0])
+    obs = [Sphere((0.0, 0.0, -1.0), 0.3), Cylinder((0.7, 0.7), 0.2, -3.0, 0.0),
+           Box((-0.9, -0.9, -1.4), (-0.5, -0.3, -0.8))]
+    g = FormationGame(p, rng.normal(0, 0.3, (n, 3)), p + rng.normal(0, 0.3, (n, 3)), obs,
+                      params=GameParams(eta3=40.0, eta4=40.0, d_sep=0.5))
+    assert len(g.pairs) > n and g.near_obstacle.sum() > 5
+    return g
+
+
+@pytest.mark.parametrize("method,mode", [("ivya-nash", "per-vehicle"), ("ivya-nash", "joint"),
+                                         ("ga", "per-vehicle"), ("ipso", "joint")])
+def test_compiled_path_equals_numpy_path(monkeypatch, method, mode):
+    g = coupled_game()
+    fast = solve(g, method, np.random.default_rng(8), mode=mode, iterations=40)
+    monkeypatch.setattr(game_module, "ACCEL", False)
+    ref = solve(g, method, np.random.default_rng(8), mode=mode, iterations=40)
+    np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(fast.history, ref.history, rtol=1e-12)
+    assert fast.nfev == ref.nfev and fast.nit == ref.nit
+    assert fast.nash_gap == pytest.approx(ref.nash_gap, rel=1e-6, abs=1e-12)
+
+
+def test_ivya_c_threads_do_not_change_the_result():
+    # 300 vehicles x 20 x 10 generations per round: enough work to take the parallel loop.
+    g = tick_game(300, np.random.default_rng(2))
+    one = solve(g, "ivya-nash", np.random.default_rng(3), iterations=40, compute_gap=False)
+    two = solve(g, "ivya-nash", np.random.default_rng(3), iterations=40, compute_gap=False,
+                threads=2)
+    np.testing.assert_array_equal(one.x, two.x)
+    np.testing.assert_array_equal(one.history, two.history)
+    with pytest.raises(ValueError, match="threads"):
+        solve(g, "ivya-nash", threads=-1)

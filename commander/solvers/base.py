@@ -176,6 +176,7 @@ class PopulationSolver(Solver):
             self.context = None
         self._draw_end = 0
         self._draw_start = 0
+        self._round_end = self.iterations
         self._draw_cache: dict[str, np.ndarray] = {}
         self._options(**options)
 
@@ -228,28 +229,51 @@ class PopulationSolver(Solver):
         return self.take(x, order), self.take_f(f, order)
 
     def draws(self, t: int) -> dict[str, np.ndarray]:
-        """This generation's random numbers, drawn in blocks of generations.
+        """This generation's random numbers (see :meth:`draw_block`)."""
+        block, _ = self.draw_block(t)
+        return {key: arr[0] for key, arr in block.items()}
 
-        One call per block instead of several per generation keeps the per-generation
-        overhead down; the block layout depends only on the budget and the sizes, so the
-        stream, and the result, is the same for the same seed.
+    def draw_block(self, t: int) -> tuple[dict[str, np.ndarray], int]:
+        """Random numbers of generations t .. end-1, drawn in blocks of generations; -> end.
+
+        One generator call per block and key instead of several per generation keeps the
+        per-generation overhead down. A block never crosses a round boundary, and its
+        layout depends only on the budget and the sizes, so the stream, and the result, is
+        the same for the same seed whether a solver steps one generation at a time or runs
+        a whole block in a compiled loop. Kinds: "u" uniform [0, 1), "n" standard normal,
+        "w" raw 32-bit words of the generator's bit stream (converted by the solver).
         """
         if t >= self._draw_end:
             spec = self._draw_spec()
             per = sum(int(np.prod(shape)) for _, shape in spec.values())
-            b = max(1, min(self.iterations - t, (1 << 20) // max(per, 1)))
-            self._draw_cache = {
-                key: (self.rng.random((b, *shape)) if kind == "u"
-                      else self.rng.standard_normal((b, *shape)))
-                for key, (kind, shape) in spec.items()
-            }
+            stop = min(self.iterations, self._round_end)
+            b = max(1, min(stop - t, (1 << 20) // max(per, 1)))
+            self._draw_cache = {key: self._draw(kind, (b, *shape))
+                                for key, (kind, shape) in spec.items()}
             self._draw_start, self._draw_end = t, t + b
         i = t - self._draw_start
-        return {key: arr[i] for key, arr in self._draw_cache.items()}
+        return {key: arr[i:] for key, arr in self._draw_cache.items()}, self._draw_end
+
+    def _draw(self, kind: str, shape: tuple[int, ...]) -> np.ndarray:
+        if kind == "u":
+            return self.rng.random(shape)
+        if kind == "n":
+            return self.rng.standard_normal(shape)
+        count = int(np.prod(shape))
+        raw = self.rng.bit_generator.random_raw((count + 1) // 2)  # two words per draw
+        return raw.view(np.uint32)[:count].reshape(shape)
 
     def _draw_spec(self) -> dict[str, tuple[str, tuple[int, ...]]]:
-        """Per-generation draws: name -> ("u" uniform [0, 1) | "n" standard normal, shape)."""
+        """Per-generation draws: name -> (kind "u" | "n" | "w", shape)."""
         return {}
+
+    def _block(self, t: int, history: np.ndarray) -> int | None:
+        """Run generations t .. (end of the current draw block) in one go; -> the new t.
+
+        Used only without a callback. The default (None) means "not supported": the driver
+        then calls ``_step`` per generation.
+        """
+        return None
 
     # -- subclass hooks --------------------------------------------------------------------
     def _init(self) -> None:  # pragma: no cover
@@ -285,21 +309,31 @@ class PopulationSolver(Solver):
         for r, gens in enumerate(self._schedule()):
             if r > 0:
                 self._rescore()
-            for _ in range(gens):
+            self._round_end = t + gens
+            if self.callback is None:
+                while t < self._round_end:
+                    nt = self._block(t, history)
+                    if nt is None:  # no compiled block: one generation at a time
+                        self._step(t)
+                        _, fbest = self._best()
+                        history[t] = fbest.sum()
+                        nt = t + 1
+                    t = nt
+                    self.nit = t
+            for _ in range(self._round_end - t):
                 self._step(t)
                 t += 1
                 self.nit = t
                 _, fbest = self._best()
                 history[t - 1] = fbest.sum()
-                if self.callback is not None:
-                    x, _ = self._best()
-                    interim = SolverResult(x=x, fun=float(history[t - 1]), nit=t,
-                                           nfev=self.nfev, history=history[:t].copy(),
-                                           nash_gap=float("nan"), method=self.name,
-                                           mode=self.mode, warm_started=self.warm is not None)
-                    if self.callback(interim):
-                        stop = True
-                        break
+                x, _ = self._best()
+                interim = SolverResult(x=x, fun=float(history[t - 1]), nit=t,
+                                       nfev=self.nfev, history=history[:t].copy(),
+                                       nash_gap=float("nan"), method=self.name,
+                                       mode=self.mode, warm_started=self.warm is not None)
+                if self.callback(interim):
+                    stop = True
+                    break
             if self.per_vehicle:
                 x, _ = self._best()
                 self.context = x.copy()

@@ -5,24 +5,81 @@ vehicle, over vehicles), one generation per ``step``. Readings of the seed's tex
 
 * ``N(1, D)`` is a 1 x D standard-normal vector; the population is sorted ascending
   (we minimise); ``p_chaos`` defaults to 0.3 (Table 1), configurable.
-* The chaotic state ``C_i`` belongs to rank slot i (the pseudo-code stores it per index
-  and never moves it in the merge); it advances only when slot i is perturbed.
+* The chaotic state ``C_i`` is a D-vector: one logistic map per coordinate, started from
+  independent seeds, like the per-coordinate chaotic initialisation. The map acts on the
+  individual's coordinates, and a scalar ``C_i`` (the literal reading) makes IVYA-C
+  collapse: every move is proportional to ``I_i - I_best``, the best's child is an exact
+  copy, so within ~5 generations the population sits on the best and the only
+  exploration left, the kick ``0.1 (I_max - I_min)(C_i - 0.5)``, moves along the
+  diagonal (1, ..., 1). Measured on uncoupled games (closed-form optimum known,
+  population 20 x 100 iterations, 10 seeds, median of max_i |x_i - y*_i| [m/s]):
+  N = 1: 0.070 scalar -> 0.0036 per coordinate; N = 3 per-vehicle: 0.045 -> 0.014;
+  N = 20 per-vehicle: 0.22 -> 0.016; N = 20 joint: 0.98 -> 0.62 (a 60-D search with
+  this budget stays coarse either way). Seeding the coordinates from one logistic orbit
+  (lagged copies of one sequence) was worse, 0.010 at N = 1: the kicks then lie on the
+  curve (x, f(x), f(f(x))), still a one-dimensional set.
+* ``C_i`` belongs to rank slot i (the pseudo-code stores it per index and never moves it
+  in the merge); each coordinate advances only when slot i is perturbed.
 * The best individual (rank 0) is not perturbed by the chaotic step: the seed's
   convergence argument (Theorem A3) needs ``f(I_best^{t+1}) <= f(I_best^t)``, which a
   perturbation of the best before the merge would break.
 * The random neighbour is drawn from the other individuals (never i itself).
 * Line 19 of Algorithm 1 (a growth vector for the child) is dead: line 9 recomputes it
   before use, so it is not computed.
+* The merge keeps the best M of parents and children in the order of a stable sort
+  (parents first on ties).
+
+Speed. IVYA-C draws its random numbers as raw 32-bit words of the caller's Generator
+(``bit_generator.random_raw``, two words per 64-bit draw, 1.3 ns a word here against
+12 ns for ``standard_normal``): a uniform is the cell midpoint ``(w + 1/2) 2^-32`` and a
+normal its quantile by Acklam's approximation (|error| < 4e-9, finer than the 2^-32
+grid). Per-vehicle mode runs each round's generations as one compiled loop
+(``_kernels.ivya_c_range``, vehicle by vehicle, each population in cache); the numpy
+``_generation`` computes the same operations from the same words and is the reference the
+tests compare it with (equal to rounding). Joint mode compiles the same way
+(``_kernels.ivya_c_joint``) unless the spread term is on; with a callback every
+generation steps in numpy.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from commander import game as _game
+from commander.solvers import _kernels as kern
+from commander.solvers._kernels import (  # constants shared with the kernels
+    _A,
+    _B,
+    _C,
+    _D,
+    _DEGENERATE,
+    _P_LOW,
+    _PARALLEL_WORK,
+    _RESEED,
+    _WORD,
+    MU,
+)
 from commander.solvers.base import PopulationSolver, register
 
-MU = 4.0  # logistic map parameter (fully chaotic)
-_DEGENERATE = (0.0, 0.25, 0.5, 0.75, 1.0)  # seeds whose orbit collapses onto a fixed point
+
+def word_uniform(w: np.ndarray) -> np.ndarray:
+    """Raw 32-bit words (...,) -> uniforms in (0, 1), the midpoints (w + 1/2) 2^-32."""
+    return (w.astype(float) + 0.5) * _WORD
+
+
+def inverse_normal(u: np.ndarray) -> np.ndarray:
+    """Standard-normal quantile of u in (0, 1) by Acklam's approximation, vectorised; the
+    same operations as the compiled ``_kernels._inverse_normal1``."""
+    a, b, c, d = _A, _B, _C, _D
+    q = u - 0.5
+    r = q * q
+    mid = ((((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q
+           / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0))
+    lo = np.minimum(u, 1.0 - u)
+    s = np.sqrt(-2.0 * np.log(lo))
+    tail = ((((((c[0] * s + c[1]) * s + c[2]) * s + c[3]) * s + c[4]) * s + c[5])
+            / ((((d[0] * s + d[1]) * s + d[2]) * s + d[3]) * s + 1.0))
+    return np.where(lo < _P_LOW, np.where(u < 0.5, tail, -tail), mid)
 
 
 def logistic_seed(u: np.ndarray) -> np.ndarray:
@@ -39,63 +96,138 @@ def chaotic_population(seeds: np.ndarray, d: int, lo: float, span: float
     """Chaotic initialisation: one logistic orbit per individual along its dimensions.
 
     seeds (...,) -> positions (..., d) with ``I_d = lo + x_d span`` where
-    ``x_d = MU x_{d-1} (1 - x_{d-1})``, and the final state C (...,).
+    ``x_d = MU x_{d-1} (1 - x_{d-1})``, and the chaotic values x (..., d) themselves.
     """
     x = np.array(seeds, dtype=float)
     out = np.empty((*x.shape, d))
     for k in range(d):
         x = MU * x * (1.0 - x)
         out[..., k] = x
-    return lo + span * out, x
+    return lo + span * out, out
 
 
 def logistic_step(c: np.ndarray) -> np.ndarray:
     """One logistic step; a state that fell onto 0 or 1 in floating point is re-seeded."""
     c = MU * c * (1.0 - c)
-    return np.where((c > 1e-12) & (c < 1.0 - 1e-12), c, 0.3141592653589793)
+    return np.where((c > 1e-12) & (c < 1.0 - 1e-12), c, _RESEED)
 
 
 @register("ivya-nash", default_mode="per-vehicle",
           description="IVYA-C: chaotic Ivy algorithm of the seed (Algorithm 1)")
 class IvyaC(PopulationSolver):
-    """IVYA-C. Options: ``p_chaos`` (0.3), probability of the chaotic perturbation."""
+    """IVYA-C. Options: ``p_chaos`` (0.3), probability of the chaotic perturbation;
+    ``threads`` (1): per-vehicle mode splits the vehicles over this many of numba's
+    threads (0: all of them) when a block holds enough work (>= 50 000 children, e.g.
+    N >= 100 at the default budget). Off by default: it pays only on idle cores; on a
+    machine whose cores are busy a parallel region waits for descheduled threads and was
+    measured 1.5-10x slower than the serial loop. The result does not depend on it."""
 
-    def _options(self, p_chaos: float = 0.3) -> None:
+    def _options(self, p_chaos: float = 0.3, threads: int = 1) -> None:
         if not 0.0 <= p_chaos <= 1.0:
             raise ValueError(f"p_chaos must be in [0, 1] (got {p_chaos})")
+        if int(threads) < 0:
+            raise ValueError(f"threads must be >= 0 (got {threads})")
         self.p_chaos = float(p_chaos)
+        self.threads = int(threads)
 
     def _draw_spec(self):
         m, g, n = self.m, self.g, self.n
-        # h: chaos test per row; u[..., 0]: growth scale rand, u[..., 1]: neighbour offset;
-        # z: the N(1, D) vector of the growth step.
-        return {"h": ("u", (m,)), "u": ("u", (m, g, 2)), "z": ("n", (m, n, 3))}
+        # h: chaos test per row; w[..., 0]: growth scale rand, w[..., 1]: neighbour offset,
+        # w[..., 2:5] (per vehicle) the N(1, D) vector of the growth step. Joint mode:
+        # u (M, 1, 2) and z (M, N, 3) words instead.
+        if self.per_vehicle:
+            return {"h": ("w", (m,)), "w": ("w", (n, m, 5))}  # vehicle-major
+        return {"h": ("w", (m,)), "u": ("w", (m, g, 2)), "z": ("w", (m, n, 3))}
 
     def _init(self) -> None:
         m, n, g = self.m, self.n, self.g
         seeds = logistic_seed(self.rng.random((m, g)))
         d = 3 if self.per_vehicle else 3 * n
-        x, c = chaotic_population(seeds, d, -self.vmax, self.span)  # (M, G, d), (M, G)
+        x, _ = chaotic_population(seeds, d, -self.vmax, self.span)  # (M, G, d)
         x = self.project(x.reshape(m, n, 3))
         if self.warm is not None:
             x[0] = self.warm
-        self.C = c[..., None]  # (M, G, 1) chaotic state of each rank slot
+        # Chaotic state of each rank slot: one independent logistic map per coordinate.
+        self.C = logistic_seed(self.rng.random((m, n, 3)))  # (M, N, 3)
         self.X, self.F = self.select(x, self.evaluate(x), m)
         self._slot = np.arange(m)[:, None]  # (M, 1)
+
+    def rank(self, f: np.ndarray, k: int) -> np.ndarray:
+        # Stable per vehicle too, so the numpy path and the compiled merge agree on ties.
+        if self.g == 1:
+            return np.argsort(f[:, 0], kind="stable")[:k, None]
+        return np.ascontiguousarray(np.argsort(f.T, axis=1, kind="stable")[:, :k].T)
 
     def _rescore(self) -> None:
         self.X, self.F = self.select(self.X, self.evaluate(self.X), self.m)
 
+    def select(self, x: np.ndarray, f: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        if self.per_vehicle and _game.ACCEL and k == x.shape[0]:
+            # (re)ranking a whole population: one compiled stable sort per vehicle
+            x, f = np.array(x, dtype=float, order="C"), np.array(f, dtype=float, order="C")
+            kern.sort_columns(x, f)
+            return x, f
+        return super().select(x, f, k)
+
     def _best(self):
         return self.X[0], self.F[0]
 
+    def _values(self, r: dict[str, np.ndarray]):
+        """One generation's words -> chaos test h (M,), u (M, G, 2), z (M, N, 3)."""
+        if self.per_vehicle:
+            w = r["w"].transpose(1, 0, 2)  # (N, M, 5) -> (M, N, 5)
+            return (word_uniform(r["h"]), word_uniform(w[..., :2]),
+                    inverse_normal(word_uniform(w[..., 2:])))
+        return word_uniform(r["h"]), word_uniform(r["u"]), inverse_normal(word_uniform(r["z"]))
+
+    def _block(self, t: int, history: np.ndarray) -> int | None:
+        if not _game.ACCEL:
+            return None
+        if not self.per_vehicle:
+            return self._block_joint(t, history)
+        block, end = self.draw_block(t)
+        hw, w = block["h"][: end - t], block["w"][: end - t]
+        game = self.game
+        args = game.tables.args(self.context)
+        hb = np.empty((end - t, self.n))  # best J_i per generation and vehicle
+        chunks = min(self.threads or kern.threads(), kern.threads())
+        if chunks > 1 and self.n >= 2 * chunks and hb.size * self.m >= _PARALLEL_WORK:
+            kern.ivya_c_parallel(chunks, self.X, self.F, self.C, hw, w, self.p_chaos,
+                                 self.span, self.vmax, hb, *args)
+        else:
+            kern.ivya_c_range(0, self.n, self.X, self.F, self.C, hw, w, self.p_chaos,
+                              self.span, self.vmax, hb, *args)
+        history[t:end] = hb.sum(axis=1)
+        hits = int(np.count_nonzero(word_uniform(hw[:, 1:]) < self.p_chaos))
+        self.nfev += hits + (end - t) * self.m
+        return end
+
+    def _block_joint(self, t: int, history: np.ndarray) -> int | None:
+        game = self.game
+        if game.params.spread > 0.0:  # the spread term needs every J_i: numpy path
+            return None
+        block, end = self.draw_block(t)
+        b = end - t
+        hw, wu, wz = block["h"][:b], block["u"][:b].reshape(b, self.m, 2), block["z"][:b]
+        tb = game.tables
+        pi, pj, dp = game._pairs_c
+        kern.ivya_c_joint(self.X, self.F.reshape(self.m), self.C, hw, wu, wz, self.p_chaos,
+                          self.span, self.vmax, history[t:end], tb.a, tb.c, game._own_ksum,
+                          pi, pj, dp, tb.ov, tb.okind_g, tb.oprm_g, tb.pos, tb.sc)
+        hits = int(np.count_nonzero(word_uniform(hw[:, 1:]) < self.p_chaos))
+        self.nfev += hits + b * self.m
+        return end
+
     def _step(self, t: int) -> None:
-        r = self.draws(t)
-        u, z = r["u"], r["z"]
+        self._generation(*self._values(self.draws(t)))
+
+    def _generation(self, h: np.ndarray, u: np.ndarray, z: np.ndarray) -> None:
+        """One generation from its random numbers: h (M,) uniform, u (M, G, 2) uniform,
+        z (M, N, 3) standard normal."""
         m = self.m
-        x, f, c = self.X, self.F, self.C  # (M, N, 3), (M, G), (M, G, 1); x, f owned
+        x, f, c = self.X, self.F, self.C  # (M, N, 3), (M, G), (M, N, 3); all owned
         # Step 8: chaotic perturbation with probability p_chaos (rank 0 exempt), re-scored.
-        hit = r["h"] < self.p_chaos
+        hit = h < self.p_chaos
         hit[0] = False
         rows = np.flatnonzero(hit)
         if rows.size:
@@ -108,23 +240,19 @@ class IvyaC(PopulationSolver):
         dgv = u[..., :1] * z
         dgv *= x - x[0]
         # Steps 11-17: random neighbour; follow it if it is better (beta = (2 + C)/2),
-        # else a chaotic jump dgv (C - 0.5)(I_max - I_min). Written as one affine step,
-        # dgv * (b1 (I_ii - I_i) + b0), with per-individual b1, b0, to avoid a full where.
+        # else a chaotic jump dgv (C - 0.5)(I_max - I_min), C per coordinate.
         nb = (self._slot + 1 + (u[..., 1] * (m - 1)).astype(np.intp)) % m  # (M, G)
-        better = self.take_f(f, nb) < f  # (M, G)
-        cc = c[..., 0]
-        b1 = np.where(better, 1.0 + 0.5 * cc, 0.0)[..., None]
-        b0 = np.where(better, 0.0, (cc - 0.5) * self.span)[..., None]
-        step = self.take(x, nb)
-        step -= x
-        step *= b1
-        step += b0
+        better = (self.take_f(f, nb) < f)[..., None]  # (M, G, 1)
+        follow = (self.take(x, nb) - x) * (1.0 + 0.5 * c)
+        jump = (c - 0.5) * self.span
+        step = np.where(better, follow, jump)
         step *= dgv
         step += x
         xnew = self.project(step)
         fnew = self.evaluate(xnew)
         # Steps 22-25: merge parents and children, keep the best M.
-        self.X, self.F = self.select(np.concatenate([x, xnew]), np.concatenate([f, fnew]), m)
+        x2, f2 = self.select(np.concatenate([x, xnew]), np.concatenate([f, fnew]), m)
+        self.X, self.F = np.ascontiguousarray(x2), np.ascontiguousarray(f2)
 
 
 @register("ivya", default_mode="joint",

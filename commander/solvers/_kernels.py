@@ -1,0 +1,628 @@
+"""Compiled kernels (numba) of the game and of IVYA-C's per-vehicle search.
+
+Everything compiled lives in this one module on purpose: numba's disk cache is keyed on
+the source file of each cached function, and a kernel inlines the helpers it calls, so a
+helper edited in another file would leave a stale kernel in the cache. This module
+imports nothing from the project except the obstacle shapes.
+
+The numpy code in ``commander.game`` and ``commander.solvers.ivya`` is the reference: each
+kernel here computes the same operations in the same order and the tests hold the two to
+rounding. ``commander.game.ACCEL`` says whether these kernels are used.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from commander.obstacles import Cylinder, Obstacle, Sphere
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a full path
+    numba = None
+
+
+def jit(fn=None, *, inline: bool = False, parallel: bool = False):
+    """Compile ``fn`` with numba (cached on disk, strict IEEE semantics) when available.
+
+    ``inline=True`` for the small scalar helpers called in inner loops (inlined at numba's
+    IR level they cost no call); ``parallel=True`` for loops over ``prange``. Without numba
+    the function stays plain Python; it is then never called, since every caller checks
+    ``ACCEL``.
+    """
+    if fn is None:
+        return lambda f: jit(f, inline=inline, parallel=parallel)
+    if numba is None:  # pragma: no cover
+        return fn
+    return numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy",
+                      inline="always" if inline else "never", parallel=parallel)(fn)
+
+
+prange = numba.prange if numba is not None else range
+
+
+def threads() -> int:
+    """Threads the compiled kernels may split work over (numba's setting, e.g. from
+    NUMBA_NUM_THREADS); 1 without numba."""
+    return numba.get_num_threads() if numba is not None else 1
+
+
+# -- compiled kernels ---------------------------------------------------------------------
+# J_i(y, v_-i) as scalar loops. The game is flattened into GameTables: the own quadratic
+# a, c, k, and per-vehicle CSR ranges over directed pairs and near obstacles (each a kind
+# code and six parameters). The operation order follows the numpy path (own quadratic,
+# then + eta3 * pair sum, then + eta4 * obstacle sum), so both paths agree to rounding.
+# Hot loops call only scalar-argument helpers (inlined): numba reference-counts every
+# array passed to a call, which costs more than the arithmetic. The coupling sum, which
+# needs the arrays, is called only for vehicles that have a pair or an obstacle in reach.
+SPHERE, CYLINDER, BOX = 0, 1, 2
+
+
+@jit(inline=True)
+def project3(y0: float, y1: float, y2: float, vmax: float):
+    """Radial projection of one 3-vector onto |y| <= vmax (as ``project_ball``).
+
+    Inside the ball ``project_ball`` scales by vmax / vmax = 1 exactly, so skipping the
+    square root and division there changes no bit.
+    """
+    n2 = y0 * y0 + y1 * y1 + y2 * y2
+    if n2 <= vmax * vmax:
+        return y0, y1, y2
+    s = vmax / max(math.sqrt(n2), vmax)
+    return y0 * s, y1 * s, y2 * s
+
+
+@jit(inline=True)
+def own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki):
+    """The own quadratic a_i |y - c_i|^2 + k_i."""
+    d0, d1, d2 = y0 - ci0, y1 - ci1, y2 - ci2
+    return (d0 * d0 + d1 * d1 + d2 * d2) * ai + ki
+
+
+@jit(inline=True)
+def sdf_one(kind, p0, p1, p2, p3, p4, p5, q0, q1, q2):
+    """Signed distance of point q to one obstacle (as ``_ObstacleGeometry.sdf``).
+
+    sphere: centre p0..p2, radius p3; cylinder: axis (p0, p1), radius p2, z in [p3, p4];
+    box: centre p0..p2, half sizes p3..p5.
+    """
+    if kind == SPHERE:
+        u0, u1, u2 = q0 - p0, q1 - p1, q2 - p2
+        return math.sqrt(u0 * u0 + u1 * u1 + u2 * u2) - p3
+    if kind == CYLINDER:
+        h0, h1 = q0 - p0, q1 - p1
+        dx = math.sqrt(h0 * h0 + h1 * h1) - p2
+        dz = max(p3 - q2, q2 - p4)
+        return math.hypot(max(dx, 0.0), max(dz, 0.0)) + min(max(dx, dz), 0.0)
+    u0 = abs(q0 - p0) - p3
+    u1 = abs(q1 - p1) - p4
+    u2 = abs(q2 - p2) - p5
+    e0, e1, e2 = max(u0, 0.0), max(u1, 0.0), max(u2, 0.0)
+    return math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + min(max(u0, max(u1, u2)), 0.0)
+
+
+@jit
+def coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc):
+    """(pair sum, obstacle sum) of vehicle i at y: sum phi over its pairs (pbase (E, 3) =
+    p_i - p_j - dt v_j) and sum phi_o over its near obstacles; sc = [dt, d_sep, d_obs,
+    eta3, eta4]. J_i = own + eta3 * pair sum + eta4 * obstacle sum."""
+    dt = sc[0]
+    pa = 0.0
+    for e in range(pptr[i], pptr[i + 1]):
+        q0 = pbase[e, 0] + dt * y0
+        q1 = pbase[e, 1] + dt * y1
+        q2 = pbase[e, 2] + dt * y2
+        h = sc[1] - math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        if h > 0.0:
+            pa += h * h
+    po = 0.0
+    if optr[i + 1] > optr[i]:
+        q0 = pos[i, 0] + dt * y0
+        q1 = pos[i, 1] + dt * y1
+        q2 = pos[i, 2] + dt * y2
+        for o in range(optr[i], optr[i + 1]):
+            h = sc[2] - sdf_one(okind[o], oprm[o, 0], oprm[o, 1], oprm[o, 2], oprm[o, 3],
+                                oprm[o, 4], oprm[o, 5], q0, q1, q2)
+            if h > 0.0:
+                po += h * h
+    return pa, po
+
+
+@jit
+def vehicle_cost(i, y0, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
+    """J_i of candidate y for vehicle i, the others fixed (folded into pbase)."""
+    out = own_cost(y0, y1, y2, a[i], c[i, 0], c[i, 1], c[i, 2], k[i])
+    if pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]:
+        pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
+        out += sc[3] * pa
+        out += sc[4] * po
+    return out
+
+
+@jit
+def response_costs_kernel(y, out, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
+    """out[b, i] = J_i(y[b, i], v_-i) for every candidate, y (B, N, 3) -> out (B, N)."""
+    for i in range(y.shape[1]):
+        ai, ki, ci0, ci1, ci2 = a[i], k[i], c[i, 0], c[i, 1], c[i, 2]
+        coupled = pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]
+        for b in range(y.shape[0]):
+            y0, y1, y2 = y[b, i, 0], y[b, i, 1], y[b, i, 2]
+            f = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+            if coupled:
+                pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
+                f += sc[3] * pa
+                f += sc[4] * po
+            out[b, i] = f
+
+
+@jit
+def potential_row(pop, m, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc):
+    """Phi(pop[m]), pop (M, N, 3); pairs (P,) i < j with dp = p_i - p_j; ov (Ko,) the
+    vehicle of each near obstacle entry."""
+    dt = sc[0]
+    s = 0.0
+    for i in range(pop.shape[1]):
+        s += own_cost(pop[m, i, 0], pop[m, i, 1], pop[m, i, 2], a[i], c[i, 0], c[i, 1],
+                      c[i, 2], 0.0)
+    s += ksum
+    acc = 0.0
+    for e in range(pi.shape[0]):
+        u, w = pi[e], pj[e]
+        q0 = dp[e, 0] + dt * (pop[m, u, 0] - pop[m, w, 0])
+        q1 = dp[e, 1] + dt * (pop[m, u, 1] - pop[m, w, 1])
+        q2 = dp[e, 2] + dt * (pop[m, u, 2] - pop[m, w, 2])
+        h = sc[1] - math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        if h > 0.0:
+            acc += h * h
+    s += sc[3] * acc
+    acc = 0.0
+    for o in range(ov.shape[0]):
+        i = ov[o]
+        h = sc[2] - sdf_one(okind[o], oprm[o, 0], oprm[o, 1], oprm[o, 2], oprm[o, 3],
+                            oprm[o, 4], oprm[o, 5], pos[i, 0] + dt * pop[m, i, 0],
+                            pos[i, 1] + dt * pop[m, i, 1], pos[i, 2] + dt * pop[m, i, 2])
+        if h > 0.0:
+            acc += h * h
+    s += sc[4] * acc
+    return s
+
+
+@jit
+def potential_kernel(pop, out, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc):
+    """out[m] = Phi(pop[m]) for every profile of pop (M, N, 3)."""
+    for m in range(pop.shape[0]):
+        out[m] = potential_row(pop, m, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc)
+
+
+@jit
+def _refine1(i, vi0, vi1, vi2, b0, b1, b2, steps, vmax, a, c, k, pptr, pbase, optr, okind,
+             oprm, pos, sc):
+    """Best response of one coupled vehicle, as ``FormationGame._refine``: projected descent
+    with central differences and adaptive steps from eight starts (closed form, current
+    strategy, closed form +- 0.5 vmax along each axis); -> (y0, y1, y2, J_i)."""
+    dt = sc[0]
+    ys = np.empty((8, 3))
+    fs = np.empty(8)
+    al = np.empty(8)
+    tr = np.empty((8, 3))
+    ft = np.empty(8)
+    h = 1e-6 * vmax
+    ys[0, 0], ys[0, 1], ys[0, 2] = b0, b1, b2
+    ys[1, 0], ys[1, 1], ys[1, 2] = vi0, vi1, vi2
+    for s in range(2, 8):
+        ys[s, 0], ys[s, 1], ys[s, 2] = b0, b1, b2
+        ys[s, (s - 2) % 3] += (0.5 if s < 5 else -0.5) * vmax
+    lip = 2.0 * a[i] + 2.0 * dt * dt * (sc[3] * (pptr[i + 1] - pptr[i])
+                                        + sc[4] * (optr[i + 1] - optr[i]))
+    for s in range(8):
+        ys[s, 0], ys[s, 1], ys[s, 2] = project3(ys[s, 0], ys[s, 1], ys[s, 2], vmax)
+        fs[s] = vehicle_cost(i, ys[s, 0], ys[s, 1], ys[s, 2], a, c, k, pptr, pbase, optr,
+                             okind, oprm, pos, sc)
+        al[s] = 1.0 / lip
+    quiet = 0
+    for _ in range(steps):
+        gain = 0.0
+        fmax = 0.0
+        for s in range(8):
+            y0, y1, y2 = ys[s, 0], ys[s, 1], ys[s, 2]
+            g0 = (vehicle_cost(i, y0 + h, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm,
+                               pos, sc)
+                  - vehicle_cost(i, y0 - h, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm,
+                                 pos, sc)) / (2.0 * h)
+            g1 = (vehicle_cost(i, y0, y1 + h, y2, a, c, k, pptr, pbase, optr, okind, oprm,
+                               pos, sc)
+                  - vehicle_cost(i, y0, y1 - h, y2, a, c, k, pptr, pbase, optr, okind, oprm,
+                                 pos, sc)) / (2.0 * h)
+            g2 = (vehicle_cost(i, y0, y1, y2 + h, a, c, k, pptr, pbase, optr, okind, oprm,
+                               pos, sc)
+                  - vehicle_cost(i, y0, y1, y2 - h, a, c, k, pptr, pbase, optr, okind, oprm,
+                                 pos, sc)) / (2.0 * h)
+            tr[s, 0], tr[s, 1], tr[s, 2] = project3(y0 - al[s] * g0, y1 - al[s] * g1,
+                                                    y2 - al[s] * g2, vmax)
+            ft[s] = vehicle_cost(i, tr[s, 0], tr[s, 1], tr[s, 2], a, c, k, pptr, pbase, optr,
+                                 okind, oprm, pos, sc)
+            if ft[s] < fs[s]:
+                gain = max(gain, fs[s] - ft[s])
+            fmax = max(fmax, abs(fs[s]))
+        quiet = quiet + 1 if gain <= 1e-14 * fmax else 0
+        if quiet >= 3:
+            break
+        for s in range(8):
+            if ft[s] < fs[s]:
+                ys[s, 0], ys[s, 1], ys[s, 2] = tr[s, 0], tr[s, 1], tr[s, 2]
+                fs[s] = ft[s]
+                al[s] *= 1.5
+            else:
+                al[s] *= 0.5
+    best = 0
+    for s in range(1, 8):
+        if fs[s] < fs[best]:
+            best = s
+    return ys[best, 0], ys[best, 1], ys[best, 2], fs[best]
+
+
+@jit
+def best_response_kernel(v, y0, steps, vmax, out, a, c, k, pptr, pbase, optr, okind,
+                          oprm, pos, sc) -> float:
+    """Best responses to v (N, 3) into out (N, 3); returns the Nash gap of v.
+
+    Closed form y0 where the coupling costs nothing there (it is >= 0, so the closed form
+    is then exact); else ``_refine1``, vehicle by vehicle, so each vehicle stops on its
+    own once it makes no progress.
+    """
+    gap = 0.0
+    for i in range(v.shape[0]):
+        b0, b1, b2 = y0[i, 0], y0[i, 1], y0[i, 2]
+        own0 = own_cost(b0, b1, b2, a[i], c[i, 0], c[i, 1], c[i, 2], k[i])
+        j0 = vehicle_cost(i, b0, b1, b2, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc)
+        jv = vehicle_cost(i, v[i, 0], v[i, 1], v[i, 2], a, c, k, pptr, pbase, optr, okind,
+                          oprm, pos, sc)
+        if j0 - own0 > 0.0:
+            b0, b1, b2, j0 = _refine1(i, v[i, 0], v[i, 1], v[i, 2], b0, b1, b2, steps, vmax,
+                                      a, c, k, pptr, pbase, optr, okind, oprm, pos, sc)
+        out[i, 0], out[i, 1], out[i, 2] = b0, b1, b2
+        gap = max(gap, jv - j0)
+    return gap
+
+
+def obstacle_table(shapes: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
+    """Kind codes (K,) and parameters (K, 6) of shapes for ``sdf_one``."""
+    kind = np.zeros(len(shapes), dtype=np.int64)
+    prm = np.zeros((len(shapes), 6))
+    for o, s in enumerate(shapes):
+        if isinstance(s, Sphere):
+            kind[o] = SPHERE
+            prm[o, :4] = (*s.center, s.radius)
+        elif isinstance(s, Cylinder):
+            kind[o] = CYLINDER
+            prm[o, :5] = (*s.center_xy, s.radius, s.z_min, s.z_max)
+        else:
+            kind[o] = BOX
+            lo, hi = np.asarray(s.lo, dtype=float), np.asarray(s.hi, dtype=float)
+            prm[o, :3] = 0.5 * (lo + hi)
+            prm[o, 3:] = 0.5 * (hi - lo)
+    return kind, prm
+
+
+# -- IVYA-C ------------------------------------------------------------------------------
+MU = 4.0  # logistic map parameter (fully chaotic)
+_DEGENERATE = (0.0, 0.25, 0.5, 0.75, 1.0)  # seeds whose orbit collapses onto a fixed point
+_RESEED = 0.3141592653589793  # where a state that fell onto 0 or 1 restarts
+_WORD = 2.0**-32  # raw 32-bit word w -> uniform (w + 1/2) 2^-32, never 0 or 1
+
+# Acklam's rational approximation of the inverse normal CDF (relative error < 1.2e-9, finer
+# than the 2^-32 grid of the uniforms it inverts).
+_A = (-3.969683028665376e01, 2.209460984245205e02, -2.759285104469687e02,
+      1.383577518672690e02, -3.066479806614716e01, 2.506628277459239e00)
+_B = (-5.447609879822406e01, 1.615858368580409e02, -1.556989798598866e02,
+      6.680131188771972e01, -1.328068155288572e01)
+_C = (-7.784894002430293e-03, -3.223964580411365e-01, -2.400758277161838e00,
+      -2.549732539343734e00, 4.374664141464968e00, 2.938163982698783e00)
+_D = (7.784695709041462e-03, 3.224671290700398e-01, 2.445134137142996e00,
+      3.754408661907416e00)
+_P_LOW = 0.02425
+_PARALLEL_WORK = 50_000  # children per block from which vehicles may be split over threads
+
+
+@jit(inline=True)
+def _inverse_normal1(u: float) -> float:
+    """Scalar ``inverse_normal``, the same operations in the same order."""
+    a, b, c, d = _A, _B, _C, _D
+    lo = min(u, 1.0 - u)
+    if lo < _P_LOW:
+        s = math.sqrt(-2.0 * math.log(lo))
+        tail = ((((((c[0] * s + c[1]) * s + c[2]) * s + c[3]) * s + c[4]) * s + c[5])
+                / ((((d[0] * s + d[1]) * s + d[2]) * s + d[3]) * s + 1.0))
+        return tail if u < 0.5 else -tail
+    q = u - 0.5
+    r = q * q
+    return ((((((a[0] * r + a[1]) * r + a[2]) * r + a[3]) * r + a[4]) * r + a[5]) * q
+            / (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0))
+
+
+@jit(inline=True)
+def _logistic1(c: float) -> float:
+    c = MU * c * (1.0 - c)
+    return c if (c > 1e-12 and c < 1.0 - 1e-12) else _RESEED
+
+
+@jit
+def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb,
+                  a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
+    """Per-vehicle IVYA-C generations for vehicles i_lo..i_hi-1, context fixed (§5.3).
+
+    X (M, N, 3), F (M, N), C (M, N, 3) are updated in place; hw (T, M) chaos-test words,
+    w (T, N, M, 5) words [growth rand, neighbour offset, three normals] (vehicle-major, so
+    one vehicle's draws are contiguous); hb (T, N) gets each vehicle's best cost.
+    Operation for operation ``commander.solvers.ivya.IvyaC._generation`` (the numpy
+    path), vehicle by vehicle, each vehicle's population in flat local buffers for the
+    whole block. The merge is
+    stable: parents (insertion-sorted, they are nearly sorted) before children on ties,
+    as a stable sort of the concatenation would order them.
+    """
+    t_n, m_n = hw.shape
+    m2 = 2 * m_n
+    x0, x1, x2 = np.empty(m2), np.empty(m2), np.empty(m2)  # parents 0..M-1, children M..
+    f = np.empty(m2)
+    c0, c1, c2 = np.empty(m_n), np.empty(m_n), np.empty(m_n)
+    idx = np.empty(m2, dtype=np.int64)
+    n0, n1, n2, nf = np.empty(m2), np.empty(m2), np.empty(m2), np.empty(m2)
+    kick = 0.1 * span
+    cm = (m_n - 1) * _WORD
+    for i in range(i_lo, i_hi):
+        ai, ki, ci0, ci1, ci2 = a[i], k[i], c[i, 0], c[i, 1], c[i, 2]
+        coupled = pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]
+        for m in range(m_n):
+            f[m] = F[m, i]
+            x0[m], x1[m], x2[m] = X[m, i, 0], X[m, i, 1], X[m, i, 2]
+            c0[m], c1[m], c2[m] = C[m, i, 0], C[m, i, 1], C[m, i, 2]
+        for t in range(t_n):
+            # Step 8: chaotic perturbation of rank slot m (not the best), re-scored.
+            for m in range(1, m_n):
+                if (hw[t, m] + 0.5) * _WORD < p_chaos:
+                    c0[m] = _logistic1(c0[m])
+                    c1[m] = _logistic1(c1[m])
+                    c2[m] = _logistic1(c2[m])
+                    y0, y1, y2 = project3(x0[m] + kick * (c0[m] - 0.5),
+                                          x1[m] + kick * (c1[m] - 0.5),
+                                          x2[m] + kick * (c2[m] - 0.5), vmax)
+                    x0[m], x1[m], x2[m] = y0, y1, y2
+                    fy = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+                    if coupled:
+                        pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos,
+                                          sc)
+                        fy += sc[3] * pa
+                        fy += sc[4] * po
+                    f[m] = fy
+            # Steps 9-17: growth vector, random neighbour, follow or chaotic jump.
+            b0, b1, b2 = x0[0], x1[0], x2[0]
+            # The best's child is an exact copy (its growth vector is 0): no draw needed.
+            x0[m_n], x1[m_n], x2[m_n], f[m_n] = b0, b1, b2, f[0]
+            for m in range(1, m_n):
+                ch = m_n + m
+                if x0[m] == b0 and x1[m] == b1 and x2[m] == b2:
+                    # A copy of the best (they multiply: the best's child is one, and a tie
+                    # keeps both): its growth vector is +-0 whatever the draws, so the
+                    # child is the projection of I_m itself, with I_m's cost unless the
+                    # projection moved it. Same bits as the full step, much cheaper.
+                    y0, y1, y2 = project3(x0[m], x1[m], x2[m], vmax)
+                    x0[ch], x1[ch], x2[ch] = y0, y1, y2
+                    if y0 == x0[m] and y1 == x1[m] and y2 == x2[m]:
+                        f[ch] = f[m]
+                        continue
+                    fy = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+                    if coupled:
+                        pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
+                        fy += sc[3] * pa
+                        fy += sc[4] * po
+                    f[ch] = fy
+                    continue
+                r = (w[t, i, m, 0] + 0.5) * _WORD
+                # (m + 1 + offset) mod M without an integer division (slow in a loop)
+                nb = m + 1 + int((w[t, i, m, 1] + 0.5) * cm)
+                if nb >= m_n:
+                    nb -= m_n
+                z0 = _inverse_normal1((w[t, i, m, 2] + 0.5) * _WORD)
+                z1 = _inverse_normal1((w[t, i, m, 3] + 0.5) * _WORD)
+                z2 = _inverse_normal1((w[t, i, m, 4] + 0.5) * _WORD)
+                d0 = (r * z0) * (x0[m] - b0)
+                d1 = (r * z1) * (x1[m] - b1)
+                d2 = (r * z2) * (x2[m] - b2)
+                if f[nb] < f[m]:
+                    s0 = ((x0[nb] - x0[m]) * (1.0 + 0.5 * c0[m])) * d0
+                    s1 = ((x1[nb] - x1[m]) * (1.0 + 0.5 * c1[m])) * d1
+                    s2 = ((x2[nb] - x2[m]) * (1.0 + 0.5 * c2[m])) * d2
+                else:
+                    s0 = ((c0[m] - 0.5) * span) * d0
+                    s1 = ((c1[m] - 0.5) * span) * d1
+                    s2 = ((c2[m] - 0.5) * span) * d2
+                y0, y1, y2 = project3(s0 + x0[m], s1 + x1[m], s2 + x2[m], vmax)
+                x0[ch], x1[ch], x2[ch] = y0, y1, y2
+                fy = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+                if coupled:
+                    pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
+                    fy += sc[3] * pa
+                    fy += sc[4] * po
+                f[ch] = fy
+            # Steps 22-25: the best M of parents and children, in the order of a stable
+            # sort of the concatenation. Parents are insertion-sorted (only the kicked
+            # rows moved); a child at least as bad as the worst parent ranks >= M, so only
+            # the others are sorted and merged (parents first on ties).
+            idx[0] = 0
+            for p in range(1, m_n):
+                fp = f[p]
+                q = p - 1
+                while q >= 0 and f[idx[q]] > fp:
+                    idx[q + 1] = idx[q]
+                    q -= 1
+                idx[q + 1] = p
+            fw = f[idx[m_n - 1]]
+            nk = m_n
+            for p in range(m_n, m2):
+                fp = f[p]
+                if fp < fw:
+                    q = nk - 1
+                    while q >= m_n and f[idx[q]] > fp:
+                        idx[q + 1] = idx[q]
+                        q -= 1
+                    idx[q + 1] = p
+                    nk += 1
+            p, q = 0, m_n
+            for m in range(m_n):
+                if q >= nk or f[idx[p]] <= f[idx[q]]:
+                    j = idx[p]
+                    p += 1
+                else:
+                    j = idx[q]
+                    q += 1
+                nf[m], n0[m], n1[m], n2[m] = f[j], x0[j], x1[j], x2[j]
+            x0, n0 = n0, x0  # the merged population becomes the parents (buffer swap)
+            x1, n1 = n1, x1
+            x2, n2 = n2, x2
+            f, nf = nf, f
+            hb[t, i] = f[0]
+        for m in range(m_n):
+            F[m, i] = f[m]
+            X[m, i, 0], X[m, i, 1], X[m, i, 2] = x0[m], x1[m], x2[m]
+            C[m, i, 0], C[m, i, 1], C[m, i, 2] = c0[m], c1[m], c2[m]
+
+
+@jit
+def sort_columns(X, F):
+    """Sort every vehicle's column of X (M, N, 3), F (M, N) by F, stably, in place."""
+    m_n, n = F.shape
+    idx = np.empty(m_n, dtype=np.int64)
+    f = np.empty(m_n)
+    x = np.empty((m_n, 3))
+    for i in range(n):
+        for m in range(m_n):
+            f[m] = F[m, i]
+            x[m, 0], x[m, 1], x[m, 2] = X[m, i, 0], X[m, i, 1], X[m, i, 2]
+        idx[0] = 0
+        for p in range(1, m_n):
+            fp = f[p]
+            q = p - 1
+            while q >= 0 and f[idx[q]] > fp:
+                idx[q + 1] = idx[q]
+                q -= 1
+            idx[q + 1] = p
+        for m in range(m_n):
+            j = idx[m]
+            F[m, i] = f[j]
+            X[m, i, 0], X[m, i, 1], X[m, i, 2] = x[j, 0], x[j, 1], x[j, 2]
+
+
+@jit(parallel=True)
+def ivya_c_parallel(chunks, X, F, C, hw, w, p_chaos, span, vmax, hb,
+                     a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
+    """``ivya_c_range`` over all vehicles, split into chunks run on numba's threads.
+    The vehicles are independent within a round, so the result does not depend on the
+    split."""
+    n = X.shape[1]
+    for j in prange(chunks):
+        ivya_c_range(j * n // chunks, (j + 1) * n // chunks, X, F, C, hw, w, p_chaos, span,
+                      vmax, hb, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc)
+
+
+@jit
+def ivya_c_joint(X, F, C, hw, wu, wz, p_chaos, span, vmax, hist,
+                 a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc):
+    """Joint-mode IVYA-C generations: one individual is a whole profile (N, 3), its
+    fitness Phi. X (M, N, 3), F (M,), C (M, N, 3) updated in place; hw (T, M), wu (T, M, 2),
+    wz (T, M, N, 3) words; hist (T,) the best Phi after each generation. Operation for
+    operation ``IvyaC._generation`` with G = 1."""
+    t_n, m_n = hw.shape
+    n = X.shape[1]
+    m2 = 2 * m_n
+    pool = np.empty((m2, n, 3))  # parents, then children
+    nxt = np.empty((m2, n, 3))
+    f = np.empty(m2)
+    nf = np.empty(m2)
+    idx = np.empty(m2, dtype=np.int64)
+    kick = 0.1 * span
+    cm = (m_n - 1) * _WORD
+    pool[:m_n] = X
+    f[:m_n] = F
+    for t in range(t_n):
+        # Step 8: chaotic perturbation of rank slot m (not the best), every coordinate.
+        for m in range(1, m_n):
+            if (hw[t, m] + 0.5) * _WORD < p_chaos:
+                for i in range(n):
+                    c0 = _logistic1(C[m, i, 0])
+                    c1 = _logistic1(C[m, i, 1])
+                    c2 = _logistic1(C[m, i, 2])
+                    C[m, i, 0], C[m, i, 1], C[m, i, 2] = c0, c1, c2
+                    pool[m, i, 0], pool[m, i, 1], pool[m, i, 2] = project3(
+                        pool[m, i, 0] + kick * (c0 - 0.5), pool[m, i, 1] + kick * (c1 - 0.5),
+                        pool[m, i, 2] + kick * (c2 - 0.5), vmax)
+                f[m] = potential_row(pool, m, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc)
+        # Steps 9-17 for every individual.
+        for m in range(m_n):
+            ch = m_n + m
+            copy = True
+            for i in range(n):
+                if not (pool[m, i, 0] == pool[0, i, 0] and pool[m, i, 1] == pool[0, i, 1]
+                        and pool[m, i, 2] == pool[0, i, 2]):
+                    copy = False
+                    break
+            same = True
+            if copy:  # growth vector +-0: the child is the projection of I_m itself
+                for i in range(n):
+                    y0, y1, y2 = project3(pool[m, i, 0], pool[m, i, 1], pool[m, i, 2], vmax)
+                    if not (y0 == pool[m, i, 0] and y1 == pool[m, i, 1]
+                            and y2 == pool[m, i, 2]):
+                        same = False
+                    pool[ch, i, 0], pool[ch, i, 1], pool[ch, i, 2] = y0, y1, y2
+            else:
+                r = (wu[t, m, 0] + 0.5) * _WORD
+                nb = m + 1 + int((wu[t, m, 1] + 0.5) * cm)
+                if nb >= m_n:
+                    nb -= m_n
+                better = f[nb] < f[m]
+                for i in range(n):
+                    ys0 = 0.0
+                    ys1 = 0.0
+                    ys2 = 0.0
+                    for d in range(3):
+                        z = _inverse_normal1((wz[t, m, i, d] + 0.5) * _WORD)
+                        dgv = (r * z) * (pool[m, i, d] - pool[0, i, d])
+                        cd = C[m, i, d]
+                        if better:
+                            s = ((pool[nb, i, d] - pool[m, i, d]) * (1.0 + 0.5 * cd)) * dgv
+                        else:
+                            s = ((cd - 0.5) * span) * dgv
+                        if d == 0:
+                            ys0 = s + pool[m, i, 0]
+                        elif d == 1:
+                            ys1 = s + pool[m, i, 1]
+                        else:
+                            ys2 = s + pool[m, i, 2]
+                    pool[ch, i, 0], pool[ch, i, 1], pool[ch, i, 2] = project3(ys0, ys1, ys2,
+                                                                              vmax)
+                same = False
+            if copy and same:
+                f[ch] = f[m]
+            else:
+                f[ch] = potential_row(pool, ch, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos,
+                                      sc)
+        # Steps 22-25: stable selection of the best M of the 2M (parents first on ties).
+        for p in range(m2):
+            fp = f[p]
+            q = p - 1
+            while q >= 0 and f[idx[q]] > fp:
+                idx[q + 1] = idx[q]
+                q -= 1
+            idx[q + 1] = p
+        for m in range(m_n):
+            j = idx[m]
+            nf[m] = f[j]
+            nxt[m] = pool[j]
+        pool, nxt = nxt, pool
+        f, nf = nf, f
+        hist[t] = f[0]
+    X[:] = pool[:m_n]
+    F[:] = f[:m_n]
+
