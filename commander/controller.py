@@ -47,10 +47,10 @@ class ControllerParams:
     0.15 m vehicles is at 0.3 m)."""
     geofence: Geofence | None = None
     """Box (lo, hi) [m, NED] the vehicles must stay in; None = no fence."""
-    horizon: float | None = None
+    horizon: float | None = 0.3
     """Prediction horizon [s] of the geofence and the separation filter; None = ``dt``. The
-    vehicles follow a command with a lag (PX4's velocity loop, ~0.25 s), so a horizon of
-    ``dt`` + that lag keeps the margin at higher closing speeds."""
+    vehicles follow a command with a lag (PX4's velocity loop, ~0.25 s), so the default is
+    one tick + that lag: with ``dt`` alone two vehicles flown head-on at 0.5 m/s touch."""
     filter_iterations: int = 5
     """Passes of the separation filter (it stops early once no pair needs a fix); fixing one
     pair can make another one close."""

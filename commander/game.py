@@ -85,12 +85,15 @@ class GameParams:
     response closes the slot error with a gain of 1.48 /s."""
     eta3: float = 2.0
     """Inter-vehicle separation weight [1/m^2] (not scaled by N: each pair matters alone)."""
-    eta4: float = 5.0
-    """Obstacle clearance weight [1/m^2]; above eta3 because a surface does not move aside."""
+    eta4: float = 50.0
+    """Obstacle clearance weight [1/m^2]; well above eta3 because a surface does not move
+    aside, and strong enough that the slot term (summed over the swarm) cannot press a
+    vehicle whose slot lies inside an obstacle into it (measured on the paper mission:
+    eta4 = 5 lets the centre column touch the first pillar)."""
     d_sep: float = 0.6
     """Separation distance [m]: phi(d) = max(0, d_sep - d)^2. Two vehicle radii (0.15 m) plus
     0.3 m margin; neighbours 1 m apart in the paper's formation do not feel each other."""
-    d_obs: float = 0.5
+    d_obs: float = 0.6
     """Obstacle clearance margin [m]: phi_o(d) = max(0, d_obs - d)^2, d = signed distance
     from the vehicle centre to the surface."""
     v_max: float = 1.0

@@ -404,8 +404,9 @@ class Controller(_Model):
     """Minimum sideways push head-on, as a fraction of the removed push."""
     feedforward: bool = True
     """Feed each slot's velocity forward into the avoidance field's attraction."""
-    horizon: Pos | None = None
-    """Prediction horizon of the geofence and separation filter [s] (default: 1 / rate)."""
+    horizon: Pos | None = 0.3
+    """Prediction horizon of the geofence and separation filter [s] (one tick plus the
+    vehicles' velocity lag); null = one control period."""
     filter_iterations: PosInt | None = None
     """Passes of the separation filter (default: the controller's)."""
     eta1: NonNeg = 1.0
@@ -414,11 +415,11 @@ class Controller(_Model):
     """Game weight: distance to own slot."""
     eta3: NonNeg = 2.0
     """Game weight: separation from other vehicles."""
-    eta4: NonNeg = 5.0
+    eta4: NonNeg = 50.0
     """Game weight: obstacle clearance."""
     d_sep: Pos = 0.6
     """Separation distance of the game [m]."""
-    d_obs: Pos = 0.5
+    d_obs: Pos = 0.6
     """Obstacle clearance margin of the game [m]."""
     spread: NonNeg = 0.0
     """Weight of Var_i(J_i) in the fitness."""

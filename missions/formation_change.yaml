@@ -23,12 +23,6 @@ solver:
   iterations: 100
 controller:
   rate: 20.0
-  # As in paper_20.yaml: a stronger obstacle term of the game than the library default
-  # (which lets the slot term press a vehicle into an obstacle on its path) and a
-  # separation filter that looks one tick plus the vehicles' velocity lag ahead.
-  eta4: 50.0
-  d_obs: 0.6
-  horizon: 0.3
 safety:
   geofence: {north: [-5.0, 11.0], east: [-5.0, 11.0], alt: [0.0, 4.0]}
 simulation:

@@ -19,12 +19,11 @@
 #   between the outer columns at 10 m, so the grid has to split into three streams and then
 #   split again before it closes up.
 # - controller gains: the project defaults (commander.game / avoidance / controller) at a
-#   20 Hz control rate, except the game's obstacle term: eta4 = 50 (default 5) and
-#   d_obs = 0.6 m (default 0.5). With the defaults the centre column, whose slots pass
-#   straight through the first pillar, is pressed into it (the slot term of 20 vehicles
-#   outweighs the clearance term); with these it keeps >= 0.2 m of clearance. The
-#   separation filter looks 0.3 s ahead (one tick plus PX4's ~0.25 s velocity lag)
-#   instead of one tick.
+#   20 Hz control rate. Two of those defaults were set on this mission and kept for all:
+#   the game's obstacle term eta4 = 50 with d_obs = 0.6 m (with eta4 = 5 the centre column,
+#   whose slots pass straight through the first pillar, is pressed into it: the slot term
+#   of 20 vehicles outweighs the clearance term), and a separation filter that looks 0.3 s
+#   ahead (one tick plus PX4's ~0.25 s velocity lag) instead of one tick.
 # - recovery tolerance 0.15 m instead of 0.1 m (see metrics below).
 # - the delay is modelled as 20 ms one way on telemetry and on setpoints.
 # - downwash on (vehicles at one altitude do not feel it; it matters when they stack).
@@ -67,9 +66,6 @@ solver:
   warm_start: false
 controller:
   rate: 20.0
-  eta4: 50.0
-  d_obs: 0.6
-  horizon: 0.3          # separation filter look-ahead: one tick + the vehicles' velocity lag
 safety:
   geofence: {north: [-4.0, 22.0], east: [-5.0, 5.0], alt: [0.0, 3.5]}
   min_separation: 0.5

@@ -21,9 +21,6 @@ solver:
   iterations: 30
 controller:
   rate: 20.0
-  eta4: 50.0
-  d_obs: 0.6
-  horizon: 0.3
 safety:
   geofence: {north: [-3.0, 9.0], east: [-4.0, 5.0], alt: [0.0, 3.0]}
 simulation:
