@@ -33,8 +33,9 @@ from commander.swarm import RunOptions, SwarmRun, free_port_base
 
 
 def grid_mission(n: int, seconds: float, solver: str) -> dict:
-    cols = math.ceil(math.sqrt(n))
-    rows = math.ceil(n / cols)
+    # The grid must hold exactly n slots: the divisor of n nearest to its square root.
+    cols = min((c for c in range(1, n + 1) if n % c == 0), key=lambda c: abs(c - math.sqrt(n)))
+    rows = n // cols
     speed = 0.5
     return {
         "name": f"scale_{n}",
@@ -75,7 +76,7 @@ async def one(n: int, seconds: float, solver: str, out: Path) -> dict:
     rate = timing.get("setpoint_rate_hz") or {"min": 0.0, "median": 0.0}
     received = sum(v["setpoints"] for v in emu["vehicles"])
     return {
-        "vehicles": n, "solver": solver, "outcome": result.outcome,
+        "vehicles": n, "solver": solver, "outcome": result.outcome, "reason": result.reason,
         "setpoint_hz_min": rate["min"], "setpoint_hz_median": rate["median"],
         "jitter_ms_p50": timing["tick_jitter_ms_p50"],
         "jitter_ms_p99": timing["tick_jitter_ms_p99"], "overruns": timing["overruns"],
@@ -91,20 +92,25 @@ async def main() -> None:
     ap.add_argument("--solver", default="apf")
     ap.add_argument("--seconds", type=float, default=20.0, help="mission-loop length [s]")
     ap.add_argument("--json", metavar="FILE")
+    ap.add_argument("--keep", metavar="DIR", help="keep the run directories here")
     args = ap.parse_args()
     rows = []
     print(f"{'vehicles':>8} {'solver':>9} {'sp Hz min':>9} {'sp Hz med':>9} "
           f"{'jit p50 ms':>10} {'jit p99 ms':>10} {'overruns':>8} {'cmdr CPU %':>10} "
           f"{'emu CPU %':>9} {'outcome':>9}")
     with tempfile.TemporaryDirectory() as tmp:
+        out = Path(args.keep) if args.keep else Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
         for n in args.sizes:
-            r = await one(n, args.seconds, args.solver, Path(tmp))
+            r = await one(n, args.seconds, args.solver, out)
             rows.append(r)
             print(f"{n:>8} {r['solver']:>9} {r['setpoint_hz_min']:>9.1f} "
                   f"{r['setpoint_hz_median']:>9.1f} {r['jitter_ms_p50']:>10.2f} "
                   f"{r['jitter_ms_p99']:>10.2f} {r['overruns']:>8} "
                   f"{100 * r['commander_cpu']:>10.1f} {100 * r['emulator_cpu']:>9.1f} "
                   f"{r['outcome']:>9}", flush=True)
+            if r["outcome"] != "completed":
+                print(f"         ({r['reason']})", flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 

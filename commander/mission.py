@@ -518,8 +518,8 @@ class Simulation(_Model):
 
 class Recording(_Model):
     output_dir: str = "runs"
-    telemetry_rate: Pos = 10.0
-    """Rows per second of the telemetry CSV [Hz]."""
+    telemetry_rate: Pos | None = None
+    """Rows per vehicle and second of the telemetry CSV [Hz]; null: one per control tick."""
     tlog: bool = True
     plots: bool = True
     nash_gap_every: Annotated[int, Field(ge=0)] = 1

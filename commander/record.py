@@ -69,7 +69,10 @@ class TickRecord:
 class Recorder:
     """Writes one run directory."""
 
-    def __init__(self, out_dir: Path, sysids: list[int], mission_yaml: str):
+    def __init__(self, out_dir: Path, sysids: list[int], mission_yaml: str,
+                 telemetry_rate: float | None = None):
+        """``telemetry_rate`` [Hz]: rows of telemetry.csv per vehicle and second (None: every
+        tick); every tick is kept in memory for the metrics either way."""
         self.dir = Path(out_dir)
         self.dir.mkdir(parents=True, exist_ok=False)
         self.sysids = list(sysids)
@@ -81,7 +84,9 @@ class Recorder:
         self._tlog = open(self.dir / "flight.tlog", "wb")
         self._tlog_buf = io.BytesIO()
         self.ticks: list[TickRecord] = []
-        self._unwritten = 0
+        self._pending: list[TickRecord] = []
+        self._row_period = 1.0 / telemetry_rate if telemetry_rate else 0.0
+        self._last_row_t = -math.inf
         self.closed = False
         self.t0_wall = time.time()
 
@@ -100,16 +105,21 @@ class Recorder:
 
     def tick(self, rec: TickRecord) -> None:
         self.ticks.append(rec)
-        self._unwritten += 1
+        if rec.t - self._last_row_t >= self._row_period - 1e-9 or rec.phase != "mission":
+            self._pending.append(rec)
+            self._last_row_t = rec.t
 
     def flush(self) -> None:
-        """Write buffered ticks and tlog frames (call outside the control tick)."""
+        """Write the buffered rows and tlog frames. Cheap when called every tick: rows come
+        at ``telemetry_rate``, so the cost is spread instead of arriving in bursts that
+        would delay a control tick."""
         if self.closed:
             return
-        for rec in self.ticks[len(self.ticks) - self._unwritten:]:
-            self._write_tick(rec)
-        self._unwritten = 0
-        self._csv_file.flush()
+        if self._pending:
+            for rec in self._pending:
+                self._write_tick(rec)
+            self._pending = []
+            self._csv_file.flush()
         data = self._tlog_buf.getvalue()
         if data:
             self._tlog.write(data)

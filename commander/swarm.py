@@ -56,6 +56,7 @@ from .record import Recorder, TickRecord, run_dir_name
 from .tick import FormationControl
 
 LPN_ID = 32  # LOCAL_POSITION_NED
+ARRIVAL_FILTER_TAU = 0.5  # [s] time constant of the error filter of the arrival test
 HOME_ID = 242
 ORIGIN_ID = 49
 
@@ -253,7 +254,7 @@ class SwarmRun:
         m = self.mission
         base = free_port_base(self.n)
         ref = self._reference()
-        rate = max(m.controller.rate * 2.0, 20.0)
+        rate = self._position_rate()
         rates = {"LOCAL_POSITION_NED": rate}
         from sitl.autopilot import DEFAULT_RATES
 
@@ -271,6 +272,11 @@ class SwarmRun:
                    f"127.0.0.1:{base}..{base + self.n - 1}", base_port=base)
         return [f"udpin://127.0.0.1:{base}+{self.n}"]
 
+    def _position_rate(self) -> float:
+        """LOCAL_POSITION_NED rate asked of every vehicle: one sample per control tick (a
+        faster stream costs the ground station decoding time and buys nothing)."""
+        return max(self.mission.controller.rate, 20.0)
+
     def _altitude(self) -> float:
         """Formation altitude above the takeoff points [m]."""
         wp = self.mission.leader.waypoints_ned()
@@ -280,7 +286,8 @@ class SwarmRun:
         loop = asyncio.get_running_loop()
         self._t0_wall = loop.time()
         out = Path(self.opt.out_dir) / run_dir_name(self.mission.name)
-        self.recorder = Recorder(out, self.sysids, self.mission.to_yaml())
+        self.recorder = Recorder(out, self.sysids, self.mission.to_yaml(),
+                                 telemetry_rate=self.mission.recording.telemetry_rate)
         self.event("start", f"mission {self.mission.name}: {self.n} vehicles, solver "
                    f"{self.method}, run directory {out}", run_dir=str(out))
         conns = self.opt.connect or await self._start_emulator()
@@ -317,7 +324,7 @@ class SwarmRun:
         for lk in self.links():
             if lk.telemetry.home_local is None:
                 lk.request_message(HOME_ID, now)
-            lk.set_message_interval(LPN_ID, max(self.mission.controller.rate * 2.0, 20.0), now)
+            lk.set_message_interval(LPN_ID, self._position_rate(), now)
         self.transport.flush()
         ok = await self._wait(lambda: all(lk.telemetry.frame_origin() is not None
                                           and math.isfinite(lk.telemetry.t_position)
@@ -489,9 +496,9 @@ class SwarmRun:
         self.mission_t0 = self.now()
         self._sp0 = np.array([lk.counters.setpoints for lk in self.links()])
         arrived_since: float | None = None
+        err_f: np.ndarray | None = None  # (N,) low-passed slot error [m]
         links = self.links()
         k = 0
-        last_flush = loop.time()
         self.event("mission", f"mission loop at {m.controller.rate:g} Hz, arrival due at "
                    f"t = {m.arrival_time:.1f} s")
         while True:
@@ -530,15 +537,18 @@ class SwarmRun:
             self._interventions = control.controller.interventions
             self._t_last_tick = self.now()
             err = np.linalg.norm(pos - control.slots(t), axis=1)
+            # Arrival is judged on a low-passed error: the reported positions carry the
+            # positioning noise, and with many vehicles one of them is always momentarily
+            # off by a noise spike (4 sigma x 100 vehicles x 50 Hz = several per second).
+            err_f = err.copy() if err_f is None else err_f + (dt / ARRIVAL_FILTER_TAU) * (
+                np.nan_to_num(err) - err_f)
             self.display.status(time.monotonic(), phase="mission", t=t,
                                 healthy=int(active.sum()), n=self.n,
                                 err=float(np.mean(err[active])) if active.any() else math.nan,
                                 ms=out.solver_ms, overruns=self.overruns)
-            if loop.time() - last_flush > 1.0:
-                self.recorder.flush()
-                last_flush = loop.time()
+            self.recorder.flush()
             if t >= m.arrival_time and active.any():
-                if np.all(err[active] <= m.simulation.arrival_tolerance):
+                if np.all(err_f[active] <= m.simulation.arrival_tolerance):
                     arrived_since = t if arrived_since is None else arrived_since
                     if t - arrived_since >= m.simulation.arrival_hold:
                         self.event("arrived", "all vehicles on their final slots")
