@@ -46,6 +46,7 @@ from sitl.faults import VehicleFaults
 from sitl.fleet import DEFAULT_HOME, Fleet, FleetConfig
 
 from . import plot
+from .game import FormationGame
 from .link import urls
 from .link.frames import Geo, ned_to_geo, origin_offset
 from .link.protocol import CommandError, Station, VehicleLink
@@ -53,6 +54,7 @@ from .link.transport import Transport, mav_factory
 from .metrics import RunRecord, compute_metrics
 from .mission import Mission
 from .record import Recorder, TickRecord, run_dir_name
+from .solvers import solve
 from .tick import FormationControl
 
 LPN_ID = 32  # LOCAL_POSITION_NED
@@ -205,6 +207,8 @@ class SwarmRun:
         """Vehicles sent out of the formation (geofence, battery, link return)."""
         self.out_reason: dict[int, str] = {}
         self.overruns = 0
+        self._listening_since = -math.inf
+        """Commander time the loop last resumed after stalling (see _failsafes)."""
         self.jitter_ms: list[float] = []
         self.mission_t0 = 0.0
 
@@ -272,6 +276,19 @@ class SwarmRun:
                    f"127.0.0.1:{base}..{base + self.n - 1}", base_port=base)
         return [f"udpin://127.0.0.1:{base}+{self.n}"]
 
+    def _warm_up(self) -> None:
+        """Solve one small game before any vehicle is connected: the first solve of a
+        process loads the compiled solver (a fraction of a second), which must not happen
+        inside the first control tick."""
+        m = self.mission
+        k = min(self.n, 2)
+        pos = m.initial_positions()[:k]
+        control = FormationControl(m, self.method, np.random.default_rng(0))
+        game = FormationGame(pos, np.zeros((k, 3)), pos, m.obstacle_set(),
+                             dt=control.dt, params=control.game_params)
+        solve(game, self.method, np.random.default_rng(0), **control.options)
+        game.nash_gap(np.zeros((k, 3)))
+
     def _position_rate(self) -> float:
         """LOCAL_POSITION_NED rate asked of every vehicle: one sample per control tick (a
         faster stream costs the ground station decoding time and buys nothing)."""
@@ -290,6 +307,7 @@ class SwarmRun:
                                  telemetry_rate=self.mission.recording.telemetry_rate)
         self.event("start", f"mission {self.mission.name}: {self.n} vehicles, solver "
                    f"{self.method}, run directory {out}", run_dir=str(out))
+        self._warm_up()
         conns = self.opt.connect or await self._start_emulator()
         endpoints = urls.parse_all(conns)
         self.station = Station(mav_factory())
@@ -458,7 +476,11 @@ class SwarmRun:
     def _failsafes(self, now: float, pos: np.ndarray) -> None:
         s = self.mission.safety
         links = self.links()
-        stale = np.array([now - lk.telemetry.t_position > s.stale_timeout for lk in links])
+        # Silence counts only from when this process was last able to listen: after the
+        # loop itself stalled (a slow tick, a busy machine), datagrams wait unread in the
+        # sockets, and declaring the vehicles lost then would be our fault, not theirs.
+        heard = np.array([lk.telemetry.t_position for lk in links])
+        stale = now - np.maximum(heard, self._listening_since) > s.stale_timeout
         for i in np.flatnonzero(stale & ~self.lost & ~self.held):
             self.lost[i] = True
             links[i].stop_stream()
@@ -512,6 +534,7 @@ class SwarmRun:
             if lateness > dt / self.opt.speed:
                 # A whole period late: skip the missed ticks, and let the receive path run.
                 self.overruns += 1
+                self._listening_since = self.now()
                 k = int(((loop.time() - self._t0_wall) * self.opt.speed - self.mission_t0)
                         / dt) + 1
                 await asyncio.sleep(0)

@@ -249,9 +249,9 @@ class Fleet:
         while True:
             target_wall = self._t0 + (self.sim_time + dt) / cfg.speed
             delay = target_wall - self._clock_now()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            elif delay < -0.25:
+            # Always yield, also when catching up: datagrams must keep flowing both ways.
+            await asyncio.sleep(max(0.0, delay))
+            if delay < -0.25:
                 # Far behind (machine busy): re-anchor rather than burst to catch up.
                 self.overruns += 1
                 self._t0 -= delay
