@@ -3,6 +3,7 @@
     swarm run MISSION.yaml [--connect URL ...] [--speed K] [--solver NAME] [--out DIR]
     swarm check MISSION.yaml
     swarm plot RUN_DIR
+    swarm bench table2|table3|convergence|solver [options]
     swarm sitl [fleet options]
 
 Exit codes: 0 mission completed (or check passed), 1 mission failed or aborted,
@@ -149,6 +150,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    from . import bench
+
+    return bench.main(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swarm", description="IVYA-Nash swarm commander for PX4.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -188,6 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw the figures of a run directory")
     pl.add_argument("run_dir")
     pl.set_defaults(func=cmd_plot)
+
+    b = sub.add_parser("bench", help="reproduce the paper's tables and figures in simulation")
+    from . import bench
+
+    bench.add_arguments(b)
+    b.set_defaults(func=cmd_bench)
 
     s = sub.add_parser("sitl", help="run the bundled emulated PX4 fleet",
                        description="Emulated PX4 multicopter fleet over MAVLink/UDP.")
