@@ -32,6 +32,14 @@ def _draw_obstacles_top(ax, obstacles: ObstacleSet) -> None:
                                    **style))
 
 
+def _save(fig, ax, path: Path, title: str) -> Path:
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def separation_over_time(pos: np.ndarray, active: np.ndarray) -> np.ndarray:
     """Minimum distance between active vehicles at each sample, (T,) (inf if < 2)."""
     out = np.full(pos.shape[0], np.inf)
@@ -62,11 +70,7 @@ def trajectories(path: Path, t, pos, slots, active, obstacles: ObstacleSet,
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    ax.set_title(title or "Trajectories (top view)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title or "Trajectories (top view)")
 
 
 def trajectories_3d(path: Path, t, pos, active, obstacles: ObstacleSet, title: str = "") -> Path:
@@ -97,11 +101,7 @@ def trajectories_3d(path: Path, t, pos, active, obstacles: ObstacleSet, title: s
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.set_zlabel("height [m]")
-    ax.set_title(title or "Trajectories (3-D)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title or "Trajectories (3-D)")
 
 
 def formation_error(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]],
@@ -116,11 +116,7 @@ def formation_error(path: Path, series: dict[str, tuple[np.ndarray, np.ndarray]]
     ax.grid(alpha=0.3, which="both")
     if len(series) > 1:
         ax.legend(fontsize=8)
-    ax.set_title(title or "Formation error")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title or "Formation error")
 
 
 def separation(path: Path, t, sep, radius: float, title: str = "") -> Path:
@@ -132,11 +128,7 @@ def separation(path: Path, t, sep, radius: float, title: str = "") -> Path:
     ax.set_ylabel("distance [m]")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    ax.set_title(title or "Minimum separation between vehicles")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title or "Minimum separation between vehicles")
 
 
 def solver_time(path: Path, t, ms, title: str = "") -> Path:
@@ -149,11 +141,7 @@ def solver_time(path: Path, t, ms, title: str = "") -> Path:
     ax.set_xlabel("time [s]")
     ax.set_ylabel("solver time per tick [ms]")
     ax.grid(alpha=0.3)
-    ax.set_title(title or "Solver time per control tick")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, ax, path, title or "Solver time per control tick")
 
 
 def run_figures(out_dir: Path, t, pos, slots, active, obstacles: ObstacleSet, solver_ms,
