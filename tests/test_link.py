@@ -261,3 +261,29 @@ def test_mode_names_cover_px4_modes():
 
     assert PX4_MODES[(6, 0)] == "OFFBOARD" and MODE_IDS["LAND"] == (4, 6)
     assert math.isnan(Station(mav_factory()).link(1).telemetry.battery_remaining)
+
+
+async def test_one_shared_connection_is_demultiplexed_by_system_id(udp_ports):
+    base = udp_ports(1)
+    speed = 4.0
+    fleet = Fleet(FleetConfig(count=3, base_port=base, bind_base_port=0, shared_port=True,
+                              speed=speed))
+    await fleet.start()
+    loop = asyncio.get_running_loop()
+    t0 = loop.time()
+    station = Station(mav_factory())
+    tr = Transport(urls.parse(f"udpin:127.0.0.1:{base}"), station,
+                   clock=lambda: (loop.time() - t0) * speed, speed=speed)
+    await tr.open()
+    try:
+        assert await tr.wait_for(lambda: len(station.links) == 3, timeout=5.0)
+        assert len({id(tr.routes[s][0]) for s in (1, 2, 3)}) == 1  # one connection for all
+        res = await tr.run_all([station.links[2].arm(tr.clock())])
+        assert res == {2: None}
+        assert await tr.wait_for(lambda: station.links[2].telemetry.armed, timeout=3.0)
+        # Only the addressed vehicle acted.
+        assert fleet.autopilots[1].armed
+        assert not fleet.autopilots[0].armed and not fleet.autopilots[2].armed
+    finally:
+        tr.close()
+        await fleet.stop()

@@ -216,3 +216,27 @@ def test_unreachable_vehicles_fail_within_the_connect_timeout(tmp_path, udp_port
     assert out.returncode == 1
     assert "no heartbeat from system id(s) [1, 2, 3]" in out.stdout
     assert time.monotonic() - t0 < 20
+
+
+def test_a_stall_of_the_commander_itself_does_not_lose_the_vehicles(tmp_path, monkeypatch):
+    """The first mission tick blocks the event loop for about a stale timeout of commander
+    time (as a cold solver once did): the in-process emulator falls behind and the
+    datagrams wait unread, and the vehicles must not be declared lost for it. (Before the
+    fix, all three were dropped and the mission aborted.)"""
+    from commander import tick
+
+    real_step = tick.FormationControl.step
+    stalled = []
+
+    def slow_first_step(self, t, positions, active):
+        if not stalled:
+            stalled.append(t)
+            time.sleep(0.24)  # ~1 s of commander time at SPEED 4, as a cold solver once did
+        return real_step(self, t, positions, active)
+
+    monkeypatch.setattr(tick.FormationControl, "step", slow_first_step)
+    _, res = fly(tmp_path)
+    assert stalled
+    assert res.outcome == "completed", res.reason
+    assert not any(v["lost"] for v in res.summary["vehicles"])
+    assert res.summary["timing"]["overruns"] >= 1
