@@ -23,11 +23,13 @@ import json
 import math
 import struct
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from .link.protocol import mode_name
 
 TELEMETRY_COLUMNS = [
     "t", "phase", "sysid", "active", "mode", "armed",
@@ -62,7 +64,8 @@ class TickRecord:
     nash_gap: float
     fitness: float
     interventions: int
-    modes: list[str] = field(default_factory=list)
+    custom_mode: np.ndarray | None = None
+    """PX4 custom_mode of every vehicle, (N,); turned into names only when written."""
     armed: np.ndarray | None = None
 
 
@@ -132,7 +135,8 @@ class Recorder:
         num = np.concatenate([r.pos, r.vel, r.cmd, r.slots, true], axis=1)  # (N, 15)
         num = np.round(num, 4).tolist()
         armed = r.armed if r.armed is not None else np.zeros(n, bool)
-        modes = r.modes or [""] * n
+        modes = ([mode_name(int(c)) for c in r.custom_mode] if r.custom_mode is not None
+                 else [""] * n)
         for i, sysid in enumerate(self.sysids):
             self._csv.writerow([
                 f"{r.t:.3f}", r.phase, sysid, int(r.active[i]), modes[i], int(armed[i]),

@@ -49,7 +49,7 @@ from . import plot
 from .game import FormationGame
 from .link import urls
 from .link.frames import Geo, ned_to_geo, origin_offset
-from .link.protocol import CommandError, Station, VehicleLink
+from .link.protocol import CommandError, FleetView, Station, VehicleLink
 from .link.transport import Transport, mav_factory
 from .metrics import RunRecord, compute_metrics
 from .mission import Mission
@@ -194,6 +194,8 @@ class SwarmRun:
         self.fleet: Fleet | None = None
         self.transport: Transport | None = None
         self.station: Station | None = None
+        self.view: FleetView | None = None
+        """The station's telemetry arrays, row i = vehicle i."""
         self.recorder: Recorder | None = None
         self.phase = "setup"
         self._t0_wall = 0.0
@@ -311,7 +313,7 @@ class SwarmRun:
         conns = self.opt.connect or await self._start_emulator()
         endpoints = urls.parse_all(conns)
         self.station = Station(mav_factory())
-        self.station.expected = set(self.sysids)
+        self.view = self.station.expect(self.sysids)
         self.transport = Transport(endpoints, self.station, clock=self.now, speed=self.opt.speed,
                                    tap=self.recorder.tlog_tap if self.mission.recording.tlog
                                    else None)
@@ -376,10 +378,10 @@ class SwarmRun:
 
     def positions(self) -> np.ndarray:
         """Reported positions in the mission frame, (N, 3)."""
-        return np.array([lk.telemetry.position for lk in self.links()]) + self.offsets
+        return self.view.position + self.offsets
 
     def velocities(self) -> np.ndarray:
-        return np.array([lk.telemetry.velocity for lk in self.links()])
+        return self.view.velocity.copy()
 
     async def preflight(self) -> None:
         self.phase = "preflight"
@@ -479,7 +481,7 @@ class SwarmRun:
         # Silence counts only from when this process was last able to listen: after the
         # loop itself stalled (a slow tick, a busy machine), datagrams wait unread in the
         # sockets, and declaring the vehicles lost then would be our fault, not theirs.
-        heard = np.array([lk.telemetry.t_position for lk in links])
+        heard = self.view.t_position
         stale = now - np.maximum(heard, self._listening_since) > s.stale_timeout
         for i in np.flatnonzero(stale & ~self.lost & ~self.held):
             self.lost[i] = True
@@ -496,7 +498,7 @@ class SwarmRun:
             out = np.any((pos < lo) | (pos > hi), axis=1) & ~self.lost & ~self.held
             for i in np.flatnonzero(out):
                 self._out_of_formation(i, "geofence breach", "hold", now)
-        batt = np.array([lk.telemetry.battery_remaining for lk in links])
+        batt = self.view.battery
         low = (batt <= s.low_battery.threshold) & ~self.lost & ~self.held
         for i in np.flatnonzero(low):
             self._out_of_formation(i, f"battery {batt[i]:.0%}", s.low_battery.action, now)
@@ -555,8 +557,8 @@ class SwarmRun:
                 t=t, phase="mission", active=active.copy(), pos=pos, vel=self.velocities(),
                 cmd=out.v_cmd, slots=np.where(active[:, None], control.slots(t), np.nan),
                 true_pos=true, solver_ms=out.solver_ms, nash_gap=out.nash_gap, fitness=out.fun,
-                interventions=out.interventions, modes=[lk.telemetry.mode for lk in links],
-                armed=np.array([lk.telemetry.armed for lk in links])))
+                interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
+                armed=self.view.armed.copy()))
             self._interventions = control.controller.interventions
             self._t_last_tick = self.now()
             err = np.linalg.norm(pos - control.slots(t), axis=1)

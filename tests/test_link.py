@@ -287,3 +287,19 @@ async def test_one_shared_connection_is_demultiplexed_by_system_id(udp_ports):
     finally:
         tr.close()
         await fleet.stop()
+
+
+def test_fleet_view_holds_the_expected_vehicles_telemetry_as_arrays():
+    p = Pair(n=3)
+    view = p.station.expect([1, 2, 3])
+    p.run(1.1)
+    for sysid, lk in p.station.links.items():
+        row = view.index[sysid]
+        np.testing.assert_array_equal(view.position[row], lk.telemetry.position)
+        assert view.t_position[row] == lk.telemetry.t_position
+        assert view.battery[row] == lk.telemetry.battery_remaining
+    lk = p.station.links[2]
+    lk.arm(p.now)
+    p.exchange()
+    assert p.run(2.0, until=lambda: bool(view.armed[1]))
+    assert not view.armed[0] and not view.armed[2]

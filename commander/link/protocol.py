@@ -34,6 +34,14 @@ PX4_MODES: dict[tuple[int, int], str] = {
 }
 MODE_IDS: dict[str, tuple[int, int]] = {v: k for k, v in PX4_MODES.items()}
 
+
+
+def mode_name(custom_mode: int) -> str:
+    """PX4 ``custom_mode`` -> mode name (``HOLD``, ``OFFBOARD``, ...)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    return PX4_MODES.get((main, sub if main == 4 else 0), f"UNKNOWN({main},{sub})")
+
+
 VELOCITY_MASK = 0b110111000111
 """SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only (ignore position, accel, yaw,
 yaw rate): the vehicle keeps its heading."""
@@ -176,8 +184,33 @@ class LinkCounters:
     setpoints: int = 0
 
 
+class FleetView:
+    """The fleet's telemetry as arrays, row i = the i-th expected system id.
+
+    The links write their vehicle's row as messages arrive, so a control tick reads the
+    whole fleet with array operations instead of visiting every vehicle.
+    """
+
+    def __init__(self, sysids: list[int]):
+        n = len(sysids)
+        self.sysids = list(sysids)
+        self.index = {s: i for i, s in enumerate(sysids)}
+        self.position = np.full((n, 3), np.nan)
+        """Local NED position [m] in each vehicle's own frame, (N, 3)."""
+        self.velocity = np.full((n, 3), np.nan)
+        self.t_position = np.full(n, -np.inf)
+        """Receive time of the last LOCAL_POSITION_NED [s], (N,)."""
+        self.armed = np.zeros(n, dtype=bool)
+        self.custom_mode = np.zeros(n, dtype=np.int64)
+        self.battery = np.full(n, np.nan)
+        """Remaining charge [0..1], (N,)."""
+
+
 class VehicleLink:
     """Ground-side state machine of one vehicle."""
+
+    view: tuple[FleetView, int] | None = None
+    """(fleet view, row) this link also writes its telemetry into, if any."""
 
     def __init__(self, sysid: int, mav: mavlink.MAVLink, *, compid: int = 1,
                  command_timeout: float = 0.5, command_retries: int = 4,
@@ -222,17 +255,25 @@ class VehicleLink:
         t = self.telemetry
         t.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
         t.custom_mode = msg.custom_mode
-        main, sub = (msg.custom_mode >> 16) & 0xFF, (msg.custom_mode >> 24) & 0xFF
-        t.mode = PX4_MODES.get((main, sub if main == 4 else 0), f"UNKNOWN({main},{sub})")
+        t.mode = mode_name(msg.custom_mode)
         t.system_status = msg.system_status
         t.autopilot = msg.autopilot
         t.t_heartbeat = now
+        if self.view is not None:
+            v, i = self.view
+            v.armed[i] = t.armed
+            v.custom_mode[i] = msg.custom_mode
 
     def _on_local_position(self, msg, now: float) -> None:
         t = self.telemetry
         t.position = np.array([msg.x, msg.y, msg.z])
         t.velocity = np.array([msg.vx, msg.vy, msg.vz])
         t.t_position = now
+        if self.view is not None:
+            v, i = self.view
+            v.position[i] = t.position
+            v.velocity[i] = t.velocity
+            v.t_position[i] = now
 
     def _on_attitude(self, msg, now: float) -> None:
         self.telemetry.attitude = (msg.roll, msg.pitch, msg.yaw)
@@ -248,6 +289,8 @@ class VehicleLink:
             else math.nan
         t.voltage = msg.voltage_battery / 1000.0 if msg.voltage_battery != 0xFFFF else math.nan
         t.t_battery = now
+        if self.view is not None:
+            self.view[0].battery[self.view[1]] = t.battery_remaining
 
     def _on_global_position(self, msg, now: float) -> None:
         self.telemetry.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
@@ -409,12 +452,23 @@ class Station:
         self.unknown_systems: dict[int, int] = {}
         self.expected: set[int] | None = None
         """If set, only these system ids get links; others are counted in unknown_systems."""
+        self.view: FleetView | None = None
 
     def link(self, sysid: int) -> VehicleLink:
         lk = self.links.get(sysid)
         if lk is None:
             lk = self.links[sysid] = VehicleLink(sysid, self._mav, **self._link_options)
+            if self.view is not None and sysid in self.view.index:
+                lk.view = (self.view, self.view.index[sysid])
         return lk
+
+    def expect(self, sysids: list[int]) -> FleetView:
+        """Serve only these system ids (others are counted), with their telemetry as arrays."""
+        self.expected = set(sysids)
+        self.view = FleetView(sysids)
+        for s in sysids:
+            self.link(s).view = (self.view, self.view.index[s])
+        return self.view
 
     def receive(self, msg: mavlink.MAVLink_message, now: float) -> VehicleLink | None:
         sysid = msg.get_srcSystem()
