@@ -160,6 +160,25 @@ class Display:
             self.out.flush()
 
 
+def low_pass(t: np.ndarray, x: np.ndarray, tau: float) -> np.ndarray:
+    """First-order low-pass of samples x (T, ...) taken at times t (T,), along time.
+
+    Reported positions carry the positioning noise (5 cm per axis indoors); unfiltered,
+    the noise alone adds metres of path length per minute and keeps a 0.15 m recovery
+    test from ever holding for 20 vehicles. NaN samples (a lost vehicle) hold the last
+    value.
+    """
+    out = np.array(x, dtype=float, copy=True)
+    if len(t) < 2:
+        return out
+    alpha = 1.0 - np.exp(-np.diff(t) / tau)  # (T-1,) per-step gain at the actual spacing
+    for k in range(1, len(t)):  # over time; each step is one array operation over vehicles
+        prev, cur = out[k - 1], out[k]
+        upd = prev + alpha[k - 1] * (cur - prev)
+        out[k] = np.where(np.isfinite(cur), np.where(np.isfinite(prev), upd, cur), prev)
+    return out
+
+
 def free_port_base(n: int, low: int = 20000, high: int = 32000) -> int:
     """A base of ``n`` consecutive free UDP ports on localhost, for the bundled emulator."""
     rng = np.random.default_rng()
@@ -702,7 +721,13 @@ class SwarmRun:
         arrays = rec.arrays("mission")
         m = self.mission
         use_true = self.fleet is not None
-        pos = arrays["true_pos"] if use_true else arrays["pos"]
+        if use_true:
+            pos = arrays["true_pos"]
+        else:
+            # Filter the deviation from the slot, not the position: a low-pass of a moving
+            # vehicle's position would trail it by speed x tau.
+            slots = arrays["slots"]
+            pos = slots + low_pass(arrays["t"], arrays["pos"] - slots, ARRIVAL_FILTER_TAU)
         metrics: dict[str, Any] = {}
         if len(arrays["t"]):
             record = RunRecord(
@@ -742,7 +767,8 @@ class SwarmRun:
             "solver": self.method,
             "outcome": {"status": outcome, "reason": reason},
             "metrics": metrics,
-            "metrics_source": "emulator true state" if use_true else "reported positions",
+            "metrics_source": "emulator true state" if use_true else
+            f"reported positions (slot error low-passed, {ARRIVAL_FILTER_TAU:g} s)",
             "vehicles": vehicles,
             "link": link,
             "timing": {"control_rate_hz": m.controller.rate, "speed_factor": self.opt.speed,

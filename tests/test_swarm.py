@@ -240,3 +240,26 @@ def test_a_stall_of_the_commander_itself_does_not_lose_the_vehicles(tmp_path, mo
     assert res.outcome == "completed", res.reason
     assert not any(v["lost"] for v in res.summary["vehicles"])
     assert res.summary["timing"]["overruns"] >= 1
+
+
+def test_low_pass_of_reported_positions():
+    from commander.swarm import low_pass
+
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 20.0, 0.05)
+    truth = np.stack([0.3 * t, np.zeros_like(t), np.full_like(t, -1.5)], axis=1)[:, None, :]
+    noisy = truth + 0.05 * rng.standard_normal(truth.shape)  # (T, 1, 3)
+    smooth = low_pass(t, noisy, 0.5)
+    # Noise shrinks (steady part, after the filter's 0.3 m/s x 0.5 s lag is taken out).
+    resid = smooth[100:, 0, 1]
+    assert resid.std() < 0.4 * noisy[100:, 0, 1].std()
+    # A path length close to the true 6 m instead of several times it.
+    def length(p):
+        return np.linalg.norm(np.diff(p[:, 0], axis=0), axis=1).sum()
+
+    assert length(noisy) > 2 * length(truth)
+    assert length(smooth) == pytest.approx(length(truth), rel=0.15)
+    # A lost sample holds the last value.
+    noisy[50, 0] = np.nan
+    held = low_pass(t, noisy, 0.5)
+    np.testing.assert_array_equal(held[50, 0], held[49, 0])
