@@ -76,6 +76,20 @@ def project3(y0: float, y1: float, y2: float, vmax: float):
 
 
 @jit(inline=True)
+def stable_order(f, idx, count):
+    """idx[:count] = the stable ascending order of f[:count] (insertion sort: the arrays
+    are a population of about 20, mostly sorted already)."""
+    idx[0] = 0
+    for p in range(1, count):
+        fp = f[p]
+        q = p - 1
+        while q >= 0 and f[idx[q]] > fp:
+            idx[q + 1] = idx[q]
+            q -= 1
+        idx[q + 1] = p
+
+
+@jit(inline=True)
 def own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki):
     """The own quadratic a_i |y - c_i|^2 + k_i."""
     d0, d1, d2 = y0 - ci0, y1 - ci1, y2 - ci2
@@ -451,14 +465,7 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb,
             # sort of the concatenation. Parents are insertion-sorted (only the kicked
             # rows moved); a child at least as bad as the worst parent ranks >= M, so only
             # the others are sorted and merged (parents first on ties).
-            idx[0] = 0
-            for p in range(1, m_n):
-                fp = f[p]
-                q = p - 1
-                while q >= 0 and f[idx[q]] > fp:
-                    idx[q + 1] = idx[q]
-                    q -= 1
-                idx[q + 1] = p
+            stable_order(f, idx, m_n)
             fw = f[idx[m_n - 1]]
             nk = m_n
             for p in range(m_n, m2):
@@ -501,14 +508,7 @@ def sort_columns(X, F):
         for m in range(m_n):
             f[m] = F[m, i]
             x[m, 0], x[m, 1], x[m, 2] = X[m, i, 0], X[m, i, 1], X[m, i, 2]
-        idx[0] = 0
-        for p in range(1, m_n):
-            fp = f[p]
-            q = p - 1
-            while q >= 0 and f[idx[q]] > fp:
-                idx[q + 1] = idx[q]
-                q -= 1
-            idx[q + 1] = p
+        stable_order(f, idx, m_n)
         for m in range(m_n):
             j = idx[m]
             F[m, i] = f[j]
