@@ -231,6 +231,11 @@ class SwarmRun:
         self._listening_since = -math.inf
         """Commander time the loop last resumed after stalling (see _failsafes)."""
         self.jitter_ms: list[float] = []
+        self.end_time: float | None = None
+        """Mission time the formation arrived (the metrics' end of mission)."""
+        self._interventions = 0
+        self._sp0: np.ndarray | None = None  # setpoints sent per vehicle when the loop began
+        self._t_last_tick: float | None = None
         self.mission_t0 = 0.0
 
     # --- clock and helpers --------------------------------------------------------------
@@ -572,15 +577,16 @@ class SwarmRun:
                 links[i].set_velocity(out.v_cmd[i], now)
             self.transport.flush()
             true = self.fleet.state.pos.copy() if self.fleet is not None else None
+            slots_now = control.slots(t)  # (N, 3) P_i(t)
             self.recorder.tick(TickRecord(
                 t=t, phase="mission", active=active.copy(), pos=pos, vel=self.velocities(),
-                cmd=out.v_cmd, slots=np.where(active[:, None], control.slots(t), np.nan),
+                cmd=out.v_cmd, slots=np.where(active[:, None], slots_now, np.nan),
                 true_pos=true, solver_ms=out.solver_ms, nash_gap=out.nash_gap, fitness=out.fun,
                 interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
                 armed=self.view.armed.copy()))
             self._interventions = control.controller.interventions
             self._t_last_tick = self.now()
-            err = np.linalg.norm(pos - control.slots(t), axis=1)
+            err = np.linalg.norm(pos - slots_now, axis=1)
             # Arrival is judged on a low-passed error: the reported positions carry the
             # positioning noise, and with many vehicles one of them is always momentarily
             # off by a noise spike (4 sigma x 100 vehicles x 50 Hz = several per second).
@@ -735,14 +741,14 @@ class SwarmRun:
                 obstacles=m.obstacle_set(), radius=m.vehicles.radius, spacing=m.spacing,
                 influence_distance=m.controller.d_safe, nash_gap=arrays["nash_gap"],
                 solver_ms=arrays["solver_ms"],
-                safety_interventions=int(getattr(self, "_interventions", 0)),
-                completed=outcome == "completed", end_time=getattr(self, "end_time", None),
+                safety_interventions=self._interventions,
+                completed=outcome == "completed", end_time=self.end_time,
                 eps_rec=m.metrics.eps_rec, rec_hold=m.metrics.rec_hold)
             metrics = compute_metrics(record)
         link = self.transport.stats() if self.transport is not None else {}
         jit = np.array(self.jitter_ms) if self.jitter_ms else np.zeros(1)
         sp_rate = None
-        if hasattr(self, "_sp0") and hasattr(self, "_t_last_tick"):
+        if self._sp0 is not None and self._t_last_tick is not None:
             span = max(self._t_last_tick - self.mission_t0, 1e-9)
             sent = np.array([lk.counters.setpoints for lk in self.links()]) - self._sp0
             sp_rate = {"min": float(sent.min() / span), "median": float(np.median(sent) / span)}

@@ -134,7 +134,7 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     faults = parse_faults(entries, args.count, path="flags")
     if args.faults:
         from_file = load_faults(args.faults, args.count)
-        faults = [_combine(a, b) for a, b in zip(faults, from_file, strict=True)]
+        faults = [a.merge(b) for a, b in zip(faults, from_file, strict=True)]
     phys = PhysicsParams(pos_noise=args.pos_noise, vel_noise=args.vel_noise, wind_mean=wind,
                          gust_sigma=args.gust, downwash_radius=args.downwash)
     cfg = FleetConfig(count=args.count, host=args.host, base_port=args.base_port,
@@ -148,13 +148,6 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     except ValueError as e:
         raise UsageError(f"--positions: {e}") from None
     return cfg
-
-
-def _combine(a, b):
-    from .faults import _merge
-
-    _merge(a, b)
-    return a
 
 
 async def main(cfg: FleetConfig, duration: float | None = None, stats_file: str | None = None

@@ -48,6 +48,19 @@ class VehicleFaults:
     def link_cut(self, t: float) -> bool:
         return any(t0 <= t < t1 for t0, t1 in self.cuts)
 
+    def merge(self, other: VehicleFaults) -> VehicleFaults:
+        """Add ``other``'s faults to these: rates and delays take the larger value, cuts
+        add up, the earlier failure wins. Returns self."""
+        self.loss = max(self.loss, other.loss)
+        self.duplicate = max(self.duplicate, other.duplicate)
+        self.latency = max(self.latency, other.latency)
+        self.jitter = max(self.jitter, other.jitter)
+        self.cuts.extend(other.cuts)
+        if other.fail_at is not None:
+            self.fail_at = other.fail_at if self.fail_at is None else min(self.fail_at,
+                                                                          other.fail_at)
+        return self
+
     @property
     def any_link_fault(self) -> bool:
         return bool(self.loss or self.latency or self.jitter or self.duplicate or self.cuts)
@@ -108,7 +121,7 @@ def parse_faults(data: Any, n_vehicles: int, path: str = "faults") -> list[Vehic
             else:
                 spec.fail_at = float(v)
         for i in targets:
-            _merge(out[i], spec)
+            out[i].merge(spec)
     if problems:
         raise FaultSpecError(problems)
     return out
@@ -128,16 +141,6 @@ def _targets(v: Any, n: int, where: str, problems: list[str]) -> list[int]:
         problems.append(f"{where}: vehicle index out of range 0..{n - 1} (got {bad!r})")
         return [i for i in items if 0 <= i < n]
     return list(items)
-
-
-def _merge(into: VehicleFaults, spec: VehicleFaults) -> None:
-    into.loss = max(into.loss, spec.loss)
-    into.duplicate = max(into.duplicate, spec.duplicate)
-    into.latency = max(into.latency, spec.latency)
-    into.jitter = max(into.jitter, spec.jitter)
-    into.cuts.extend(spec.cuts)
-    if spec.fail_at is not None:
-        into.fail_at = spec.fail_at if into.fail_at is None else min(into.fail_at, spec.fail_at)
 
 
 def load_faults(path: str, n_vehicles: int) -> list[VehicleFaults]:
