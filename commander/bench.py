@@ -836,38 +836,37 @@ def _budget_of(meta: dict) -> str:
     return f"Budget population {pop}, {its} iterations"
 
 
+def _tables_markdown(data: dict, title: str, intro: str, metrics, paper,
+                     versus: str) -> str:
+    """Heading, intro and, per scenario, the table and its Wilcoxon p values."""
+    meta = data["meta"]
+    parts = [f"### {title} reproduction ({_seed_text(meta)})", "",
+             f"Regenerate: `{meta['command']}`. {_budget_of(meta)}{intro}", ""]
+    for name, agg in data["scenarios"].items():
+        parts.append(markdown_table(agg, metrics, meta["methods"], paper,
+                                    f"Scenario `{name}`"))
+        parts.append(markdown_wilcoxon(agg, metrics, f"Scenario `{name}`: IVYA-Nash vs {versus}"))
+    return "\n".join(parts)
+
+
 def table2_markdown(data: dict) -> str:
     """The Markdown of a table2 JSON (what ``table2.md`` holds)."""
-    meta = data["meta"]
-    parts = [f"### Table 2 reproduction ({_seed_text(meta)})", "",
-             f"Regenerate: `{meta['command']}`. {_budget_of(meta)} for every game method; "
-             "noise σ 5 cm / 5 cm/s, delay 20 ms; recovery tolerance 0.15 m (1 s hold); "
-             "runs end 3 s after every vehicle is within 0.2 m of its final slot. "
-             "Cells: mean ± std over seeds; "
-             "`n/r k/N`: k runs not recovered (left out of the mean); `n/c`: not completed. "
-             "Paper columns: seed Table 2 (its own scenario, unpublished).", ""]
-    for name, agg in data["scenarios"].items():
-        parts.append(markdown_table(agg, TABLE2_METRICS, meta["methods"], PAPER_TABLE2,
-                                    f"Scenario `{name}`"))
-        parts.append(markdown_wilcoxon(agg, TABLE2_METRICS,
-                                       f"Scenario `{name}`: IVYA-Nash vs the others"))
-    return "\n".join(parts)
+    return _tables_markdown(
+        data, "Table 2",
+        " for every game method; noise σ 5 cm / 5 cm/s, delay 20 ms; recovery tolerance "
+        "0.15 m (1 s hold); runs end 3 s after every vehicle is within 0.2 m of its final "
+        "slot. Cells: mean ± std over seeds; `n/r k/N`: k runs not recovered (left out of "
+        "the mean); `n/c`: not completed. Paper columns: seed Table 2 (its own scenario, "
+        "unpublished).", TABLE2_METRICS, PAPER_TABLE2, "the others")
 
 
 def table3_markdown(data: dict) -> str:
     """The Markdown of a table3 JSON (what ``table3.md`` holds)."""
-    meta = data["meta"]
-    parts = [f"### Table 3 reproduction ({_seed_text(meta)})", "",
-             f"Regenerate: `{meta['command']}`. {_budget_of(meta)}. Share of vehicles "
-             "within T of their slot at the end of the run, mean ± std over seeds; position "
-             "noise σ 5 cm, downwash model on. Paper columns: seed Table 3 and Figure 14 "
-             "(real flight).", ""]
-    for name, agg in data["scenarios"].items():
-        parts.append(markdown_table(agg, TABLE3_METRICS, meta["methods"], PAPER_TABLE3,
-                                    f"Scenario `{name}`"))
-        parts.append(markdown_wilcoxon(agg, TABLE3_METRICS, f"Scenario `{name}`: IVYA-Nash "
-                                       "vs APF"))
-    return "\n".join(parts)
+    return _tables_markdown(
+        data, "Table 3",
+        ". Share of vehicles within T of their slot at the end of the run, mean ± std over "
+        "seeds; position noise σ 5 cm, downwash model on. Paper columns: seed Table 3 and "
+        "Figure 14 (real flight).", TABLE3_METRICS, PAPER_TABLE3, "APF")
 
 
 def rerender(json_path: Path, kind: str = "table2") -> str:
