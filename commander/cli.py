@@ -7,7 +7,8 @@
     swarm sitl [fleet options]
 
 Exit codes: 0 mission completed (or check passed), 1 mission failed or aborted,
-2 bad input (mission, connection string, arguments).
+2 bad input (mission, connection string, arguments), 3 mission degraded (the formation
+arrived but vehicles dropped out; summary.json ``outcome.dropped`` names each and why).
 """
 
 from __future__ import annotations

@@ -12,8 +12,10 @@ One tick, vectorised over vehicles:
    each vehicle, to what brings it exactly to ``min_separation``. This is the last guard
    against solver or avoider mistakes, so every intervention is counted and reported.
 
-Inactive vehicles (landed, failed, out of the game) get a zero command, are forgotten by the
-smoothing and are ignored by the filter.
+Inactive vehicles (out of the game) get a zero command and are forgotten by the smoothing.
+Those still in the air (lost, held, released) are passed in as ``fixed`` points with an
+uncertainty radius: the filter keeps every active vehicle ``min_separation`` plus that
+radius away from them, taking the whole cut itself (the other one does not take part).
 """
 
 from __future__ import annotations
@@ -105,6 +107,7 @@ def separation_filter(
     horizon: float,
     active: np.ndarray | None = None,
     iterations: int = 5,
+    fixed: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Cut the closing speed of every pair that would be closer than ``min_separation``.
 
@@ -114,14 +117,27 @@ def separation_filter(
     c_ok = max(0, (|p_ij| - min_separation)/horizon), each vehicle taking half. Pairs are
     found with a k-d tree over the active vehicles within min_separation plus the distance
     the pair can close in the horizon, so the cost follows the number of close pairs.
-    Returns (v (N, 3), affected (N,) bool).
+    ``fixed`` (centres (M, 3), radii (M,)): vehicles that do not take part (outside the
+    formation); an active vehicle keeps ``min_separation + radius`` from each and takes
+    the whole cut. Returns (v (N, 3), affected (N,) bool).
     """
     v = np.array(v, dtype=float)
     n = v.shape[0]
     affected = np.zeros(n, dtype=bool)
     idx = np.arange(n) if active is None else np.flatnonzero(active)
-    if idx.size < 2 or min_separation <= 0.0:
+    if min_separation <= 0.0:
         return v, affected
+    if idx.size >= 2:
+        _pair_filter(positions, v, idx, min_separation, horizon, iterations, affected)
+    if fixed is not None and len(fixed[0]) and idx.size:
+        # Last, so that nothing undoes it: the fixed side cannot give way.
+        _fixed_filter(positions, v, idx, fixed, min_separation, horizon, affected)
+    return v, affected
+
+
+def _pair_filter(positions: np.ndarray, v: np.ndarray, idx: np.ndarray, min_separation: float,
+                 horizon: float, iterations: int, affected: np.ndarray) -> None:
+    """Cut, in place, the closing speed of close pairs among the active vehicles ``idx``."""
     p = positions[idx]  # (M, 3)
     tree = cKDTree(p)
     for _ in range(iterations):
@@ -148,7 +164,36 @@ def separation_filter(
         np.add.at(v, j[hit], half)
         affected[i[hit]] = True
         affected[j[hit]] = True
-    return v, affected
+
+
+def _fixed_filter(positions: np.ndarray, v: np.ndarray, idx: np.ndarray,
+                  fixed: tuple[np.ndarray, np.ndarray], min_separation: float, horizon: float,
+                  affected: np.ndarray) -> None:
+    """Cut, in place, the closing speed of active vehicles ``idx`` towards fixed points."""
+    centres = np.asarray(fixed[0], dtype=float).reshape(-1, 3)  # (M, 3)
+    need = min_separation + np.asarray(fixed[1], dtype=float).reshape(-1)  # (M,)
+    speed = float(np.linalg.norm(v[idx], axis=-1).max())
+    # Few vehicles are ever outside the formation: query around each of them.
+    near = cKDTree(positions[idx]).query_ball_point(centres, need + speed * horizon)
+    counts = np.array([len(x) for x in near], dtype=int)  # (M,)
+    if not counts.any():
+        return
+    k = np.repeat(np.arange(centres.shape[0]), counts)  # (K,) fixed point of each pair
+    i = idx[np.concatenate([np.asarray(x, dtype=int) for x in near])]  # (K,) active vehicle
+    rel = centres[k] - positions[i]  # (K, 3)
+    dist = np.linalg.norm(rel, axis=-1)
+    unit = np.where((dist > _TINY)[:, None], rel / np.maximum(dist, _TINY)[:, None],
+                    [1.0, 0.0, 0.0])
+    # A vehicle with several close fixed points: handle the pairs one after another.
+    for _ in range(3):
+        closing = (v[i] * unit).sum(-1)
+        pred = np.linalg.norm(rel - horizon * v[i], axis=-1)
+        allowed = np.maximum(0.0, dist - need[k]) / horizon
+        cut = np.where((pred < need[k]) & (closing > allowed), closing - allowed, 0.0)
+        if not np.any(cut > 0.0):
+            break
+        np.add.at(v, i, -cut[:, None] * unit)
+        affected[i[cut > 0.0]] = True
 
 
 class Controller:
@@ -179,8 +224,10 @@ class Controller:
         v_formation: np.ndarray,
         v_obs: np.ndarray,
         active: np.ndarray | None = None,
+        fixed: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> np.ndarray:
-        """One control tick: positions, v_formation, v_obs (N, 3); active (N,) bool.
+        """One control tick: positions, v_formation, v_obs (N, 3); active (N,) bool;
+        ``fixed``: vehicles outside the formation (centres (M, 3), uncertainty radii (M,)).
 
         Returns the velocity setpoints v_cmd (N, 3) [m/s, NED]; zero for inactive vehicles.
         """
@@ -201,7 +248,7 @@ class Controller:
             v, clamped = geofence_clamp(p, v, lo, hi, prm.lookahead)
             clamped &= on
         v, affected = separation_filter(
-            p, v, prm.min_separation, prm.lookahead, on, prm.filter_iterations
+            p, v, prm.min_separation, prm.lookahead, on, prm.filter_iterations, fixed
         )
 
         self.last_geofence_clamps = int(clamped.sum())

@@ -2,8 +2,11 @@
 
 Conventions used throughout, so that numbers from different runs compare:
 
-* Only **active** vehicles count at a sample (vehicles in the game); a vehicle that has
-  landed or failed drops out of separation, clearance, error and recovery checks.
+* Only **active** vehicles count at a sample (vehicles in the game) in the error, path,
+  clearance and recovery figures. **Contacts and separation count every vehicle that is
+  physically present** (``present``; by default every vehicle with a finite position):
+  a vehicle that left the formation still flies until it lands, and a pass 0.14 m from
+  it is a collision whatever the game thinks of it.
 * **Terminal** quantities (formation accuracy, threshold accuracy, terminal error) use the
   last recorded sample: the record ends when the mission does, and the last sample is what
   the vehicles hold at the end. A window would average over the final approach instead.
@@ -75,6 +78,47 @@ class RunRecord:
     """Recovery tolerance: every vehicle within this of its slot [m]."""
     rec_hold: float = 1.0
     """... for this long [s]."""
+    present: np.ndarray | None = None
+    """Vehicle physically there at the sample (T, N) bool, for separation and contacts;
+    None: every vehicle whose position is finite."""
+
+    def present_mask(self) -> np.ndarray:
+        if self.present is not None:
+            return np.asarray(self.present, bool) & np.all(np.isfinite(self.pos), axis=-1)
+        return np.all(np.isfinite(np.asarray(self.pos, float)), axis=-1)
+
+
+def smooth_positions(t: np.ndarray, pos: np.ndarray, tau: float) -> np.ndarray:
+    """Zero-phase low-pass of reported positions (T, N, 3) sampled at times t (T,).
+
+    Reported positions carry the positioning noise (5 cm per axis indoors, more outdoors);
+    unfiltered, the noise alone adds metres of path length per minute and keeps a 0.15 m
+    recovery test from ever holding for 20 vehicles. The filter runs forward and then
+    backward in time (a first-order low-pass of time constant ``tau`` each way), so a moving
+    vehicle is not trailed by speed x tau, and it filters the positions themselves, never
+    the error against a slot: a slot that jumps (a formation change, a re-assignment) does
+    not drag the smoothed path with it. Samples that are NaN (no data) stay NaN and are
+    bridged by holding the last value inside the filter.
+    """
+    x = np.asarray(pos, dtype=float)
+    t = np.asarray(t, dtype=float)
+    if len(t) < 2:
+        return x.copy()
+    finite = np.isfinite(x)
+    alpha = 1.0 - np.exp(-np.diff(t) / tau)  # (T-1,) per-step gain at the actual spacing
+    alpha = alpha.reshape((-1,) + (1,) * (x.ndim - 1))
+
+    def one_way(y: np.ndarray, gains: np.ndarray) -> np.ndarray:
+        out = y.copy()
+        for k in range(1, len(out)):  # over time; each step is one array operation
+            prev, cur = out[k - 1], out[k]
+            upd = prev + gains[k - 1] * (cur - prev)
+            out[k] = np.where(np.isfinite(cur), np.where(np.isfinite(prev), upd, cur), prev)
+        return out
+
+    fwd = one_way(x, alpha)
+    back = one_way(fwd[::-1], alpha[::-1])[::-1]
+    return np.where(finite, back, np.nan)
 
 
 def slot_errors(rec: RunRecord) -> np.ndarray:
@@ -192,14 +236,15 @@ def _count_events(sample: np.ndarray, key: np.ndarray) -> int:
 
 
 def separation_stats(rec: RunRecord, *, dense: bool | None = None) -> tuple[float | None, int]:
-    """(minimum centre distance over active pairs and time [m] or None, collision events).
+    """(minimum centre distance over present pairs and time [m] or None, collision events).
 
-    A collision event is one pair in contact (distance < 2 * radius) over consecutive
+    Every vehicle physically present counts (``RunRecord.present_mask``), in the game or
+    not. A collision event is one pair in contact (distance < 2 * radius) over consecutive
     samples: a contact lasting ten samples is one collision. ``dense`` forces the
     all-pairs (True) or k-d tree (False) path; None chooses by swarm size.
     """
-    pos = np.asarray(rec.pos, float)
-    act = np.asarray(rec.active, bool)
+    act = rec.present_mask()
+    pos = np.where(act[..., None], np.asarray(rec.pos, float), 0.0)
     n = act.shape[1]
     if n < 2 or pos.shape[0] == 0:
         return None, 0
@@ -296,7 +341,7 @@ def compute_metrics(rec: RunRecord) -> dict:
     - ``terminal_error_mean_m``, ``terminal_error_median_m``: final slot errors.
     - ``recovery_time_s``: see :func:`recovery`; None if not recovered.
     - ``total_time_s``: ``end_time`` for a completed run, else None.
-    - ``min_separation_m``: minimum centre distance over active pairs and time (None if N < 2).
+    - ``min_separation_m``: minimum centre distance over present pairs and time (None if N < 2).
     - ``min_obstacle_clearance_m``: minimum over active vehicles and time of centre-to-surface
       distance minus the radius (negative = penetrating; None without obstacles).
     - ``collisions``: distinct pair-contact events (separation < 2 * radius).

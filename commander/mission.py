@@ -36,8 +36,10 @@ from commander import formation as fm
 from commander.obstacles import SHAPES, Box, Cylinder, ObstacleSet, Sphere
 
 if TYPE_CHECKING:  # the parameter classes belong to other modules; imported when converted
+    from commander.arrival import ArrivalRule
     from commander.avoidance import AvoidanceParams
     from commander.controller import ControllerParams
+    from commander.failsafe import DroppedObstacleParams, SafetySettings
     from commander.game import GameParams
     from sitl.physics import PhysicsParams
 
@@ -468,6 +470,20 @@ class Safety(_Model):
     min_vehicles: PosInt = 1
     """Abort the mission (land all) below this many healthy vehicles."""
     low_battery: LowBattery = LowBattery()
+    mode_change: Literal["release", "land"] = "release"
+    """A vehicle that leaves OFFBOARD mid-mission (a pilot took over, PX4's own failsafe):
+    ``release`` leaves it to whoever has it now, ``land`` sends it LAND."""
+    land_timeout: Pos = 30.0
+    """Time PX4 may take, after the descent, to detect the landing and disarm [s] (PX4 v1.15
+    SITL disarmed 12-26 s after LAND from 1.5 m). The wait is height / 0.5 m/s + this."""
+    arm_timeout: Pos = 30.0
+    """How long arming may be retried while PX4 answers 'temporarily rejected' (estimator
+    still settling after boot) [s]."""
+    dropped_uncertainty_growth: NonNeg = 0.25
+    """A vehicle outside the formation is an obstacle at its last known position, with an
+    uncertainty radius growing by this much per second of data age [m/s] ..."""
+    dropped_uncertainty_max: NonNeg = 1.0
+    """... up to this bound [m]."""
 
 
 class Downwash(_Model):
@@ -513,6 +529,11 @@ class Simulation(_Model):
     """All vehicles within this of their final slot [m] ..."""
     arrival_hold: NonNeg = 1.0
     """... for this long [s] ends the mission."""
+    arrival_share: Annotated[float, Field(gt=0, le=1)] = 0.9
+    """Share of the hold window's ticks each vehicle's low-passed error must be within the
+    tolerance (see ``commander.arrival``)."""
+    arrival_tau: Pos = 0.5
+    """Time constant of the low-pass of the slot error the arrival test judges [s]."""
     dropouts: list[Dropout] = []
 
 
@@ -650,6 +671,29 @@ class Mission(_Model):
             horizon=c.horizon,
             **({} if c.filter_iterations is None else {"filter_iterations": c.filter_iterations}),
         )
+
+    def arrival_rule(self) -> ArrivalRule:
+        from commander.arrival import ArrivalRule
+
+        s = self.simulation
+        return ArrivalRule(tolerance=s.arrival_tolerance, hold=s.arrival_hold,
+                           share=s.arrival_share, tau=s.arrival_tau)
+
+    def safety_settings(self) -> SafetySettings:
+        from commander.failsafe import SafetySettings
+
+        s = self.safety
+        return SafetySettings(
+            stale_timeout=s.stale_timeout, link_loss=s.link_loss, mode_change=s.mode_change,
+            geofence=self.geofence_box(), low_battery_threshold=s.low_battery.threshold,
+            low_battery_action=s.low_battery.action, min_vehicles=s.min_vehicles)
+
+    def dropped_obstacle_params(self) -> DroppedObstacleParams:
+        from commander.failsafe import DroppedObstacleParams
+
+        s = self.safety
+        return DroppedObstacleParams(growth=s.dropped_uncertainty_growth,
+                                     max_radius=s.dropped_uncertainty_max)
 
     def physics_params(self) -> PhysicsParams:
         from sitl.physics import PhysicsParams

@@ -145,16 +145,24 @@ def solver_time(path: Path, t, ms, title: str = "") -> Path:
 
 
 def run_figures(out_dir: Path, t, pos, slots, active, obstacles: ObstacleSet, solver_ms,
-                radius: float, title: str = "") -> list[Path]:
-    """All figures of one run into ``out_dir``; returns their paths."""
+                radius: float, title: str = "", raw_pos=None) -> list[Path]:
+    """All figures of one run into ``out_dir``; returns their paths.
+
+    ``pos``: the positions the metrics used; ``raw_pos``: the reported positions, if the
+    metrics smoothed them: the trajectories show those, unfiltered. Trajectories and the
+    separation include vehicles outside the formation (they are still flying).
+    """
     out_dir = Path(out_dir)
     err = np.linalg.norm(pos - slots, axis=2)
     err = np.where(active, err, np.nan)
     mean_err = np.nanmean(np.where(np.isfinite(err), err, np.nan), axis=1) if err.size else err
-    sep = separation_over_time(pos, active)
+    present = np.all(np.isfinite(pos), axis=-1)
+    sep = separation_over_time(pos, present)
+    track = pos if raw_pos is None else raw_pos
+    seen = np.all(np.isfinite(track), axis=-1)
     return [
-        trajectories(out_dir / "trajectories.png", t, pos, slots, active, obstacles, title),
-        trajectories_3d(out_dir / "trajectories_3d.png", t, pos, active, obstacles, title),
+        trajectories(out_dir / "trajectories.png", t, track, slots, seen, obstacles, title),
+        trajectories_3d(out_dir / "trajectories_3d.png", t, track, seen, obstacles, title),
         formation_error(out_dir / "formation_error.png", {"mean": (t, mean_err)}, title),
         separation(out_dir / "separation.png", t, sep, radius, title),
         solver_time(out_dir / "solver_time.png", t, solver_ms, title),

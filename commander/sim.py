@@ -110,10 +110,13 @@ def simulate(
     in place of the mission's; ``solver_options`` are extra keyword arguments of
     ``solve`` for this run (e.g. ``{"rounds": 2}``); ``overrides`` replace mission fields
     first (see :meth:`Mission.with_overrides`, e.g. ``iterations=10, time_limit=5.0``).
-    The run stops once the leader has arrived and every active vehicle has stayed within
-    ``simulation.arrival_tolerance`` of its final slot for ``arrival_hold`` seconds
-    (completed), or at the time limit (not completed).
+    The run stops at arrival, judged by the same rule as ``swarm run``
+    (:mod:`commander.arrival`, on the positions the controller sees), or at the time limit
+    (not completed). Vehicles that dropped out descend in place and stay in the control
+    law as obstacles until they are on the ground.
     """
+    from commander.arrival import ArrivalJudge
+    from commander.failsafe import dropped_obstacles
     from commander.metrics import RunRecord, compute_metrics
     from commander.tick import FormationControl
 
@@ -173,7 +176,8 @@ def simulate(
                   "lost")
     }
     events: list[tuple[float, str]] = []
-    arrived_since: float | None = None
+    judge = ArrivalJudge(n, dt, mission.arrival_rule(), leader.arrival_time)
+    dropped_params = mission.dropped_obstacle_params()
     completed = False
     end_time: float | None = None
     stage: int | None = None
@@ -186,7 +190,7 @@ def simulate(
             seen = state
         else:
             seen = snapshots.pop(k, first_state if t - delay < _EPS_T else state)
-        meas_p, _meas_v = physics.measure(seen, pp, rng_meas)  # (N, 3) each
+        meas_p, meas_v = physics.measure(seen, pp, rng_meas)  # (N, 3) each
 
         active = t < drop_time  # (N,)
         newly = was_active & ~active
@@ -202,7 +206,13 @@ def simulate(
             mission.solver.warm_start and solved_before and not np.any(newly)
             and int(schedule.index_at(t)) == stage
         )
-        out = control.step(t, meas_p, active)
+        # Vehicles that left are still in the air until they touch down: obstacles.
+        flying = ~active & ~seen.on_ground
+        others = None
+        if flying.any():
+            others = dropped_obstacles(meas_p[flying], meas_v[flying],
+                                       np.full(int(flying.sum()), delay), dropped_params)
+        out = control.step(t, meas_p, active, others)
         events.extend((t, e) for e in out.events)
         stage = control.structure.stage
         v_cmd, vf, vo = out.v_cmd, out.v_formation, out.v_obs
@@ -238,16 +248,11 @@ def simulate(
             stats[key].append(val)
 
         # -- end of mission ----------------------------------------------------------------
-        if t >= leader.arrival_time - _EPS_T and idx.size:
-            err = np.linalg.norm(state.pos[idx] - slots_now[idx], axis=-1)
-            if np.all(err <= sim.arrival_tolerance):
-                arrived_since = t if arrived_since is None else arrived_since
-                if t - arrived_since >= sim.arrival_hold - _EPS_T:
-                    completed, end_time = True, arrived_since
-                    events.append((arrived_since, "all vehicles on their final slots"))
-                    break
-            else:
-                arrived_since = None
+        err_seen = np.linalg.norm(meas_p - slots_now, axis=-1)
+        if judge.update(t, err_seen, active):
+            completed, end_time = True, judge.end_time
+            events.append((end_time, "all vehicles on their final slots"))
+            break
         if k == n_ticks - 1:
             break
 

@@ -23,6 +23,7 @@ from .controller import Controller
 from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
+from .obstacles import ObstacleSet, Sphere
 from .solvers import REGISTRY, solve
 
 
@@ -82,13 +83,32 @@ class FormationControl:
         """Slots of every vehicle at mission time ``t``, (N, 3)."""
         return self.structure.slots(t)
 
-    def step(self, t: float, positions: np.ndarray, active: np.ndarray) -> TickOutput:
-        """One tick at mission time ``t`` from measured ``positions`` (N, 3)."""
+    def obstacles_with(self, others: tuple[np.ndarray, np.ndarray] | None) -> ObstacleSet:
+        """The mission's obstacles plus vehicles outside the formation as spheres.
+
+        ``others``: (centres (M, 3), uncertainty radii (M,)); each becomes a sphere of the
+        vehicle radius plus its uncertainty, so the game's clearance term and the avoider
+        keep the formation off it exactly as off a static obstacle.
+        """
+        if others is None or len(others[0]) == 0:
+            return self.obstacles
+        spheres = [Sphere(tuple(float(x) for x in c), float(self.radius + r))
+                   for c, r in zip(*others, strict=True)]
+        return ObstacleSet([*self.obstacles.obstacles, *spheres])
+
+    def step(self, t: float, positions: np.ndarray, active: np.ndarray,
+             others: tuple[np.ndarray, np.ndarray] | None = None) -> TickOutput:
+        """One tick at mission time ``t`` from measured ``positions`` (N, 3).
+
+        ``others``: vehicles physically present but outside the formation (lost, held,
+        released), as (predicted centres (M, 3), uncertainty radii (M,)); they are avoided
+        by the game, the avoider and the separation filter.
+        """
         n = self.n
         events: list[str] = []
         newly_lost = self._was_active & ~active
         for i in np.flatnonzero(newly_lost):
-            events.append(f"vehicle {i} leaves the formation")
+            events.append(f"vehicle {i + 1} leaves the formation")
         if self.structure.update(t, positions, active):
             self._warm = None
             if self.structure.stage != self._stage:
@@ -106,9 +126,10 @@ class FormationControl:
         vo = np.full((n, 3), np.nan)
         out = TickOutput(v_cmd=np.zeros((n, 3)), v_formation=vf, v_obs=vo,
                          slots_next=slots_next, events=events)
+        obstacles = self.obstacles_with(others)
         if idx.size:
             game = FormationGame(positions[idx], self.v_prev[idx], slots_next[idx],
-                                 self.obstacles, dt=self.dt, params=self.game_params)
+                                 obstacles, dt=self.dt, params=self.game_params)
             warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
                                   and self._warm.shape[0] == idx.size) else None
             ff = None
@@ -124,11 +145,12 @@ class FormationControl:
             if self.gap_every and self.ticks % self.gap_every == 0:
                 out.nash_gap = float(game.nash_gap(self._warm))
             if self.uses_game:
-                vo[idx] = movf(positions[idx], slots_next[idx], self.obstacles,
+                vo[idx] = movf(positions[idx], slots_next[idx], obstacles,
                                self.avoidance, vehicle_radius=self.radius, slot_velocity=ff)
             else:
                 vo[idx] = self._warm
-        v_cmd = self.controller.step(positions, np.nan_to_num(vf), np.nan_to_num(vo), active)
+        v_cmd = self.controller.step(positions, np.nan_to_num(vf), np.nan_to_num(vo), active,
+                                     fixed=others)
         self.v_prev = v_cmd
         out.v_cmd = v_cmd
         out.interventions = self.controller.last_interventions

@@ -125,6 +125,24 @@ class Telemetry:
     t_origin: float = -math.inf
     statustext: deque = field(default_factory=lambda: deque(maxlen=50))
     """(time, severity, text) of the vehicle's STATUSTEXT messages."""
+    sensors: tuple[int, int, int] | None = None
+    """SYS_STATUS (present, enabled, health) bit sets, once heard."""
+
+    @property
+    def prearm_ok(self) -> bool | None:
+        """PX4's pre-arm checks as SYS_STATUS reports them; None if it does not report them."""
+        if self.sensors is None:
+            return None
+        present, enabled, health = self.sensors
+        bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+        if not present & bit or not enabled & bit:
+            return None
+        return bool(health & bit)
+
+    def messages_since(self, t0: float, max_severity: int = 7) -> list[str]:
+        """Texts of the STATUSTEXT messages received since ``t0`` at or above a severity
+        (MAV_SEVERITY: 0 emergency ... 4 warning ... 7 debug), oldest first."""
+        return [text for t, sev, text in self.statustext if t >= t0 and sev <= max_severity]
 
     @property
     def in_air(self) -> bool:
@@ -204,6 +222,8 @@ class FleetView:
         self.custom_mode = np.zeros(n, dtype=np.int64)
         self.battery = np.full(n, np.nan)
         """Remaining charge [0..1], (N,)."""
+        self.landed_state = np.zeros(n, dtype=np.int64)
+        """MAV_LANDED_STATE of the last EXTENDED_SYS_STATE (0: undefined), (N,)."""
 
 
 class VehicleLink:
@@ -282,9 +302,13 @@ class VehicleLink:
     def _on_extended_sys_state(self, msg, now: float) -> None:
         self.telemetry.landed_state = msg.landed_state
         self.telemetry.t_landed = now
+        if self.view is not None:
+            self.view[0].landed_state[self.view[1]] = msg.landed_state
 
     def _on_sys_status(self, msg, now: float) -> None:
         t = self.telemetry
+        t.sensors = (msg.onboard_control_sensors_present, msg.onboard_control_sensors_enabled,
+                     msg.onboard_control_sensors_health)
         t.battery_remaining = msg.battery_remaining / 100.0 if msg.battery_remaining >= 0 \
             else math.nan
         t.voltage = msg.voltage_battery / 1000.0 if msg.voltage_battery != 0xFFFF else math.nan

@@ -1,0 +1,350 @@
+"""The phases before and after the mission loop, each with a timeout and a report that
+names the vehicle (by system id) and, where PX4 said why, PX4's own words.
+
+    connect -> preflight -> arm -> takeoff -> offboard -> (mission loop) -> land
+
+What real PX4 does that these phases allow for (and the bundled emulator reproduces):
+
+- arming is refused as *temporarily rejected* while the estimator settles after boot:
+  preflight waits for PX4's pre-arm check (SYS_STATUS) and arming is retried;
+- the armed flag shows with the next heartbeat, up to a second after the ACK;
+- **home moves at arming** (PX4 resets it to where the vehicle stands, and its ground
+  altitude estimate drifts by tenths of a metre to metres): the mission frame's heights are
+  re-anchored on the home reported after arming, and the takeoff altitude is computed from
+  that same home, so the two agree;
+- the motors spool up and the takeoff ramps its climb speed before the vehicle lifts;
+- the land detector takes seconds to tens of seconds to report the landing after
+  touchdown, and PX4 disarms COM_DISARM_LAND after that.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from ..link.frames import Geo, ned_to_geo, origin_offset
+from ..link.protocol import (
+    CommandError,
+    CommandTemporarilyRejected,
+    PendingCommand,
+    VehicleLink,
+)
+
+if TYPE_CHECKING:
+    from .run import SwarmRun
+
+LPN_ID = 32  # LOCAL_POSITION_NED
+HOME_ID = 242  # HOME_POSITION
+WARNING = 4  # MAV_SEVERITY_WARNING: PX4 reports refusals at this level or above
+DISARM_AFTER_LANDED = 5.0
+"""[s] a vehicle detected landed but still armed after this long is disarmed by the ground
+(PX4 itself disarms COM_DISARM_LAND = 2 s after the detection)."""
+DESCENT_SPEED = 0.5
+"""[m/s] assumed descent speed when budgeting a landing (PX4: MPC_LAND_SPEED 0.7)."""
+
+
+class PhaseFailed(Exception):
+    def __init__(self, phase: str, reason: str):
+        self.phase = phase
+        self.reason = reason
+        super().__init__(f"{phase}: {reason}")
+
+
+def px4_says(lk: VehicleLink, t0: float) -> str:
+    """PX4's latest warning (or worse) since ``t0``, as `` (PX4: "...")``, or ''."""
+    texts = lk.telemetry.messages_since(t0, WARNING)
+    return f' (PX4: "{texts[-1]}")' if texts else ""
+
+
+def refusal(lk: VehicleLink, err: CommandError, t0: float) -> str:
+    """The refusal with PX4's reason, e.g. 'vehicle 2: COMPONENT_ARM_DISARM refused:
+    TEMPORARILY_REJECTED (PX4: "Arming denied: ...")'."""
+    return f"{err}{px4_says(lk, t0)}"
+
+
+# --- connect ---------------------------------------------------------------------------
+
+async def connect(run: SwarmRun) -> None:
+    run.phase = "connect"
+    st = run.station
+    assert st is not None and run.transport is not None
+
+    def heard() -> int:
+        return sum(1 for s in run.sysids
+                   if s in st.links and st.links[s].telemetry.t_heartbeat > -math.inf)
+
+    ok = await run.wait(lambda: heard() == run.n, run.opt.connect_timeout, "connect",
+                        lambda: (heard(), run.n))
+    if not ok:
+        missing = [s for s in run.sysids if s not in st.links
+                   or st.links[s].telemetry.t_heartbeat == -math.inf]
+        raise PhaseFailed("connect", f"no heartbeat from system id(s) {missing} within "
+                          f"{run.opt.connect_timeout:g} s on "
+                          f"{', '.join(str(e) for e in run.transport.endpoints)}")
+    run.event("connect", f"all {run.n} vehicles heard")
+    # Frame origins: ask for HOME_POSITION / GPS_GLOBAL_ORIGIN rather than wait for streams.
+    now = run.now()
+    for lk in run.links():
+        if lk.telemetry.home_local is None:
+            lk.request_message(HOME_ID, now)
+        lk.set_message_interval(LPN_ID, run.position_rate(), now)
+    run.transport.flush()
+    ok = await run.wait(lambda: all(lk.telemetry.frame_origin() is not None
+                                    and math.isfinite(lk.telemetry.t_position)
+                                    for lk in run.links()), 5.0, "connect")
+    if not ok:
+        bad = [lk.sysid for lk in run.links() if lk.telemetry.frame_origin() is None
+               or not math.isfinite(lk.telemetry.t_position)]
+        raise PhaseFailed("connect", f"vehicle(s) {bad} sent no home position or local "
+                          "position within 5 s")
+    build_frame(run)
+
+
+def build_frame(run: SwarmRun) -> None:
+    """Mission-frame offsets of every vehicle's local frame (DESIGN 4)."""
+    ref = run.reference() if run.mission.origin is not None or run.fleet else None
+    origins = [lk.telemetry.frame_origin() for lk in run.links()]
+    if ref is None:
+        # No anchor given: the frame sits where vehicle 1's home is at its layout spot.
+        home0 = run.links()[0].telemetry.home_geo
+        layout0 = run.mission.initial_positions()[0]
+        lat, lon, _ = ned_to_geo(np.array([-layout0[0], -layout0[1], 0.0]), home0)
+        ref = Geo(float(lat), float(lon), home0.alt)
+    run.ref = ref
+    run.offsets = np.array([origin_offset(o, z, ref) for o, z in origins])
+    pos = run.positions()
+    layout = run.mission.initial_positions()
+    dev = np.linalg.norm(pos[:, :2] - layout[:, :2], axis=1)
+    far = np.flatnonzero(dev > 1.0)
+    if far.size:
+        run.event("warning", "vehicles far from their layout positions: " + ", ".join(
+            f"{run.sysids[i]} ({dev[i]:.1f} m)" for i in far))
+
+
+# --- preflight -------------------------------------------------------------------------
+
+async def preflight(run: SwarmRun) -> None:
+    run.phase = "preflight"
+    now = run.now()
+    problems = []
+    thr = run.mission.safety.low_battery.threshold
+    for lk in run.links():
+        t = lk.telemetry
+        if now - t.t_position > run.mission.safety.stale_timeout:
+            problems.append(f"vehicle {lk.sysid}: no recent position")
+        if not t.landed:
+            problems.append(f"vehicle {lk.sysid}: not on the ground (landed state "
+                            f"{t.landed_state})")
+        if math.isfinite(t.battery_remaining) and t.battery_remaining <= thr:
+            problems.append(f"vehicle {lk.sysid}: battery {t.battery_remaining:.0%} at or "
+                            f"below the {thr:.0%} threshold")
+    if problems:
+        raise PhaseFailed("preflight", "; ".join(problems))
+    # PX4 refuses to arm while its pre-arm checks fail (estimator settling after boot):
+    # wait for them, as a pilot waits for "ready to fly".
+    t0 = run.now()
+    timeout = run.mission.safety.arm_timeout
+
+    def unready() -> list[VehicleLink]:
+        return [lk for lk in run.links() if lk.telemetry.prearm_ok is False]
+
+    if unready():
+        run.event("preflight", f"waiting for PX4's pre-arm checks of vehicle(s) "
+                  f"{[lk.sysid for lk in unready()]}")
+    if not await run.wait(lambda: not unready(), timeout, "preflight",
+                          lambda: (run.n - len(unready()), run.n)):
+        raise PhaseFailed("preflight", "; ".join(
+            f"vehicle {lk.sysid}: pre-arm checks failing after {timeout:g} s"
+            f"{px4_says(lk, t0 - 5.0)}" for lk in unready()))
+    run.event("preflight", "all vehicles ready")
+
+
+# --- arm and take off ------------------------------------------------------------------
+
+async def arm(run: SwarmRun) -> None:
+    """Arm every vehicle; 'temporarily rejected' is retried until ``safety.arm_timeout``."""
+    assert run.transport is not None
+    run.phase = "arm"
+    t0 = run.now()
+    deadline = t0 + run.mission.safety.arm_timeout
+    todo = run.links()
+    said: set[int] = set()
+    while todo:
+        now = run.now()
+        res = await run.transport.run_all([lk.arm(now) for lk in todo])
+        again, hard = [], []
+        for lk in todo:
+            err = res.get(lk.sysid)
+            if err is None:
+                continue
+            (again if isinstance(err, CommandTemporarilyRejected) else hard).append((lk, err))
+        if hard:
+            raise PhaseFailed("arm", "; ".join(refusal(lk, e, t0) for lk, e in hard))
+        for lk, e in again:
+            if lk.sysid not in said:
+                said.add(lk.sysid)
+                run.event("arm", f"{refusal(lk, e, t0)}; retrying", sysid=lk.sysid)
+        todo = [lk for lk, _ in again]
+        if todo and run.now() >= deadline:
+            raise PhaseFailed("arm", "; ".join(
+                f"{refusal(lk, e, t0)} for {run.mission.safety.arm_timeout:g} s"
+                for lk, e in again))
+        if todo:
+            await run.wait(lambda: False, 0.5, "arm")
+    # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK).
+    if not await run.wait(lambda: all(lk.telemetry.armed for lk in run.links()), 3.0, "arm"):
+        bad = [lk.sysid for lk in run.links() if not lk.telemetry.armed]
+        raise PhaseFailed("arm", f"vehicle(s) {bad} acknowledged but never reported armed"
+                          + "".join(px4_says(lk, t0) for lk in run.links()
+                                    if lk.sysid in bad))
+    run.event("arm", "all vehicles armed")
+
+
+async def refresh_home(run: SwarmRun, since: float) -> None:
+    """Re-anchor the frame's heights on the home PX4 set at arming.
+
+    PX4 moves home to the vehicle's current estimate when it arms; the estimator's ground
+    altitude is not 0 (it drifts after boot), so the home height changes by tenths of a
+    metre. The takeoff altitude and the frame's heights must both refer to this new home.
+    """
+    assert run.transport is not None
+    now = run.now()
+    for lk in run.links():
+        lk.request_message(HOME_ID, now)
+    run.transport.flush()
+    fresh = await run.wait(lambda: all(lk.telemetry.t_home > since for lk in run.links()),
+                           3.0, "arm")
+    moved = []
+    for i, lk in enumerate(run.links()):
+        t = lk.telemetry
+        if t.t_home <= since or t.home_local is None:
+            continue
+        z_new = float(t.home_local[2])
+        if abs(-z_new - run.offsets[i, 2]) > 0.05:
+            moved.append(f"{lk.sysid} ({-z_new - run.offsets[i, 2]:+.2f} m)")
+        run.offsets[i, 2] = -z_new
+    if not fresh:
+        stale = [lk.sysid for lk in run.links() if lk.telemetry.t_home <= since]
+        run.event("warning", f"vehicle(s) {stale} sent no home position after arming; their "
+                  "heights stay relative to the home heard before")
+    if moved:
+        run.event("arm", "home moved at arming, heights re-anchored: " + ", ".join(moved))
+
+
+async def takeoff(run: SwarmRun) -> None:
+    assert run.transport is not None
+    run.phase = "takeoff"
+    alt = run.altitude()
+    t0 = run.now()
+    pcs = [lk.takeoff(t0, lk.telemetry.home_geo.alt + alt) for lk in run.links()]
+    res = await run.transport.run_all(pcs)
+    bad = [refusal(run.station.link(s), e, t0) for s, e in res.items() if e is not None]
+    if bad:
+        raise PhaseFailed("takeoff", "; ".join(bad))
+
+    def up() -> np.ndarray:
+        return np.abs(-run.positions()[:, 2] - alt) < 0.25
+
+    # Spool-up (~1 s) and PX4's takeoff speed ramp (~3 s) come before the climb.
+    timeout = alt / DESCENT_SPEED + 15.0
+    if not await run.wait(lambda: bool(up().all()), timeout, "takeoff",
+                          lambda: (int(up().sum()), run.n)):
+        h = -run.positions()[:, 2]
+        low = [f"{run.sysids[i]} at {h[i]:.2f} m" for i in np.flatnonzero(~up())]
+        raise PhaseFailed("takeoff", f"vehicle(s) {', '.join(low)} did not reach {alt:g} m "
+                          f"(+-0.25 m) within {timeout:g} s")
+    run.event("takeoff", f"all vehicles at {alt:g} m")
+
+
+async def start_offboard(run: SwarmRun) -> None:
+    assert run.transport is not None
+    run.phase = "offboard"
+    now = run.now()
+    for lk in run.links():
+        lk.set_velocity((0.0, 0.0, 0.0), now)
+    run.transport.flush()
+    # PX4 refuses OFFBOARD unless setpoints are already streaming.
+    t_start = run.now()
+    await run.wait(lambda: run.now() - t_start >= 0.5, 1.0, "offboard")
+    now = run.now()
+    res = await run.transport.run_all([lk.set_mode("OFFBOARD", now) for lk in run.links()])
+    bad = [refusal(run.station.link(s), e, now) for s, e in res.items() if e is not None]
+    if bad:
+        raise PhaseFailed("offboard", "; ".join(bad))
+    if not await run.wait(lambda: all(lk.telemetry.mode == "OFFBOARD"
+                                      for lk in run.links()), 3.0, "offboard"):
+        bad_ids = [lk.sysid for lk in run.links() if lk.telemetry.mode != "OFFBOARD"]
+        raise PhaseFailed("offboard", f"vehicle(s) {bad_ids} not in OFFBOARD")
+    run.event("offboard", "all vehicles in OFFBOARD")
+
+
+# --- land ------------------------------------------------------------------------------
+
+def in_air(lk: VehicleLink) -> bool:
+    t = lk.telemetry
+    return t.armed and not t.landed
+
+
+async def land(run: SwarmRun, links: list[VehicleLink], action: str = "land") -> None:
+    """Bring ``links``' vehicles down, or hold them (``action``), and wait for the landing.
+
+    LAND is sent once (the command protocol retries it until acknowledged) and only to
+    vehicles in the air; one that is on the ground and still armed is disarmed (normally,
+    never forced); one that is disarmed is left alone. Then the wait lasts for the descent
+    plus ``safety.land_timeout`` for PX4's land detector, and a vehicle detected landed
+    but still armed a few seconds later is disarmed.
+    """
+    assert run.transport is not None
+    now = run.now()
+    pcs: list[PendingCommand] = []
+    airborne = [lk for lk in links if in_air(lk)]
+    grounded = [lk for lk in links if lk.telemetry.armed and lk.telemetry.landed]
+    for lk in links:
+        lk.stop_stream()
+    if action == "hold":
+        pcs = [lk.set_mode("HOLD", now) for lk in airborne]
+    else:
+        pcs = [lk.land(now) for lk in airborne]
+    pcs += [lk.disarm(now) for lk in grounded]
+    run.transport.flush()
+    if pcs:
+        res = await run.transport.run_all(pcs)
+        for s, e in res.items():
+            if e is not None:
+                run.event("error", refusal(run.station.link(s), e, now), sysid=s)
+    if action == "hold" or not links:
+        return
+    landed_at: dict[int, float] = {}
+    disarm_sent: set[int] = set()
+
+    def down() -> list[bool]:
+        t = run.now()
+        for lk in links:
+            if lk.telemetry.landed and lk.sysid not in landed_at:
+                landed_at[lk.sysid] = t
+            if (lk.telemetry.armed and lk.sysid in landed_at and lk.sysid not in disarm_sent
+                    and t - landed_at[lk.sysid] > DISARM_AFTER_LANDED):
+                disarm_sent.add(lk.sysid)
+                lk.disarm(t)
+                run.transport.flush()
+                run.event("land", f"vehicle {lk.sysid}: landed but still armed, disarming",
+                          sysid=lk.sysid)
+        return [lk.telemetry.landed and not lk.telemetry.armed for lk in links]
+
+    h = np.nanmax(np.abs(run.positions()[:, 2])) if run.n else 0.0
+    timeout = float(np.nan_to_num(h)) / DESCENT_SPEED + run.mission.safety.land_timeout
+    if not await run.wait(lambda: all(down()), timeout, "landing",
+                          lambda: (sum(down()), len(links))):
+        still = [lk for lk, d in zip(links, down(), strict=True) if not d]
+        air = [lk.sysid for lk in still if not lk.telemetry.landed]
+        armed = [lk.sysid for lk in still if lk.telemetry.landed]
+        parts = []
+        if air:
+            parts.append(f"vehicle(s) {air} not detected landed")
+        if armed:
+            parts.append(f"vehicle(s) {armed} landed but still armed")
+        run.event("warning", f"{' and '.join(parts)} after {timeout:.0f} s")
+    else:
+        run.event("landed", f"{len(links)} vehicle(s) landed and disarmed")

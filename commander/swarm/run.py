@@ -1,0 +1,477 @@
+"""One mission flown over MAVLink: set-up, the phases, the control loop and the outcome."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sitl.autopilot import GeoPoint
+from sitl.faults import VehicleFaults
+from sitl.fleet import DEFAULT_HOME, Fleet
+
+from ..arrival import ArrivalJudge
+from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
+from ..game import FormationGame
+from ..link import urls
+from ..link.frames import Geo
+from ..link.protocol import CommandError, FleetView, Station, VehicleLink
+from ..link.transport import Transport, mav_factory
+from ..mission import Mission
+from ..record import Recorder, TickRecord, run_dir_name
+from ..solvers import solve
+from ..tick import FormationControl
+from . import phases
+from .display import Display
+from .emulator import emulator_config, free_port_base
+from .phases import PhaseFailed
+from .summary import EXIT_CODES, write_summary
+
+
+class MissionAborted(Exception):
+    """The operator (or a failsafe) ended the mission."""
+
+
+@dataclass
+class RunOptions:
+    """How ``swarm run`` flies a mission."""
+
+    connect: list[str] | None = None
+    """Connection strings; None starts the bundled emulator."""
+    speed: float = 1.0
+    """Time scale of emulator and commander (PX4_SIM_SPEED_FACTOR)."""
+    solver: str | None = None
+    out_dir: Path = Path("runs")
+    display: str = "live"
+    """``live`` (terminal status line), ``quiet`` or ``json`` (JSON lines on stdout)."""
+    abort_action: str = "land"
+    """``land`` or ``hold``."""
+    kill_on_abort: bool = False
+    """Force-disarm (motors stop!) instead of the abort action. Explicit only."""
+    connect_timeout: float = 10.0
+    """[s] of commander time to hear every vehicle."""
+    faults: list[VehicleFaults] | None = None
+    """Fault injection for the bundled emulator."""
+    seed: int | None = None
+    plots: bool = True
+    emulator: dict[str, Any] = field(default_factory=dict)
+    """Extra FleetConfig fields for the bundled emulator (tests, experiments)."""
+
+
+@dataclass
+class RunResult:
+    outcome: str
+    """``completed``, ``degraded``, ``failed`` or ``aborted``."""
+    reason: str
+    run_dir: Path
+    summary: dict = field(default_factory=dict)
+
+    @property
+    def exit_code(self) -> int:
+        return EXIT_CODES.get(self.outcome, 1)
+
+
+@dataclass
+class Departure:
+    """A vehicle that left the formation: when, why, and what it was sent."""
+
+    t: float
+    status: Status
+    why: str
+    command: str | None
+
+
+class SwarmRun:
+    """One mission flown over MAVLink."""
+
+    def __init__(self, mission: Mission, options: RunOptions, *,
+                 display: Display | None = None):
+        self.mission = mission
+        self.opt = options
+        self.n = mission.n
+        self.sysids = [1 + i for i in range(self.n)]
+        self.method = options.solver or mission.solver.name
+        self.display = display or Display(options.display)
+        self.fleet: Fleet | None = None
+        self.transport: Transport | None = None
+        self.station: Station | None = None
+        self.view: FleetView | None = None
+        """The station's telemetry arrays, row i = vehicle i."""
+        self.recorder: Recorder | None = None
+        self.phase = "setup"
+        self._t0_wall = 0.0
+        self._abort = asyncio.Event()
+        self._abort_reason = ""
+        self._signals = 0
+        self.offsets = np.zeros((self.n, 3))
+        self.ref: Geo | None = None
+        self.status = np.full(self.n, Status.FORMATION, dtype=np.int64)
+        """Each vehicle's :class:`commander.failsafe.Status`."""
+        self.departures: dict[int, Departure] = {}
+        """By system id: the first time each vehicle left the formation."""
+        self.overruns = 0
+        self._listening_since = -math.inf
+        """Commander time the loop last resumed after stalling (see failsafe_actions)."""
+        self.jitter_ms: list[float] = []
+        self.end_time: float | None = None
+        """Mission time the formation arrived (the metrics' end of mission)."""
+        self.interventions = 0
+        self.sp0: np.ndarray | None = None  # setpoints sent per vehicle when the loop began
+        self.t_last_tick: float | None = None
+        self.mission_t0 = 0.0
+        self.airborne = False
+        """Some vehicle may be in the air: an abort must bring it down."""
+
+    # --- clock and helpers --------------------------------------------------------------
+
+    def now(self) -> float:
+        """Commander time [s]: wall time scaled by the speed factor."""
+        return (asyncio.get_running_loop().time() - self._t0_wall) * self.opt.speed
+
+    def links(self) -> list[VehicleLink]:
+        assert self.station is not None
+        return [self.station.link(s) for s in self.sysids]
+
+    def event(self, kind: str, text: str, **fields: Any) -> None:
+        t = self.now()
+        if self.recorder is not None:
+            self.recorder.event(t, kind, text=text, phase=self.phase, **fields)
+        self.display.event(t, kind, text, **fields)
+
+    async def wait(self, pred: Callable[[], bool], timeout: float, phase: str,
+                   progress: Callable[[], tuple[int, int]] | None = None) -> bool:
+        """Wait for ``pred`` (commander seconds), showing progress, aborting on a signal."""
+        assert self.transport is not None
+        deadline = self.now() + timeout
+        while True:
+            if self._abort.is_set():
+                raise MissionAborted(self._abort_reason)
+            if pred():
+                return True
+            if self.now() >= deadline:
+                return False
+            if progress is not None:
+                done, total = progress()
+                self.display.progress(time.monotonic(), phase, done, total)
+            wait = min(0.25, deadline - self.now())
+            await self.transport.wait_for(lambda: pred() or self._abort.is_set(), wait)
+
+    def reference(self) -> Geo:
+        o = self.mission.origin
+        if o is not None:
+            return Geo(o.lat, o.lon, o.alt)
+        return Geo(DEFAULT_HOME.lat, DEFAULT_HOME.lon, DEFAULT_HOME.alt)
+
+    def position_rate(self) -> float:
+        """LOCAL_POSITION_NED rate asked of every vehicle: one sample per control tick (a
+        faster stream costs the ground station decoding time and buys nothing)."""
+        return max(self.mission.controller.rate, 20.0)
+
+    def altitude(self) -> float:
+        """Formation altitude above the takeoff points [m]."""
+        wp = self.mission.leader.waypoints_ned()
+        return float(-wp[0, 2])
+
+    def positions(self) -> np.ndarray:
+        """Reported positions in the mission frame, (N, 3)."""
+        assert self.view is not None
+        return self.view.position + self.offsets
+
+    def velocities(self) -> np.ndarray:
+        assert self.view is not None
+        return self.view.velocity.copy()
+
+    # --- set-up ---------------------------------------------------------------------------
+
+    async def _start_emulator(self) -> list[str]:
+        base = free_port_base(self.n)
+        ref = self.reference()
+        cfg = emulator_config(
+            self.mission, base, GeoPoint(ref.lat, ref.lon, ref.alt), speed=self.opt.speed,
+            position_rate=self.position_rate(), takeoff_alt=self.altitude(),
+            faults=self.opt.faults,
+            seed=self.mission.simulation.seed if self.opt.seed is None else self.opt.seed)
+        for k, v in self.opt.emulator.items():
+            setattr(cfg, k, v)
+        self.fleet = Fleet(cfg)
+        await self.fleet.start()
+        self.event("emulator", f"bundled emulator: {self.n} vehicles on UDP "
+                   f"127.0.0.1:{base}..{base + self.n - 1}", base_port=base)
+        return [f"udpin://127.0.0.1:{base}+{self.n}"]
+
+    def _warm_up(self) -> None:
+        """Solve one small game before any vehicle is connected: the first solve of a
+        process loads the compiled solver (a fraction of a second), which must not happen
+        inside the first control tick."""
+        m = self.mission
+        k = min(self.n, 2)
+        pos = m.initial_positions()[:k]
+        control = FormationControl(m, self.method, np.random.default_rng(0))
+        game = FormationGame(pos, np.zeros((k, 3)), pos, m.obstacle_set(),
+                             dt=control.dt, params=control.game_params)
+        solve(game, self.method, np.random.default_rng(0), **control.options)
+        game.nash_gap(np.zeros((k, 3)))
+
+    async def setup(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._t0_wall = loop.time()
+        out = Path(self.opt.out_dir) / run_dir_name(self.mission.name)
+        self.recorder = Recorder(out, self.sysids, self.mission.to_yaml(),
+                                 telemetry_rate=self.mission.recording.telemetry_rate)
+        self.event("start", f"mission {self.mission.name}: {self.n} vehicles (system ids "
+                   f"{self.sysids[0]}..{self.sysids[-1]}), solver {self.method}, run "
+                   f"directory {out}", run_dir=str(out))
+        self._warm_up()
+        conns = self.opt.connect or await self._start_emulator()
+        endpoints = urls.parse_all(conns)
+        self.station = Station(mav_factory())
+        self.view = self.station.expect(self.sysids)
+        self.transport = Transport(endpoints, self.station, clock=self.now, speed=self.opt.speed,
+                                   tap=self.recorder.tlog_tap if self.mission.recording.tlog
+                                   else None)
+        await self.transport.open()
+
+    # --- mission loop ---------------------------------------------------------------------
+
+    def fleet_state(self, pos: np.ndarray) -> FleetState:
+        v = self.view
+        assert v is not None
+        return FleetState(t_position=v.t_position, position=pos, armed=v.armed,
+                          custom_mode=v.custom_mode, landed_state=v.landed_state,
+                          battery=v.battery)
+
+    def apply_failsafes(self, now: float, pos: np.ndarray) -> None:
+        decision = failsafe_actions(now, self.fleet_state(pos), self.status,
+                                    self.mission.safety_settings(), self._listening_since)
+        links = self.links()
+        for a in decision.actions:
+            was = Status(self.status[a.index])
+            self.status[a.index] = a.status
+            lk = links[a.index]
+            lk.stop_stream()
+            if a.command == "land":
+                lk.land(now)
+            elif a.command == "rtl":
+                lk.rtl(now)
+            elif a.command == "hold":
+                lk.set_mode("HOLD", now)
+            if a.sysid not in self.departures:
+                self.departures[a.sysid] = Departure(now - self.mission_t0, a.status, a.reason,
+                                                     a.command)
+            then = f"-> {a.command}" if a.command else (
+                "-> left to PX4" if a.status in (Status.RELEASED, Status.LOST) else "")
+            kind = "lost" if a.status == Status.LOST else (
+                "down" if a.status == Status.DOWN else "failsafe")
+            text = f"vehicle {a.sysid}: {a.reason} {then}".rstrip()
+            if was == Status.FORMATION:
+                text += ", dropped from the formation"
+            self.event(kind, text, sysid=a.sysid, status=a.status.name.lower(),
+                       action=a.command)
+        if decision.abort:
+            raise PhaseFailed("mission", decision.abort)
+
+    def _others(self, now: float, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """Vehicles outside the formation that may still fly, as obstacles."""
+        assert self.view is not None
+        flying = still_flying(self.status)
+        if not flying.any():
+            return None
+        age = now - self.view.t_position[flying]
+        return dropped_obstacles(pos[flying], self.view.velocity[flying], age,
+                                 self.mission.dropped_obstacle_params())
+
+    async def fly_mission(self) -> bool:
+        """The control loop; True if the formation arrived, False at the time limit."""
+        assert self.transport is not None and self.recorder is not None
+        m = self.mission
+        self.phase = "mission"
+        rng = np.random.default_rng(np.random.SeedSequence(
+            m.simulation.seed if self.opt.seed is None else self.opt.seed).spawn(4)[3])
+        control = FormationControl(m, self.method, rng)
+        dt = control.dt
+        loop = asyncio.get_running_loop()
+        self.mission_t0 = self.now()
+        self.sp0 = np.array([lk.counters.setpoints for lk in self.links()])
+        judge = ArrivalJudge(self.n, dt, m.arrival_rule(), m.arrival_time)
+        links = self.links()
+        k = 0
+        self.event("mission", f"mission loop at {m.controller.rate:g} Hz, arrival due at "
+                   f"t = {m.arrival_time:.1f} s")
+        while True:
+            if self._abort.is_set():
+                raise MissionAborted(self._abort_reason)
+            target_wall = self._t0_wall + (self.mission_t0 + k * dt) / self.opt.speed
+            # Always yield: telemetry must be read even when the tick runs late.
+            await asyncio.sleep(max(0.0, target_wall - loop.time()))
+            lateness = loop.time() - target_wall
+            self.jitter_ms.append(lateness * 1e3)
+            if lateness > dt / self.opt.speed:
+                # A whole period late: skip the missed ticks, and let the receive path run.
+                self.overruns += 1
+                self._listening_since = self.now()
+                k = int(((loop.time() - self._t0_wall) * self.opt.speed - self.mission_t0)
+                        / dt) + 1
+                await asyncio.sleep(0)
+                continue
+            now = self.now()
+            t = k * dt
+            pos = self.positions()
+            self.apply_failsafes(now, pos)
+            active = self.status == Status.FORMATION
+            out = control.step(t, np.where(active[:, None], pos, 0.0), active,
+                               self._others(now, pos))
+            for text in out.events:
+                self.event("formation", text)
+            for i in np.flatnonzero(active):
+                links[i].set_velocity(out.v_cmd[i], now)
+            self.transport.flush()
+            true = self.fleet.state.pos.copy() if self.fleet is not None else None
+            slots_now = control.slots(t)  # (N, 3) P_i(t)
+            self.recorder.tick(TickRecord(
+                t=t, phase="mission", active=active.copy(), pos=pos, vel=self.velocities(),
+                cmd=out.v_cmd, slots=np.where(active[:, None], slots_now, np.nan),
+                true_pos=true, solver_ms=out.solver_ms, nash_gap=out.nash_gap, fitness=out.fun,
+                interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
+                armed=self.view.armed.copy()))
+            self.interventions = control.controller.interventions
+            self.t_last_tick = self.now()
+            err = np.linalg.norm(pos - slots_now, axis=1)
+            self.display.status(time.monotonic(), phase="mission", t=t,
+                                healthy=int(active.sum()), n=self.n,
+                                err=float(np.mean(err[active])) if active.any() else math.nan,
+                                ms=out.solver_ms, overruns=self.overruns)
+            self.recorder.flush()
+            if judge.update(t, err, active):
+                self.end_time = judge.end_time
+                self.event("arrived", f"{int(active.sum())} vehicle(s) on their final slots")
+                return True
+            if t >= m.time_limit:
+                return False
+            k += 1
+
+    # --- ending -----------------------------------------------------------------------
+
+    def ours(self) -> list[VehicleLink]:
+        """Vehicles this run may still command at the end: heard recently, and not taken
+        over by someone else (a pilot, PX4's own failsafe)."""
+        now = self.now()
+        stale = self.mission.safety.stale_timeout
+        keep = ~np.isin(self.status, (Status.RELEASED,))
+        return [lk for i, lk in enumerate(self.links())
+                if keep[i] and now - lk.telemetry.t_position <= stale]
+
+    async def _abort_vehicles(self) -> None:
+        """Abort action for every vehicle, sent once and at once; waits for the landing
+        unless a second signal arrives."""
+        assert self.transport is not None
+        now = self.now()
+        links = self.ours()
+        if self.opt.kill_on_abort:
+            for lk in links:
+                lk.stop_stream()
+                lk.disarm(now, force=True)
+            self.transport.flush()
+            self.event("abort", f"abort: force disarm sent to vehicle(s) "
+                       f"{[lk.sysid for lk in links]}")
+            await asyncio.sleep(0.3 / self.opt.speed)  # let the retries go out
+            return
+        action = self.opt.abort_action
+        air = [lk.sysid for lk in links if phases.in_air(lk)]
+        self.event("abort", f"abort: {action} for vehicle(s) {air} in the air; vehicles on "
+                   "the ground are disarmed" if air else
+                   "abort: no vehicle in the air; vehicles on the ground are disarmed")
+        self._abort.clear()
+        self._abort_reason = "second signal"
+        with contextlib.suppress(MissionAborted):
+            await phases.land(self, links, action)
+
+    def request_abort(self, why: str) -> None:
+        self._signals += 1
+        if self._signals == 1:
+            self._abort_reason = why
+        else:
+            self.display.event(self.now(), "abort", "second signal: not waiting for the "
+                               "landing (vehicles keep landing on their own)")
+        self._abort.set()
+
+    def _arrived_outcome(self) -> tuple[str, str]:
+        if not self.departures:
+            return "completed", "all vehicles reached the final formation"
+        dropped = "; ".join(f"vehicle {s} {d.why} at t = {d.t:.1f} s"
+                            for s, d in sorted(self.departures.items()))
+        kept = int((self.status == Status.FORMATION).sum())
+        return "degraded", (f"{kept} of {self.n} vehicles reached the final formation; "
+                            f"dropped: {dropped}")
+
+    async def run(self) -> RunResult:
+        outcome, reason = "failed", ""
+        try:
+            await self.setup()
+            await phases.connect(self)
+            await phases.preflight(self)
+            t_arm = self.now()
+            self.airborne = True
+            await phases.arm(self)
+            await phases.refresh_home(self, t_arm)
+            await phases.takeoff(self)
+            await phases.start_offboard(self)
+            arrived = await self.fly_mission()
+            if arrived:
+                outcome, reason = self._arrived_outcome()
+            else:
+                reason = f"time limit {self.mission.time_limit:g} s reached before arrival"
+                self.event("failed", reason)
+            self.phase = "land"
+            await phases.land(self, self.ours())
+        except MissionAborted as e:
+            outcome, reason = "aborted", str(e) or "operator abort"
+            if self.transport is not None and self.station is not None:
+                self.phase = "abort"
+                await self._abort_vehicles()
+        except PhaseFailed as e:
+            reason = str(e)
+            self.event("failed", reason)
+            if self.transport is not None and self.airborne:
+                with contextlib.suppress(MissionAborted):
+                    self._abort.clear()
+                    self.phase = "abort"
+                    await self._abort_vehicles()
+        except (OSError, urls.ConnectionStringError) as e:
+            reason = f"{self.phase}: {e}"
+            self.event("failed", reason)
+        except CommandError as e:
+            reason = f"{self.phase}: {e}"
+            self.event("failed", reason)
+        finally:
+            summary = write_summary(self, outcome, reason)
+            if self.transport is not None:
+                self.transport.close()
+            if self.fleet is not None:
+                await self.fleet.stop()
+            self.display.close()
+        assert self.recorder is not None
+        return RunResult(outcome, reason, self.recorder.dir, summary)
+
+
+async def main(mission: Mission, options: RunOptions) -> RunResult:
+    """Fly ``mission``; SIGINT/SIGTERM abort it safely."""
+    run = SwarmRun(mission, options)
+    loop = asyncio.get_running_loop()
+    installed = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with contextlib.suppress(NotImplementedError, RuntimeError):
+            loop.add_signal_handler(sig, run.request_abort, f"signal {signal.Signals(sig).name}")
+            installed.append(sig)
+    try:
+        return await run.run()
+    finally:
+        for sig in installed:
+            loop.remove_signal_handler(sig)

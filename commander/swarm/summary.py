@@ -1,0 +1,126 @@
+"""The end of a run: outcome, metrics, summary.json and the figures.
+
+Outcomes and exit codes of ``swarm run``:
+
+=========== ==== ===============================================================
+completed   0    every vehicle that started ended in the final formation
+degraded    3    the formation arrived, but vehicles dropped out (each named with
+                 why and when in ``outcome.dropped``)
+failed      1    a phase failed, or the time limit came before arrival
+aborted     1    the operator (a signal) ended the run
+=========== ==== ===============================================================
+
+Metrics come from the emulator's true state when the bundled emulator flies, and from
+the reported positions otherwise, smoothed by a zero-phase low-pass
+(:func:`commander.metrics.smooth_positions`): the noise would otherwise inflate path
+length and hide recovery. Contacts count every vehicle physically present, in the
+formation or not (with real vehicles, at its last known position). The trajectory figures
+show the raw positions.
+"""
+
+from __future__ import annotations
+
+import sys
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from .. import plot
+from ..failsafe import Status
+from ..metrics import RunRecord, compute_metrics, smooth_positions
+
+if TYPE_CHECKING:
+    from .run import SwarmRun
+
+EXIT_CODES = {"completed": 0, "degraded": 3, "failed": 1, "aborted": 1}
+POSITION_FILTER_TAU = 0.5
+"""[s] time constant of the smoothing of reported positions for the metrics."""
+
+
+def metrics_positions(run: SwarmRun, arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, str]:
+    if run.fleet is not None:
+        return arrays["true_pos"], "emulator true state"
+    return (smooth_positions(arrays["t"], arrays["pos"], POSITION_FILTER_TAU),
+            f"reported positions (zero-phase low-pass, {POSITION_FILTER_TAU:g} s)")
+
+
+def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
+    rec = run.recorder
+    if rec is None:
+        return {}
+    dropped = [{"sysid": s, "t": round(d.t, 3), "why": d.why, "status": d.status.name.lower(),
+                "action": d.command} for s, d in sorted(run.departures.items())]
+    run.event("end", f"{outcome}: {reason}", outcome=outcome,
+              dropped=[d["sysid"] for d in dropped])
+    arrays = rec.arrays("mission")
+    m = run.mission
+    pos, source = metrics_positions(run, arrays)
+    metrics: dict[str, Any] = {}
+    if len(arrays["t"]):
+        record = RunRecord(
+            t=arrays["t"], pos=pos, slots=arrays["slots"], active=arrays["active"],
+            obstacles=m.obstacle_set(), radius=m.vehicles.radius, spacing=m.spacing,
+            influence_distance=m.controller.d_safe, nash_gap=arrays["nash_gap"],
+            solver_ms=arrays["solver_ms"],
+            safety_interventions=run.interventions,
+            completed=outcome in ("completed", "degraded"), end_time=run.end_time,
+            eps_rec=m.metrics.eps_rec, rec_hold=m.metrics.rec_hold)
+        metrics = compute_metrics(record)
+    link = run.transport.stats() if run.transport is not None else {}
+    jit = np.array(run.jitter_ms) if run.jitter_ms else np.zeros(1)
+    sp_rate = None
+    if run.sp0 is not None and run.t_last_tick is not None:
+        span = max(run.t_last_tick - run.mission_t0, 1e-9)
+        sent = np.array([lk.counters.setpoints for lk in run.links()]) - run.sp0
+        sp_rate = {"min": float(sent.min() / span), "median": float(np.median(sent) / span)}
+    summary = {
+        "mission": m.name,
+        "solver": run.method,
+        "outcome": {"status": outcome, "reason": reason, "exit_code": EXIT_CODES[outcome],
+                    "dropped": dropped},
+        "metrics": metrics,
+        "metrics_source": source,
+        "vehicles": _vehicles(run),
+        "link": link,
+        "timing": {"control_rate_hz": m.controller.rate, "speed_factor": run.opt.speed,
+                   "overruns": run.overruns,
+                   "tick_jitter_ms_p50": float(np.percentile(jit, 50)),
+                   "tick_jitter_ms_p99": float(np.percentile(jit, 99)),
+                   "mission_ticks": len(run.jitter_ms),
+                   "setpoint_rate_hz": sp_rate},
+        "emulator": run.fleet.stats() if run.fleet is not None else None,
+    }
+    rec.write_summary(summary)
+    rec.close()
+    if run.opt.plots and m.recording.plots and len(arrays["t"]) > 1:
+        try:
+            plot.run_figures(rec.dir, arrays["t"], pos, arrays["slots"], arrays["active"],
+                             m.obstacle_set(), arrays["solver_ms"], m.vehicles.radius,
+                             title=f"{m.name} ({run.method})",
+                             raw_pos=None if run.fleet is not None else arrays["pos"])
+        except Exception as e:  # figures are a convenience; the data is already safe
+            print(f"swarm: figures not written: {e}", file=sys.stderr)
+    return summary
+
+
+def _vehicles(run: SwarmRun) -> list[dict[str, Any]]:
+    out = []
+    pos = run.positions() if run.view is not None else np.full((run.n, 3), np.nan)
+    for i, s in enumerate(run.sysids):
+        lk = run.station.links.get(s) if run.station is not None else None
+        t = lk.telemetry if lk is not None else None
+        d = run.departures.get(s)
+        out.append({
+            "sysid": s,
+            "status": Status(run.status[i]).name.lower(),
+            "left_formation": None if d is None else {"t": round(d.t, 3), "why": d.why,
+                                                      "action": d.command},
+            "mode": t.mode if t else None,
+            "armed": t.armed if t else None,
+            "landed": t.landed if t else None,
+            "position": (np.round(pos[i], 3).tolist()
+                         if t is not None and np.all(np.isfinite(pos[i])) else None),
+            "battery": t.battery_remaining if t else None,
+            "messages": lk.counters.rx_messages if lk else 0,
+        })
+    return out
