@@ -260,14 +260,54 @@ def test_separate_contacts_count_separately(dense):
 
 
 @pytest.mark.parametrize("dense", [True, False])
-def test_inactive_vehicles_do_not_collide(dense):
+def test_vehicles_outside_the_formation_still_collide(dense):
+    """A vehicle out of the game is still in the air: contacts with it count."""
     pos = _approach(0.05)
     active = np.ones(pos.shape[:2], bool)
     active[15:25, 1] = False
     rec = make_record(pos, active=active)
     min_sep, collisions = separation_stats(rec, dense=dense)
+    assert collisions == 1
+    assert min_sep == pytest.approx(0.05)
+    assert compute_metrics(rec)["min_separation_m"] == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("dense", [True, False])
+def test_vehicles_not_present_do_not_collide(dense):
+    """Only a vehicle that is not there (no position, or marked absent) is left out."""
+    pos = _approach(0.05)
+    gone = pos.copy()
+    gone[15:25, 1] = np.nan
+    rec = make_record(gone)
+    min_sep, collisions = separation_stats(rec, dense=dense)
     assert collisions == 0
-    assert min_sep == pytest.approx(0.05 + 0.5)  # closest while both active: t = 2.5 s
+    assert min_sep == pytest.approx(0.05 + 0.5)  # closest while both there: t = 2.5 s
+    present = np.ones(pos.shape[:2], bool)
+    present[15:25, 1] = False
+    assert separation_stats(make_record(pos, present=present), dense=dense)[1] == 0
+
+
+def test_smoothing_filters_positions_not_the_slot_error():
+    """A slot that jumps must not drag the smoothed path (the old low-pass of the error
+    against the slot moved the smoothed position by the jump)."""
+    from commander.metrics import smooth_positions
+
+    rng = np.random.default_rng(3)
+    t = np.arange(600) * 0.02
+    true = np.zeros((600, 1, 3))
+    true[:, 0, 0] = np.clip(t - 2.0, 0.0, 6.0) * 0.3  # hover, fly 1.8 m, hover
+    noisy = true + rng.normal(0.0, 0.05, true.shape)
+    smooth = smooth_positions(t, noisy, 0.5)
+    err = np.abs(smooth - true)[25:-25]
+    assert err.max() < 0.1 and err.mean() < 0.02  # corners of the path are rounded a little
+    lengths = [float(np.linalg.norm(np.diff(p[:, 0], axis=0), axis=-1).sum())
+               for p in (true, noisy, smooth)]
+    assert lengths[1] > 5 * lengths[0]  # noise alone adds metres ...
+    assert lengths[2] == pytest.approx(lengths[0], rel=0.1)  # ... the smoothing removes them
+    gap = noisy.copy()
+    gap[100:150] = np.nan
+    out = smooth_positions(t, gap, 0.5)
+    assert np.isnan(out[100:150]).all() and np.isfinite(out[150:]).all()
 
 
 def test_dense_and_tree_paths_agree_on_a_random_swarm():

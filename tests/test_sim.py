@@ -116,7 +116,7 @@ def test_dropout_reassigns_the_remaining_vehicles():
     gap = np.linalg.norm(rec.slots[-1, 1] - rec.slots[-1, 2])
     assert gap == pytest.approx(1.0)
     assert rec.pos[-1, 0, 2] > -0.05  # the dropped vehicle landed
-    assert any("vehicle 0 leaves" in e for _, e in run.events)
+    assert any("vehicle 1 leaves" in e for _, e in run.events)  # system id 1 = index 0
 
 
 def test_formation_change_is_reassigned():
