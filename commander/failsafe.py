@@ -192,8 +192,9 @@ class DroppedObstacleParams:
     """Uncertainty growth with the age of its data [m/s] (drift in hold, wind)."""
     base: float = 0.05
     """Uncertainty of fresh data [m] (positioning noise)."""
-    max_radius: float = 1.0
-    """Bound of the uncertainty [m]: a hovering vehicle does not wander off without end."""
+    max_radius: float = 0.3
+    """Bound of the uncertainty [m]: a hovering vehicle does not wander off without end
+    (PX4 holds a hover within a few decimetres)."""
 
 
 def dropped_obstacles(position: np.ndarray, velocity: np.ndarray, age: np.ndarray,

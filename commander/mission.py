@@ -482,8 +482,8 @@ class Safety(_Model):
     dropped_uncertainty_growth: NonNeg = 0.25
     """A vehicle outside the formation is an obstacle at its last known position, with an
     uncertainty radius growing by this much per second of data age [m/s] ..."""
-    dropped_uncertainty_max: NonNeg = 1.0
-    """... up to this bound [m]."""
+    dropped_uncertainty_max: NonNeg = 0.3
+    """... up to this bound [m] (PX4 holds a hover within a few decimetres)."""
 
 
 class Downwash(_Model):

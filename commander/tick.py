@@ -23,8 +23,11 @@ from .controller import Controller
 from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
-from .obstacles import ObstacleSet, Sphere
+from .obstacles import Cylinder, ObstacleSet
 from .solvers import REGISTRY, solve
+
+OVERHEAD = 0.5
+"""[m] a vehicle outside the formation is kept clear of from this far above it."""
 
 
 @dataclass
@@ -84,17 +87,20 @@ class FormationControl:
         return self.structure.slots(t)
 
     def obstacles_with(self, others: tuple[np.ndarray, np.ndarray] | None) -> ObstacleSet:
-        """The mission's obstacles plus vehicles outside the formation as spheres.
+        """The mission's obstacles plus vehicles outside the formation as pillars.
 
-        ``others``: (centres (M, 3), uncertainty radii (M,)); each becomes a sphere of the
-        vehicle radius plus its uncertainty, so the game's clearance term and the avoider
-        keep the formation off it exactly as off a static obstacle.
+        ``others``: (centres (M, 3), uncertainty radii (M,)). Each becomes a vertical
+        cylinder of the vehicle radius plus its uncertainty, from ``OVERHEAD`` above it
+        down to the ground: that column is where a vehicle in hold may descend (PX4 lands
+        it after its failsafe delay) and where its downwash blows, and a pillar makes the
+        game and the avoider go round it sideways instead of under it.
         """
         if others is None or len(others[0]) == 0:
             return self.obstacles
-        spheres = [Sphere(tuple(float(x) for x in c), float(self.radius + r))
+        pillars = [Cylinder((float(c[0]), float(c[1])), float(self.radius + r),
+                            float(c[2]) - OVERHEAD, max(float(c[2]) + OVERHEAD, 0.0))
                    for c, r in zip(*others, strict=True)]
-        return ObstacleSet([*self.obstacles.obstacles, *spheres])
+        return ObstacleSet([*self.obstacles.obstacles, *pillars])
 
     def step(self, t: float, positions: np.ndarray, active: np.ndarray,
              others: tuple[np.ndarray, np.ndarray] | None = None) -> TickOutput:

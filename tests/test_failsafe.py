@@ -26,7 +26,7 @@ N = 4
 
 def fleet(**changes) -> FleetState:
     base = dict(
-        t_position=np.full(N, 10.0), position=np.zeros((N, 3)) + [0.0, 0.0, -2.0],
+        t_position=np.full(N, 10.0), position=np.zeros((N, 3)) + np.array([0.0, 0.0, -2.0]),
         armed=np.ones(N, bool), custom_mode=np.full(N, OFFBOARD),
         landed_state=np.full(N, IN_AIR), battery=np.full(N, 0.9))
     base.update(changes)
@@ -115,7 +115,7 @@ def test_offboard_with_a_sub_mode_bit_pattern_is_still_offboard():
 
 
 def test_geofence_breach_holds_the_vehicle():
-    pos = np.zeros((N, 3)) + [0.0, 0.0, -2.0]
+    pos = np.zeros((N, 3)) + np.array([0.0, 0.0, -2.0])
     pos[1, 0] = 20.0
     box = ((-5.0, -5.0, -4.0), (5.0, 5.0, 0.0))
     a = only(failsafe_actions(10.0, fleet(position=pos), formation(),
@@ -168,7 +168,7 @@ def test_a_released_vehicle_is_down_once_it_is_on_the_ground():
 
 
 def test_dropped_obstacle_is_extrapolated_briefly_and_grows_bounded():
-    p = DroppedObstacleParams(extrapolate=0.5, growth=0.25, base=0.05, max_radius=1.0)
+    p = DroppedObstacleParams(extrapolate=0.5, growth=0.25, base=0.05, max_radius=1.0)  # wide cap
     c, r = dropped_obstacles(np.zeros((3, 3)), np.tile([1.0, 0.0, 0.0], (3, 1)),
                              np.array([0.0, 0.2, 10.0]), p)
     np.testing.assert_allclose(c[:, 0], [0.0, 0.2, 0.5])
@@ -196,7 +196,7 @@ def test_tick_avoids_a_vehicle_outside_the_formation():
     m = load_mission("tests/missions/quick_3.yaml")
     ctl = FormationControl(m, "ivya-nash", np.random.default_rng(0))
     active = np.array([True, True, False])
-    pos = m.initial_positions() + [0.0, 0.0, -1.5]
+    pos = m.initial_positions() + np.array([0.0, 0.0, -1.5])
     ctl.step(0.0, pos, active)  # assigns the slots of the two vehicles in the formation
     pos = np.where(active[:, None], ctl.slots(0.0), pos)
     # Vehicle 2 (index 1) starts 2 m south of its slot; a hovering obstacle sits between.
@@ -205,7 +205,7 @@ def test_tick_avoids_a_vehicle_outside_the_formation():
 
     def fly(others) -> float:
         c = FormationControl(m, "ivya-nash", np.random.default_rng(0))
-        c.step(0.0, m.initial_positions() + [0.0, 0.0, -1.5], active)
+        c.step(0.0, m.initial_positions() + np.array([0.0, 0.0, -1.5]), active)
         p = pos.copy()
         closest = np.inf
         for k in range(60):  # 3 s at 20 Hz, integrating the commands exactly

@@ -35,6 +35,11 @@ from .emulator import emulator_config, free_port_base
 from .phases import PhaseFailed
 from .summary import EXIT_CODES, write_summary
 
+STALL_EXCUSE = 0.25
+"""A stall of the loop longer than this share of ``stale_timeout`` restarts the vehicles'
+silence clocks; shorter overruns do not (else a loop that is always a little late would
+never declare any vehicle lost)."""
+
 
 class MissionAborted(Exception):
     """The operator (or a failsafe) ended the mission."""
@@ -316,7 +321,9 @@ class SwarmRun:
             if lateness > dt / self.opt.speed:
                 # A whole period late: skip the missed ticks, and let the receive path run.
                 self.overruns += 1
-                self._listening_since = self.now()
+                if lateness * self.opt.speed > STALL_EXCUSE * m.safety.stale_timeout:
+                    # A real stall: datagrams piled up unread; the vehicles' silence is ours.
+                    self._listening_since = self.now()
                 k = int(((loop.time() - self._t0_wall) * self.opt.speed - self.mission_t0)
                         / dt) + 1
                 await asyncio.sleep(0)
