@@ -3,6 +3,7 @@
     swarm run MISSION.yaml [--connect URL ...] [--speed K] [--solver NAME] [--out DIR]
     swarm check MISSION.yaml
     swarm plot RUN_DIR
+    swarm placement MISSION.yaml [--format sih|gazebo|json]
     swarm bench table2|table3|convergence|solver [options]
     swarm sitl [fleet options]
 
@@ -151,6 +152,16 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_placement(args: argparse.Namespace) -> int:
+    from .placement import render
+
+    m = _load(args.mission)
+    if m is None:
+        return 2
+    print(render(m, args.format))
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from . import bench
 
@@ -192,6 +203,16 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("check", help="validate a mission and print a summary")
     c.add_argument("mission")
     c.set_defaults(func=cmd_check)
+
+    pz = sub.add_parser(
+        "placement", help="where each PX4 SITL instance must stand for a mission",
+        description="Print, for each vehicle of MISSION, where its PX4 SITL instance must "
+                    "start (instance i = system id i+1): SIH parameters / environment "
+                    "(degrees x 1e7, as PX4 v1.15's SIH wants them), Gazebo's PX4_HOME_* "
+                    "variables, or JSON.")
+    pz.add_argument("mission")
+    pz.add_argument("--format", choices=["sih", "gazebo", "json"], default="sih")
+    pz.set_defaults(func=cmd_placement)
 
     pl = sub.add_parser("plot", help="draw the figures of a run directory")
     pl.add_argument("run_dir")

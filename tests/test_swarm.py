@@ -53,7 +53,9 @@ def test_mission_completes_and_the_run_directory_is_complete(completed_run):
     summary = json.loads((res.run_dir / "summary.json").read_text())
     assert summary["outcome"]["status"] == "completed"
     assert summary["metrics_source"] == "emulator true state"
-    assert all(v["landed"] and not v["armed"] and not v["lost"] for v in summary["vehicles"])
+    assert all(v["landed"] and not v["armed"] and v["status"] == "formation"
+               for v in summary["vehicles"])
+    assert summary["outcome"]["dropped"] == [] and summary["outcome"]["exit_code"] == 0
     assert summary["link"]["malformed"] == 0 and summary["link"]["command_timeouts"] == 0
     events = [json.loads(line)["event"] for line in
               (res.run_dir / "events.jsonl").read_text().splitlines()]
@@ -124,14 +126,22 @@ def test_link_cut_drops_one_vehicle_and_the_rest_finish(tmp_path):
     # Vehicle index 1 (system id 2) loses its link for 4 s in the middle of the mission.
     faults = parse_faults([{"vehicles": [1], "cut": [7.0, 11.0]}], 3)
     _, res = fly(tmp_path, faults=faults)
-    assert res.outcome == "completed", res.reason
+    # The formation arrived without it: a distinct outcome, naming the vehicle and why.
+    assert res.outcome == "degraded", res.reason
+    assert res.exit_code == 3
+    assert "vehicle 2 no telemetry" in res.reason
     v2 = next(v for v in res.summary["vehicles"] if v["sysid"] == 2)
-    assert v2["lost"]
-    assert v2["out_of_formation"] == "link returned"
+    assert v2["left_formation"]["why"].startswith("no telemetry")
+    assert [d["sysid"] for d in res.summary["outcome"]["dropped"]] == [2]
     # Back in contact, it was sent to hold, and landed with the others at the end.
     assert all(v["landed"] and not v["armed"] for v in res.summary["vehicles"])
-    events = (res.run_dir / "events.jsonl").read_text()
-    assert '"event": "lost"' in events and "vehicle 2" in events
+    events = [json.loads(x) for x in (res.run_dir / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "lost" and e.get("sysid") == 2 for e in events)
+    assert any(e["event"] == "failsafe" and e.get("sysid") == 2 and e["action"] == "hold"
+               for e in events)
+    # One numbering: every text names system ids; there is no "vehicle 0" anywhere.
+    assert not any("vehicle 0" in e["text"] for e in events)
+    assert res.summary["metrics"]["collisions"] == 0
 
 
 def test_sigint_lands_every_vehicle_and_exits_nonzero(tmp_path):
@@ -161,11 +171,12 @@ def test_sigint_lands_every_vehicle_and_exits_nonzero(tmp_path):
     assert "abort" in kinds and kinds[-1] == "end"
     abort_t = next(e["t"] for e in events if e["event"] == "abort")
     log = mavutil.mavlink_connection(str(run_dir / "flight.tlog"))
-    landed_cmd = set()
+    first_tries: dict[int, int] = {}
     while (msg := log.recv_match(type="COMMAND_LONG")) is not None:
-        if msg.command == mavutil.mavlink.MAV_CMD_NAV_LAND:
-            landed_cmd.add(msg.target_system)
-    assert landed_cmd == {1, 2, 3}
+        if msg.command == mavutil.mavlink.MAV_CMD_NAV_LAND and msg.confirmation == 0:
+            first_tries[msg.target_system] = first_tries.get(msg.target_system, 0) + 1
+    # LAND sent once to each vehicle (retries of that one command aside).
+    assert first_tries == {1: 1, 2: 1, 3: 1}
     assert abort_t > 0
 
 
@@ -263,3 +274,108 @@ def test_low_pass_of_reported_positions():
     noisy[50, 0] = np.nan
     held = low_pass(t, noisy, 0.5)
     np.testing.assert_array_equal(held[50, 0], held[49, 0])
+
+
+# --- what real PX4 does mid-mission, reproduced by the emulator -----------------------------
+
+def _events(run_dir: Path) -> list[dict]:
+    return [json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines()]
+
+
+def _fleet_time_to_commander(events: list[dict]) -> float:
+    """Commander time at which the bundled emulator's clock started (fault times are
+    emulator times)."""
+    return next(e["t"] for e in events if e["event"] == "emulator")
+
+
+def _setpoints_to(run_dir: Path, sysid: int, after_wall: float) -> int:
+    log = mavutil.mavlink_connection(str(run_dir / "flight.tlog"))
+    count = 0
+    while (msg := log.recv_match(type="SET_POSITION_TARGET_LOCAL_NED")) is not None:
+        if msg.target_system == sysid and msg._timestamp > after_wall:
+            count += 1
+    return count
+
+
+def _commands_to(run_dir: Path, sysid: int, command: int) -> int:
+    log = mavutil.mavlink_connection(str(run_dir / "flight.tlog"))
+    count = 0
+    while (msg := log.recv_match(type="COMMAND_LONG")) is not None:
+        if msg.target_system == sysid and msg.command == command:
+            count += 1
+    return count
+
+
+def _departure(events: list[dict], sysid: int) -> dict:
+    return next(e for e in events if e.get("sysid") == sysid
+                and e["event"] in ("lost", "failsafe"))
+
+
+FAULT_AT = 16.0  # [s] emulator time: inside the mission loop of quick_3 at this speed
+
+
+def _assert_inside_mission(events: list[dict], t_fault: float) -> None:
+    start = next(e["t"] for e in events if e["event"] == "mission")
+    arrived = next(e["t"] for e in events if e["event"] in ("arrived", "failed"))
+    assert start < t_fault < arrived, (start, t_fault, arrived)
+
+
+def test_false_landing_in_the_air_drops_the_vehicle_within_a_heartbeat(tmp_path):
+    """PX4's land detector fires in the air and PX4 disarms: the vehicle leaves the
+    formation within one heartbeat, is never commanded again, the rest arrive."""
+    faults = parse_faults([{"vehicles": [1], "false_landing": FAULT_AT}], 3)
+    _, res = fly(tmp_path, faults=faults)
+    events = _events(res.run_dir)
+    t_fault = _fleet_time_to_commander(events) + FAULT_AT
+    _assert_inside_mission(events, t_fault)
+    dep = _departure(events, 2)
+    assert dep["event"] == "failsafe" and dep["status"] == "released"
+    assert dep["text"].startswith("vehicle 2: landing detected") or "disarmed" in dep["text"]
+    assert dep["t"] - t_fault <= 1.5
+    assert _setpoints_to(res.run_dir, 2, dep["wall"] + 0.1) == 0
+    assert _commands_to(res.run_dir, 2, mavutil.mavlink.MAV_CMD_NAV_LAND) == 0
+    assert res.outcome == "degraded" and res.exit_code == 3
+    assert [d["sysid"] for d in res.summary["outcome"]["dropped"]] == [2]
+    assert res.summary["metrics"]["collisions"] == 0
+
+
+def test_a_pilot_taking_over_is_left_alone(tmp_path):
+    """A pilot switches vehicle 3 to POSCTL: it leaves the formation, gets no setpoint and
+    no LAND from us (not even at the end), and the outcome names it."""
+    faults = parse_faults([{"vehicles": [2], "pilot": FAULT_AT}], 3)
+    _, res = fly(tmp_path, faults=faults)
+    events = _events(res.run_dir)
+    t_fault = _fleet_time_to_commander(events) + FAULT_AT
+    _assert_inside_mission(events, t_fault)
+    dep = _departure(events, 3)
+    assert "left OFFBOARD for POSCTL" in dep["text"] and dep["status"] == "released"
+    assert dep["t"] - t_fault <= 1.5
+    assert _setpoints_to(res.run_dir, 3, dep["wall"] + 0.1) == 0
+    assert _commands_to(res.run_dir, 3, mavutil.mavlink.MAV_CMD_NAV_LAND) == 0
+    v3 = next(v for v in res.summary["vehicles"] if v["sysid"] == 3)
+    assert v3["mode"] == "POSCTL" and v3["status"] == "released"
+    assert res.outcome == "degraded" and "vehicle 3 left OFFBOARD" in res.reason
+
+
+def test_a_hovering_vehicle_with_a_dead_link_is_flown_around(tmp_path):
+    """The leading vehicle of a column loses its link for good and keeps hovering (PX4
+    with a pilot's RC): the three behind pass round it, no pair of any vehicles comes
+    within 2 x radius in the emulator's true state, and the outcome says it dropped."""
+    import asyncio
+
+    mission = load_mission(Path(__file__).parent / "missions" / "column_4.yaml")
+    faults = parse_faults([{"vehicles": [0], "lose_link": FAULT_AT}], 4)
+    res = asyncio.run(main(mission, RunOptions(speed=SPEED, display="quiet", out_dir=tmp_path,
+                                               plots=False, faults=faults)))
+    events = _events(res.run_dir)
+    t_fault = _fleet_time_to_commander(events) + FAULT_AT
+    _assert_inside_mission(events, t_fault)
+    assert _departure(events, 1)["event"] == "lost"
+    assert res.outcome == "degraded", res.reason
+    m = res.summary["metrics"]
+    assert m["collisions"] == 0
+    assert m["min_separation_m"] > 2 * mission.vehicles.radius
+    # It really kept hovering in the way: the others flew past it.
+    final = np.array([v["position"] for v in res.summary["emulator"]["vehicles"]])
+    assert final[0, 2] < -1.0  # still in the air (true state, NED)
+    assert np.all(final[1:, 0] > final[0, 0] + 1.0)  # all three are north of it now
