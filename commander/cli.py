@@ -88,14 +88,18 @@ def cmd_run(args: argparse.Namespace) -> int:
             print(f"swarm: --connect: {e}", file=sys.stderr)
             return 2
     faults = None
-    if args.cut or args.fail or args.loss:
+    if (args.cut or args.fail or args.loss or args.false_landing or args.pilot
+            or args.lose_link):
         if args.connect:
-            print("swarm: --cut/--fail/--loss inject faults into the bundled emulator; "
-                  "they cannot be used with --connect", file=sys.stderr)
+            print("swarm: --cut/--fail/--loss/--false-landing/--pilot/--lose-link inject "
+                  "faults into the bundled emulator; they cannot be used with --connect",
+                  file=sys.stderr)
             return 2
         try:
-            faults = parse_faults(faults_from_flags(m.n, loss=args.loss, cuts=args.cut,
-                                                    failures=args.fail), m.n, path="flags")
+            faults = parse_faults(faults_from_flags(
+                m.n, loss=args.loss, cuts=args.cut, failures=args.fail,
+                false_landings=args.false_landing, pilots=args.pilot,
+                lose_links=args.lose_link), m.n, path="flags")
         except FaultSpecError as e:
             print(f"swarm: {e}", file=sys.stderr)
             return 2
@@ -192,11 +196,20 @@ def build_parser() -> argparse.ArgumentParser:
     g = r.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true", help="only the final result")
     g.add_argument("--json", action="store_true", help="JSON lines on stdout")
-    f = r.add_argument_group("fault injection (bundled emulator only)")
+    f = r.add_argument_group(
+        "fault injection (bundled emulator only)",
+        "VEH is an emulator instance (0-based, like px4 -i): instance i is system id i+1, "
+        "the number every message of the run uses. Times are emulator seconds.")
     f.add_argument("--cut", action="append", default=[], metavar="VEH:T1:T2",
-                   help="cut vehicles' links (0-based indices) from T1 to T2 [s]")
+                   help="cut vehicles' links from T1 to T2 [s] (PX4 holds, then lands)")
+    f.add_argument("--lose-link", action="append", default=[], metavar="VEH:T",
+                   help="the link dies for good at T [s]; the vehicle keeps hovering")
     f.add_argument("--fail", action="append", default=[], metavar="VEH:T",
                    help="stop vehicles' motors at T [s]")
+    f.add_argument("--false-landing", action="append", default=[], metavar="VEH:T",
+                   help="PX4's land detector fires in the air at T [s]; PX4 disarms")
+    f.add_argument("--pilot", action="append", default=[], metavar="VEH:T[:MODE]",
+                   help="a pilot takes over at T [s] (MODE POSCTL, HOLD or LAND)")
     f.add_argument("--loss", type=float, default=0.0, help="datagram loss share")
     r.set_defaults(func=cmd_run)
 

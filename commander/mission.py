@@ -476,9 +476,9 @@ class Safety(_Model):
     land_timeout: Pos = 30.0
     """Time PX4 may take, after the descent, to detect the landing and disarm [s] (PX4 v1.15
     SITL disarmed 12-26 s after LAND from 1.5 m). The wait is height / 0.5 m/s + this."""
-    arm_timeout: Pos = 30.0
-    """How long arming may be retried while PX4 answers 'temporarily rejected' (estimator
-    still settling after boot) [s]."""
+    arm_timeout: Pos = 60.0
+    """How long preflight waits for PX4's pre-arm checks and arming is retried while PX4
+    answers 'temporarily rejected' [s] (PX4 v1.15 SIH SITL: 31-39 s after launch)."""
     dropped_uncertainty_growth: NonNeg = 0.25
     """A vehicle outside the formation is an obstacle at its last known position, with an
     uncertainty radius growing by this much per second of data age [m/s] ..."""

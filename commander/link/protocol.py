@@ -130,12 +130,17 @@ class Telemetry:
 
     @property
     def prearm_ok(self) -> bool | None:
-        """PX4's pre-arm checks as SYS_STATUS reports them; None if it does not report them."""
+        """Pre-arm checks as SYS_STATUS reports them; None if unknown.
+
+        PX4 (v1.15 ``SYS_STATUS.hpp``) sets the PREARM_CHECK bit in ``health`` only, when
+        arming is possible in the current mode, and leaves it out of ``present``; other
+        autopilots mark it present. So: a PX4 heartbeat makes the health bit authoritative.
+        """
         if self.sensors is None:
             return None
-        present, enabled, health = self.sensors
+        present, _enabled, health = self.sensors
         bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        if not present & bit or not enabled & bit:
+        if not present & bit and self.autopilot != mavlink.MAV_AUTOPILOT_PX4:
             return None
         return bool(health & bit)
 
@@ -248,6 +253,7 @@ class VehicleLink:
         self._sp_interval = 1.0 / setpoint_rate
         self._sp_next = math.inf
         self.streaming = False
+        self._text_chunks: dict[int, dict[int, str]] = {}
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "LOCAL_POSITION_NED": self._on_local_position,
@@ -334,7 +340,20 @@ class VehicleLink:
 
     def _on_statustext(self, msg, now: float) -> None:
         text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
-        self.telemetry.statustext.append((now, msg.severity, text.rstrip("\x00")))
+        text = text.rstrip("\x00")
+        sid = getattr(msg, "id", 0)
+        if sid:
+            # PX4 sends a text longer than 50 bytes as chunks sharing a nonzero id, in
+            # chunk_seq order; a chunk shorter than 50 bytes (possibly empty) ends it.
+            parts = self._text_chunks.setdefault(sid, {})
+            parts[msg.chunk_seq] = text
+            if len(text) >= 50:
+                if len(self._text_chunks) > 8:  # ends lost on the link: forget the oldest
+                    self._text_chunks.pop(next(iter(self._text_chunks)))
+                return
+            text = "".join(parts[k] for k in sorted(parts))
+            del self._text_chunks[sid]
+        self.telemetry.statustext.append((now, msg.severity, text))
 
     def _on_command_ack(self, msg, now: float) -> None:
         if getattr(msg, "target_system", 0) not in (0, GCS_SYSTEM_ID):

@@ -37,6 +37,7 @@ if TYPE_CHECKING:
 
 LPN_ID = 32  # LOCAL_POSITION_NED
 HOME_ID = 242  # HOME_POSITION
+ORIGIN_ID = 49  # GPS_GLOBAL_ORIGIN
 WARNING = 4  # MAV_SEVERITY_WARNING: PX4 reports refusals at this level or above
 DISARM_AFTER_LANDED = 5.0
 """[s] a vehicle detected landed but still armed after this long is disarmed by the ground
@@ -99,10 +100,28 @@ async def connect(run: SwarmRun) -> None:
                or not math.isfinite(lk.telemetry.t_position)]
         raise PhaseFailed("connect", f"vehicle(s) {bad} sent no home position or local "
                           "position within 5 s")
-    build_frame(run)
+    # Provisional: before PX4's estimator has a global position its home is the raw GPS
+    # fix with a local position of 0 (PX4 v1.15 SIH), so the frame is built again once
+    # the vehicles are ready, and again from the home PX4 sets at arming.
+    build_frame(run, warn=False)
 
 
-def build_frame(run: SwarmRun) -> None:
+async def fresh_origins(run: SwarmRun, since: float, phase: str) -> bool:
+    """Ask every vehicle for HOME_POSITION and GPS_GLOBAL_ORIGIN again and wait until each
+    has sent a home position newer than ``since``; the old origin is forgotten, so the
+    frame uses what the estimator says now. False if some vehicle did not answer."""
+    assert run.transport is not None
+    now = run.now()
+    for lk in run.links():
+        lk.telemetry.origin = None
+        lk.request_message(HOME_ID, now)
+        lk.request_message(ORIGIN_ID, now)
+    run.transport.flush()
+    return await run.wait(lambda: all(lk.telemetry.t_home > since for lk in run.links()),
+                          3.0, phase)
+
+
+def build_frame(run: SwarmRun, warn: bool = True) -> None:
     """Mission-frame offsets of every vehicle's local frame (DESIGN 4)."""
     ref = run.reference() if run.mission.origin is not None or run.fleet else None
     origins = [lk.telemetry.frame_origin() for lk in run.links()]
@@ -118,7 +137,7 @@ def build_frame(run: SwarmRun) -> None:
     layout = run.mission.initial_positions()
     dev = np.linalg.norm(pos[:, :2] - layout[:, :2], axis=1)
     far = np.flatnonzero(dev > 1.0)
-    if far.size:
+    if far.size and warn:
         run.event("warning", "vehicles far from their layout positions: " + ", ".join(
             f"{run.sysids[i]} ({dev[i]:.1f} m)" for i in far))
 
@@ -142,10 +161,13 @@ async def preflight(run: SwarmRun) -> None:
                             f"below the {thr:.0%} threshold")
     if problems:
         raise PhaseFailed("preflight", "; ".join(problems))
-    # PX4 refuses to arm while its pre-arm checks fail (estimator settling after boot):
-    # wait for them, as a pilot waits for "ready to fly".
+    # PX4 refuses to arm while its pre-arm checks fail (estimator settling after boot; on
+    # PX4 v1.15 SIH SITL for 31-39 s after launch): wait for them, as a pilot waits for
+    # "ready to fly". SYS_STATUS (1 Hz) says so; give it a moment to arrive.
     t0 = run.now()
     timeout = run.mission.safety.arm_timeout
+    await run.wait(lambda: all(lk.telemetry.sensors is not None for lk in run.links()), 3.0,
+                   "preflight")
 
     def unready() -> list[VehicleLink]:
         return [lk for lk in run.links() if lk.telemetry.prearm_ok is False]
@@ -158,6 +180,14 @@ async def preflight(run: SwarmRun) -> None:
         raise PhaseFailed("preflight", "; ".join(
             f"vehicle {lk.sysid}: pre-arm checks failing after {timeout:g} s"
             f"{px4_says(lk, t0 - 5.0)}" for lk in unready()))
+    # The estimators are good now: place the vehicles in the mission frame and say if one
+    # stands far from where the layout wants it (before anything is armed).
+    t1 = run.now()
+    if not await fresh_origins(run, t1, "preflight"):
+        run.event("warning", "vehicle(s) " + str([lk.sysid for lk in run.links()
+                                                  if lk.telemetry.t_home <= t1])
+                  + " sent no fresh home position; the frame uses the one heard before")
+    build_frame(run)
     run.event("preflight", "all vehicles ready")
 
 
@@ -203,32 +233,21 @@ async def arm(run: SwarmRun) -> None:
 
 
 async def refresh_home(run: SwarmRun, since: float) -> None:
-    """Re-anchor the frame's heights on the home PX4 set at arming.
+    """Rebuild the frame on the home PX4 set at arming.
 
     PX4 moves home to the vehicle's current estimate when it arms; the estimator's ground
-    altitude is not 0 (it drifts after boot), so the home height changes by tenths of a
-    metre. The takeoff altitude and the frame's heights must both refer to this new home.
+    altitude is not 0 (it drifts after boot: 0.27-0.92 m seen on PX4 v1.15 SIH), so the
+    home height changes by tenths of a metre. The takeoff altitude and the frame's heights
+    must both refer to this new home, or the takeoff check fails by that much.
     """
-    assert run.transport is not None
-    now = run.now()
-    for lk in run.links():
-        lk.request_message(HOME_ID, now)
-    run.transport.flush()
-    fresh = await run.wait(lambda: all(lk.telemetry.t_home > since for lk in run.links()),
-                           3.0, "arm")
-    moved = []
-    for i, lk in enumerate(run.links()):
-        t = lk.telemetry
-        if t.t_home <= since or t.home_local is None:
-            continue
-        z_new = float(t.home_local[2])
-        if abs(-z_new - run.offsets[i, 2]) > 0.05:
-            moved.append(f"{lk.sysid} ({-z_new - run.offsets[i, 2]:+.2f} m)")
-        run.offsets[i, 2] = -z_new
-    if not fresh:
+    before = run.offsets[:, 2].copy()
+    if not await fresh_origins(run, since, "arm"):
         stale = [lk.sysid for lk in run.links() if lk.telemetry.t_home <= since]
         run.event("warning", f"vehicle(s) {stale} sent no home position after arming; their "
                   "heights stay relative to the home heard before")
+    build_frame(run, warn=False)
+    moved = [f"{run.sysids[i]} ({d:+.2f} m)" for i, d in enumerate(run.offsets[:, 2] - before)
+             if abs(d) > 0.05]
     if moved:
         run.event("arm", "home moved at arming, heights re-anchored: " + ", ".join(moved))
 
