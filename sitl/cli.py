@@ -1,4 +1,10 @@
-"""Command line of the emulator fleet: ``python -m sitl`` and ``swarm sitl``."""
+"""Command line of the emulator fleet: ``python -m sitl`` and ``swarm sitl``.
+
+Ports: vehicle i sends to BASE_PORT + i and listens on BIND_PORT + i. BIND_PORT defaults
+to max(14580, BASE_PORT + N): PX4's 14580 + i for up to 40 vehicles on the default base,
+above the send range for more, so the two ranges never overlap; an explicit BIND_PORT that
+makes them overlap is refused (exit status 2, naming both ranges).
+"""
 
 from __future__ import annotations
 
@@ -24,8 +30,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--host", default="127.0.0.1", help="address the vehicles send to")
     g.add_argument("--base-port", type=int, default=14540,
                    help="vehicle i sends to BASE_PORT+i (default 14540)")
-    g.add_argument("--bind-port", type=int, default=14580,
-                   help="vehicle i listens on BIND_PORT+i (default 14580; 0 = any free port)")
+    g.add_argument("--bind-port", type=int, default=None,
+                   help="vehicle i listens on BIND_PORT+i (default max(14580, BASE_PORT+N): "
+                        "PX4's 14580+i up to 40 vehicles, else right above the send range, so "
+                        "the ranges never overlap; an overlapping BIND_PORT is an error; "
+                        "0 = any free port)")
     g.add_argument("--shared-port", action="store_true",
                    help="all vehicles on one socket, sending to BASE_PORT")
     g.add_argument("--spacing", type=float, default=2.0, help="grid spacing [m] (default 2)")
@@ -65,6 +74,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--duration", type=float, default=None,
                    help="stop after this many simulated seconds")
     g.add_argument("--stats", metavar="FILE", help="write counters as JSON on exit")
+
+
+PORTS_RULE = ("Ports: vehicle i sends to BASE_PORT+i and listens on BIND_PORT+i; "
+              "BIND_PORT defaults to max(14580, BASE_PORT+N), so the two ranges never "
+              "overlap, and an explicit BIND_PORT that overlaps is refused.")
 
 
 class UsageError(ValueError):
@@ -147,6 +161,10 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
         cfg.start_positions()
     except ValueError as e:
         raise UsageError(f"--positions: {e}") from None
+    conflict = cfg.port_conflict()
+    if conflict is not None:
+        raise UsageError(f"--bind-port: {conflict} (--base-port {cfg.base_port}, "
+                         f"--count {cfg.count})")
     return cfg
 
 
@@ -200,6 +218,7 @@ def run_args(args: argparse.Namespace) -> int:
 
 def run(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sitl",
-                                description="Emulated PX4 multicopter fleet over MAVLink/UDP.")
+                                description="Emulated PX4 multicopter fleet over MAVLink/UDP.",
+                                epilog=PORTS_RULE)
     add_arguments(p)
     return run_args(p.parse_args(argv))

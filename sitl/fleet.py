@@ -2,10 +2,16 @@
 
 Like PX4 multi-vehicle SITL, vehicle ``i`` (system id ``1 + i``) sends its MAVLink stream
 to ``host:base_port + i`` (default ``127.0.0.1:14540 + i``) from its own UDP port
-(``bind_base_port + i``, default 14580 + i) and answers whoever talks to it, so a client
-listening with ``udpin://0.0.0.0:14540`` (MAVSDK) or ``udpin:0.0.0.0:14540`` (pymavlink)
-sees it. With ``shared_port`` all vehicles use one socket and one remote port, and
-clients tell them apart by system id.
+(``bind_base_port + i``) and answers whoever talks to it, so a client listening with
+``udpin://0.0.0.0:14540`` (MAVSDK) or ``udpin:0.0.0.0:14540`` (pymavlink) sees it. With
+``shared_port`` all vehicles use one socket and one remote port, and clients tell them
+apart by system id.
+
+Ports never overlap: by default the vehicles listen from ``max(14580, base_port + N)``
+on, i.e. PX4's 14580 + i for up to 40 vehicles on the default base, and right above the
+ground station's ports 14540 .. 14540 + N - 1 for more (PX4's own layout would put vehicle
+40's listening port on the ground station's 14580). An explicit ``bind_base_port`` whose
+range meets the send range is an error (``FleetConfig.port_conflict``).
 
 This module is the thin I/O shell: the flight logic is ``sitl.autopilot`` and the
 dynamics ``sitl.physics``; here are sockets, the clock, fault injection and logging.
@@ -31,6 +37,8 @@ log = logging.getLogger("sitl")
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (Zurich)."""
+PX4_BIND_BASE = 14580
+"""PX4 SITL's local port of the offboard link of instance 0 (instance i: 14580 + i)."""
 
 
 @dataclass
@@ -43,8 +51,9 @@ class FleetConfig:
     base_port: int = 14540
     """Vehicle i sends to ``host:base_port + i`` (with ``shared_port``: all to base_port)."""
     bind_host: str = "0.0.0.0"
-    bind_base_port: int = 14580
-    """Vehicle i listens on ``bind_base_port + i``; 0 picks free ports."""
+    bind_base_port: int | None = None
+    """Vehicle i listens on ``bind_base_port + i``; 0 picks free ports; None (default):
+    ``max(14580, base_port + N)``, PX4's ports where they do not meet the send range."""
     shared_port: bool = False
     """All vehicles on one socket (``bind_base_port``) sending to ``base_port``."""
     spacing: float = 2.0
@@ -67,6 +76,27 @@ class FleetConfig:
     physics: physics.PhysicsParams = field(default_factory=physics.PhysicsParams)
     faults: Sequence[VehicleFaults] | None = None
     seed: int = 0
+
+    def ports(self) -> tuple[range, range | None]:
+        """(ports the vehicles send to, ports they listen on; None = any free ports)."""
+        span = 1 if self.shared_port else self.count
+        send = range(self.base_port, self.base_port + span)
+        bind = self.bind_base_port
+        if bind is None:
+            bind = max(PX4_BIND_BASE, self.base_port + span)
+        if bind == 0:
+            return send, None
+        return send, range(bind, bind + span)
+
+    def port_conflict(self) -> str | None:
+        """Why the port layout cannot work (listening ports among the send ports), or None."""
+        send, listen = self.ports()
+        if listen is None or not (listen.start < send.stop and send.start < listen.stop):
+            return None
+        return (f"listening ports {listen.start}..{listen.stop - 1} overlap the ports the "
+                f"vehicles send to, {send.start}..{send.stop - 1}, where the ground station "
+                f"listens; leave the bind port out (default: max(14580, base port + "
+                f"{len(send)})) or choose one outside that range")
 
     def start_positions(self) -> np.ndarray:
         """Initial positions [m, NED relative to home], (N, 3)."""
@@ -126,6 +156,9 @@ class Fleet:
         n = config.count
         if n < 1:
             raise ValueError("count must be >= 1")
+        conflict = config.port_conflict()
+        if conflict is not None:
+            raise ValueError(f"bind_base_port: {conflict}")
         self._clock = clock
         seeds = np.random.SeedSequence(config.seed).spawn(2)
         self._rng = np.random.default_rng(seeds[0])
@@ -175,11 +208,11 @@ class Fleet:
         loop = asyncio.get_running_loop()
         cfg = self.config
         n = cfg.count
+        _, listen = cfg.ports()
         if cfg.shared_port:
-            groups = [(list(range(n)), cfg.bind_base_port, cfg.base_port)]
+            groups = [(list(range(n)), listen.start if listen else 0, cfg.base_port)]
         else:
-            groups = [([i], cfg.bind_base_port + i if cfg.bind_base_port else 0, cfg.base_port + i)
-                      for i in range(n)]
+            groups = [([i], listen[i] if listen else 0, cfg.base_port + i) for i in range(n)]
         try:
             for indices, bind_port, remote_port in groups:
                 _, proto = await loop.create_datagram_endpoint(

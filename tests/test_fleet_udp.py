@@ -33,6 +33,7 @@ from sitl.autopilot import (
     PX4_MAIN_OFFBOARD,
 )
 from sitl.faults import VehicleFaults
+from sitl.fleet import Fleet, FleetConfig
 
 mav = mavutil.mavlink
 HOLD = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
@@ -602,3 +603,60 @@ def test_cli_sigint_stops_cleanly(tmp_path):
     assert data["sim_time"] > 0 and data["ticks"] > 0
     (vehicle,) = data["vehicles"]
     assert vehicle["sysid"] == 1 and vehicle["tx_messages"] > 0
+
+
+# --- ports ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("count", "listen0"), [(1, 14580), (40, 14580), (41, 14581),
+                                                 (100, 14640), (255, 14795)])
+def test_default_ports_never_overlap_and_keep_px4s_for_up_to_40(count, listen0):
+    cfg = FleetConfig(count=count)
+    send, listen = cfg.ports()
+    assert send == range(14540, 14540 + count)
+    assert listen == range(listen0, listen0 + count)
+    assert not set(send) & set(listen)
+    assert cfg.port_conflict() is None
+
+
+async def test_a_hundred_vehicles_bind_beside_a_ground_station_on_the_send_ports():
+    n = 100
+    base = free_udp_ports(2 * n)
+    # The ground station listens on every send port first, as `udpin://0.0.0.0:BASE+i`.
+    gcs = [_listen(base + i) for i in range(n)]
+    fleet = Fleet(FleetConfig(count=n, base_port=base, speed=4.0))
+    try:
+        await fleet.start()  # PX4's fixed 14580 + i layout would not bind here for N > 40
+        ports = [fleet.local_port(i) for i in range(n)]
+        assert ports == list(range(base + n, base + 2 * n))
+        assert not set(ports) & set(range(base, base + n))
+        loop = asyncio.get_running_loop()
+        for s in (gcs[0], gcs[-1]):
+            s.setblocking(False)
+            _, addr = await asyncio.wait_for(loop.sock_recvfrom(s, 65536), 5.0)
+            assert addr[1] in ports
+    finally:
+        await fleet.stop()
+        for s in gcs:
+            s.close()
+
+
+def test_an_overlapping_bind_port_is_refused_naming_both_ranges(capsys):
+    cfg = FleetConfig(count=100, bind_base_port=14580)
+    assert "14580..14679" in cfg.port_conflict() and "14540..14639" in cfg.port_conflict()
+    with pytest.raises(ValueError, match="bind_base_port"):
+        Fleet(cfg)
+    assert cli.run(["-n", "100", "--bind-port", "14580"]) == 2
+    err = capsys.readouterr().err
+    assert "--bind-port" in err and "14580..14679" in err and "14540..14639" in err
+    # Shared port: one listening port, which must not be the one the ground listens on.
+    assert cli.run(["--shared-port", "--base-port", "15000", "--bind-port", "15000"]) == 2
+    assert "15000..15000" in capsys.readouterr().err
+
+
+def test_the_port_rule_is_in_the_help():
+    for argv in (COMMANDS["python -m sitl"], COMMANDS["swarm sitl"]):
+        out = subprocess.run([*argv, "--help"], capture_output=True, text=True, timeout=30)
+        assert out.returncode == 0
+        text = " ".join(out.stdout.split())
+        assert "max(14580, BASE_PORT+N)" in text and "never overlap" in text, text
