@@ -13,17 +13,38 @@ holds, so a mission can replay the faults it was tested with::
         cut: [10.0, 15.0]    # link down both ways from t = 10 s to 15 s (simulated time)
       - vehicles: 7
         fail_at: 30.0        # motors stop at t = 30 s: the vehicle falls
+      - vehicles: [1, 2]
+        false_landing: 20.0  # at t = 20 s the land detector says "landed" in the air: PX4
+                             # auto-disarms COM_DISARM_LAND later and the vehicle falls
+      - vehicles: 4
+        pilot: 25.0          # at t = 25 s a pilot takes over by RC: POSCTL, sticks centred
+      - vehicles: 5
+        pilot: {at: 25.0, mode: HOLD}   # or a mode: POSCTL (default), HOLD or LAND
+      - vehicles: 6
+        lose_link: 12.0      # link dead for good both ways from t = 12 s; a pilot's RC is
+                             # present, so PX4's offboard-loss failsafe hovers in position
+                             # mode indefinitely (instead of the hold-then-land of a cut)
 
-Entries for the same vehicle combine: rates and delays take the larger value, cuts add up.
+All times are simulated seconds since the fleet started. ``false_landing`` fires at T if
+the vehicle is then armed in the air, else as soon as it is after T. A pilot who took over
+keeps the vehicle: offboard setpoints are ignored and OFFBOARD is refused from then on.
+
+Entries for the same vehicle combine: rates and delays take the larger value, cuts add up,
+of two times for the same event (``fail_at``, ``false_landing``, ``pilot``, ``lose_link``)
+the earlier wins.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import yaml
+
+PILOT_MODES = ("POSCTL", "HOLD", "LAND")
+"""Modes a pilot's RC can put a vehicle in (``pilot`` faults); the first is the default."""
 
 
 class FaultSpecError(ValueError):
@@ -44,29 +65,56 @@ class VehicleFaults:
     duplicate: float = 0.0
     cuts: list[tuple[float, float]] = field(default_factory=list)
     fail_at: float | None = None
+    """Motors stop [s]."""
+    false_landing_at: float | None = None
+    """The land detector reports landed in the air [s] (then PX4 auto-disarms)."""
+    pilot_at: float | None = None
+    """A pilot takes over by RC [s] ..."""
+    pilot_mode: str = PILOT_MODES[0]
+    """... into this mode (one of PILOT_MODES)."""
+    lose_link_at: float | None = None
+    """The link dies for good both ways [s]; the vehicle has a pilot's RC, so it hovers."""
 
     def link_cut(self, t: float) -> bool:
+        if self.lose_link_at is not None and t >= self.lose_link_at:
+            return True
         return any(t0 <= t < t1 for t0, t1 in self.cuts)
+
+    @property
+    def rc_present(self) -> bool:
+        """A pilot's RC is in the loop (pilot takeover, or the link-loss-with-RC scenario)."""
+        return self.pilot_at is not None or self.lose_link_at is not None
 
     def merge(self, other: VehicleFaults) -> VehicleFaults:
         """Add ``other``'s faults to these: rates and delays take the larger value, cuts
-        add up, the earlier failure wins. Returns self."""
+        add up, of two times for the same event the earlier wins. Returns self."""
         self.loss = max(self.loss, other.loss)
         self.duplicate = max(self.duplicate, other.duplicate)
         self.latency = max(self.latency, other.latency)
         self.jitter = max(self.jitter, other.jitter)
         self.cuts.extend(other.cuts)
-        if other.fail_at is not None:
-            self.fail_at = other.fail_at if self.fail_at is None else min(self.fail_at,
-                                                                          other.fail_at)
+        self.fail_at = _earlier(self.fail_at, other.fail_at)
+        self.false_landing_at = _earlier(self.false_landing_at, other.false_landing_at)
+        self.lose_link_at = _earlier(self.lose_link_at, other.lose_link_at)
+        if other.pilot_at is not None and (self.pilot_at is None
+                                           or other.pilot_at < self.pilot_at):
+            self.pilot_at, self.pilot_mode = other.pilot_at, other.pilot_mode
         return self
 
     @property
     def any_link_fault(self) -> bool:
-        return bool(self.loss or self.latency or self.jitter or self.duplicate or self.cuts)
+        return bool(self.loss or self.latency or self.jitter or self.duplicate or self.cuts
+                    or self.lose_link_at is not None)
 
 
-_KEYS = {"vehicles", "loss", "latency", "jitter", "duplicate", "cut", "fail_at"}
+def _earlier(a: float | None, b: float | None) -> float | None:
+    if a is None:
+        return b
+    return a if b is None else min(a, b)
+
+
+_KEYS = {"vehicles", "loss", "latency", "jitter", "duplicate", "cut", "fail_at",
+         "false_landing", "pilot", "lose_link"}
 
 
 def _number(v: Any) -> bool:
@@ -114,17 +162,47 @@ def parse_faults(data: Any, n_vehicles: int, path: str = "faults") -> list[Vehic
                                 f"t_end (got {v!r})")
             else:
                 spec.cuts.append((float(v[0]), float(v[1])))
-        if "fail_at" in entry:
-            v = entry["fail_at"]
-            if not _number(v) or v < 0:
-                problems.append(f"{where}.fail_at: must be a time >= 0 [s] (got {v!r})")
-            else:
-                spec.fail_at = float(v)
+        for key, attr in (("fail_at", "fail_at"), ("false_landing", "false_landing_at"),
+                          ("lose_link", "lose_link_at")):
+            if key in entry:
+                t = _time(entry[key], f"{where}.{key}", problems)
+                if t is not None:
+                    setattr(spec, attr, t)
+        if "pilot" in entry:
+            _pilot(entry["pilot"], f"{where}.pilot", spec, problems)
         for i in targets:
             out[i].merge(spec)
     if problems:
         raise FaultSpecError(problems)
     return out
+
+
+def _time(v: Any, where: str, problems: list[str]) -> float | None:
+    if not _number(v) or not v >= 0 or not math.isfinite(v):
+        problems.append(f"{where}: must be a time >= 0 [s] (got {v!r})")
+        return None
+    return float(v)
+
+
+def _pilot(v: Any, where: str, spec: VehicleFaults, problems: list[str]) -> None:
+    """``pilot: T`` or ``pilot: {at: T, mode: MODE}``."""
+    if isinstance(v, dict):
+        for key in sorted(set(v) - {"at", "mode"}):
+            problems.append(f"{where}.{key}: unknown key (got {v[key]!r})")
+        if "at" not in v:
+            problems.append(f"{where}.at: missing (the time [s] the pilot takes over)")
+            t = None
+        else:
+            t = _time(v["at"], f"{where}.at", problems)
+        mode = v.get("mode", PILOT_MODES[0])
+        if mode not in PILOT_MODES:
+            problems.append(f"{where}.mode: must be one of {', '.join(PILOT_MODES)} "
+                            f"(got {mode!r})")
+            return
+    else:
+        t, mode = _time(v, where, problems), PILOT_MODES[0]
+    if t is not None:
+        spec.pilot_at, spec.pilot_mode = t, mode
 
 
 def _targets(v: Any, n: int, where: str, problems: list[str]) -> list[int]:
@@ -173,8 +251,12 @@ def faults_from_flags(
     duplicate: float = 0.0,
     cuts: Iterable[str] = (),
     failures: Iterable[str] = (),
+    false_landings: Iterable[str] = (),
+    pilots: Iterable[str] = (),
+    lose_links: Iterable[str] = (),
 ) -> list[dict[str, Any]]:
-    """CLI flags -> fault entries (``--cut VEH:T1:T2``, ``--fail VEH:T``)."""
+    """CLI flags -> fault entries (``--cut VEH:T1:T2``, ``--fail VEH:T``,
+    ``--false-landing VEH:T``, ``--pilot VEH:T[:MODE]``, ``--lose-link VEH:T``)."""
     entries: list[dict[str, Any]] = []
     link = {k: v for k, v in
             (("loss", loss), ("latency", latency), ("jitter", jitter), ("duplicate", duplicate))
@@ -201,4 +283,34 @@ def faults_from_flags(
             raise FaultSpecError([f"--fail: time must be a number (got {fl!r})"]) from e
         entries.append({"vehicles": _vehicle_list(parts[0], n_vehicles, "--fail"),
                         "fail_at": t})
+    for flag, key, items in (("--false-landing", "false_landing", false_landings),
+                             ("--lose-link", "lose_link", lose_links)):
+        for item in items:
+            veh, t = _veh_time(item, flag, n_vehicles)
+            entries.append({"vehicles": veh, key: t})
+    for item in pilots:
+        parts = item.split(":")
+        if len(parts) == 3:
+            veh, t = _veh_time(":".join(parts[:2]), "--pilot", n_vehicles)
+            mode = parts[2].upper()
+            if mode not in PILOT_MODES:
+                raise FaultSpecError([f"--pilot: MODE must be one of {', '.join(PILOT_MODES)} "
+                                      f"(got {parts[2]!r} in {item!r})"])
+            entries.append({"vehicles": veh, "pilot": {"at": t, "mode": mode}})
+        elif len(parts) == 2:
+            veh, t = _veh_time(item, "--pilot", n_vehicles)
+            entries.append({"vehicles": veh, "pilot": t})
+        else:
+            raise FaultSpecError([f"--pilot: expected VEHICLES:TIME[:MODE] (got {item!r})"])
     return entries
+
+
+def _veh_time(item: str, flag: str, n: int) -> tuple[Sequence[int] | str, float]:
+    parts = item.split(":")
+    if len(parts) != 2:
+        raise FaultSpecError([f"{flag}: expected VEHICLES:TIME (got {item!r})"])
+    try:
+        t = float(parts[1])
+    except ValueError as e:
+        raise FaultSpecError([f"{flag}: time must be a number (got {item!r})"]) from e
+    return _vehicle_list(parts[0], n, flag), t
