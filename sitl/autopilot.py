@@ -15,9 +15,54 @@ It does no I/O and reads no clock. The owner (``sitl.fleet``, or a test) feeds i
 and collects ``datagrams_to_send()``: ``(bytes, addr)`` pairs where ``addr is None``
 means every peer (telemetry), and the setpoint for the physics (``setpoint()``).
 ``next_deadline()`` says when the autopilot next wants ``update`` for its streams.
+Randomness (the land detector's delay) comes from the ``numpy.random.Generator`` the
+owner passes in, so a seed repeats a run.
 
 Positions handled here are in the vehicle's own local NED frame: its origin is where the
-vehicle booted (as PX4's estimator), unless the fleet gives it another origin.
+vehicle booted (as PX4's estimator), unless the fleet gives it another origin. They are
+the vehicle's *estimate*: the fleet adds the estimator's height bias before ``update``
+and removes it from the position setpoints (``sitl.estimator``), so everything reported
+and everything controlled here is in the estimate, as on PX4.
+
+What PX4 (v1.15, SIH SITL) does that a ground station must cope with, and the emulator
+does by default (each can be switched off; ``FleetConfig(px4_quirks=False)`` turns all
+of them off for debugging):
+
+- **Not ready right after boot.** For ``ready_after`` seconds (EKF2 and GPS settling)
+  arming is answered TEMPORARILY_REJECTED with ``Preflight Fail: ekf2 missing data`` and
+  ``Arming denied: Resolve system health failures first`` (51 characters: PX4 sends it as
+  two chunked STATUSTEXTs). SYS_STATUS shows GPS unhealthy, the local position estimate
+  (XY_POSITION_CONTROL) enabled but absent, and PREARM_CHECK not healthy. As PX4's
+  ``SYS_STATUS`` stream, PREARM_CHECK is only ever set in the *health* bits (healthy when
+  the vehicle could arm in its current mode); PX4, unlike ArduPilot, never marks it present
+  or enabled. MAVSDK's ``health_all_ok`` turns true with the GPS bit; its ``is_armable``
+  with PREARM_CHECK.
+- **Home moves at arming** (``COM_HOME_EN``): home becomes the current estimated position
+  and a HOME_POSITION goes out at once; GPS_GLOBAL_ORIGIN stays.
+- **Spool-up and takeoff ramp**: PX4's takeoff state machine (disarmed, spool-up,
+  ready for takeoff, ramp-up, flight). For ``COM_SPOOLUP_TIME`` after arming nothing
+  lifts the vehicle, whatever the setpoint; a setpoint that asks for height (0.2 m above
+  the vehicle, or 0.3 m/s up) then starts the ramp, during which the climb speed limit
+  grows from 0 to the mode's climb speed over ``MPC_TKO_RAMP_T``. (PX4 starts the ramp
+  below zero so that thrust starts from nothing: its lift-off comes later still.)
+- **The armed flag lags the ACK**: the COMMAND_ACK of an arm command goes out at once, the
+  armed flag only with the next regular 1 Hz HEARTBEAT (no extra heartbeat is sent).
+- **Land detector**: ground contact, maybe landed, landed, each after
+  ``LNDMC_TRIG_TIME / 3`` of rest, plus an extra delay per landing (drawn uniformly from
+  ``land_detect_extra``) while the motors still push under position control: PX4's
+  thrust has to wind down before its low-thrust criterion holds. The default extra
+  (7..20 s) is fitted to PX4 SIH, where LAND from 1.5 m disarmed 12..26 s after the
+  command with ``COM_DISARM_LAND`` = 2 s. A disarmed vehicle counts as on the ground (PX4:
+  "when not armed, consider landed"), so a killed vehicle reports landed after
+  ``LNDMC_TRIG_TIME`` even if still falling. DISARM is accepted from "maybe landed" on.
+- **Refusals say why** in a STATUSTEXT (``Disarming denied! Not landed`` and the arming
+  texts above).
+
+Injected faults the fleet can trigger (``sitl.faults``): a false landing detection in the
+air (``false_landing``: landed, then auto-disarm after ``COM_DISARM_LAND``, then a fall),
+a pilot taking over by RC (``pilot_takeover``: mode change, no more offboard), and a link
+lost for good with a pilot's RC present (``rc_present``: the offboard-loss failsafe flies
+position mode, i.e. hovers, instead of landing).
 """
 
 from __future__ import annotations
@@ -116,6 +161,13 @@ PARAMS: dict[str, ParamSpec] = {
     "MPC_LAND_SPEED": ParamSpec(0.7, REAL32, 0.2, 3.0, "Landing descent speed [m/s]"),
     "RTL_RETURN_ALT": ParamSpec(10.0, REAL32, 0.0, 150.0, "RTL return height [m] (PX4: 60)"),
     "BAT_CRIT_THR": ParamSpec(0.07, REAL32, 0.0, 0.5, "Critical battery level [0..1]"),
+    "COM_SPOOLUP_TIME": ParamSpec(
+        1.0, REAL32, 0.0, 30.0, "Delay from arming until the motors may lift the vehicle [s]"),
+    "MPC_TKO_RAMP_T": ParamSpec(
+        3.0, REAL32, 0.0, 5.0, "Takeoff ramp: climb speed limit from 0 to full over this [s]"),
+    "LNDMC_TRIG_TIME": ParamSpec(
+        1.0, REAL32, 0.1, 10.0, "Land detector: rest time, over its three stages [s]"),
+    "COM_HOME_EN": ParamSpec(1, INT32, 0, 1, "Set home to the current position on arming"),
 }
 
 
@@ -164,6 +216,12 @@ class GeoPoint:
         return GeoPoint(lat, lon, self.alt - down)
 
 
+READY_AFTER = 4.0
+"""Seconds after boot until PX4 SIH's estimator and GPS checks pass (arming possible)."""
+LAND_DETECT_EXTRA = (7.0, 20.0)
+"""Range [s] of the extra land-detection delay per powered landing, fitted to PX4 SIH."""
+
+
 @dataclass
 class AutopilotConfig:
     """How one emulated vehicle is set up."""
@@ -184,6 +242,20 @@ class AutopilotConfig:
     offboard_arm_window: float = 0.5
     """Setpoints must have arrived this recently to enter OFFBOARD [s] (PX4)."""
     component_id: int = 1
+    ready_after: float = READY_AFTER
+    """Arming is refused (estimator settling) for this long after boot [s]; 0 = ready at once."""
+    land_detect_extra: tuple[float, float] = LAND_DETECT_EXTRA
+    """Extra land-detection delay [s], uniform in this range, drawn per landing with the
+    motors under position control (PX4's thrust winding down); (0, 0) = none."""
+    heartbeat_on_change: bool = False
+    """Send a HEARTBEAT at once when the armed state or the mode changes. PX4 does not: its
+    flags show only in the next 1 Hz heartbeat (so only the idealised vehicle does this)."""
+    instant_land_detector: bool = False
+    """Landed means resting on the ground, at once: no detection stages, no extra delay, and
+    a disarmed vehicle in the air is not landed. Not PX4 (the idealised vehicle only)."""
+    rc_present: bool = False
+    """A pilot's RC link is present: PX4's offboard-loss action (``COM_OBL_RC_ACT`` 0..2)
+    then flies position mode (hover, sticks centred) instead of landing."""
 
 
 @dataclass
@@ -200,7 +272,7 @@ class Sense:
     pitch: float = 0.0
     yaw_rate: float = 0.0
     on_ground: bool = True
-    """Land detector output."""
+    """At rest on the ground (physical contact): the land detector's input, not its output."""
 
 
 @dataclass
@@ -212,6 +284,8 @@ class Setpoint:
     yaw: float = math.nan
     yaw_rate: float = 0.0
     motors_on: bool = False
+    """Motors producing thrust. Off also while spooling up / waiting on the ground for a
+    takeoff: idling propellers lift nothing, and PX4 outputs no thrust before its ramp."""
     vel_limits: np.ndarray = field(default_factory=lambda: np.array([12.0, 3.0, 1.5]))
 
 
@@ -234,10 +308,23 @@ SENSORS = (
     | mavlink.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
     | mavlink.MAV_SYS_STATUS_SENSOR_GPS
     | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | mavlink.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
     | mavlink.MAV_SYS_STATUS_AHRS
     | mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
-    | mavlink.MAV_SYS_STATUS_PREARM_CHECK
 )
+"""SYS_STATUS components present on a ready vehicle, as PX4 maps its health report
+(``local_position_estimate`` is XY_POSITION_CONTROL, ``attitude_estimate`` AHRS and
+ATTITUDE_STABILIZATION). PREARM_CHECK is not among them: PX4 sets it in health only."""
+PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
+RC_RECEIVER = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+POSITION_ESTIMATE = mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+GPS = mavlink.MAV_SYS_STATUS_SENSOR_GPS
+
+RESOLVE_FIRST = "Arming denied: Resolve system health failures first"
+"""PX4's (v1.14+) answer to an arming request its health checks fail."""
+NOT_READY = "Preflight Fail: ekf2 missing data"
+"""PX4's health-check text while EKF2 initialises (shown with every refused arming)."""
 
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
@@ -251,10 +338,71 @@ CAPABILITIES = (
 )
 
 
+class TakeoffState(enum.IntEnum):
+    """PX4's multicopter takeoff state machine (``mc_pos_control`` TakeoffHandling)."""
+
+    DISARMED = 0
+    SPOOLUP = 1
+    """Armed, propellers spooling up for COM_SPOOLUP_TIME: no thrust."""
+    READY = 2
+    """On the ground, waiting for a setpoint that asks for height: no thrust."""
+    RAMPUP = 3
+    """Climb speed limit ramping up over MPC_TKO_RAMP_T."""
+    FLIGHT = 4
+
+
+TAKEOFF_TRIGGER_HEIGHT = 0.2
+"""A position setpoint this far [m] above the vehicle asks for a takeoff (PX4 FlightTask)."""
+TAKEOFF_TRIGGER_SPEED = 0.3
+"""An upward velocity setpoint [m/s] above this asks for a takeoff (PX4 FlightTask)."""
+
+
+@dataclass
+class LandDetector:
+    """PX4's multicopter land detector as timing: ground contact, maybe landed, landed.
+
+    Each stage needs ``trig_time / 3`` of uninterrupted rest after the previous one
+    (``LNDMC_TRIG_TIME``); with the motors still pushing under position control, an extra
+    delay drawn per landing comes first (PX4's thrust has to wind down to its low-thrust
+    threshold). Any loss of contact resets it at once (PX4 leaves a state without delay).
+    Starts landed: a vehicle that boots stands on the ground.
+    """
+
+    ground_contact: bool = True
+    maybe_landed: bool = True
+    landed: bool = True
+    forced: bool = False
+    """Landed reported regardless of contact (an injected false detection), until reset."""
+    _since: float = -math.inf
+    _extra: float = 0.0
+
+    def update(self, now: float, contact: bool, powered: bool, trig_time: float,
+               extra: tuple[float, float], rng: np.random.Generator) -> None:
+        """Advance to ``now``: ``contact`` is rest on the ground (or being disarmed),
+        ``powered`` says whether the motors push under position control."""
+        if self.forced:
+            self.ground_contact = self.maybe_landed = self.landed = True
+            return
+        if not contact:
+            self._since = math.nan
+            self.ground_contact = self.maybe_landed = self.landed = False
+            return
+        if math.isnan(self._since):
+            self._since = now
+            lo, hi = extra
+            self._extra = float(rng.uniform(lo, hi)) if powered and hi > 0 else 0.0
+        rest = now - self._since - self._extra
+        stage = trig_time / 3.0
+        self.ground_contact = rest >= stage - 1e-9
+        self.maybe_landed = rest >= 2 * stage - 1e-9
+        self.landed = rest >= 3 * stage - 1e-9
+
+
 class Autopilot:
     """PX4-like flight logic and MAVLink endpoint of one vehicle."""
 
-    def __init__(self, config: AutopilotConfig, now: float = 0.0):
+    def __init__(self, config: AutopilotConfig, now: float = 0.0, *,
+                 rng: np.random.Generator | None = None):
         self.config = config
         self.sysid = config.system_id
         self.compid = config.component_id
@@ -277,8 +425,17 @@ class Autopilot:
         self.failed = False
         self.failsafe: str | None = None
         self._failsafe_since = 0.0
+        self._rng = rng if rng is not None else np.random.default_rng(self.sysid)
+        self._land = LandDetector()
         self.landed = True
+        """The land detector's verdict (what EXTENDED_SYS_STATE and auto-disarm go by)."""
         self._landed_since = now
+        self.takeoff_state = TakeoffState.DISARMED
+        self._ramp_since = now
+        self.rc_present = config.rc_present
+        self.pilot = False
+        """A pilot has taken over by RC (``pilot_takeover``): offboard is refused."""
+        self._statustext_id = 0
         self._armed_since = now
         self._airborne_since_arming = False
         self.battery = 1.0
@@ -291,7 +448,7 @@ class Autopilot:
         self._last_offboard_sp = -math.inf
         self._offboard_sp: mavlink.MAVLink_set_position_target_local_ned_message | None = None
         self.last_gcs_heartbeat = -math.inf
-        self.counters = {"commands": 0, "setpoints": 0, "foreign": 0}
+        self.counters = {"commands": 0, "setpoints": 0, "foreign": 0, "refused_arming": 0}
         self._out: list[tuple[bytes, Hashable | None]] = []
         self.events: list[tuple[float, str]] = []
         """(time, text) of state changes, also sent as STATUSTEXT."""
@@ -375,6 +532,48 @@ class Autopilot:
             self._event(now, "motor failure: motors stopped", mavlink.MAV_SEVERITY_EMERGENCY)
             self._update_setpoint()
 
+    def false_landing(self, now: float) -> bool:
+        """The land detector falsely reports landed in the air (injected fault).
+
+        What follows is PX4's own logic: ``Landing detected``, ON_GROUND, and the auto-disarm
+        ``COM_DISARM_LAND`` later, after which the motors stop and the vehicle falls. Until
+        that disarm it keeps flying its mode. Returns False (nothing happens) unless armed
+        and in the air, so the fleet can retry until the vehicle flies.
+        """
+        if not self.armed or self.failed or self.landed:
+            return False
+        self._land.forced = True
+        self._land.update(now, True, True, 0.0, (0.0, 0.0), self._rng)
+        self._set_landed(now, True)
+        return True
+
+    def pilot_takeover(self, now: float, mode: Mode = Mode.POSCTL) -> None:
+        """A pilot takes over by RC (injected fault): the vehicle switches to ``mode``.
+
+        POSCTL with centred sticks holds position (PX4 reports ``Pilot took over using
+        sticks``); HOLD and LAND are what a pilot's RC mode switch selects. Offboard
+        setpoints are ignored from then on (the vehicle is no longer in OFFBOARD), and
+        requests to re-enter OFFBOARD are refused: PX4 itself would switch, but a pilot who
+        took over would take it back at once, and the ground must not fight a pilot.
+        """
+        self.pilot = True
+        self.rc_present = True
+        self.failsafe = None
+        if mode is Mode.POSCTL:
+            self._event(now, "Pilot took over using sticks", mavlink.MAV_SEVERITY_WARNING)
+        else:
+            self._event(now, f"Pilot took over: RC switch to {mode.name}",
+                        mavlink.MAV_SEVERITY_WARNING)
+        if mode is Mode.LAND and self.armed:
+            self._enter_land(now)
+        else:
+            self._enter_hold(now, Mode.POSCTL if mode is Mode.POSCTL else Mode.HOLD)
+
+    def ready(self, now: float | None = None) -> bool:
+        """Estimator and GPS checks pass: arming is possible as far as they are concerned."""
+        t = self.now if now is None else now
+        return t - self.boot_time >= self.config.ready_after
+
     def time_boot_ms(self) -> int:
         return int((self.now - self.boot_time) * 1000.0) & 0xFFFFFFFF
 
@@ -385,7 +584,18 @@ class Autopilot:
 
     def _event(self, now: float, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         self.events.append((now, text))
-        self._send(self._mav.statustext_encode(severity, text[:50].encode()))
+        data = text.encode()[:250]
+        if len(data) <= 50:
+            self._send(self._mav.statustext_encode(severity, data))
+            return
+        # Longer texts go out as PX4 sends them: 50-byte chunks sharing a nonzero id, in
+        # chunk_seq order; a text that fills its last chunk gets an empty one to end it.
+        self._statustext_id = self._statustext_id % 0xFFFF + 1
+        chunks = [data[k:k + 50] for k in range(0, len(data), 50)]
+        if len(chunks[-1]) == 50:
+            chunks.append(b"")
+        for seq, chunk in enumerate(chunks):
+            self._send(self._mav.statustext_encode(severity, chunk, self._statustext_id, seq))
 
     @staticmethod
     def _msg_id(name: str) -> int:
@@ -476,14 +686,30 @@ class Autopilot:
     def _battery_current(self) -> float:
         return 12.0 if (self.armed and not self.failed) else 0.3
 
-    def _sys_status(self) -> mavlink.MAVLink_message:
-        health = SENSORS
+    def sensor_bits(self) -> tuple[int, int, int]:
+        """SYS_STATUS (present, enabled, health), as PX4 fills them from its health report:
+        a component is enabled if present or if it is required but unhealthy."""
+        present = SENSORS | (RC_RECEIVER if self.rc_present else 0)
+        health = present
+        if not self.ready():
+            # EKF2 still initialising: no local position estimate yet, GPS checks failing.
+            present &= ~POSITION_ESTIMATE
+            health &= ~(POSITION_ESTIMATE | GPS)
         if self.failed:
             health &= ~mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        if self.battery <= self.params["BAT_CRIT_THR"]:
+            health &= ~mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
+        enabled = present | (SENSORS & ~health)
+        if self.armed or self._arm_refusal() is None:
+            health |= PREARM
+        return present, enabled, health
+
+    def _sys_status(self) -> mavlink.MAVLink_message:
+        present, enabled, health = self.sensor_bits()
         st = self.codec.stats
         errors = st.rx_bad + st.rx_truncated
         return self._mav.sys_status_encode(
-            SENSORS, SENSORS, health, 150,
+            present, enabled, health, 150,
             int(self._battery_voltage() * 1000), int(self._battery_current() * 100),
             int(round(self.battery * 100)), 0, min(errors, 0xFFFF), 0, 0, 0, 0,
         )
@@ -583,30 +809,72 @@ class Autopilot:
 
     # Each command handler returns (result, optional follow-up sending to the requester).
 
+    def _arm_refusal(self) -> tuple[int, list[tuple[int, str]]] | None:
+        """Why arming would be refused now: (MAV_RESULT, [(severity, STATUSTEXT), ...]).
+
+        PX4 answers every refused arming TEMPORARILY_REJECTED; the emulator keeps DENIED
+        for the refusals that do not pass with time (motor failure, in the air, battery).
+        """
+        crit = mavlink.MAV_SEVERITY_CRITICAL
+        if self.failed:
+            return DENIED, [(crit, "Arming denied: motor failure")]
+        if not self.landed:
+            return DENIED, [(crit, "Arming denied: not landed")]
+        if not self.ready():
+            return TEMP_REJECTED, [(crit, NOT_READY), (crit, RESOLVE_FIRST)]
+        if self.battery <= self.params["BAT_CRIT_THR"]:
+            return DENIED, [(mavlink.MAV_SEVERITY_EMERGENCY, "Preflight Fail: low battery"),
+                            (crit, RESOLVE_FIRST)]
+        return None
+
     def _cmd_arm_disarm(self, p):
         now = self.now
         if p[0] >= 0.5:
             if self.armed:
                 return ACCEPTED, None
-            if self.failed or not self.landed:
-                return DENIED, None
-            if self.battery <= self.params["BAT_CRIT_THR"]:
-                return DENIED, None
+            refusal = self._arm_refusal()
+            if refusal is not None:
+                result, texts = refusal
+                self.counters["refused_arming"] += 1
+                for severity, text in texts:
+                    self._event(now, text, severity)
+                return result, None
             self.armed = True
             self._armed_since = now
             self._airborne_since_arming = False
+            self.takeoff_state = TakeoffState.SPOOLUP
             if self.mode in (Mode.LAND, Mode.RTL, Mode.TAKEOFF):
                 self._enter_hold(now)
             self._event(now, "Armed by external command")
+            after = None
+            if self.params["COM_HOME_EN"]:
+                # PX4 sets home on arming and publishes it on change, right away.
+                self._set_home(self._sense.pos)
+                after = self._broadcast_home
             self._update_setpoint()
-            return ACCEPTED, None
+            self._changed()
+            return ACCEPTED, after
         if not self.armed:
             return ACCEPTED, None
         forced = _int_param(p[1]) == FORCE_DISARM_MAGIC
-        if not self.landed and not forced:
+        # PX4 disarms from "maybe landed" on, before the landed verdict.
+        if not (self.landed or self._land.maybe_landed) and not forced:
+            self._event(now, "Disarming denied! Not landed", mavlink.MAV_SEVERITY_CRITICAL)
             return DENIED, None
         self._disarm(now, "Disarmed by external command" + (" (forced)" if forced else ""))
         return ACCEPTED, None
+
+    def _set_home(self, pos: np.ndarray) -> None:
+        self.home_local = np.array(pos, dtype=float)
+        self.home_geo = self.config.origin.offset(*(float(c) for c in self.home_local))
+
+    def _broadcast_home(self, _requester: Hashable) -> None:
+        self._send(self._home_position())
+
+    def _changed(self) -> None:
+        """Armed state or mode changed: only the idealised vehicle says so at once."""
+        if self.config.heartbeat_on_change:
+            self._send(self._heartbeat())
 
     def _cmd_set_mode(self, p):
         base, main, sub = _int_param(p[0]), _int_param(p[1]), _int_param(p[2])
@@ -624,6 +892,10 @@ class Autopilot:
         if mode is self.mode and not self.failsafe:
             return ACCEPTED
         if mode is Mode.OFFBOARD:
+            if self.pilot:
+                self._event(now, "Offboard refused: the pilot has control",
+                            mavlink.MAV_SEVERITY_WARNING)
+                return TEMP_REJECTED
             if now - self._last_offboard_sp > self.config.offboard_arm_window:
                 return TEMP_REJECTED
             self._set_mode(Mode.OFFBOARD, now)
@@ -786,6 +1058,7 @@ class Autopilot:
         if mode is not self.mode:
             self.mode = mode
             self._event(now, f"mode {mode.name}")
+            self._changed()
         self._update_setpoint()
 
     def _enter_hold(self, now: float, mode: Mode = Mode.HOLD) -> None:
@@ -814,28 +1087,85 @@ class Autopilot:
 
     def _disarm(self, now: float, why: str) -> None:
         self.armed = False
+        self.takeoff_state = TakeoffState.DISARMED
+        self._land.forced = False  # disarmed counts as landed anyway
         self._event(now, why)
         # PX4 (UserModeIntention::onDisarm) leaves the modes that prevent arming (LAND, RTL,
         # TAKEOFF) on disarm: a vehicle that landed reports HOLD again, as MAVSDK sees.
         if self.mode in (Mode.OFFBOARD, Mode.TAKEOFF, Mode.LAND, Mode.RTL):
             self._enter_hold(now)
         self._update_setpoint()
+        self._changed()
 
     def _update_landed(self, now: float, sense: Sense) -> None:
-        if sense.on_ground != self.landed:
-            self.landed = sense.on_ground
-            self._landed_since = now
-            if self.landed:
-                self._event(now, "Landing detected")
-            else:
-                self._airborne_since_arming = True
-                self._event(now, "Takeoff detected")
+        if self.config.instant_land_detector:
+            self._land.update(now, sense.on_ground, False, 0.0, (0.0, 0.0), self._rng)
+        else:
+            # PX4: when not armed, consider ground contact (and, after the stages, landed).
+            contact = sense.on_ground or not self.armed
+            powered = (self.armed and not self.failed
+                       and self.takeoff_state >= TakeoffState.RAMPUP)
+            self._land.update(now, contact, powered, self.params["LNDMC_TRIG_TIME"],
+                              self.config.land_detect_extra, self._rng)
+        if self._land.landed != self.landed:
+            self._set_landed(now, self._land.landed)
+
+    def _set_landed(self, now: float, landed: bool) -> None:
+        self.landed = landed
+        self._landed_since = now
+        if landed:
+            self._event(now, "Landing detected")
+        else:
+            self._airborne_since_arming = True
+            self._event(now, "Takeoff detected")
 
     def _update_battery(self, dt: float) -> None:
         if self.armed and not self.failed:
             self.battery = max(0.0, self.battery - dt / self.config.battery_flight_time)
         else:
             self.battery = max(0.0, self.battery - dt / (50.0 * self.config.battery_flight_time))
+
+    def _update_takeoff_state(self, now: float) -> None:
+        """PX4's TakeoffHandling: spool-up, wait for a takeoff request, ramp, flight."""
+        p = self.params
+        state = self.takeoff_state
+        if not self.armed:
+            state = TakeoffState.DISARMED
+        elif state is TakeoffState.DISARMED:
+            state = TakeoffState.SPOOLUP
+        if state is TakeoffState.SPOOLUP and now - self._armed_since >= p["COM_SPOOLUP_TIME"]:
+            state = TakeoffState.READY
+        if state is TakeoffState.READY and self._wants_takeoff():
+            state = TakeoffState.RAMPUP
+            self._ramp_since = now
+        if state is TakeoffState.RAMPUP and self._ramp(now, state) >= 1.0:
+            state = TakeoffState.FLIGHT
+        if (state is TakeoffState.FLIGHT and self.landed and not self._land.forced
+                and self._landed_since > self._ramp_since):
+            # Landed again since this takeoff began (not: not yet off the ground).
+            state = TakeoffState.READY
+        self.takeoff_state = state
+
+    def _ramp(self, now: float, state: TakeoffState | None = None) -> float:
+        """Share [0, 1] of the climb speed the takeoff ramp allows now."""
+        state = self.takeoff_state if state is None else state
+        if state < TakeoffState.RAMPUP:
+            return 0.0
+        if state is TakeoffState.FLIGHT:
+            return 1.0
+        t = self.params["MPC_TKO_RAMP_T"]
+        return 1.0 if t <= 0 else min(1.0, (now - self._ramp_since) / t)
+
+    def _wants_takeoff(self) -> bool:
+        """Does the current mode ask for height (PX4 FlightTask ``_checkTakeoff``)?"""
+        z = self._sense.pos[2]
+        if self.mode is Mode.TAKEOFF:
+            return self._takeoff_target_z < z - TAKEOFF_TRIGGER_HEIGHT
+        if self.mode is Mode.RTL and self._rtl_phase == "climb":
+            return True
+        sp = self._mode_setpoint()
+        return bool((math.isfinite(sp.pos[2]) and sp.pos[2] < z - TAKEOFF_TRIGGER_HEIGHT)
+                    or sp.vel[2] < -TAKEOFF_TRIGGER_SPEED)
 
     def _update_flight(self, now: float, dt: float) -> None:
         p = self.params
@@ -849,6 +1179,13 @@ class Autopilot:
                 if (limit >= 0 and now - self._armed_since >= limit
                         and self.mode not in (Mode.TAKEOFF, Mode.OFFBOARD)):
                     self._disarm(now, "Disarmed by auto preflight disarming")
+        if (self.mode in (Mode.HOLD, Mode.POSCTL) and self.landed
+                and self.takeoff_state < TakeoffState.RAMPUP):
+            # On the ground PX4 keeps resetting the hold position to where the vehicle is:
+            # a drifting height estimate must not read as a request to take off.
+            self._hold_pos = self._sense.pos.copy()
+            self._hold_yaw = self._sense.yaw
+        self._update_takeoff_state(now)
 
         if self.mode is Mode.OFFBOARD and now - self._last_offboard_sp > p["COM_OF_LOSS_T"]:
             self.failsafe = "offboard lost"
@@ -865,7 +1202,8 @@ class Autopilot:
                 self._hold_pos[2] = self._takeoff_target_z
                 self._set_mode(Mode.HOLD, now)
             else:
-                step = p["MPC_TKO_SPEED"] * dt
+                # The target climbs no faster than the takeoff ramp lets the vehicle.
+                step = p["MPC_TKO_SPEED"] * self._ramp(now) * dt
                 target = self._takeoff_target_z
                 ramp = self._hold_pos[2]
                 self._hold_pos[2] = max(target, ramp - step) if target < ramp else min(
@@ -885,8 +1223,12 @@ class Autopilot:
         elif action in (6, 7):
             self._event(now, "Failsafe action: terminate", mavlink.MAV_SEVERITY_CRITICAL)
             self._disarm(now, "Disarmed by failsafe")
+        elif self.rc_present:
+            # Position/altitude/manual with the pilot's RC: position mode, sticks centred.
+            self._event(now, "Failsafe action: position mode", mavlink.MAV_SEVERITY_WARNING)
+            self._enter_hold(now, Mode.POSCTL)
         elif self.armed:
-            # Position/altitude/manual need RC, which an emulated vehicle never has: land.
+            # Position/altitude/manual need RC, which this vehicle does not have: land.
             self._event(now, "Failsafe action: land", mavlink.MAV_SEVERITY_WARNING)
             self._enter_land(now)
 
@@ -898,7 +1240,8 @@ class Autopilot:
             if s.pos[2] <= return_z + 0.2:
                 self._rtl_phase = "return"
             else:
-                self._hold_pos[2] = max(return_z, self._hold_pos[2] - p["MPC_TKO_SPEED"] * dt)
+                step = p["MPC_TKO_SPEED"] * self._ramp(now) * dt
+                self._hold_pos[2] = max(return_z, self._hold_pos[2] - step)
         if self._rtl_phase == "return":
             delta = self.home_local[:2] - self._hold_pos[:2]
             dist = float(np.hypot(*delta))
@@ -911,26 +1254,32 @@ class Autopilot:
             else:
                 self._hold_pos[:2] += delta / dist * stepd
 
-    def _update_setpoint(self) -> None:
-        sp = self._sp
+    def _mode_setpoint(self) -> Setpoint:
+        """What the current mode asks for, before arming and the takeoff ramp are applied."""
         p = self.params
-        sp.motors_on = self.armed and not self.failed
-        sp.vel_limits = np.array([p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
-                                  p["MPC_Z_VEL_MAX_DN"]])
-        sp.yaw_rate = 0.0
+        sp = Setpoint(vel_limits=np.array([p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
+                                           p["MPC_Z_VEL_MAX_DN"]]))
         mode = self.mode
         if mode is Mode.OFFBOARD and self._offboard_sp is not None:
             self._offboard_setpoint(sp, self._offboard_sp)
-            return
-        sp.vel = np.zeros(3)
+            return sp
         sp.pos = self._hold_pos.copy()
         sp.yaw = self._hold_yaw
         if mode is Mode.LAND or (mode is Mode.RTL and self._rtl_phase == "land"):
             sp.pos[2] = np.nan
             sp.vel[2] = p["MPC_LAND_SPEED"]
+        return sp
+
+    def _update_setpoint(self) -> None:
+        sp = self._mode_setpoint()
+        sp.motors_on = (self.armed and not self.failed
+                        and self.takeoff_state >= TakeoffState.RAMPUP)
+        if self.takeoff_state is TakeoffState.RAMPUP:
+            sp.vel_limits[1] *= self._ramp(self.now)
         if not sp.motors_on:
             sp.pos = np.full(3, np.nan)
             sp.vel = np.zeros(3)
+        self._sp = sp
 
     def _offboard_setpoint(self, sp: Setpoint, msg) -> None:
         tm = msg.type_mask
@@ -960,9 +1309,6 @@ class Autopilot:
             sp.yaw_rate = float(msg.yaw_rate)
         else:
             sp.yaw = math.nan
-        if not sp.motors_on:
-            sp.pos = np.full(3, np.nan)
-            sp.vel = np.zeros(3)
 
 
 def _int_param(value: float, default: int = 0) -> int:

@@ -4,6 +4,11 @@ Ports: vehicle i sends to BASE_PORT + i and listens on BIND_PORT + i. BIND_PORT 
 to max(14580, BASE_PORT + N): PX4's 14580 + i for up to 40 vehicles on the default base,
 above the send range for more, so the two ranges never overlap; an explicit BIND_PORT that
 makes them overlap is refused (exit status 2, naming both ranges).
+
+The vehicles behave like PX4 v1.15 SITL by default (not ready to arm for a few seconds,
+height estimate drift, home reset at arming, spool-up and takeoff ramp, a slow land
+detector, the armed flag only in the next heartbeat); ``--ideal`` switches all of that off,
+for debugging only.
 """
 
 from __future__ import annotations
@@ -18,9 +23,11 @@ import signal
 import sys
 
 from .autopilot import DEFAULT_RATES, PARAMS, GeoPoint
-from .faults import FaultSpecError, faults_from_flags, load_faults, parse_faults
+from .faults import PILOT_MODES, FaultSpecError, faults_from_flags, load_faults, parse_faults
 from .fleet import DEFAULT_HOME, Fleet, FleetConfig
 from .physics import PhysicsParams
+
+_DEFAULTS = FleetConfig()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -51,7 +58,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rate", action="append", default=[], metavar="MSG=HZ",
                    help="stream rate, e.g. LOCAL_POSITION_NED=30 (repeatable)")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="PX4 parameter, e.g. COM_OF_LOSS_T=0.5 (repeatable)")
+                   help="PX4 parameter, e.g. COM_OF_LOSS_T=0.5 (repeatable); "
+                        "COM_SPOOLUP_TIME=0 MPC_TKO_RAMP_T=0 remove spool-up and takeoff "
+                        "ramp, COM_HOME_EN=0 keeps home where the vehicle booted")
+    g = p.add_argument_group("PX4 behaviour (on by default, as PX4 v1.15 SITL)")
+    g.add_argument("--ideal", action="store_true",
+                   help="switch all PX4 quirks below off (and spool-up, home at arming, land "
+                        "detector timing, armed-flag lag): an idealised vehicle, for debugging")
+    g.add_argument("--ready-after", type=float, default=_DEFAULTS.ready_after, metavar="S",
+                   help="arming refused (EKF/GPS settling) for S seconds after boot "
+                        f"(default {_DEFAULTS.ready_after:g}; 0 = off)")
+    g.add_argument("--baro-drift", type=float, default=_DEFAULTS.baro_drift_max, metavar="M",
+                   help="largest height-estimate bias per vehicle [m] "
+                        f"(default {_DEFAULTS.baro_drift_max:g}; 0 = off)")
+    lo, hi = _DEFAULTS.land_detect_extra
+    g.add_argument("--land-delay", default=f"{lo:g},{hi:g}", metavar="LO,HI",
+                   help="extra land-detection delay per landing, uniform in [LO, HI] s "
+                        f"(default {lo:g},{hi:g}, fitted to PX4 SIH; 0,0 = off)")
     g = p.add_argument_group("environment")
     g.add_argument("--pos-noise", type=float, default=0.05, help="position noise sigma [m]")
     g.add_argument("--vel-noise", type=float, default=0.05, help="velocity noise sigma [m/s]")
@@ -69,6 +92,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cut the link of vehicles VEH (index, list or 'all') from T1 to T2 [s]")
     g.add_argument("--fail", action="append", default=[], metavar="VEH:T",
                    help="stop the motors of vehicles VEH at time T [s]")
+    g.add_argument("--false-landing", action="append", default=[], metavar="VEH:T",
+                   help="at T [s] (or once airborne after T) the land detector falsely reports "
+                        "landed in the air: PX4 auto-disarms COM_DISARM_LAND later, the "
+                        "vehicle falls")
+    g.add_argument("--pilot", action="append", default=[], metavar="VEH:T[:MODE]",
+                   help="at T [s] a pilot takes over by RC: mode MODE "
+                        f"({', '.join(PILOT_MODES)}; default {PILOT_MODES[0]}, sticks "
+                        "centred: holds position), offboard ignored and refused from then on")
+    g.add_argument("--lose-link", action="append", default=[], metavar="VEH:T",
+                   help="from T [s] the link is dead for good both ways; with the pilot's RC "
+                        "present the vehicle hovers in position mode indefinitely (--cut: "
+                        "hold, then land)")
     g = p.add_argument_group("output")
     g.add_argument("-q", "--quiet", action="store_true", help="only warnings")
     g.add_argument("--duration", type=float, default=None,
@@ -142,9 +177,22 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                 positions = yaml.safe_load(f)
         except (OSError, yaml.YAMLError) as e:
             raise UsageError(f"--positions: cannot read {args.positions}: {e}") from None
+    try:
+        land_delay = tuple(float(x) for x in args.land_delay.split(","))
+        if len(land_delay) != 2 or not 0 <= land_delay[0] <= land_delay[1]:
+            raise ValueError
+    except ValueError:
+        raise UsageError(f"--land-delay: expected LO,HI with 0 <= LO <= HI "
+                         f"(got {args.land_delay!r})") from None
+    if not args.ready_after >= 0:
+        raise UsageError(f"--ready-after: must be >= 0 s (got {args.ready_after})")
+    if not args.baro_drift >= 0:
+        raise UsageError(f"--baro-drift: must be >= 0 m (got {args.baro_drift})")
     entries = faults_from_flags(args.count, loss=args.loss, latency=args.latency,
                                 jitter=args.jitter, duplicate=args.duplicate,
-                                cuts=args.cut, failures=args.fail)
+                                cuts=args.cut, failures=args.fail,
+                                false_landings=args.false_landing, pilots=args.pilot,
+                                lose_links=args.lose_link)
     faults = parse_faults(entries, args.count, path="flags")
     if args.faults:
         from_file = load_faults(args.faults, args.count)
@@ -156,7 +204,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                       spacing=args.spacing, columns=args.columns, positions=positions,
                       home=GeoPoint(lat, lon, alt), shared_origin=args.shared_origin,
                       speed=speed, rates=rates, params=params, physics=phys, faults=faults,
-                      seed=args.seed)
+                      seed=args.seed, px4_quirks=not args.ideal, ready_after=args.ready_after,
+                      baro_drift_max=args.baro_drift, land_detect_extra=land_delay)
     try:
         cfg.start_positions()
     except ValueError as e:

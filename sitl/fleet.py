@@ -14,7 +14,10 @@ ground station's ports 14540 .. 14540 + N - 1 for more (PX4's own layout would p
 range meets the send range is an error (``FleetConfig.port_conflict``).
 
 This module is the thin I/O shell: the flight logic is ``sitl.autopilot`` and the
-dynamics ``sitl.physics``; here are sockets, the clock, fault injection and logging.
+dynamics ``sitl.physics``; here are sockets, the clock, fault injection and logging, and
+the boundary between what is and what each vehicle believes: physics truth becomes the
+estimate (``sitl.estimator``'s height bias) on its way into ``Sense``, and position
+setpoints in the estimate become truth on their way to the physics.
 Simulated time runs ``speed`` times faster than the clock (``PX4_SIM_SPEED_FACTOR``).
 """
 
@@ -29,8 +32,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import physics
-from .autopilot import DEFAULT_RATES, Autopilot, AutopilotConfig, GeoPoint, Sense
+from . import estimator, physics
+from .autopilot import (
+    DEFAULT_RATES,
+    LAND_DETECT_EXTRA,
+    READY_AFTER,
+    Autopilot,
+    AutopilotConfig,
+    GeoPoint,
+    Mode,
+    Sense,
+)
 from .faults import VehicleFaults
 
 log = logging.getLogger("sitl")
@@ -39,6 +51,11 @@ DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (Zurich)."""
 PX4_BIND_BASE = 14580
 """PX4 SITL's local port of the offboard link of instance 0 (instance i: 14580 + i)."""
+IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0,
+                                  "COM_HOME_EN": 0}
+"""Parameters of the idealised vehicle (``px4_quirks=False``): no spool-up, no takeoff
+ramp, home fixed at boot (its land detector is instant, too)."""
+_DRIFT = estimator.DriftParams()
 
 
 @dataclass
@@ -76,6 +93,26 @@ class FleetConfig:
     physics: physics.PhysicsParams = field(default_factory=physics.PhysicsParams)
     faults: Sequence[VehicleFaults] | None = None
     seed: int = 0
+    px4_quirks: bool = True
+    """PX4's behaviours that make a vehicle hard to fly (the fields below, spool-up, home at
+    arming, the land detector's timing, the armed flag's lag). False: an idealised vehicle
+    for debugging only; ``params`` given here still win."""
+    ready_after: float = READY_AFTER
+    """Arming refused (EKF/GPS settling) for this long after boot [s]; 0 = off."""
+    land_detect_extra: tuple[float, float] = LAND_DETECT_EXTRA
+    """Extra land-detection delay per powered landing, uniform in this range [s]."""
+    baro_drift_max: float = _DRIFT.max
+    """Largest settled height-estimate bias [m]; 0 = off (see ``sitl.estimator``)."""
+    baro_drift_tau: float = _DRIFT.tau
+    """Settling time constant of the bias from boot [s]."""
+    baro_walk: float = _DRIFT.walk
+    """In-flight random walk of the bias [m/sqrt(s)]; 0 = off."""
+
+    def drift_params(self) -> estimator.DriftParams:
+        if not self.px4_quirks:
+            return estimator.DriftParams(max=0.0, tau=self.baro_drift_tau, walk=0.0)
+        return estimator.DriftParams(max=self.baro_drift_max, tau=self.baro_drift_tau,
+                                     walk=self.baro_walk)
 
     def ports(self) -> tuple[range, range | None]:
         """(ports the vehicles send to, ports they listen on; None = any free ports)."""
@@ -160,9 +197,13 @@ class Fleet:
         if conflict is not None:
             raise ValueError(f"bind_base_port: {conflict}")
         self._clock = clock
-        seeds = np.random.SeedSequence(config.seed).spawn(2)
+        seeds = np.random.SeedSequence(config.seed).spawn(4)
         self._rng = np.random.default_rng(seeds[0])
         self._fault_rng = np.random.default_rng(seeds[1])
+        self._drift_rng = np.random.default_rng(seeds[2])
+        self.drift_params = config.drift_params()
+        self.drift = estimator.initial_drift(n, self.drift_params, self._drift_rng)
+        """Each vehicle's height-estimate bias (``sitl.estimator``)."""
         self.start_positions = config.start_positions()
         self.state = physics.initial_state(self.start_positions)
         self.origins = (np.zeros((n, 3)) if config.shared_origin else self.start_positions.copy())
@@ -170,16 +211,26 @@ class Fleet:
         self.faults = list(config.faults) if config.faults else [VehicleFaults() for _ in range(n)]
         if len(self.faults) != n:
             raise ValueError(f"faults: need one entry per vehicle ({n})")
+        quirks = config.px4_quirks
+        params = dict(config.params) if quirks else {**IDEAL_PARAMS, **config.params}
+        ap_rngs = [np.random.default_rng(s) for s in seeds[3].spawn(n)]
         self.autopilots = [
             Autopilot(AutopilotConfig(
                 system_id=1 + i,
                 origin=config.home.offset(*self.origins[i]),
                 home_local=tuple(self.start_positions[i] - self.origins[i]),
                 rates=dict(config.rates),
-                params=dict(config.params),
-            ), now=0.0)
+                params=dict(params),
+                ready_after=config.ready_after if quirks else 0.0,
+                land_detect_extra=tuple(config.land_detect_extra) if quirks else (0.0, 0.0),
+                heartbeat_on_change=not quirks,
+                instant_land_detector=not quirks,
+                rc_present=self.faults[i].rc_present,
+            ), now=0.0, rng=ap_rngs[i])
             for i in range(n)
         ]
+        self._pilot_done = [False] * n
+        self._false_landing_done = [False] * n
         self.endpoints: list[_Endpoint] = []
         self._endpoint_of: list[_Endpoint] = []
         self.sim_time = 0.0
@@ -294,17 +345,23 @@ class Fleet:
                 log.exception("emulator tick failed at t=%.3f; the fleet stops", self.sim_time)
                 raise
 
+    def height_bias(self, t: float | None = None) -> np.ndarray:
+        """Each vehicle's height-estimate bias [m, down], (N,): estimate = truth + bias."""
+        t = self.sim_time if t is None else t
+        return estimator.bias(self.drift, t, self.drift_params)
+
     def tick(self, dt: float) -> None:
         """One physics/autopilot step of ``dt`` simulated seconds (public for lockstep use)."""
         now = self.sim_time + dt
         aps = self.autopilots
-        for i, f in enumerate(self.faults):
-            if f.fail_at is not None and now >= f.fail_at and not aps[i].failed:
-                aps[i].fail(now)
+        self._inject(now)
         sps = [ap.setpoint() for ap in aps]
+        # Setpoints are in each vehicle's estimate: the physics needs them in truth.
+        est_to_truth = self.origins.copy()
+        est_to_truth[:, 2] -= self.height_bias()
         cmd = physics.Command(
             vel_sp=np.array([sp.vel for sp in sps]),
-            pos_sp=np.array([sp.pos for sp in sps]) + self.origins,
+            pos_sp=np.array([sp.pos for sp in sps]) + est_to_truth,
             yaw_sp=np.array([sp.yaw for sp in sps]),
             yaw_rate_sp=np.array([sp.yaw_rate for sp in sps]),
             motors_on=np.array([sp.motors_on for sp in sps]),
@@ -313,18 +370,41 @@ class Fleet:
         self.state = physics.step(self.state, cmd, dt, self.config.physics, self._rng)
         self.sim_time = now
         self.ticks += 1
+        flying = cmd.motors_on & ~self.state.on_ground
+        self.drift = estimator.advance(self.drift, dt, flying, self.drift_params,
+                                       self._drift_rng)
         pos, vel = physics.measure(self.state, self.config.physics, self._rng)
         pos -= self.origins
+        pos[:, 2] += self.height_bias(now)
+        vel[:, 2] += estimator.bias_rate(self.drift, now, self.drift_params)
         roll, pitch = physics.attitude(self.state)
         ground = self.state.on_ground
         yaw = self.state.yaw
         for i, ap in enumerate(aps):
             ap.update(now, Sense(pos=pos[i], vel=vel[i], yaw=float(yaw[i]), roll=float(roll[i]),
                                  pitch=float(pitch[i]), on_ground=bool(ground[i])))
-            for t, text in ap.events:
-                log.info("vehicle %d [t=%.2f]: %s", i, t, text)
-            ap.events.clear()
+            self._log_events(i)
             self._flush(i)
+
+    def _inject(self, now: float) -> None:
+        """Vehicle faults due at ``now`` (link faults act on the datagrams instead)."""
+        for i, f in enumerate(self.faults):
+            ap = self.autopilots[i]
+            if f.fail_at is not None and now >= f.fail_at and not ap.failed:
+                ap.fail(now)
+            if (f.false_landing_at is not None and now >= f.false_landing_at
+                    and not self._false_landing_done[i]):
+                self._false_landing_done[i] = ap.false_landing(now)
+            if f.pilot_at is not None and now >= f.pilot_at and not self._pilot_done[i]:
+                self._pilot_done[i] = True
+                ap.pilot_takeover(now, Mode[f.pilot_mode])
+            self._log_events(i)
+
+    def _log_events(self, i: int) -> None:
+        ap = self.autopilots[i]
+        for t, text in ap.events:
+            log.info("vehicle %d [t=%.2f]: %s", i, t, text)
+        ap.events.clear()
 
     # --- datagrams --------------------------------------------------------------------
 
@@ -332,7 +412,11 @@ class Fleet:
         ep = self._endpoint_of[i] if self._endpoint_of else None
         out = self.autopilots[i].datagrams_to_send()
         if ep is None:
-            # No sockets (lockstep use): keep the datagrams for the caller.
+            # No sockets (lockstep use): keep the datagrams for the caller. Cuts (and a lost
+            # link) hold here too; loss, delay and duplication need the UDP path.
+            if out and self.faults[i].link_cut(self.sim_time):
+                self.dropped["cut"] += len(out)
+                return
             self.outbox.extend((i, data, addr) for data, addr in out)
             return
         for data, addr in out:
@@ -340,7 +424,7 @@ class Fleet:
                 self._outbound(i, ep, data, dest)
 
     def _link_passes(self, f: VehicleFaults, now: float) -> bool:
-        if f.cuts and f.link_cut(now):
+        if f.link_cut(now):
             self.dropped["cut"] += 1
             return False
         if f.loss and self._fault_rng.random() < f.loss:
@@ -385,7 +469,12 @@ class Fleet:
                 self._deliver(i, ep, data, addr)
 
     def receive(self, i: int, data: bytes, addr: Hashable = "memory") -> None:
-        """Hand vehicle i a datagram without sockets (lockstep use); replies go to outbox."""
+        """Hand vehicle i a datagram without sockets (lockstep use); replies go to outbox.
+
+        A cut link (``cut``, ``lose_link``) drops it, as over UDP."""
+        if self.faults[i].link_cut(self.sim_time):
+            self.dropped["cut"] += 1
+            return
         self._deliver(i, None, data, addr)
 
     def _deliver(self, i: int, ep: _Endpoint | None, data: bytes, addr) -> None:
@@ -394,9 +483,7 @@ class Fleet:
         ap.receive_datagram(data, addr, self.now())
         if ep is not None and ap.codec.stats.rx_messages > good_before:
             ep.learn(addr)
-        for t, text in ap.events:
-            log.info("vehicle %d [t=%.2f]: %s", i, t, text)
-        ap.events.clear()
+        self._log_events(i)
         self._flush(i)
 
     # --- reporting --------------------------------------------------------------------
@@ -412,6 +499,7 @@ class Fleet:
                 "rx_truncated": st.rx_truncated, "rx_unknown": st.rx_unknown,
                 "tx_messages": st.tx_messages, **ap.counters,
                 "position": [round(float(c), 3) for c in self.state.pos[i]],
+                "height_bias": round(float(self.height_bias()[i]), 3),
             })
         return {"sim_time": self.sim_time, "ticks": self.ticks, "overruns": self.overruns,
                 "dropped": dict(self.dropped), "vehicles": vehicles}

@@ -35,6 +35,8 @@ class Harness:
         self.gcs = Codec(255, 190)
         self.rx = Codec(255, 190)
         self.inbox: list[tuple[int, object, object]] = []  # (vehicle, message, addr)
+        self.sys_status: dict[int, object] = {}
+        """The latest SYS_STATUS of each vehicle, whatever ``take`` consumed."""
 
     @property
     def mav(self):
@@ -49,8 +51,22 @@ class Harness:
 
     def _collect(self) -> None:
         for i, data, addr in self.fleet.outbox:
-            self.inbox.extend((i, m, addr) for m in self.rx.decode(data))
+            for m in self.rx.decode(data):
+                self.inbox.append((i, m, addr))
+                if m.get_type() == "SYS_STATUS":
+                    self.sys_status[i] = m
         self.fleet.outbox.clear()
+
+    def prearm_ok(self, i: int = 0) -> bool:
+        """PX4's pre-arm verdict as a ground station reads it: SYS_STATUS health bit."""
+        m = self.sys_status.get(i)
+        return m is not None and bool(m.onboard_control_sensors_health
+                                      & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+
+    def wait_ready(self, i: int = 0, timeout: float = 10.0) -> None:
+        """Wait as a client does before arming: until SYS_STATUS says the checks pass."""
+        assert self.prearm_ok(i) or self.run(timeout, until=lambda: self.prearm_ok(i)), \
+            f"vehicle {i} not ready to arm within {timeout} s"
 
     def run(self, seconds: float, until=None) -> bool:
         for _ in range(int(round(seconds / DT))):
@@ -77,9 +93,15 @@ class Harness:
         return self.fleet.autopilots[i]
 
     def local(self, i: int = 0) -> np.ndarray:
+        """True position in the vehicle's local frame [m, NED]."""
         return self.fleet.state.pos[i] - self.fleet.origins[i]
 
+    def est(self, i: int = 0) -> np.ndarray:
+        """Where the vehicle believes it is (what it reports and controls on) [m, NED]."""
+        return self.local(i) + np.array([0.0, 0.0, self.fleet.height_bias()[i]])
+
     def arm(self, i: int = 0) -> None:
+        self.wait_ready(i)
         result = self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, i=i)
         assert result == mavlink.MAV_RESULT_ACCEPTED
 
@@ -141,6 +163,7 @@ def test_custom_mode_encoding():
 
 
 def test_ack_goes_to_the_sender_only(h):
+    h.wait_ready()
     h.fleet.outbox.clear()
     h.fleet.receive(0, h.gcs.encode(h.mav.command_long_encode(
         1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)), "station-B")
@@ -167,12 +190,18 @@ def test_takeoff_needs_arming_then_reaches_default_altitude(h):
     h.arm()
     assert h.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == mavlink.MAV_RESULT_ACCEPTED
     assert h.ap().mode is Mode.TAKEOFF
+    # Spool-up and the takeoff ramp come first: landed until it leaves the ground.
+    assert h.run(5.0, until=lambda: not h.ap().landed)
     h.run(0.6)
     assert h.take("EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_TAKEOFF
     assert h.run(15.0, until=lambda: h.ap().mode is Mode.HOLD)
-    assert h.local()[2] == pytest.approx(-2.5, abs=0.12)
+    assert h.est()[2] - h.ap().home_local[2] == pytest.approx(-2.5, abs=0.12)
     h.run(3.0)
-    assert h.local()[2] == pytest.approx(-2.5, abs=0.02)
+    # MIS_TAKEOFF_ALT above home, in the estimate; in truth off by how far the height
+    # estimate has drifted since home was set at arming.
+    assert h.est()[2] - h.ap().home_local[2] == pytest.approx(-2.5, abs=0.02)
+    drifted = h.fleet.height_bias()[0] - h.ap().home_local[2]
+    assert h.local()[2] == pytest.approx(-2.5 - drifted, abs=0.02)
     assert h.take("EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
     # Climb no faster than MPC_TKO_SPEED.
     assert h.fleet.state.vel[0, 2] > -1.5 - 1e-6
@@ -249,9 +278,10 @@ def test_offboard_velocity_then_loss_failsafe_hold_then_land_then_disarm(h):
     # ... then, COM_FAIL_ACT_T (5 s) later, lands (no RC: position-mode action lands) ...
     assert h.run(6.0, until=lambda: h.ap().mode is Mode.LAND)
     assert h.t() - t_hold == pytest.approx(5.0, abs=0.1)
-    assert h.run(10.0, until=lambda: h.ap().landed)
+    # Descent from 2.5 m, then PX4's slow land detector (up to LNDMC_TRIG_TIME + 20 s).
+    assert h.run(30.0, until=lambda: h.ap().landed)
     t_land = h.t()
-    # ... and disarms COM_DISARM_LAND (2 s) after touchdown.
+    # ... and disarms COM_DISARM_LAND (2 s) after the landing is detected.
     assert h.run(4.0, until=lambda: not h.ap().armed)
     assert h.t() - t_land == pytest.approx(2.0, abs=0.1)
 
@@ -277,7 +307,9 @@ def test_offboard_position_and_body_frame(h):
             0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b100111111000, 2.0, 1.0, -3.0,
             0, 0, 0, 0, 0, 0, math.pi / 2, 0))
         h.run(0.25)
-    np.testing.assert_allclose(h.local(), [2.0, 1.0, -3.0], atol=0.05)
+    # The setpoint is met in the vehicle's estimate; in truth it is off by the height bias.
+    np.testing.assert_allclose(h.est(), [2.0, 1.0, -3.0], atol=0.05)
+    np.testing.assert_allclose(h.local()[2], -3.0 - h.fleet.height_bias()[0], atol=0.05)
     assert h.fleet.state.yaw[0] == pytest.approx(math.pi / 2, abs=0.02)
     # Body-frame "forward" now means east.
     h.stream(2.0, (1.0, 0.0, 0.0), frame=mavlink.MAV_FRAME_BODY_NED)
@@ -287,8 +319,9 @@ def test_offboard_position_and_body_frame(h):
 
 def test_preflight_auto_disarm(h):
     h.arm()
+    t_arm = h.t()
     assert h.run(12.0, until=lambda: not h.ap().armed)
-    assert h.t() == pytest.approx(10.0, abs=0.1)
+    assert h.t() - t_arm == pytest.approx(10.0, abs=0.1)
 
 
 def test_land_and_rtl():
@@ -306,7 +339,7 @@ def test_land_and_rtl():
         peak[0] = min(peak[0], h.local()[2])
         return h.ap().landed
 
-    assert h.run(60.0, until=home_and_landed)
+    assert h.run(80.0, until=home_and_landed)
     assert peak[0] == pytest.approx(-4.0, abs=0.2)  # climbed to RTL_RETURN_ALT first
     np.testing.assert_allclose(h.local()[:2], 0.0, atol=0.35)
     assert h.run(3.0, until=lambda: not h.ap().armed)
@@ -316,7 +349,7 @@ def test_land_and_rtl():
     h.run(1.5)
     assert h.fleet.state.vel[0, 2] == pytest.approx(0.7, abs=0.05)
     assert h.take("EXTENDED_SYS_STATE")[-1].landed_state == mavlink.MAV_LANDED_STATE_LANDING
-    assert h.run(10.0, until=lambda: h.ap().landed)
+    assert h.run(30.0, until=lambda: h.ap().landed)
 
 
 def test_land_and_rtl_need_arming(h):
@@ -445,11 +478,11 @@ def test_each_vehicle_has_its_own_local_origin():
 
 
 def test_injected_failure_makes_the_vehicle_fall():
-    faults = parse_faults([{"vehicles": [0], "fail_at": 8.0}], 1)
+    faults = parse_faults([{"vehicles": [0], "fail_at": 16.0}], 1)
     h = Harness(faults=faults)
-    h.takeoff()
+    h.takeoff()  # ready at 4 s, then spool-up, ramp and climb
     assert h.run(10.0, until=lambda: h.ap().failed)
-    assert h.t() == pytest.approx(8.0, abs=0.03)
+    assert h.t() == pytest.approx(16.0, abs=0.03)
     assert h.run(3.0, until=lambda: h.ap().landed)
     h.run(1.0)
     assert h.take("HEARTBEAT")[-1].system_status == mavlink.MAV_STATE_EMERGENCY

@@ -42,6 +42,26 @@ TAKEOFF_DEFAULT = (math.nan, 0, 0, math.nan, math.nan, math.nan, math.nan)
 """MAV_CMD_NAV_TAKEOFF params as MAVSDK sends them: NaN altitude = MIS_TAKEOFF_ALT."""
 
 
+async def wait_ready(c, sysid: int, rig) -> None:
+    """Wait as a client does before arming: PX4 refuses while its estimator settles after
+    boot, and SYS_STATUS says when it would accept (PREARM_CHECK in the health bits)."""
+    await c.wait_for(
+        "SYS_STATUS",
+        lambda m: m.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK,
+        sysid=sysid, since=0, timeout=rig.wall(rig.fleet.config.ready_after + 1.5),
+        what="ready to arm")
+
+
+async def arm_with_home(c, sysid: int, rig):
+    """Wait until ready, arm; returns the HOME_POSITION PX4 sends on arming (home moves to
+    where the vehicle believes it is), the reference of every height that follows."""
+    await wait_ready(c, sysid, rig)
+    since = c.mark()
+    assert await c.command(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    return await c.wait_for("HOME_POSITION", sysid=sysid, since=since, timeout=1.0,
+                            what="sent on arming")
+
+
 def _param_float(value: float) -> float:
     return float(np.float32(value))
 
@@ -81,6 +101,7 @@ async def test_shared_port_carries_all_systems_and_demuxes_commands(start_fleet)
     for sysid in (1, 2, 3):
         await client.heartbeat(sysid, timeout=rig.wall(2.0))
     assert len({rig.fleet.local_port(i) for i in range(3)}) == 1
+    await wait_ready(client, 2, rig)
     assert await client.command(2, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
     await client.heartbeat(2, armed, what="armed")
     for sysid in (1, 3):
@@ -170,17 +191,17 @@ async def test_arm_takeoff_offboard_land(start_fleet):
     # No setpoint stream yet: PX4 refuses offboard.
     assert await c.set_mode(sysid, PX4_MAIN_OFFBOARD) == mav.MAV_RESULT_TEMPORARILY_REJECTED
 
-    assert await c.command(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    home = await arm_with_home(c, sysid, rig)
     await c.heartbeat(sysid, armed, what="armed")
     result = await c.command(sysid, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT)
     assert result == mav.MAV_RESULT_ACCEPTED
     await c.heartbeat(sysid, lambda m: px4_mode(m) == (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
                       what="in TAKEOFF", timeout=rig.wall(1.0))
-    # TAKEOFF ends in HOLD at the takeoff altitude.
+    # TAKEOFF (spool-up, ramp, climb) ends in HOLD at the takeoff altitude above home.
     await c.heartbeat(sysid, lambda m: px4_mode(m) == HOLD, what="back in HOLD",
-                      timeout=rig.wall(8.0))
+                      timeout=rig.wall(12.0))
     lps = await c.collect("LOCAL_POSITION_NED", 25, sysid=sysid)
-    assert np.mean([m.z for m in lps]) == pytest.approx(-takeoff_alt, abs=0.15)
+    assert np.mean([m.z for m in lps]) - home.z == pytest.approx(-takeoff_alt, abs=0.15)
     ext = await c.wait_for("EXTENDED_SYS_STATE", sysid=sysid, timeout=rig.wall(1.0))
     assert ext.landed_state == mav.MAV_LANDED_STATE_IN_AIR
     # The other vehicle never moved.
@@ -202,7 +223,7 @@ async def test_arm_takeoff_offboard_land(start_fleet):
     lp = await c.wait_for("LOCAL_POSITION_NED", lambda m: m.x > x0 + 2.0, sysid=sysid,
                           timeout=rig.wall(5.0), what="2 m north")
     assert lp.vx == pytest.approx(1.0, abs=0.25)
-    assert abs(lp.y) < 0.3 and lp.z == pytest.approx(-takeoff_alt, abs=0.3)
+    assert abs(lp.y) < 0.3 and lp.z - home.z == pytest.approx(-takeoff_alt, abs=0.3)
     assert await c.set_mode(sysid, PX4_MAIN_AUTO, PX4_AUTO_LOITER) == mav.MAV_RESULT_ACCEPTED
     stop_stream()
     await c.heartbeat(sysid, lambda m: px4_mode(m) == HOLD, what="HOLD after offboard")
@@ -210,15 +231,16 @@ async def test_arm_takeoff_offboard_land(start_fleet):
     assert await c.command(sysid, mav.MAV_CMD_NAV_LAND) == mav.MAV_RESULT_ACCEPTED
     await c.heartbeat(sysid, lambda m: px4_mode(m) == (PX4_MAIN_AUTO, PX4_AUTO_LAND),
                       what="in LAND")
+    # Descent, then PX4's slow land detector (LNDMC_TRIG_TIME plus up to 20 s).
     await c.wait_for("EXTENDED_SYS_STATE",
                      lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND,
-                     sysid=sysid, timeout=rig.wall(8.0), what="on the ground")
-    # COM_DISARM_LAND (2 s) after touchdown.
+                     sysid=sysid, timeout=rig.wall(30.0), what="on the ground")
+    # COM_DISARM_LAND (2 s) after the landing is detected.
     hb = await c.heartbeat(sysid, lambda m: not armed(m), what="disarmed",
                            timeout=rig.wall(4.0))
     assert px4_mode(hb) == HOLD  # as PX4, disarming leaves LAND
     z = (await c.wait_for("LOCAL_POSITION_NED", sysid=sysid)).z
-    assert abs(z) < 0.2
+    assert abs(z - home.z) < 0.2
 
 
 async def test_param_set_and_read_float_and_int32_bytewise(start_fleet):
@@ -342,20 +364,21 @@ async def test_cut_silences_a_vehicle_which_returns_afterwards(start_fleet):
 
 
 async def test_fail_at_makes_the_vehicle_fall(start_fleet):
-    t_fail = 6.0
+    t_fail = 14.0  # ready at 4 s, then spool-up, takeoff ramp and climb
     rig = await start_fleet(1, faults=[VehicleFaults(fail_at=t_fail)])
     (c,) = rig.clients
     await c.heartbeat(1, timeout=rig.wall(1.0))
-    assert await c.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    home = await arm_with_home(c, 1, rig)
     assert await c.command(1, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT) == mav.MAV_RESULT_ACCEPTED
-    lp = await c.wait_for("LOCAL_POSITION_NED", lambda m: m.z < -2.0, timeout=rig.wall(t_fail))
+    lp = await c.wait_for("LOCAL_POSITION_NED", lambda m: m.z - home.z < -2.0,
+                          timeout=rig.wall(t_fail))
     assert sim_time(lp) < t_fail
     await c.wait_for(
         "EXTENDED_SYS_STATE",
         lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND, timeout=rig.wall(t_fail),
         what="on the ground")
     lp = await c.wait_for("LOCAL_POSITION_NED")
-    assert abs(lp.z) < 0.1 and sim_time(lp) > t_fail
+    assert abs(lp.z - home.z) < 0.1 and sim_time(lp) > t_fail
     # It fell, it did not land: down faster than any landing.
     falling = [m.vz for m in c.messages("LOCAL_POSITION_NED") if sim_time(m) > t_fail]
     assert max(falling) > 3.0
@@ -395,9 +418,11 @@ async def test_bad_input_is_counted_and_survived(start_fleet):
     ap = rig.fleet.autopilots[0]
     st = ap.codec.stats
     await c.heartbeat(1, timeout=rig.wall(1.0))
-    assert await c.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+    home = await arm_with_home(c, 1, rig)
     assert await c.command(1, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT) == mav.MAV_RESULT_ACCEPTED
-    await c.heartbeat(1, lambda m: px4_mode(m) == HOLD, timeout=rig.wall(8.0), what="HOLD")
+    await c.heartbeat(1, lambda m: px4_mode(m) == (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
+                      timeout=rig.wall(1.5), what="TAKEOFF")
+    await c.heartbeat(1, lambda m: px4_mode(m) == HOLD, timeout=rig.wall(12.0), what="HOLD")
 
     junk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     junk.bind(("127.0.0.1", 0))
@@ -454,7 +479,7 @@ async def test_bad_input_is_counted_and_survived(start_fleet):
 
     # Still flying, still streaming, still answering.
     lp = await c.wait_for("LOCAL_POSITION_NED")
-    assert lp.z == pytest.approx(-2.5, abs=0.3)
+    assert lp.z - home.z == pytest.approx(-2.5, abs=0.3)
     hb = await c.heartbeat(1)
     assert armed(hb) and px4_mode(hb) == HOLD
     sys_status = await c.wait_for("SYS_STATUS", timeout=rig.wall(1.5))
@@ -485,6 +510,7 @@ async def test_commands_with_nan_or_extreme_parameters_are_answered(start_fleet)
         assert result in (mav.MAV_RESULT_ACCEPTED, mav.MAV_RESULT_DENIED,
                           mav.MAV_RESULT_UNSUPPORTED), (command, result)
     # Arm, then disarm as MAVSDK does it (param2, the force flag, NaN).
+    await wait_ready(c, 1, rig)
     arm = mav.MAV_CMD_COMPONENT_ARM_DISARM
     assert await c.command(1, arm, 1, *nan[1:]) == mav.MAV_RESULT_ACCEPTED
     assert await c.command(1, arm, 0, *nan[1:]) == mav.MAV_RESULT_ACCEPTED
@@ -559,6 +585,13 @@ def test_cli_runs_for_a_duration_and_writes_stats(command, tmp_path):
     (["--speed", "0"], "--speed"),
     (["--cut", "0:5"], "--cut"),
     (["--param", "NOPE=1"], "NOPE"),
+    (["--pilot", "0:5:ACRO"], "--pilot"),
+    (["--pilot", "0"], "--pilot"),
+    (["--pilot", "0:-1"], "pilot"),
+    (["--false-landing", "0:soon"], "--false-landing"),
+    (["--lose-link", "7:3", "-n", "2"], "out of range"),
+    (["--land-delay", "9"], "--land-delay"),
+    (["--ready-after", "-1"], "--ready-after"),
 ])
 def test_cli_bad_argument_exits_2_naming_the_field(argv, field, capsys):
     assert cli.run(["--bind-port", "0", *argv]) == 2
@@ -660,3 +693,4 @@ def test_the_port_rule_is_in_the_help():
         assert out.returncode == 0
         text = " ".join(out.stdout.split())
         assert "max(14580, BASE_PORT+N)" in text and "never overlap" in text, text
+

@@ -30,6 +30,34 @@ def hovering(t) -> bool:
     return t.mode == "HOLD" and t.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
 
 
+def height(t) -> float:
+    """Height above home [m]: PX4 resets home at arming, and its local z drifts."""
+    return float(t.home_local[2] - t.position[2])
+
+
+class PrearmWatch:
+    """Each vehicle's pre-arm verdict, read off the SYS_STATUS the station receives.
+
+    What a client checks before it arms: PX4 refuses to arm while its estimator settles
+    after boot, and says so only in the health bits of SYS_STATUS (PREARM_CHECK).
+    """
+
+    def __init__(self, station: Station):
+        self.ok: dict[int, bool] = {}
+        inner = station.receive
+
+        def receive(msg, now):
+            if msg.get_type() == "SYS_STATUS":
+                self.ok[msg.get_srcSystem()] = bool(
+                    msg.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
+            return inner(msg, now)
+
+        station.receive = receive
+
+    def ready(self, sysids) -> bool:
+        return all(self.ok.get(s, False) for s in sysids)
+
+
 # --- connection strings ----------------------------------------------------------------
 
 @pytest.mark.parametrize("text, kind, host, port", [
@@ -86,6 +114,7 @@ class Pair:
         self.rx = Codec(255, 190)
         self.drop = drop_to_vehicles
         self.sent: list = []
+        self.prearm = PrearmWatch(self.station)
 
     @property
     def now(self) -> float:
@@ -114,6 +143,11 @@ class Pair:
                 return True
         return until is None
 
+    def wait_ready(self, *sysids: int, timeout: float = 10.0) -> None:
+        sysids = sysids or tuple(range(1, self.fleet.config.count + 1))
+        assert self.run(timeout, until=lambda: self.prearm.ready(sysids)), \
+            f"vehicles {sysids} not ready to arm within {timeout} s"
+
 
 def test_telemetry_and_commands_in_memory():
     p = Pair()
@@ -124,6 +158,7 @@ def test_telemetry_and_commands_in_memory():
     assert t.mode == "HOLD" and not t.armed and t.landed
     assert t.autopilot == mavlink.MAV_AUTOPILOT_PX4
     assert t.t_position > 1.0 and np.all(np.isfinite(t.position))
+    p.wait_ready()
     denied = lk.takeoff(p.now)
     arm = lk.arm(p.now)
     p.exchange()
@@ -134,8 +169,8 @@ def test_telemetry_and_commands_in_memory():
     tk = lk.takeoff(p.now)
     p.exchange()
     assert tk.error is None
-    assert p.run(10.0, until=lambda: hovering(t))
-    assert t.position[2] == pytest.approx(-2.5, abs=0.15)
+    assert p.run(15.0, until=lambda: hovering(t))
+    assert height(t) == pytest.approx(2.5, abs=0.15)
     unsupported = lk.command(mavlink.MAV_CMD_DO_SET_SERVO, 1, 1500, now=p.now)
     p.exchange()
     assert isinstance(unsupported.error, CommandUnsupported)
@@ -156,13 +191,13 @@ def test_command_retries_then_times_out():
 
 def test_setpoint_stream_repeats_and_drives_offboard():
     p = Pair(n=1)
-    p.run(0.5)
+    p.wait_ready()
     lk = p.station.links[1]
     lk.arm(p.now)
     p.exchange()
     lk.takeoff(p.now)
     p.exchange()
-    assert p.run(10.0, until=lambda: hovering(lk.telemetry))
+    assert p.run(15.0, until=lambda: hovering(lk.telemetry))
     lk.set_velocity((0.0, 1.0, 0.0), p.now)
     p.run(0.3)
     mode = lk.set_mode("OFFBOARD", p.now)
@@ -185,8 +220,11 @@ def test_frame_origin_puts_vehicles_in_one_mission_frame():
     for sysid, lk in p.station.links.items():
         origin, home_z = lk.telemetry.frame_origin()
         mission = lk.telemetry.position + origin_offset(origin, home_z, ref)
+        # What the vehicle believes: its height estimate has drifted since boot (as PX4's).
+        believed = grid[sysid - 1] + [0.0, 0.0, p.fleet.height_bias(lk.telemetry.t_position)[
+            sysid - 1]]
         # MAVLink carries lat/lon in 1e-7 degrees: about 1 cm of quantisation.
-        np.testing.assert_allclose(mission, grid[sysid - 1], atol=0.012)
+        np.testing.assert_allclose(mission, believed, atol=0.012)
     # HOME_POSITION alone gives the same origin as GPS_GLOBAL_ORIGIN.
     t = p.station.links[3].telemetry
     by_origin = t.frame_origin()[0]
@@ -215,11 +253,13 @@ async def test_transport_over_udp_arms_and_takes_off_a_fleet(udp_ports):
     loop = asyncio.get_running_loop()
     t0 = loop.time()
     station = Station(mav_factory())
+    prearm = PrearmWatch(station)
     tr = Transport(urls.parse(f"udpin://127.0.0.1:{base}+{n}"), station,
                    clock=lambda: (loop.time() - t0) * speed, speed=speed)
     await tr.open()
     try:
         assert await tr.wait_for(lambda: len(station.links) == n, timeout=5.0)
+        assert await tr.wait_for(lambda: prearm.ready(station.links), timeout=5.0)
         now = tr.clock()
         res = await tr.run_all([lk.arm(now) for lk in station.links.values()])
         assert res == {1: None, 2: None, 3: None}
@@ -228,7 +268,7 @@ async def test_transport_over_udp_arms_and_takes_off_a_fleet(udp_ports):
         assert all(v is None for v in res.values())
         links = list(station.links.values())
         assert await tr.wait_for(lambda: all(
-            hovering(lk.telemetry) and abs(lk.telemetry.position[2] + 2.5) < 0.2
+            hovering(lk.telemetry) and abs(height(lk.telemetry) - 2.5) < 0.2
             for lk in links), timeout=20.0)
         st = tr.stats()
         assert st["rx_messages"] > 100 and st["malformed"] == 0
@@ -272,12 +312,14 @@ async def test_one_shared_connection_is_demultiplexed_by_system_id(udp_ports):
     loop = asyncio.get_running_loop()
     t0 = loop.time()
     station = Station(mav_factory())
+    prearm = PrearmWatch(station)
     tr = Transport(urls.parse(f"udpin:127.0.0.1:{base}"), station,
                    clock=lambda: (loop.time() - t0) * speed, speed=speed)
     await tr.open()
     try:
         assert await tr.wait_for(lambda: len(station.links) == 3, timeout=5.0)
         assert len({id(tr.routes[s][0]) for s in (1, 2, 3)}) == 1  # one connection for all
+        assert await tr.wait_for(lambda: prearm.ready([2]), timeout=5.0)
         res = await tr.run_all([station.links[2].arm(tr.clock())])
         assert res == {2: None}
         assert await tr.wait_for(lambda: station.links[2].telemetry.armed, timeout=3.0)
@@ -298,6 +340,7 @@ def test_fleet_view_holds_the_expected_vehicles_telemetry_as_arrays():
         np.testing.assert_array_equal(view.position[row], lk.telemetry.position)
         assert view.t_position[row] == lk.telemetry.t_position
         assert view.battery[row] == lk.telemetry.battery_remaining
+    p.wait_ready(2)
     lk = p.station.links[2]
     lk.arm(p.now)
     p.exchange()

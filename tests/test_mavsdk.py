@@ -4,6 +4,11 @@ One MAVSDK instance, one ``udpin://`` connection per vehicle port (PX4 multi-veh
 layout), three vehicles flown at once: discovery, telemetry, arm, takeoff to
 MIS_TAKEOFF_ALT, offboard velocity control, offboard stop, land and auto-disarm. Every
 await has a wall-clock deadline so that a missing answer is an assertion, not a hang.
+
+The vehicles behave as PX4 SITL does by default, and the test as a MAVSDK user must: it
+waits for ``health_all_ok`` before arming (PX4 is not ready for a few seconds after boot),
+reads heights relative to home (the height estimate drifts; home moves at arming), and
+gives takeoff (spool-up, ramp) and landing (PX4's land detector) their time.
 """
 
 from __future__ import annotations
@@ -95,15 +100,21 @@ async def mavsdk_fleet(start_fleet):
 
 
 async def test_mavsdk_discovers_the_fleet_and_reads_telemetry(mavsdk_fleet):
-    _, systems = mavsdk_fleet
+    rig, systems = mavsdk_fleet
     assert sorted(systems) == [1, 2, 3]
     geo = {}
     for sysid, system in systems.items():
         assert await system.is_connected()
         tel = TelemetryAsync(system)
+        # Not ready at first: PX4's estimator settles for a few seconds after boot.
+        await until(tel.subscribe_health_all_ok(), bool, 10.0, f"{sysid}: health_all_ok")
         pos = await until(tel.subscribe_position(), lambda p: math.isfinite(p.latitude_deg),
                           5.0, f"{sysid}: position")
-        assert pos.relative_altitude_m == pytest.approx(0.0, abs=0.2)
+        # On the ground at home, give or take the height estimate's drift since boot.
+        drift = rig.fleet.config.baro_drift_max
+        assert abs(pos.relative_altitude_m) <= drift + 0.05
+        assert pos.relative_altitude_m == pytest.approx(
+            -rig.fleet.height_bias()[sysid - 1], abs=0.05)
         geo[sysid] = (pos.latitude_deg, pos.longitude_deg)
         home = await until(tel.subscribe_home(), lambda h: math.isfinite(h.latitude_deg),
                            5.0, f"{sysid}: home")
@@ -144,6 +155,8 @@ async def _fly(system) -> dict[str, float]:
     def mode_is(mode: FlightMode) -> Callable[[Any], bool]:
         return lambda m: m == mode
 
+    # A MAVSDK user waits for health before arming: PX4 refuses while it is not ready.
+    await until(tel.subscribe_health_all_ok(), bool, 10.0, f"{who}: health_all_ok")
     await until(tel.subscribe_health(), lambda h: h.is_armable, 5.0, f"{who}: armable")
     takeoff_alt = await bounded(action.get_takeoff_altitude(), 5.0, "get_takeoff_altitude")
 
@@ -152,6 +165,7 @@ async def _fly(system) -> dict[str, float]:
     await bounded(action.takeoff(), 5.0, f"{who}: takeoff")
     await until(tel.subscribe_flight_mode(), mode_is(FlightMode.TAKEOFF), 5.0,
                 f"{who}: flight mode TAKEOFF")
+    # Spool-up and the takeoff ramp first: a few seconds before it leaves the ground.
     await until(tel.subscribe_in_air(), bool, 5.0, f"{who}: in air")
     await until(tel.subscribe_flight_mode(), mode_is(FlightMode.HOLD), 10.0,
                 f"{who}: flight mode HOLD after takeoff")
@@ -181,7 +195,8 @@ async def _fly(system) -> dict[str, float]:
     await bounded(action.land(), 5.0, f"{who}: land")
     await until(tel.subscribe_flight_mode(), mode_is(FlightMode.LAND), 5.0,
                 f"{who}: flight mode LAND")
-    await until(tel.subscribe_in_air(), lambda a: not a, 10.0, f"{who}: landed")
+    # PX4's land detector takes its time (up to ~20 s of vehicle time after touchdown).
+    await until(tel.subscribe_in_air(), lambda a: not a, 15.0, f"{who}: landed")
     await until(tel.subscribe_armed(), lambda a: not a, 5.0, f"{who}: disarmed")
     # As PX4, disarming leaves LAND (a mode that prevents arming) for HOLD.
     await until(tel.subscribe_flight_mode(), mode_is(FlightMode.HOLD), 5.0,
@@ -193,7 +208,7 @@ async def _fly(system) -> dict[str, float]:
 
 async def test_mavsdk_flies_three_vehicles_at_once(mavsdk_fleet):
     rig, systems = mavsdk_fleet
-    flights = await bounded(asyncio.gather(*(_fly(systems[s]) for s in (1, 2, 3))), 45.0,
+    flights = await bounded(asyncio.gather(*(_fly(systems[s]) for s in (1, 2, 3))), 60.0,
                             "three flights")
     for sysid, f in zip((1, 2, 3), flights, strict=True):
         assert f["takeoff_alt"] == pytest.approx(2.5), sysid
@@ -208,3 +223,4 @@ async def test_mavsdk_flies_three_vehicles_at_once(mavsdk_fleet):
     assert all(ap.counters["setpoints"] > 10 for ap in fleet.autopilots)
     north = fleet.state.pos[:, 0] - fleet.start_positions[:, 0]  # (3,)
     assert (north > 2.0).all(), north
+
