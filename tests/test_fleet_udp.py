@@ -694,3 +694,144 @@ def test_the_port_rule_is_in_the_help():
         text = " ".join(out.stdout.split())
         assert "max(14580, BASE_PORT+N)" in text and "never overlap" in text, text
 
+
+# --- PX4's behaviour on the wire ----------------------------------------------------------
+
+PREARM = mav.MAV_SYS_STATUS_PREARM_CHECK
+
+
+def _vehicle_time_before(c, index: int, sysid: int) -> float:
+    """Vehicle time [s] of the last LOCAL_POSITION_NED from ``sysid`` received before
+    message ``index`` of ``c.received`` (the clock for messages without a timestamp)."""
+    for _, m in reversed(c.received[:index]):
+        if m.get_type() == "LOCAL_POSITION_NED" and m.get_srcSystem() == sysid:
+            return sim_time(m)
+    raise AssertionError("no LOCAL_POSITION_NED before it")
+
+
+def _index_of(c, msg) -> int:
+    return next(k for k, (_, m) in enumerate(c.received) if m is msg)
+
+
+async def test_not_ready_after_boot_refused_with_chunked_reasons_then_ready(start_fleet):
+    rig = await start_fleet(1)
+    (c,) = rig.clients
+    await c.heartbeat(1, timeout=rig.wall(1.0))
+    since = c.mark()
+    assert (await c.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+            == mav.MAV_RESULT_TEMPORARILY_REJECTED)
+    await c.collect("STATUSTEXT", 3, since=since)
+    said = c.messages("STATUSTEXT", since=since)
+    assert said[0].text == "Preflight Fail: ekf2 missing data" and said[0].id == 0
+    assert [(m.text, m.chunk_seq) for m in said[1:]] == [
+        ("Arming denied: Resolve system health failures firs", 0), ("t", 1)]
+    assert said[1].id == said[2].id != 0
+    early = await c.wait_for("SYS_STATUS", since=0, timeout=rig.wall(1.5))
+    assert not early.onboard_control_sensors_health & PREARM
+    assert not early.onboard_control_sensors_health & mav.MAV_SYS_STATUS_SENSOR_GPS
+    ready = await c.wait_for("SYS_STATUS", lambda m: m.onboard_control_sensors_health & PREARM,
+                             since=0, timeout=rig.wall(6.0), what="ready")
+    assert _vehicle_time_before(c, _index_of(c, ready), 1) >= 3.9
+    assert await c.command(1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1) == mav.MAV_RESULT_ACCEPTED
+
+
+async def test_armed_flag_comes_with_the_next_regular_heartbeat_after_the_ack(start_fleet):
+    rig = await start_fleet(1)
+    (c,) = rig.clients
+    await wait_ready(c, 1, rig)
+    # Arm half-way between two heartbeats (vehicle time), then time ACK and flag.
+    hb = await c.heartbeat(1)
+    t_hb = _vehicle_time_before(c, _index_of(c, hb), 1)
+    await c.wait_for("LOCAL_POSITION_NED", lambda m: sim_time(m) >= t_hb + 0.5)
+    since = c.mark()
+    c.mav.command_long_send(1, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+    ack = await c.wait_for("COMMAND_ACK", since=since)
+    assert ack.result == mav.MAV_RESULT_ACCEPTED
+    flagged = await c.heartbeat(1, armed, timeout=rig.wall(1.5), what="armed")
+    beats = c.messages("HEARTBEAT", sysid=1, since=since)
+    assert beats[0] is flagged  # no heartbeat in between, no extra one with the ACK
+    i_ack, i_hb = _index_of(c, ack), _index_of(c, flagged)
+    assert i_ack < i_hb
+    delay = _vehicle_time_before(c, i_hb, 1) - _vehicle_time_before(c, i_ack, 1)
+    assert 0.0 < delay <= 1.05, delay
+    # The regular 1 Hz cadence, undisturbed by the arming.
+    prev = c.messages("HEARTBEAT", sysid=1)[-2]
+    period = _vehicle_time_before(c, i_hb, 1) - _vehicle_time_before(c, _index_of(c, prev), 1)
+    assert period == pytest.approx(1.0, abs=0.05)
+
+
+async def test_home_moves_to_the_height_estimate_at_arming(start_fleet):
+    rig = await start_fleet(1)
+    (c,) = rig.clients
+    before = await c.wait_for("HOME_POSITION", since=0, timeout=rig.wall(2.5))
+    origin = await c.wait_for("GPS_GLOBAL_ORIGIN", since=0, timeout=rig.wall(5.5))
+    assert before.z == 0.0
+    home = await arm_with_home(c, 1, rig)
+    lp = await c.wait_for("LOCAL_POSITION_NED", sysid=1)
+    assert abs(home.z) > 0.26 and home.z == pytest.approx(lp.z, abs=0.03)
+    assert home.altitude == pytest.approx(before.altitude - 1000 * home.z, abs=2)
+    later = await c.wait_for("GPS_GLOBAL_ORIGIN", timeout=rig.wall(5.5))
+    assert later.altitude == origin.altitude
+
+
+async def test_false_landing_pilot_and_lost_link_over_udp(start_fleet):
+    t = 20.0
+    rig = await start_fleet(3, speed=6.0, faults=[
+        VehicleFaults(false_landing_at=t), VehicleFaults(pilot_at=t),
+        VehicleFaults(lose_link_at=t)])
+    fl, pilot, lost = rig.clients
+    homes, marks = [], []
+    for sysid, c in enumerate(rig.clients, start=1):
+        homes.append(await arm_with_home(c, sysid, rig))
+        marks.append(c.mark())
+        assert (await c.command(sysid, mav.MAV_CMD_NAV_TAKEOFF, *TAKEOFF_DEFAULT)
+                == mav.MAV_RESULT_ACCEPTED)
+    for sysid, c in enumerate(rig.clients, start=1):
+        took_off = await c.wait_for(
+            "HEARTBEAT", lambda m: px4_mode(m) == (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
+            sysid=sysid, since=marks[sysid - 1], timeout=rig.wall(1.5), what="TAKEOFF")
+        await c.wait_for("HEARTBEAT", lambda m: px4_mode(m) == HOLD, sysid=sysid,
+                         since=_index_of(c, took_off), timeout=rig.wall(12.0),
+                         what="HOLD after takeoff")
+    # Vehicle 3 flies offboard when its link dies.
+    stop = lost.on("ATTITUDE", lambda _m: lost.mav.set_position_target_local_ned_send(
+        0, 3, 1, mav.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))
+    await lost.until(lambda: rig.fleet.autopilots[2].counters["setpoints"] >= 3,
+                     timeout=rig.wall(1.0), what="setpoints")
+    assert await lost.set_mode(3, PX4_MAIN_OFFBOARD) == mav.MAV_RESULT_ACCEPTED
+    assert sim_time(await lost.wait_for("LOCAL_POSITION_NED")) < t
+
+    # 1: "landed" in the air, then auto-disarm after COM_DISARM_LAND and a fall.
+    ground = await fl.wait_for("EXTENDED_SYS_STATE",
+                               lambda m: m.landed_state == mav.MAV_LANDED_STATE_ON_GROUND,
+                               timeout=rig.wall(t), what="false landing")
+    k = _index_of(fl, ground)
+    lp = next(m for _, m in reversed(fl.received[:k]) if m.get_type() == "LOCAL_POSITION_NED")
+    assert sim_time(lp) >= t - 0.05 and lp.z - homes[0].z < -2.0  # ON_GROUND, 2 m up
+    await fl.heartbeat(1, lambda m: not armed(m), timeout=rig.wall(3.5), what="disarmed")
+    await fl.wait_for("LOCAL_POSITION_NED", lambda m: m.vz > 3.0, since=k,
+                      timeout=rig.wall(2.0), what="falling")
+    assert {"Landing detected", "Disarmed by landing"} <= {
+        m.text for m in fl.messages("STATUSTEXT")}
+
+    # 2: the pilot's POSCTL shows in the heartbeat; offboard is refused from then on.
+    await pilot.heartbeat(2, lambda m: px4_mode(m) == (3, 0), timeout=rig.wall(2.0),
+                          what="POSCTL")
+    assert "Pilot took over using sticks" in {m.text for m in pilot.messages("STATUSTEXT")}
+    pilot.mav.set_position_target_local_ned_send(
+        0, 2, 1, mav.MAV_FRAME_LOCAL_NED, VEL_ONLY, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0)
+    assert await pilot.set_mode(2, PX4_MAIN_OFFBOARD) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+
+    # 3: silence both ways from t on, and a vehicle that hovers on (position mode).
+    await pilot.wait_for("LOCAL_POSITION_NED", lambda m: sim_time(m) >= t + 9.0,
+                         timeout=rig.wall(10.0))
+    stop()
+    times = [sim_time(m) for m in lost.messages("LOCAL_POSITION_NED")]
+    assert max(times) < t + 0.05
+    since = lost.mark()
+    lost.mav.command_long_send(3, 1, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0)
+    with pytest.raises(AssertionError, match="no COMMAND_ACK"):
+        await lost.wait_for("COMMAND_ACK", since=since, timeout=0.3)
+    ap = rig.fleet.autopilots[2]
+    assert ap.mode.name == "POSCTL" and ap.armed and not ap.landed
+    assert rig.fleet.state.height[2] > 2.0

@@ -224,3 +224,34 @@ async def test_mavsdk_flies_three_vehicles_at_once(mavsdk_fleet):
     north = fleet.state.pos[:, 0] - fleet.start_positions[:, 0]  # (3,)
     assert (north > 2.0).all(), north
 
+
+async def test_mavsdk_health_turns_ok_only_once_the_vehicle_is_ready(start_fleet):
+    """MAVSDK derives health_all_ok from SYS_STATUS (GPS present and healthy, the inertial
+    sensors) and HOME_POSITION, is_armable from PREARM_CHECK's health bit: both false while
+    PX4's estimator settles after boot, and arming is refused meanwhile."""
+    ready_after = 12.0  # long enough (3 s wall) to watch MAVSDK see the vehicle not ready
+    rig = await start_fleet(1, clients=False, speed=SPEED, ready_after=ready_after)
+    drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+    try:
+        await bounded(drone.add_any_connection(f"udpin://0.0.0.0:{rig.base_port}"), 5.0,
+                      "add_any_connection")
+        system = (await discover(drone, 1, timeout=10.0))[1]
+        tel, action = TelemetryAsync(system), ActionAsync(system)
+        early = await until(tel.subscribe_health(), lambda h: h.is_home_position_ok, 5.0,
+                            "health with home")
+        assert rig.fleet.sim_time < ready_after
+        assert not early.is_global_position_ok and not early.is_armable
+        assert not await until(tel.subscribe_health_all_ok(), lambda _: True, 5.0,
+                               "health_all_ok")
+        with pytest.raises(ActionError) as refused:
+            await bounded(action.arm(), 5.0, "arm before ready")
+        assert refused.value.result == ActionResult.COMMAND_DENIED, refused.value  # TEMP_REJECTED
+        assert not rig.fleet.autopilots[0].armed
+        await until(tel.subscribe_health_all_ok(), bool, 10.0, "health_all_ok")
+        assert rig.fleet.sim_time >= ready_after
+        health = await until(tel.subscribe_health(), lambda h: h.is_armable, 5.0, "armable")
+        assert health.is_global_position_ok and health.is_local_position_ok
+        await bounded(action.arm(), 5.0, "arm when ready")
+        await until(tel.subscribe_armed(), bool, 5.0, "armed")
+    finally:
+        drone.destroy()
