@@ -798,6 +798,7 @@ class Autopilot:
             mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_autopilot_capabilities,
             mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_get_home,
+            mavlink.MAV_CMD_RUN_PREARM_CHECKS: self._cmd_run_prearm_checks,
         }.get(command)
         if handler is None:
             self._ack(msg, addr, command, UNSUPPORTED)
@@ -957,6 +958,17 @@ class Autopilot:
 
     def _cmd_autopilot_capabilities(self, p):
         return ACCEPTED, lambda addr: self._send(self._autopilot_version(), addr)
+
+    def _cmd_run_prearm_checks(self, p):
+        """PX4 (Commander, VEHICLE_CMD_RUN_PREARM_CHECKS) runs its checks and reports what
+        fails: here, the texts an arming attempt would get, without arming."""
+        refusal = self._arm_refusal()
+
+        def report(addr) -> None:
+            for severity, text in (refusal[1] if refusal is not None else []):
+                self._event(self.now, text, severity)
+
+        return ACCEPTED, report
 
     def _cmd_get_home(self, p):
         return ACCEPTED, lambda addr: self._send(self._home_position(), addr)

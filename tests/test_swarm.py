@@ -379,3 +379,40 @@ def test_a_hovering_vehicle_with_a_dead_link_is_flown_around(tmp_path):
     final = np.array([v["position"] for v in res.summary["emulator"]["vehicles"]])
     assert final[0, 2] < -1.0  # still in the air (true state, NED)
     assert np.all(final[1:, 0] > final[0, 0] + 1.0)  # all three are north of it now
+
+
+def test_a_vehicle_that_never_gets_ready_fails_preflight_with_px4s_reason(tmp_path):
+    """PX4 keeps refusing to arm (its estimator never settles): the run fails before
+    arming, names the vehicles and quotes PX4, and sends neither ARM nor LAND."""
+    import asyncio
+
+    mission = load_mission(MISSION).with_overrides(arm_timeout=3.0)
+    res = asyncio.run(main(mission, RunOptions(
+        speed=SPEED, display="quiet", out_dir=tmp_path, plots=False,
+        emulator={"ready_after": 1e6})))
+    assert res.outcome == "failed" and res.exit_code == 1
+    assert res.reason.startswith("preflight: vehicle 1: pre-arm checks failing")
+    assert 'PX4: "Preflight Fail' in res.reason or 'PX4: "Arming denied' in res.reason
+    for sysid in (1, 2, 3):
+        assert _commands_to(res.run_dir, sysid, mavutil.mavlink.MAV_CMD_NAV_LAND) == 0
+        assert _commands_to(res.run_dir, sysid,
+                            mavutil.mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == 0
+
+
+def test_home_moving_at_arming_is_followed_by_the_takeoff_and_the_frame(tmp_path):
+    """PX4 moves home at arming by the estimator's drifted ground altitude (here up to
+    1.5 m): the takeoff altitude and the frame's heights both follow the new home, so the
+    takeoff check passes and the formation flies at the mission's height in truth."""
+    import asyncio
+
+    mission = load_mission(MISSION)
+    res = asyncio.run(main(mission, RunOptions(
+        speed=SPEED, display="quiet", out_dir=tmp_path, plots=False,
+        emulator={"baro_drift_max": 1.5})))
+    assert res.outcome == "completed", res.reason
+    events = _events(res.run_dir)
+    moved = next(e for e in events if "home moved at arming" in e["text"])
+    assert "re-anchored" in moved["text"]
+    # In truth (the emulator's state, metrics source) the vehicles flew on their slots.
+    assert res.summary["metrics_source"] == "emulator true state"
+    assert res.summary["metrics"]["terminal_error_mean_m"] < 0.2

@@ -38,6 +38,7 @@ if TYPE_CHECKING:
 LPN_ID = 32  # LOCAL_POSITION_NED
 HOME_ID = 242  # HOME_POSITION
 ORIGIN_ID = 49  # GPS_GLOBAL_ORIGIN
+RUN_PREARM_CHECKS = 401  # MAV_CMD_RUN_PREARM_CHECKS
 WARNING = 4  # MAV_SEVERITY_WARNING: PX4 reports refusals at this level or above
 DISARM_AFTER_LANDED = 5.0
 """[s] a vehicle detected landed but still armed after this long is disarmed by the ground
@@ -177,6 +178,12 @@ async def preflight(run: SwarmRun) -> None:
                   f"{[lk.sysid for lk in unready()]}")
     if not await run.wait(lambda: not unready(), timeout, "preflight",
                           lambda: (run.n - len(unready()), run.n)):
+        # Ask PX4 why (MAV_CMD_RUN_PREARM_CHECKS makes it report its failing checks).
+        t_ask = run.now()
+        await run.transport.run_all([lk.command(RUN_PREARM_CHECKS, now=t_ask)
+                                     for lk in unready()])
+        await run.wait(lambda: all(lk.telemetry.messages_since(t_ask, WARNING)
+                                   for lk in unready()), 1.0, "preflight")
         raise PhaseFailed("preflight", "; ".join(
             f"vehicle {lk.sysid}: pre-arm checks failing after {timeout:g} s"
             f"{px4_says(lk, t0 - 5.0)}" for lk in unready()))
