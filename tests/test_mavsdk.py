@@ -185,7 +185,7 @@ async def _fly(system) -> dict[str, float]:
     await until(tel.subscribe_flight_mode(), mode_is(FlightMode.OFFBOARD), 5.0,
                 f"{who}: flight mode OFFBOARD")
     pv = await until(tel.subscribe_position_velocity_ned(),
-                     lambda p: p.position.north_m > north0 + 2.0, 10.0, f"{who}: 2 m north")
+                     lambda p: p.position.north_m > north0 + 2.3, 10.0, f"{who}: 2.3 m north")
     moved_east = pv.position.east_m - east0
     vel_north = pv.velocity.north_m_s
     await bounded(offboard.stop(), 5.0, f"{who}: offboard stop")
@@ -202,8 +202,11 @@ async def _fly(system) -> dict[str, float]:
     await until(tel.subscribe_flight_mode(), mode_is(FlightMode.HOLD), 5.0,
                 f"{who}: flight mode HOLD after disarming")
     pos = await until(tel.subscribe_position(), lambda _: True, 5.0, f"{who}: position")
+    pv = await until(tel.subscribe_position_velocity_ned(), lambda _: True, 5.0, who)
+    # The vehicle stops where its (noisy, 0.05 m) estimate says 2.3 m: in truth past 2 m.
     return {"takeoff_alt": takeoff_alt, "hover_alt": hover_alt, "moved_east": moved_east,
-            "vel_north": vel_north, "final_alt": pos.relative_altitude_m}
+            "vel_north": vel_north, "final_alt": pos.relative_altitude_m,
+            "final_north": pv.position.north_m}
 
 
 async def test_mavsdk_flies_three_vehicles_at_once(mavsdk_fleet):
@@ -223,6 +226,8 @@ async def test_mavsdk_flies_three_vehicles_at_once(mavsdk_fleet):
     assert all(ap.counters["setpoints"] > 10 for ap in fleet.autopilots)
     north = fleet.state.pos[:, 0] - fleet.start_positions[:, 0]  # (3,)
     assert (north > 2.0).all(), north
+    reported = np.array([f["final_north"] for f in flights])  # the vehicles' estimates
+    np.testing.assert_allclose(north, reported, atol=0.2)  # position noise 0.05 m
 
 
 async def test_mavsdk_health_turns_ok_only_once_the_vehicle_is_ready(start_fleet):
