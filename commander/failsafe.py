@@ -185,9 +185,10 @@ def still_flying(status: np.ndarray) -> np.ndarray:
 class DroppedObstacleParams:
     """How a vehicle outside the formation is kept as an obstacle."""
 
-    extrapolate: float = 0.5
-    """Longest time its last velocity is extrapolated [s]: PX4 brakes to a hover within
-    about this long after it stops receiving setpoints or leaves OFFBOARD."""
+    extrapolate: float = 1.3
+    """Longest time its last velocity is extrapolated [s]: PX4 keeps flying the last
+    setpoint until COM_OF_LOSS_T (1 s) has passed without a new one, then brakes into a
+    hold (about 0.3 s at these speeds)."""
     growth: float = 0.25
     """Uncertainty growth with the age of its data [m/s] (drift in hold, wind)."""
     base: float = 0.05

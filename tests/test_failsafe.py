@@ -171,7 +171,7 @@ def test_dropped_obstacle_is_extrapolated_briefly_and_grows_bounded():
     p = DroppedObstacleParams(extrapolate=0.5, growth=0.25, base=0.05, max_radius=1.0)  # wide cap
     c, r = dropped_obstacles(np.zeros((3, 3)), np.tile([1.0, 0.0, 0.0], (3, 1)),
                              np.array([0.0, 0.2, 10.0]), p)
-    np.testing.assert_allclose(c[:, 0], [0.0, 0.2, 0.5])
+    np.testing.assert_allclose(c[:, 0], [0.0, 0.2, 0.5])  # extrapolated 0.5 s at most
     np.testing.assert_allclose(r, [0.05, 0.10, 1.0])
 
 

@@ -767,8 +767,10 @@ async def test_home_moves_to_the_height_estimate_at_arming(start_fleet):
     origin = await c.wait_for("GPS_GLOBAL_ORIGIN", since=0, timeout=rig.wall(5.5))
     assert before.z == 0.0
     home = await arm_with_home(c, 1, rig)
-    lp = await c.wait_for("LOCAL_POSITION_NED", sysid=1)
-    assert abs(home.z) > 0.26 and home.z == pytest.approx(lp.z, abs=0.03)
+    # Home is one noisy estimate (sigma 5 cm), so compare it with the mean of many.
+    lps = await c.collect("LOCAL_POSITION_NED", 25, sysid=1, timeout=rig.wall(2.0))
+    z = float(np.mean([m.z for m in lps]))
+    assert abs(home.z) > 0.26 and home.z == pytest.approx(z, abs=0.15)
     assert home.altitude == pytest.approx(before.altitude - 1000 * home.z, abs=2)
     later = await c.wait_for("GPS_GLOBAL_ORIGIN", timeout=rig.wall(5.5))
     assert later.altitude == origin.altitude

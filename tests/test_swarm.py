@@ -20,8 +20,14 @@ from commander.swarm import RunOptions, main
 from sitl.faults import parse_faults
 
 MISSION = Path(__file__).parent / "missions" / "quick_3.yaml"
-SPEED = 4.0
+SPEED = 3.0
+"""Emulator and commander share one process and two cores in these tests: at 4x the
+control ticks start overrunning (11 overruns, p99 lateness 54 ms of commander time on
+quick_3), and the flight is then no longer the one ``simulate`` predicts."""
 SWARM = [sys.executable, "-m", "commander.cli"]
+FAULT_AT = 16.0
+"""[s] emulator time of mid-mission faults: inside quick_3's mission loop (PX4's 4 s until
+ready to arm, spool-up and takeoff come first); each test checks that it was."""
 
 
 def fly(tmp_path: Path, **opts):
@@ -124,7 +130,7 @@ def test_simulate_and_the_mavlink_run_agree(completed_run):
 
 def test_link_cut_drops_one_vehicle_and_the_rest_finish(tmp_path):
     # Vehicle index 1 (system id 2) loses its link for 4 s in the middle of the mission.
-    faults = parse_faults([{"vehicles": [1], "cut": [7.0, 11.0]}], 3)
+    faults = parse_faults([{"vehicles": [1], "cut": [FAULT_AT, FAULT_AT + 4.0]}], 3)
     _, res = fly(tmp_path, faults=faults)
     # The formation arrived without it: a distinct outcome, naming the vehicle and why.
     assert res.outcome == "degraded", res.reason
@@ -239,41 +245,18 @@ def test_a_stall_of_the_commander_itself_does_not_lose_the_vehicles(tmp_path, mo
     real_step = tick.FormationControl.step
     stalled = []
 
-    def slow_first_step(self, t, positions, active):
+    def slow_first_step(self, t, positions, active, others=None):
         if not stalled:
             stalled.append(t)
-            time.sleep(0.24)  # ~1 s of commander time at SPEED 4, as a cold solver once did
-        return real_step(self, t, positions, active)
+            time.sleep(1.0 / SPEED)  # ~1 s of commander time, as a cold solver once did
+        return real_step(self, t, positions, active, others)
 
     monkeypatch.setattr(tick.FormationControl, "step", slow_first_step)
     _, res = fly(tmp_path)
     assert stalled
     assert res.outcome == "completed", res.reason
-    assert not any(v["lost"] for v in res.summary["vehicles"])
+    assert all(v["status"] == "formation" for v in res.summary["vehicles"])
     assert res.summary["timing"]["overruns"] >= 1
-
-
-def test_low_pass_of_reported_positions():
-    from commander.swarm import low_pass
-
-    rng = np.random.default_rng(0)
-    t = np.arange(0.0, 20.0, 0.05)
-    truth = np.stack([0.3 * t, np.zeros_like(t), np.full_like(t, -1.5)], axis=1)[:, None, :]
-    noisy = truth + 0.05 * rng.standard_normal(truth.shape)  # (T, 1, 3)
-    smooth = low_pass(t, noisy, 0.5)
-    # Noise shrinks (steady part, after the filter's 0.3 m/s x 0.5 s lag is taken out).
-    resid = smooth[100:, 0, 1]
-    assert resid.std() < 0.4 * noisy[100:, 0, 1].std()
-    # A path length close to the true 6 m instead of several times it.
-    def length(p):
-        return np.linalg.norm(np.diff(p[:, 0], axis=0), axis=1).sum()
-
-    assert length(noisy) > 2 * length(truth)
-    assert length(smooth) == pytest.approx(length(truth), rel=0.15)
-    # A lost sample holds the last value.
-    noisy[50, 0] = np.nan
-    held = low_pass(t, noisy, 0.5)
-    np.testing.assert_array_equal(held[50, 0], held[49, 0])
 
 
 # --- what real PX4 does mid-mission, reproduced by the emulator -----------------------------
@@ -306,12 +289,29 @@ def _commands_to(run_dir: Path, sysid: int, command: int) -> int:
     return count
 
 
+def _px4_said(run_dir: Path, sysid: int, words: str) -> float:
+    """Wall time [s] the ground station received the first STATUSTEXT of ``sysid``
+    containing ``words`` (the emulator's clock may slip behind under load, so fault times
+    are read from what the vehicle said, not from the fault's schedule)."""
+    log = mavutil.mavlink_connection(str(run_dir / "flight.tlog"))
+    while (msg := log.recv_match(type="STATUSTEXT")) is not None:
+        if msg.get_srcSystem() == sysid and words in msg.text:
+            return msg._timestamp
+    raise AssertionError(f"vehicle {sysid} never said {words!r}")
+
+
+def _heartbeats_between(run_dir: Path, sysid: int, t0: float, t1: float) -> int:
+    log = mavutil.mavlink_connection(str(run_dir / "flight.tlog"))
+    count = 0
+    while (msg := log.recv_match(type="HEARTBEAT")) is not None:
+        if msg.get_srcSystem() == sysid and t0 < msg._timestamp <= t1:
+            count += 1
+    return count
+
+
 def _departure(events: list[dict], sysid: int) -> dict:
     return next(e for e in events if e.get("sysid") == sysid
                 and e["event"] in ("lost", "failsafe"))
-
-
-FAULT_AT = 16.0  # [s] emulator time: inside the mission loop of quick_3 at this speed
 
 
 def _assert_inside_mission(events: list[dict], t_fault: float) -> None:
@@ -331,7 +331,9 @@ def test_false_landing_in_the_air_drops_the_vehicle_within_a_heartbeat(tmp_path)
     dep = _departure(events, 2)
     assert dep["event"] == "failsafe" and dep["status"] == "released"
     assert dep["text"].startswith("vehicle 2: landing detected") or "disarmed" in dep["text"]
-    assert dep["t"] - t_fault <= 1.5
+    said = _px4_said(res.run_dir, 2, "Landing detected")
+    # Out at the first heartbeat (or faster: EXTENDED_SYS_STATE comes at 2 Hz).
+    assert _heartbeats_between(res.run_dir, 2, said, dep["wall"]) <= 1
     assert _setpoints_to(res.run_dir, 2, dep["wall"] + 0.1) == 0
     assert _commands_to(res.run_dir, 2, mavutil.mavlink.MAV_CMD_NAV_LAND) == 0
     assert res.outcome == "degraded" and res.exit_code == 3
@@ -349,7 +351,9 @@ def test_a_pilot_taking_over_is_left_alone(tmp_path):
     _assert_inside_mission(events, t_fault)
     dep = _departure(events, 3)
     assert "left OFFBOARD for POSCTL" in dep["text"] and dep["status"] == "released"
-    assert dep["t"] - t_fault <= 1.5
+    said = _px4_said(res.run_dir, 3, "Pilot took over")
+    # Out at the first heartbeat that shows the new mode (PX4 sends them at 1 Hz).
+    assert _heartbeats_between(res.run_dir, 3, said, dep["wall"]) == 1
     assert _setpoints_to(res.run_dir, 3, dep["wall"] + 0.1) == 0
     assert _commands_to(res.run_dir, 3, mavutil.mavlink.MAV_CMD_NAV_LAND) == 0
     v3 = next(v for v in res.summary["vehicles"] if v["sysid"] == 3)

@@ -1,4 +1,4 @@
-# Test mission: four vehicles in a column fly 7 m north. When the leading vehicle stops
+# Test mission: four vehicles in a column fly 10 m north. When the leading vehicle stops
 # (its link dies and it keeps hovering), the three behind it must pass around it.
 name: column_4
 description: four vehicles in a column, a straight leg north
@@ -9,7 +9,7 @@ vehicles:
 formations:
   - {shape: column, spacing: 1.2, at: start}
 leader:
-  waypoints: [[0.0, 0.0], [7.0, 0.0]]
+  waypoints: [[0.0, 0.0], [10.0, 0.0]]
   altitude: 1.5
   speed: 0.5
   start_delay: 1.0
@@ -20,7 +20,7 @@ solver:
 controller:
   rate: 20.0
 safety:
-  geofence: {north: [-6.0, 12.0], east: [-5.0, 5.0], alt: [0.0, 3.0]}
+  geofence: {north: [-6.0, 15.0], east: [-5.0, 5.0], alt: [0.0, 3.0]}
 simulation:
   seed: 2
   time_limit: 60.0
