@@ -86,10 +86,12 @@ COMMON = {
 }
 """Conditions applied to every scenario: the paper's noise and delay (App. A.2), one
 recovery tolerance (0.15 m: above the slot-error floor that 5 cm position noise leaves,
-see missions/paper_20.yaml), and a 3 s arrival hold. The run ends once every vehicle
-has been within 0.2 m of its final slot for the hold; with the missions' 1 s a method that
-closes the last few centimetres only when the leader stops (APF, which lags its slot in
-steady flight) would be cut off before its 1 s recovery hold could be observed."""
+see missions/paper_20.yaml), and a 3 s arrival hold. The run ends by the arrival rule of
+``commander.arrival`` (the one ``swarm run`` uses): over the hold, every vehicle's
+low-passed slot error, as the ground station sees it, within 0.2 m in at least 90 % of the
+ticks; with the missions' 1 s a method that closes the last few centimetres only when the
+leader stops (APF, which lags its slot in steady flight) would be cut off before its 1 s
+recovery hold could be observed."""
 
 PAPER_TABLE2: dict[str, dict[str, float]] = {
     "avg_path_length_m": {"ivya-nash": 27.05, "apf": 25.70, "ipso": 25.91, "aco": 29.21,
@@ -854,8 +856,8 @@ def table2_markdown(data: dict) -> str:
     return _tables_markdown(
         data, "Table 2",
         " for every game method; noise σ 5 cm / 5 cm/s, delay 20 ms; recovery tolerance "
-        "0.15 m (1 s hold); runs end 3 s after every vehicle is within 0.2 m of its final "
-        "slot. Cells: mean ± std over seeds; `n/r k/N`: k runs not recovered (left out of "
+        "0.15 m (1 s hold); runs end after a 3 s window in which every vehicle's low-passed "
+        "slot error, as the ground sees it, was within 0.2 m in 90 % of the ticks. Cells: mean ± std over seeds; `n/r k/N`: k runs not recovered (left out of "
         "the mean); `n/c`: not completed. Paper columns: seed Table 2 (its own scenario, "
         "unpublished).", TABLE2_METRICS, PAPER_TABLE2, "the others")
 
