@@ -857,7 +857,8 @@ def table2_markdown(data: dict) -> str:
         data, "Table 2",
         " for every game method; noise σ 5 cm / 5 cm/s, delay 20 ms; recovery tolerance "
         "0.15 m (1 s hold); runs end after a 3 s window in which every vehicle's low-passed "
-        "slot error, as the ground sees it, was within 0.2 m in 90 % of the ticks. Cells: mean ± std over seeds; `n/r k/N`: k runs not recovered (left out of "
+        "slot error, as the ground sees it, was within 0.2 m in 90 % of the ticks. Cells: "
+        "mean ± std over seeds; `n/r k/N`: k runs not recovered (left out of "
         "the mean); `n/c`: not completed. Paper columns: seed Table 2 (its own scenario, "
         "unpublished).", TABLE2_METRICS, PAPER_TABLE2, "the others")
 

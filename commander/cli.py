@@ -222,9 +222,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Print, for each vehicle of MISSION, where its PX4 SITL instance must "
                     "start (instance i = system id i+1): SIH parameters / environment "
                     "(degrees x 1e7, as PX4 v1.15's SIH wants them), Gazebo's PX4_HOME_* "
-                    "variables, or JSON.")
+                    "variables, JSON, or the bundled emulator's --positions file.")
     pz.add_argument("mission")
-    pz.add_argument("--format", choices=["sih", "gazebo", "json"], default="sih")
+    pz.add_argument("--format", choices=["sih", "gazebo", "json", "sitl"], default="sih",
+                    help="sih (default), gazebo, json, or sitl: a --positions file for "
+                         "swarm sitl")
     pz.set_defaults(func=cmd_placement)
 
     pl = sub.add_parser("plot", help="draw the figures of a run directory")

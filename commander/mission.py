@@ -981,7 +981,7 @@ def _semantic_problems(sec: dict[str, Any]) -> list[str]:
                 w = worst[i, col]
                 what, pts = probes[w]
                 out.append(
-                    f"obstacles[{k}]: overlaps the {what} of vehicle {i} at "
+                    f"obstacles[{k}]: overlaps the {what} of vehicle {i + 1} at "
                     f"{np.round(pts[i], 3).tolist()} (got clearance {dists[w, i, col]:.3g} m, "
                     f"radius {veh.radius:g} m)"
                 )
@@ -1005,7 +1005,7 @@ def _semantic_problems(sec: dict[str, Any]) -> list[str]:
         if leader is not None:
             pts += [(f"leader.waypoints[{i}]", w) for i, w in enumerate(leader.waypoints_ned())]
         if start is not None:
-            pts += [(f"vehicle {i} start", p) for i, p in enumerate(start)]
+            pts += [(f"vehicle {i + 1} start", p) for i, p in enumerate(start)]
         for name, p in pts:
             outside = np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9)
             if outside and "start" not in name:

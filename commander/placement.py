@@ -11,6 +11,9 @@ system id ``i + 1`` and must stand at the geographic point of layout position ``
 - **Gazebo** (``PX4_SIMULATOR=gz``): ``PX4_HOME_LAT`` / ``PX4_HOME_LON`` in degrees and
   ``PX4_HOME_ALT`` in metres.
 
+- **the bundled emulator** (``swarm sitl``): ``--format sitl`` prints the layout as the
+  YAML list ``--positions`` reads.
+
 The reference point is the mission's ``origin`` or, without one, PX4 SITL's default home
 (the point the bundled emulator uses); the commander's frame needs only the relative
 positions to be right.
@@ -42,6 +45,12 @@ def render(mission: Mission, fmt: str = "sih") -> str:
     rows = placements(mission)
     if fmt == "json":
         return json.dumps(rows, indent=2)
+    if fmt == "sitl":
+        # For the bundled emulator: `swarm sitl -n N --positions FILE`.
+        pos = mission.initial_positions()
+        return "\n".join([f"# {mission.name}: start positions [north, east, down] m for "
+                          f"swarm sitl -n {len(rows)} --positions FILE"]
+                         + [f"- [{p[0]:g}, {p[1]:g}, {p[2]:g}]" for p in pos])
     lines = [f"# {mission.name}: {len(rows)} PX4 SITL instances ({fmt}); instance i is "
              "system id i+1, started with px4 -i i"]
     for r in rows:

@@ -311,7 +311,7 @@ class Fleet:
         port = ep.local_port if ep is not None else 0
         remote = ep.peers[0] if ep is not None else (self.config.host, 0)
         o = ap.config.origin
-        return (f"vehicle {i} sysid {ap.sysid}: udp :{port} -> {remote[0]}:{remote[1]}  "
+        return (f"vehicle {ap.sysid} (instance {i}): udp :{port} -> {remote[0]}:{remote[1]}  "
                 f"home {ap.home_geo.lat:.7f},{ap.home_geo.lon:.7f},{ap.home_geo.alt:.1f}  "
                 f"local origin {o.lat:.7f},{o.lon:.7f}  mode {ap.mode.name} "
                 f"{'armed' if ap.armed else 'disarmed'}")
@@ -403,7 +403,7 @@ class Fleet:
     def _log_events(self, i: int) -> None:
         ap = self.autopilots[i]
         for t, text in ap.events:
-            log.info("vehicle %d [t=%.2f]: %s", i, t, text)
+            log.info("vehicle %d [t=%.2f]: %s", ap.sysid, t, text)
         ap.events.clear()
 
     # --- datagrams --------------------------------------------------------------------

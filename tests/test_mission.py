@@ -204,7 +204,7 @@ def test_obstacle_overlapping_the_start():
     data["obstacles"].append({"type": "pillar", "center": [0.5, -0.5], "radius": 0.2,
                               "height": 3.0})
     probs = problems_of(data)
-    assert any(p.startswith("obstacles[1]: overlaps the hover position of vehicle 0 at")
+    assert any(p.startswith("obstacles[1]: overlaps the hover position of vehicle 1 at")
                and "got clearance -0.2 m" in p for p in probs)
 
 

@@ -49,3 +49,11 @@ def test_cli_prints_json_and_rejects_a_bad_mission(tmp_path):
     res = subprocess.run([sys.executable, "-m", "commander.cli", "placement", str(bad)],
                          capture_output=True, text=True)
     assert res.returncode == 2 and "vehicles.count" in res.stderr
+
+
+def test_sitl_format_is_a_positions_file_swarm_sitl_reads():
+    import yaml
+
+    m = load_mission(MISSION)
+    pos = yaml.safe_load(render(m, "sitl"))
+    np.testing.assert_allclose(np.array(pos), m.initial_positions())
