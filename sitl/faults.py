@@ -273,17 +273,8 @@ def faults_from_flags(
             raise FaultSpecError([f"--cut: times must be numbers (got {c!r})"]) from e
         entries.append({"vehicles": _vehicle_list(parts[0], n_vehicles, "--cut"),
                         "cut": [t0, t1]})
-    for fl in failures:
-        parts = fl.split(":")
-        if len(parts) != 2:
-            raise FaultSpecError([f"--fail: expected VEHICLES:TIME (got {fl!r})"])
-        try:
-            t = float(parts[1])
-        except ValueError as e:
-            raise FaultSpecError([f"--fail: time must be a number (got {fl!r})"]) from e
-        entries.append({"vehicles": _vehicle_list(parts[0], n_vehicles, "--fail"),
-                        "fail_at": t})
-    for flag, key, items in (("--false-landing", "false_landing", false_landings),
+    for flag, key, items in (("--fail", "fail_at", failures),
+                             ("--false-landing", "false_landing", false_landings),
                              ("--lose-link", "lose_link", lose_links)):
         for item in items:
             veh, t = _veh_time(item, flag, n_vehicles)

@@ -320,15 +320,18 @@ def _assert_inside_mission(events: list[dict], t_fault: float) -> None:
     assert start < t_fault < arrived, (start, t_fault, arrived)
 
 
+def _fly_with_fault(tmp_path: Path, entry: dict, sysid: int):
+    """quick_3 with one fault entry at FAULT_AT; (result, the vehicle's departure event)."""
+    _, res = fly(tmp_path, faults=parse_faults([entry], 3))
+    events = _events(res.run_dir)
+    _assert_inside_mission(events, _fleet_time_to_commander(events) + FAULT_AT)
+    return res, _departure(events, sysid)
+
+
 def test_false_landing_in_the_air_drops_the_vehicle_within_a_heartbeat(tmp_path):
     """PX4's land detector fires in the air and PX4 disarms: the vehicle leaves the
     formation within one heartbeat, is never commanded again, the rest arrive."""
-    faults = parse_faults([{"vehicles": [1], "false_landing": FAULT_AT}], 3)
-    _, res = fly(tmp_path, faults=faults)
-    events = _events(res.run_dir)
-    t_fault = _fleet_time_to_commander(events) + FAULT_AT
-    _assert_inside_mission(events, t_fault)
-    dep = _departure(events, 2)
+    res, dep = _fly_with_fault(tmp_path, {"vehicles": [1], "false_landing": FAULT_AT}, 2)
     assert dep["event"] == "failsafe" and dep["status"] == "released"
     assert dep["text"].startswith("vehicle 2: landing detected") or "disarmed" in dep["text"]
     said = _px4_said(res.run_dir, 2, "Landing detected")
@@ -344,12 +347,7 @@ def test_false_landing_in_the_air_drops_the_vehicle_within_a_heartbeat(tmp_path)
 def test_a_pilot_taking_over_is_left_alone(tmp_path):
     """A pilot switches vehicle 3 to POSCTL: it leaves the formation, gets no setpoint and
     no LAND from us (not even at the end), and the outcome names it."""
-    faults = parse_faults([{"vehicles": [2], "pilot": FAULT_AT}], 3)
-    _, res = fly(tmp_path, faults=faults)
-    events = _events(res.run_dir)
-    t_fault = _fleet_time_to_commander(events) + FAULT_AT
-    _assert_inside_mission(events, t_fault)
-    dep = _departure(events, 3)
+    res, dep = _fly_with_fault(tmp_path, {"vehicles": [2], "pilot": FAULT_AT}, 3)
     assert "left OFFBOARD for POSCTL" in dep["text"] and dep["status"] == "released"
     said = _px4_said(res.run_dir, 3, "Pilot took over")
     # Out at the first heartbeat that shows the new mode (PX4 sends them at 1 Hz).
