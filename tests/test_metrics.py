@@ -304,6 +304,17 @@ def test_smoothing_filters_positions_not_the_slot_error():
                for p in (true, noisy, smooth)]
     assert lengths[1] > 5 * lengths[0]  # noise alone adds metres ...
     assert lengths[2] == pytest.approx(lengths[0], rel=0.1)  # ... the smoothing removes them
+    # Through the metrics, with a slot that jumps 1.5 m sideways at t = 6 s (a formation
+    # change): path length and clearance are those of the true path.
+    slots = true.copy()
+    slots[300:, 0, 1] += 1.5
+    pillar = (Sphere((1.0, 0.6, 0.0), 0.3),)
+    m_true = compute_metrics(make_record(true, slots=slots, obstacles=pillar))
+    m_smooth = compute_metrics(make_record(smooth, slots=slots, obstacles=pillar))
+    assert m_smooth["avg_path_length_m"] == pytest.approx(m_true["avg_path_length_m"], rel=0.1)
+    assert m_smooth["min_obstacle_clearance_m"] == pytest.approx(
+        m_true["min_obstacle_clearance_m"], abs=0.03)
+    assert m_smooth["obstacle_collisions"] == m_true["obstacle_collisions"] == 0
     gap = noisy.copy()
     gap[100:150] = np.nan
     out = smooth_positions(t, gap, 0.5)
