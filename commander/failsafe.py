@@ -7,8 +7,9 @@ applied only to vehicles still in the formation unless said otherwise:
 ``stale``        no position for ``stale_timeout`` since the loop could last listen ->
                  LOST; nothing is sent (nothing would arrive).
 ``returned``     a LOST vehicle is heard again -> OUT with the ``link_loss`` action, but
-                 a vehicle that is back on the ground (landed or disarmed) is only
-                 marked DOWN: NAV_LAND is never sent to a vehicle on the ground.
+                 a vehicle that is back on the ground (landed or disarmed, and reported
+                 at ground height) is only marked DOWN: NAV_LAND is never sent to a
+                 vehicle on the ground.
 ``disarmed``     the heartbeat says disarmed (PX4's land detector fired in the air, a
                  pilot's kill switch, its own failsafe) -> RELEASED; never commanded again.
 ``landed``       PX4 reports ON_GROUND (a true or a false landing detection) -> RELEASED.
@@ -22,6 +23,9 @@ Each rule reads only telemetry that arrives with the heartbeat or faster (HEARTB
 1 Hz, EXTENDED_SYS_STATE, LOCAL_POSITION_NED), so a vehicle leaves the formation within
 one heartbeat of the event. A vehicle that left is still physically there until it is
 known to be on the ground (``still_flying``): the control law keeps it as an obstacle.
+"Known to be on the ground" needs both PX4's word (landed, or disarmed) and a reported
+height within ``GROUND_HEIGHT`` of the ground: after a false landing detection PX4 says
+"landed" while the vehicle still flies, until it disarms and falls.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ PX4_MAIN_OFFBOARD = 6
 """PX4 main mode of OFFBOARD (bits 16..23 of custom_mode)."""
 LANDED_ON_GROUND = 1
 """MAV_LANDED_STATE_ON_GROUND."""
+GROUND_HEIGHT = 0.3
+"""[m] above its takeoff point, a vehicle reported this low counts as on the ground."""
 
 
 class Status(enum.IntEnum):
@@ -133,7 +139,12 @@ def failsafe_actions(now: float, fleet: FleetState, status: np.ndarray,
 
     inform = status == Status.FORMATION
     stale = now - np.maximum(fleet.t_position, listening_since) > safety.stale_timeout
-    on_ground = (fleet.landed_state == LANDED_ON_GROUND) | ~fleet.armed
+    # On the ground: PX4 says landed (or the vehicle is disarmed) *and* its reported height
+    # is that of the ground. The land detector alone is not enough: a false detection in
+    # the air says "landed" seconds before the vehicle comes down.
+    with np.errstate(invalid="ignore"):
+        low = -np.asarray(fleet.position, dtype=float)[:, 2] < GROUND_HEIGHT
+    on_ground = ((fleet.landed_state == LANDED_ON_GROUND) | ~fleet.armed) & low
     take(inform & stale, lambda i: Action(
         i, Status.LOST, f"no telemetry for {safety.stale_timeout:g} s"))
     back = (status == Status.LOST) & ~stale

@@ -76,7 +76,9 @@ def test_a_returning_vehicle_on_the_ground_is_not_sent_land():
     armed[1] = False
     landed = np.full(N, IN_AIR)
     landed[1] = ON_GROUND
-    a = only(failsafe_actions(10.0, fleet(armed=armed, landed_state=landed), st,
+    pos = np.zeros((N, 3)) + np.array([0.0, 0.0, -2.0])
+    pos[1, 2] = 0.0
+    a = only(failsafe_actions(10.0, fleet(armed=armed, landed_state=landed, position=pos), st,
                               SafetySettings(link_loss="land")), 1)
     assert a.status is Status.DOWN and a.command is None
 
@@ -159,8 +161,14 @@ def test_a_released_vehicle_is_down_once_it_is_on_the_ground():
     landed = np.full(N, IN_AIR)
     a = failsafe_actions(10.0, fleet(landed_state=landed), st, SafetySettings())
     assert a.actions == []
+    # A landing detection 2 m up (a false one: PX4 disarms it only later) is not "down".
     landed[0] = ON_GROUND
-    a = only(failsafe_actions(10.0, fleet(landed_state=landed), st, SafetySettings()), 0)
+    assert failsafe_actions(10.0, fleet(landed_state=landed), st, SafetySettings()).actions \
+        == []
+    pos = np.zeros((N, 3)) + np.array([0.0, 0.0, -2.0])
+    pos[0, 2] = -0.05  # reported at the ground
+    a = only(failsafe_actions(10.0, fleet(landed_state=landed, position=pos), st,
+                              SafetySettings()), 0)
     assert a.status is Status.DOWN
     st[0] = Status.DOWN
     assert not still_flying(st)[0]
