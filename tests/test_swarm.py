@@ -20,10 +20,11 @@ from commander.swarm import RunOptions, main
 from sitl.faults import parse_faults
 
 MISSION = Path(__file__).parent / "missions" / "quick_3.yaml"
-SPEED = 3.0
+SPEED = 2.0
 """Emulator and commander share one process and two cores in these tests: at 4x the
 control ticks start overrunning (11 overruns, p99 lateness 54 ms of commander time on
-quick_3), and the flight is then no longer the one ``simulate`` predicts."""
+quick_3), and the flight is then no longer the one ``simulate`` predicts; 3x held on an
+idle machine but not beside another busy process, 2x holds beside one."""
 SWARM = [sys.executable, "-m", "commander.cli"]
 FAULT_AT = 16.0
 """[s] emulator time of mid-mission faults: inside quick_3's mission loop (PX4's 4 s until
