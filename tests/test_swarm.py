@@ -31,17 +31,19 @@ FAULT_AT = 16.0
 ready to arm, spool-up and takeoff come first); each test checks that it was."""
 
 
-def fly(tmp_path: Path, **opts):
+def fly(tmp_path: Path, speed: float = SPEED, **opts):
     import asyncio
 
     mission = load_mission(MISSION)
-    options = RunOptions(speed=SPEED, display="quiet", out_dir=tmp_path, plots=True, **opts)
+    options = RunOptions(speed=speed, display="quiet", out_dir=tmp_path, plots=True, **opts)
     return mission, asyncio.run(main(mission, options))
 
 
 @pytest.fixture(scope="module")
 def completed_run(tmp_path_factory):
-    return fly(tmp_path_factory.mktemp("runs"))
+    # In real time: this flight is compared with ``simulate`` tick for tick, and a faster
+    # clock makes its control ticks late whenever anything else uses the cores.
+    return fly(tmp_path_factory.mktemp("runs"), speed=1.0)
 
 
 def test_mission_completes_and_the_run_directory_is_complete(completed_run):
