@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .link.protocol import mode_name
+
 PX4_MAIN_OFFBOARD = 6
 """PX4 main mode of OFFBOARD (bits 16..23 of custom_mode)."""
 LANDED_ON_GROUND = 1
@@ -113,12 +115,6 @@ class Decision:
     """Reason to abort the mission, if the fleet can no longer fly it."""
 
 
-def mode_label(custom_mode: int) -> str:
-    from .link.protocol import mode_name
-
-    return mode_name(int(custom_mode))
-
-
 def failsafe_actions(now: float, fleet: FleetState, status: np.ndarray,
                      safety: SafetySettings, listening_since: float = -np.inf) -> Decision:
     """The actions of this tick. ``status`` (N,) holds each vehicle's :class:`Status`.
@@ -157,10 +153,10 @@ def failsafe_actions(now: float, fleet: FleetState, status: np.ndarray,
     left = inform & (main_mode != PX4_MAIN_OFFBOARD)
     if safety.mode_change == "land":
         take(left, lambda i: Action(i, Status.OUT, f"left OFFBOARD for "
-                                    f"{mode_label(fleet.custom_mode[i])}", "land"))
+                                    f"{mode_name(int(fleet.custom_mode[i]))}", "land"))
     else:
         take(left, lambda i: Action(i, Status.RELEASED, f"left OFFBOARD for "
-                                    f"{mode_label(fleet.custom_mode[i])}"))
+                                    f"{mode_name(int(fleet.custom_mode[i]))}"))
     if safety.geofence is not None:
         lo, hi = (np.asarray(c, dtype=float) for c in safety.geofence)
         with np.errstate(invalid="ignore"):

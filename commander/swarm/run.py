@@ -134,6 +134,8 @@ class SwarmRun:
         self.mission_t0 = 0.0
         self.airborne = False
         """Some vehicle may be in the air: an abort must bring it down."""
+        self.safety = mission.safety_settings()
+        self.dropped_params = mission.dropped_obstacle_params()
 
     # --- clock and helpers --------------------------------------------------------------
 
@@ -254,8 +256,8 @@ class SwarmRun:
                           battery=v.battery)
 
     def apply_failsafes(self, now: float, pos: np.ndarray) -> None:
-        decision = failsafe_actions(now, self.fleet_state(pos), self.status,
-                                    self.mission.safety_settings(), self._listening_since)
+        decision = failsafe_actions(now, self.fleet_state(pos), self.status, self.safety,
+                                    self._listening_since)
         links = self.links()
         for a in decision.actions:
             was = Status(self.status[a.index])
@@ -291,7 +293,7 @@ class SwarmRun:
             return None
         age = now - self.view.t_position[flying]
         return dropped_obstacles(pos[flying], self.view.velocity[flying], age,
-                                 self.mission.dropped_obstacle_params())
+                                 self.dropped_params)
 
     async def fly_mission(self) -> bool:
         """The control loop; True if the formation arrived, False at the time limit."""
