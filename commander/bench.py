@@ -629,12 +629,12 @@ def trajectories_figure(path: Path, runs: Sequence[dict], obstacles, title: str)
     """Figure 10's analogue: top views of every method's run of the same seed."""
     import matplotlib.pyplot as plt
 
-    from commander.plot import _draw_obstacles_top
+    from commander.plot import draw_obstacles_top
 
     n = len(runs)
     fig, axes = plt.subplots(1, n, figsize=(3.2 * n, 5.2), sharey=True, squeeze=False)
     for ax, r in zip(axes[0], runs, strict=True):
-        _draw_obstacles_top(ax, obstacles)
+        draw_obstacles_top(ax, obstacles)
         pos, act, slots = r["pos"], r["active"], r["slots"]
         cmap = plt.get_cmap("viridis", max(pos.shape[1], 2))
         for i in range(pos.shape[1]):

@@ -20,7 +20,9 @@ from scipy.spatial import cKDTree
 from .obstacles import Box, Cylinder, ObstacleSet, Sphere
 
 
-def _draw_obstacles_top(ax, obstacles: ObstacleSet) -> None:
+def draw_obstacles_top(ax, obstacles: ObstacleSet) -> None:
+    """The obstacles as seen from above (east right, north up) on a top-view axes; the bench's
+    trajectory panels draw them the same way as a run's own figure."""
     for o in obstacles.obstacles:
         style = {"facecolor": "0.75", "edgecolor": "0.3", "alpha": 0.8, "zorder": 1}
         if isinstance(o, Sphere):
@@ -54,7 +56,7 @@ def separation_over_time(pos: np.ndarray, active: np.ndarray) -> np.ndarray:
 def trajectories(path: Path, t, pos, slots, active, obstacles: ObstacleSet,
                  title: str = "") -> Path:
     fig, ax = plt.subplots(figsize=(8, 7))
-    _draw_obstacles_top(ax, obstacles)
+    draw_obstacles_top(ax, obstacles)
     n = pos.shape[1]
     cmap = plt.get_cmap("viridis", max(n, 2))
     for i in range(n):
