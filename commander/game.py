@@ -25,9 +25,11 @@ Why the evaluation is shaped the way it is (2000 evaluations per tick on a 2-cor
   The pruning is exact for strategies inside the ball.
 * Signed distance is 1-Lipschitz, so only (vehicle, obstacle) pairs with
   ``dist(p_i) <= d_obs + v_max dt`` can pay a clearance cost; they are found once per game
-  and evaluated with closed-form signed distances (checked against ``ObstacleSet``).
+  and evaluated with each shape's closed-form signed distance (``obstacles.ShapeTable``,
+  checked against ``ObstacleSet``).
 * With numba installed (``ACCEL``), evaluation, best responses and the Nash gap run as
-  compiled scalar loops over a flattened copy of the game (``GameTables``): a numpy call
+  compiled scalar loops (``commander.kernels``) over a flattened copy of the game
+  (``kernels.GameTables``, built once per game by ``tables``): a numpy call
   costs microseconds whatever its size, and a tick of small swarms is made of thousands
   of them. The numpy code stays as the reference path (and the fallback); the tests hold
   the two to rounding. The Nash gap of a 20-vehicle tick costs ~0.2 ms compiled
@@ -48,11 +50,14 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from commander.obstacles import Cylinder, Obstacle, ObstacleSet, Sphere, as_obstacle_set
+from commander import kernels
+from commander.kernels import GameTables
+from commander.obstacles import Obstacle, ObstacleSet, ShapeTable, as_obstacle_set
 
 try:
     import numba
@@ -64,14 +69,6 @@ ACCEL = numba is not None and not os.environ.get("IVYSWARM_NO_NUMBA")
 loops (numba). False (numba missing, or IVYSWARM_NO_NUMBA set): the numpy path, which
 computes the same values to rounding and is what the tests compare the compiled one with.
 Read at call time, so it can be switched per test."""
-
-
-def _k():
-    """The compiled kernels (``commander.solvers._kernels``), imported on first use: that
-    module lives in ``commander.solvers``, whose package imports this one."""
-    from commander.solvers import _kernels
-
-    return _kernels
 
 
 @dataclass(frozen=True)
@@ -121,91 +118,6 @@ def project_ball(v: np.ndarray, v_max: float) -> np.ndarray:
     return v * scale[..., None]
 
 
-class _ObstacleGeometry:
-    """Closed-form signed distances for a list of (vehicle, obstacle) pairs, grouped by shape.
-
-    The pairs are sorted sphere, cylinder, box, so each shape works on one contiguous slice
-    of the last-but-one axis; ``sdf(q)`` maps q (..., K, 3) -> signed distance (..., K).
-    """
-
-    def __init__(self, shapes: Sequence[Obstacle]):
-        kinds = np.array([0 if isinstance(s, Sphere) else 1 if isinstance(s, Cylinder) else 2
-                          for s in shapes], dtype=int)
-        self.order = np.argsort(kinds, kind="stable")  # pair -> slot in the grouped layout
-        ordered = [shapes[i] for i in self.order]
-        self.n_sphere = int(np.sum(kinds == 0))
-        self.n_cyl = int(np.sum(kinds == 1))
-        sph = ordered[: self.n_sphere]
-        cyl = ordered[self.n_sphere : self.n_sphere + self.n_cyl]
-        box = ordered[self.n_sphere + self.n_cyl :]
-        self.sc = np.array([s.center for s in sph], dtype=float).reshape(-1, 3)
-        self.sr = np.array([s.radius for s in sph], dtype=float)
-        self.cc = np.array([s.center_xy for s in cyl], dtype=float).reshape(-1, 2)
-        self.cr = np.array([s.radius for s in cyl], dtype=float)
-        self.czmin = np.array([s.z_min for s in cyl], dtype=float)
-        self.czmax = np.array([s.z_max for s in cyl], dtype=float)
-        lo = np.array([s.lo for s in box], dtype=float).reshape(-1, 3)
-        hi = np.array([s.hi for s in box], dtype=float).reshape(-1, 3)
-        self.bc = 0.5 * (lo + hi)
-        self.bh = 0.5 * (hi - lo)
-        self.n = len(shapes)
-
-    def sdf(self, q: np.ndarray) -> np.ndarray:
-        """Signed distance of each q (..., K, 3) to its own obstacle, (..., K)."""
-        parts = []
-        a, b = 0, self.n_sphere
-        if b > a:
-            u = q[..., a:b, :] - self.sc
-            parts.append(np.sqrt(np.einsum("...k,...k->...", u, u)) - self.sr)
-        a, b = b, b + self.n_cyl
-        if b > a:
-            qc = q[..., a:b, :]
-            h = qc[..., :2] - self.cc
-            dx = np.sqrt(np.einsum("...k,...k->...", h, h)) - self.cr
-            z = qc[..., 2]
-            dz = np.maximum(self.czmin - z, z - self.czmax)
-            out = np.hypot(np.maximum(dx, 0.0), np.maximum(dz, 0.0))
-            parts.append(out + np.minimum(np.maximum(dx, dz), 0.0))
-        a, b = b, self.n
-        if b > a:
-            u = np.abs(q[..., a:b, :] - self.bc) - self.bh
-            up = np.maximum(u, 0.0)
-            out = np.sqrt(np.einsum("...k,...k->...", up, up))
-            parts.append(out + np.minimum(u.max(axis=-1), 0.0))
-        if len(parts) == 1:
-            return parts[0]
-        return np.concatenate(parts, axis=-1)
-
-
-@dataclass(frozen=True)
-class GameTables:
-    """The game flattened for the compiled kernels (built once per game, on demand)."""
-
-    a: np.ndarray  # (N,) own quadratic weight
-    c: np.ndarray  # (N, 3) own quadratic centre (unprojected closed-form response)
-    k: np.ndarray  # (N,) own quadratic constant
-    pptr: np.ndarray  # (N+1,) CSR over directed pairs, by source vehicle
-    pdst: np.ndarray  # (E,) other vehicle of each directed pair
-    pdp: np.ndarray  # (E, 3) p_src - p_dst
-    optr: np.ndarray  # (N+1,) CSR over near (vehicle, obstacle) entries, by vehicle
-    okind: np.ndarray  # (Ko,) shape kind of each entry, vehicle-major
-    oprm: np.ndarray  # (Ko, 6)
-    ov: np.ndarray  # (Ko,) vehicle of each entry, grouped by shape (potential order)
-    okind_g: np.ndarray  # (Ko,) kinds in that grouped order
-    oprm_g: np.ndarray  # (Ko, 6)
-    pos: np.ndarray  # (N, 3) measured positions
-    sc: np.ndarray  # [dt, d_sep, d_obs, eta3, eta4]
-
-    def pair_base(self, v: np.ndarray) -> np.ndarray:
-        """p_src - p_dst - dt v_dst of every directed pair, (E, 3), for context v (N, 3)."""
-        return self.pdp - self.sc[0] * v[self.pdst]
-
-    def args(self, v: np.ndarray) -> tuple:
-        """The game arguments of ``vehicle_cost`` (after i, y) with the others at v (N, 3)."""
-        return (self.a, self.c, self.k, self.pptr, self.pair_base(v), self.optr, self.okind,
-                self.oprm, self.pos, self.sc)
-
-
 class _ResponseView:
     """Precomputed indices to evaluate J_i(y_i, v_-i) for a subset of vehicles.
 
@@ -233,7 +145,7 @@ class _ResponseView:
             sel = np.nonzero(keep_o)[0]
             self.o_src = local[game._obs_vehicle[sel]]  # (Ko,) position within rows
             self.o_p = game.positions[game._obs_vehicle[sel]]  # (Ko, 3)
-            self.o_geom = _ObstacleGeometry([game._obs_shapes[i] for i in sel])
+            self.o_geom = ShapeTable([game._obs_shapes[i] for i in sel])
             # The geometry regroups its pairs by shape; keep the vehicle map in that order.
             self.o_src = self.o_src[self.o_geom.order]
             self.o_p = self.o_p[self.o_geom.order]
@@ -323,7 +235,7 @@ class FormationGame:
 
     def _build_obstacles(self) -> None:
         prm = self.params
-        self._obs_geom: _ObstacleGeometry | None = None
+        self._obs_geom: ShapeTable | None = None
         self._obs_vehicle = np.zeros(0, dtype=int)
         self._obs_shapes: list[Obstacle] = []
         if not (prm.eta4 > 0.0 and prm.d_obs > 0.0 and len(self.obstacles) and self.n):
@@ -335,40 +247,40 @@ class FormationGame:
             return
         columns = [self.obstacles.obstacles[i] for i in self.obstacles.order]
         shapes = [columns[c] for c in col]
-        geom = _ObstacleGeometry(shapes)  # regroups the pairs by shape
+        geom = ShapeTable(shapes)  # regroups the pairs by kind
         self._obs_geom = geom
         self._obs_shapes = [shapes[i] for i in geom.order]
         self._obs_vehicle = veh[geom.order]  # (Ko,) vehicle of each near pair, grouped
         self._obs_p = self.positions[self._obs_vehicle]  # (Ko, 3)
 
-    @property
+    @cached_property
     def tables(self) -> GameTables:
-        """The game flattened for the compiled kernels, built on first use."""
-        t = self.__dict__.get("_tables")
-        if t is None:
-            n = self.n
-            order = np.argsort(self._dir_src, kind="stable")  # keeps each vehicle's pair order
-            pptr = np.zeros(n + 1, dtype=np.int64)
-            np.cumsum(np.bincount(self._dir_src, minlength=n), out=pptr[1:])
-            kind_g, prm_g = _k().obstacle_table(self._obs_shapes)
-            ov = np.ascontiguousarray(self._obs_vehicle, dtype=np.int64)
-            oorder = np.argsort(ov, kind="stable")
-            optr = np.zeros(n + 1, dtype=np.int64)
-            np.cumsum(np.bincount(ov, minlength=n), out=optr[1:])
-            prm = self.params
-            t = GameTables(
-                a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
-                pptr=pptr, pdst=np.ascontiguousarray(self._dir_dst[order], dtype=np.int64),
-                pdp=np.ascontiguousarray(self._dir_dp[order]).reshape(-1, 3),
-                optr=optr, okind=kind_g[oorder], oprm=np.ascontiguousarray(prm_g[oorder]),
-                ov=ov, okind_g=kind_g, oprm_g=prm_g,
-                pos=np.ascontiguousarray(self.positions),
-                sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
-            self._tables = t
-            self._pairs_c = (np.ascontiguousarray(self._pi, dtype=np.int64),
-                             np.ascontiguousarray(self._pj, dtype=np.int64),
-                             np.ascontiguousarray(self._dp).reshape(-1, 3))
-        return t
+        """The game flattened for the compiled kernels (``commander.kernels``), built on
+        first use and kept: the one argument bundle of every kernel entry point."""
+        n = self.n
+        order = np.argsort(self._dir_src, kind="stable")  # keeps each vehicle's pair order
+        pptr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(self._dir_src, minlength=n), out=pptr[1:])
+        geom = self._obs_geom
+        kind_g = geom.code if geom is not None else np.zeros(0, dtype=np.int64)
+        prm_g = geom.packed if geom is not None else np.zeros((0, 6))
+        ov = np.ascontiguousarray(self._obs_vehicle, dtype=np.int64)
+        oorder = np.argsort(ov, kind="stable")
+        optr = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.bincount(ov, minlength=n), out=optr[1:])
+        prm = self.params
+        return GameTables(
+            a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
+            ksum=self._own_ksum,
+            pptr=pptr, pdst=np.ascontiguousarray(self._dir_dst[order], dtype=np.int64),
+            pdp=np.ascontiguousarray(self._dir_dp[order]).reshape(-1, 3),
+            pi=np.ascontiguousarray(self._pi, dtype=np.int64),
+            pj=np.ascontiguousarray(self._pj, dtype=np.int64),
+            dp=np.ascontiguousarray(self._dp).reshape(-1, 3),
+            optr=optr, okind=kind_g[oorder], oprm=np.ascontiguousarray(prm_g[oorder]),
+            ov=ov, okind_g=kind_g, oprm_g=prm_g,
+            pos=np.ascontiguousarray(self.positions),
+            sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
 
     # -- basic API --------------------------------------------------------------------------
     @property
@@ -413,12 +325,9 @@ class FormationGame:
         pop = np.asarray(pop, dtype=float)
         m = pop.shape[0]
         if ACCEL:
-            t = self.tables
             out = np.empty(m)
-            pi, pj, dp = self._pairs_c
-            _k().potential_kernel(np.ascontiguousarray(pop).reshape(m, self.n, 3), out, t.a, t.c,
-                              self._own_ksum, pi, pj, dp, t.ov, t.okind_g, t.oprm_g, t.pos,
-                              t.sc)
+            kernels.potential_kernel(np.ascontiguousarray(pop).reshape(m, self.n, 3), out,
+                                     self.tables)
             return out
         diff = pop - self._own_c
         out = (diff * diff).reshape(m, -1) @ self._own_a3 + self._own_ksum  # (M,)
@@ -486,8 +395,9 @@ class FormationGame:
             b = y.shape[0]
             out = np.empty((b, self.n))
             v = np.asarray(v, dtype=float).reshape(self.n, 3)
-            _k().response_costs_kernel(np.ascontiguousarray(y, dtype=float).reshape(b, self.n, 3),
-                                   out, *self.tables.args(v))
+            kernels.response_costs_kernel(
+                np.ascontiguousarray(y, dtype=float).reshape(b, self.n, 3), out, self.tables,
+                self.tables.pair_base(v))
             return out
         vw = self.response_view() if view is None else view
         b = y.shape[0]
@@ -535,8 +445,9 @@ class FormationGame:
                                 ) -> tuple[np.ndarray, float]:
         """Best responses (N, 3) and the Nash gap of v in one compiled pass."""
         out = np.empty((self.n, 3))
-        gap = _k().best_response_kernel(v, np.ascontiguousarray(y0), int(steps),
-                                    self.params.v_max, out, *self.tables.args(v))
+        gap = kernels.best_response_kernel(v, np.ascontiguousarray(y0), int(steps),
+                                           self.params.v_max, out, self.tables,
+                                           self.tables.pair_base(v))
         return out, max(0.0, float(gap))
 
     def _refine(self, rows: np.ndarray, v: np.ndarray, y0: np.ndarray, steps: int) -> np.ndarray:

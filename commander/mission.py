@@ -15,6 +15,8 @@ also be ``[n, e]`` (flown at ``leader.altitude``). Angles in YAML are degrees.
 from __future__ import annotations
 
 import math
+import operator
+from functools import reduce
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
@@ -247,11 +249,12 @@ class Leader(_Model):
         return np.array([w if len(w) == 3 else [*w, -self.altitude] for w in self.waypoints])
 
 
-# Obstacles: one model per shape class of commander.obstacles, selected through SHAPES.
+# Obstacles: one YAML model per shape class of commander.obstacles (its ``type`` takes the
+# names the shape is registered under), selected through SHAPES.
 
 
 class SphereObstacle(_Model):
-    type: Literal["sphere"]
+    type: Literal[Sphere.names]
     center: Point3
     """[n, e, d] NED or {north, east, alt} [m]."""
     radius: Pos
@@ -262,7 +265,7 @@ class SphereObstacle(_Model):
 
 
 class PillarObstacle(_Model):
-    type: Literal["pillar", "cylinder"]
+    type: Literal[Cylinder.names]
     center: Vec2
     """[north, east] of the axis [m]."""
     radius: Pos
@@ -287,7 +290,7 @@ class PillarObstacle(_Model):
 class BoxObstacle(_Model):
     """Axis-aligned box: NED corners ``lo``/``hi``, or a footprint ``center`` + ``size``."""
 
-    type: Literal["box", "shelf"]
+    type: Literal[Box.names]
     lo: Point3 | None = None
     hi: Point3 | None = None
     center: Vec2 | None = None
@@ -324,23 +327,23 @@ class BoxObstacle(_Model):
         return SHAPES[self.type](lo=lo, hi=hi)
 
 
-_OBSTACLE_MODELS: dict[type, tuple[str, type[_Model]]] = {
-    Sphere: ("#sphere", SphereObstacle),
-    Cylinder: ("#cylinder", PillarObstacle),
-    Box: ("#box", BoxObstacle),
+_OBSTACLE_MODELS: dict[type, type[_Model]] = {
+    Sphere: SphereObstacle,
+    Cylinder: PillarObstacle,
+    Box: BoxObstacle,
 }
+"""The YAML model of each shape class; its ``type`` takes the shape's registered names."""
 
 
 def _obstacle_tag(value: Any) -> str | None:
     kind = value.get("type") if isinstance(value, dict) else getattr(value, "type", None)
     cls = SHAPES.get(kind) if isinstance(kind, str) else None
-    return _OBSTACLE_MODELS[cls][0] if cls in _OBSTACLE_MODELS else None
+    return f"#{cls.kind}" if cls in _OBSTACLE_MODELS else None
 
 
 ObstacleSpec = Annotated[
-    Annotated[SphereObstacle, Tag("#sphere")]
-    | Annotated[PillarObstacle, Tag("#cylinder")]
-    | Annotated[BoxObstacle, Tag("#box")],
+    reduce(operator.or_, [Annotated[model, Tag(f"#{cls.kind}")]
+                          for cls, model in _OBSTACLE_MODELS.items()]),
     Discriminator(
         _obstacle_tag,
         custom_error_type="obstacle_type",

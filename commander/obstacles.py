@@ -1,37 +1,186 @@
-"""Static obstacles in the mission frame (NED) and their signed distance fields.
+"""Static obstacles in the mission frame (NED): one class per shape, everything about it there.
 
-Every shape answers one question, vectorised over any batch of points: how far is each
-point from the surface (negative inside) and which surface point is nearest. The game
-(clearance term), the avoider (repulsion from the nearest surface point) and the
-metrics (minimum clearance) all use :class:`ObstacleSet`, so they agree on geometry.
+Layout (which module owns what, imports go left to right only):
 
-Shapes are registered by name in :data:`SHAPES`; missions select them by that name.
+    commander.obstacles  <-  commander.kernels  <-  commander.game  <-  commander.solvers
+    (shapes, ObstacleSet)    (compiled loops)       (the tick's game)   (searches of it)
+
+A shape class defines in one place every fact the rest of the program needs about it:
+
+* ``surface(points, rows)``: signed distance (negative inside) and nearest surface point,
+  vectorised over points and over every shape of the kind (:class:`ObstacleSet`, used by
+  the avoider for the repulsion and by the metrics for clearance);
+* ``sdf(q, packed)``: the closed-form signed distance the game evaluates thousands of times
+  a tick, each point to its own shape (:class:`ShapeTable`);
+* ``packed()`` and ``sdf1``: the shape as a kind code and a fixed-width row of floats, and
+  its distance as a scalar function of that row, which ``commander.kernels`` compiles
+  into its per-kind branch (the kernels are generated from :data:`KINDS`, so they need no
+  edit when a shape is added);
+* ``top_view()`` / ``view_3d()``: what ``commander.plot`` draws, as plain artist data.
+
+Shapes are registered with :func:`shape` under the names a mission uses (:data:`SHAPES`)
+and under their kind code (:data:`KINDS`); the mission's YAML models map onto them in
+``commander.mission``. Adding a shape means one class here plus its tests.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import astuple, dataclass
+from typing import ClassVar
 
 import numpy as np
 
+PACKED_WIDTH = 6
+"""Floats per shape in the compiled kernels' parameter rows (``Shape.packed``)."""
 
+
+class Shape:
+    """What every obstacle shape defines. Subclasses are frozen dataclasses of their
+    geometry [m, NED], registered with :func:`shape`."""
+
+    kind: ClassVar[str]
+    """The shape's own name (the first name it was registered under)."""
+    code: ClassVar[int]
+    """Kind code of the compiled kernels: the index of the class in :data:`KINDS`."""
+    names: ClassVar[tuple[str, ...]]
+    """Every name a mission may give it (``kind`` first)."""
+
+    def row(self) -> tuple[float, ...]:
+        """The shape's fields as one row of its kind's table for ``surface``."""
+        flat: list[float] = []
+        for value in astuple(self):
+            flat.extend(value if isinstance(value, tuple | list) else (value,))
+        return tuple(float(x) for x in flat)
+
+    @classmethod
+    def table(cls, shapes: Sequence[Shape]) -> np.ndarray:
+        """Rows of several shapes of this kind, (K, W)."""
+        rows = [s.row() for s in shapes]
+        width = len(rows[0]) if rows else 0
+        return np.array(rows, dtype=float).reshape(len(rows), width)
+
+    def packed(self) -> tuple[float, ...]:  # pragma: no cover - every shape overrides
+        """The ``PACKED_WIDTH`` parameters of ``sdf`` and ``sdf1`` (unused ones 0)."""
+        raise NotImplementedError
+
+    @staticmethod
+    def surface(p: np.ndarray, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance and nearest surface point of points p (..., 3) to every shape
+        of ``rows`` (K, W): -> (dist (..., K), nearest (..., K, 3))."""
+        raise NotImplementedError  # pragma: no cover
+
+    @staticmethod
+    def sdf(q: np.ndarray, prm: np.ndarray) -> np.ndarray:
+        """Signed distance of each q (..., K, 3) to its own shape, prm (K, 6) packed rows,
+        -> (..., K); the same operations as ``sdf1``."""
+        raise NotImplementedError  # pragma: no cover
+
+    @staticmethod
+    def sdf1(p0, p1, p2, p3, p4, p5, q0, q1, q2):
+        """Scalar signed distance of point q to the shape packed as p0..p5 (compiled by
+        ``commander.kernels``; plain ``math`` only)."""
+        raise NotImplementedError  # pragma: no cover
+
+    def top_view(self) -> tuple[str, dict]:  # pragma: no cover - every shape overrides
+        """Footprint seen from above: a ``matplotlib.patches`` class name and its keyword
+        arguments, in plot axes (x east, y north) [m]."""
+        raise NotImplementedError
+
+    def view_3d(self) -> list[tuple[str, tuple]]:  # pragma: no cover
+        """3-D artists: (Axes3D method name, positional arguments), in (east, north, up)."""
+        raise NotImplementedError
+
+
+KINDS: list[type[Shape]] = []
+"""Shape classes by kind code (``KINDS[cls.code] is cls``)."""
+
+SHAPES: dict[str, type[Shape]] = {}
+"""Obstacle shapes by the name a mission uses."""
+
+
+def shape(*names: str):
+    """Class decorator: register a shape under its kind code and the mission ``names``
+    (the first is its own name, ``kind``)."""
+
+    def deco(cls: type[Shape]) -> type[Shape]:
+        cls.kind = names[0]
+        cls.names = names
+        cls.code = len(KINDS)
+        KINDS.append(cls)
+        for name in names:
+            SHAPES[name] = cls
+        return cls
+
+    return deco
+
+
+def _inside_pick(inside: np.ndarray, d_out: np.ndarray, q_out: np.ndarray,
+                 candidates: np.ndarray, nearest_candidates: np.ndarray):
+    """Signed distance and nearest point of a solid bounded by faces: outside, the given
+    (d_out (...), q_out (..., 3)); inside, the face with the smallest depth, negated.
+
+    candidates (..., F) depths to each face, nearest_candidates (..., F, 3) the nearest
+    point of each face. Returns (dist (...), point (..., 3)).
+    """
+    idx = np.argmin(candidates, axis=-1)
+    depth = np.take_along_axis(candidates, idx[..., None], axis=-1)[..., 0]
+    point = np.take_along_axis(nearest_candidates, idx[..., None, None], axis=-2)[..., 0, :]
+    return np.where(inside, -depth, d_out), np.where(inside[..., None], point, q_out)
+
+
+def _norm_last(u: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...k,...k->...", u, u))
+
+
+@shape("sphere")
 @dataclass(frozen=True)
-class Sphere:
+class Sphere(Shape):
     """Ball of ``radius`` [m] around ``center`` [m, NED]."""
 
     center: tuple[float, float, float]
     radius: float
 
-    kind = "sphere"
+    def packed(self) -> tuple[float, ...]:
+        return (*self.center, self.radius, 0.0, 0.0)
+
+    @staticmethod
+    def surface(p, rows):
+        c, rad = rows[:, :3], rows[:, 3]
+        v = p[..., None, :] - c  # (..., S, 3)
+        r = np.linalg.norm(v, axis=-1)
+        safe = np.where(r > 1e-12, r, 1.0)
+        u = np.where((r > 1e-12)[..., None], v / safe[..., None], np.array([0.0, 0.0, -1.0]))
+        return r - rad, c + rad[:, None] * u
+
+    @staticmethod
+    def sdf(q, prm):
+        return _norm_last(q - prm[:, :3]) - prm[:, 3]
+
+    @staticmethod
+    def sdf1(p0, p1, p2, p3, p4, p5, q0, q1, q2):
+        u0, u1, u2 = q0 - p0, q1 - p1, q2 - p2
+        return math.sqrt(u0 * u0 + u1 * u1 + u2 * u2) - p3
+
+    def top_view(self):
+        return "Circle", {"xy": (self.center[1], self.center[0]), "radius": self.radius}
+
+    def view_3d(self):
+        u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 20), np.linspace(0, np.pi, 12))
+        c, r = self.center, self.radius
+        return [("plot_surface", (c[1] + r * np.cos(u) * np.sin(v),
+                                  c[0] + r * np.sin(u) * np.sin(v), -c[2] + r * np.cos(v)))]
 
 
+@shape("cylinder", "pillar")
 @dataclass(frozen=True)
-class Cylinder:
+class Cylinder(Shape):
     """Vertical cylinder (pillar): axis through ``center_xy`` [m], spanning NED ``z_min..z_max``.
 
     NED z grows downwards, so ``z_min`` is the top (e.g. -5.0 for 5 m up) and ``z_max``
-    the bottom (0.0 for the floor).
+    the bottom (0.0 for the floor). Vehicles outside the formation are kept clear of as
+    pillars too (``commander.tick``).
     """
 
     center_xy: tuple[float, float]
@@ -39,64 +188,137 @@ class Cylinder:
     z_min: float
     z_max: float
 
-    kind = "cylinder"
+    def packed(self) -> tuple[float, ...]:
+        return (*self.center_xy, self.radius, self.z_min, self.z_max, 0.0)
+
+    @staticmethod
+    def surface(p, rows):
+        cc, cr, zmin, zmax = rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4]
+        h = p[..., None, :2] - cc  # (..., C, 2)
+        rho = np.linalg.norm(h, axis=-1)
+        safe = np.where(rho > 1e-12, rho, 1.0)
+        dirn = np.where((rho > 1e-12)[..., None], h / safe[..., None], np.array([1.0, 0.0]))
+        z = np.broadcast_to(p[..., None, 2], rho.shape)
+        # Outside: the closest point of the solid.
+        q_xy = cc + dirn * np.minimum(rho, cr)[..., None]
+        q_z = np.clip(z, zmin, zmax)
+        q = np.concatenate([q_xy, q_z[..., None]], axis=-1)
+        d_out = np.linalg.norm(p[..., None, :] - q, axis=-1)
+        inside = (rho < cr) & (z > zmin) & (z < zmax)
+        # Inside: nearest of side wall, top cap, bottom cap.
+        side = np.concatenate([cc + dirn * cr[:, None], z[..., None]], axis=-1)
+        top = np.concatenate([np.broadcast_to(p[..., None, :2], h.shape),
+                              np.broadcast_to(zmin, rho.shape)[..., None]], axis=-1)
+        bottom = top.copy()
+        bottom[..., 2] = np.broadcast_to(zmax, rho.shape)
+        depths = np.stack([cr - rho, z - zmin, zmax - z], axis=-1)
+        return _inside_pick(inside, d_out, q, depths, np.stack([side, top, bottom], axis=-2))
+
+    @staticmethod
+    def sdf(q, prm):
+        dx = _norm_last(q[..., :2] - prm[:, :2]) - prm[:, 2]
+        z = q[..., 2]
+        dz = np.maximum(prm[:, 3] - z, z - prm[:, 4])
+        out = np.hypot(np.maximum(dx, 0.0), np.maximum(dz, 0.0))
+        return out + np.minimum(np.maximum(dx, dz), 0.0)
+
+    @staticmethod
+    def sdf1(p0, p1, p2, p3, p4, p5, q0, q1, q2):
+        h0, h1 = q0 - p0, q1 - p1
+        dx = math.sqrt(h0 * h0 + h1 * h1) - p2
+        dz = max(p3 - q2, q2 - p4)
+        return math.hypot(max(dx, 0.0), max(dz, 0.0)) + min(max(dx, dz), 0.0)
+
+    def top_view(self):
+        return "Circle", {"xy": (self.center_xy[1], self.center_xy[0]), "radius": self.radius}
+
+    def view_3d(self):
+        th_g, z_g = np.meshgrid(np.linspace(0, 2 * np.pi, 30), np.array([-self.z_max,
+                                                                          -self.z_min]))
+        (n, e), r = self.center_xy, self.radius
+        return [("plot_surface", (e + r * np.sin(th_g), n + r * np.cos(th_g), z_g))]
 
 
+@shape("box", "shelf")
 @dataclass(frozen=True)
-class Box:
-    """Axis-aligned box (shelf, wall) between corners ``lo`` and ``hi`` [m, NED]."""
+class Box(Shape):
+    """Axis-aligned box (shelf, wall) between corners ``lo`` and ``hi`` [m, NED].
+
+    Packed for the kernels as centre and half sizes, the form of its closed-form distance.
+    """
 
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
 
-    kind = "box"
+    def packed(self) -> tuple[float, ...]:
+        lo, hi = np.asarray(self.lo, dtype=float), np.asarray(self.hi, dtype=float)
+        return (*(0.5 * (lo + hi)).tolist(), *(0.5 * (hi - lo)).tolist())
+
+    @staticmethod
+    def surface(p, rows):
+        blo, bhi = rows[:, :3], rows[:, 3:]
+        pe = p[..., None, :]  # (..., 1, 3)
+        q = np.clip(pe, blo, bhi)  # (..., B, 3)
+        d_out = np.linalg.norm(pe - q, axis=-1)
+        inside = np.all((pe > blo) & (pe < bhi), axis=-1)
+        depths = np.concatenate([pe - blo, bhi - pe], axis=-1)  # (..., B, 6)
+        base = np.broadcast_to(pe, q.shape)
+        cands = np.repeat(base[..., None, :], 6, axis=-2).copy()  # (..., B, 6, 3)
+        for a in range(3):
+            cands[..., a, a] = blo[:, a]
+            cands[..., 3 + a, a] = bhi[:, a]
+        return _inside_pick(inside, d_out, q, depths, cands)
+
+    @staticmethod
+    def sdf(q, prm):
+        u = np.abs(q - prm[:, :3]) - prm[:, 3:]
+        out = _norm_last(np.maximum(u, 0.0))
+        return out + np.minimum(u.max(axis=-1), 0.0)
+
+    @staticmethod
+    def sdf1(p0, p1, p2, p3, p4, p5, q0, q1, q2):
+        u0 = abs(q0 - p0) - p3
+        u1 = abs(q1 - p1) - p4
+        u2 = abs(q2 - p2) - p5
+        e0, e1, e2 = max(u0, 0.0), max(u1, 0.0), max(u2, 0.0)
+        return math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + min(max(u0, max(u1, u2)), 0.0)
+
+    def top_view(self):
+        (n0, e0, _), (n1, e1, _) = self.lo, self.hi
+        return "Rectangle", {"xy": (e0, n0), "width": e1 - e0, "height": n1 - n0}
+
+    def view_3d(self):
+        (x0, y0, z0), (x1, y1, z1) = self.lo, self.hi
+        return [("plot", ([y0, y1, y1, y0, y0], [x0, x0, x1, x1, x0], [zz] * 5))
+                for zz in (-z0, -z1)]
 
 
 Obstacle = Sphere | Cylinder | Box
 
-SHAPES: dict[str, type] = {
-    "sphere": Sphere,
-    "cylinder": Cylinder,
-    "pillar": Cylinder,
-    "box": Box,
-    "shelf": Box,
-}
-"""Obstacle shapes by the name a mission uses."""
 
-
-def _inside_pick(candidates: np.ndarray, nearest_candidates: np.ndarray):
-    """For inside points: choose the face with the smallest depth.
-
-    candidates (..., F) depths to each face, nearest_candidates (..., F, 3).
-    Returns (depth (...), point (..., 3)).
-    """
-    idx = np.argmin(candidates, axis=-1)
-    depth = np.take_along_axis(candidates, idx[..., None], axis=-1)[..., 0]
-    point = np.take_along_axis(nearest_candidates, idx[..., None, None], axis=-2)[..., 0, :]
-    return depth, point
+def _kind_groups(obstacles: Sequence[Shape]) -> list[tuple[type[Shape], list[int]]]:
+    """Indices of the obstacles of each kind, kinds in code order, [] kinds left out."""
+    for o in obstacles:
+        if not isinstance(o, Shape):
+            raise TypeError(f"not an obstacle shape: {o!r}")
+    groups = [(cls, [i for i, o in enumerate(obstacles) if o.code == cls.code])
+              for cls in KINDS]
+    return [(cls, idx) for cls, idx in groups if idx]
 
 
 class ObstacleSet:
     """A fixed collection of obstacles, evaluated together.
 
-    Results are ordered: spheres, then cylinders, then boxes, each in the order given
-    (``self.order`` maps result column -> index in the input sequence).
+    Results are grouped by kind (in :data:`KINDS` order: spheres, cylinders, boxes), each
+    in the order given (``self.order`` maps result column -> index in the input sequence).
     """
 
-    def __init__(self, obstacles: Iterable[Obstacle] = ()):
+    def __init__(self, obstacles: Iterable[Shape] = ()):
         obs = list(obstacles)
-        self.obstacles: tuple[Obstacle, ...] = tuple(obs)
-        sph = [(i, o) for i, o in enumerate(obs) if isinstance(o, Sphere)]
-        cyl = [(i, o) for i, o in enumerate(obs) if isinstance(o, Cylinder)]
-        box = [(i, o) for i, o in enumerate(obs) if isinstance(o, Box)]
-        self.order = np.array([i for i, _ in sph + cyl + box], dtype=int)
-        self._sc = np.array([o.center for _, o in sph], dtype=float).reshape(-1, 3)
-        self._sr = np.array([o.radius for _, o in sph], dtype=float)
-        self._cc = np.array([o.center_xy for _, o in cyl], dtype=float).reshape(-1, 2)
-        self._cr = np.array([o.radius for _, o in cyl], dtype=float)
-        self._cz = np.array([(o.z_min, o.z_max) for _, o in cyl], dtype=float).reshape(-1, 2)
-        self._blo = np.array([o.lo for _, o in box], dtype=float).reshape(-1, 3)
-        self._bhi = np.array([o.hi for _, o in box], dtype=float).reshape(-1, 3)
+        self.obstacles: tuple[Shape, ...] = tuple(obs)
+        groups = _kind_groups(obs)
+        self.order = np.array([i for _, idx in groups for i in idx], dtype=int)
+        self._groups = [(cls, cls.table([obs[i] for i in idx])) for cls, idx in groups]
 
     def __len__(self) -> int:
         return len(self.obstacles)
@@ -111,26 +333,11 @@ class ObstacleSet:
         dist < 0 inside an obstacle.
         """
         p = np.asarray(points, dtype=float)
-        parts_d: list[np.ndarray] = []
-        parts_q: list[np.ndarray] = []
-        if len(self._sr):
-            v = p[..., None, :] - self._sc  # (..., S, 3)
-            r = np.linalg.norm(v, axis=-1)
-            safe = np.where(r > 1e-12, r, 1.0)
-            u = np.where((r > 1e-12)[..., None], v / safe[..., None], np.array([0.0, 0.0, -1.0]))
-            parts_d.append(r - self._sr)
-            parts_q.append(self._sc + self._sr[:, None] * u)
-        if len(self._cr):
-            parts = self._cylinder(p)
-            parts_d.append(parts[0])
-            parts_q.append(parts[1])
-        if len(self._blo):
-            parts = self._box(p)
-            parts_d.append(parts[0])
-            parts_q.append(parts[1])
-        if not parts_d:
+        if not self._groups:
             return np.zeros((*p.shape[:-1], 0)), np.zeros((*p.shape[:-1], 0, 3))
-        return np.concatenate(parts_d, axis=-1), np.concatenate(parts_q, axis=-2)
+        parts = [cls.surface(p, rows) for cls, rows in self._groups]
+        return (np.concatenate([d for d, _ in parts], axis=-1),
+                np.concatenate([q for _, q in parts], axis=-2))
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each point to the nearest obstacle surface, (...); +inf if none."""
@@ -139,52 +346,39 @@ class ObstacleSet:
             return np.full(np.asarray(points).shape[:-1], np.inf)
         return d.min(axis=-1)
 
-    def _cylinder(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        h = p[..., None, :2] - self._cc  # (..., C, 2)
-        rho = np.linalg.norm(h, axis=-1)
-        safe = np.where(rho > 1e-12, rho, 1.0)
-        dirn = np.where((rho > 1e-12)[..., None], h / safe[..., None], np.array([1.0, 0.0]))
-        z = np.broadcast_to(p[..., None, 2], rho.shape)
-        zmin, zmax = self._cz[:, 0], self._cz[:, 1]
-        # Outside: the closest point of the solid.
-        q_xy = self._cc + dirn * np.minimum(rho, self._cr)[..., None]
-        q_z = np.clip(z, zmin, zmax)
-        q = np.concatenate([q_xy, q_z[..., None]], axis=-1)
-        d_out = np.linalg.norm(p[..., None, :] - q, axis=-1)
-        inside = (rho < self._cr) & (z > zmin) & (z < zmax)
-        # Inside: nearest of side wall, top cap, bottom cap.
-        side = np.concatenate([self._cc + dirn * self._cr[:, None], z[..., None]], axis=-1)
-        top = np.concatenate([np.broadcast_to(p[..., None, :2], h.shape),
-                              np.broadcast_to(zmin, rho.shape)[..., None]], axis=-1)
-        bottom = top.copy()
-        bottom[..., 2] = np.broadcast_to(zmax, rho.shape)
-        depths = np.stack([self._cr - rho, z - zmin, zmax - z], axis=-1)
-        cands = np.stack([side, top, bottom], axis=-2)
-        depth, q_in = _inside_pick(depths, cands)
-        d = np.where(inside, -depth, d_out)
-        q = np.where(inside[..., None], q_in, q)
-        return d, q
 
-    def _box(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pe = p[..., None, :]  # (..., 1, 3)
-        q = np.clip(pe, self._blo, self._bhi)  # (..., B, 3)
-        d_out = np.linalg.norm(pe - q, axis=-1)
-        inside = np.all((pe > self._blo) & (pe < self._bhi), axis=-1)
-        to_lo = pe - self._blo
-        to_hi = self._bhi - pe
-        depths = np.concatenate([to_lo, to_hi], axis=-1)  # (..., B, 6)
-        base = np.broadcast_to(pe, q.shape)
-        cands = np.repeat(base[..., None, :], 6, axis=-2).copy()  # (..., B, 6, 3)
-        for a in range(3):
-            cands[..., a, a] = self._blo[:, a]
-            cands[..., 3 + a, a] = self._bhi[:, a]
-        depth, q_in = _inside_pick(depths, cands)
-        d = np.where(inside, -depth, d_out)
-        q = np.where(inside[..., None], q_in, q)
-        return d, q
+class ShapeTable:
+    """A list of shapes (one per (vehicle, obstacle) pair of the game) grouped by kind and
+    packed: the closed-form signed distance of each point to its own shape, and the arrays
+    the compiled kernels read.
+
+    ``order`` maps grouped slot -> index in the given list; ``code`` (K,) and ``packed``
+    (K, 6) are in grouped order; ``sdf(q)`` maps q (..., K, 3) -> (..., K).
+    """
+
+    def __init__(self, shapes: Sequence[Shape]):
+        groups = _kind_groups(shapes)
+        self.order = np.array([i for _, idx in groups for i in idx], dtype=int)
+        self.n = len(shapes)
+        self.code = np.array([shapes[i].code for i in self.order], dtype=np.int64)
+        self.packed = np.array([shapes[i].packed() for i in self.order],
+                               dtype=float).reshape(self.n, PACKED_WIDTH)
+        self._slices: list[tuple[type[Shape], int, int, np.ndarray]] = []
+        a = 0
+        for cls, idx in groups:
+            b = a + len(idx)
+            self._slices.append((cls, a, b, self.packed[a:b]))
+            a = b
+
+    def sdf(self, q: np.ndarray) -> np.ndarray:
+        """Signed distance of each q (..., K, 3) to its own shape, (..., K)."""
+        parts = [cls.sdf(q[..., a:b, :], prm) for cls, a, b, prm in self._slices]
+        if len(parts) == 1:
+            return parts[0]
+        return np.concatenate(parts, axis=-1)
 
 
-def as_obstacle_set(obstacles: ObstacleSet | Sequence[Obstacle] | None) -> ObstacleSet:
+def as_obstacle_set(obstacles: ObstacleSet | Sequence[Shape] | None) -> ObstacleSet:
     """Accept an ObstacleSet, a sequence of shapes, or None."""
     if isinstance(obstacles, ObstacleSet):
         return obstacles

@@ -14,24 +14,29 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
-from matplotlib.patches import Circle, Rectangle
+from matplotlib import patches
 from scipy.spatial import cKDTree
 
-from .obstacles import Box, Cylinder, ObstacleSet, Sphere
+from .obstacles import ObstacleSet
+
+_TOP_STYLE = {"facecolor": "0.75", "edgecolor": "0.3", "alpha": 0.8, "zorder": 1}
+_STYLE_3D = {"plot_surface": {"color": "0.6", "alpha": 0.4}, "plot": {"color": "0.4"}}
+"""How obstacles are drawn; what is drawn is each shape's own (``top_view``, ``view_3d``)."""
 
 
 def draw_obstacles_top(ax, obstacles: ObstacleSet) -> None:
     """The obstacles as seen from above (east right, north up) on a top-view axes; the bench's
     trajectory panels draw them the same way as a run's own figure."""
     for o in obstacles.obstacles:
-        style = {"facecolor": "0.75", "edgecolor": "0.3", "alpha": 0.8, "zorder": 1}
-        if isinstance(o, Sphere):
-            ax.add_patch(Circle((o.center[1], o.center[0]), o.radius, **style))
-        elif isinstance(o, Cylinder):
-            ax.add_patch(Circle((o.center_xy[1], o.center_xy[0]), o.radius, **style))
-        elif isinstance(o, Box):
-            ax.add_patch(Rectangle((o.lo[1], o.lo[0]), o.hi[1] - o.lo[1], o.hi[0] - o.lo[0],
-                                   **style))
+        patch, kwargs = o.top_view()
+        ax.add_patch(getattr(patches, patch)(**kwargs, **_TOP_STYLE))
+
+
+def draw_obstacles_3d(ax, obstacles: ObstacleSet) -> None:
+    """The obstacles on a 3-D axes (east, north, height)."""
+    for o in obstacles.obstacles:
+        for method, args in o.view_3d():
+            getattr(ax, method)(*args, **_STYLE_3D.get(method, {}))
 
 
 def _save(fig, ax, path: Path, title: str) -> Path:
@@ -83,23 +88,7 @@ def trajectories_3d(path: Path, t, pos, active, obstacles: ObstacleSet, title: s
     for i in range(n):
         m = active[:, i] & np.isfinite(pos[:, i, 0])
         ax.plot(pos[m, i, 1], pos[m, i, 0], -pos[m, i, 2], lw=0.8, color=cmap(i))
-    for o in obstacles.obstacles:
-        if isinstance(o, Cylinder):
-            th = np.linspace(0, 2 * np.pi, 30)
-            z = np.array([-o.z_max, -o.z_min])
-            th_g, z_g = np.meshgrid(th, z)
-            ax.plot_surface(o.center_xy[1] + o.radius * np.sin(th_g),
-                            o.center_xy[0] + o.radius * np.cos(th_g), z_g, color="0.6",
-                            alpha=0.4)
-        elif isinstance(o, Sphere):
-            u, v = np.meshgrid(np.linspace(0, 2 * np.pi, 20), np.linspace(0, np.pi, 12))
-            ax.plot_surface(o.center[1] + o.radius * np.cos(u) * np.sin(v),
-                            o.center[0] + o.radius * np.sin(u) * np.sin(v),
-                            -o.center[2] + o.radius * np.cos(v), color="0.6", alpha=0.4)
-        elif isinstance(o, Box):
-            (x0, y0, z0), (x1, y1, z1) = o.lo, o.hi
-            for zz in (-z0, -z1):
-                ax.plot([y0, y1, y1, y0, y0], [x0, x0, x1, x1, x0], [zz] * 5, color="0.4")
+    draw_obstacles_3d(ax, obstacles)
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.set_zlabel("height [m]")

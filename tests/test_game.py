@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from commander.game import FormationGame, GameParams, _ObstacleGeometry
-from commander.obstacles import Box, Cylinder, ObstacleSet, Sphere
+from commander.game import FormationGame, GameParams
+from commander.obstacles import Box, Cylinder, ObstacleSet, ShapeTable, Sphere
 
 OBSTACLES = [Sphere((0.0, 0.0, -1.0), 0.4), Cylinder((1.0, 1.0), 0.3, -3.0, 0.0),
              Box((-1.2, -1.0, -1.5), (-0.6, 0.2, -0.5))]
@@ -77,7 +77,7 @@ def test_fast_signed_distance_matches_obstacle_set():
     dist, _ = obs.distance(q)  # (P, K)
     assert (dist < 0).sum(0).min() > 10  # points inside every shape too
     shapes = [obs.obstacles[i] for i in obs.order]
-    geom = _ObstacleGeometry(shapes)
+    geom = ShapeTable(shapes)
     got = geom.sdf(np.repeat(q[:, None], len(shapes), axis=1)[:, geom.order])
     np.testing.assert_allclose(got, dist[:, geom.order], atol=1e-12)
 

@@ -34,10 +34,10 @@ Speed. IVYA-C draws its random numbers as raw 32-bit words of the caller's Gener
 12 ns for ``standard_normal``): a uniform is the cell midpoint ``(w + 1/2) 2^-32`` and a
 normal its quantile by Acklam's approximation (|error| < 4e-9, finer than the 2^-32
 grid). Per-vehicle mode runs each round's generations as one compiled loop
-(``_kernels.ivya_c_range``, vehicle by vehicle, each population in cache); the numpy
+(``kernels.ivya_c_range``, vehicle by vehicle, each population in cache); the numpy
 ``_generation`` computes the same operations from the same words and is the reference the
 tests compare it with (equal to rounding). Joint mode compiles the same way
-(``_kernels.ivya_c_joint``) unless the spread term is on; with a callback every
+(``kernels.ivya_c_joint``) unless the spread term is on; with a callback every
 generation steps in numpy.
 """
 
@@ -46,8 +46,8 @@ from __future__ import annotations
 import numpy as np
 
 from commander import game as _game
-from commander.solvers import _kernels as kern
-from commander.solvers._kernels import (  # constants shared with the kernels
+from commander import kernels as kern
+from commander.kernels import (  # constants shared with the kernels
     _A,
     _B,
     _C,
@@ -69,7 +69,7 @@ def word_uniform(w: np.ndarray) -> np.ndarray:
 
 def inverse_normal(u: np.ndarray) -> np.ndarray:
     """Standard-normal quantile of u in (0, 1) by Acklam's approximation, vectorised; the
-    same operations as the compiled ``_kernels._inverse_normal1``."""
+    same operations as the compiled ``kernels._inverse_normal1``."""
     a, b, c, d = _A, _B, _C, _D
     q = u - 0.5
     r = q * q
@@ -187,16 +187,16 @@ class IvyaC(PopulationSolver):
             return self._block_joint(t, history)
         block, end = self.draw_block(t)
         hw, w = block["h"][: end - t], block["w"][: end - t]
-        game = self.game
-        args = game.tables.args(self.context)
+        tables = self.game.tables
+        pbase = tables.pair_base(self.context)
         hb = np.empty((end - t, self.n))  # best J_i per generation and vehicle
         chunks = min(self.threads or kern.threads(), kern.threads())
         if chunks > 1 and self.n >= 2 * chunks and hb.size * self.m >= _PARALLEL_WORK:
             kern.ivya_c_parallel(chunks, self.X, self.F, self.C, hw, w, self.p_chaos,
-                                 self.span, self.vmax, hb, *args)
+                                 self.span, self.vmax, hb, tables, pbase)
         else:
             kern.ivya_c_range(0, self.n, self.X, self.F, self.C, hw, w, self.p_chaos,
-                              self.span, self.vmax, hb, *args)
+                              self.span, self.vmax, hb, tables, pbase)
         history[t:end] = hb.sum(axis=1)
         hits = int(np.count_nonzero(word_uniform(hw[:, 1:]) < self.p_chaos))
         self.nfev += hits + (end - t) * self.m
@@ -209,11 +209,8 @@ class IvyaC(PopulationSolver):
         block, end = self.draw_block(t)
         b = end - t
         hw, wu, wz = block["h"][:b], block["u"][:b].reshape(b, self.m, 2), block["z"][:b]
-        tb = game.tables
-        pi, pj, dp = game._pairs_c
         kern.ivya_c_joint(self.X, self.F.reshape(self.m), self.C, hw, wu, wz, self.p_chaos,
-                          self.span, self.vmax, history[t:end], tb.a, tb.c, game._own_ksum,
-                          pi, pj, dp, tb.ov, tb.okind_g, tb.oprm_g, tb.pos, tb.sc)
+                          self.span, self.vmax, history[t:end], game.tables)
         hits = int(np.count_nonzero(word_uniform(hw[:, 1:]) < self.p_chaos))
         self.nfev += hits + b * self.m
         return end

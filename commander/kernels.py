@@ -1,9 +1,17 @@
-"""Compiled kernels (numba) of the game and of IVYA-C's per-vehicle search.
+"""Compiled kernels (numba) of the game and of IVYA-C's search, and their argument bundle.
+
+Layout: ``commander.obstacles`` <- this module <- ``commander.game`` <- ``commander.solvers``.
+This module sits between the geometry and the game so that neither the game nor the
+solvers import each other's internals: the game flattens itself into one
+:class:`GameTables` (built once per game) and every entry point takes that bundle.
 
 Everything compiled lives in this one module on purpose: numba's disk cache is keyed on
 the source file of each cached function, and a kernel inlines the helpers it calls, so a
-helper edited in another file would leave a stale kernel in the cache. This module
-imports nothing from the project except the obstacle shapes.
+helper edited in another file would leave a stale kernel in the cache. The one exception
+is each obstacle shape's scalar distance, which belongs to its class in
+``commander.obstacles``: the per-kind branch ``sdf_one`` is generated here from
+``obstacles.KINDS``, and the cache of every kernel is keyed on that file too
+(:func:`_key_cache_on_shapes`).
 
 The numpy code in ``commander.game`` and ``commander.solvers.ivya`` is the reference: each
 kernel here computes the same operations in the same order and the tests hold the two to
@@ -13,11 +21,12 @@ rounding. ``commander.game.ACCEL`` says whether these kernels are used.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+import os
+from typing import NamedTuple
 
 import numpy as np
 
-from commander.obstacles import Cylinder, Obstacle, Sphere
+from commander import obstacles as _shapes
 
 try:
     import numba
@@ -25,19 +34,20 @@ except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a
     numba = None
 
 
-def jit(fn=None, *, inline: bool = False, parallel: bool = False):
+def jit(fn=None, *, inline: bool = False, parallel: bool = False, cache: bool = True):
     """Compile ``fn`` with numba (cached on disk, strict IEEE semantics) when available.
 
     ``inline=True`` for the small scalar helpers called in inner loops (inlined at numba's
-    IR level they cost no call); ``parallel=True`` for loops over ``prange``. Without numba
-    the function stays plain Python; it is then never called, since every caller checks
-    ``ACCEL``.
+    IR level they cost no call); ``parallel=True`` for loops over ``prange``;
+    ``cache=False`` for functions without a source file of their own (generated ones,
+    which are inlined into cached kernels anyway). Without numba the function stays plain
+    Python; it is then never called, since every caller checks ``ACCEL``.
     """
     if fn is None:
-        return lambda f: jit(f, inline=inline, parallel=parallel)
+        return lambda f: jit(f, inline=inline, parallel=parallel, cache=cache)
     if numba is None:  # pragma: no cover
         return fn
-    return numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy",
+    return numba.njit(cache=cache, fastmath=False, nogil=True, error_model="numpy",
                       inline="always" if inline else "never", parallel=parallel)(fn)
 
 
@@ -50,15 +60,69 @@ def threads() -> int:
     return numba.get_num_threads() if numba is not None else 1
 
 
+class GameTables(NamedTuple):
+    """One tick's game flattened for the kernels: the one argument bundle every entry point
+    takes (numba passes a NamedTuple of arrays as one typed value). Built once per game by
+    ``FormationGame.tables``.
+
+    Obstacle entries are (vehicle, obstacle) pairs within reach, each a kind code
+    (``Shape.code``) and a packed row (``Shape.packed``)."""
+
+    a: np.ndarray  # (N,) own quadratic weight
+    c: np.ndarray  # (N, 3) own quadratic centre (unprojected closed-form response)
+    k: np.ndarray  # (N,) own quadratic constant
+    ksum: float  # sum of k, the constant of the potential
+    pptr: np.ndarray  # (N+1,) CSR over directed pairs, by source vehicle
+    pdst: np.ndarray  # (E,) other vehicle of each directed pair
+    pdp: np.ndarray  # (E, 3) p_src - p_dst
+    pi: np.ndarray  # (P,) undirected pairs i < j (the potential's pair list)
+    pj: np.ndarray  # (P,)
+    dp: np.ndarray  # (P, 3) p_i - p_j
+    optr: np.ndarray  # (N+1,) CSR over near obstacle entries, by vehicle
+    okind: np.ndarray  # (Ko,) kind code of each entry, vehicle-major
+    oprm: np.ndarray  # (Ko, 6) packed shape of each entry, vehicle-major
+    ov: np.ndarray  # (Ko,) vehicle of each entry, grouped by kind (the potential's order)
+    okind_g: np.ndarray  # (Ko,) kinds in that grouped order
+    oprm_g: np.ndarray  # (Ko, 6)
+    pos: np.ndarray  # (N, 3) measured positions
+    sc: np.ndarray  # [dt, d_sep, d_obs, eta3, eta4]
+
+    def pair_base(self, v: np.ndarray) -> np.ndarray:
+        """p_src - p_dst - dt v_dst of every directed pair, (E, 3), for context v (N, 3):
+        the others' part of the pair term, the ``pbase`` of the per-vehicle kernels."""
+        return self.pdp - self.sc[0] * v[self.pdst]
+
+
+def _sdf_dispatch(kinds):
+    """``sdf_one(kind, p0..p5, q0, q1, q2)``: the compiled per-kind branch, generated from
+    the shape classes (``kinds[code].sdf1``, each compiled inline); the last kind is the
+    fall-through."""
+    args = "p0, p1, p2, p3, p4, p5, q0, q1, q2"
+    lines = [f"def sdf_one(kind, {args}):"]
+    for code in range(len(kinds) - 1):
+        lines += [f"    if kind == {code}:", f"        return _sdf{code}({args})"]
+    lines.append(f"    return _sdf{len(kinds) - 1}({args})")
+    scope = {f"_sdf{code}": jit(cls.sdf1, inline=True, cache=False)
+             for code, cls in enumerate(kinds)}
+    exec(compile("\n".join(lines), f"<sdf_one of {_shapes.__name__}>", "exec"), scope)
+    fn = scope["sdf_one"]
+    fn.__doc__ = "Signed distance of point q to one obstacle of ``kind``, packed as p0..p5."
+    return jit(fn, inline=True, cache=False)
+
+
+sdf_one = _sdf_dispatch(_shapes.KINDS)
+
+
 # -- compiled kernels ---------------------------------------------------------------------
 # J_i(y, v_-i) as scalar loops. The game is flattened into GameTables: the own quadratic
 # a, c, k, and per-vehicle CSR ranges over directed pairs and near obstacles (each a kind
-# code and six parameters). The operation order follows the numpy path (own quadratic,
-# then + eta3 * pair sum, then + eta4 * obstacle sum), so both paths agree to rounding.
+# code and six parameters). Entry points take the bundle and unpack it once; the helpers
+# of their inner loops take the arrays themselves. The operation order follows the numpy
+# path (own quadratic, then + eta3 * pair sum, then + eta4 * obstacle sum), so both paths
+# agree to rounding.
 # Hot loops call only scalar-argument helpers (inlined): numba reference-counts every
 # array passed to a call, which costs more than the arithmetic. The coupling sum, which
 # needs the arrays, is called only for vehicles that have a pair or an obstacle in reach.
-SPHERE, CYLINDER, BOX = 0, 1, 2
 
 
 @jit(inline=True)
@@ -94,28 +158,6 @@ def own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki):
     """The own quadratic a_i |y - c_i|^2 + k_i."""
     d0, d1, d2 = y0 - ci0, y1 - ci1, y2 - ci2
     return (d0 * d0 + d1 * d1 + d2 * d2) * ai + ki
-
-
-@jit(inline=True)
-def sdf_one(kind, p0, p1, p2, p3, p4, p5, q0, q1, q2):
-    """Signed distance of point q to one obstacle (as ``_ObstacleGeometry.sdf``).
-
-    sphere: centre p0..p2, radius p3; cylinder: axis (p0, p1), radius p2, z in [p3, p4];
-    box: centre p0..p2, half sizes p3..p5.
-    """
-    if kind == SPHERE:
-        u0, u1, u2 = q0 - p0, q1 - p1, q2 - p2
-        return math.sqrt(u0 * u0 + u1 * u1 + u2 * u2) - p3
-    if kind == CYLINDER:
-        h0, h1 = q0 - p0, q1 - p1
-        dx = math.sqrt(h0 * h0 + h1 * h1) - p2
-        dz = max(p3 - q2, q2 - p4)
-        return math.hypot(max(dx, 0.0), max(dz, 0.0)) + min(max(dx, dz), 0.0)
-    u0 = abs(q0 - p0) - p3
-    u1 = abs(q1 - p1) - p4
-    u2 = abs(q2 - p2) - p5
-    e0, e1, e2 = max(u0, 0.0), max(u1, 0.0), max(u2, 0.0)
-    return math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) + min(max(u0, max(u1, u2)), 0.0)
 
 
 @jit
@@ -157,8 +199,11 @@ def vehicle_cost(i, y0, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc
 
 
 @jit
-def response_costs_kernel(y, out, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
-    """out[b, i] = J_i(y[b, i], v_-i) for every candidate, y (B, N, 3) -> out (B, N)."""
+def response_costs_kernel(y, out, g, pbase):
+    """out[b, i] = J_i(y[b, i], v_-i) for every candidate, y (B, N, 3) -> out (B, N);
+    g the GameTables, pbase (E, 3) = ``g.pair_base(v)``."""
+    a, c, k, pptr, optr, okind, oprm, pos, sc = (g.a, g.c, g.k, g.pptr, g.optr, g.okind,
+                                                g.oprm, g.pos, g.sc)
     for i in range(y.shape[1]):
         ai, ki, ci0, ci1, ci2 = a[i], k[i], c[i, 0], c[i, 1], c[i, 2]
         coupled = pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]
@@ -205,10 +250,11 @@ def potential_row(pop, m, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc):
 
 
 @jit
-def potential_kernel(pop, out, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc):
-    """out[m] = Phi(pop[m]) for every profile of pop (M, N, 3)."""
+def potential_kernel(pop, out, g):
+    """out[m] = Phi(pop[m]) for every profile of pop (M, N, 3); g the GameTables."""
     for m in range(pop.shape[0]):
-        out[m] = potential_row(pop, m, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc)
+        out[m] = potential_row(pop, m, g.a, g.c, g.ksum, g.pi, g.pj, g.dp, g.ov, g.okind_g,
+                               g.oprm_g, g.pos, g.sc)
 
 
 @jit
@@ -279,14 +325,16 @@ def _refine1(i, vi0, vi1, vi2, b0, b1, b2, steps, vmax, a, c, k, pptr, pbase, op
 
 
 @jit
-def best_response_kernel(v, y0, steps, vmax, out, a, c, k, pptr, pbase, optr, okind,
-                          oprm, pos, sc) -> float:
-    """Best responses to v (N, 3) into out (N, 3); returns the Nash gap of v.
+def best_response_kernel(v, y0, steps, vmax, out, g, pbase) -> float:
+    """Best responses to v (N, 3) into out (N, 3); returns the Nash gap of v. g the
+    GameTables, pbase (E, 3) = ``g.pair_base(v)``.
 
     Closed form y0 where the coupling costs nothing there (it is >= 0, so the closed form
     is then exact); else ``_refine1``, vehicle by vehicle, so each vehicle stops on its
     own once it makes no progress.
     """
+    a, c, k, pptr, optr, okind, oprm, pos, sc = (g.a, g.c, g.k, g.pptr, g.optr, g.okind,
+                                                g.oprm, g.pos, g.sc)
     gap = 0.0
     for i in range(v.shape[0]):
         b0, b1, b2 = y0[i, 0], y0[i, 1], y0[i, 2]
@@ -300,25 +348,6 @@ def best_response_kernel(v, y0, steps, vmax, out, a, c, k, pptr, pbase, optr, ok
         out[i, 0], out[i, 1], out[i, 2] = b0, b1, b2
         gap = max(gap, jv - j0)
     return gap
-
-
-def obstacle_table(shapes: Sequence[Obstacle]) -> tuple[np.ndarray, np.ndarray]:
-    """Kind codes (K,) and parameters (K, 6) of shapes for ``sdf_one``."""
-    kind = np.zeros(len(shapes), dtype=np.int64)
-    prm = np.zeros((len(shapes), 6))
-    for o, s in enumerate(shapes):
-        if isinstance(s, Sphere):
-            kind[o] = SPHERE
-            prm[o, :4] = (*s.center, s.radius)
-        elif isinstance(s, Cylinder):
-            kind[o] = CYLINDER
-            prm[o, :5] = (*s.center_xy, s.radius, s.z_min, s.z_max)
-        else:
-            kind[o] = BOX
-            lo, hi = np.asarray(s.lo, dtype=float), np.asarray(s.hi, dtype=float)
-            prm[o, :3] = 0.5 * (lo + hi)
-            prm[o, 3:] = 0.5 * (hi - lo)
-    return kind, prm
 
 
 # -- IVYA-C ------------------------------------------------------------------------------
@@ -364,8 +393,7 @@ def _logistic1(c: float) -> float:
 
 
 @jit
-def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb,
-                  a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
+def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
     """Per-vehicle IVYA-C generations for vehicles i_lo..i_hi-1, context fixed (§5.3).
 
     X (M, N, 3), F (M, N), C (M, N, 3) are updated in place; hw (T, M) chaos-test words,
@@ -375,8 +403,11 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb,
     path), vehicle by vehicle, each vehicle's population in flat local buffers for the
     whole block. The merge is
     stable: parents (insertion-sorted, they are nearly sorted) before children on ties,
-    as a stable sort of the concatenation would order them.
+    as a stable sort of the concatenation would order them. g the GameTables, pbase
+    (E, 3) = ``g.pair_base(context)``.
     """
+    a, c, k, pptr, optr, okind, oprm, pos, sc = (g.a, g.c, g.k, g.pptr, g.optr, g.okind,
+                                                g.oprm, g.pos, g.sc)
     t_n, m_n = hw.shape
     m2 = 2 * m_n
     x0, x1, x2 = np.empty(m2), np.empty(m2), np.empty(m2)  # parents 0..M-1, children M..
@@ -516,24 +547,25 @@ def sort_columns(X, F):
 
 
 @jit(parallel=True)
-def ivya_c_parallel(chunks, X, F, C, hw, w, p_chaos, span, vmax, hb,
-                     a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
+def ivya_c_parallel(chunks, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
     """``ivya_c_range`` over all vehicles, split into chunks run on numba's threads.
     The vehicles are independent within a round, so the result does not depend on the
     split."""
     n = X.shape[1]
     for j in prange(chunks):
         ivya_c_range(j * n // chunks, (j + 1) * n // chunks, X, F, C, hw, w, p_chaos, span,
-                      vmax, hb, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc)
+                     vmax, hb, g, pbase)
 
 
 @jit
-def ivya_c_joint(X, F, C, hw, wu, wz, p_chaos, span, vmax, hist,
-                 a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc):
+def ivya_c_joint(X, F, C, hw, wu, wz, p_chaos, span, vmax, hist, g):
     """Joint-mode IVYA-C generations: one individual is a whole profile (N, 3), its
     fitness Phi. X (M, N, 3), F (M,), C (M, N, 3) updated in place; hw (T, M), wu (T, M, 2),
     wz (T, M, N, 3) words; hist (T,) the best Phi after each generation. Operation for
-    operation ``IvyaC._generation`` with G = 1."""
+    operation ``IvyaC._generation`` with G = 1; g the GameTables."""
+    a, c, ksum, pi, pj, dp, ov, okind, oprm, pos, sc = (g.a, g.c, g.ksum, g.pi, g.pj, g.dp,
+                                                        g.ov, g.okind_g, g.oprm_g, g.pos,
+                                                        g.sc)
     t_n, m_n = hw.shape
     n = X.shape[1]
     m2 = 2 * m_n
@@ -609,13 +641,7 @@ def ivya_c_joint(X, F, C, hw, wu, wz, p_chaos, span, vmax, hist,
                 f[ch] = potential_row(pool, ch, a, c, ksum, pi, pj, dp, ov, okind, oprm, pos,
                                       sc)
         # Steps 22-25: stable selection of the best M of the 2M (parents first on ties).
-        for p in range(m2):
-            fp = f[p]
-            q = p - 1
-            while q >= 0 and f[idx[q]] > fp:
-                idx[q + 1] = idx[q]
-                q -= 1
-            idx[q + 1] = p
+        stable_order(f, idx, m2)
         for m in range(m_n):
             j = idx[m]
             nf[m] = f[j]
@@ -626,3 +652,24 @@ def ivya_c_joint(X, F, C, hw, wu, wz, p_chaos, span, vmax, hist,
     X[:] = pool[:m_n]
     F[:] = f[:m_n]
 
+
+def _key_cache_on_shapes() -> None:
+    """Make numba's disk cache of every kernel here stale when ``commander.obstacles``
+    changes, not only this file.
+
+    numba stamps each cached function with the modification time and size of its own
+    source file; the kernels inline ``sdf_one``, whose branches are the shapes' ``sdf1``
+    in ``commander.obstacles``, so an edited shape would otherwise be served from a stale
+    cache. The stamp is widened to both files (a numba internal: if it moves, the cache
+    falls back to numba's own stamp).
+    """
+    st = os.stat(_shapes.__file__)
+    extra = (st.st_mtime, st.st_size)
+    for fn in list(globals().values()):
+        index = getattr(getattr(fn, "_cache", None), "_cache_file", None)
+        stamp = getattr(index, "_source_stamp", None)
+        if stamp is not None:
+            index._source_stamp = (stamp, extra)
+
+
+_key_cache_on_shapes()

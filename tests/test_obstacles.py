@@ -1,0 +1,130 @@
+"""Obstacle shapes: every registered kind answers the same questions the same way.
+
+Each shape defines its distance three times over (with nearest point for the avoider, in
+closed form for the game, as a scalar for the compiled kernels); these tests hold the three
+together for every kind in the registry, so a new shape is checked by adding it to
+``SHAPES_UNDER_TEST``.
+"""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import pytest
+from matplotlib import patches
+
+from commander import kernels, mission, plot
+from commander.obstacles import (
+    KINDS,
+    PACKED_WIDTH,
+    SHAPES,
+    Box,
+    Cylinder,
+    ObstacleSet,
+    ShapeTable,
+    Sphere,
+)
+
+SHAPES_UNDER_TEST = {
+    Sphere: Sphere((0.2, -0.1, -1.0), 0.4),
+    Cylinder: Cylinder((1.0, 1.0), 0.3, -3.0, 0.0),
+    Box: Box((-1.2, -1.0, -1.5), (-0.6, 0.2, -0.5)),
+}
+
+
+def points(shape, rng, k=20000):
+    """Points around a shape, a good share of them inside it."""
+    lo, hi = np.array([-2.0, -2.0, -3.2]), np.array([2.0, 2.0, 0.2])
+    q = rng.uniform(lo, hi, (k, 3))
+    d, _ = ObstacleSet([shape]).distance(q)
+    assert (d < 0).sum() > 50 and (d > 0).sum() > 50
+    return q
+
+
+def test_every_kind_is_registered_and_under_test():
+    assert set(SHAPES_UNDER_TEST) == set(KINDS)
+    for code, cls in enumerate(KINDS):
+        assert cls.code == code and SHAPES[cls.kind] is cls and cls.names[0] == cls.kind
+        assert all(SHAPES[name] is cls for name in cls.names)
+    assert set(SHAPES.values()) == set(KINDS)
+    assert SHAPES["pillar"] is Cylinder and SHAPES["shelf"] is Box
+    # Every kind can be written in a mission.
+    assert set(mission._OBSTACLE_MODELS) == set(KINDS)
+
+
+@pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.kind)
+def test_three_distances_agree(cls):
+    shape = SHAPES_UNDER_TEST[cls]
+    q = points(shape, np.random.default_rng(cls.code))
+    dist, _ = ObstacleSet([shape]).distance(q)  # (P, 1)
+    table = ShapeTable([shape])
+    assert table.packed.shape == (1, PACKED_WIDTH) and table.code.tolist() == [cls.code]
+    closed = table.sdf(q[:, None])
+    np.testing.assert_allclose(closed, dist, atol=1e-12)
+    compiled = np.array([kernels.sdf_one(cls.code, *table.packed[0], *p) for p in q[:300]])
+    np.testing.assert_allclose(compiled, closed[:300, 0], rtol=1e-14, atol=1e-15)
+
+
+@pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.kind)
+def test_nearest_point_is_on_the_surface_at_the_distance(cls):
+    shape = SHAPES_UNDER_TEST[cls]
+    q = points(shape, np.random.default_rng(10 + cls.code))
+    dist, near = ObstacleSet([shape]).distance(q)
+    np.testing.assert_allclose(np.linalg.norm(q - near[:, 0], axis=-1), np.abs(dist[:, 0]),
+                               atol=1e-12)
+    on, _ = ObstacleSet([shape]).distance(near[:, 0])
+    np.testing.assert_allclose(on, 0.0, atol=1e-12)
+
+
+def test_set_groups_by_kind_and_maps_columns_back():
+    shapes = [SHAPES_UNDER_TEST[Box], SHAPES_UNDER_TEST[Sphere], SHAPES_UNDER_TEST[Cylinder],
+              Sphere((1.0, -1.0, -2.0), 0.2)]
+    oset = ObstacleSet(shapes)
+    assert oset.order.tolist() == [1, 3, 2, 0]  # spheres, cylinders, boxes
+    q = np.random.default_rng(3).uniform(-2.0, 2.0, (50, 3))
+    d, _ = oset.distance(q)
+    for col, i in enumerate(oset.order):
+        np.testing.assert_array_equal(d[:, col], ObstacleSet([shapes[i]]).distance(q)[0][:, 0])
+    np.testing.assert_array_equal(oset.clearance(q), d.min(axis=1))
+    table = ShapeTable(shapes)
+    assert table.order.tolist() == [1, 3, 2, 0] and table.code.tolist() == [0, 0, 1, 2]
+    np.testing.assert_allclose(table.sdf(np.repeat(q[:, None], 4, axis=1)), d, atol=1e-12)
+    with pytest.raises(TypeError, match="not an obstacle shape"):
+        ObstacleSet([(0.0, 0.0, 0.0)])
+
+
+def test_empty_set():
+    oset = ObstacleSet()
+    d, near = oset.distance(np.zeros((5, 3)))
+    assert d.shape == (5, 0) and near.shape == (5, 0, 3) and not oset
+    assert np.all(np.isinf(oset.clearance(np.zeros((5, 3)))))
+
+
+def test_generated_branch_follows_the_kind_codes():
+    # The compiled per-kind branch is generated from the class list: reorder it and the
+    # codes follow the list, so no branch is written by hand.
+    order = list(reversed(KINDS))
+    dispatch = kernels._sdf_dispatch(order)
+    q = (0.3, -0.2, -1.1)
+    for code, cls in enumerate(order):
+        prm = SHAPES_UNDER_TEST[cls].packed()
+        assert dispatch(code, *prm, *q) == cls.sdf1(*prm, *q)
+
+
+def test_shapes_draw_themselves():
+    oset = ObstacleSet(list(SHAPES_UNDER_TEST.values()))
+    for o in oset.obstacles:
+        name, kwargs = o.top_view()
+        assert isinstance(getattr(patches, name)(**kwargs), patches.Patch)
+    fig, ax = plt.subplots()
+    plot.draw_obstacles_top(ax, oset)
+    assert len(ax.patches) == len(oset)
+    circle = next(p for p in ax.patches if isinstance(p, patches.Circle))
+    assert circle.center == (-0.1, 0.2) and circle.radius == 0.4  # (east, north)
+    plt.close(fig)
+    fig = plt.figure()
+    ax = fig.add_subplot(projection="3d")
+    plot.draw_obstacles_3d(ax, oset)
+    assert len(ax.collections) == 2 and len(ax.lines) == 2  # two surfaces, a box's outline
+    plt.close(fig)
