@@ -22,17 +22,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from commander.params import check, param
+
 
 @dataclass(frozen=True)
 class ArrivalRule:
-    tolerance: float = 0.2
-    """Low-passed slot error that counts as on the slot [m]."""
-    hold: float = 1.0
-    """Length of the window [s]."""
-    share: float = 0.9
-    """Share of the window's ticks each vehicle must be within the tolerance."""
-    tau: float = 0.5
-    """Time constant of the error low-pass [s]."""
+    """The arrival test's settings; the mission's ``simulation.arrival_*`` fields."""
+
+    tolerance: float = param(0.2, unit="m", gt=0, doc=(
+        "Low-passed slot error that counts as on the slot."))
+    hold: float = param(1.0, unit="s", ge=0, doc="Length of the window.")
+    share: float = param(0.9, gt=0, le=1, doc=(
+        "Share of the window's ticks each vehicle must be within the tolerance."))
+    tau: float = param(0.5, unit="s", gt=0, doc="Time constant of the error low-pass.")
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 class ArrivalJudge:

@@ -37,6 +37,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from commander.obstacles import Obstacle, ObstacleSet, as_obstacle_set
+from commander.params import check, param
 
 _TINY = 1e-12
 _D_FLOOR = 1e-3
@@ -49,7 +50,8 @@ the push); above this sideways fraction the push's own lean decides the side."""
 
 @dataclass(frozen=True)
 class AvoidanceParams:
-    """Gains of the vector field, chosen for small indoor quadrotors.
+    """Gains of the vector field, chosen for small indoor quadrotors; the mission's
+    ``avoidance`` section is built from these fields.
 
     The defaults assume vehicles of radius ~0.15 m flying at 0.3-1 m/s with obstacles
     (pillars, shelves) of a few decimetres: the field reaches 1 m from a surface, pushes
@@ -57,45 +59,38 @@ class AvoidanceParams:
     surface closer than 0.3 m (twice the vehicle radius from its centre).
     """
 
-    k_a: float = 1.0
-    """Attraction gain [1/s]: pull = k_a * (slot - position), 1 m/s per metre of error."""
-    k_r: float = 0.25
-    """Repulsion gain [m^3/s]: push = k_r (1/d - 1/d_safe) / d^2; reaches 1 m/s at d ~ 0.45 m
-    with ``d_safe`` = 1 m."""
-    k_v: float = 1.0
-    """Output gain [-]: v_obs = k_v * field."""
-    d_safe: float = 1.0
-    """Influence distance [m] of every surface (measured from the vehicle's centre)."""
-    mu: float = -0.3
-    """Start of the projection blend, cos of the pull/push angle (in (-1, d2)); at or below it
-    (angle >= ~107 deg) the opposing part of the push is removed completely."""
-    d2: float = 0.0
-    """End of the projection blend (cos of the angle): at or above it nothing is removed."""
-    v_m: float = 1.0
-    """Saturation of the push and of the field [m/s]."""
-    hard_radius: float = 0.3
-    """Closer than this to a surface [m] nothing is projected away (full push)."""
-    hard_ramp: float = 0.1
-    """Width [m] of the blend from the hard zone to the normal field, outside hard_radius."""
-    tie_break: float = 0.3
-    """Minimum sideways push, as a fraction of the removed opposing push; 0 disables it."""
-    pull_ramp: float = 0.05
-    """The projection is phased in as the pull grows from pull_ramp to 2 pull_ramp [m/s]. At
-    its slot a vehicle's pull has no meaningful direction (position noise flips it), and a
-    projection against it would make the command jump by the whole push; 0 disables it."""
+    k_a: float = param(1.0, unit="1/s", gt=0, doc=(
+        "Attraction gain: pull = k_a * (slot - position), 1 m/s per metre of error."))
+    k_r: float = param(0.25, unit="m^3/s", ge=0, doc=(
+        "Repulsion gain: push = k_r (1/d - 1/d_safe) / d^2; reaches 1 m/s at d ~ 0.45 m with "
+        "d_safe = 1 m."))
+    k_v: float = param(1.0, gt=0, doc="Output gain: v_obs = k_v * field.")
+    d_safe: float = param(1.0, unit="m", gt=0, doc=(
+        "Influence distance of every surface (measured from the vehicle's centre)."))
+    mu: float = param(-0.3, gt=-1, lt=1, doc=(
+        "Start of the projection blend, cos of the pull/push angle (below d2); at or below it "
+        "(angle >= ~107 deg) the opposing part of the push is removed completely."))
+    d2: float = param(0.0, gt=-1, le=1, doc=(
+        "End of the projection blend (cos of the angle): at or above it nothing is removed."))
+    v_m: float = param(1.0, unit="m/s", gt=0, doc="Saturation of the push and of the field.")
+    hard_radius: float = param(0.3, unit="m", ge=0, doc=(
+        "Closer than this to a surface nothing is projected away (full push)."))
+    hard_ramp: float = param(0.1, unit="m", ge=0, doc=(
+        "Width of the blend from the hard zone to the normal field, outside hard_radius."))
+    tie_break: float = param(0.3, ge=0, doc=(
+        "Minimum sideways push head-on, as a fraction of the removed opposing push; "
+        "0 disables it."))
+    pull_ramp: float = param(0.05, unit="m/s", ge=0, doc=(
+        "The projection is phased in as the pull grows from pull_ramp to 2 pull_ramp. At its "
+        "slot a vehicle's pull has no meaningful direction (position noise flips it), and a "
+        "projection against it would make the command jump by the whole push; 0 disables it."))
+    feedforward: bool = param(True, doc=(
+        "Feed each slot's velocity forward into the attraction (the formation law passes "
+        "it as slot_velocity), so a vehicle on a moving slot is not pulled behind it."))
 
     def __post_init__(self) -> None:
-        problems = []
-        if not -1.0 < self.mu < self.d2 <= 1.0:
-            problems.append(f"need -1 < mu < d2 <= 1 (got mu={self.mu}, d2={self.d2})")
-        for name in ("k_a", "k_r", "k_v", "hard_radius", "hard_ramp", "tie_break", "pull_ramp"):
-            if getattr(self, name) < 0.0:
-                problems.append(f"{name} must be >= 0 (got {getattr(self, name)})")
-        for name in ("d_safe", "v_m"):
-            if getattr(self, name) <= 0.0:
-                problems.append(f"{name} must be > 0 (got {getattr(self, name)})")
-        if problems:
-            raise ValueError("; ".join(problems))
+        check(self, "" if self.d2 > self.mu else
+              f"d2 must be above mu (got d2={self.d2}, mu={self.mu})")
 
 
 def cubic_coefficients(d1: float, d2: float) -> tuple[float, float, float, float]:

@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from commander.avoidance import sat
+from commander.params import check, param
 
 _TINY = 1e-12
 
@@ -34,50 +35,39 @@ Geofence = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 @dataclass(frozen=True)
 class ControllerParams:
-    """Blend, smoothing and safety limits of the total controller."""
+    """Blend, smoothing and safety limits of the total controller; the mission's
+    ``controller`` section is built from these fields (``min_separation`` and ``geofence``
+    from its ``safety`` section)."""
 
-    alpha: float = 0.7
-    """Weight of the formation (game) velocity against the avoidance velocity [0, 1]."""
-    smoothing: float = 0.5
-    """a_s of seed eq. 4 (0, 1]: 1 = no smoothing, small = heavy low-pass."""
-    v_max: float = 1.0
-    """Speed limit of the blended command [m/s]."""
-    dt: float = 0.05
-    """Control period [s]."""
-    min_separation: float = 0.5
-    """Centre-to-centre distance [m] the safety filter keeps between vehicles (contact of two
-    0.15 m vehicles is at 0.3 m)."""
-    geofence: Geofence | None = None
-    """Box (lo, hi) [m, NED] the vehicles must stay in; None = no fence."""
-    horizon: float | None = 0.3
-    """Prediction horizon [s] of the geofence and the separation filter; None = ``dt``. The
-    vehicles follow a command with a lag (PX4's velocity loop, ~0.25 s), so the default is
-    one tick + that lag: with ``dt`` alone two vehicles flown head-on at 0.5 m/s touch."""
-    filter_iterations: int = 5
-    """Passes of the separation filter (it stops early once no pair needs a fix); fixing one
-    pair can make another one close."""
+    alpha: float = param(0.7, ge=0, le=1, doc=(
+        "Weight of the formation (game) velocity against the avoidance velocity: "
+        "u = alpha v_formation + (1 - alpha) v_obs."))
+    smoothing: float = param(0.5, gt=0, le=1, doc=(
+        "a_s of seed eq. 4, v_cmd = a_s u + (1 - a_s) v_cmd_prev: 1 = no smoothing, "
+        "small = heavy low-pass."))
+    v_max: float = param(1.0, unit="m/s", gt=0, doc=(
+        "Speed limit of the blended command (and of the game's strategies)."))
+    dt: float = param(0.05, unit="s", gt=0, doc="Control period.")
+    min_separation: float = param(0.5, unit="m", ge=0, doc=(
+        "Centre-to-centre distance the safety filter keeps between vehicles (contact of two "
+        "0.15 m vehicles is at 0.3 m); 0 switches the filter off."))
+    geofence: Geofence | None = param(None, unit="m, NED", doc=(  # noqa: RUF009 (a field)
+        "Box (lo, hi) the vehicles must stay in; None = no fence."))
+    horizon: float | None = param(0.3, unit="s", gt=0, doc=(
+        "Prediction horizon of the geofence and the separation filter; None = dt. The "
+        "vehicles follow a command with a lag (PX4's velocity loop, ~0.25 s), so the default "
+        "is one tick + that lag: with dt alone two vehicles flown head-on at 0.5 m/s touch."))
+    filter_iterations: int = param(5, ge=1, doc=(
+        "Passes of the separation filter (it stops early once no pair needs a fix); fixing "
+        "one pair can make another one close."))
 
     def __post_init__(self) -> None:
-        problems = []
-        if not 0.0 <= self.alpha <= 1.0:
-            problems.append(f"alpha must be in [0, 1] (got {self.alpha})")
-        if not 0.0 < self.smoothing <= 1.0:
-            problems.append(f"smoothing must be in (0, 1] (got {self.smoothing})")
-        for name in ("v_max", "dt"):
-            if getattr(self, name) <= 0.0:
-                problems.append(f"{name} must be > 0 (got {getattr(self, name)})")
-        if self.min_separation < 0.0:
-            problems.append(f"min_separation must be >= 0 (got {self.min_separation})")
-        if self.horizon is not None and self.horizon <= 0.0:
-            problems.append(f"horizon must be > 0 (got {self.horizon})")
-        if self.filter_iterations < 1:
-            problems.append(f"filter_iterations must be >= 1 (got {self.filter_iterations})")
+        fence = ""
         if self.geofence is not None:
             lo, hi = np.asarray(self.geofence[0], float), np.asarray(self.geofence[1], float)
             if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
-                problems.append(f"geofence must be (lo, hi) with lo < hi (got {self.geofence})")
-        if problems:
-            raise ValueError("; ".join(problems))
+                fence = f"geofence must be (lo, hi) with lo < hi (got {self.geofence})"
+        check(self, fence)
 
     @property
     def lookahead(self) -> float:

@@ -32,10 +32,12 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
 from .link.protocol import mode_name
+from .params import check, param
 
 PX4_MAIN_OFFBOARD = 6
 """PX4 main mode of OFFBOARD (bits 16..23 of custom_mode)."""
@@ -80,17 +82,26 @@ class FleetState:
 
 @dataclass(frozen=True)
 class SafetySettings:
-    """The mission's ``safety`` block, as the rules need it."""
+    """The rules' settings; the mission's ``safety`` section is built from these fields."""
 
-    stale_timeout: float = 1.0
-    link_loss: str = "hold"
-    """Action for a vehicle whose link returns: ``hold`` or ``land``."""
-    mode_change: str = "release"
-    """``release``: a vehicle that left OFFBOARD is left alone; ``land``: it is sent LAND."""
-    geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
-    low_battery_threshold: float = 0.2
-    low_battery_action: str = "land"
-    min_vehicles: int = 1
+    stale_timeout: float = param(1.0, unit="s", gt=0, doc=(
+        "Telemetry older than this marks a vehicle stale (LOST)."))
+    link_loss: Literal["hold", "land"] = param("hold", doc=(
+        "Action for a vehicle whose link returns: hold or land."))
+    mode_change: Literal["release", "land"] = param("release", doc=(
+        "A vehicle that leaves OFFBOARD mid-mission (a pilot took over, PX4's own "
+        "failsafe): release leaves it to whoever has it now, land sends it LAND."))
+    geofence: tuple[tuple[float, float, float], tuple[float, float, float]] | None = param(
+        None, unit="m, NED", doc="Box (lo, hi) a vehicle must stay in; None = no fence.")
+    low_battery_threshold: float = param(0.2, ge=0, le=1, doc=(
+        "Remaining charge fraction that triggers the low-battery action."))
+    low_battery_action: Literal["land", "rtl", "hold"] = param("land", doc=(
+        "What a vehicle at or below the threshold is sent."))
+    min_vehicles: int = param(1, ge=1, doc=(
+        "Abort the mission (land all) below this many vehicles in the formation."))
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 @dataclass(frozen=True)
@@ -192,17 +203,20 @@ def still_flying(status: np.ndarray) -> np.ndarray:
 class DroppedObstacleParams:
     """How a vehicle outside the formation is kept as an obstacle."""
 
-    extrapolate: float = 1.3
-    """Longest time its last velocity is extrapolated [s]: PX4 keeps flying the last
-    setpoint until COM_OF_LOSS_T (1 s) has passed without a new one, then brakes into a
-    hold (about 0.3 s at these speeds)."""
-    growth: float = 0.25
-    """Uncertainty growth with the age of its data [m/s] (drift in hold, wind)."""
-    base: float = 0.05
-    """Uncertainty of fresh data [m] (positioning noise)."""
-    max_radius: float = 0.3
-    """Bound of the uncertainty [m]: a hovering vehicle does not wander off without end
-    (PX4 holds a hover within a few decimetres)."""
+    extrapolate: float = param(1.3, unit="s", ge=0, doc=(
+        "Longest time its last velocity is extrapolated: PX4 keeps flying the last setpoint "
+        "until COM_OF_LOSS_T (1 s) has passed without a new one, then brakes into a hold "
+        "(about 0.3 s at these speeds)."))
+    growth: float = param(0.25, unit="m/s", ge=0, doc=(
+        "Uncertainty growth with the age of its data (drift in hold, wind)."))
+    base: float = param(0.05, unit="m", ge=0, doc=(
+        "Uncertainty of fresh data (positioning noise)."))
+    max_radius: float = param(0.3, unit="m", ge=0, doc=(
+        "Bound of the uncertainty: a hovering vehicle does not wander off without end (PX4 "
+        "holds a hover within a few decimetres)."))
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 def dropped_obstacles(position: np.ndarray, velocity: np.ndarray, age: np.ndarray,

@@ -58,6 +58,7 @@ from scipy.spatial import cKDTree
 from commander import kernels
 from commander.kernels import GameTables
 from commander.obstacles import Obstacle, ObstacleSet, ShapeTable, as_obstacle_set
+from commander.params import check, param
 
 try:
     import numba
@@ -73,42 +74,35 @@ Read at call time, so it can be switched per test."""
 
 @dataclass(frozen=True)
 class GameParams:
-    """Weights and distances of the per-tick game (DESIGN §5.2)."""
+    """Weights and distances of the per-tick game (DESIGN §5.2); the mission's ``game``
+    section is built from these fields."""
 
-    eta1: float = 1.0
-    """Action-change (smoothness) weight [s^2/m^2 per vehicle, scaled by 1/N]."""
-    eta2: float = 32.0
-    """Slot-tracking weight [1/m^2, scaled by 1/N]; with eta1 = 1 and dt = 0.05 s the best
-    response closes the slot error with a gain of 1.48 /s."""
-    eta3: float = 2.0
-    """Inter-vehicle separation weight [1/m^2] (not scaled by N: each pair matters alone)."""
-    eta4: float = 50.0
-    """Obstacle clearance weight [1/m^2]; well above eta3 because a surface does not move
-    aside, and strong enough that the slot term (summed over the swarm) cannot press a
-    vehicle whose slot lies inside an obstacle into it (measured on the paper mission:
-    eta4 = 5 lets the centre column touch the first pillar)."""
-    d_sep: float = 0.6
-    """Separation distance [m]: phi(d) = max(0, d_sep - d)^2. Two vehicle radii (0.15 m) plus
-    0.3 m margin; neighbours 1 m apart in the paper's formation do not feel each other."""
-    d_obs: float = 0.6
-    """Obstacle clearance margin [m]: phi_o(d) = max(0, d_obs - d)^2, d = signed distance
-    from the vehicle centre to the surface."""
-    v_max: float = 1.0
-    """Speed bound [m/s]: strategies live in the ball |v_i| <= v_max."""
-    spread: float = 0.0
-    """lambda of the optional spread term: fitness = Phi + lambda * Var_i(J_i)."""
+    eta1: float = param(1.0, unit="s^2/m^2", ge=0, doc=(
+        "Action-change (smoothness) weight, per vehicle and scaled by 1/N."))
+    eta2: float = param(32.0, unit="1/m^2", ge=0, doc=(
+        "Slot-tracking weight, scaled by 1/N; with eta1 = 1 and dt = 0.05 s the best "
+        "response closes the slot error with a gain of 1.48 /s."))
+    eta3: float = param(2.0, unit="1/m^2", ge=0, doc=(
+        "Inter-vehicle separation weight (not scaled by N: each pair matters alone)."))
+    eta4: float = param(50.0, unit="1/m^2", ge=0, doc=(
+        "Obstacle clearance weight; well above eta3 because a surface does not move aside, "
+        "and strong enough that the slot term (summed over the swarm) cannot press a "
+        "vehicle whose slot lies inside an obstacle into it (measured on the paper mission: "
+        "eta4 = 5 lets the centre column touch the first pillar)."))
+    d_sep: float = param(0.6, unit="m", gt=0, doc=(
+        "Separation distance: phi(d) = max(0, d_sep - d)^2. Two vehicle radii (0.15 m) plus "
+        "0.3 m margin; neighbours 1 m apart in the paper's formation do not feel each other."))
+    d_obs: float = param(0.6, unit="m", gt=0, doc=(
+        "Obstacle clearance margin: phi_o(d) = max(0, d_obs - d)^2, d = signed distance from "
+        "the vehicle centre to the surface."))
+    v_max: float = param(1.0, unit="m/s", gt=0, doc=(
+        "Speed bound: strategies live in the ball |v_i| <= v_max."))
+    spread: float = param(0.0, ge=0, doc=(
+        "lambda of the optional spread term: fitness = Phi + lambda * Var_i(J_i)."))
 
     def __post_init__(self) -> None:
-        problems = []
-        for name in ("eta1", "eta2", "eta3", "eta4", "d_sep", "d_obs", "spread"):
-            if not getattr(self, name) >= 0.0:
-                problems.append(f"{name} must be >= 0 (got {getattr(self, name)})")
-        if not self.v_max > 0.0:
-            problems.append(f"v_max must be > 0 (got {self.v_max})")
-        if not self.eta1 + self.eta2 > 0.0:
-            problems.append("eta1 + eta2 must be > 0 (the own cost must be a proper quadratic)")
-        if problems:
-            raise ValueError("; ".join(problems))
+        check(self, "" if self.eta1 + self.eta2 > 0.0 else
+              "eta1 + eta2 must be > 0 (the own cost must be a proper quadratic)")
 
 
 def project_ball(v: np.ndarray, v_max: float) -> np.ndarray:

@@ -20,55 +20,56 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from commander.params import check, param
+
 GRAVITY = 9.80665  # [m/s^2]
 
 
 @dataclass(frozen=True)
 class PhysicsParams:
-    """Vehicle and environment parameters (PX4 names in brackets where one exists)."""
+    """Vehicle and environment parameters (PX4 names in brackets where one exists); the
+    mission's ``simulation`` section sets the environment and the noise."""
 
-    vel_tau: float = 0.25
-    """Time constant of velocity tracking [s] (the closed velocity loop of PX4)."""
-    xy_vel_max: float = 12.0
-    """Horizontal speed limit [m/s] (``MPC_XY_VEL_MAX``)."""
-    z_vel_max_up: float = 3.0
-    """Climb speed limit [m/s] (``MPC_Z_VEL_MAX_UP``)."""
-    z_vel_max_dn: float = 1.5
-    """Descent speed limit [m/s] (``MPC_Z_VEL_MAX_DN``)."""
-    acc_hor_max: float = 5.0
-    """Horizontal acceleration limit [m/s^2] (``MPC_ACC_HOR_MAX``)."""
-    acc_up_max: float = 4.0
-    """Upward acceleration limit [m/s^2] (``MPC_ACC_UP_MAX``)."""
-    acc_down_max: float = 3.0
-    """Downward acceleration limit [m/s^2] (``MPC_ACC_DOWN_MAX``)."""
-    xy_p: float = 0.95
-    """Horizontal position gain [1/s] (``MPC_XY_P``)."""
-    z_p: float = 1.0
-    """Vertical position gain [1/s] (``MPC_Z_P``)."""
-    yaw_p: float = 2.8
-    """Yaw gain [1/s] (``MC_YAW_P``)."""
-    yaw_rate_max: float = np.deg2rad(200.0)
-    """Yaw rate limit [rad/s] (``MC_YAWRATE_MAX``)."""
-    drag: float = 0.35
-    """Linear air drag [1/s]: wind enters as ``drag * (wind - velocity)``."""
-    wind_mean: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Steady wind [m/s, NED]."""
-    gust_sigma: float = 0.0
-    """Standard deviation of each gust component [m/s]."""
-    gust_tau: float = 2.0
-    """Correlation time of gusts [s] (Ornstein-Uhlenbeck process)."""
-    downwash_radius: float = 0.0
-    """Radius of the downwash cylinder below every flying vehicle [m]; 0 disables it."""
-    downwash_depth: float = 1.5
-    """Depth of the downwash cylinder [m]."""
-    downwash_accel: float = 3.0
-    """Downward push at the top of the cylinder [m/s^2]; fades linearly with depth."""
-    pos_noise: float = 0.05
-    """Standard deviation of reported position [m] (indoor positioning, paper App. A.2)."""
-    vel_noise: float = 0.05
-    """Standard deviation of reported velocity [m/s]."""
-    max_substep: float = 0.02
-    """Longest internal integration step [s]; longer steps are subdivided."""
+    vel_tau: float = param(0.25, unit="s", gt=0, doc=(
+        "Time constant of velocity tracking (the closed velocity loop of PX4)."))
+    xy_vel_max: float = param(12.0, unit="m/s", gt=0, doc=(
+        "Horizontal speed limit (MPC_XY_VEL_MAX)."))
+    z_vel_max_up: float = param(3.0, unit="m/s", gt=0, doc="Climb speed limit (MPC_Z_VEL_MAX_UP).")
+    z_vel_max_dn: float = param(1.5, unit="m/s", gt=0, doc=(
+        "Descent speed limit (MPC_Z_VEL_MAX_DN)."))
+    acc_hor_max: float = param(5.0, unit="m/s^2", gt=0, doc=(
+        "Horizontal acceleration limit (MPC_ACC_HOR_MAX)."))
+    acc_up_max: float = param(4.0, unit="m/s^2", gt=0, doc=(
+        "Upward acceleration limit (MPC_ACC_UP_MAX)."))
+    acc_down_max: float = param(3.0, unit="m/s^2", gt=0, doc=(
+        "Downward acceleration limit (MPC_ACC_DOWN_MAX)."))
+    xy_p: float = param(0.95, unit="1/s", gt=0, doc="Horizontal position gain (MPC_XY_P).")
+    z_p: float = param(1.0, unit="1/s", gt=0, doc="Vertical position gain (MPC_Z_P).")
+    yaw_p: float = param(2.8, unit="1/s", gt=0, doc="Yaw gain (MC_YAW_P).")
+    yaw_rate_max: float = param(np.deg2rad(200.0), unit="rad/s", gt=0, doc=(
+        "Yaw rate limit (MC_YAWRATE_MAX, 200 deg/s)."))
+    drag: float = param(0.35, unit="1/s", ge=0, doc=(
+        "Linear air drag: wind enters as drag * (wind - velocity)."))
+    wind_mean: tuple[float, float, float] = param((0.0, 0.0, 0.0), unit="m/s, NED", doc=(
+        "Steady wind."))
+    gust_sigma: float = param(0.0, unit="m/s", ge=0, doc=(
+        "Standard deviation of each gust component."))
+    gust_tau: float = param(2.0, unit="s", gt=0, doc=(
+        "Correlation time of gusts (Ornstein-Uhlenbeck process)."))
+    downwash_radius: float = param(0.0, unit="m", ge=0, doc=(
+        "Radius of the downwash cylinder below every flying vehicle; 0 disables it."))
+    downwash_depth: float = param(1.5, unit="m", gt=0, doc="Depth of the downwash cylinder.")
+    downwash_accel: float = param(3.0, unit="m/s^2", ge=0, doc=(
+        "Downward push at the top of the cylinder; fades linearly with depth."))
+    pos_noise: float = param(0.05, unit="m", ge=0, doc=(
+        "Standard deviation of reported position (indoor positioning, paper App. A.2)."))
+    vel_noise: float = param(0.05, unit="m/s", ge=0, doc=(
+        "Standard deviation of reported velocity."))
+    max_substep: float = param(0.02, unit="s", gt=0, doc=(
+        "Longest internal integration step; longer steps are subdivided."))
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 @dataclass(frozen=True)
