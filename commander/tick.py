@@ -63,15 +63,18 @@ class FormationControl:
         self.obstacles = mission.obstacle_set()
         self.leader = mission.leader_path()
         self.structure = VirtualStructure(self.leader, mission.formation_schedule(), self.n)
+        spec = REGISTRY[method]  # what the solver needs around it, from its registry entry
         options = mission.solver_options(method)
-        if method == "apf":
-            options = {**options, "avoidance": self.avoidance}
+        if not spec.searches:  # a field evaluated once has no search mode
             options.pop("mode", None)
         self.options = {k: v for k, v in options.items() if v is not None}
-        self.uses_game = REGISTRY[method].uses_game
+        self.uses_game = spec.uses_game
+        self.needs_avoidance = spec.needs_avoidance
         self.radius = mission.vehicles.radius
-        if not self.uses_game:
-            # The improved-APF baseline treats the other vehicles as spheres of this radius.
+        if self.needs_avoidance:
+            # The improved-APF baseline flies the avoidance field itself, treating the other
+            # vehicles as spheres of this radius.
+            self.options["avoidance"] = self.avoidance
             self.options["vehicle_radius"] = self.radius
         # The Nash gap is measured below, outside the solver's timing, every k-th tick.
         self.options["compute_gap"] = False
@@ -141,7 +144,7 @@ class FormationControl:
             ff = None
             if self.mission.controller.feedforward:
                 ff = (slots_next[idx] - self.structure.slots(t)[idx]) / self.dt  # (n, 3)
-            extra = {} if self.uses_game else {"slot_velocity": ff}
+            extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()
             res = solve(game, self.method, self.rng, warm_start=warm, **self.options, **extra)
             out.solver_ms = (time.perf_counter() - t0) * 1e3

@@ -143,6 +143,80 @@ def test_registry_and_argument_checks(game):
     assert np.isnan(r.nash_gap)
 
 
+@pytest.mark.parametrize("method,mode", CASES)
+def test_stepping_by_hand_equals_solve(game, method, mode):
+    # 11 generations: per vehicle, rounds of 3, 3, 3, 2 (a round boundary inside the
+    # compiled draw blocks), so stepping crosses every case solve() runs in one block.
+    k = 11
+    ref = solve(game, method, np.random.default_rng(9), mode=mode, iterations=k)
+    s = make_solver(game, method, np.random.default_rng(9), mode=mode, iterations=k)
+    seen = [s.step() for _ in range(k)]
+    assert s.done and [r.nit for r in seen] == list(range(1, k + 1))
+    with pytest.raises(StopIteration):
+        s.step()
+    got = s.result()
+    np.testing.assert_array_equal(got.x, ref.x)
+    np.testing.assert_array_equal(got.history, ref.history)
+    np.testing.assert_array_equal(got.round_potential, ref.round_potential)
+    assert (got.fun, got.nfev, got.nit, got.rounds) == (ref.fun, ref.nfev, ref.nit, ref.rounds)
+    assert got.nash_gap == ref.nash_gap
+    # The interim results are the best so far, with the history up to there.
+    np.testing.assert_array_equal(seen[-1].history, ref.history)
+    assert all(r.fun == ref.history[r.nit - 1] for r in seen)
+
+
+def test_a_solver_is_an_iterator_of_generations(game):
+    s = make_solver(game, "ivya-nash", np.random.default_rng(4), iterations=6)
+    interims = list(s)
+    assert [r.nit for r in interims] == [1, 2, 3, 4, 5, 6] and s.done
+    # Stopped halfway, the result counts the unfinished round's current best.
+    half = make_solver(game, "ivya-nash", np.random.default_rng(4), iterations=6, rounds=2)
+    for _ in range(4):
+        half.step()
+    r = half.result()
+    assert r.nit == 4 and r.round_potential.shape == (3,) and not half.done
+    # ... exactly as a run that a callback stops there.
+    cut = solve(game, "ivya-nash", np.random.default_rng(4), iterations=6, rounds=2,
+                callback=lambda interim: interim.nit >= 4)
+    np.testing.assert_array_equal(r.x, cut.x)
+    np.testing.assert_array_equal(r.round_potential, cut.round_potential)
+    assert (r.fun, r.nfev) == (cut.fun, cut.nfev)
+    assert make_solver(game, "apf").done and list(make_solver(game, "apf")) == []
+
+
+def test_no_rng_means_fresh_entropy(game):
+    a = solve(game, "ipso", iterations=3, compute_gap=False)
+    b = solve(game, "ipso", iterations=3, compute_gap=False)
+    assert not np.array_equal(a.x, b.x)
+    c = solve(game, "ipso", np.random.default_rng(0), iterations=3, compute_gap=False)
+    d = solve(game, "ipso", np.random.default_rng(0), iterations=3, compute_gap=False)
+    np.testing.assert_array_equal(c.x, d.x)
+
+
+def test_tick_reads_the_registry_flags_not_the_name(monkeypatch):
+    # A second field method registered under another name is flown like apf.
+    from commander.mission import load_mission
+    from commander.solvers import apf
+    from commander.solvers.base import SolverSpec
+    from commander.tick import FormationControl
+
+    spec = REGISTRY["apf"]
+    assert spec.needs_avoidance and not spec.searches and not spec.uses_game
+    assert all(REGISTRY[m].searches and not REGISTRY[m].needs_avoidance for m in GAME_SOLVERS)
+    m = load_mission("tests/missions/quick_3.yaml")
+    monkeypatch.setitem(REGISTRY, "field2", SolverSpec("field2", apf.Apf, False, ("field",),
+                                                       "field", "", True, False))
+    ctl = FormationControl(m, "field2", np.random.default_rng(0))
+    assert ctl.options["avoidance"] == m.avoidance_params() and "mode" not in ctl.options
+    assert ctl.options["vehicle_radius"] == m.vehicles.radius
+    ref = FormationControl(m, "apf", np.random.default_rng(0))
+    pos = m.initial_positions() + np.array([0.0, 0.0, -1.5])
+    active = np.ones(m.n, dtype=bool)
+    a, b = ctl.step(0.0, pos, active), ref.step(0.0, pos, active)
+    np.testing.assert_array_equal(a.v_cmd, b.v_cmd)
+    np.testing.assert_array_equal(a.v_obs, a.v_formation)  # the field is the avoidance
+
+
 def test_apf_returns_the_movf_velocity(game):
     prm = AvoidanceParams(k_a=0.8)
     r = solve(game, "apf", np.random.default_rng(0), avoidance=prm, vehicle_radius=0.2)

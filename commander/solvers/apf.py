@@ -2,7 +2,9 @@
 
 It does not search the game: the velocity is ``commander.avoidance.movf`` towards the slots
 with every other vehicle a sphere of ``vehicle_radius``; only its fitness and Nash gap are
-read from the game so that it is reported on the same scale as the other solvers.
+read from the game so that it is reported on the same scale as the other solvers. Its
+registry entry says so (``uses_game=False``, ``needs_avoidance=True``, ``searches=False``),
+and the control tick reads those flags, not the name.
 """
 
 from __future__ import annotations
@@ -13,12 +15,14 @@ from commander.solvers.base import Solver, SolverResult, register
 
 
 @register("apf", uses_game=False, modes=("field",), default_mode="field",
+          needs_avoidance=True, searches=False,
           description="improved APF: MOVF towards the slots, vehicles as obstacles")
 class Apf(Solver):
     """Options: ``avoidance`` (AvoidanceParams; default AvoidanceParams()),
     ``vehicle_radius`` (0.15 m), ``slot_velocity`` ((N, 3) feed-forward of the slots'
     motion, as the game methods' avoider gets it; None = none). Population, iterations,
-    rng, warm start and mode are accepted for a uniform call and ignored."""
+    rng, warm start and mode are accepted for a uniform call and ignored: the field has no
+    generations, so it is ``done`` from the start and ``result()`` evaluates it."""
 
     def __init__(self, game, rng=None, *, population=20, iterations=100, warm_start=None,
                  mode=None, callback=None, compute_gap=True, rounds=None,
@@ -30,7 +34,14 @@ class Apf(Solver):
         self.vehicle_radius = float(vehicle_radius)
         self.slot_velocity = slot_velocity
 
-    def solve(self) -> SolverResult:
+    def _start(self) -> None:
+        pass
+
+    @property
+    def done(self) -> bool:
+        return True
+
+    def result(self, message: str = "") -> SolverResult:
         from commander.avoidance import AvoidanceParams, movf
 
         params = self.avoidance if self.avoidance is not None else AvoidanceParams()
@@ -40,4 +51,4 @@ class Apf(Solver):
                            slot_velocity=self.slot_velocity))
         self.nfev = 1
         fun = float(g.fitness(x[None])[0])
-        return self._result(x, fun, np.zeros(0))
+        return self._result(x, fun, np.zeros(0), message=message)

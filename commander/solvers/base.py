@@ -1,9 +1,16 @@
 """What every solver shares: the result, the registry, and the population machinery.
 
-A solver is an object where one ``step()`` is one generation (the shape of
-``scipy.optimize.differential_evolution``); ``solve()`` runs the budget, calling a
-callback after every generation that can stop the run. Every solver takes an explicit
-``numpy.random.Generator`` so a tick is repeatable bit for bit.
+A solver is an object where one ``step()`` is one generation (the shape of scipy's
+``DifferentialEvolutionSolver``): ``step()`` (or ``next(solver)``, or iterating over it)
+runs one generation and returns the current best as an interim :class:`SolverResult`;
+``result()`` is the outcome so far; ``solve()`` runs the rest of the budget, calling a
+callback after every generation that can stop the run. Stepping by hand and ``solve()``
+give the same bits: a compiled solver runs a whole block of generations per call only
+where nobody watches in between, and a block ends wherever the caller stops.
+
+Every solver takes a ``numpy.random.Generator``; ``rng=None`` means fresh entropy
+(``numpy.random.default_rng()``), as in numpy and scipy, so a caller who needs a
+repeatable tick passes its own generator (the simulator and the bench pass seeded ones).
 
 Two search modes over the same game:
 
@@ -65,15 +72,23 @@ class SolverResult:
 
 @dataclass(frozen=True)
 class SolverSpec:
-    """A registry entry."""
+    """A registry entry: how to build the solver and what the control tick must do
+    around it (its capabilities, so that no caller tests a method's name)."""
 
     name: str
     factory: Callable[..., Solver]
     uses_game: bool = True
-    """False for solvers that do not minimise the game's fitness (apf)."""
+    """False for solvers that do not minimise the game's fitness (apf): the velocity they
+    return is already the avoidance field, so the tick does not add its own avoider."""
     modes: tuple[str, ...] = MODES
     default_mode: str = "joint"
     description: str = ""
+    needs_avoidance: bool = False
+    """The solver takes the mission's avoidance parameters (``avoidance=``) and the
+    vehicle radius (``vehicle_radius=``), and the slots' motion (``slot_velocity=``)."""
+    searches: bool = True
+    """It takes a search budget and mode (population, iterations, mode); False for a
+    field evaluated once, which takes none of them."""
 
 
 REGISTRY: dict[str, SolverSpec] = {}
@@ -81,21 +96,27 @@ REGISTRY: dict[str, SolverSpec] = {}
 
 
 def register(name: str, *, uses_game: bool = True, modes: tuple[str, ...] = MODES,
-             default_mode: str = "joint", description: str = ""):
+             default_mode: str = "joint", description: str = "",
+             needs_avoidance: bool = False, searches: bool = True):
     """Class decorator: add a solver to :data:`REGISTRY` under ``name``."""
 
     def deco(cls):
         cls.name = name
         cls.modes = modes
         cls.default_mode = default_mode
-        REGISTRY[name] = SolverSpec(name, cls, uses_game, modes, default_mode, description)
+        REGISTRY[name] = SolverSpec(name, cls, uses_game, modes, default_mode, description,
+                                    needs_avoidance, searches)
         return cls
 
     return deco
 
 
 class Solver:
-    """Base of every solver: validation, rng, warm start, result."""
+    """Base of every solver: validation, rng, warm start, result, the step protocol.
+
+    Subclasses implement ``_start()`` (prepare; idempotent), ``done``, ``_advance(stop)``
+    (run generations up to ``stop``) and ``result()``.
+    """
 
     name = ""
     modes: tuple[str, ...] = MODES
@@ -107,7 +128,7 @@ class Solver:
                  callback: Callable[[SolverResult], bool | None] | None = None,
                  compute_gap: bool = True):
         if rng is None:
-            rng = np.random.default_rng(0)
+            rng = np.random.default_rng()
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
         if int(population) < 2:
@@ -139,8 +160,53 @@ class Solver:
                             history=history, nash_gap=gap, method=self.name, mode=self.mode,
                             warm_started=self.warm is not None, **extra)
 
-    def solve(self) -> SolverResult:  # pragma: no cover - every solver overrides
+    # -- the step protocol ------------------------------------------------------------
+    def _start(self) -> None:  # pragma: no cover - every solver overrides
         raise NotImplementedError
+
+    @property
+    def done(self) -> bool:  # pragma: no cover
+        """True once the budget is spent."""
+        raise NotImplementedError
+
+    def _advance(self, stop: int) -> None:  # pragma: no cover
+        raise NotImplementedError
+
+    def _interim(self) -> SolverResult:  # pragma: no cover
+        raise NotImplementedError
+
+    def result(self, message: str = "") -> SolverResult:  # pragma: no cover
+        """The outcome of the generations run so far."""
+        raise NotImplementedError
+
+    def step(self) -> SolverResult:
+        """Run one generation; -> the current best (``nash_gap`` NaN, ``fun`` its fitness).
+
+        Raises ``StopIteration`` once the budget is spent (so a solver is an iterator)."""
+        self._start()
+        if self.done:
+            raise StopIteration(f"{self.name}: the budget of {self.iterations} generations "
+                                "is spent")
+        self._advance(self.nit + 1)
+        return self._interim()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> SolverResult:
+        return self.step()
+
+    def solve(self) -> SolverResult:
+        """Run the rest of the budget (or until the callback returns True); the result."""
+        self._start()
+        stop = False
+        while not self.done:
+            if self.callback is None:
+                self._advance(self.iterations)
+            elif self.callback(self.step()):
+                stop = True
+                break
+        return self.result(message="stopped by callback" if stop else "")
 
 
 class PopulationSolver(Solver):
@@ -176,8 +242,14 @@ class PopulationSolver(Solver):
             self.context = None
         self._draw_end = 0
         self._draw_start = 0
-        self._round_end = self.iterations
         self._draw_cache: dict[str, np.ndarray] = {}
+        self._started = False
+        self._round = 0  # the round being run (== rounds once the budget is spent)
+        self._round_end = 0  # generation at which it ends
+        self._rescore_due = False  # the context moved since the population was scored
+        self._profiles: list[np.ndarray] = []  # per vehicle: the context of every round
+        self._potentials: list[float] = []  # and its Phi
+        self.history = np.empty(self.iterations)  # best fitness after each generation
         self._options(**options)
 
     def _options(self, **options) -> None:
@@ -267,11 +339,13 @@ class PopulationSolver(Solver):
         """Per-generation draws: name -> (kind "u" | "n" | "w", shape)."""
         return {}
 
-    def _block(self, t: int, history: np.ndarray) -> int | None:
-        """Run generations t .. (end of the current draw block) in one go; -> the new t.
+    def _block(self, t: int, stop: int, history: np.ndarray) -> int | None:
+        """Run generations t .. min(stop, end of the current draw block) - 1 in one go,
+        writing their best fitness into ``history``; -> the new t.
 
-        Used only without a callback. The default (None) means "not supported": the driver
-        then calls ``_step`` per generation.
+        It must give the same bits whatever ``stop`` (one generation or the whole block).
+        The default (None) means "not supported": the driver then calls ``_step`` per
+        generation.
         """
         return None
 
@@ -294,60 +368,83 @@ class PopulationSolver(Solver):
         base, extra = divmod(self.iterations, self.rounds)
         return [base + (1 if r < extra else 0) for r in range(self.rounds)]
 
-    def solve(self) -> SolverResult:
-        """Run the whole budget (or until the callback returns True)."""
+    def _start(self) -> None:
+        """Build and score the first population (once)."""
+        if self._started:
+            return
+        self._started = True
         self._init()
-        history = np.empty(self.iterations)
-        profiles: list[np.ndarray] = []
-        potentials: list[float] = []
+        self._gens = self._schedule()
+        self._round_end = self._gens[0]
         if self.per_vehicle:
-            profiles.append(self.context)
-            potentials.append(float(self.game.fitness(self.context[None])[0]))
+            self._profiles.append(self.context)
+            self._potentials.append(float(self.game.fitness(self.context[None])[0]))
             self.nfev += 1
-        stop = False
-        t = 0
-        for r, gens in enumerate(self._schedule()):
-            if r > 0:
-                self._rescore()
-            self._round_end = t + gens
-            if self.callback is None:
-                while t < self._round_end:
-                    nt = self._block(t, history)
-                    if nt is None:  # no compiled block: one generation at a time
-                        self._step(t)
-                        _, fbest = self._best()
-                        history[t] = fbest.sum()
-                        nt = t + 1
-                    t = nt
-                    self.nit = t
-            for _ in range(self._round_end - t):
-                self._step(t)
-                t += 1
-                self.nit = t
-                _, fbest = self._best()
-                history[t - 1] = fbest.sum()
-                x, _ = self._best()
-                interim = SolverResult(x=x, fun=float(history[t - 1]), nit=t,
-                                       nfev=self.nfev, history=history[:t].copy(),
-                                       nash_gap=float("nan"), method=self.name,
-                                       mode=self.mode, warm_started=self.warm is not None)
-                if self.callback(interim):
-                    stop = True
-                    break
+        self._close_rounds()
+
+    @property
+    def done(self) -> bool:
+        return self._started and self._round >= self.rounds
+
+    def _close_rounds(self) -> None:
+        """End the round if its generations are run: per vehicle, the best becomes the
+        context of the next round (whose first generation re-scores the population)."""
+        while self._round < self.rounds and self.nit == self._round_end:
             if self.per_vehicle:
                 x, _ = self._best()
                 self.context = x.copy()
-                profiles.append(self.context)
-                potentials.append(float(self.game.fitness(self.context[None])[0]))
+                self._profiles.append(self.context)
+                self._potentials.append(float(self.game.fitness(self.context[None])[0]))
                 self.nfev += 1
-            if stop:
-                break
-        history = history[: self.nit]
-        if self.per_vehicle:
-            k = int(np.argmin(potentials))
-            return self._result(profiles[k], potentials[k], history, rounds=self.rounds,
-                                round_potential=np.array(potentials),
-                                message="stopped by callback" if stop else "")
-        x, f = self._best()
-        return self._result(x.copy(), f[0], history,
-                            message="stopped by callback" if stop else "")
+            self._round += 1
+            if self._round < self.rounds:
+                self._round_end += self._gens[self._round]
+                self._rescore_due = True
+
+    def _advance(self, stop: int) -> None:
+        """Run generations up to ``stop`` or the end of the round, whichever comes first."""
+        stop = min(stop, self._round_end)
+        if self._rescore_due and self.nit < stop:
+            self._rescore()
+            self._rescore_due = False
+        t = self.nit
+        while t < stop:
+            nt = self._block(t, stop, self.history)
+            if nt is None:  # no compiled block: one generation at a time
+                self._step(t)
+                _, fbest = self._best()
+                self.history[t] = fbest.sum()
+                nt = t + 1
+            t = nt
+            self.nit = t
+        self._close_rounds()
+
+    def _interim(self) -> SolverResult:
+        x, _ = self._best()
+        t = self.nit
+        return SolverResult(x=x.copy(), fun=float(self.history[t - 1]), nit=t,
+                            nfev=self.nfev, history=self.history[:t].copy(),
+                            nash_gap=float("nan"), method=self.name, mode=self.mode,
+                            warm_started=self.warm is not None)
+
+    def result(self, message: str = "") -> SolverResult:
+        """The outcome so far: joint mode, the best individual; per vehicle, the round
+        profile with the lowest Phi (a round cut short counts with its current best)."""
+        self._start()
+        history = self.history[: self.nit]
+        if not self.per_vehicle:
+            x, f = self._best()
+            return self._result(x.copy(), f[0], history, message=message)
+        profiles, potentials = list(self._profiles), list(self._potentials)
+        nfev = self.nfev
+        if not self.done and self.nit > self._round_end - self._gens[self._round]:
+            # stopped within a round: its current best counts as the round's profile
+            x, _ = self._best()
+            profiles.append(x.copy())
+            potentials.append(float(self.game.fitness(x[None])[0]))
+            nfev += 1
+        k = int(np.argmin(potentials))
+        res = self._result(profiles[k], potentials[k], history, rounds=self.rounds,
+                           round_potential=np.array(potentials), message=message)
+        res.nfev = nfev
+        return res

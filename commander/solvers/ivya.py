@@ -37,8 +37,9 @@ grid). Per-vehicle mode runs each round's generations as one compiled loop
 (``kernels.ivya_c_range``, vehicle by vehicle, each population in cache); the numpy
 ``_generation`` computes the same operations from the same words and is the reference the
 tests compare it with (equal to rounding). Joint mode compiles the same way
-(``kernels.ivya_c_joint``) unless the spread term is on; with a callback every
-generation steps in numpy.
+(``kernels.ivya_c_joint``) unless the spread term is on. The compiled loop runs any
+number of generations from where the last call stopped, so ``step()`` (one generation)
+and ``solve()`` (a block at a time) give the same bits.
 """
 
 from __future__ import annotations
@@ -180,12 +181,13 @@ class IvyaC(PopulationSolver):
                     inverse_normal(word_uniform(w[..., 2:])))
         return word_uniform(r["h"]), word_uniform(r["u"]), inverse_normal(word_uniform(r["z"]))
 
-    def _block(self, t: int, history: np.ndarray) -> int | None:
+    def _block(self, t: int, stop: int, history: np.ndarray) -> int | None:
         if not _game.ACCEL:
             return None
         if not self.per_vehicle:
-            return self._block_joint(t, history)
+            return self._block_joint(t, stop, history)
         block, end = self.draw_block(t)
+        end = min(end, stop)
         hw, w = block["h"][: end - t], block["w"][: end - t]
         tables = self.game.tables
         pbase = tables.pair_base(self.context)
@@ -202,11 +204,12 @@ class IvyaC(PopulationSolver):
         self.nfev += hits + (end - t) * self.m
         return end
 
-    def _block_joint(self, t: int, history: np.ndarray) -> int | None:
+    def _block_joint(self, t: int, stop: int, history: np.ndarray) -> int | None:
         game = self.game
         if game.params.spread > 0.0:  # the spread term needs every J_i: numpy path
             return None
         block, end = self.draw_block(t)
+        end = min(end, stop)
         b = end - t
         hw, wu, wz = block["h"][:b], block["u"][:b].reshape(b, self.m, 2), block["z"][:b]
         kern.ivya_c_joint(self.X, self.F.reshape(self.m), self.C, hw, wu, wz, self.p_chaos,
