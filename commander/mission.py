@@ -10,15 +10,24 @@ Frame: the mission frame is NED (x north, y east, z down) [m], anchored at an op
 geographic ``origin``; the ground is ``z = 0``, altitude is ``-z``. Points can be written
 as NED lists ``[n, e, d]`` or as ``{north, east, alt}`` mappings; leader waypoints may
 also be ``[n, e]`` (flown at ``leader.altitude``). Angles in YAML are degrees.
+
+Parameters: the sections ``game``, ``avoidance`` and ``controller``, and the fields of
+``safety`` and ``simulation`` that set a module's parameters, are generated from that
+module's parameter dataclass (``commander.params``), which holds each default, unit,
+range and reason; ``Mission.game_params()`` and its siblings build the dataclasses back.
+``DERIVED`` states the few values the mission computes. The game weights and avoidance
+gains that used to sit in ``controller`` are still read there until the next release,
+with a :class:`MissionDeprecationWarning` (see ``LEGACY_CONTROLLER_KEYS``).
 """
 
 from __future__ import annotations
 
 import math
 import operator
+import warnings
 from functools import reduce
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import yaml
@@ -35,15 +44,14 @@ from pydantic import (
 )
 
 from commander import formation as fm
+from commander.arrival import ArrivalRule
+from commander.avoidance import AvoidanceParams
+from commander.controller import ControllerParams
+from commander.failsafe import DroppedObstacleParams, SafetySettings
+from commander.game import GameParams
 from commander.obstacles import SHAPES, Box, Cylinder, ObstacleSet, Sphere
-
-if TYPE_CHECKING:  # the parameter classes belong to other modules; imported when converted
-    from commander.arrival import ArrivalRule
-    from commander.avoidance import AvoidanceParams
-    from commander.controller import ControllerParams
-    from commander.failsafe import DroppedObstacleParams, SafetySettings
-    from commander.game import GameParams
-    from sitl.physics import PhysicsParams
+from commander.params import build, fields_of, section, take
+from sitl.physics import PhysicsParams
 
 KNOWN_SOLVERS = ("ivya-nash", "ivya", "ipso", "ga", "aco", "apf")
 """Solver names accepted when the solver registry cannot be imported."""
@@ -376,64 +384,59 @@ class Solver(_Model):
         return v
 
 
-class Controller(_Model):
-    """Gains of the game, the avoidance field and the total controller (DESIGN 5.2-5.5)."""
+# Parameter sections. Each is generated from the parameter dataclass of the module that
+# uses it (commander.params): type, default, range, unit and reason come from there, and
+# only what a mission alone has is declared here. Values the mission computes instead of
+# taking them from a field are the rules of DERIVED.
 
-    rate: Pos = 20.0
-    """Control rate [Hz]."""
-    alpha: Unit = 0.7
-    """Blend u = alpha v_formation + (1 - alpha) v_obs."""
-    smoothing: Annotated[float, Field(gt=0, le=1)] = 0.5
-    """a_s of v_cmd = a_s u + (1 - a_s) v_cmd_prev."""
-    v_max: Pos = 1.0
-    """Speed bound of strategies and commands [m/s]."""
-    k_a: Pos = 1.0
-    """Attraction gain of the avoidance field [1/s]."""
-    k_r: NonNeg = 0.25
-    """Repulsion gain [m^3/s]."""
-    k_v: Pos = 1.0
-    """Field-to-velocity gain."""
-    d_safe: Pos = 1.0
-    """Obstacle influence distance [m]."""
-    mu: Annotated[float, Field(gt=-1, lt=1)] = -0.3
-    """Orthogonal-projection threshold on cos(chi)."""
-    d2: Annotated[float, Field(gt=-1, le=1)] = 0.0
-    """Upper end of the smooth projection step."""
-    v_m: Pos | None = None
-    """Field saturation [m/s] (default: v_max)."""
-    hard_radius: NonNeg = 0.3
-    """Surface distance below which the field never projects [m]."""
-    hard_ramp: NonNeg = 0.1
-    """Width of the blend out of the hard zone [m]."""
-    tie_break: NonNeg = 0.3
-    """Minimum sideways push head-on, as a fraction of the removed push."""
-    feedforward: bool = True
-    """Feed each slot's velocity forward into the avoidance field's attraction."""
-    horizon: Pos | None = 0.3
-    """Prediction horizon of the geofence and separation filter [s] (one tick plus the
-    vehicles' velocity lag); null = one control period."""
-    filter_iterations: PosInt | None = None
-    """Passes of the separation filter (default: the controller's)."""
-    eta1: NonNeg = 1.0
-    """Game weight: action change."""
-    eta2: NonNeg = 32.0
-    """Game weight: distance to own slot."""
-    eta3: NonNeg = 2.0
-    """Game weight: separation from other vehicles."""
-    eta4: NonNeg = 50.0
-    """Game weight: obstacle clearance."""
-    d_sep: Pos = 0.6
-    """Separation distance of the game [m]."""
-    d_obs: Pos = 0.6
-    """Obstacle clearance margin of the game [m]."""
-    spread: NonNeg = 0.0
-    """Weight of Var_i(J_i) in the fitness."""
+DERIVED: dict[str, str] = {
+    "GameParams.v_max": "controller.v_max (one speed bound for strategies and commands)",
+    "AvoidanceParams.v_m": "avoidance.v_m; null (the default) is controller.v_max",
+    "ControllerParams.dt": "1 / controller.rate; rate defaults to 1 / ControllerParams.dt",
+    "ControllerParams.geofence": "safety.geofence as an NED box (lo, hi)",
+    "SafetySettings.geofence": "safety.geofence as an NED box (lo, hi)",
+    "PhysicsParams.max_substep": "(1 + 1e-9) / simulation.physics_rate, a hair above one "
+    "substep so that a segment of exactly k substeps is not split into k + 1 by rounding in "
+    "physics.step's ceil(dt / max_substep); physics_rate defaults to 1 / max_substep",
+}
+"""Parameters of the modules that a mission computes, and the rule for each."""
+
+
+class Game(section("GameFields", fields_of(GameParams, exclude=("v_max",)), base=_Model)):
+    """Weights of the per-tick game (DESIGN 5.2), declared by ``commander.game.GameParams``;
+    its speed bound is ``controller.v_max``."""
 
     @model_validator(mode="after")
-    def _steps(self) -> Controller:
-        if self.d2 <= self.mu:
-            raise ValueError(f"d2 must be above mu (got d2={self.d2}, mu={self.mu})")
+    def _relations(self) -> Game:
+        build(GameParams, self)  # ranges hold here; this checks eta1 + eta2 > 0
         return self
+
+
+class Avoidance(section(
+    "AvoidanceFields",
+    fields_of(AvoidanceParams, v_m=take(AvoidanceParams, "v_m", annotation=float | None,
+                                        default=None)),
+    base=_Model,
+)):
+    """Gains of the avoidance field (DESIGN 5.4), declared by
+    ``commander.avoidance.AvoidanceParams``; ``v_m`` null is ``controller.v_max``."""
+
+    @model_validator(mode="after")
+    def _relations(self) -> Avoidance:
+        build(AvoidanceParams, self, v_m=AvoidanceParams.v_m)  # checks d2 > mu
+        return self
+
+
+class Controller(section(
+    "ControllerFields",
+    fields_of(ControllerParams, exclude=("dt", "min_separation", "geofence")),
+    base=_Model,
+)):
+    """The total controller (DESIGN 5.5), declared by ``commander.controller.ControllerParams``;
+    its separation distance and fence are in ``safety``."""
+
+    rate: Pos = 1.0 / ControllerParams.dt
+    """Control rate [Hz] (ControllerParams.dt = 1 / rate)."""
 
 
 class Geofence(_Model):
@@ -457,50 +460,59 @@ class Geofence(_Model):
         )
 
 
-class LowBattery(_Model):
-    threshold: Unit = 0.2
-    """Remaining charge fraction that triggers the action."""
-    action: Literal["land", "rtl", "hold"] = "land"
+class LowBattery(section(
+    "LowBatteryFields",
+    {"threshold": take(SafetySettings, "low_battery_threshold"),
+     "action": take(SafetySettings, "low_battery_action")},
+    base=_Model,
+)):
+    """What a vehicle with a low battery does."""
 
 
-class Safety(_Model):
+class Safety(section(
+    "SafetyFields",
+    {
+        # A mission always flies with the separation filter (0 would switch it off).
+        "min_separation": take(ControllerParams, "min_separation", gt=0),
+        "link_loss": take(SafetySettings, "link_loss"),
+        "stale_timeout": take(SafetySettings, "stale_timeout"),
+        "min_vehicles": take(SafetySettings, "min_vehicles"),
+        "mode_change": take(SafetySettings, "mode_change"),
+        "dropped_uncertainty_growth": take(DroppedObstacleParams, "growth"),
+        "dropped_uncertainty_max": take(DroppedObstacleParams, "max_radius"),
+    },
+    base=_Model,
+)):
+    """Failsafe rules (``commander.failsafe``) and the separation filter's distance."""
+
     geofence: Geofence | None = None
-    min_separation: Pos = 0.5
-    """Separation the safety filter enforces [m]."""
-    link_loss: Literal["hold", "land"] = "hold"
-    stale_timeout: Pos = 1.0
-    """Telemetry older than this marks a vehicle stale [s]."""
-    min_vehicles: PosInt = 1
-    """Abort the mission (land all) below this many healthy vehicles."""
     low_battery: LowBattery = LowBattery()
-    mode_change: Literal["release", "land"] = "release"
-    """A vehicle that leaves OFFBOARD mid-mission (a pilot took over, PX4's own failsafe):
-    ``release`` leaves it to whoever has it now, ``land`` sends it LAND."""
     land_timeout: Pos = 30.0
     """Time PX4 may take, after the descent, to detect the landing and disarm [s] (PX4 v1.15
     SITL disarmed 12-26 s after LAND from 1.5 m). The wait is height / 0.5 m/s + this."""
     arm_timeout: Pos = 60.0
     """How long preflight waits for PX4's pre-arm checks and arming is retried while PX4
     answers 'temporarily rejected' [s] (PX4 v1.15 SIH SITL: 31-39 s after launch)."""
-    dropped_uncertainty_growth: NonNeg = 0.25
-    """A vehicle outside the formation is an obstacle at its last known position, with an
-    uncertainty radius growing by this much per second of data age [m/s] ..."""
-    dropped_uncertainty_max: NonNeg = 0.3
-    """... up to this bound [m] (PX4 holds a hover within a few decimetres)."""
 
 
-class Downwash(_Model):
-    radius: NonNeg = 0.0
-    """0 disables downwash [m]."""
-    depth: Pos = 1.5
-    accel: NonNeg = 3.0
+class Downwash(section(
+    "DownwashFields",
+    {"radius": take(PhysicsParams, "downwash_radius"),
+     "depth": take(PhysicsParams, "downwash_depth"),
+     "accel": take(PhysicsParams, "downwash_accel")},
+    base=_Model,
+)):
+    """Downwash below every flying vehicle (``sitl.physics``)."""
 
 
-class Wind(_Model):
-    mean: Point3 = [0.0, 0.0, 0.0]
-    """Steady wind [m/s, NED]."""
-    gust_sigma: NonNeg = 0.0
-    gust_tau: Pos = 2.0
+class Wind(section(
+    "WindFields",
+    {"mean": take(PhysicsParams, "wind_mean", annotation=Point3),
+     "gust_sigma": take(PhysicsParams, "gust_sigma"),
+     "gust_tau": take(PhysicsParams, "gust_tau")},
+    base=_Model,
+)):
+    """Steady wind and gusts (``sitl.physics``); ``mean`` may be a {north, east, alt} mapping."""
 
 
 class Dropout(_Model):
@@ -510,11 +522,19 @@ class Dropout(_Model):
     time: NonNeg
 
 
-class Simulation(_Model):
-    pos_noise: NonNeg = 0.05
-    """Position measurement noise sigma [m]."""
-    vel_noise: NonNeg = 0.05
-    """Velocity measurement noise sigma [m/s]."""
+class Simulation(section(
+    "SimulationFields",
+    {"pos_noise": take(PhysicsParams, "pos_noise"),
+     "vel_noise": take(PhysicsParams, "vel_noise"),
+     "arrival_tolerance": take(ArrivalRule, "tolerance"),
+     "arrival_hold": take(ArrivalRule, "hold"),
+     "arrival_share": take(ArrivalRule, "share"),
+     "arrival_tau": take(ArrivalRule, "tau")},
+    base=_Model,
+)):
+    """The in-process simulation and the emulator: noise, link, environment, and the
+    arrival rule that ends a run (``commander.arrival``)."""
+
     delay: NonNeg = 0.02
     """One-way link latency [s], applied to telemetry and to setpoints."""
     packet_loss: Annotated[float, Field(ge=0, lt=1)] = 0.0
@@ -524,20 +544,11 @@ class Simulation(_Model):
     seed: Annotated[int, Field(ge=0)] = 0
     speed_factor: Pos = 1.0
     """Emulator/commander time scale (PX4_SIM_SPEED_FACTOR); no effect in-process."""
-    physics_rate: Pos = 50.0
+    physics_rate: Pos = 1.0 / PhysicsParams.max_substep
     """Physics integration rate [Hz] (longest physics substep = 1 / rate)."""
     time_limit: Pos | None = None
     """Give up after this mission time [s] (default: 1.5 x arrival time + 30 s)."""
-    arrival_tolerance: Pos = 0.2
-    """All vehicles within this of their final slot [m] ..."""
-    arrival_hold: NonNeg = 1.0
-    """... for this long [s] ends the mission."""
-    arrival_share: Annotated[float, Field(gt=0, le=1)] = 0.9
-    """Share of the hold window's ticks each vehicle's low-passed error must be within the
-    tolerance (see ``commander.arrival``)."""
-    arrival_tau: Pos = 0.5
-    """Time constant of the low-pass of the slot error the arrival test judges [s]."""
-    dropouts: list[Dropout] = []
+    dropouts: list[Dropout] = Field(default_factory=list)
 
 
 class Recording(_Model):
@@ -569,6 +580,8 @@ class Mission(_Model):
     leader: Leader
     obstacles: list[ObstacleSpec] = []
     solver: Solver = Solver()
+    game: Game = Game()
+    avoidance: Avoidance = Avoidance()
     controller: Controller = Controller()
     safety: Safety = Safety()
     simulation: Simulation = Simulation()
@@ -626,95 +639,34 @@ class Mission(_Model):
         g = self.safety.geofence
         return None if g is None else g.box()
 
-    # -- parameters of the other modules ---------------------------------------------
+    # -- parameters of the other modules (the rules of DERIVED) ----------------------
 
     def game_params(self) -> GameParams:
-        from commander.game import GameParams
-
-        c = self.controller
-        return GameParams(
-            eta1=c.eta1,
-            eta2=c.eta2,
-            eta3=c.eta3,
-            eta4=c.eta4,
-            d_sep=c.d_sep,
-            d_obs=c.d_obs,
-            v_max=c.v_max,
-            spread=c.spread,
-        )
+        return build(GameParams, self.game, v_max=self.controller.v_max)
 
     def avoidance_params(self) -> AvoidanceParams:
-        from commander.avoidance import AvoidanceParams
-
-        c = self.controller
-        return AvoidanceParams(
-            k_a=c.k_a,
-            k_r=c.k_r,
-            k_v=c.k_v,
-            d_safe=c.d_safe,
-            mu=c.mu,
-            d2=c.d2,
-            v_m=c.v_max if c.v_m is None else c.v_m,
-            hard_radius=c.hard_radius,
-            hard_ramp=c.hard_ramp,
-            tie_break=c.tie_break,
-        )
+        v_m = self.avoidance.v_m
+        return build(AvoidanceParams, self.avoidance,
+                     v_m=self.controller.v_max if v_m is None else v_m)
 
     def controller_params(self) -> ControllerParams:
-        from commander.controller import ControllerParams
-
-        c = self.controller
-        return ControllerParams(
-            alpha=c.alpha,
-            smoothing=c.smoothing,
-            v_max=c.v_max,
-            dt=1.0 / c.rate,
-            min_separation=self.safety.min_separation,
-            geofence=self.geofence_box(),
-            horizon=c.horizon,
-            **({} if c.filter_iterations is None else {"filter_iterations": c.filter_iterations}),
-        )
+        return build(ControllerParams, self.controller, self.safety,
+                     dt=1.0 / self.controller.rate, geofence=self.geofence_box())
 
     def arrival_rule(self) -> ArrivalRule:
-        from commander.arrival import ArrivalRule
-
-        s = self.simulation
-        return ArrivalRule(tolerance=s.arrival_tolerance, hold=s.arrival_hold,
-                           share=s.arrival_share, tau=s.arrival_tau)
+        return build(ArrivalRule, self.simulation)
 
     def safety_settings(self) -> SafetySettings:
-        from commander.failsafe import SafetySettings
-
-        s = self.safety
-        return SafetySettings(
-            stale_timeout=s.stale_timeout, link_loss=s.link_loss, mode_change=s.mode_change,
-            geofence=self.geofence_box(), low_battery_threshold=s.low_battery.threshold,
-            low_battery_action=s.low_battery.action, min_vehicles=s.min_vehicles)
+        return build(SafetySettings, self.safety, self.safety.low_battery,
+                     geofence=self.geofence_box())
 
     def dropped_obstacle_params(self) -> DroppedObstacleParams:
-        from commander.failsafe import DroppedObstacleParams
-
-        s = self.safety
-        return DroppedObstacleParams(growth=s.dropped_uncertainty_growth,
-                                     max_radius=s.dropped_uncertainty_max)
+        return build(DroppedObstacleParams, self.safety)
 
     def physics_params(self) -> PhysicsParams:
-        from sitl.physics import PhysicsParams
-
         s = self.simulation
-        return PhysicsParams(
-            wind_mean=tuple(s.wind.mean),
-            gust_sigma=s.wind.gust_sigma,
-            gust_tau=s.wind.gust_tau,
-            downwash_radius=s.downwash.radius,
-            downwash_depth=s.downwash.depth,
-            downwash_accel=s.downwash.accel,
-            pos_noise=s.pos_noise,
-            vel_noise=s.vel_noise,
-            # A hair above 1/rate, so that a segment of exactly k substeps is not split
-            # into k + 1 by rounding in physics.step's ceil(dt / max_substep).
-            max_substep=(1.0 + 1e-9) / s.physics_rate,
-        )
+        return build(PhysicsParams, s, s.wind, s.downwash,
+                     max_substep=(1.0 + 1e-9) / s.physics_rate)
 
     @property
     def solver_name(self) -> str:
@@ -740,8 +692,12 @@ class Mission(_Model):
     # -- serialisation ---------------------------------------------------------------
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain data (lists, dicts, numbers, strings) that parses back to this mission."""
-        return self.model_dump(mode="json", exclude_none=True)
+        """Plain data (lists, dicts, numbers, strings) that parses back to this mission.
+
+        A field left at a default of None is left out; a None that replaces another
+        default (``controller.horizon: null``) is kept, or it would not parse back.
+        """
+        return _drop_default_nones(self, self.model_dump(mode="json"))
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -751,27 +707,113 @@ class Mission(_Model):
 
         A key is a section name with a mapping (``simulation={"delay": 0.0}``) or a field
         name that occurs in exactly one section (``iterations=20``, ``time_limit=5.0``);
-        ``solver="ga"`` selects a solver by name.
+        ``solver="ga"`` selects a solver by name. The old keys of the ``controller`` section
+        (see LEGACY_CONTROLLER_KEYS) go to their sections, with the same warning as in YAML.
         """
         data = self.to_dict()
-        sections = [k for k, f in type(self).model_fields.items() if _is_section(f.annotation)]
+        fields = type(self).model_fields
+        sections = [k for k, f in fields.items() if _is_section(f.annotation)]
         for key, value in overrides.items():
             if key == "solver" and isinstance(value, str):
                 data["solver"] = {**data.get("solver", {}), "name": value}
-            elif key in type(self).model_fields:
+            elif key == "controller" and isinstance(value, dict):
+                kept, moved = _split_legacy(value)
+                _warn_moved(f"{self.name} (overridden)", moved, stacklevel=2)
+                for name, part in {"controller": kept, **moved}.items():
+                    data[name] = {**data.get(name, {}), **part}
+            elif key in fields:
                 if isinstance(value, dict) and key in sections:
                     data[key] = {**data.get(key, {}), **value}
                 else:
                     data[key] = value
             else:
-                owners = [
-                    s for s in sections if key in type(self).model_fields[s].annotation.model_fields
-                ]
+                owners = [s for s in sections if key in fields[s].annotation.model_fields]
                 if len(owners) != 1:
                     where = "no section" if not owners else f"sections {owners}"
                     raise TypeError(f"override {key!r} matches {where}")
                 data[owners[0]] = {**data.get(owners[0], {}), key: value}
         return parse_mission(data, source=f"{self.name} (overridden)")
+
+
+def _drop_default_nones(model: BaseModel, plain: dict[str, Any]) -> dict[str, Any]:
+    """``plain`` (the JSON dump of ``model``) without the fields that are None by default."""
+    for name, info in type(model).model_fields.items():
+        value = getattr(model, name)
+        if value is None and info.default is None:
+            plain.pop(name, None)
+        elif isinstance(value, BaseModel):
+            _drop_default_nones(value, plain[name])
+        elif isinstance(value, list):
+            for item, out in zip(value, plain[name], strict=True):
+                if isinstance(item, BaseModel):
+                    _drop_default_nones(item, out)
+    return plain
+
+
+# ---------------------------------------------------------------------------------------
+# The controller section before the game and avoidance sections existed
+
+
+LEGACY_CONTROLLER_KEYS: dict[str, str] = {
+    **dict.fromkeys(("eta1", "eta2", "eta3", "eta4", "d_sep", "d_obs", "spread"), "game"),
+    **dict.fromkeys(("k_a", "k_r", "k_v", "d_safe", "mu", "d2", "v_m", "hard_radius",
+                     "hard_ramp", "tie_break", "feedforward"), "avoidance"),
+}
+"""Keys the ``controller`` section held until the game weights and the avoidance gains got
+sections of their own, and the section each now belongs to. They are still read in the
+``controller`` section, with a :class:`MissionDeprecationWarning`, until the next release."""
+
+
+class MissionDeprecationWarning(FutureWarning):
+    """A mission spells something the old way; it works until the next release.
+
+    A FutureWarning (shown by default) and not a DeprecationWarning (hidden outside
+    ``__main__``): the reader is whoever wrote the mission, not a programmer. It is the one
+    mechanism; the command line prints it to stderr like any warning.
+    """
+
+
+def _split_legacy(controller: dict[str, Any]) -> tuple[dict[str, Any], dict[str, dict]]:
+    """The ``controller`` mapping without its old keys, and those keys by new section."""
+    kept = {k: v for k, v in controller.items() if k not in LEGACY_CONTROLLER_KEYS}
+    moved: dict[str, dict[str, Any]] = {}
+    for k, v in controller.items():
+        if k in LEGACY_CONTROLLER_KEYS:
+            moved.setdefault(LEGACY_CONTROLLER_KEYS[k], {})[k] = v
+    return kept, moved
+
+
+def _warn_moved(source: str, moved: dict[str, dict[str, Any]], stacklevel: int) -> None:
+    if moved:
+        keys = ", ".join(f"controller.{k} -> {sec}.{k}" for sec, part in moved.items()
+                         for k in part)
+        warnings.warn(f"{source}: moved to their own sections: {keys}; the controller "
+                      "section reads them until the next release", MissionDeprecationWarning,
+                      stacklevel=stacklevel + 1)
+
+
+def _upgrade(data: dict[str, Any], source: str) -> tuple[dict[str, Any], list[str]]:
+    """``data`` with the old ``controller`` keys moved to their sections (warned about),
+    and a problem for each key given both in the old and in the new place."""
+    controller = data.get("controller")
+    if not isinstance(controller, dict):
+        return data, []
+    kept, moved = _split_legacy(controller)
+    if not moved:
+        return data, []
+    _warn_moved(source, moved, stacklevel=3)  # the caller of parse_mission
+    data = {**data, "controller": kept}
+    problems = []
+    for name, part in moved.items():
+        target = data.get(name, {})
+        if not isinstance(target, dict):
+            continue  # the section's own type error is reported
+        for k, v in part.items():
+            if k in target:
+                problems.append(f"controller.{k} and {name}.{k}: the same parameter given "
+                                f"twice, keep {name}.{k} (got {_fmt(v)} and {_fmt(target[k])})")
+        data[name] = {**part, **target}
+    return data, problems
 
 
 def _is_section(annotation: Any) -> bool:
@@ -865,7 +907,8 @@ def _problem(err: dict[str, Any]) -> str:
 
 
 def _semantic_problems(sec: dict[str, Any]) -> list[str]:
-    out: list[str] = []
+    """The cross-field checks of every section in ``sec`` (those that parsed), in the order
+    of the mission: vehicles, formations, obstacles, safety, simulation."""
     veh: Vehicles | None = sec.get("vehicles")
     forms: list[tuple[int, Formation]] | None = sec.get("formations")
     leader: Leader | None = sec.get("leader")
@@ -873,159 +916,177 @@ def _semantic_problems(sec: dict[str, Any]) -> list[str]:
     safety: Safety | None = sec.get("safety", Safety())
     sim: Simulation | None = sec.get("simulation", Simulation())
 
-    start: np.ndarray | None = None
-    if veh is not None:
-        lay = veh.layout
-        if lay.type == "explicit":
-            got = len(lay.positions or [])
-            if got != veh.count:
-                out.append(
-                    f"vehicles.layout.positions: {got} positions for {veh.count} vehicles "
-                    f"(got {got})"
-                )
-        elif lay.rows is not None and lay.columns is not None:
-            if lay.rows * lay.columns < veh.count:
-                out.append(
-                    f"vehicles.layout: a {lay.rows}x{lay.columns} grid has fewer places than "
-                    f"{veh.count} vehicles (got rows={lay.rows}, columns={lay.columns})"
-                )
-        if not out:
-            start = _layout_positions(veh)
-            d = _min_pair_distance(start)
-            if d < 2 * veh.radius:
-                out.append(
-                    f"vehicles.layout: vehicles closer than 2 * radius = {2 * veh.radius:g} m "
-                    f"at the start (got {d:.3g} m)"
-                )
-
-    path = None
-    if leader is not None:
-        path = fm.LeaderPath(leader.waypoints_ned(), leader.speed)
+    out, start = _vehicle_problems(veh) if veh is not None else ([], None)
     if forms is not None:
         for i, f in forms:
-            where = f"formations[{i}]"
-            if i == 0 and not f.at.is_start:
-                out.append(
-                    f"{where}.at: the first formation applies from the start "
-                    f"(got {f.at.model_dump(exclude_none=True)})"
-                )
-            if i > 0 and f.at.is_start:
-                out.append(f"{where}.at: only the first formation applies from the start")
-            if leader is not None and f.at.waypoint is not None:
-                k = len(leader.waypoints)
-                if f.at.waypoint >= k:
-                    out.append(
-                        f"{where}.at.waypoint: index beyond the {k} waypoints "
-                        f"(got {f.at.waypoint})"
-                    )
-            if veh is not None:
-                cap = f.spec().capacity()
-                if cap is not None and cap != veh.count:
-                    what = "more" if cap > veh.count else "fewer"
-                    out.append(
-                        f"{where}: the {f.shape} has {what} slots than vehicles "
-                        f"(got {cap} slots for {veh.count} vehicles)"
-                    )
-                    continue
-                if f.shape in ("grid", "square") and (f.rows or 0) > veh.count:
-                    out.append(
-                        f"{where}.rows: more rows than vehicles "
-                        f"(got {f.rows} for {veh.count} vehicles)"
-                    )
-                    continue
-                d = _min_pair_distance(f.spec().slots(veh.count))
-                if d < 2 * veh.radius:
-                    out.append(
-                        f"{where}: slots closer than 2 * radius = {2 * veh.radius:g} m "
-                        f"(got {d:.3g} m)"
-                    )
-        if path is not None and leader is not None:
-            times = path.waypoint_times() + leader.start_delay
-            t = [
-                float(times[min(f.at.waypoint, len(times) - 1)])
-                if f.at.waypoint is not None
-                else (f.at.time or 0.0)
-                for _, f in forms
-            ]
-            for k in range(1, len(t)):
-                if t[k] < t[k - 1]:
-                    out.append(
-                        f"formations[{forms[k][0]}].at: starts before formations[{forms[k - 1][0]}]"
-                        f" (got t={t[k]:g} s < {t[k - 1]:g} s)"
-                    )
-
-    # Obstacles on top of the start: the initial positions (on the ground and in the
-    # hover at the first waypoint's altitude) and the first formation's slots at t = 0.
+            out += _formation_problems(i, f, veh, leader)
+        if leader is not None:
+            out += _formation_order_problems(forms, leader)
     if obstacles and veh is not None and start is not None:
-        oset = ObstacleSet([o.shape() for _, o in obstacles])
-        probes = [("initial position", start)]
-        if leader is not None:
-            hover = start.copy()
-            hover[:, 2] = leader.waypoints_ned()[0, 2]
-            probes.append(("hover position", hover))
-            if forms and forms[0][0] == 0:
-                try:
-                    lp = fm.LeaderPath(
-                        leader.waypoints_ned(),
-                        leader.speed,
-                        None if leader.heading == "path" else math.radians(leader.heading),
-                    )
-                    pose = lp.pose(0.0)
-                    r = forms[0][1].spec().slots(veh.count)
-                    probes.append(("first slot", fm.slot_positions(pose.pos, pose.heading, r)))
-                except fm.FormationShapeError:
-                    pass
-        dists = np.stack([oset.distance(pts)[0] for _, pts in probes])  # (P, N, K)
-        worst = dists.argmin(axis=0)  # (N, K) probe with the least clearance
-        for col, j in enumerate(oset.order):  # columns are in ObstacleSet order
-            k = obstacles[j][0]
-            hit = np.flatnonzero(dists[:, :, col].min(axis=0) < veh.radius)
-            for i in hit[:3]:
-                w = worst[i, col]
-                what, pts = probes[w]
-                out.append(
-                    f"obstacles[{k}]: overlaps the {what} of vehicle {i + 1} at "
-                    f"{np.round(pts[i], 3).tolist()} (got clearance {dists[w, i, col]:.3g} m, "
-                    f"radius {veh.radius:g} m)"
-                )
-            if len(hit) > 3:
-                out.append(f"obstacles[{k}]: overlaps {len(hit) - 3} more vehicles at the start")
-
+        out += _obstacle_problems(obstacles, veh, start, leader, forms)
     if safety is not None and veh is not None:
-        if safety.min_vehicles > veh.count:
-            out.append(
-                f"safety.min_vehicles: more than the {veh.count} vehicles "
-                f"(got {safety.min_vehicles})"
-            )
-        if safety.min_separation < 2 * veh.radius:
-            out.append(
-                f"safety.min_separation: must be >= 2 * vehicles.radius = {2 * veh.radius:g} m "
-                f"(got {safety.min_separation})"
-            )
+        out += _safety_problems(safety, veh)
     if safety is not None and safety.geofence is not None:
-        lo, hi = (np.array(c) for c in safety.geofence.box())
-        pts = []
-        if leader is not None:
-            pts += [(f"leader.waypoints[{i}]", w) for i, w in enumerate(leader.waypoints_ned())]
-        if start is not None:
-            pts += [(f"vehicle {i + 1} start", p) for i, p in enumerate(start)]
-        for name, p in pts:
-            outside = np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9)
-            if outside and "start" not in name:
-                out.append(f"{name}: outside the geofence (got {np.round(p, 3).tolist()} NED)")
-            elif outside and not np.all((p[:2] >= lo[:2]) & (p[:2] <= hi[:2])):
-                out.append(
-                    f"vehicles.layout: {name} outside the geofence "
-                    f"(got {np.round(p, 3).tolist()} NED)"
-                )
+        out += _geofence_problems(safety.geofence, leader, start)
     if sim is not None and veh is not None:
-        for i, d in enumerate(sim.dropouts):
-            if d.vehicle >= veh.count:
-                out.append(
-                    f"simulation.dropouts[{i}].vehicle: no such vehicle among {veh.count} "
-                    f"(got {d.vehicle})"
-                )
+        out += _dropout_problems(sim, veh)
     return out
+
+
+def _vehicle_problems(veh: Vehicles) -> tuple[list[str], np.ndarray | None]:
+    """Problems of the fleet's start, and the start positions (N, 3) when there is one."""
+    out = _layout_problems(veh)
+    if out:
+        return out, None
+    start = _layout_positions(veh)
+    return _start_separation_problems(veh, start), start
+
+
+def _layout_problems(veh: Vehicles) -> list[str]:
+    """A layout with a place for every vehicle."""
+    lay = veh.layout
+    if lay.type == "explicit":
+        got = len(lay.positions or [])
+        if got != veh.count:
+            return [f"vehicles.layout.positions: {got} positions for {veh.count} vehicles "
+                    f"(got {got})"]
+    elif lay.rows is not None and lay.columns is not None and lay.rows * lay.columns < veh.count:
+        return [f"vehicles.layout: a {lay.rows}x{lay.columns} grid has fewer places than "
+                f"{veh.count} vehicles (got rows={lay.rows}, columns={lay.columns})"]
+    return []
+
+
+def _start_separation_problems(veh: Vehicles, start: np.ndarray) -> list[str]:
+    d = _min_pair_distance(start)
+    if d < 2 * veh.radius:
+        return [f"vehicles.layout: vehicles closer than 2 * radius = {2 * veh.radius:g} m "
+                f"at the start (got {d:.3g} m)"]
+    return []
+
+
+def _formation_problems(i: int, f: Formation, veh: Vehicles | None,
+                        leader: Leader | None) -> list[str]:
+    """Formation ``i`` on its own: its trigger, and its slots against the fleet."""
+    where = f"formations[{i}]"
+    out = []
+    if i == 0 and not f.at.is_start:
+        out.append(f"{where}.at: the first formation applies from the start "
+                   f"(got {f.at.model_dump(exclude_none=True)})")
+    if i > 0 and f.at.is_start:
+        out.append(f"{where}.at: only the first formation applies from the start")
+    if leader is not None and f.at.waypoint is not None and f.at.waypoint >= len(leader.waypoints):
+        out.append(f"{where}.at.waypoint: index beyond the {len(leader.waypoints)} waypoints "
+                   f"(got {f.at.waypoint})")
+    if veh is not None:
+        out += _slot_problems(where, f, veh)
+    return out
+
+
+def _slot_problems(where: str, f: Formation, veh: Vehicles) -> list[str]:
+    """One slot per vehicle, no two slots closer than two vehicle radii (first failure)."""
+    cap = f.spec().capacity()
+    if cap is not None and cap != veh.count:
+        what = "more" if cap > veh.count else "fewer"
+        return [f"{where}: the {f.shape} has {what} slots than vehicles "
+                f"(got {cap} slots for {veh.count} vehicles)"]
+    if f.shape in ("grid", "square") and (f.rows or 0) > veh.count:
+        return [f"{where}.rows: more rows than vehicles (got {f.rows} for {veh.count} vehicles)"]
+    d = _min_pair_distance(f.spec().slots(veh.count))
+    if d < 2 * veh.radius:
+        return [f"{where}: slots closer than 2 * radius = {2 * veh.radius:g} m (got {d:.3g} m)"]
+    return []
+
+
+def _formation_order_problems(forms: list[tuple[int, Formation]], leader: Leader) -> list[str]:
+    """Formations take over in the order they are listed."""
+    times = fm.LeaderPath(leader.waypoints_ned(), leader.speed).waypoint_times()
+    times = times + leader.start_delay
+    t = [float(times[min(f.at.waypoint, len(times) - 1)]) if f.at.waypoint is not None
+         else (f.at.time or 0.0) for _, f in forms]
+    return [f"formations[{forms[k][0]}].at: starts before formations[{forms[k - 1][0]}]"
+            f" (got t={t[k]:g} s < {t[k - 1]:g} s)"
+            for k in range(1, len(t)) if t[k] < t[k - 1]]
+
+
+def _start_probes(veh: Vehicles, start: np.ndarray, leader: Leader | None,
+                  forms: list[tuple[int, Formation]] | None) -> list[tuple[str, np.ndarray]]:
+    """Where the vehicles are before the mission moves: on the ground, in the hover at the
+    first waypoint's altitude, and in the first formation's slots at t = 0."""
+    probes = [("initial position", start)]
+    if leader is None:
+        return probes
+    hover = start.copy()
+    hover[:, 2] = leader.waypoints_ned()[0, 2]
+    probes.append(("hover position", hover))
+    if forms and forms[0][0] == 0:
+        try:
+            heading = None if leader.heading == "path" else math.radians(leader.heading)
+            pose = fm.LeaderPath(leader.waypoints_ned(), leader.speed, heading).pose(0.0)
+            r = forms[0][1].spec().slots(veh.count)
+            probes.append(("first slot", fm.slot_positions(pose.pos, pose.heading, r)))
+        except fm.FormationShapeError:
+            pass
+    return probes
+
+
+def _obstacle_problems(obstacles: list[tuple[int, Any]], veh: Vehicles, start: np.ndarray,
+                       leader: Leader | None,
+                       forms: list[tuple[int, Formation]] | None) -> list[str]:
+    """Obstacles on top of the start (at most three vehicles named per obstacle)."""
+    oset = ObstacleSet([o.shape() for _, o in obstacles])
+    probes = _start_probes(veh, start, leader, forms)
+    dists = np.stack([oset.distance(pts)[0] for _, pts in probes])  # (P, N, K)
+    worst = dists.argmin(axis=0)  # (N, K) probe with the least clearance
+    out = []
+    for col, j in enumerate(oset.order):  # columns are in ObstacleSet order
+        k = obstacles[j][0]
+        hit = np.flatnonzero(dists[:, :, col].min(axis=0) < veh.radius)
+        for i in hit[:3]:
+            w = worst[i, col]
+            what, pts = probes[w]
+            out.append(
+                f"obstacles[{k}]: overlaps the {what} of vehicle {i + 1} at "
+                f"{np.round(pts[i], 3).tolist()} (got clearance {dists[w, i, col]:.3g} m, "
+                f"radius {veh.radius:g} m)"
+            )
+        if len(hit) > 3:
+            out.append(f"obstacles[{k}]: overlaps {len(hit) - 3} more vehicles at the start")
+    return out
+
+
+def _safety_problems(safety: Safety, veh: Vehicles) -> list[str]:
+    out = []
+    if safety.min_vehicles > veh.count:
+        out.append(f"safety.min_vehicles: more than the {veh.count} vehicles "
+                   f"(got {safety.min_vehicles})")
+    if safety.min_separation < 2 * veh.radius:
+        out.append(f"safety.min_separation: must be >= 2 * vehicles.radius = "
+                   f"{2 * veh.radius:g} m (got {safety.min_separation})")
+    return out
+
+
+def _geofence_problems(fence: Geofence, leader: Leader | None,
+                       start: np.ndarray | None) -> list[str]:
+    """Waypoints inside the fence; start positions inside its footprint (they stand on the
+    ground, which may be below the fence's floor)."""
+    lo, hi = (np.array(c) for c in fence.box())
+    out = []
+    if leader is not None:
+        for i, p in enumerate(leader.waypoints_ned()):
+            if np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9):
+                out.append(f"leader.waypoints[{i}]: outside the geofence "
+                           f"(got {np.round(p, 3).tolist()} NED)")
+    for i, p in enumerate(start if start is not None else []):
+        outside = np.any(p < lo - 1e-9) or np.any(p > hi + 1e-9)
+        if outside and not np.all((p[:2] >= lo[:2]) & (p[:2] <= hi[:2])):
+            out.append(f"vehicles.layout: vehicle {i + 1} start outside the geofence "
+                       f"(got {np.round(p, 3).tolist()} NED)")
+    return out
+
+
+def _dropout_problems(sim: Simulation, veh: Vehicles) -> list[str]:
+    return [f"simulation.dropouts[{i}].vehicle: no such vehicle among {veh.count} "
+            f"(got {d.vehicle})" for i, d in enumerate(sim.dropouts) if d.vehicle >= veh.count]
 
 
 def _min_pair_distance(p: np.ndarray) -> float:
@@ -1043,19 +1104,19 @@ def parse_mission(data: Any, source: str = "<dict>") -> Mission:
     """Validate plain data (as loaded from YAML) into a :class:`Mission`.
 
     Raises :class:`MissionError` with every problem found: structural problems of all
-    sections, and the cross-field checks of every section that parsed on its own.
+    sections, and the cross-field checks of every section that parsed on its own. Keys of
+    the old ``controller`` section are moved first (see LEGACY_CONTROLLER_KEYS).
     """
     if not isinstance(data, dict):
         raise MissionError([f"<mission>: must be a mapping (got {_fmt(data)})"], source)
+    data, problems = _upgrade(data, source)
     try:
         mission = Mission.model_validate(data)
     except ValidationError as exc:
-        problems = [_problem(e) for e in exc.errors()]
+        problems += [_problem(e) for e in exc.errors()]
         sections = _parse_sections(data)
-        problems += [p for p in _semantic_problems(sections) if p not in problems]
-        raise MissionError(problems, source) from None
-    problems = _semantic_problems(
-        {
+    else:
+        sections = {
             "vehicles": mission.vehicles,
             "formations": list(enumerate(mission.formations)),
             "leader": mission.leader,
@@ -1063,7 +1124,7 @@ def parse_mission(data: Any, source: str = "<dict>") -> Mission:
             "safety": mission.safety,
             "simulation": mission.simulation,
         }
-    )
+    problems += [p for p in _semantic_problems(sections) if p not in problems]
     if problems:
         raise MissionError(problems, source)
     return mission

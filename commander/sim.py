@@ -283,7 +283,7 @@ def simulate(
         obstacles=obstacles,
         radius=radius,
         spacing=mission.spacing,
-        influence_distance=mission.controller.d_safe,
+        influence_distance=mission.avoidance.d_safe,
         nash_gap=np.array(stats["nash_gap"], dtype=float),
         solver_ms=np.array(stats["solver_ms"], dtype=float),
         safety_interventions=int(control.controller.interventions),

@@ -142,7 +142,7 @@ class FormationControl:
             warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
                                   and self._warm.shape[0] == idx.size) else None
             ff = None
-            if self.mission.controller.feedforward:
+            if self.avoidance.feedforward:
                 ff = (slots_next[idx] - self.structure.slots(t)[idx]) / self.dt  # (n, 3)
             extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()

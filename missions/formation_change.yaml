@@ -21,6 +21,8 @@ solver:
   name: ivya-nash
   population: 20
   iterations: 100
+# game: (the game's weights) and avoidance: (the field's gains) are left at the defaults
+# of commander/game.py and commander/avoidance.py.
 controller:
   rate: 20.0
 safety:

@@ -18,8 +18,9 @@
 # - three pillars "in the middle of the path": one on the centre column at 7 m, then two
 #   between the outer columns at 10 m, so the grid has to split into three streams and then
 #   split again before it closes up.
-# - controller gains: the project defaults (commander.game / avoidance / controller) at a
-#   20 Hz control rate. Two of those defaults were set on this mission and kept for all:
+# - gains: the project defaults (sections game, avoidance, controller; declared in
+#   commander/game.py, avoidance.py, controller.py) at a 20 Hz control rate. Two of those
+#   defaults were set on this mission and kept for all:
 #   the game's obstacle term eta4 = 50 with d_obs = 0.6 m (with eta4 = 5 the centre column,
 #   whose slots pass straight through the first pillar, is pressed into it: the slot term
 #   of 20 vehicles outweighs the clearance term), and a separation filter that looks 0.3 s
@@ -64,6 +65,8 @@ solver:
   iterations: 100
   p_chaos: 0.3
   warm_start: false
+# game: (the game's weights) and avoidance: (the field's gains) are left at the defaults
+# of commander/game.py and commander/avoidance.py.
 controller:
   rate: 20.0
 safety:

@@ -3,14 +3,34 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
+import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from pydantic import BaseModel
 
-from commander.mission import Mission, MissionError, load_mission, parse_mission
+from commander.arrival import ArrivalRule
+from commander.avoidance import AvoidanceParams
+from commander.controller import ControllerParams
+from commander.failsafe import DroppedObstacleParams, SafetySettings
+from commander.game import GameParams
+from commander.mission import (
+    DERIVED,
+    Controller,
+    Mission,
+    MissionDeprecationWarning,
+    MissionError,
+    Simulation,
+    load_mission,
+    parse_mission,
+)
 from commander.obstacles import Box, Cylinder, ObstacleSet, Sphere
+from commander.params import info, owned_fields
+from sitl.physics import PhysicsParams
 
 MISSIONS = sorted((Path(__file__).resolve().parent.parent / "missions").glob("*.yaml"))
 
@@ -81,22 +101,32 @@ def test_paper_mission_matches_design_section_6():
 
 def test_sections_and_converters():
     data = small()
-    data["controller"] = {"alpha": 0.6, "eta3": 3.0, "rate": 10.0, "v_max": 0.8, "v_m": 0.7}
+    data["game"] = {"eta3": 3.0}
+    data["avoidance"] = {"v_m": 0.7, "feedforward": False}
+    data["controller"] = {"alpha": 0.6, "rate": 10.0, "v_max": 0.8}
     data["safety"] = {"geofence": {"north": [-5, 10], "east": [-5, 10], "alt": [0, 4]},
-                      "min_separation": 0.4}
+                      "min_separation": 0.4, "stale_timeout": 2.0, "min_vehicles": 3,
+                      "low_battery": {"threshold": 0.3, "action": "rtl"},
+                      "dropped_uncertainty_max": 0.5}
     data["simulation"] = {"pos_noise": 0.02, "downwash": {"radius": 0.3},
-                          "wind": {"mean": [1.0, 0.0, 0.0], "gust_sigma": 0.2}}
+                          "wind": {"mean": [1.0, 0.0, 0.0], "gust_sigma": 0.2},
+                          "arrival_tolerance": 0.25, "physics_rate": 100.0}
     data["solver"] = {"name": "ivya", "population": 10, "iterations": 30, "p_chaos": 0.1,
                       "mode": "joint"}
     m = parse_mission(data)
     gp, ap = m.game_params(), m.avoidance_params()
     cp, pp = m.controller_params(), m.physics_params()
     assert (gp.eta3, gp.v_max) == (3.0, 0.8)
-    assert ap.v_m == 0.7 and ap.d_safe == m.controller.d_safe
+    assert ap.v_m == 0.7 and ap.d_safe == m.avoidance.d_safe and ap.feedforward is False
     assert cp.alpha == 0.6 and cp.dt == pytest.approx(0.1) and cp.min_separation == 0.4
     assert cp.geofence == ((-5, -5, -4), (10, 10, 0))
     assert pp.pos_noise == 0.02 and pp.downwash_radius == 0.3 and pp.wind_mean == (1.0, 0.0, 0.0)
-    assert pp.gust_sigma == 0.2
+    assert pp.gust_sigma == 0.2 and pp.max_substep == pytest.approx(0.01)
+    ss = m.safety_settings()
+    assert (ss.stale_timeout, ss.min_vehicles, ss.geofence) == (2.0, 3, cp.geofence)
+    assert (ss.low_battery_threshold, ss.low_battery_action) == (0.3, "rtl")
+    assert m.dropped_obstacle_params().max_radius == 0.5
+    assert m.arrival_rule().tolerance == 0.25
     assert m.solver_name == "ivya"
     assert m.solver_options() == {"population": 10, "iterations": 30, "mode": "joint",
                                   "p_chaos": 0.1}
@@ -104,20 +134,141 @@ def test_sections_and_converters():
     assert m.solver_options("ga") == {"population": 10, "iterations": 30}
     oset = m.obstacle_set()
     assert isinstance(oset, ObstacleSet) and isinstance(oset.obstacles[0], Cylinder)
+    # The avoidance field saturates at the controller's speed unless told otherwise.
+    data["avoidance"] = {}
+    assert parse_mission(data).avoidance_params().v_m == 0.8
 
 
 def test_defaults_are_the_modules_defaults():
     """A mission that sets no gains flies the documented defaults of the numerics."""
-    from commander.avoidance import AvoidanceParams
-    from commander.controller import ControllerParams
-    from commander.game import GameParams
-
     m = parse_mission(small())
     assert m.game_params() == GameParams()
     assert m.avoidance_params() == AvoidanceParams()
     cp = m.controller_params()
     assert cp == ControllerParams(min_separation=cp.min_separation, geofence=None)
     assert cp.min_separation == m.safety.min_separation
+    assert m.arrival_rule() == ArrivalRule()
+    assert m.safety_settings() == SafetySettings()
+    assert m.dropped_obstacle_params() == DroppedObstacleParams()
+    pp = m.physics_params()
+    assert pp == replace(PhysicsParams(), max_substep=pp.max_substep)
+    assert pp.max_substep == pytest.approx(PhysicsParams().max_substep, rel=1e-8)
+
+
+def _sections(model: type, path: str = ""):
+    """(path, section model) of every parameter section of the mission, nested ones too."""
+    for name, field in model.model_fields.items():
+        ann = field.annotation
+        if isinstance(ann, type) and issubclass(ann, BaseModel):
+            yield f"{path}{name}", ann
+            yield from _sections(ann, f"{path}{name}.")
+
+
+def test_no_default_is_written_twice():
+    """Every section field that is a module's parameter has that parameter's default, type
+    bounds and description; a field the mission declares itself is not a module's parameter
+    under the same name (that would be a second copy), unless DERIVED states the rule."""
+    owners = set()
+    checked = 0
+    for path, model in _sections(Mission):
+        owned = owned_fields(model)
+        for name, (owner, pname) in owned.items():
+            owners.add(owner)
+            field = model.model_fields[name]
+            pdefault = next(f.default for f in dataclasses.fields(owner) if f.name == pname)
+            key = f"{owner.__name__}.{pname}"
+            if key in DERIVED:
+                assert field.default is None, f"{path}.{name}: a derived default is null"
+            else:
+                expected = list(pdefault) if isinstance(pdefault, tuple) else pdefault
+                assert field.default == expected, f"{path}.{name} differs from {key}"
+            assert field.description == info(owner, pname).description
+            checked += 1
+    assert checked >= 40
+    assert {GameParams, AvoidanceParams, ControllerParams, ArrivalRule, SafetySettings,
+            DroppedObstacleParams, PhysicsParams} <= owners
+    param_names = {f"{o.__name__}.{f.name}": f.name for o in owners for f in dataclasses.fields(o)}
+    for path, model in _sections(Mission):
+        own = set(model.model_fields) - set(owned_fields(model))
+        for key, pname in param_names.items():
+            if pname in own:
+                assert key in DERIVED, f"{path}.{pname} is a second copy of {key}"
+    # The derived defaults are computed from the parameter, not written again.
+    assert Controller().rate == 1.0 / ControllerParams().dt
+    assert Simulation().physics_rate == 1.0 / PhysicsParams().max_substep
+    # Bounds come along: the game's distance and a controller range, as the modules check them.
+    assert "game.d_sep: must be > 0 (got 0.0)" in problems_of({**small(), "game": {"d_sep": 0.0}})
+    with pytest.raises(ValueError, match="d_sep"):
+        GameParams(d_sep=0.0)
+
+
+def test_each_section_checks_its_modules_rules():
+    data = small()
+    data["game"] = {"eta1": 0.0, "eta2": 0.0}
+    data["avoidance"] = {"mu": 0.2, "d2": 0.1, "pull_ramp": -1.0}
+    data["controller"] = {"horizon": -1.0, "smoothing": 0.0}
+    data["safety"] = {"link_loss": "panic", "min_separation": 0.0}
+    probs = problems_of(data)
+    assert "avoidance.pull_ramp: must be >= 0 (got -1.0)" in probs
+    assert "controller.horizon: must be > 0 (got -1.0)" in probs
+    assert "controller.smoothing: must be > 0 (got 0.0)" in probs
+    assert "safety.link_loss: must be one of 'hold' or 'land' (got 'panic')" in probs
+    # A mission keeps the separation filter on, though the controller accepts 0 (off).
+    assert "safety.min_separation: must be > 0 (got 0.0)" in probs
+    data["avoidance"].pop("pull_ramp")
+    probs = problems_of(data)
+    assert any(p.startswith("game: eta1 + eta2 must be > 0") for p in probs)
+    assert any(p.startswith("avoidance: d2 must be above mu (got d2=0.1, mu=0.2)") for p in probs)
+
+
+def test_old_controller_keys_are_read_with_a_warning():
+    data = small()
+    data["controller"] = {"rate": 10.0, "eta2": 30.0, "k_a": 0.8, "feedforward": False}
+    with pytest.warns(MissionDeprecationWarning) as caught:
+        m = parse_mission(data, source="old.yaml")
+    (w,) = caught
+    text = str(w.message)
+    assert text.startswith("old.yaml: ")
+    for moved in ("controller.eta2 -> game.eta2", "controller.k_a -> avoidance.k_a",
+                  "controller.feedforward -> avoidance.feedforward"):
+        assert moved in text
+    assert (m.game.eta2, m.avoidance.k_a, m.avoidance.feedforward) == (30.0, 0.8, False)
+    assert m.controller.rate == 10.0 and "eta2" not in m.to_dict()["controller"]
+    assert m == parse_mission(m.to_dict())  # written back in the new sections
+    # A bad old key is reported at its new place.
+    data["controller"]["eta2"] = -1.0
+    with pytest.warns(MissionDeprecationWarning):
+        assert "game.eta2: must be >= 0 (got -1.0)" in problems_of(data)
+    # The new spelling alone says nothing.
+    data = small()
+    data["game"] = {"eta2": 30.0}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert parse_mission(data).game.eta2 == 30.0
+
+
+def test_old_and_new_spelling_of_one_key_is_rejected():
+    data = small()
+    data["controller"] = {"eta2": 30.0, "d_safe": 1.2}
+    data["game"] = {"eta2": 31.0}
+    data["avoidance"] = {"d_safe": 1.2}
+    with pytest.warns(MissionDeprecationWarning):
+        probs = problems_of(data)
+    assert ("controller.eta2 and game.eta2: the same parameter given twice, keep game.eta2 "
+            "(got 30.0 and 31.0)") in probs
+    assert any(p.startswith("controller.d_safe and avoidance.d_safe:") for p in probs)
+    assert len(probs) == 2
+
+
+def test_to_dict_keeps_a_null_that_replaces_a_default():
+    data = small()
+    data["controller"] = {"horizon": None}
+    m = parse_mission(data)
+    assert m.controller.horizon is None and m.controller_params().lookahead == pytest.approx(0.05)
+    assert m.to_dict()["controller"]["horizon"] is None
+    assert parse_mission(m.to_dict()) == m
+    assert parse_mission(yaml.safe_load(m.to_yaml())) == m
+    assert "time_limit" not in m.to_dict()["simulation"]  # None by default: left out
 
 
 def test_point_forms_and_obstacle_shapes():
@@ -310,9 +461,10 @@ def test_not_a_mapping_and_missing_sections(tmp_path):
 def test_with_overrides_validates_again():
     m = parse_mission(small())
     m2 = m.with_overrides(iterations=7, time_limit=5.0, solver="ga",
-                          controller={"alpha": 0.5})
+                          controller={"alpha": 0.5}, eta4=40.0, avoidance={"k_r": 0.3})
     assert (m2.solver.iterations, m2.simulation.time_limit, m2.solver.name) == (7, 5.0, "ga")
     assert m2.controller.alpha == 0.5 and m.controller.alpha != 0.5
+    assert (m2.game.eta4, m2.avoidance.k_r) == (40.0, 0.3)
     with pytest.raises(MissionError, match=r"solver\.iterations: must be >= 1"):
         m.with_overrides(iterations=0)
     with pytest.raises(TypeError, match="no section"):
@@ -320,3 +472,10 @@ def test_with_overrides_validates_again():
     before = copy.deepcopy(m.to_dict())
     m.with_overrides(delay=0.0)
     assert m.to_dict() == before  # the original is untouched
+
+
+def test_with_overrides_moves_old_controller_keys():
+    m = parse_mission(small())
+    with pytest.warns(MissionDeprecationWarning, match=r"controller\.eta2 -> game\.eta2"):
+        m2 = m.with_overrides(controller={"eta2": 20.0, "rate": 10.0})
+    assert (m2.game.eta2, m2.controller.rate) == (20.0, 10.0)

@@ -60,7 +60,7 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
         record = RunRecord(
             t=arrays["t"], pos=pos, slots=arrays["slots"], active=arrays["active"],
             obstacles=m.obstacle_set(), radius=m.vehicles.radius, spacing=m.spacing,
-            influence_distance=m.controller.d_safe, nash_gap=arrays["nash_gap"],
+            influence_distance=m.avoidance.d_safe, nash_gap=arrays["nash_gap"],
             solver_ms=arrays["solver_ms"],
             safety_interventions=run.interventions,
             completed=outcome in ("completed", "degraded"), end_time=run.end_time,
