@@ -200,7 +200,7 @@ def test_cli_bench_parses_and_rebuilds_its_command():
 
 def test_convergence_histories_are_relative_to_the_best_found(tmp_path):
     data = bench.convergence(QUICK, seeds=2, problems=2, methods=("ivya-nash", "ipso"),
-                             out=tmp_path, iterations=6, quiet=True)
+                             out=tmp_path, iterations=6, quiet=True, workers=1)
     assert len(data["meta"]["problem_times_s"]) == 2
     assert set(data["modes"]) == {"joint", "per-vehicle"}
     for mode, by_method in data["modes"].items():
@@ -233,6 +233,32 @@ def test_solver_timing_table(tmp_path):
     assert "| IPSO | per-vehicle |" in md and "N = 6" in md
     assert json.loads((tmp_path / "solver.json").read_text())["results"].keys() == \
         data["results"].keys()
+
+
+def test_solver_tick_script_measures_what_the_bench_tabulates(tmp_path, capsys):
+    import runpy
+
+    script = Path(__file__).parents[1] / "benchmarks" / "solver_tick.py"
+    main = runpy.run_path(str(script))["main"]
+    out = main(["--methods", "apf,ipso", "--modes", "joint", "--sizes", "4,5", "--repeats",
+                "1", "--iterations", "3", "--json", str(tmp_path / "tick.json")])
+    # apf has no joint mode: measured in its own default, as ``swarm bench solver`` does.
+    assert bench.timing_plan(["apf", "ipso"], ["joint"], [4, 5]) == [
+        ("apf", "field", 4), ("apf", "field", 5), ("ipso", "joint", 4), ("ipso", "joint", 5)]
+    assert {(m, md, n) for m, by in out.items() for md, by_n in by.items() for n in by_n} == \
+        set(bench.timing_plan(["apf", "ipso"], ["joint"], [4, 5]))
+    row = out["ipso"]["joint"][5]
+    again = bench.time_tick("ipso", "joint", 5, 1, 20, 3, 0)
+    assert (row["nash_gap"], row["nfev"]) == (again["nash_gap"], again["nfev"])
+    assert json.loads((tmp_path / "tick.json").read_text())["ipso"]["joint"]["5"]["nfev"] == \
+        row["nfev"]
+    assert "ipso       joint" in capsys.readouterr().out
+
+
+def test_solver_timing_refuses_a_scheduler(capsys):
+    args = build_parser().parse_args(["bench", "solver", "--scheduler", "tcp://127.0.0.1:1"])
+    assert bench.main(args) == 2
+    assert "takes no --scheduler" in capsys.readouterr().err
 
 
 def test_stacked_scenario_puts_the_lower_layer_in_downwash():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -37,7 +38,8 @@ def main(args: Any) -> int:
             (SCENARIOS if what == "table2" else TABLE3_SCENARIOS),
             out=out, json_path=Path(args.json) if args.json else
             (out / f"{what}.json" if out is not None else None),
-            workers=args.workers, quiet=args.quiet, figures=not args.no_figures,
+            workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
+            figures=not args.no_figures,
             overrides=overrides)
         data = table2(cfg, cmd) if what == "table2" else table3(cfg, cmd)
         print(data["markdown"])
@@ -46,13 +48,19 @@ def main(args: Any) -> int:
         data = convergence(args.mission[0] if args.mission else "paper_20", seeds=args.seeds,
                            modes=args.modes.split(","),
                            problems=args.problems, methods=args.methods or CONVERGENCE_METHODS,
-                           out=out, iterations=args.iterations, quiet=args.quiet)
+                           out=out, iterations=args.iterations, quiet=args.quiet,
+                           workers=args.workers, scheduler=args.scheduler)
         if args.json:
             write_json(Path(args.json), data)
         if out is not None:
             print((out / "convergence.md").read_text())
         return 0
     if what == "solver":
+        if args.scheduler is not None:
+            # Ticks timed side by side on shared cores would time each other.
+            print("swarm bench solver times every tick in this process; it takes no "
+                  "--scheduler", file=sys.stderr)
+            return 2
         data = solver_timing(methods=args.methods or None, modes=args.modes.split(","),
                              sizes=[int(s) for s in args.sizes.split(",")],
                              repeats=args.repeats, out=out, quiet=args.quiet)
@@ -80,7 +88,12 @@ def add_arguments(p: Any) -> None:
     p.add_argument("--no-out", action="store_true", help="write nothing but --json")
     p.add_argument("--json", default=None, help="JSON file of every number (default "
                    "OUT/table2.json, OUT/table3.json)")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: cores)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="local worker processes (default: one per core; 1: in this process)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="table2, table3, convergence: run on the Dask cluster whose "
+                        "scheduler is at ADDRESS (e.g. tcp://10.0.0.5:8786, from `dask "
+                        "scheduler` and `dask worker`) instead of a local one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--iterations", type=int, default=None,

@@ -1,18 +1,25 @@
 """Flying the bench's jobs: one (instance, method) per :class:`Job`, run by
 :func:`run_job`, spread over processes by :func:`run_jobs` with a progress bar, and a
 record of the machine that measured them (:func:`machine_info`).
+
+The executor is Dask (``dask.distributed``): a LocalCluster over this machine's cores by
+default, or an existing cluster given by its scheduler's address (``swarm bench ...
+--scheduler tcp://HOST:8786``). A process pool stands in only where Dask is not installed.
 """
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import os
 import platform
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -52,13 +59,23 @@ def run_job(job: Job) -> dict:
 
 
 def _worker_init() -> None:
-    """One process per core: keep each worker's compiled kernels on one thread."""
+    """One process per core: keep each worker's compiled kernels on one thread.
+
+    numba's thread count is per calling thread, so a Dask worker calls this in the thread
+    that runs the task (:func:`_on_worker`), not once at start-up as the process pool does.
+    """
     try:
         import numba
 
         numba.set_num_threads(1)
     except Exception:  # numba absent or already fixed: nothing to do
         pass
+
+
+def _on_worker(fn: Callable[[Any], Any], item: Any) -> Any:
+    """``fn(item)`` on a Dask worker, its compiled kernels on one thread."""
+    _worker_init()
+    return fn(item)
 
 
 class Progress:
@@ -91,24 +108,85 @@ def _clock(s: float) -> str:
     return f"{s // 60}:{s % 60:02d}"
 
 
-def run_jobs(jobs: Sequence[Job], workers: int | None = None, *, quiet: bool = False,
-             label: str = "bench") -> list[dict]:
-    """Run ``jobs`` over ``workers`` processes (default: every core); results in job order."""
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1"}
+"""Environment of the local Dask workers: one worker per core, so none of them starts a
+pool of numba threads that would fight the others for the cores (as :func:`_worker_init`)."""
+
+
+def _distributed():
+    """``dask.distributed``, or None where it is not installed (then a process pool runs
+    the jobs on this machine)."""
+    try:
+        import distributed
+    except ImportError:
+        return None
+    return distributed
+
+
+def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str],
+            workers: int | None = None, *, scheduler: str | None = None, quiet: bool = False,
+            label: str = "bench") -> list[Any]:
+    """``[fn(item) for item in items]``, in that order, spread over processes.
+
+    ``scheduler`` is the address of a running Dask scheduler (``dask scheduler`` with its
+    ``dask worker`` processes, on this machine or others), which runs the items on its
+    workers. Without one, a Dask LocalCluster of ``workers`` single-threaded processes
+    (default: one per core) runs them here and is shut down afterwards; ``workers`` = 1,
+    or at most one item, runs in this process. Every item is a pure function of its
+    arguments (a seed travels with it), so where it runs changes no number. ``fn`` must be
+    importable by name on the workers (a module-level function of ``commander``);
+    ``notes[k]`` is what the progress bar shows when item k is done.
+
+    The local cluster's workers are fresh processes (Dask spawns them), so a script that
+    calls this needs the usual ``if __name__ == "__main__":`` guard, and each worker pays
+    its imports once: seconds, against the minutes of a table.
+    """
     workers = (os.cpu_count() or 1) if workers is None else max(1, int(workers))
-    bar = Progress(len(jobs), label, quiet)
-    results: list[dict | None] = [None] * len(jobs)
-    if workers == 1 or len(jobs) == 1:
-        for k, job in enumerate(jobs):
-            results[k] = run_job(job)
-            bar.update(f"{job.method} {job.instance.scenario}")
-        return results  # type: ignore[return-value]
-    with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
-        futures = {pool.submit(run_job, job): k for k, job in enumerate(jobs)}
-        for fut in as_completed(futures):
-            k = futures[fut]
+    bar = Progress(len(items), label, quiet)
+    results: list[Any] = [None] * len(items)
+    dd = _distributed()
+    if scheduler is None and (workers == 1 or len(items) <= 1):
+        for k, item in enumerate(items):
+            results[k] = fn(item)
+            bar.update(notes[k])
+        return results
+    if dd is None:
+        if scheduler is not None:
+            raise RuntimeError(f"--scheduler {scheduler}: dask.distributed is not installed "
+                               "(pip install 'dask[distributed]')")
+        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
+            futures = {pool.submit(fn, item): k for k, item in enumerate(items)}
+            for fut in as_completed(futures):
+                k = futures[fut]
+                results[k] = fut.result()
+                bar.update(notes[k])
+        return results
+    with contextlib.ExitStack() as stack:
+        if scheduler is None:
+            cluster = stack.enter_context(dd.LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True,
+                dashboard_address=None, silence_logs=logging.ERROR, env=WORKER_ENV,
+                # no dashboard, and its HTTP endpoint on any free local port, not 8787
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}))
+            client = stack.enter_context(dd.Client(cluster))
+        else:
+            client = stack.enter_context(dd.Client(scheduler))
+        futures = client.map(_on_worker, [fn] * len(items), items, pure=False)
+        index = {fut.key: k for k, fut in enumerate(futures)}
+        for fut in dd.as_completed(futures):
+            k = index[fut.key]
             results[k] = fut.result()
-            bar.update(f"{jobs[k].method} {jobs[k].instance.scenario}")
-    return results  # type: ignore[return-value]
+            fut.release()  # the worker may forget a result once it is here
+            bar.update(notes[k])
+    return results
+
+
+def run_jobs(jobs: Sequence[Job], workers: int | None = None, *, quiet: bool = False,
+             label: str = "bench", scheduler: str | None = None) -> list[dict]:
+    """Fly ``jobs`` (see :func:`run_map`: here, on a local Dask cluster, or on the one at
+    ``scheduler``); results in job order."""
+    return run_map(run_job, jobs, [f"{j.method} {j.instance.scenario}" for j in jobs],
+                   workers, scheduler=scheduler, quiet=quiet, label=label)
 
 
 def machine_info() -> dict:

@@ -42,6 +42,10 @@ class BenchConfig:
     out: Path | None = DEFAULT_OUT
     json_path: Path | None = None
     workers: int | None = None
+    """Local worker processes (default: one per core; 1 flies in this process)."""
+    scheduler: str | None = None
+    """Address of a running Dask scheduler whose workers fly the jobs instead
+    (``tcp://host:8786``); None: a local cluster of ``workers`` processes."""
     quiet: bool = False
     figures: bool = True
     overrides: dict = field(default_factory=dict)
@@ -61,7 +65,8 @@ def _run_tables(cfg: BenchConfig, metrics: Sequence[Metric], label: str
     jobs = [Job(inst, method, keep_trajectory=cfg.figures and inst.index == 0)
             for inst in instances for method in cfg.methods]
     t0 = time.perf_counter()
-    results = run_jobs(jobs, cfg.workers, quiet=cfg.quiet, label=label)
+    results = run_jobs(jobs, cfg.workers, quiet=cfg.quiet, label=label,
+                       scheduler=cfg.scheduler)
     wall = time.perf_counter() - t0
     return instances, results, aggregate(results, metrics, cfg.methods), wall
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from .conditions import BUDGET, CONVERGENCE_METHODS, DEFAULT_OUT, SEED_BASE
 from .report import CONVERGENCE_LABELS, jsonable, method_label
-from .runner import Progress, machine_info
+from .runner import machine_info, run_map
 from .scenarios import apply_common, mission_path
 
 if TYPE_CHECKING:
@@ -52,11 +52,53 @@ def record_tick_problems(mission: Mission, seed: int, count: int,
                         rec.slots[k + 1].copy()) for k in ks]
 
 
+@dataclass(frozen=True)
+class SolveJob:
+    """One method in one search mode on every recorded tick game, with every solver seed."""
+
+    mission: dict
+    """Mission.to_dict() of the recorded mission (the games' parameters and obstacles)."""
+    problems: tuple[TickProblem, ...]
+    mode: str
+    method: str
+    seeds: int
+    iterations: int
+
+
+def solve_recorded(job: SolveJob) -> tuple[np.ndarray, np.ndarray]:
+    """(history (P, S, iterations), final Φ (P, S)) of ``job``: problem p with solver seed
+    s draws from ``[SEED_BASE, p, s]``, so the numbers do not depend on where it runs; a
+    history shorter than the budget is held at its last value."""
+    from commander.game import FormationGame
+    from commander.mission import parse_mission
+    from commander.solvers import solve
+
+    m = parse_mission(job.mission)
+    iters, seeds, probs, method = job.iterations, job.seeds, job.problems, job.method
+    params, dt, obstacles = m.game_params(), 1.0 / m.controller.rate, m.obstacle_set()
+    games = [FormationGame(p.positions, p.v_prev, p.slots, obstacles, dt=dt, params=params)
+             for p in probs]
+    opts = {k: v for k, v in m.solver_options(method).items() if v is not None}
+    opts.update(iterations=iters, mode=job.mode)
+    h = np.full((len(probs), seeds, iters), np.nan)  # (P, S, iters)
+    f = np.full((len(probs), seeds), np.nan)  # (P, S) final Φ
+    for pi, game in enumerate(games):
+        for s in range(seeds):
+            res = solve(game, method, np.random.default_rng([SEED_BASE, pi, s]),
+                        compute_gap=False, **opts)
+            hh = np.asarray(res.history, float)[:iters]
+            h[pi, s, : hh.size] = hh
+            h[pi, s, hh.size:] = hh[-1] if hh.size else np.nan
+            f[pi, s] = game.potential(np.asarray(res.x, float))
+    return h, f
+
+
 def convergence(mission: str = "paper_20", *, seeds: int = 10, problems: int = 8,
                 methods: Sequence[str] = CONVERGENCE_METHODS,
                 modes: Sequence[str] = ("joint", "per-vehicle"), out: Path | None = DEFAULT_OUT,
                 iterations: int | None = None, quiet: bool = False,
-                record_seed: int = SEED_BASE) -> dict:
+                record_seed: int = SEED_BASE, workers: int | None = None,
+                scheduler: str | None = None) -> dict:
     """Figure 9's analogue: best fitness against iteration on recorded tick problems.
 
     Each method solves each problem with ``seeds`` solver seeds (population 20, 100
@@ -69,38 +111,28 @@ def convergence(mission: str = "paper_20", *, seeds: int = 10, problems: int = 8
     comparable across modes and is reported relative to the best Φ found by anyone.
     Writes ``convergence.png``, ``convergence.csv`` (mode, method, iteration, mean, std,
     median, p10, p90 of the relative excess over problems x seeds) and ``convergence.md``.
+
+    The recording flight runs here; each (mode, method) is one :class:`SolveJob` for the
+    executor (``workers``, ``scheduler``: see :func:`commander.bench.runner.run_map`).
     """
-    from commander.game import FormationGame
     from commander.mission import load_mission
-    from commander.solvers import REGISTRY, solve
+    from commander.solvers import REGISTRY
 
     m = apply_common(load_mission(mission_path(mission)))
     iters = BUDGET["iterations"] if iterations is None else int(iterations)
     probs = record_tick_problems(m, record_seed, problems)
-    params, dt, obstacles = m.game_params(), 1.0 / m.controller.rate, m.obstacle_set()
-    games = [FormationGame(p.positions, p.v_prev, p.slots, obstacles, dt=dt, params=params)
-             for p in probs]
     plan = [(mode, method) for mode in modes for method in methods
             if mode in REGISTRY[method].modes]
+    recorded = m.to_dict()
+    jobs = [SolveJob(recorded, tuple(probs), mode, method, seeds, iters)
+            for mode, method in plan]
+    t0 = time.perf_counter()
+    solved = run_map(solve_recorded, jobs, [f"{method} {mode}" for mode, method in plan],
+                     workers, scheduler=scheduler, quiet=quiet, label="convergence")
     hist: dict[tuple[str, str], np.ndarray] = {}
     phi: dict[tuple[str, str], np.ndarray] = {}
-    bar = Progress(len(plan), "convergence", quiet)
-    t0 = time.perf_counter()
-    for mode, method in plan:
-        opts = {k: v for k, v in m.solver_options(method).items() if v is not None}
-        opts.update(iterations=iters, mode=mode)
-        h = np.full((len(probs), seeds, iters), np.nan)  # (P, S, iters)
-        f = np.full((len(probs), seeds), np.nan)  # (P, S) final Φ
-        for pi, game in enumerate(games):
-            for s in range(seeds):
-                res = solve(game, method, np.random.default_rng([SEED_BASE, pi, s]),
-                            compute_gap=False, **opts)
-                hh = np.asarray(res.history, float)[:iters]
-                h[pi, s, : hh.size] = hh
-                h[pi, s, hh.size:] = hh[-1] if hh.size else np.nan
-                f[pi, s] = game.potential(np.asarray(res.x, float))
-        hist[mode, method], phi[mode, method] = h, f
-        bar.update(f"{method} {mode}")
+    for key, (h, f) in zip(plan, solved, strict=True):
+        hist[key], phi[key] = h, f
     wall = time.perf_counter() - t0
     best_phi = np.min(np.stack([v.min(axis=1) for v in phi.values()]), axis=0)  # (P,)
     phi_scale = np.maximum(np.abs(best_phi), 1e-12)
