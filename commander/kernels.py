@@ -20,8 +20,9 @@ rounding. ``commander.game.ACCEL`` says whether these kernels are used.
 
 from __future__ import annotations
 
+import hashlib
 import math
-import os
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
@@ -657,14 +658,13 @@ def _key_cache_on_shapes() -> None:
     """Make numba's disk cache of every kernel here stale when ``commander.obstacles``
     changes, not only this file.
 
-    numba stamps each cached function with the modification time and size of its own
-    source file; the kernels inline ``sdf_one``, whose branches are the shapes' ``sdf1``
-    in ``commander.obstacles``, so an edited shape would otherwise be served from a stale
-    cache. The stamp is widened to both files (a numba internal: if it moves, the cache
-    falls back to numba's own stamp).
+    numba stamps each cached function with a digest of its own source file; the kernels
+    inline ``sdf_one``, whose branches are the shapes' ``sdf1`` in ``commander.obstacles``,
+    so an edited shape would otherwise be served from a stale cache. The stamp is widened
+    to a digest of both files (a numba internal: if it moves, the cache falls back to
+    numba's own stamp).
     """
-    st = os.stat(_shapes.__file__)
-    extra = (st.st_mtime, st.st_size)
+    extra = hashlib.sha256(Path(_shapes.__file__).read_bytes()).digest()
     for fn in list(globals().values()):
         index = getattr(getattr(fn, "_cache", None), "_cache_file", None)
         stamp = getattr(index, "_source_stamp", None)

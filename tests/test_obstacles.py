@@ -112,6 +112,19 @@ def test_generated_branch_follows_the_kind_codes():
         assert dispatch(code, *prm, *q) == cls.sdf1(*prm, *q)
 
 
+def test_kernel_cache_is_keyed_on_the_shapes_too():
+    # The kernels inline the shapes' distances, so their disk cache must go stale with
+    # commander/obstacles.py as well as with their own file.
+    import hashlib
+    from pathlib import Path
+
+    from commander import obstacles
+
+    digest = hashlib.sha256(Path(obstacles.__file__).read_bytes()).digest()
+    for fn in (kernels.potential_kernel, kernels.ivya_c_range, kernels.best_response_kernel):
+        assert fn._cache._cache_file._source_stamp[1] == digest
+
+
 def test_shapes_draw_themselves():
     oset = ObstacleSet(list(SHAPES_UNDER_TEST.values()))
     for o in oset.obstacles:
