@@ -33,6 +33,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from commander.obstacles import ObstacleSet, as_obstacle_set
+from commander.params import param
 
 THRESHOLDS_M = (0.1, 0.15, 0.3)
 """Error thresholds of the threshold accuracy (seed Table 3) [m]."""
@@ -74,10 +75,9 @@ class RunRecord:
     """The mission reached its end."""
     end_time: float | None
     """Time the mission ended (arrival) [s], None if it never did."""
-    eps_rec: float = 0.1
-    """Recovery tolerance: every vehicle within this of its slot [m]."""
-    rec_hold: float = 1.0
-    """... for this long [s]."""
+    eps_rec: float = param(0.1, unit="m", gt=0, doc=(
+        "Recovery tolerance: every vehicle within this of its slot ..."))
+    rec_hold: float = param(1.0, unit="s", gt=0, doc="... for this long.")
     present: np.ndarray | None = None
     """Vehicle physically there at the sample (T, N) bool, for separation and contacts;
     None: every vehicle whose position is finite."""

@@ -49,6 +49,7 @@ from commander.avoidance import AvoidanceParams
 from commander.controller import ControllerParams
 from commander.failsafe import DroppedObstacleParams, SafetySettings
 from commander.game import GameParams
+from commander.metrics import RunRecord
 from commander.obstacles import SHAPES, Box, Cylinder, ObstacleSet, Sphere
 from commander.params import build, fields_of, section, take
 from sitl.physics import PhysicsParams
@@ -562,11 +563,12 @@ class Recording(_Model):
     diagnostic (N best responses per tick), kept out of the solver's time."""
 
 
-class MetricsOptions(_Model):
-    eps_rec: Pos = 0.1
-    """Recovery tolerance [m]."""
-    rec_hold: Pos = 1.0
-    """Recovery hold time [s]."""
+class MetricsOptions(section(
+    "MetricsFields",
+    {"eps_rec": take(RunRecord, "eps_rec"), "rec_hold": take(RunRecord, "rec_hold")},
+    base=_Model,
+)):
+    """How the run's metrics are judged (``commander.metrics``)."""
 
 
 class Mission(_Model):

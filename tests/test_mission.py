@@ -18,6 +18,7 @@ from commander.avoidance import AvoidanceParams
 from commander.controller import ControllerParams
 from commander.failsafe import DroppedObstacleParams, SafetySettings
 from commander.game import GameParams
+from commander.metrics import RunRecord
 from commander.mission import (
     DERIVED,
     Controller,
@@ -29,7 +30,7 @@ from commander.mission import (
     parse_mission,
 )
 from commander.obstacles import Box, Cylinder, ObstacleSet, Sphere
-from commander.params import info, owned_fields
+from commander.params import fields_of, info, owned_fields
 from sitl.physics import PhysicsParams
 
 MISSIONS = sorted((Path(__file__).resolve().parent.parent / "missions").glob("*.yaml"))
@@ -186,8 +187,9 @@ def test_no_default_is_written_twice():
             checked += 1
     assert checked >= 40
     assert {GameParams, AvoidanceParams, ControllerParams, ArrivalRule, SafetySettings,
-            DroppedObstacleParams, PhysicsParams} <= owners
-    param_names = {f"{o.__name__}.{f.name}": f.name for o in owners for f in dataclasses.fields(o)}
+            DroppedObstacleParams, PhysicsParams, RunRecord} <= owners
+    param_names = {f"{o.__name__}.{f.name}": f.name for o in owners for f in dataclasses.fields(o)
+                   if f.name in fields_of(o)}  # declared with param(): a parameter
     for path, model in _sections(Mission):
         own = set(model.model_fields) - set(owned_fields(model))
         for key, pname in param_names.items():
