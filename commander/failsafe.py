@@ -36,7 +36,7 @@ from typing import Literal
 
 import numpy as np
 
-from .link.protocol import mode_name
+from .dialect.px4 import mode_name
 from .params import check, param
 
 PX4_MAIN_OFFBOARD = 6

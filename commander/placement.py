@@ -23,9 +23,7 @@ from __future__ import annotations
 
 import json
 
-from sitl.autopilot import GeoPoint
-from sitl.fleet import DEFAULT_HOME
-
+from .dialect import DEFAULT_HOME, GeoPoint
 from .mission import Mission
 
 

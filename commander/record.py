@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .link.protocol import mode_name
+from .dialect.px4 import mode_name
 
 TELEMETRY_COLUMNS = [
     "t", "phase", "sysid", "active", "mode", "armed",

@@ -75,25 +75,35 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .codec import Codec, mavlink
-
-# PX4 custom_mode: main mode in bits 16..23, sub mode in bits 24..31.
-PX4_MAIN_MANUAL = 1
-PX4_MAIN_ALTCTL = 2
-PX4_MAIN_POSCTL = 3
-PX4_MAIN_AUTO = 4
-PX4_MAIN_ACRO = 5
-PX4_MAIN_OFFBOARD = 6
-PX4_MAIN_STABILIZED = 7
-PX4_AUTO_READY = 1
-PX4_AUTO_TAKEOFF = 2
-PX4_AUTO_LOITER = 3
-PX4_AUTO_MISSION = 4
-PX4_AUTO_RTL = 5
-PX4_AUTO_LAND = 6
-
-FORCE_DISARM_MAGIC = 21196
-EARTH_RADIUS = 6378137.0  # [m], WGS-84 equatorial, for the local tangent plane
+from commander.dialect.codec import Codec, mavlink
+from commander.dialect.constants import (
+    ACCEPTED,
+    AUTOPILOT_COMPONENT_ID,
+    DENIED,
+    FORCE_DISARM_MAGIC,
+    GPS,
+    POSITION_ESTIMATE,
+    PREARM,
+    RC_RECEIVER,
+    TEMP_REJECTED,
+    TM_POS,
+    TM_VEL,
+    TM_YAW,
+    TM_YAW_RATE,
+    UNSUPPORTED,
+)
+from commander.dialect.geodesy import GeoPoint
+from commander.dialect.px4 import (
+    PX4_AUTO_LAND,
+    PX4_AUTO_LOITER,
+    PX4_AUTO_RTL,
+    PX4_AUTO_TAKEOFF,
+    PX4_MAIN_AUTO,
+    PX4_MAIN_OFFBOARD,
+    PX4_MAIN_POSCTL,
+    decode_custom_mode,
+    encode_custom_mode,
+)
 
 
 class Mode(enum.Enum):
@@ -108,8 +118,7 @@ class Mode(enum.Enum):
 
     @property
     def custom_mode(self) -> int:
-        main, sub = self.value
-        return (main << 16) | (sub << 24)
+        return encode_custom_mode(*self.value)
 
     @classmethod
     def from_px4(cls, main: int, sub: int) -> Mode | None:
@@ -117,11 +126,6 @@ class Mode(enum.Enum):
             if m.value[0] == main and (m.value[1] == sub or (main != PX4_MAIN_AUTO and sub == 0)):
                 return m
         return None
-
-
-def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """PX4 ``custom_mode`` -> (main mode, sub mode)."""
-    return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
 # --- parameters ----------------------------------------------------------------------
@@ -200,22 +204,6 @@ DEFAULT_RATES: dict[str, float] = {
 """Telemetry stream rates [Hz] by message name."""
 
 
-@dataclass(frozen=True)
-class GeoPoint:
-    lat: float
-    """Latitude [deg]."""
-    lon: float
-    """Longitude [deg]."""
-    alt: float
-    """Altitude AMSL [m]."""
-
-    def offset(self, north: float, east: float, down: float) -> GeoPoint:
-        """The point ``(north, east, down)`` metres away (local tangent plane)."""
-        lat = self.lat + math.degrees(north / EARTH_RADIUS)
-        lon = self.lon + math.degrees(east / (EARTH_RADIUS * math.cos(math.radians(self.lat))))
-        return GeoPoint(lat, lon, self.alt - down)
-
-
 READY_AFTER = 4.0
 """Seconds after boot until PX4 SIH's estimator and GPS checks pass (arming possible)."""
 LAND_DETECT_EXTRA = (7.0, 20.0)
@@ -241,7 +229,7 @@ class AutopilotConfig:
     """Flight time from full to empty with motors spinning [s]."""
     offboard_arm_window: float = 0.5
     """Setpoints must have arrived this recently to enter OFFBOARD [s] (PX4)."""
-    component_id: int = 1
+    component_id: int = AUTOPILOT_COMPONENT_ID
     ready_after: float = READY_AFTER
     """Arming is refused (estimator settling) for this long after boot [s]; 0 = ready at once."""
     land_detect_extra: tuple[float, float] = LAND_DETECT_EXTRA
@@ -289,18 +277,6 @@ class Setpoint:
     vel_limits: np.ndarray = field(default_factory=lambda: np.array([12.0, 3.0, 1.5]))
 
 
-# MAVLink command results, by short name.
-ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
-DENIED = mavlink.MAV_RESULT_DENIED
-TEMP_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
-UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
-FAILED = mavlink.MAV_RESULT_FAILED
-
-TM_POS = 0b111  # type_mask bits that ignore x, y, z
-TM_VEL = 0b111000
-TM_YAW = 1 << 10
-TM_YAW_RATE = 1 << 11
-
 SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
     | mavlink.MAV_SYS_STATUS_SENSOR_3D_ACCEL
@@ -316,10 +292,6 @@ SENSORS = (
 """SYS_STATUS components present on a ready vehicle, as PX4 maps its health report
 (``local_position_estimate`` is XY_POSITION_CONTROL, ``attitude_estimate`` AHRS and
 ATTITUDE_STABILIZATION). PREARM_CHECK is not among them: PX4 sets it in health only."""
-PREARM = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-RC_RECEIVER = mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
-POSITION_ESTIMATE = mavlink.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
-GPS = mavlink.MAV_SYS_STATUS_SENSOR_GPS
 
 RESOLVE_FIRST = "Arming denied: Resolve system health failures first"
 """PX4's (v1.14+) answer to an arming request its health checks fail."""

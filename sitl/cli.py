@@ -22,9 +22,11 @@ import os
 import signal
 import sys
 
-from .autopilot import DEFAULT_RATES, PARAMS, GeoPoint
+from commander.dialect import DEFAULT_HOME, GeoPoint
+
+from .autopilot import DEFAULT_RATES, PARAMS
 from .faults import PILOT_MODES, FaultSpecError, faults_from_flags, load_faults, parse_faults
-from .fleet import DEFAULT_HOME, Fleet, FleetConfig
+from .fleet import Fleet, FleetConfig
 from .physics import PhysicsParams
 
 _DEFAULTS = FleetConfig()

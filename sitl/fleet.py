@@ -32,6 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from commander.dialect.geodesy import GeoPoint
+from commander.dialect.px4 import DEFAULT_HOME
+
 from . import estimator, physics
 from .autopilot import (
     DEFAULT_RATES,
@@ -39,7 +42,6 @@ from .autopilot import (
     READY_AFTER,
     Autopilot,
     AutopilotConfig,
-    GeoPoint,
     Mode,
     Sense,
 )
@@ -47,8 +49,6 @@ from .faults import VehicleFaults
 
 log = logging.getLogger("sitl")
 
-DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
-"""PX4 SITL's default home (Zurich)."""
 PX4_BIND_BASE = 14580
 """PX4 SITL's local port of the offboard link of instance 0 (instance i: 14580 + i)."""
 IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0,

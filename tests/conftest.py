@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import os
 import random
 import socket
@@ -25,7 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink import mavutil
 
-from sitl.autopilot import decode_custom_mode
+from commander.dialect import GeoPoint, decode_custom_mode, geo_to_ned
 from sitl.fleet import Fleet, FleetConfig
 
 CLIENT_SYSID = 255
@@ -295,6 +294,5 @@ async def start_fleet():
 
 def geo_offset(lat0: float, lon0: float, lat1: float, lon1: float) -> tuple[float, float]:
     """(north, east) of point 1 from point 0 [m], local tangent plane (as the emulator)."""
-    r = 6378137.0
-    return (math.radians(lat1 - lat0) * r,
-            math.radians(lon1 - lon0) * r * math.cos(math.radians(lat0)))
+    north, east, _ = geo_to_ned(lat1, lon1, 0.0, GeoPoint(lat0, lon0, 0.0))
+    return float(north), float(east)

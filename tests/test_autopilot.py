@@ -8,15 +8,14 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from commander.dialect import Codec, decode_custom_mode, mavlink
+from commander.dialect.constants import FORCE_DISARM_MAGIC
 from sitl.autopilot import (
-    FORCE_DISARM_MAGIC,
     PARAMS,
     Mode,
-    decode_custom_mode,
     param_from_wire,
     param_to_wire,
 )
-from sitl.codec import Codec, mavlink
 from sitl.faults import parse_faults
 from sitl.fleet import Fleet, FleetConfig
 from sitl.physics import PhysicsParams

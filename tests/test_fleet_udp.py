@@ -24,14 +24,14 @@ from conftest import armed, free_udp_ports, geo_offset, px4_mode, sim_time
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common
 
-from sitl import cli
-from sitl.autopilot import (
+from commander.dialect.px4 import (
     PX4_AUTO_LAND,
     PX4_AUTO_LOITER,
     PX4_AUTO_TAKEOFF,
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
 )
+from sitl import cli
 from sitl.faults import VehicleFaults
 from sitl.fleet import Fleet, FleetConfig
 

@@ -8,8 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from commander.dialect import Codec, GeoPoint, geo_to_ned, mavlink, ned_to_geo
+from commander.dialect.constants import GCS_COMPONENT_ID, GCS_SYSTEM_ID
 from commander.link import urls
-from commander.link.frames import Geo, geo_to_ned, ned_to_geo, origin_offset
+from commander.link.frames import origin_offset
 from commander.link.protocol import (
     CommandDenied,
     CommandTimeout,
@@ -17,7 +19,6 @@ from commander.link.protocol import (
     Station,
 )
 from commander.link.transport import Transport, mav_factory
-from sitl.codec import Codec, mavlink
 from sitl.fleet import Fleet, FleetConfig
 from sitl.physics import PhysicsParams
 
@@ -92,12 +93,13 @@ def test_bad_connection_strings_name_the_input(bad):
 # --- frames ------------------------------------------------------------------------------
 
 def test_geo_round_trip_and_offset():
-    ref = Geo(47.397742, 8.545594, 488.0)
+    ref = GeoPoint(47.397742, 8.545594, 488.0)
     ned = np.array([[10.0, -25.0, -3.0], [0.0, 0.0, 0.0], [250.0, 400.0, 5.0]])
     back = geo_to_ned(*ned_to_geo(ned, ref), ref)
     np.testing.assert_allclose(back, ned, atol=1e-6)
     lat, lon, alt = ned_to_geo(np.array([3.0, 4.0, 0.0]), ref)
-    off = origin_offset(Geo(float(lat), float(lon), float(alt)), home_local_z=-0.2, ref=ref)
+    off = origin_offset(GeoPoint(float(lat), float(lon), float(alt)), home_local_z=-0.2,
+                        ref=ref)
     np.testing.assert_allclose(off, [3.0, 4.0, 0.2], atol=1e-6)
 
 
@@ -110,8 +112,8 @@ class Pair:
         cfg.setdefault("physics", PhysicsParams(pos_noise=0.0, vel_noise=0.0))
         self.fleet = Fleet(FleetConfig(count=n, spacing=2.0, **cfg))
         self.station = Station(mav_factory())
-        self.codec = Codec(255, 190)
-        self.rx = Codec(255, 190)
+        self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        self.rx = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
         self.drop = drop_to_vehicles
         self.sent: list = []
         self.prearm = PrearmWatch(self.station)
@@ -297,7 +299,7 @@ async def test_unreachable_vehicle_times_out_cleanly(udp_ports):
 
 
 def test_mode_names_cover_px4_modes():
-    from commander.link.protocol import MODE_IDS, PX4_MODES
+    from commander.dialect import MODE_IDS, PX4_MODES
 
     assert PX4_MODES[(6, 0)] == "OFFBOARD" and MODE_IDS["LAND"] == (4, 6)
     assert math.isnan(Station(mav_factory()).link(1).telemetry.battery_remaining)

@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from commander.link.frames import Geo, geo_to_ned
+from commander.dialect import GeoPoint, geo_to_ned
 from commander.mission import load_mission
 from commander.placement import placements, render
 
@@ -21,8 +21,8 @@ def test_each_instance_stands_on_its_layout_position():
     assert [r["instance"] for r in rows] == list(range(m.n))
     assert [r["sysid"] for r in rows] == [i + 1 for i in range(m.n)]
     ref = rows[0]
-    got = np.array([geo_to_ned(r["lat"], r["lon"], r["alt"], Geo(ref["lat"], ref["lon"],
-                                                                 ref["alt"]))
+    got = np.array([geo_to_ned(r["lat"], r["lon"], r["alt"], GeoPoint(ref["lat"], ref["lon"],
+                                                                      ref["alt"]))
                     for r in rows])
     layout = m.initial_positions()
     np.testing.assert_allclose(got[:, :2], layout[:, :2] - layout[0, :2], atol=1e-3)

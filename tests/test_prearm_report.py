@@ -8,8 +8,8 @@ from __future__ import annotations
 from test_autopilot import Harness
 from test_px4_behaviour import SLOW, texts
 
+from commander.dialect import mavlink
 from sitl.autopilot import NOT_READY, RESOLVE_FIRST
-from sitl.codec import mavlink
 
 RUN_PREARM = mavlink.MAV_CMD_RUN_PREARM_CHECKS
 

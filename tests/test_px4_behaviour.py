@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from test_autopilot import DT, Harness
 
+from commander.dialect import decode_custom_mode, mavlink
 from sitl import estimator
 from sitl.autopilot import (
     DEFAULT_RATES,
@@ -22,9 +23,7 @@ from sitl.autopilot import (
     RESOLVE_FIRST,
     Mode,
     TakeoffState,
-    decode_custom_mode,
 )
-from sitl.codec import mavlink
 from sitl.faults import FaultSpecError, VehicleFaults, faults_from_flags, parse_faults
 
 ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM

@@ -1,0 +1,15 @@
+"""The commander's MAVLink link to its vehicles: a sans-IO core and a thin asyncio shell.
+
+``protocol``   ``Station`` and one ``VehicleLink`` per system id: telemetry, commands with
+               retries, the setpoint stream, staleness; messages and ``now`` in, messages,
+               events and the next deadline out. No I/O, no clock.
+``events``     the typed records the station yields (``next_event()``).
+``errors``     why a command was not carried out.
+``transport``  sockets, routing by system id, the one timer re-armed at ``get_timer()``;
+               completes awaited commands from their events.
+``frames``     each vehicle's local frame mapped into the mission frame.
+``urls``       connection strings (MAVSDK and pymavlink forms).
+
+Imports go ``transport -> protocol -> events -> errors``; the MAVLink codec, PX4's modes,
+the shared numbers and geodesy come from ``commander.dialect``, never from the emulator.
+"""

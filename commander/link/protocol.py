@@ -1,13 +1,16 @@
 """The ground side of MAVLink, sans I/O: one ``VehicleLink`` per system id, in a ``Station``.
 
 The station takes decoded messages and ``now`` and hands back messages to send (each with
-the system id it is meant for, or ``None`` for every connection) and its next timer. It
-owns the ground station heartbeat (1 Hz, system 255, component 190, MAV_TYPE_GCS); each
-vehicle link owns that vehicle's telemetry (with receive times), the command protocol
+the system id it is meant for, or ``None`` for every connection), what happened
+(``next_event()``: the typed records of ``commander.link.events``) and when it next wants
+``handle_timer`` (``get_timer()``). It owns the ground station heartbeat (1 Hz, system
+255, component 190, MAV_TYPE_GCS) and notices vehicles that fall silent; each vehicle
+link owns that vehicle's telemetry (with receive times), the command protocol
 (COMMAND_LONG with retries and an incrementing ``confirmation``, ACKs matched by command
 and sender, timeouts, typed errors) and the offboard setpoint stream.
 
-Nothing here touches a socket or reads a clock; ``commander.link.transport`` does that.
+Nothing here touches a socket, reads a clock or calls back into its driver;
+``commander.link.transport`` does the I/O and takes the events.
 """
 
 from __future__ import annotations
@@ -19,75 +22,54 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sitl.codec import mavlink
+from ..dialect.codec import mavlink
+from ..dialect.constants import (
+    ACCEPTED,
+    AUTOPILOT_COMPONENT_ID,
+    FORCE_DISARM_MAGIC,
+    GCS_SYSTEM_ID,
+    IN_PROGRESS,
+    PREARM,
+    TM_ACCEL,
+    TM_POS,
+    TM_YAW,
+    TM_YAW_RATE,
+)
+from ..dialect.geodesy import GeoPoint
+from ..dialect.px4 import MODE_IDS, mode_name
+from .errors import (
+    RESULT_ERRORS,
+    CommandDenied,
+    CommandError,
+    CommandFailed,
+    CommandTemporarilyRejected,
+    CommandTimeout,
+    CommandUnsupported,
+)
+from .events import (
+    ArmedChanged,
+    CommandFinished,
+    LandedStateChanged,
+    LinkEvent,
+    ModeChanged,
+    StatusText,
+    VehicleHeard,
+    VehicleReturned,
+    VehicleStale,
+)
 
-from .frames import Geo
+__all__ = [
+    "VELOCITY_MASK", "VELOCITY_YAW_MASK", "CommandDenied", "CommandError", "CommandFailed",
+    "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported", "FleetView",
+    "LinkCounters", "PendingCommand", "Station", "Telemetry", "VehicleLink",
+]
+"""The link's own names, and the command errors it raises (defined in ``.errors``)."""
 
-GCS_SYSTEM_ID = 255
-GCS_COMPONENT_ID = 190
-
-PX4_MODES: dict[tuple[int, int], str] = {
-    (1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (4, 1): "READY",
-    (4, 2): "TAKEOFF", (4, 3): "HOLD", (4, 4): "MISSION", (4, 5): "RTL", (4, 6): "LAND",
-    (4, 7): "RTGS", (4, 8): "FOLLOW", (4, 9): "PRECLAND", (5, 0): "ACRO",
-    (6, 0): "OFFBOARD", (7, 0): "STABILIZED",
-}
-MODE_IDS: dict[str, tuple[int, int]] = {v: k for k, v in PX4_MODES.items()}
-
-
-
-def mode_name(custom_mode: int) -> str:
-    """PX4 ``custom_mode`` -> mode name (``HOLD``, ``OFFBOARD``, ...)."""
-    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
-    return PX4_MODES.get((main, sub if main == 4 else 0), f"UNKNOWN({main},{sub})")
-
-
-VELOCITY_MASK = 0b110111000111
+VELOCITY_MASK = TM_POS | TM_ACCEL | TM_YAW | TM_YAW_RATE
 """SET_POSITION_TARGET_LOCAL_NED type_mask: velocity only (ignore position, accel, yaw,
 yaw rate): the vehicle keeps its heading."""
-VELOCITY_YAW_MASK = 0b100111000111
+VELOCITY_YAW_MASK = TM_POS | TM_ACCEL | TM_YAW_RATE
 """Velocity plus an absolute yaw."""
-
-
-# --- errors -----------------------------------------------------------------------------
-
-class CommandError(Exception):
-    """A command the vehicle did not carry out."""
-
-    def __init__(self, sysid: int, command: int, text: str):
-        self.sysid = sysid
-        self.command = command
-        name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] \
-            else str(command)
-        super().__init__(f"vehicle {sysid}: {name.removeprefix('MAV_CMD_')} {text}")
-
-
-class CommandDenied(CommandError):
-    pass
-
-
-class CommandTemporarilyRejected(CommandError):
-    pass
-
-
-class CommandUnsupported(CommandError):
-    pass
-
-
-class CommandFailed(CommandError):
-    pass
-
-
-class CommandTimeout(CommandError):
-    pass
-
-
-_RESULT_ERRORS: dict[int, type[CommandError]] = {
-    mavlink.MAV_RESULT_DENIED: CommandDenied,
-    mavlink.MAV_RESULT_TEMPORARILY_REJECTED: CommandTemporarilyRejected,
-    mavlink.MAV_RESULT_UNSUPPORTED: CommandUnsupported,
-    mavlink.MAV_RESULT_FAILED: CommandFailed,
-}
 
 
 # --- state ------------------------------------------------------------------------------
@@ -118,10 +100,10 @@ class Telemetry:
     global_position: tuple[float, float, float, float] = (math.nan,) * 4
     """lat [deg], lon [deg], alt AMSL [m], height above home [m]."""
     t_global: float = -math.inf
-    home_geo: Geo | None = None
+    home_geo: GeoPoint | None = None
     home_local: np.ndarray | None = None
     t_home: float = -math.inf
-    origin: Geo | None = None
+    origin: GeoPoint | None = None
     t_origin: float = -math.inf
     statustext: deque = field(default_factory=lambda: deque(maxlen=50))
     """(time, severity, text) of the vehicle's STATUSTEXT messages."""
@@ -139,10 +121,9 @@ class Telemetry:
         if self.sensors is None:
             return None
         present, _enabled, health = self.sensors
-        bit = mavlink.MAV_SYS_STATUS_PREARM_CHECK
-        if not present & bit and self.autopilot != mavlink.MAV_AUTOPILOT_PX4:
+        if not present & PREARM and self.autopilot != mavlink.MAV_AUTOPILOT_PX4:
             return None
-        return bool(health & bit)
+        return bool(health & PREARM)
 
     def messages_since(self, t0: float, max_severity: int = 7) -> list[str]:
         """Texts of the STATUSTEXT messages received since ``t0`` at or above a severity
@@ -159,7 +140,7 @@ class Telemetry:
     def landed(self) -> bool:
         return self.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
 
-    def frame_origin(self) -> tuple[Geo, float] | None:
+    def frame_origin(self) -> tuple[GeoPoint, float] | None:
         """(geographic origin of the local frame, home height in the local frame), if known.
 
         GPS_GLOBAL_ORIGIN is preferred; HOME_POSITION gives the same thing through its
@@ -169,15 +150,14 @@ class Telemetry:
             return None
         if self.origin is not None:
             return self.origin, float(self.home_local[2])
-        h, g = self.home_local, self.home_geo
-        lat = g.lat - math.degrees(h[0] / 6378137.0)
-        lon = g.lon - math.degrees(h[1] / (6378137.0 * math.cos(math.radians(g.lat))))
-        return Geo(lat, lon, g.alt + float(h[2])), float(h[2])
+        h = self.home_local
+        return self.home_geo.offset(-h[0], -h[1], -float(h[2])), float(h[2])
 
 
 @dataclass
 class PendingCommand:
-    """One command in flight; ``done`` once ACKed, refused or timed out."""
+    """One command in flight; ``done`` once ACKed, refused or timed out (the station then
+    queues a :class:`~commander.link.events.CommandFinished`)."""
 
     sysid: int
     command: int
@@ -189,12 +169,6 @@ class PendingCommand:
     done: bool = False
     result: int | None = None
     error: CommandError | None = None
-    on_done: list[Callable[[PendingCommand], None]] = field(default_factory=list)
-
-    def _finish(self, result: int | None, error: CommandError | None) -> None:
-        self.done, self.result, self.error = True, result, error
-        for cb in self.on_done:
-            cb(self)
 
 
 @dataclass
@@ -237,13 +211,20 @@ class VehicleLink:
     view: tuple[FleetView, int] | None = None
     """(fleet view, row) this link also writes its telemetry into, if any."""
 
-    def __init__(self, sysid: int, mav: mavlink.MAVLink, *, compid: int = 1,
-                 command_timeout: float = 0.5, command_retries: int = 4,
-                 setpoint_rate: float = 20.0):
+    def __init__(self, sysid: int, mav: mavlink.MAVLink, *,
+                 compid: int = AUTOPILOT_COMPONENT_ID, command_timeout: float = 0.5,
+                 command_retries: int = 4, setpoint_rate: float = 20.0,
+                 events: deque[LinkEvent] | None = None):
+        """``events``: where this link queues what happened (the station's queue)."""
         self.sysid = sysid
         self.compid = compid
         self._mav = mav
+        self.events: deque[LinkEvent] = deque() if events is None else events
         self.telemetry = Telemetry()
+        self.t_heard = -math.inf
+        """Receive time of the last message of any kind [s]."""
+        self.stale = False
+        """Silent for the station's ``stale_timeout`` (until heard again)."""
         self.counters = LinkCounters()
         self.command_timeout = command_timeout
         self.command_retries = command_retries
@@ -271,6 +252,12 @@ class VehicleLink:
 
     def receive(self, msg: mavlink.MAVLink_message, now: float) -> None:
         self.counters.rx_messages += 1
+        if self.t_heard == -math.inf:
+            self.events.append(VehicleHeard(self.sysid, now))
+        elif self.stale:
+            self.events.append(VehicleReturned(self.sysid, now - self.t_heard, now))
+        self.stale = False
+        self.t_heard = now
         handler = self._handlers.get(msg.get_type())
         if handler is not None:
             handler(msg, now)
@@ -279,9 +266,15 @@ class VehicleLink:
         if msg.type == mavlink.MAV_TYPE_GCS:
             return
         t = self.telemetry
-        t.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        mode = mode_name(msg.custom_mode)
+        if armed != t.armed or t.t_heartbeat == -math.inf:
+            self.events.append(ArmedChanged(self.sysid, armed, now))
+        if mode != t.mode:
+            self.events.append(ModeChanged(self.sysid, t.mode, mode, now))
+        t.armed = armed
         t.custom_mode = msg.custom_mode
-        t.mode = mode_name(msg.custom_mode)
+        t.mode = mode
         t.system_status = msg.system_status
         t.autopilot = msg.autopilot
         t.t_heartbeat = now
@@ -306,6 +299,9 @@ class VehicleLink:
         self.telemetry.t_attitude = now
 
     def _on_extended_sys_state(self, msg, now: float) -> None:
+        if msg.landed_state != self.telemetry.landed_state:
+            self.events.append(LandedStateChanged(self.sysid, self.telemetry.landed_state,
+                                                  msg.landed_state, now))
         self.telemetry.landed_state = msg.landed_state
         self.telemetry.t_landed = now
         if self.view is not None:
@@ -329,13 +325,13 @@ class VehicleLink:
 
     def _on_home_position(self, msg, now: float) -> None:
         t = self.telemetry
-        t.home_geo = Geo(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
+        t.home_geo = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
         t.home_local = np.array([msg.x, msg.y, msg.z])
         t.t_home = now
 
     def _on_gps_global_origin(self, msg, now: float) -> None:
-        self.telemetry.origin = Geo(msg.latitude * 1e-7, msg.longitude * 1e-7,
-                                    msg.altitude * 1e-3)
+        self.telemetry.origin = GeoPoint(msg.latitude * 1e-7, msg.longitude * 1e-7,
+                                         msg.altitude * 1e-3)
         self.telemetry.t_origin = now
 
     def _on_statustext(self, msg, now: float) -> None:
@@ -354,6 +350,7 @@ class VehicleLink:
             text = "".join(parts[k] for k in sorted(parts))
             del self._text_chunks[sid]
         self.telemetry.statustext.append((now, msg.severity, text))
+        self.events.append(StatusText(self.sysid, msg.severity, text, now))
 
     def _on_command_ack(self, msg, now: float) -> None:
         if getattr(msg, "target_system", 0) not in (0, GCS_SYSTEM_ID):
@@ -361,18 +358,24 @@ class VehicleLink:
         pc = self._pending.get(msg.command)
         if pc is None:
             return
-        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+        if msg.result == IN_PROGRESS:
             pc.deadline = now + max(self.command_timeout, 3.0)
             return
         del self._pending[msg.command]
-        if msg.result == mavlink.MAV_RESULT_ACCEPTED:
-            pc._finish(msg.result, None)
+        if msg.result == ACCEPTED:
+            self._finish(pc, msg.result, None, now)
         else:
-            err = _RESULT_ERRORS.get(msg.result, CommandFailed)
+            err = RESULT_ERRORS.get(msg.result, CommandFailed)
             name = mavlink.enums["MAV_RESULT"][msg.result].name if \
                 msg.result in mavlink.enums["MAV_RESULT"] else str(msg.result)
-            pc._finish(msg.result, err(self.sysid, pc.command,
-                                       f"refused: {name.removeprefix('MAV_RESULT_')}"))
+            self._finish(pc, msg.result, err(self.sysid, pc.command,
+                                             f"refused: {name.removeprefix('MAV_RESULT_')}"),
+                         now)
+
+    def _finish(self, pc: PendingCommand, result: int | None, error: CommandError | None,
+                now: float) -> None:
+        pc.done, pc.result, pc.error = True, result, error
+        self.events.append(CommandFinished(self.sysid, pc.command, result, error, now))
 
     # --- commands ---------------------------------------------------------------------
 
@@ -382,7 +385,8 @@ class VehicleLink:
         p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
         old = self._pending.pop(command, None)
         if old is not None:
-            old._finish(None, CommandFailed(self.sysid, command, "superseded by a new request"))
+            self._finish(old, None, CommandFailed(self.sysid, command,
+                                                  "superseded by a new request"), now)
         pc = PendingCommand(self.sysid, command, p, timeout or self.command_timeout,
                             self.command_retries)
         self._pending[command] = pc
@@ -400,8 +404,8 @@ class VehicleLink:
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now)
 
     def disarm(self, now: float, force: bool = False) -> PendingCommand:
-        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196 if force else 0,
-                            now=now)
+        return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                            FORCE_DISARM_MAGIC if force else 0, now=now)
 
     def takeoff(self, now: float, alt_amsl: float = math.nan) -> PendingCommand:
         return self.command(mavlink.MAV_CMD_NAV_TAKEOFF, math.nan, 0, 0, math.nan, math.nan,
@@ -451,6 +455,10 @@ class VehicleLink:
     # --- timers and output ------------------------------------------------------------
 
     def next_timer(self) -> float:
+        """When this link next needs ``handle_timer`` [s]; -inf while messages wait to go
+        out (a driver that did not flush after a command sends it at once)."""
+        if self._out:
+            return -math.inf
         t = min((pc.deadline for pc in self._pending.values()), default=math.inf)
         return min(t, self._sp_next) if self.streaming else t
 
@@ -460,8 +468,8 @@ class VehicleLink:
                 if pc.attempts > pc.retries:
                     del self._pending[cmd]
                     self.counters.command_timeouts += 1
-                    pc._finish(None, CommandTimeout(
-                        self.sysid, cmd, f"not acknowledged after {pc.attempts} tries"))
+                    self._finish(pc, None, CommandTimeout(
+                        self.sysid, cmd, f"not acknowledged after {pc.attempts} tries"), now)
                 else:
                     self.counters.command_retries += 1
                     self._send_command(pc, now)
@@ -477,21 +485,34 @@ class VehicleLink:
         self.counters.tx_messages += len(out)
         return out
 
-    def fail_pending(self, why: str) -> None:
+    def fail_pending(self, why: str, now: float) -> None:
         for cmd, pc in list(self._pending.items()):
             del self._pending[cmd]
-            pc._finish(None, CommandFailed(self.sysid, cmd, why))
+            self._finish(pc, None, CommandFailed(self.sysid, cmd, why), now)
 
 
 class Station:
-    """All vehicle links of one ground station, and its own heartbeat."""
+    """All vehicle links of one ground station, its own heartbeat, and who fell silent.
 
-    def __init__(self, mav: mavlink.MAVLink, *, heartbeat_rate: float = 1.0, **link_options):
+    The driver loop, as aioquic's: after ``receive`` or ``handle_timer``, send
+    ``messages_to_send(now)``, take every ``next_event()``, and sleep until ``get_timer()``.
+    """
+
+    def __init__(self, mav: mavlink.MAVLink, *, heartbeat_rate: float = 1.0,
+                 stale_timeout: float = math.inf, **link_options):
+        """``stale_timeout`` [s]: a vehicle heard from nothing for this long is reported
+        :class:`~commander.link.events.VehicleStale` (inf: never)."""
         self._mav = mav
         self.links: dict[int, VehicleLink] = {}
+        self._events: deque[LinkEvent] = deque()
         self._link_options = link_options
         self._hb_interval = 1.0 / heartbeat_rate
         self._hb_next = -math.inf
+        self.stale_timeout = stale_timeout
+        self._stale_check = math.inf
+        """Earliest time some heard vehicle can turn stale, as of the last check: messages
+        only move a vehicle's own deadline later, so nothing is missed by not re-planning
+        on every message."""
         self.unknown_systems: dict[int, int] = {}
         self.expected: set[int] | None = None
         """If set, only these system ids get links; others are counted in unknown_systems."""
@@ -500,7 +521,8 @@ class Station:
     def link(self, sysid: int) -> VehicleLink:
         lk = self.links.get(sysid)
         if lk is None:
-            lk = self.links[sysid] = VehicleLink(sysid, self._mav, **self._link_options)
+            lk = self.links[sysid] = VehicleLink(sysid, self._mav, events=self._events,
+                                                 **self._link_options)
             if self.view is not None and sysid in self.view.index:
                 lk.view = (self.view, self.view.index[sysid])
         return lk
@@ -515,21 +537,45 @@ class Station:
 
     def receive(self, msg: mavlink.MAVLink_message, now: float) -> VehicleLink | None:
         sysid = msg.get_srcSystem()
-        if sysid == GCS_SYSTEM_ID or msg.get_srcComponent() != 1:
+        if sysid == GCS_SYSTEM_ID or msg.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
             return None  # other ground stations, companions, cameras
         if self.expected is not None and sysid not in self.expected:
             self.unknown_systems[sysid] = self.unknown_systems.get(sysid, 0) + 1
             return None
         lk = self.link(sysid)
+        if lk.stale or lk.t_heard == -math.inf:
+            self._stale_check = min(self._stale_check, now + self.stale_timeout)
         lk.receive(msg, now)
         return lk
 
-    def next_timer(self) -> float:
-        return min([self._hb_next, *(lk.next_timer() for lk in self.links.values())])
+    def next_event(self) -> LinkEvent | None:
+        """The oldest event not taken yet, or None."""
+        return self._events.popleft() if self._events else None
+
+    def get_timer(self) -> float:
+        """When ``handle_timer`` is next due [s]: heartbeat, command retries and timeouts,
+        setpoint repeats, staleness; inf if never."""
+        return min([self._hb_next, self._stale_check,
+                    *(lk.next_timer() for lk in self.links.values())])
 
     def handle_timer(self, now: float) -> None:
         for lk in self.links.values():
             lk.handle_timer(now)
+        if now >= self._stale_check:
+            self._check_stale(now)
+
+    def _check_stale(self, now: float) -> None:
+        nxt = math.inf
+        for lk in self.links.values():
+            if lk.stale or lk.t_heard == -math.inf:
+                continue
+            due = lk.t_heard + self.stale_timeout
+            if now >= due:
+                lk.stale = True
+                self._events.append(VehicleStale(lk.sysid, lk.t_heard, now))
+            else:
+                nxt = min(nxt, due)
+        self._stale_check = nxt
 
     def messages_to_send(self, now: float) -> list[tuple[mavlink.MAVLink_message, int | None]]:
         """Due messages, each with its target system id (None: every connection)."""

@@ -4,18 +4,39 @@ One ``Transport`` serves every connection of a run (UDP listen/connect, TCP, ser
 pyserial is installed). Messages from any connection are demultiplexed by system id;
 each vehicle is answered on the connection and address it was last heard from.
 Every frame in and out can be tapped (the run's ``flight.tlog``).
+
+As aioquic's ``QuicConnectionProtocol``: after every datagram, timer and flush the
+station's events are taken (a finished command completes whoever awaits it; all of them
+are queued in ``events`` for the orchestration), and one loop timer is re-armed at the
+station's next deadline (``get_timer``): nothing polls.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
-from sitl.codec import Codec, mavlink
-
-from .protocol import GCS_COMPONENT_ID, GCS_SYSTEM_ID, CommandError, PendingCommand, Station
+from ..dialect.codec import Codec, mavlink
+from ..dialect.constants import GCS_COMPONENT_ID, GCS_SYSTEM_ID
+from .errors import CommandError
+from .events import CommandFinished, LinkEvent
+from .protocol import PendingCommand, Station
 from .urls import ConnectionStringError, Endpoint
+
+EVENT_BACKLOG = 4096
+"""Events kept for the orchestration; the oldest go first when nobody takes them."""
+
+
+class TimerLoop(Protocol):
+    """What the transport needs of the event loop for its timer (a fake one in tests)."""
+
+    def time(self) -> float: ...
+
+    def call_at(self, when: float, callback: Callable[[], object]) -> asyncio.TimerHandle: ...
 
 
 @dataclass
@@ -110,9 +131,11 @@ class Transport:
 
     def __init__(self, endpoints: list[Endpoint], station: Station, *,
                  clock: Callable[[], float], speed: float = 1.0,
-                 tap: Callable[[str, bytes], None] | None = None):
+                 tap: Callable[[str, bytes], None] | None = None,
+                 loop: TimerLoop | None = None):
         """``clock()``: commander time [s] (scaled by ``speed`` from the wall clock);
-        ``tap(direction, frame)``: sees every frame, direction ``"rx"`` or ``"tx"``."""
+        ``tap(direction, frame)``: sees every frame, direction ``"rx"`` or ``"tx"``;
+        ``loop``: where the timer is armed (default: the running event loop)."""
         self.endpoints = endpoints
         self.station = station
         self.clock = clock
@@ -122,12 +145,21 @@ class Transport:
         self.routes: dict[int, tuple[_Conn, object]] = {}
         self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
         self._waiters: list[tuple[Callable[[], bool], asyncio.Future]] = []
-        self._timer_task: asyncio.Task | None = None
+        self._commands: dict[tuple[int, int], list[tuple[PendingCommand, asyncio.Future]]] = {}
+        """Awaited commands by (system id, MAV_CMD): completed by CommandFinished."""
+        self.events: deque[LinkEvent] = deque(maxlen=EVENT_BACKLOG)
+        """The station's events, oldest first, for the orchestration to take."""
+        self._loop = loop
+        self._timer: asyncio.TimerHandle | None = None
+        self._timer_at = math.inf
+        """Commander time [s] the armed timer stands for (inf: none armed)."""
+        self._open = False
         self.lost_connections: list[str] = []
-        self.on_message: Callable[[int, object, float], None] | None = None
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
+        if self._loop is None:
+            self._loop = loop
         try:
             for ep in self.endpoints:
                 if ep.kind in ("udpin", "udpout"):
@@ -143,7 +175,8 @@ class Transport:
         except OSError as e:
             self.close()
             raise ConnectionStringError(f"cannot open {ep}: {e.strerror or e}") from e
-        self._timer_task = asyncio.create_task(self._timers(), name="mavlink-timers")
+        self._open = True
+        self._rearm()
 
     async def _open_serial(self, ep: Endpoint) -> _Conn:
         try:
@@ -157,9 +190,10 @@ class Transport:
         return _StreamConn(self, ep, reader, writer)
 
     def close(self) -> None:
-        if self._timer_task is not None:
-            self._timer_task.cancel()
-            self._timer_task = None
+        self._open = False
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer, self._timer_at = None, math.inf
         for c in self.conns:
             c.close()
         self.conns = []
@@ -167,6 +201,11 @@ class Transport:
             if not fut.done():
                 fut.cancel()
         self._waiters = []
+        for waiting in self._commands.values():
+            for _, fut in waiting:
+                if not fut.done():
+                    fut.cancel()
+        self._commands = {}
 
     # --- rx ---------------------------------------------------------------------------
 
@@ -178,10 +217,10 @@ class Transport:
             link = self.station.receive(msg, now)
             if link is not None:
                 self.routes[link.sysid] = (conn, addr)
-                if self.on_message is not None:
-                    self.on_message(link.sysid, msg, now)
         if msgs:
+            self._process_events()
             self._check_waiters()
+            self._rearm()
 
     def _connection_lost(self, conn: _Conn) -> None:
         self.lost_connections.append(str(conn.endpoint))
@@ -204,10 +243,63 @@ class Transport:
                 keep.append((pred, fut))
         self._waiters = keep
 
+    # --- events -----------------------------------------------------------------------
+
+    def _process_events(self) -> None:
+        """Take the station's events: complete the awaited commands, queue all of them."""
+        while (ev := self.station.next_event()) is not None:
+            if isinstance(ev, CommandFinished):
+                key = (ev.sysid, ev.command)
+                waiting = self._commands.get(key)
+                if waiting:
+                    keep = []
+                    for pc, fut in waiting:
+                        if pc.done:
+                            if not fut.done():
+                                fut.set_result(None)
+                        else:
+                            keep.append((pc, fut))
+                    if keep:
+                        self._commands[key] = keep
+                    else:
+                        del self._commands[key]
+            self.events.append(ev)
+
+    def take_events(self) -> list[LinkEvent]:
+        """Every queued event, oldest first; the queue is empty afterwards."""
+        out = list(self.events)
+        self.events.clear()
+        return out
+
+    # --- the timer ----------------------------------------------------------------------
+
+    def _rearm(self) -> None:
+        """Arm the one timer at the station's next deadline, if that moved."""
+        if not self._open or self._loop is None:
+            return
+        at = self.station.get_timer()
+        if at == self._timer_at:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self._timer_at = at
+        if at < math.inf:
+            when = self._loop.time() + max(0.0, at - self.clock()) / self.speed
+            self._timer = self._loop.call_at(when, self._on_timer)
+
+    def _on_timer(self) -> None:
+        # Retries, setpoint repeats, heartbeats, staleness; new commands and setpoints
+        # went out at once through flush().
+        self._timer, self._timer_at = None, math.inf
+        self.station.handle_timer(self.clock())
+        self.flush()
+        self._check_waiters()
+
     # --- tx ---------------------------------------------------------------------------
 
     def flush(self) -> None:
-        """Send everything the station has due now."""
+        """Send everything the station has due now, then take its events and re-arm."""
         now = self.clock()
         for msg, sysid in self.station.messages_to_send(now):
             data = self._encoder.encode(msg)
@@ -226,16 +318,8 @@ class Transport:
                     for c in self.conns:
                         for peer in c.peers:
                             c.send(data, peer)
-
-    async def _timers(self) -> None:
-        # Retries, setpoint repeats and heartbeats; new commands and setpoints are sent at
-        # once by flush(), so a short poll bounds only the lateness of repeats.
-        while True:
-            now = self.clock()
-            self.station.handle_timer(now)
-            self.flush()
-            nxt = self.station.next_timer()
-            await asyncio.sleep(min(max(0.0, (nxt - self.clock()) / self.speed), 0.02))
+        self._process_events()
+        self._rearm()
 
     # --- awaiting ---------------------------------------------------------------------
 
@@ -257,13 +341,16 @@ class Transport:
         self.flush()
         if not pc.done:
             fut = asyncio.get_running_loop().create_future()
-
-            def done(_pc: PendingCommand) -> None:
-                if not fut.done():
-                    fut.set_result(None)
-
-            pc.on_done.append(done)
-            await fut
+            key = (pc.sysid, pc.command)
+            self._commands.setdefault(key, []).append((pc, fut))
+            try:
+                await fut
+            finally:  # cancelled or closed: forget the waiter
+                waiting = [w for w in self._commands.get(key, []) if w[1] is not fut]
+                if waiting:
+                    self._commands[key] = waiting
+                else:
+                    self._commands.pop(key, None)
         if pc.error is not None:
             raise pc.error
 

@@ -6,10 +6,11 @@ import socket
 
 import numpy as np
 
-from sitl.autopilot import DEFAULT_RATES, GeoPoint
+from sitl.autopilot import DEFAULT_RATES
 from sitl.faults import VehicleFaults
 from sitl.fleet import Fleet, FleetConfig
 
+from ..dialect import GeoPoint
 from ..mission import Mission
 
 

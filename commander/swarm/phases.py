@@ -24,7 +24,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..link.frames import Geo, ned_to_geo, origin_offset
+from ..dialect import GeoPoint, mavlink, ned_to_geo
+from ..link.frames import origin_offset
 from ..link.protocol import (
     CommandError,
     CommandTemporarilyRejected,
@@ -35,11 +36,12 @@ from ..link.protocol import (
 if TYPE_CHECKING:
     from .run import SwarmRun
 
-LPN_ID = 32  # LOCAL_POSITION_NED
-HOME_ID = 242  # HOME_POSITION
-ORIGIN_ID = 49  # GPS_GLOBAL_ORIGIN
-RUN_PREARM_CHECKS = 401  # MAV_CMD_RUN_PREARM_CHECKS
-WARNING = 4  # MAV_SEVERITY_WARNING: PX4 reports refusals at this level or above
+LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+HOME_ID = mavlink.MAVLINK_MSG_ID_HOME_POSITION
+ORIGIN_ID = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+RUN_PREARM_CHECKS = mavlink.MAV_CMD_RUN_PREARM_CHECKS
+WARNING = mavlink.MAV_SEVERITY_WARNING
+"""PX4 reports refusals at this severity or above."""
 DISARM_AFTER_LANDED = 5.0
 """[s] a vehicle detected landed but still armed after this long is disarmed by the ground
 (PX4 itself disarms COM_DISARM_LAND = 2 s after the detection)."""
@@ -131,7 +133,7 @@ def build_frame(run: SwarmRun, warn: bool = True) -> None:
         home0 = run.links()[0].telemetry.home_geo
         layout0 = run.mission.initial_positions()[0]
         lat, lon, _ = ned_to_geo(np.array([-layout0[0], -layout0[1], 0.0]), home0)
-        ref = Geo(float(lat), float(lon), home0.alt)
+        ref = GeoPoint(float(lat), float(lon), home0.alt)
     run.ref = ref
     run.offsets = np.array([origin_offset(o, z, ref) for o, z in origins])
     pos = run.positions()
@@ -342,14 +344,21 @@ async def land(run: SwarmRun, links: list[VehicleLink], action: str = "land") ->
                 run.event("error", refusal(run.station.link(s), e, now), sysid=s)
     if action == "hold" or not links:
         return
-    landed_at: dict[int, float] = {}
+    # Landed since when: from the wait's start for a vehicle already down, else from PX4's
+    # first ON_GROUND report after it (the link's LandedStateChanged, kept by the run).
+    t_wait = run.now()
+    run.take_link_events()
+    landed_at = {lk.sysid: t_wait for lk in links if lk.telemetry.landed}
     disarm_sent: set[int] = set()
 
     def down() -> list[bool]:
+        run.take_link_events()
         t = run.now()
         for lk in links:
-            if lk.telemetry.landed and lk.sysid not in landed_at:
-                landed_at[lk.sysid] = t
+            if lk.sysid not in landed_at:
+                first = next((x for x in run.touchdowns[lk.sysid] if x >= t_wait), None)
+                if first is not None:
+                    landed_at[lk.sysid] = first
             if (lk.telemetry.armed and lk.sysid in landed_at and lk.sysid not in disarm_sent
                     and t - landed_at[lk.sysid] > DISARM_AFTER_LANDED):
                 disarm_sent.add(lk.sysid)

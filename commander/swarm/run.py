@@ -14,15 +14,15 @@ from typing import Any
 
 import numpy as np
 
-from sitl.autopilot import GeoPoint
 from sitl.faults import VehicleFaults
-from sitl.fleet import DEFAULT_HOME, Fleet
+from sitl.fleet import Fleet
 
 from ..arrival import ArrivalJudge
+from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
 from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
 from ..game import FormationGame
 from ..link import urls
-from ..link.frames import Geo
+from ..link.events import LandedStateChanged
 from ..link.protocol import CommandError, FleetView, Station, VehicleLink
 from ..link.transport import Transport, mav_factory
 from ..mission import Mission
@@ -117,7 +117,7 @@ class SwarmRun:
         self._abort_reason = ""
         self._signals = 0
         self.offsets = np.zeros((self.n, 3))
-        self.ref: Geo | None = None
+        self.ref: GeoPoint | None = None
         self.status = np.full(self.n, Status.FORMATION, dtype=np.int64)
         """Each vehicle's :class:`commander.failsafe.Status`."""
         self.departures: dict[int, Departure] = {}
@@ -136,6 +136,14 @@ class SwarmRun:
         """Some vehicle may be in the air: an abort must bring it down."""
         self.safety = mission.safety_settings()
         self.dropped_params = mission.dropped_obstacle_params()
+        self.touchdowns: dict[int, list[float]] = {s: [] for s in self.sysids}
+        """By system id: the commander times PX4 reported the vehicle ON_GROUND after
+        another landed state (the link's LandedStateChanged events)."""
+        self._link_handlers: dict[type, Callable[[Any], None]] = {
+            LandedStateChanged: self._landed_state_changed,
+        }
+        """What the run does with the link's events; the rest it leaves: commands complete
+        through the transport, and the failsafe rules read the fleet's arrays."""
 
     # --- clock and helpers --------------------------------------------------------------
 
@@ -153,14 +161,33 @@ class SwarmRun:
             self.recorder.event(t, kind, text=text, phase=self.phase, **fields)
         self.display.event(t, kind, text, **fields)
 
+    def take_link_events(self) -> None:
+        """Take the events the link queued since the last call, oldest first."""
+        if self.transport is None:
+            return
+        for ev in self.transport.take_events():
+            handler = self._link_handlers.get(type(ev))
+            if handler is not None:
+                handler(ev)
+
+    def _landed_state_changed(self, ev: LandedStateChanged) -> None:
+        if ev.new == mavlink.MAV_LANDED_STATE_ON_GROUND and ev.sysid in self.touchdowns:
+            self.touchdowns[ev.sysid].append(ev.t)
+
     async def wait(self, pred: Callable[[], bool], timeout: float, phase: str,
                    progress: Callable[[], tuple[int, int]] | None = None) -> bool:
         """Wait for ``pred`` (commander seconds), showing progress, aborting on a signal."""
         assert self.transport is not None
         deadline = self.now() + timeout
+
+        def settled() -> bool:
+            self.take_link_events()
+            return pred() or self._abort.is_set()
+
         while True:
             if self._abort.is_set():
                 raise MissionAborted(self._abort_reason)
+            self.take_link_events()
             if pred():
                 return True
             if self.now() >= deadline:
@@ -169,13 +196,13 @@ class SwarmRun:
                 done, total = progress()
                 self.display.progress(time.monotonic(), phase, done, total)
             wait = min(0.25, deadline - self.now())
-            await self.transport.wait_for(lambda: pred() or self._abort.is_set(), wait)
+            await self.transport.wait_for(settled, wait)
 
-    def reference(self) -> Geo:
+    def reference(self) -> GeoPoint:
         o = self.mission.origin
         if o is not None:
-            return Geo(o.lat, o.lon, o.alt)
-        return Geo(DEFAULT_HOME.lat, DEFAULT_HOME.lon, DEFAULT_HOME.alt)
+            return GeoPoint(o.lat, o.lon, o.alt)
+        return DEFAULT_HOME
 
     def position_rate(self) -> float:
         """LOCAL_POSITION_NED rate asked of every vehicle: one sample per control tick (a
@@ -200,9 +227,8 @@ class SwarmRun:
 
     async def _start_emulator(self) -> list[str]:
         base = free_port_base(self.n)
-        ref = self.reference()
         cfg = emulator_config(
-            self.mission, base, GeoPoint(ref.lat, ref.lon, ref.alt), speed=self.opt.speed,
+            self.mission, base, self.reference(), speed=self.opt.speed,
             position_rate=self.position_rate(), takeoff_alt=self.altitude(),
             faults=self.opt.faults,
             seed=self.mission.simulation.seed if self.opt.seed is None else self.opt.seed)
@@ -333,6 +359,7 @@ class SwarmRun:
             now = self.now()
             t = k * dt
             pos = self.positions()
+            self.take_link_events()
             self.apply_failsafes(now, pos)
             active = self.status == Status.FORMATION
             out = control.step(t, np.where(active[:, None], pos, 0.0), active,

@@ -1,0 +1,99 @@
+"""What the station tells its driver: small frozen records, taken with ``next_event()``.
+
+As aioquic's ``QuicConnection`` does, the sans-IO station never calls back into the
+program that drives it: whatever happened while it took a message or a timer (a command
+answered, a mode or the armed flag changed, a vehicle fell silent or came back) is queued
+as one of these, in the order it happened, and the driver takes them when it is ready.
+Each carries ``t``, the commander time [s] of the message or timer that caused it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .errors import CommandError
+
+
+@dataclass(frozen=True)
+class VehicleHeard:
+    """The first message of a system id (its link exists from now on)."""
+
+    sysid: int
+    t: float
+
+
+@dataclass(frozen=True)
+class CommandFinished:
+    """A command is over: acknowledged, refused, superseded or never acknowledged."""
+
+    sysid: int
+    command: int
+    """MAV_CMD."""
+    result: int | None
+    """MAV_RESULT of the final COMMAND_ACK; None when no ACK ended it."""
+    error: CommandError | None
+    """None when accepted."""
+    t: float
+
+
+@dataclass(frozen=True)
+class ModeChanged:
+    """The heartbeat shows another PX4 mode (the first heartbeat changes it from UNKNOWN)."""
+
+    sysid: int
+    old: str
+    new: str
+    t: float
+
+
+@dataclass(frozen=True)
+class ArmedChanged:
+    """The heartbeat's armed flag changed, or was reported for the first time."""
+
+    sysid: int
+    armed: bool
+    t: float
+
+
+@dataclass(frozen=True)
+class LandedStateChanged:
+    """EXTENDED_SYS_STATE reports another MAV_LANDED_STATE."""
+
+    sysid: int
+    old: int
+    new: int
+    t: float
+
+
+@dataclass(frozen=True)
+class StatusText:
+    """A STATUSTEXT, chunks reassembled (MAV_SEVERITY: 0 emergency ... 7 debug)."""
+
+    sysid: int
+    severity: int
+    text: str
+    t: float
+
+
+@dataclass(frozen=True)
+class VehicleStale:
+    """Nothing heard from the vehicle for the station's ``stale_timeout``."""
+
+    sysid: int
+    last_heard: float
+    """Receive time of its last message [s]."""
+    t: float
+
+
+@dataclass(frozen=True)
+class VehicleReturned:
+    """A stale vehicle is heard again."""
+
+    sysid: int
+    silent_for: float
+    """[s] since its last message before this one."""
+    t: float
+
+
+LinkEvent = (VehicleHeard | CommandFinished | ModeChanged | ArmedChanged | LandedStateChanged
+             | StatusText | VehicleStale | VehicleReturned)
