@@ -3,14 +3,16 @@
 Layout. The bench is a pipeline; each stage is a module and imports only the stages
 before it (and ``conditions``), never the other way:
 
-    conditions        fixed facts: missions dir, SEED_BASE, BUDGET, COMMON, default lists
+    conditions        fixed facts: missions dir, SEED_BASE, BUDGET, COMMON, DOWNWASH,
+                      the default methods and scenarios
     scenarios         scenario name -> mission Instances (one per seed); method_mission
-    runner            Job -> run_job (one simulate); run_jobs over processes; Progress;
-                      machine_info
+    runner            Job -> run_job (one simulate); run_map / run_jobs on Dask (a local
+                      cluster, or the one at --scheduler); Progress; machine_info
     statistics        Metric rows; per-run values -> summarize, paired_wilcoxon, aggregate
     report            Markdown tables and verdicts, figures and their CSV, JSON, rerender
     tables            ``table2`` / ``table3``: scenarios -> runner -> statistics -> report
-    tick_convergence  ``convergence`` (Figure 9) on tick games recorded from one flight
+    tick_convergence  ``convergence`` (Figure 9) on tick games recorded from one flight,
+                      one SolveJob per (mode, method) through the runner
     tick_timing       ``solver_timing``: the per-tick solver benchmark
                       (``benchmarks/solver_tick.py`` is a script over it)
     cli               ``swarm bench`` arguments (add_arguments) and dispatch (main)
@@ -63,6 +65,7 @@ from .conditions import (
     COMMON,
     CONVERGENCE_METHODS,
     DEFAULT_OUT,
+    DOWNWASH,
     MISSIONS,
     ROOT,
     SCENARIOS,
@@ -121,6 +124,7 @@ __all__ = [
     "CONVERGENCE_LABELS",
     "CONVERGENCE_METHODS",
     "DEFAULT_OUT",
+    "DOWNWASH",
     "LABELS",
     "MISSIONS",
     "PAPER_TABLE2",

@@ -47,3 +47,7 @@ low-passed slot error, as the ground station sees it, within 0.2 m in at least 9
 ticks; with the missions' 1 s a method that closes the last few centimetres only when the
 leader stops (APF, which lags its slot in steady flight) would be cut off before its 1 s
 recovery hold could be observed."""
+
+DOWNWASH = {"radius": 0.3, "depth": 1.5, "accel": 2.0}
+"""The downwash model of Table 3 and ``paper_20_stacked``: radius 0.3 m and depth 1.5 m
+below a rotor, 2 m/s^2 at the rotor fading to 0 at that depth (``simulation.downwash``)."""

@@ -28,6 +28,8 @@ from .scenarios import Instance, method_mission
 
 @dataclass(frozen=True)
 class Job:
+    """One method flying one instance; ``keep_trajectory`` for the runs the figures draw."""
+
     instance: Instance
     method: str
     keep_trajectory: bool = False
@@ -36,7 +38,7 @@ class Job:
 def run_job(job: Job) -> dict:
     """Fly one (instance, method) and return what the tables and figures need.
 
-    Top-level so a process pool can pickle it.
+    Module-level, so a Dask worker (or the process pool) finds it by name.
     """
     from commander.metrics import formation_error
     from commander.sim import simulate

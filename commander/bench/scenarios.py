@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .conditions import BUDGET, COMMON, MISSIONS
+from .conditions import BUDGET, COMMON, DOWNWASH, MISSIONS
 
 if TYPE_CHECKING:
     from commander.mission import Mission
@@ -96,7 +96,7 @@ def stacked_mission(base: Mission | None = None, *, layer_gap: float = 0.8) -> M
                            "at": "start"}]
     data["leader"] = {**data["leader"], "start_delay": 6.0}
     data["simulation"] = {**data["simulation"],
-                          "downwash": {"radius": 0.3, "depth": 1.5, "accel": 2.0}}
+                          "downwash": dict(DOWNWASH)}
     return parse_mission(data, source=data["name"])
 
 

@@ -4,7 +4,7 @@ statistics -> report for the paper's two tables."""
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -12,6 +12,7 @@ from .conditions import (
     BUDGET,
     COMMON,
     DEFAULT_OUT,
+    DOWNWASH,
     SCENARIOS,
     SEED_BASE,
     TABLE2_METHODS,
@@ -92,21 +93,8 @@ def table2(cfg: BenchConfig | None = None, command: str = "swarm bench table2") 
     returns the JSON: {"meta", "paper", "scenarios": {name: {"methods": {method: {metric:
     {mean, std, median, n, missing, values}}}, "wilcoxon": {baseline: {metric: {p, ...}}}}}}.
     """
-    cfg = cfg or BenchConfig()
-    instances, results, agg, wall = _run_tables(cfg, TABLE2_METRICS, "table2")
-    data = {"meta": _meta(cfg, command, wall, instances), "paper": PAPER_TABLE2,
-            "scenarios": agg}
-    md = table2_markdown(data)
-    if cfg.out is not None:
-        out = Path(cfg.out)
-        out.mkdir(parents=True, exist_ok=True)
-        if cfg.figures:
-            data["meta"]["figures"] = table_figures(cfg.out, cfg.methods, results, instances,
-                                                      "table2")
-        (out / "table2.md").write_text(md)
-    write_json(cfg.json_path, data)
-    data["markdown"] = md
-    return data
+    return _table(cfg or BenchConfig(), command, "table2", TABLE2_METRICS, PAPER_TABLE2,
+                  table2_markdown)
 
 
 def table3(cfg: BenchConfig | None = None, command: str = "swarm bench table3") -> dict:
@@ -119,18 +107,23 @@ def table3(cfg: BenchConfig | None = None, command: str = "swarm bench table3") 
     cfg = cfg or BenchConfig(methods=TABLE3_METHODS, scenarios=TABLE3_SCENARIOS)
     cfg.overrides = {**cfg.overrides,
                      "simulation": {**cfg.overrides.get("simulation", {}), "pos_noise": 0.05,
-                                    "downwash": {"radius": 0.3, "depth": 1.5, "accel": 2.0}}}
-    instances, results, agg, wall = _run_tables(cfg, TABLE3_METRICS, "table3")
-    data = {"meta": _meta(cfg, command, wall, instances), "paper": PAPER_TABLE3,
-            "scenarios": agg}
-    md = table3_markdown(data)
+                                    "downwash": dict(DOWNWASH)}}
+    return _table(cfg, command, "table3", TABLE3_METRICS, PAPER_TABLE3, table3_markdown)
+
+
+def _table(cfg: BenchConfig, command: str, kind: str, metrics: Sequence[Metric],
+           paper: dict, markdown: Callable[[dict], str]) -> dict:
+    """Fly ``cfg``, aggregate with ``metrics`` and write ``{kind}.md``, the figures and the
+    JSON; returns the JSON with its Markdown under "markdown"."""
+    instances, results, agg, wall = _run_tables(cfg, metrics, kind)
+    data = {"meta": _meta(cfg, command, wall, instances), "paper": paper, "scenarios": agg}
+    md = markdown(data)
     if cfg.out is not None:
         out = Path(cfg.out)
         out.mkdir(parents=True, exist_ok=True)
         if cfg.figures:
-            data["meta"]["figures"] = table_figures(cfg.out, cfg.methods, results, instances,
-                                                      "table3")
-        (out / "table3.md").write_text(md)
+            data["meta"]["figures"] = table_figures(out, cfg.methods, results, instances, kind)
+        (out / f"{kind}.md").write_text(md)
     write_json(cfg.json_path, data)
     data["markdown"] = md
     return data
