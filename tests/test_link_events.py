@@ -253,6 +253,13 @@ async def test_transport_arms_one_timer_at_the_stations_deadline():
     assert [type(e) for e in events] == [VehicleHeard, CommandFinished]
     assert events[1] == CommandFinished(1, ARM, ACCEPTED, None, pytest.approx(0.6))
     assert tr.take_events() == []
+    # Telemetry moves no deadline: it leaves the armed timer alone.
+    armed_before = len(loop.handles)
+    tr._received(FakeConn(), vehicle_messages(
+        lambda mav: mav.local_position_ned_encode(0, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0)),
+        ("vehicle", 1))
+    assert len(loop.handles) == armed_before and tr.take_events() == []
+    assert station.links[1].telemetry.position[2] == -3.0
     tr.close()
     assert loop.armed() == []
 

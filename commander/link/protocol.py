@@ -455,8 +455,8 @@ class VehicleLink:
     # --- timers and output ------------------------------------------------------------
 
     def next_timer(self) -> float:
-        """When this link next needs ``handle_timer`` [s]; -inf while messages wait to go
-        out (a driver that did not flush after a command sends it at once)."""
+        """When this link next needs ``handle_timer`` [s]; -inf (due at once) while
+        messages wait to go out."""
         if self._out:
             return -math.inf
         t = min((pc.deadline for pc in self._pending.values()), default=math.inf)

@@ -218,9 +218,13 @@ class Transport:
             if link is not None:
                 self.routes[link.sysid] = (conn, addr)
         if msgs:
-            self._process_events()
+            # Telemetry moves no deadline; what does (a vehicle heard first or again, a
+            # command answered) comes with an event, so only then is the timer looked at.
+            # An IN_PROGRESS answer only postpones a retry: the timer then fires once
+            # early, finds nothing due, and is re-armed at the new deadline.
+            if self._process_events():
+                self._rearm()
             self._check_waiters()
-            self._rearm()
 
     def _connection_lost(self, conn: _Conn) -> None:
         self.lost_connections.append(str(conn.endpoint))
@@ -245,9 +249,12 @@ class Transport:
 
     # --- events -----------------------------------------------------------------------
 
-    def _process_events(self) -> None:
-        """Take the station's events: complete the awaited commands, queue all of them."""
+    def _process_events(self) -> int:
+        """Take the station's events: complete the awaited commands, queue all of them.
+        Returns how many there were."""
+        n = 0
         while (ev := self.station.next_event()) is not None:
+            n += 1
             if isinstance(ev, CommandFinished):
                 key = (ev.sysid, ev.command)
                 waiting = self._commands.get(key)
@@ -264,6 +271,7 @@ class Transport:
                     else:
                         del self._commands[key]
             self.events.append(ev)
+        return n
 
     def take_events(self) -> list[LinkEvent]:
         """Every queued event, oldest first; the queue is empty afterwards."""
