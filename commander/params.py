@@ -171,10 +171,8 @@ def _yaml_type(annotation: Any) -> Any:
 def _field(spec: From) -> tuple[Any, Any]:
     from pydantic import Field
 
-    f = next((f for f in dataclasses.fields(spec.owner) if f.name == spec.name), None)
-    if f is None:
-        raise AttributeError(f"{spec.owner.__name__} has no parameter {spec.name!r}")
     pi = info(spec.owner, spec.name)
+    f = next(f for f in dataclasses.fields(spec.owner) if f.name == spec.name)
     hints = typing.get_type_hints(spec.owner)
     annotation = spec.annotation if spec.annotation is not None else _yaml_type(hints[spec.name])
     default = f.default if spec.default is _OWN else spec.default
@@ -189,7 +187,7 @@ def _field(spec: From) -> tuple[Any, Any]:
 
 
 def section(name: str, fields: Mapping[str, From | tuple[Any, Any]], *, base: type,
-            doc: str | None = None, module: str | None = None) -> type:
+            doc: str | None = None) -> type:
     """A strict pydantic model named ``name`` with the given fields, in that order.
 
     A :class:`From` field takes type, default, range and description from its dataclass;
@@ -207,8 +205,7 @@ def section(name: str, fields: Mapping[str, From | tuple[Any, Any]], *, base: ty
             owned[key] = (spec.owner, spec.name)
         else:
             definitions[key] = spec
-    model = create_model(name, __base__=base, __doc__=doc, __module__=module or __name__,
-                         **definitions)
+    model = create_model(name, __base__=base, __doc__=doc, __module__=__name__, **definitions)
     model.__param_fields__ = owned
     return model
 
