@@ -36,13 +36,10 @@ from typing import Literal
 
 import numpy as np
 
-from .dialect.px4 import mode_name
+from .dialect.constants import LANDED_ON_GROUND
+from .dialect.px4 import PX4_MAIN_OFFBOARD, decode_custom_mode, mode_name
 from .params import check, param
 
-PX4_MAIN_OFFBOARD = 6
-"""PX4 main mode of OFFBOARD (bits 16..23 of custom_mode)."""
-LANDED_ON_GROUND = 1
-"""MAV_LANDED_STATE_ON_GROUND."""
 GROUND_HEIGHT = 0.3
 """[m] above its takeoff point, a vehicle reported this low counts as on the ground."""
 
@@ -160,7 +157,7 @@ def failsafe_actions(now: float, fleet: FleetState, status: np.ndarray,
     take(inform & ~fleet.armed, lambda i: Action(i, Status.RELEASED, "disarmed in the air"))
     take(inform & (fleet.landed_state == LANDED_ON_GROUND),
          lambda i: Action(i, Status.RELEASED, "landing detected"))
-    main_mode = (np.asarray(fleet.custom_mode, dtype=np.int64) >> 16) & 0xFF
+    main_mode, _ = decode_custom_mode(np.asarray(fleet.custom_mode, dtype=np.int64))
     left = inform & (main_mode != PX4_MAIN_OFFBOARD)
     if safety.mode_change == "land":
         take(left, lambda i: Action(i, Status.OUT, f"left OFFBOARD for "

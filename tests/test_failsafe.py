@@ -259,3 +259,15 @@ def test_arrival_waits_for_a_steadily_off_vehicle_and_the_leader():
     done = [j2.update(k * 0.05, np.array([0.05, 9.0]), np.array([True, False]))
             for k in range(30)]
     assert any(done)
+
+
+def test_fleet_modes_decode_as_one_array_like_each_heartbeat():
+    """The rules decode the fleet's modes at once with the dialect's decoder; it must agree
+    with decoding each vehicle's heartbeat alone (sub mode bits do not leak into the main)."""
+    from commander.dialect.px4 import MODE_IDS, decode_custom_mode, encode_custom_mode
+
+    modes = np.array([encode_custom_mode(*ids) for ids in MODE_IDS.values()], dtype=np.int64)
+    main, sub = decode_custom_mode(modes)
+    assert [(int(a), int(b)) for a, b in zip(main, sub, strict=True)] == [
+        decode_custom_mode(int(c)) for c in modes]
+    assert [(int(a), int(b)) for a, b in zip(main, sub, strict=True)] == list(MODE_IDS.values())

@@ -6,7 +6,8 @@ ends of one protocol, so what they must agree on lives here, once, and both impo
 ``codec``      MAVLink 2 framing for one endpoint (pymavlink's codec, datagram-oriented,
                never raising), and ``mavlink``: the common dialect's messages and enums.
 ``constants``  the numbers both sides spell: system/component ids of the ground and the
-               autopilot, command results, type-mask and SYS_STATUS bits, force disarm.
+               autopilot, command results, type-mask and SYS_STATUS bits, force disarm,
+               the landed state the ground's failsafe rules test.
 ``px4``        PX4's ``custom_mode`` encoding and its mode names; PX4 SITL's default home.
 ``geodesy``    ``GeoPoint``, the Earth radius and the local tangent-plane conversions.
 

@@ -24,6 +24,9 @@ UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 FAILED = mavlink.MAV_RESULT_FAILED
 IN_PROGRESS = mavlink.MAV_RESULT_IN_PROGRESS
 
+LANDED_ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+"""EXTENDED_SYS_STATE ``landed_state`` of a vehicle PX4's land detector puts on the ground."""
+
 FORCE_DISARM_MAGIC = 21196
 """MAV_CMD_COMPONENT_ARM_DISARM param2 that disarms even in the air."""
 

@@ -8,7 +8,12 @@ never mean one thing on the vehicle and another on the ground.
 
 from __future__ import annotations
 
+from typing import TypeVar
+
 from .geodesy import GeoPoint
+
+_Mode = TypeVar("_Mode")
+"""An int, or an integer numpy array (the fleet's modes at once)."""
 
 PX4_MAIN_MANUAL = 1
 PX4_MAIN_ALTCTL = 2
@@ -48,8 +53,8 @@ PX4_MODES: dict[tuple[int, int], str] = {
 MODE_IDS: dict[str, tuple[int, int]] = {v: k for k, v in PX4_MODES.items()}
 
 
-def decode_custom_mode(custom_mode: int) -> tuple[int, int]:
-    """PX4 ``custom_mode`` -> (main mode, sub mode)."""
+def decode_custom_mode(custom_mode: _Mode) -> tuple[_Mode, _Mode]:
+    """PX4 ``custom_mode`` -> (main mode, sub mode); an int or an integer array (N,)."""
     return (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
 
 
