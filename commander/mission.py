@@ -22,10 +22,9 @@ with a :class:`MissionDeprecationWarning` (see ``LEGACY_CONTROLLER_KEYS``).
 
 from __future__ import annotations
 
+import functools
 import math
-import operator
 import warnings
-from functools import reduce
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -35,13 +34,15 @@ from pydantic import (
     BaseModel,
     BeforeValidator,
     ConfigDict,
-    Discriminator,
     Field,
-    Tag,
+    PlainValidator,
+    SerializeAsAny,
     ValidationError,
+    create_model,
     field_validator,
     model_validator,
 )
+from pydantic_core import PydanticCustomError
 
 from commander import formation as fm
 from commander.arrival import ArrivalRule
@@ -50,7 +51,7 @@ from commander.controller import ControllerParams
 from commander.failsafe import DroppedObstacleParams, SafetySettings
 from commander.game import GameParams
 from commander.metrics import RunRecord
-from commander.obstacles import SHAPES, Box, Cylinder, ObstacleSet, Sphere
+from commander.obstacles import REQUIRED, SHAPES, ObstacleSet, Shape
 from commander.params import build, fields_of, section, take
 from sitl.physics import PhysicsParams
 
@@ -258,107 +259,64 @@ class Leader(_Model):
         return np.array([w if len(w) == 3 else [*w, -self.altitude] for w in self.waypoints])
 
 
-# Obstacles: one YAML model per shape class of commander.obstacles (its ``type`` takes the
-# names the shape is registered under), selected through SHAPES.
+# Obstacles: the YAML model of each shape is generated from the shape's own mission keys
+# (``Shape.mission``, ``Shape.from_mission`` in commander.obstacles), and an entry is
+# routed to it by its ``type`` through SHAPES when it is validated, so a shape registered
+# there is a mission obstacle with no line here.
 
-
-class SphereObstacle(_Model):
-    type: Literal[Sphere.names]
-    center: Point3
-    """[n, e, d] NED or {north, east, alt} [m]."""
-    radius: Pos
-    name: str | None = None
-
-    def shape(self) -> Sphere:
-        return SHAPES[self.type](center=tuple(self.center), radius=self.radius)
-
-
-class PillarObstacle(_Model):
-    type: Literal[Cylinder.names]
-    center: Vec2
-    """[north, east] of the axis [m]."""
-    radius: Pos
-    height: Pos
-    """Altitude of the top [m]."""
-    base: float = 0.0
-    """Altitude of the bottom [m]."""
-    name: str | None = None
-
-    @model_validator(mode="after")
-    def _span(self) -> PillarObstacle:
-        if self.height <= self.base:
-            raise ValueError(f"height must be above base (got {self.height} <= {self.base})")
-        return self
-
-    def shape(self) -> Cylinder:
-        return SHAPES[self.type](
-            center_xy=tuple(self.center), radius=self.radius, z_min=-self.height, z_max=-self.base
-        )
-
-
-class BoxObstacle(_Model):
-    """Axis-aligned box: NED corners ``lo``/``hi``, or a footprint ``center`` + ``size``."""
-
-    type: Literal[Box.names]
-    lo: Point3 | None = None
-    hi: Point3 | None = None
-    center: Vec2 | None = None
-    """[north, east] of the footprint centre [m]."""
-    size: Annotated[list[Pos], Field(min_length=3, max_length=3)] | None = None
-    """[length north, width east, height] [m]."""
-    base: float = 0.0
-    """Altitude of the bottom for the center/size form [m]."""
-    name: str | None = None
-
-    @model_validator(mode="after")
-    def _form(self) -> BoxObstacle:
-        corners = self.lo is not None and self.hi is not None
-        footprint = self.center is not None and self.size is not None
-        partial = (self.lo is None) != (self.hi is None) or (self.center is None) != (
-            self.size is None
-        )
-        if corners == footprint or partial:
-            raise ValueError("give either lo and hi, or center and size")
-        if corners and not all(a < b for a, b in zip(self.lo, self.hi, strict=True)):
-            raise ValueError(f"lo must be below hi on every axis (got {self.lo}, {self.hi})")
-        return self
-
-    def corners(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
-        if self.lo is not None and self.hi is not None:
-            return tuple(self.lo), tuple(self.hi)
-        (cn, ce), (ln, we, h) = self.center, self.size
-        lo = (cn - ln / 2, ce - we / 2, -(self.base + h))
-        hi = (cn + ln / 2, ce + we / 2, -self.base)
-        return lo, hi
-
-    def shape(self) -> Box:
-        lo, hi = self.corners()
-        return SHAPES[self.type](lo=lo, hi=hi)
-
-
-_OBSTACLE_MODELS: dict[type, type[_Model]] = {
-    Sphere: SphereObstacle,
-    Cylinder: PillarObstacle,
-    Box: BoxObstacle,
+_OBSTACLE_FORMS: dict[str, Any] = {
+    "point": Point3,
+    "xy": Vec2,
+    "length": Pos,
+    "lengths": Annotated[list[Pos], Field(min_length=3, max_length=3)],
+    "altitude": float,
 }
-"""The YAML model of each shape class; its ``type`` takes the shape's registered names."""
+"""The field type of each form of ``obstacles.MissionField``."""
 
 
-def _obstacle_tag(value: Any) -> str | None:
-    kind = value.get("type") if isinstance(value, dict) else getattr(value, "type", None)
+class ObstacleEntry(_Model):
+    """One entry of the ``obstacles`` list: ``type`` (a name the shape is registered under),
+    the shape's mission keys, and an optional ``name``. One subclass per shape class,
+    made by :func:`obstacle_model`."""
+
+    @model_validator(mode="after")
+    def _describes_a_shape(self) -> ObstacleEntry:
+        self.shape()  # raises the shape's own ValueError for keys that make no shape
+        return self
+
+    def shape(self) -> Shape:
+        cls = SHAPES[self.type]
+        return cls.from_mission(**{key: getattr(self, key) for key in cls.mission})
+
+
+@functools.cache
+def obstacle_model(cls: type[Shape]) -> type[ObstacleEntry]:
+    """The YAML model of the entries of shape ``cls``, generated from ``cls.mission``."""
+    keys: dict[str, Any] = {}
+    for key, f in cls.mission.items():
+        kind = _OBSTACLE_FORMS[f.form]
+        if f.default is REQUIRED:
+            keys[key] = (kind, Field(description=f.doc))
+        else:
+            keys[key] = (kind | None if f.default is None else kind,
+                         Field(f.default, description=f.doc))
+    return create_model(f"{cls.__name__}Obstacle", __base__=ObstacleEntry,
+                        __doc__=cls.__doc__, __module__=__name__,
+                        type=(Literal[cls.names], ...), **keys, name=(str | None, None))
+
+
+def _obstacle_entry(value: Any) -> ObstacleEntry:
+    if isinstance(value, ObstacleEntry):
+        return value
+    kind = value.get("type") if isinstance(value, dict) else None
     cls = SHAPES.get(kind) if isinstance(kind, str) else None
-    return f"#{cls.kind}" if cls in _OBSTACLE_MODELS else None
+    if cls is None:
+        raise PydanticCustomError("obstacle_type", "unknown obstacle type")
+    return obstacle_model(cls).model_validate(value)
 
 
-ObstacleSpec = Annotated[
-    reduce(operator.or_, [Annotated[model, Tag(f"#{cls.kind}")]
-                          for cls, model in _OBSTACLE_MODELS.items()]),
-    Discriminator(
-        _obstacle_tag,
-        custom_error_type="obstacle_type",
-        custom_error_message="unknown obstacle type",
-    ),
-]
+ObstacleSpec = Annotated[SerializeAsAny[ObstacleEntry], PlainValidator(_obstacle_entry)]
+"""An entry of the ``obstacles`` list, validated by the model of the shape its type names."""
 
 
 class Solver(_Model):
@@ -853,8 +811,6 @@ def _path(loc: tuple[Any, ...]) -> str:
     for part in loc:
         if isinstance(part, int):
             out += f"[{part}]"
-        elif isinstance(part, str) and part.startswith("#"):
-            continue  # a tag of the obstacle union, not a field
         else:
             out += f".{part}" if out else str(part)
     return out or "<mission>"

@@ -16,24 +16,53 @@ A shape class defines in one place every fact the rest of the program needs abou
   its distance as a scalar function of that row, which ``commander.kernels`` compiles
   into its per-kind branch (the kernels are generated from :data:`KINDS`, so they need no
   edit when a shape is added);
-* ``top_view()`` / ``view_3d()``: what ``commander.plot`` draws, as plain artist data.
+* ``top_view()`` / ``view_3d()``: what ``commander.plot`` draws, as plain artist data;
+* ``mission`` and ``from_mission``: the keys of its entry in a mission's ``obstacles``
+  list (each a :class:`MissionField` of a few forms: point, xy, length, ...) and the shape
+  those keys describe; ``commander.mission`` generates the entry's YAML model from them.
 
 Shapes are registered with :func:`shape` under the names a mission uses (:data:`SHAPES`)
-and under their kind code (:data:`KINDS`); the mission's YAML models map onto them in
-``commander.mission``. Adding a shape means one class here plus its tests.
+and under their kind code (:data:`KINDS`). Adding a shape means one class here plus its
+tests. A shape must be defined in this file, not registered later from elsewhere: the
+compiled per-kind branch (``commander.kernels.sdf_one``) is generated from :data:`KINDS`
+once, when ``commander.kernels`` is imported, and numba's disk cache of the game kernels
+is keyed on this file's source. A shape registered afterwards is understood by the
+mission, the drawing, :class:`ObstacleSet`, :class:`ShapeTable` and the game's numpy path
+(``IVYSWARM_NO_NUMBA=1``), but not by the compiled game; :func:`shape` warns when that
+happens.
 """
 
 from __future__ import annotations
 
 import math
+import sys
+import warnings
 from collections.abc import Iterable, Sequence
 from dataclasses import astuple, dataclass
-from typing import ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
 PACKED_WIDTH = 6
 """Floats per shape in the compiled kernels' parameter rows (``Shape.packed``)."""
+
+REQUIRED: Any = object()
+"""The default of a mission key that must be given."""
+
+
+@dataclass(frozen=True)
+class MissionField:
+    """One key of a shape's entry in a mission's ``obstacles`` list.
+
+    The form names what YAML may hold there, validated by ``commander.mission``:
+    ``point`` a point [n, e, d] NED or {north, east, alt} [m]; ``xy`` [north, east] [m];
+    ``length`` a number > 0 [m]; ``lengths`` three numbers > 0 [m]; ``altitude`` any
+    number [m]. A default of None makes the key optional and its value None when left out.
+    """
+
+    form: Literal["point", "xy", "length", "lengths", "altitude"]
+    doc: str
+    default: Any = REQUIRED
 
 
 class Shape:
@@ -46,6 +75,17 @@ class Shape:
     """Kind code of the compiled kernels: the index of the class in :data:`KINDS`."""
     names: ClassVar[tuple[str, ...]]
     """Every name a mission may give it (``kind`` first)."""
+    mission: ClassVar[dict[str, MissionField]]
+    """The keys of its mission entry besides ``type`` and ``name``, in YAML order."""
+
+    @classmethod
+    def from_mission(cls, **keys: Any) -> Shape:  # pragma: no cover - every shape overrides
+        """The shape a mission entry describes, from its validated ``mission`` keys.
+
+        Raises ValueError for keys that are each valid but describe no shape together;
+        the mission shows the message at the entry's path.
+        """
+        raise NotImplementedError
 
     def row(self) -> tuple[float, ...]:
         """The shape's fields as one row of its kind's table for ``surface``."""
@@ -105,6 +145,12 @@ def shape(*names: str):
     (the first is its own name, ``kind``)."""
 
     def deco(cls: type[Shape]) -> type[Shape]:
+        if getattr(sys.modules.get("commander.kernels"), "sdf_one", None) is not None:
+            warnings.warn(
+                f"obstacle shape {names[0]!r} registered after commander.kernels generated its "
+                "per-kind branch: the compiled game cannot measure it (define shapes in "
+                "commander/obstacles.py, or run with IVYSWARM_NO_NUMBA=1)",
+                RuntimeWarning, stacklevel=2)
         cls.kind = names[0]
         cls.names = names
         cls.code = len(KINDS)
@@ -141,6 +187,15 @@ class Sphere(Shape):
 
     center: tuple[float, float, float]
     radius: float
+
+    mission: ClassVar[dict[str, MissionField]] = {
+        "center": MissionField("point", "[n, e, d] NED or {north, east, alt} [m]."),
+        "radius": MissionField("length", "[m]."),
+    }
+
+    @classmethod
+    def from_mission(cls, center, radius) -> Sphere:
+        return cls(center=tuple(center), radius=radius)
 
     def packed(self) -> tuple[float, ...]:
         return (*self.center, self.radius, 0.0, 0.0)
@@ -187,6 +242,19 @@ class Cylinder(Shape):
     radius: float
     z_min: float
     z_max: float
+
+    mission: ClassVar[dict[str, MissionField]] = {
+        "center": MissionField("xy", "[north, east] of the axis [m]."),
+        "radius": MissionField("length", "[m]."),
+        "height": MissionField("length", "Altitude of the top [m]."),
+        "base": MissionField("altitude", "Altitude of the bottom [m].", 0.0),
+    }
+
+    @classmethod
+    def from_mission(cls, center, radius, height, base) -> Cylinder:
+        if height <= base:
+            raise ValueError(f"height must be above base (got {height} <= {base})")
+        return cls(center_xy=tuple(center), radius=radius, z_min=-height, z_max=-base)
 
     def packed(self) -> tuple[float, ...]:
         return (*self.center_xy, self.radius, self.z_min, self.z_max, 0.0)
@@ -245,10 +313,34 @@ class Box(Shape):
     """Axis-aligned box (shelf, wall) between corners ``lo`` and ``hi`` [m, NED].
 
     Packed for the kernels as centre and half sizes, the form of its closed-form distance.
+    A mission gives either the corners or a footprint ``center`` and ``size`` on a ``base``.
     """
 
     lo: tuple[float, float, float]
     hi: tuple[float, float, float]
+
+    mission: ClassVar[dict[str, MissionField]] = {
+        "lo": MissionField("point", "Corner of the smallest n, e, d [m].", None),
+        "hi": MissionField("point", "Corner of the largest n, e, d [m].", None),
+        "center": MissionField("xy", "[north, east] of the footprint centre [m].", None),
+        "size": MissionField("lengths", "[length north, width east, height] [m].", None),
+        "base": MissionField(
+            "altitude", "Altitude of the bottom for the center/size form [m].", 0.0),
+    }
+
+    @classmethod
+    def from_mission(cls, lo, hi, center, size, base) -> Box:
+        corners = lo is not None and hi is not None
+        footprint = center is not None and size is not None
+        partial = (lo is None) != (hi is None) or (center is None) != (size is None)
+        if corners == footprint or partial:
+            raise ValueError("give either lo and hi, or center and size")
+        if corners:
+            if not all(a < b for a, b in zip(lo, hi, strict=True)):
+                raise ValueError(f"lo must be below hi on every axis (got {lo}, {hi})")
+            return cls(lo=tuple(lo), hi=tuple(hi))
+        (cn, ce), (ln, we, h) = center, size
+        return cls(lo=(cn - ln / 2, ce - we / 2, -(base + h)), hi=(cn + ln / 2, ce + we / 2, -base))
 
     def packed(self) -> tuple[float, ...]:
         lo, hi = np.asarray(self.lo, dtype=float), np.asarray(self.hi, dtype=float)
@@ -293,7 +385,8 @@ class Box(Shape):
                 for zz in (-z0, -z1)]
 
 
-Obstacle = Sphere | Cylinder | Box
+Obstacle = Shape
+"""Any registered obstacle shape (the name the game and the avoider annotate with)."""
 
 
 def _kind_groups(obstacles: Sequence[Shape]) -> list[tuple[type[Shape], list[int]]]:

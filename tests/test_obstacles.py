@@ -49,8 +49,10 @@ def test_every_kind_is_registered_and_under_test():
         assert all(SHAPES[name] is cls for name in cls.names)
     assert set(SHAPES.values()) == set(KINDS)
     assert SHAPES["pillar"] is Cylinder and SHAPES["shelf"] is Box
-    # Every kind can be written in a mission.
-    assert set(mission._OBSTACLE_MODELS) == set(KINDS)
+    # Every kind can be written in a mission, with the keys the shape declares.
+    for cls in KINDS:
+        model = mission.obstacle_model(cls)
+        assert list(model.model_fields) == ["type", *cls.mission, "name"]
 
 
 @pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.kind)
