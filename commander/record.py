@@ -9,7 +9,11 @@
 - ``flight.tlog``: every MAVLink frame in and out, each after an 8-byte big-endian
   microsecond UNIX timestamp (the format of pymavlink's ``mavlogdump.py`` and MAVExplorer);
 - ``summary.json``: ``metrics`` (the same keys as ``commander.sim.simulate``), ``outcome``,
-  ``vehicles``, ``link``; and the PNG figures of ``commander.plot``.
+  ``vehicles``, ``link``; and the PNG figures of ``commander.plot``;
+- ``ticks.npz``: every mission tick at full precision, with what the control law was given
+  (positions, active set, the vehicles outside the formation as obstacles) and the solver's
+  random state at the first tick: what ``swarm replay`` needs to run the law again exactly
+  (telemetry.csv is rounded and thinned to ``telemetry_rate``).
 
 Ticks are buffered in memory and written in batches by ``flush()``, which the caller runs
 outside its control tick; every file is flushed on close, including after an abort.
@@ -67,6 +71,9 @@ class TickRecord:
     custom_mode: np.ndarray | None = None
     """PX4 custom_mode of every vehicle, (N,); turned into names only when written."""
     armed: np.ndarray | None = None
+    others: tuple[np.ndarray, np.ndarray] | None = None
+    """The ``others`` the control tick was given: vehicles outside the formation as
+    obstacles, (centres (M, 3), radii (M,)), in the order the tick saw them."""
 
 
 class Recorder:
@@ -92,6 +99,8 @@ class Recorder:
         self._last_row_t = -math.inf
         self.closed = False
         self.t0_wall = time.time()
+        self.control: dict[str, Any] | None = None
+        """How the control law was set up (``begin_control``), for ``ticks.npz``."""
 
     # --- streams ----------------------------------------------------------------------
 
@@ -105,6 +114,11 @@ class Recorder:
         rec = {"t": round(t, 4), "wall": round(time.time(), 3), "event": kind, **fields}
         self._events.write(json.dumps(rec, default=_jsonable) + "\n")
         self._events.flush()
+
+    def begin_control(self, method: str, rng: np.random.Generator) -> None:
+        """Note the solver and its random state just before the first mission tick: with
+        the mission as flown and the recorded inputs, that makes the run replayable."""
+        self.control = {"method": method, "rng_state": rng.bit_generator.state}
 
     def tick(self, rec: TickRecord) -> None:
         self.ticks.append(rec)
@@ -155,6 +169,29 @@ class Recorder:
         self.closed = True
         for f in (self._csv_file, self._events, self._tlog):
             f.close()
+        if self.control is not None:
+            self._write_ticks()
+
+    def _write_ticks(self) -> None:
+        """``ticks.npz``: the mission ticks at full precision, and the control set-up."""
+        recs = [r for r in self.ticks if r.phase == "mission"]
+        n = len(self.sysids)
+        t_n = len(recs)
+        others_c = np.full((t_n, n, 3), np.nan)  # (T, N, 3) rows 0..M-1 used
+        others_r = np.full((t_n, n), np.nan)
+        others_n = np.zeros(t_n, dtype=np.int64)
+        for k, r in enumerate(recs):
+            if r.others is not None:
+                m = len(r.others[0])
+                others_c[k, :m], others_r[k, :m], others_n[k] = r.others[0], r.others[1], m
+        a = self.arrays("mission")
+        meta = {**(self.control or {}), "sysids": self.sysids, "format": 1}
+        np.savez_compressed(
+            self.dir / "ticks.npz", meta=np.array(json.dumps(meta, default=_jsonable)),
+            t=a["t"], pos=a["pos"], vel=a["vel"], cmd=a["cmd"], slots=a["slots"],
+            true_pos=a["true_pos"], active=a["active"], solver_ms=a["solver_ms"],
+            nash_gap=a["nash_gap"], interventions=a["interventions"],
+            others_centre=others_c, others_radius=others_r, others_count=others_n)
 
     # --- arrays for metrics and plots -------------------------------------------------
 

@@ -329,6 +329,7 @@ class SwarmRun:
         rng = np.random.default_rng(np.random.SeedSequence(
             m.simulation.seed if self.opt.seed is None else self.opt.seed).spawn(4)[3])
         control = FormationControl(m, self.method, rng)
+        self.recorder.begin_control(self.method, rng)
         dt = control.dt
         loop = asyncio.get_running_loop()
         self.mission_t0 = self.now()
@@ -362,8 +363,8 @@ class SwarmRun:
             self.take_link_events()
             self.apply_failsafes(now, pos)
             active = self.status == Status.FORMATION
-            out = control.step(t, np.where(active[:, None], pos, 0.0), active,
-                               self._others(now, pos))
+            others = self._others(now, pos)
+            out = control.step(t, np.where(active[:, None], pos, 0.0), active, others)
             for text in out.events:
                 self.event("formation", text)
             for i in np.flatnonzero(active):
@@ -376,7 +377,7 @@ class SwarmRun:
                 cmd=out.v_cmd, slots=np.where(active[:, None], slots_now, np.nan),
                 true_pos=true, solver_ms=out.solver_ms, nash_gap=out.nash_gap, fitness=out.fun,
                 interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
-                armed=self.view.armed.copy()))
+                armed=self.view.armed.copy(), others=others))
             self.interventions = control.controller.interventions
             self.t_last_tick = self.now()
             err = np.linalg.norm(pos - slots_now, axis=1)
