@@ -53,10 +53,8 @@ from commander.game import GameParams
 from commander.metrics import RunRecord
 from commander.obstacles import REQUIRED, SHAPES, ObstacleSet, Shape
 from commander.params import build, fields_of, section, take
+from commander.solvers import MODES, Budget, available
 from sitl.physics import PhysicsParams
-
-KNOWN_SOLVERS = ("ivya-nash", "ivya", "ipso", "ga", "aco", "apf")
-"""Solver names accepted when the solver registry cannot be imported."""
 
 
 class MissionError(ValueError):
@@ -71,13 +69,8 @@ class MissionError(ValueError):
 
 
 def available_solvers() -> list[str]:
-    """Names of the solvers a mission may select (the registry when importable)."""
-    try:
-        from commander.solvers import available
-
-        return list(available())
-    except (ImportError, AttributeError):
-        return list(KNOWN_SOLVERS)
+    """Names of the solvers a mission may select (the registry's)."""
+    return available()
 
 
 # ---------------------------------------------------------------------------------------
@@ -319,20 +312,22 @@ ObstacleSpec = Annotated[SerializeAsAny[ObstacleEntry], PlainValidator(_obstacle
 """An entry of the ``obstacles`` list, validated by the model of the shape its type names."""
 
 
-class Solver(_Model):
-    """The solver of the per-tick game, selected by registry name."""
-
-    name: str = "ivya-nash"
-    population: PosInt = 20
-    iterations: PosInt = 100
-    mode: Literal["joint", "per-vehicle"] | None = None
-    """None: the solver's own default."""
-    warm_start: bool = False
-    """Seed each tick's search with the previous tick's solution (reported as such)."""
-    p_chaos: Unit | None = None
-    """Chaotic perturbation probability of IVYA-C (None: solver default)."""
-    options: dict[str, Any] = {}
-    """Further solver-specific options, passed through by name."""
+class Solver(section("SolverFields", {
+    "name": (str, "ivya-nash"),
+    # The budget as commander.solvers declares it; a mission asks for at least one of each
+    # (a field such as apf takes no budget, and the searches refuse a population below 2).
+    "population": take(Budget, "population", ge=1),
+    "iterations": take(Budget, "iterations", ge=1),
+    "mode": (Literal[MODES] | None, Field(None, description=(
+        "None: the solver's own default."))),
+    "warm_start": (bool, Field(False, description=(
+        "Seed each tick's search with the previous tick's solution (reported as such)."))),
+    "p_chaos": (Unit | None, Field(None, description=(
+        "Chaotic perturbation probability of IVYA-C (None: solver default)."))),
+    "options": (dict[str, Any], Field({}, description=(
+        "Further solver-specific options, passed through by name."))),
+}, base=_Model)):
+    """The solver of the per-tick game, selected by registry name, and its budget."""
 
     @field_validator("name")
     @classmethod

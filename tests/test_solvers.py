@@ -143,6 +143,29 @@ def test_registry_and_argument_checks(game):
     assert np.isnan(r.nash_gap)
 
 
+def test_one_budget_for_the_solvers_and_the_mission(game):
+    """The budget's defaults and range live on Budget; the solvers and the mission's solver
+    section take them from there."""
+    import inspect
+
+    from commander.mission import Solver as SolverSection
+    from commander.solvers import BUDGET, Budget, PopulationSolver
+    from commander.solvers.apf import Apf
+
+    assert (BUDGET.population, BUDGET.iterations) == (20, 100)  # the paper's (DESIGN 5.6)
+    for fn in (solve, PopulationSolver.__init__, Apf.__init__):
+        sig = inspect.signature(fn).parameters
+        assert (sig["population"].default, sig["iterations"].default) == (20, 100)
+    section = SolverSection()
+    assert (section.population, section.iterations) == (BUDGET.population, BUDGET.iterations)
+    r = make_solver(game, "ga", np.random.default_rng(0))
+    assert (r.m, r.iterations) == (BUDGET.population, BUDGET.iterations)
+    with pytest.raises(ValueError, match=r"^population must be >= 2 \(got 1\)$"):
+        solve(game, "ga", population=1)
+    with pytest.raises(ValueError, match=r"^iterations must be >= 0 \(got -1\)$"):
+        Budget(20, -1)
+
+
 @pytest.mark.parametrize("method,mode", CASES)
 def test_stepping_by_hand_equals_solve(game, method, mode):
     # 11 generations: per vehicle, rounds of 3, 3, 3, 2 (a round boundary inside the

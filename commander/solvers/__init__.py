@@ -29,16 +29,18 @@ import numpy as np
 from commander.game import FormationGame
 from commander.solvers import aco, apf, ga, ivya, pso  # noqa: F401 - they register themselves
 from commander.solvers.base import (
+    BUDGET,
     MODES,
     REGISTRY,
+    Budget,
     PopulationSolver,
     Solver,
     SolverResult,
     SolverSpec,
 )
 
-__all__ = ["MODES", "REGISTRY", "PopulationSolver", "Solver", "SolverResult", "SolverSpec",
-           "available", "make_solver", "solve"]
+__all__ = ["BUDGET", "MODES", "REGISTRY", "Budget", "PopulationSolver", "Solver",
+           "SolverResult", "SolverSpec", "available", "make_solver", "solve"]
 
 
 _ORDER = ("ivya-nash", "ivya", "ipso", "ga", "aco", "apf")
@@ -63,8 +65,8 @@ def make_solver(game: FormationGame, method: str = "ivya-nash",
 
 
 def solve(game: FormationGame, method: str = "ivya-nash",
-          rng: np.random.Generator | None = None, *, population: int = 20,
-          iterations: int = 100, warm_start: np.ndarray | None = None,
+          rng: np.random.Generator | None = None, *, population: int = BUDGET.population,
+          iterations: int = BUDGET.iterations, warm_start: np.ndarray | None = None,
           mode: str | None = None, callback: Callable[[SolverResult], bool | None] | None = None,
           **options) -> SolverResult:
     """Solve one tick's game with the named solver.

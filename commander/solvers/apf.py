@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from commander.solvers.base import Solver, SolverResult, register
+from commander.solvers.base import BUDGET, Solver, SolverResult, register
 
 
 @register("apf", uses_game=False, modes=("field",), default_mode="field",
@@ -24,8 +24,9 @@ class Apf(Solver):
     rng, warm start and mode are accepted for a uniform call and ignored: the field has no
     generations, so it is ``done`` from the start and ``result()`` evaluates it."""
 
-    def __init__(self, game, rng=None, *, population=20, iterations=100, warm_start=None,
-                 mode=None, callback=None, compute_gap=True, rounds=None,
+    def __init__(self, game, rng=None, *, population=BUDGET.population,
+                 iterations=BUDGET.iterations, warm_start=None, mode=None, callback=None,
+                 compute_gap=True, rounds=None,
                  avoidance=None, vehicle_radius: float = 0.15, slot_velocity=None):
         super().__init__(game, rng, population=population, iterations=iterations,
                          warm_start=None, mode=None, callback=callback,

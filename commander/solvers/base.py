@@ -37,8 +37,27 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from commander.game import FormationGame
+from commander.params import check, param
 
 MODES = ("joint", "per-vehicle")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """The search budget of one tick, the same for every method so that they compare on
+    equal terms; the mission's ``solver`` section takes its defaults from here."""
+
+    population: int = param(20, ge=2, doc=(
+        "Individuals per generation: the paper's 20 for every method (DESIGN 5.6)."))
+    iterations: int = param(100, ge=0, doc=(
+        "Generations per tick: the paper's 100 for every method (DESIGN 5.6)."))
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+BUDGET = Budget()
+"""The default budget; the solvers' ``population`` and ``iterations`` default to it."""
 
 
 @dataclass
@@ -123,7 +142,7 @@ class Solver:
     default_mode = "joint"
 
     def __init__(self, game: FormationGame, rng: np.random.Generator | None = None, *,
-                 population: int = 20, iterations: int = 100,
+                 population: int = BUDGET.population, iterations: int = BUDGET.iterations,
                  warm_start: np.ndarray | None = None, mode: str | None = None,
                  callback: Callable[[SolverResult], bool | None] | None = None,
                  compute_gap: bool = True):
@@ -131,17 +150,14 @@ class Solver:
             rng = np.random.default_rng()
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
-        if int(population) < 2:
-            raise ValueError(f"population must be >= 2 (got {population})")
-        if int(iterations) < 0:
-            raise ValueError(f"iterations must be >= 0 (got {iterations})")
+        budget = Budget(int(population), int(iterations))  # raises for a budget out of range
         mode = self.default_mode if mode is None else mode
         if mode not in self.modes:
             raise ValueError(f"{self.name}: mode must be one of {self.modes} (got {mode!r})")
         self.game = game
         self.rng = rng
-        self.m = int(population)
-        self.iterations = int(iterations)
+        self.m = budget.population
+        self.iterations = budget.iterations
         self.mode = mode
         self.callback = callback
         self.compute_gap = compute_gap
@@ -219,7 +235,7 @@ class PopulationSolver(Solver):
     """
 
     def __init__(self, game: FormationGame, rng: np.random.Generator | None = None, *,
-                 population: int = 20, iterations: int = 100,
+                 population: int = BUDGET.population, iterations: int = BUDGET.iterations,
                  warm_start: np.ndarray | None = None, mode: str | None = None,
                  callback: Callable[[SolverResult], bool | None] | None = None,
                  compute_gap: bool = True, rounds: int | None = None, **options):
