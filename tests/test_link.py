@@ -47,11 +47,11 @@ class PrearmWatch:
         self.ok: dict[int, bool] = {}
         inner = station.receive
 
-        def receive(msg, now):
+        def receive(msg, now, source=None):
             if msg.get_type() == "SYS_STATUS":
                 self.ok[msg.get_srcSystem()] = bool(
                     msg.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
-            return inner(msg, now)
+            return inner(msg, now, source)
 
         station.receive = receive
 

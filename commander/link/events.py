@@ -95,5 +95,56 @@ class VehicleReturned:
     t: float
 
 
+@dataclass(frozen=True)
+class SecondSource:
+    """Frames claiming this system id came from another route than the one it was
+    discovered on; they are dropped (and counted), and this is said once per source."""
+
+    sysid: int
+    source: str
+    """The other route, as ``host:port``."""
+    t: float
+
+    @property
+    def text(self) -> str:
+        return f"vehicle {self.sysid}: frames from a second source {self.source} ignored"
+
+
+@dataclass(frozen=True)
+class RouteChanged:
+    """The vehicle's pinned route went silent and it is heard again, steadily, on another
+    one: from now on only the new route is believed (see ``VehicleLink.admit``)."""
+
+    sysid: int
+    old: str
+    new: str
+    t: float
+
+    @property
+    def text(self) -> str:
+        return f"vehicle {self.sysid}: route changed from {self.old} to {self.new}"
+
+
+@dataclass(frozen=True)
+class VehicleRebooted:
+    """time_boot_ms went back by a lot and stayed there, with a heartbeat in between:
+    the vehicle restarted, and its samples are ordered on the new clock."""
+
+    sysid: int
+    old_boot_ms: int
+    """The newest time_boot_ms accepted before the restart."""
+    new_boot_ms: int
+    t: float
+
+    @property
+    def text(self) -> str:
+        return (f"vehicle {self.sysid}: rebooted (time_boot_ms {self.old_boot_ms} -> "
+                f"{self.new_boot_ms})")
+
+
 LinkEvent = (VehicleHeard | CommandFinished | ModeChanged | ArmedChanged | LandedStateChanged
-             | StatusText | VehicleStale | VehicleReturned)
+             | StatusText | VehicleStale | VehicleReturned | SecondSource | RouteChanged
+             | VehicleRebooted)
+
+LINK_NOTICES = (SecondSource, RouteChanged, VehicleRebooted)
+"""Events the run writes to its events log as they are (each has ``sysid`` and ``text``)."""

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -52,8 +52,11 @@ from .events import (
     LandedStateChanged,
     LinkEvent,
     ModeChanged,
+    RouteChanged,
+    SecondSource,
     StatusText,
     VehicleHeard,
+    VehicleRebooted,
     VehicleReturned,
     VehicleStale,
 )
@@ -61,7 +64,8 @@ from .events import (
 __all__ = [
     "VELOCITY_MASK", "VELOCITY_YAW_MASK", "CommandDenied", "CommandError", "CommandFailed",
     "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported", "FleetView",
-    "LinkCounters", "PendingCommand", "Station", "Telemetry", "VehicleLink",
+    "LinkCounters", "PendingCommand", "Station", "Telemetry", "VehicleClock", "VehicleLink",
+    "describe_source",
 ]
 """The link's own names, and the command errors it raises (defined in ``.errors``)."""
 
@@ -70,6 +74,40 @@ VELOCITY_MASK = TM_POS | TM_ACCEL | TM_YAW | TM_YAW_RATE
 yaw rate): the vehicle keeps its heading."""
 VELOCITY_YAW_MASK = TM_POS | TM_ACCEL | TM_YAW_RATE
 """Velocity plus an absolute yaw."""
+
+ROUTE_TIMEOUT = 3.0
+"""[s] silence of a vehicle's pinned route after which another route may take it over,
+when the station has no finite ``stale_timeout`` to go by."""
+REPIN_HEARTBEATS = 3
+"""Heartbeats in a row, none more than ``REPIN_GAP`` apart, that a new route must show."""
+REPIN_GAP = 2.0
+"""[s] PX4 sends its heartbeat at 1 Hz; a longer gap restarts the new route's count."""
+MAX_SOURCES = 8
+"""Other routes remembered (counted and reported) per vehicle; more are only counted."""
+MAX_LEAD = 1.0
+"""[s] how far a time_boot_ms may run ahead of the vehicle clock as the commander's
+receive clock predicts it; samples further ahead are dropped."""
+CLOCK_WARMUP = 1.0
+"""[s] of receive time after a vehicle's first timed sample during which its clock offset
+is still being learnt and ``MAX_LEAD`` is not applied."""
+REBOOT_BACK = 2.0
+"""[s] a time_boot_ms this much older than the newest accepted is a restart candidate,
+not a reordered datagram."""
+
+_FINITE_FIELDS = {
+    "LOCAL_POSITION_NED": ("x", "y", "z", "vx", "vy", "vz"),
+    "ATTITUDE": ("roll", "pitch", "yaw"),
+    "HOME_POSITION": ("x", "y", "z"),
+}
+"""Float fields that must be finite for a message to be believed (PX4 never sends NaN in
+them; a NaN position would poison the fleet's arrays and every tick after)."""
+
+
+def describe_source(source: Hashable) -> str:
+    """A route as people write it: ``host:port`` for a UDP address, else its text."""
+    if isinstance(source, tuple) and len(source) >= 2 and isinstance(source[1], int):
+        return f"{source[0]}:{source[1]}"
+    return str(source)
 
 
 # --- state ------------------------------------------------------------------------------
@@ -179,6 +217,70 @@ class LinkCounters:
     command_retries: int = 0
     command_timeouts: int = 0
     setpoints: int = 0
+    rx_second_source: int = 0
+    """Frames claiming this system id from another route than its pinned one (dropped)."""
+    rx_out_of_order: int = 0
+    """Timed samples older than the newest of their kind (dropped)."""
+    rx_ahead: int = 0
+    """Timed samples too far ahead of the receive clock (dropped)."""
+    rx_non_finite: int = 0
+    """Samples with a NaN or infinite position, velocity or attitude (dropped)."""
+
+
+class VehicleClock:
+    """One vehicle's time_boot_ms against the commander's receive clock: orders its samples.
+
+    A sample older than the newest of its kind is a reordered datagram and is dropped. The
+    newest cannot be pushed into the future by one bad sample: once the clock offset is
+    learnt (``offset``, the least ``now - time_boot`` seen, i.e. the least-delayed sample)
+    a sample more than ``MAX_LEAD`` ahead of ``now - offset`` is dropped and moves nothing,
+    so the genuine stream goes on. A restart is told from reordering by its size: samples
+    more than ``REBOOT_BACK`` older than the newest, consistent with one another, with a
+    heartbeat in between, start the clock afresh (``REBOOTED``). The same rule recovers a
+    clock that a sender on the vehicle's own route pushed ahead in small steps: the genuine
+    samples then look like a restart, and after a heartbeat they are believed again.
+    """
+
+    ACCEPTED, LATE, AHEAD, REWOUND, REBOOTED = "accepted", "late", "ahead", "rewound", \
+        "rebooted"
+
+    def __init__(self) -> None:
+        self.newest: dict[str, int] = {}
+        """Newest accepted time_boot_ms [ms] by message type."""
+        self.offset = math.inf
+        """[s] least (receive time - time_boot) of the accepted samples."""
+        self.t_first = math.inf
+        """Receive time [s] of the first accepted sample on this clock."""
+        self._rewind: tuple[float, bool] | None = None
+        """(offset [s] of the much older samples, a heartbeat came since), while a restart
+        is suspected."""
+
+    def heartbeat(self) -> None:
+        if self._rewind is not None:
+            self._rewind = (self._rewind[0], True)
+
+    def admit(self, name: str, boot_ms: int, now: float) -> str:
+        """What to do with a sample of type ``name`` stamped ``boot_ms``, received ``now``."""
+        off = now - boot_ms / 1000.0
+        newest = self.newest.get(name)
+        if newest is not None and boot_ms < newest:
+            if newest - boot_ms <= REBOOT_BACK * 1000.0:
+                return self.LATE
+            rw = self._rewind
+            if rw is not None and rw[1] and abs(off - rw[0]) <= MAX_LEAD:
+                self.newest, self.offset, self.t_first = {name: boot_ms}, off, now
+                self._rewind = None
+                return self.REBOOTED
+            if rw is None or abs(off - rw[0]) > MAX_LEAD:
+                self._rewind = (off, False)
+            return self.REWOUND
+        if now - self.t_first > CLOCK_WARMUP and off < self.offset - MAX_LEAD:
+            return self.AHEAD
+        self.newest[name] = boot_ms
+        self.offset = min(self.offset, off)
+        self.t_first = min(self.t_first, now)
+        self._rewind = None
+        return self.ACCEPTED
 
 
 class FleetView:
@@ -225,6 +327,13 @@ class VehicleLink:
         """Receive time of the last message of any kind [s]."""
         self.stale = False
         """Silent for the station's ``stale_timeout`` (until heard again)."""
+        self.source: Hashable | None = None
+        """The route (sender address) this vehicle was discovered on: the only one believed."""
+        self.other_sources: dict[Hashable, int] = {}
+        """Frames dropped per other route (the first ``MAX_SOURCES`` routes)."""
+        self._candidates: dict[Hashable, tuple[int, float]] = {}
+        """Other routes' (heartbeats in a row, time of the last), for a route change."""
+        self.clock = VehicleClock()
         self.counters = LinkCounters()
         self.command_timeout = command_timeout
         self.command_retries = command_retries
@@ -250,6 +359,46 @@ class VehicleLink:
 
     # --- input ------------------------------------------------------------------------
 
+    def admit(self, msg: mavlink.MAVLink_message, source: Hashable, now: float,
+              route_timeout: float) -> bool:
+        """Whether a frame claiming this system id from ``source`` is believed.
+
+        The vehicle is pinned to the route its first frame came on; frames from any other
+        route are dropped, counted, and reported once per route (:class:`SecondSource`).
+        A vehicle that really moved (it restarted on a new port, a radio was swapped)
+        gets its new route when both hold: the pinned route has been silent for more than
+        ``route_timeout``, and the new one has sent ``REPIN_HEARTBEATS`` autopilot
+        heartbeats in a row, none more than ``REPIN_GAP`` apart (:class:`RouteChanged`).
+        While the old route still talks nothing moves, so a forger on another address
+        cannot take a live vehicle; one that speaks before the vehicle does, or that can
+        spoof the vehicle's own address, is beyond what an unsigned link can tell apart.
+        """
+        if self.source is None or source == self.source:
+            self.source = source
+            return True
+        self.counters.rx_second_source += 1
+        seen = self.other_sources.get(source)
+        if seen is not None:
+            self.other_sources[source] = seen + 1
+        elif len(self.other_sources) < MAX_SOURCES:
+            self.other_sources[source] = 1
+            self.events.append(SecondSource(self.sysid, describe_source(source), now))
+        if msg.get_type() != "HEARTBEAT" or msg.type == mavlink.MAV_TYPE_GCS:
+            return False
+        count, last = self._candidates.pop(source, (0, -math.inf))
+        count = count + 1 if now - last <= REPIN_GAP else 1
+        if count >= REPIN_HEARTBEATS and now - self.t_heard > route_timeout:
+            self.events.append(RouteChanged(self.sysid, describe_source(self.source),
+                                            describe_source(source), now))
+            self.source = source
+            self._candidates.clear()
+            self.other_sources.pop(source, None)
+            return True
+        if len(self._candidates) >= MAX_SOURCES:
+            self._candidates.pop(next(iter(self._candidates)))
+        self._candidates[source] = (count, now)
+        return False
+
     def receive(self, msg: mavlink.MAVLink_message, now: float) -> None:
         self.counters.rx_messages += 1
         if self.t_heard == -math.inf:
@@ -258,9 +407,36 @@ class VehicleLink:
             self.events.append(VehicleReturned(self.sysid, now - self.t_heard, now))
         self.stale = False
         self.t_heard = now
-        handler = self._handlers.get(msg.get_type())
+        name = msg.get_type()
+        if not self._believable(name, msg, now):
+            return
+        handler = self._handlers.get(name)
         if handler is not None:
             handler(msg, now)
+
+    def _believable(self, name: str, msg: mavlink.MAVLink_message, now: float) -> bool:
+        """Finite values, and in time order on the vehicle's clock (``VehicleClock``)."""
+        fields = _FINITE_FIELDS.get(name)
+        if fields is not None and not all(math.isfinite(getattr(msg, f)) for f in fields):
+            self.counters.rx_non_finite += 1
+            return False
+        if name == "HEARTBEAT":
+            self.clock.heartbeat()
+            return True
+        boot = getattr(msg, "time_boot_ms", None)
+        if boot is None:
+            return True
+        newest = max(self.clock.newest.values(), default=0)
+        verdict = self.clock.admit(name, boot, now)
+        if verdict == VehicleClock.REBOOTED:
+            self.events.append(VehicleRebooted(self.sysid, newest, boot, now))
+        elif verdict == VehicleClock.AHEAD:
+            self.counters.rx_ahead += 1
+            return False
+        elif verdict != VehicleClock.ACCEPTED:
+            self.counters.rx_out_of_order += 1
+            return False
+        return True
 
     def _on_heartbeat(self, msg, now: float) -> None:
         if msg.type == mavlink.MAV_TYPE_GCS:
@@ -499,9 +675,15 @@ class Station:
     """
 
     def __init__(self, mav: mavlink.MAVLink, *, heartbeat_rate: float = 1.0,
-                 stale_timeout: float = math.inf, **link_options):
+                 stale_timeout: float = math.inf, route_timeout: float | None = None,
+                 **link_options):
         """``stale_timeout`` [s]: a vehicle heard from nothing for this long is reported
-        :class:`~commander.link.events.VehicleStale` (inf: never)."""
+        :class:`~commander.link.events.VehicleStale` (inf: never). ``route_timeout`` [s]:
+        silence of a vehicle's pinned route before another may take over (default: the
+        stale timeout if finite, else ``ROUTE_TIMEOUT``; see ``VehicleLink.admit``)."""
+        if route_timeout is None:
+            route_timeout = stale_timeout if math.isfinite(stale_timeout) else ROUTE_TIMEOUT
+        self.route_timeout = route_timeout
         self._mav = mav
         self.links: dict[int, VehicleLink] = {}
         self._events: deque[LinkEvent] = deque()
@@ -535,7 +717,11 @@ class Station:
             self.link(s).view = (self.view, self.view.index[s])
         return self.view
 
-    def receive(self, msg: mavlink.MAVLink_message, now: float) -> VehicleLink | None:
+    def receive(self, msg: mavlink.MAVLink_message, now: float,
+                source: Hashable | None = None) -> VehicleLink | None:
+        """Take one message; the vehicle link that took it, or None when it was not for us
+        or not believed. ``source``: the route it came on (the sender's address); given,
+        each vehicle is pinned to its first route (``VehicleLink.admit``)."""
         sysid = msg.get_srcSystem()
         if sysid == GCS_SYSTEM_ID or msg.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
             return None  # other ground stations, companions, cameras
@@ -543,6 +729,8 @@ class Station:
             self.unknown_systems[sysid] = self.unknown_systems.get(sysid, 0) + 1
             return None
         lk = self.link(sysid)
+        if source is not None and not lk.admit(msg, source, now, self.route_timeout):
+            return None
         if lk.stale or lk.t_heard == -math.inf:
             self._stale_check = min(self._stale_check, now + self.stale_timeout)
         lk.receive(msg, now)

@@ -2,7 +2,8 @@
 
 One ``Transport`` serves every connection of a run (UDP listen/connect, TCP, serial when
 pyserial is installed). Messages from any connection are demultiplexed by system id;
-each vehicle is answered on the connection and address it was last heard from.
+each vehicle is pinned to the address it was discovered on (the station drops what claims
+its system id from elsewhere, ``VehicleLink.admit``) and answered there.
 Every frame in and out can be tapped (the run's ``flight.tlog``).
 
 As aioquic's ``QuicConnectionProtocol``: after every datagram, timer and flush the
@@ -214,7 +215,7 @@ class Transport:
         for msg in msgs:
             if self.tap is not None:
                 self.tap("rx", bytes(msg.get_msgbuf()))
-            link = self.station.receive(msg, now)
+            link = self.station.receive(msg, now, source=addr)
             if link is not None:
                 self.routes[link.sysid] = (conn, addr)
         if msgs:
@@ -393,6 +394,11 @@ class Transport:
             "command_timeouts": sum(lk.counters.command_timeouts
                                     for lk in self.station.links.values()),
             "setpoints": sum(lk.counters.setpoints for lk in self.station.links.values()),
+            "second_source": {lk.sysid: lk.counters.rx_second_source
+                              for lk in self.station.links.values()
+                              if lk.counters.rx_second_source},
+            **{key: sum(getattr(lk.counters, f"rx_{key}") for lk in self.station.links.values())
+               for key in ("out_of_order", "ahead", "non_finite")},
         }
 
 

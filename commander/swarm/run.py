@@ -22,7 +22,7 @@ from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
 from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
 from ..game import FormationGame
 from ..link import urls
-from ..link.events import LandedStateChanged
+from ..link.events import LINK_NOTICES, LandedStateChanged
 from ..link.protocol import CommandError, FleetView, Station, VehicleLink
 from ..link.transport import Transport, mav_factory
 from ..mission import Mission
@@ -141,6 +141,7 @@ class SwarmRun:
         another landed state (the link's LandedStateChanged events)."""
         self._link_handlers: dict[type, Callable[[Any], None]] = {
             LandedStateChanged: self._landed_state_changed,
+            **dict.fromkeys(LINK_NOTICES, lambda ev: self.event("link", ev.text, sysid=ev.sysid)),
         }
         """What the run does with the link's events; the rest it leaves: commands complete
         through the transport, and the failsafe rules read the fleet's arrays."""
