@@ -604,9 +604,14 @@ class Mission(_Model):
         return build(AvoidanceParams, self.avoidance,
                      v_m=self.controller.v_max if v_m is None else v_m)
 
+    @property
+    def dt(self) -> float:
+        """The control period [s], ``ControllerParams.dt``: 1 / controller.rate."""
+        return 1.0 / self.controller.rate
+
     def controller_params(self) -> ControllerParams:
         return build(ControllerParams, self.controller, self.safety,
-                     dt=1.0 / self.controller.rate, geofence=self.geofence_box())
+                     dt=self.dt, geofence=self.geofence_box())
 
     def arrival_rule(self) -> ArrivalRule:
         return build(ArrivalRule, self.simulation)

@@ -139,7 +139,7 @@ def simulate(
     schedule = control.structure.schedule
     control.options.update(solver_options or {})
 
-    dt = 1.0 / mission.controller.rate
+    dt = mission.dt
     delay = sim.delay
     radius = mission.vehicles.radius
     time_limit = mission.time_limit

@@ -56,7 +56,7 @@ class FormationControl:
         self.method = method
         self.rng = rng
         self.n = mission.n
-        self.dt = 1.0 / mission.controller.rate
+        self.dt = mission.dt
         self.game_params = mission.game_params()
         self.avoidance = mission.avoidance_params()
         self.controller = Controller(self.n, mission.controller_params())

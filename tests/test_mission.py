@@ -236,6 +236,7 @@ def test_old_controller_keys_are_read_with_a_warning():
         assert moved in text
     assert (m.game.eta2, m.avoidance.k_a, m.avoidance.feedforward) == (30.0, 0.8, False)
     assert m.controller.rate == 10.0 and "eta2" not in m.to_dict()["controller"]
+    assert m.dt == m.controller_params().dt == 0.1  # the control period, from the rate
     assert m == parse_mission(m.to_dict())  # written back in the new sections
     # A bad old key is reported at its new place.
     data["controller"]["eta2"] = -1.0
