@@ -38,6 +38,7 @@ class AcoR(PopulationSolver):
         if not (q > 0.0 and xi > 0.0):
             raise ValueError(f"q and xi must be > 0 (got {q}, {xi})")
         self.k, self.q, self.xi = int(archive), float(q), float(xi)
+        self.keep = self.k  # the archive is the sorted population the driver keeps
         rank = np.arange(self.k)
         w = np.exp(-(rank**2) / (2.0 * (q * self.k) ** 2)) / (q * self.k * np.sqrt(2.0 * np.pi))
         self.cdf = np.cumsum(w / w.sum())
@@ -46,19 +47,9 @@ class AcoR(PopulationSolver):
     def _draw_spec(self):
         return {"l": ("u", (self.m, self.g)), "z": ("n", (self.m, self.n, 3))}
 
-    def _init(self) -> None:
-        s = self.uniform_population(self.k)
-        self.S, self.F = self.select(s, self.evaluate(s), self.k)
-
-    def _rescore(self) -> None:
-        self.S, self.F = self.select(self.S, self.evaluate(self.S), self.k)
-
-    def _best(self):
-        return self.S[0], self.F[0]
-
     def _step(self, t: int) -> None:
         r = self.draws(t)
-        s, f = self.S, self.F
+        s, f = self.X, self.F  # the archive
         guide = np.searchsorted(self.cdf, r["l"], side="right")  # (M, G) archive rank
         guide = np.minimum(guide, self.k - 1)
         # Mean distance of every archive member to the others, per coordinate, (k, N, 3).
@@ -66,4 +57,4 @@ class AcoR(PopulationSolver):
         sigma = self.xi * self.take(spread, guide)  # (M, N, 3)
         ants = self.project(self.take(s, guide) + sigma * r["z"])
         fa = self.evaluate(ants)
-        self.S, self.F = self.select(np.concatenate([s, ants]), np.concatenate([f, fa]), self.k)
+        self.X, self.F = self.select(np.concatenate([s, ants]), np.concatenate([f, fa]), self.k)

@@ -228,10 +228,14 @@ class Solver:
 class PopulationSolver(Solver):
     """A population search over the ball, in either mode (see the module docstring).
 
-    Subclasses implement ``_init()`` (build and score the first population),
-    ``_step(t)`` (one generation, t = 0-based generation index), ``_best()`` (the current
-    best profile (N, 3) and its fitness (G,)) and ``_rescore()`` (score the stored
-    population again after the context changed).
+    Subclasses implement ``_step(t)`` (one generation, t = 0-based generation index) and
+    may replace ``_init()`` (build and score the first population), ``_best()`` (the
+    current best profile (N, 3) and its fitness (G,)) and ``_rescore()`` (score the stored
+    population again after the context changed). Those three default to the memory most
+    methods keep: ``keep`` profiles sorted by fitness per group, best first, in ``X``
+    (keep, N, 3) and ``F`` (keep, G) (GA's population, ACO_R's archive, IVYA-C's ivies);
+    a method that remembers something else (IPSO's personal bests, IVYA's growth vectors)
+    overrides them.
     """
 
     def __init__(self, game: FormationGame, rng: np.random.Generator | None = None, *,
@@ -266,6 +270,7 @@ class PopulationSolver(Solver):
         self._profiles: list[np.ndarray] = []  # per vehicle: the context of every round
         self._potentials: list[float] = []  # and its Phi
         self.history = np.empty(self.iterations)  # best fitness after each generation
+        self.keep = self.m  # rows of the sorted X, F (an option may change it)
         self._options(**options)
 
     def _options(self, **options) -> None:
@@ -366,17 +371,18 @@ class PopulationSolver(Solver):
         return None
 
     # -- subclass hooks --------------------------------------------------------------------
-    def _init(self) -> None:  # pragma: no cover
-        raise NotImplementedError
+    def _init(self) -> None:
+        x = self.uniform_population(self.keep)
+        self.X, self.F = self.select(x, self.evaluate(x), self.keep)
 
     def _step(self, t: int) -> None:  # pragma: no cover
         raise NotImplementedError
 
-    def _best(self) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover
-        raise NotImplementedError
+    def _best(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.X[0], self.F[0]
 
-    def _rescore(self) -> None:  # pragma: no cover
-        raise NotImplementedError
+    def _rescore(self) -> None:
+        self.X, self.F = self.select(self.X, self.evaluate(self.X), self.keep)
 
     # -- driver ----------------------------------------------------------------------------
     def _schedule(self) -> list[int]:

@@ -37,16 +37,6 @@ class Ga(PopulationSolver):
                 "mu": ("u", (m, n, 3)),  # mutation test per gene
                 "z": ("n", (m, n, 3))}
 
-    def _init(self) -> None:
-        x = self.uniform_population(self.m)
-        self.X, self.F = self.select(x, self.evaluate(x), self.m)
-
-    def _rescore(self) -> None:
-        self.X, self.F = self.select(self.X, self.evaluate(self.X), self.m)
-
-    def _best(self):
-        return self.X[0], self.F[0]
-
     def _step(self, t: int) -> None:
         r = self.draws(t)
         m, h = self.m, self.half

@@ -159,9 +159,6 @@ class IvyaC(PopulationSolver):
             return np.argsort(f[:, 0], kind="stable")[:k, None]
         return np.ascontiguousarray(np.argsort(f.T, axis=1, kind="stable")[:, :k].T)
 
-    def _rescore(self) -> None:
-        self.X, self.F = self.select(self.X, self.evaluate(self.X), self.m)
-
     def select(self, x: np.ndarray, f: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         if self.per_vehicle and _game.ACCEL and k == x.shape[0]:
             # (re)ranking a whole population: one compiled stable sort per vehicle
@@ -169,9 +166,6 @@ class IvyaC(PopulationSolver):
             kern.sort_columns(x, f)
             return x, f
         return super().select(x, f, k)
-
-    def _best(self):
-        return self.X[0], self.F[0]
 
     def _values(self, r: dict[str, np.ndarray]):
         """One generation's words -> chaos test h (M,), u (M, G, 2), z (M, N, 3)."""
@@ -282,9 +276,6 @@ class Ivya(PopulationSolver):
 
     def _rescore(self) -> None:
         self._sort(self.X, self.GV, self.evaluate(self.X))
-
-    def _best(self):
-        return self.X[0], self.F[0]
 
     def _step(self, t: int) -> None:
         r = self.draws(t)
