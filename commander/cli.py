@@ -3,6 +3,8 @@
     swarm run MISSION.yaml [--connect URL ...] [--speed K] [--solver NAME] [--out DIR]
     swarm check MISSION.yaml
     swarm plot RUN_DIR
+    swarm replay RUN_DIR [--tolerance M_S] [--set KEY=VALUE] [--figures]
+    swarm mcap RUN_DIR
     swarm placement MISSION.yaml [--format sih|gazebo|json]
     swarm bench table2|table3|convergence|solver [options]
     swarm sitl [fleet options]
@@ -156,6 +158,50 @@ def cmd_plot(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    import yaml
+
+    from .replay import ReplayError, load_record, redraw_figures, replay, write_report
+
+    run_dir = Path(args.run_dir)
+    overrides = {}
+    for item in args.set:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            print(f"swarm replay: --set {item!r}: expected KEY=VALUE", file=sys.stderr)
+            return 2
+        overrides[key] = yaml.safe_load(value)
+    try:
+        record = load_record(run_dir, args.source)
+        report = replay(record, method=args.solver, overrides=overrides,
+                        tolerance=args.tolerance)
+    except (ReplayError, ValueError, KeyError) as e:
+        print(f"swarm replay: {run_dir}: {e}", file=sys.stderr)
+        return 2
+    out = write_report(report, Path(args.out) if args.out else run_dir / "replay.json")
+    if args.json:
+        print(json.dumps({**report.to_dict(), "report": str(out)}))
+    else:
+        print(report.table())
+        print(f"  report in {out}")
+    if args.figures:
+        for p in redraw_figures(record):
+            print(p, file=sys.stderr if args.json else sys.stdout)
+    return 1 if (args.check and report.diverged) else 0
+
+
+def cmd_mcap(args: argparse.Namespace) -> int:
+    from .mcap_export import McapError, write_run_mcap
+
+    try:
+        path = write_run_mcap(Path(args.run_dir), Path(args.out) if args.out else None)
+    except McapError as e:
+        print(f"swarm mcap: {e}", file=sys.stderr)
+        return 2
+    print(path)
+    return 0
+
+
 def cmd_placement(args: argparse.Namespace) -> int:
     from .placement import render
 
@@ -232,6 +278,36 @@ def build_parser() -> argparse.ArgumentParser:
     pl = sub.add_parser("plot", help="draw the figures of a run directory")
     pl.add_argument("run_dir")
     pl.set_defaults(func=cmd_plot)
+
+    rp = sub.add_parser(
+        "replay", help="run today's control law again on a recorded flight",
+        description="Feed every recorded mission tick of RUN_DIR through today's control "
+                    "law (same mission, same solver random stream, same measured inputs) "
+                    "and report, per vehicle, how far its setpoints are from the ones the "
+                    "flight sent, and the first tick where they diverge. Writes "
+                    "RUN_DIR/replay.json.")
+    rp.add_argument("run_dir")
+    rp.add_argument("--source", choices=["auto", "ticks", "csv"], default="auto",
+                    help="ticks.npz (exact, default when present) or telemetry.csv "
+                         "(rounded and thinned: approximate)")
+    rp.add_argument("--tolerance", type=float, default=1e-9, metavar="M_S",
+                    help="a setpoint differing by more than this [m/s] has diverged")
+    rp.add_argument("--solver", help="replay with another solver")
+    rp.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="replay with a mission setting changed, e.g. --set eta2=2.0")
+    rp.add_argument("--out", help="report path (default RUN_DIR/replay.json)")
+    rp.add_argument("--figures", action="store_true",
+                    help="redraw the run's figures from the record")
+    rp.add_argument("--check", action="store_true", help="exit 1 if the setpoints diverge")
+    rp.add_argument("--json", action="store_true", help="the report as JSON on stdout")
+    rp.set_defaults(func=cmd_replay)
+
+    mc = sub.add_parser("mcap", help="write a run directory as MCAP (Foxglove)",
+                        description="Convert RUN_DIR to RUN_DIR/flight.mcap: positions, slots "
+                                    "and setpoints as Foxglove 3-D scene channels.")
+    mc.add_argument("run_dir")
+    mc.add_argument("--out", help="MCAP path (default RUN_DIR/flight.mcap)")
+    mc.set_defaults(func=cmd_mcap)
 
     b = sub.add_parser("bench", help="reproduce the paper's tables and figures in simulation")
     from . import bench

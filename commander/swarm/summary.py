@@ -27,6 +27,7 @@ import numpy as np
 
 from .. import plot
 from ..failsafe import Status
+from ..mcap_export import write_run_mcap
 from ..metrics import RunRecord, compute_metrics, smooth_positions
 
 if TYPE_CHECKING:
@@ -92,6 +93,11 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
     }
     rec.write_summary(summary)
     rec.close()
+    if len(arrays["t"]):
+        try:
+            write_run_mcap(rec.dir)
+        except Exception as e:  # a second view of the data, which is already safe
+            print(f"swarm: flight.mcap not written: {e}", file=sys.stderr)
     if run.opt.plots and m.recording.plots and len(arrays["t"]) > 1:
         try:
             plot.run_figures(rec.dir, arrays["t"], pos, arrays["slots"], arrays["active"],
