@@ -15,6 +15,11 @@ Imports go one way: ``commander.link``, the rest of ``commander`` and ``sitl`` i
 from here; this package imports nothing of ``commander`` outside itself (nor of
 ``sitl``), so the emulator reaches the ground's dialect without the ground's numerics.
 Inside, ``constants`` uses ``codec`` and ``px4`` uses ``geodesy``.
+
+The rule between the two ends: the emulator (``sitl``) imports of ``commander`` only this
+package and ``commander.params`` (a standard-library helper that declares its physics
+parameters); ``commander.link`` never imports ``sitl``. ``tests/test_layering.py`` holds
+both in a fresh interpreter.
 """
 
 from __future__ import annotations

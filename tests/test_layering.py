@@ -1,0 +1,71 @@
+"""Which way imports go between the emulator, the dialect and the commander's link.
+
+The rule is written in ``commander/dialect/__init__.py``: the emulator (``sitl``) may use
+``commander.dialect`` (what both ends of the link speak) and ``commander.params`` (the
+standard-library declaration helper) and nothing else of ``commander``; the link
+(``commander.link``) never imports the emulator; the dialect imports nothing of
+``commander`` outside itself. Each check imports the modules in a fresh interpreter, so
+what the test process loaded before cannot hide an import.
+"""
+
+from __future__ import annotations
+
+import json
+import pkgutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import commander.dialect
+import commander.link
+import sitl
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def modules_of(package) -> list[str]:
+    """Every module of ``package`` (``__main__`` aside: importing it runs the program)."""
+    found = [package.__name__]
+    for info in pkgutil.walk_packages(package.__path__, package.__name__ + "."):
+        if not info.name.endswith(".__main__"):
+            found.append(info.name)
+    return found
+
+
+def loaded_after_import(names: list[str]) -> set[str]:
+    """The modules a fresh interpreter holds after importing ``names``."""
+    code = ("import importlib, json, sys\n"
+            f"for name in {names!r}:\n"
+            "    importlib.import_module(name)\n"
+            "print(json.dumps(sorted(sys.modules)))\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
+                         text=True, check=True, timeout=120)
+    return set(json.loads(out.stdout))
+
+
+def test_the_walk_finds_the_modules_that_matter():
+    assert {"sitl.fleet", "sitl.autopilot", "sitl.cli", "sitl.physics"} <= set(modules_of(sitl))
+    assert {"commander.link.protocol", "commander.link.transport"} \
+        <= set(modules_of(commander.link))
+
+
+def test_the_emulator_loads_only_the_dialect_and_params_of_the_commander():
+    loaded = loaded_after_import(modules_of(sitl))
+    ours = {m for m in loaded if m.split(".")[0] == "commander"}
+    allowed = {m for m in ours if m in ("commander", "commander.params")
+               or m == "commander.dialect" or m.startswith("commander.dialect.")}
+    assert ours == allowed, f"the emulator imports {sorted(ours - allowed)}"
+    assert "commander.dialect.codec" in ours  # the check sees what the emulator does load
+    assert "numba" not in {m.split(".")[0] for m in loaded}  # the game's compiled kernels
+
+
+@pytest.mark.parametrize("package", [commander.link, commander.dialect],
+                         ids=lambda p: p.__name__)
+def test_the_link_and_the_dialect_load_nothing_of_the_emulator(package):
+    loaded = loaded_after_import(modules_of(package))
+    assert not {m for m in loaded if m.split(".")[0] == "sitl"}
+    if package is commander.dialect:
+        ours = {m for m in loaded if m.split(".")[0] == "commander"}
+        assert ours <= {"commander", *modules_of(commander.dialect)}
