@@ -225,6 +225,8 @@ class LinkCounters:
     """Timed samples too far ahead of the receive clock (dropped)."""
     rx_non_finite: int = 0
     """Samples with a NaN or infinite position, velocity or attitude (dropped)."""
+    rx_lost: int = 0
+    """Messages missing from the vehicle's sequence numbers (MAVProxy's link loss)."""
 
 
 class VehicleClock:
@@ -335,6 +337,7 @@ class VehicleLink:
         """Other routes' (heartbeats in a row, time of the last), for a route change."""
         self.clock = VehicleClock()
         self.counters = LinkCounters()
+        self._rx_seq = -1
         self.command_timeout = command_timeout
         self.command_retries = command_retries
         self._pending: dict[int, PendingCommand] = {}
@@ -401,6 +404,10 @@ class VehicleLink:
 
     def receive(self, msg: mavlink.MAVLink_message, now: float) -> None:
         self.counters.rx_messages += 1
+        seq = msg.get_seq()
+        if self._rx_seq >= 0:
+            self.counters.rx_lost += (seq - self._rx_seq - 1) & 0xFF
+        self._rx_seq = seq
         if self.t_heard == -math.inf:
             self.events.append(VehicleHeard(self.sysid, now))
         elif self.stale:
