@@ -89,6 +89,16 @@ def cmd_run(args: argparse.Namespace) -> int:
         except ConnectionStringError as e:
             print(f"swarm: --connect: {e}", file=sys.stderr)
             return 2
+    if args.mirror:
+        try:
+            if len(parse_all([args.mirror])) != 1:
+                raise ConnectionStringError(f"{args.mirror!r}: one endpoint, not a range")
+        except ConnectionStringError as e:
+            print(f"swarm: --mirror: {e}", file=sys.stderr)
+            return 2
+    elif args.mirror_rw:
+        print("swarm: --mirror-rw needs --mirror URL", file=sys.stderr)
+        return 2
     faults = None
     if (args.cut or args.fail or args.loss or args.false_landing or args.pilot
             or args.lose_link):
@@ -110,7 +120,8 @@ def cmd_run(args: argparse.Namespace) -> int:
                       out_dir=Path(args.out or m.recording.output_dir), display=display,
                       abort_action=args.abort_action, kill_on_abort=args.kill_on_abort,
                       connect_timeout=args.connect_timeout, faults=faults, seed=args.seed,
-                      plots=not args.no_plots)
+                      plots=not args.no_plots, mirror=args.mirror,
+                      mirror_rw=args.mirror_rw)
     result = asyncio.run(main(m, opts))
     met = result.summary.get("metrics", {})
     if display == "json":
@@ -239,6 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="force-disarm on abort: motors stop in the air. Dangerous.")
     r.add_argument("--connect-timeout", type=float, default=10.0, metavar="S")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    r.add_argument("--mirror", metavar="URL",
+                   help="show every vehicle's MAVLink to a ground station (QGroundControl: "
+                        "udpout://127.0.0.1:14550); its own messages are dropped")
+    r.add_argument("--mirror-rw", action="store_true",
+                   help="pass the --mirror ground station's messages to the vehicles they "
+                        "address (each command is logged in the events)")
     g = r.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true", help="only the final result")
     g.add_argument("--json", action="store_true", help="JSON lines on stdout")

@@ -63,6 +63,8 @@ class _Conn:
     def received(self, data: bytes, addr) -> None:
         self.stats.rx_bytes += len(data)
         self.stats.rx_datagrams += 1
+        if self.t.mirror is not None:
+            self.t.mirror(data)
         self.t._received(self, self.codec.decode(data), addr)
 
     def send(self, data: bytes, addr) -> None:
@@ -142,6 +144,9 @@ class Transport:
         self.clock = clock
         self.speed = speed
         self.tap = tap
+        self.mirror: Callable[[bytes], None] | None = None
+        """Called with every datagram (or stream read) as received, before decoding: the
+        ground-station mirror (``commander.link.mirror``)."""
         self.conns: list[_Conn] = []
         self.routes: dict[int, tuple[_Conn, object]] = {}
         self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)

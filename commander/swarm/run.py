@@ -23,6 +23,7 @@ from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, 
 from ..game import FormationGame
 from ..link import urls
 from ..link.events import LINK_NOTICES, LandedStateChanged
+from ..link.mirror import Mirror
 from ..link.protocol import CommandError, FleetView, Station, VehicleLink
 from ..link.transport import Transport, mav_factory
 from ..mission import Mission
@@ -30,7 +31,7 @@ from ..record import Recorder, TickRecord, run_dir_name
 from ..solvers import solve
 from ..tick import FormationControl
 from . import phases
-from .display import Display
+from .display import Display, FleetSnapshot
 from .emulator import emulator_config, free_port_base
 from .phases import PhaseFailed
 from .summary import EXIT_CODES, write_summary
@@ -67,6 +68,11 @@ class RunOptions:
     """Fault injection for the bundled emulator."""
     seed: int | None = None
     plots: bool = True
+    mirror: str | None = None
+    """Connection string of a ground station (QGroundControl, MAVProxy) to show every
+    vehicle's MAVLink to, e.g. ``udpout://127.0.0.1:14550``; None: no mirror."""
+    mirror_rw: bool = False
+    """Pass the mirror's messages to the vehicles they address (else dropped and counted)."""
     emulator: dict[str, Any] = field(default_factory=dict)
     """Extra FleetConfig fields for the bundled emulator (tests, experiments)."""
 
@@ -122,6 +128,9 @@ class SwarmRun:
         """Each vehicle's :class:`commander.failsafe.Status`."""
         self.departures: dict[int, Departure] = {}
         """By system id: the first time each vehicle left the formation."""
+        self.why: dict[int, str] = {}
+        """By system id: the reason of the last failsafe action (the live table's column)."""
+        self.mirror: Mirror | None = None
         self.overruns = 0
         self._listening_since = -math.inf
         """Commander time the loop last resumed after stalling (see failsafe_actions)."""
@@ -272,6 +281,22 @@ class SwarmRun:
                                    tap=self.recorder.tlog_tap if self.mission.recording.tlog
                                    else None)
         await self.transport.open()
+        if self.opt.mirror:
+            await self._open_mirror(self.opt.mirror)
+
+    async def _open_mirror(self, url: str) -> None:
+        assert self.transport is not None
+        eps = urls.parse(url)
+        if len(eps) != 1:
+            raise urls.ConnectionStringError(f"mirror {url!r}: one endpoint, not a range")
+        rw = self.opt.mirror_rw
+        self.mirror = Mirror(eps[0], read_write=rw,
+                             log=lambda text, **f: self.event("mirror", text, **f))
+        await self.mirror.open(self.transport)
+        self.event("mirror", f"mirror: every vehicle's MAVLink goes to {eps[0]} ("
+                   + ("read-write: its messages reach the vehicles they address)" if rw else
+                      "read-only: its messages are dropped and counted)"),
+                   endpoint=str(eps[0]), read_write=rw)
 
     # --- mission loop ---------------------------------------------------------------------
 
@@ -289,6 +314,7 @@ class SwarmRun:
         for a in decision.actions:
             was = Status(self.status[a.index])
             self.status[a.index] = a.status
+            self.why[a.sysid] = a.reason
             lk = links[a.index]
             lk.stop_stream()
             if a.command == "land":
@@ -382,11 +408,12 @@ class SwarmRun:
             self.interventions = control.controller.interventions
             self.t_last_tick = self.now()
             err = np.linalg.norm(pos - slots_now, axis=1)
-            self.display.status(time.monotonic(), phase="mission", t=t,
-                                healthy=int(active.sum()), n=self.n,
-                                err=float(np.mean(err[active])) if active.any() else math.nan,
-                                ms=out.solver_ms, overruns=self.overruns)
             self.recorder.flush()
+            # Drawn after the tick's setpoints went out, in the idle time before the next.
+            idle = target_wall + dt / self.opt.speed - loop.time()
+            if self.display.due(time.monotonic(), idle):
+                self.display.status(time.monotonic(), FleetSnapshot.take(
+                    self, t, err, judge, out.solver_ms))
             if judge.update(t, err, active):
                 self.end_time = judge.end_time
                 self.event("arrived", f"{int(active.sum())} vehicle(s) on their final slots")
@@ -490,6 +517,8 @@ class SwarmRun:
             self.event("failed", reason)
         finally:
             summary = write_summary(self, outcome, reason)
+            if self.mirror is not None:
+                self.mirror.close()
             if self.transport is not None:
                 self.transport.close()
             if self.fleet is not None:

@@ -83,6 +83,7 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
         "metrics_source": source,
         "vehicles": _vehicles(run),
         "link": link,
+        "mirror": run.mirror.summary() if run.mirror is not None else None,
         "timing": {"control_rate_hz": m.controller.rate, "speed_factor": run.opt.speed,
                    "overruns": run.overruns,
                    "tick_jitter_ms_p50": float(np.percentile(jit, 50)),
