@@ -6,6 +6,8 @@ together for every kind in the registry, so a new shape is checked by adding it 
 ``SHAPES_UNDER_TEST``.
 """
 
+import typing
+
 import matplotlib
 
 matplotlib.use("Agg")
@@ -21,6 +23,7 @@ from commander.obstacles import (
     SHAPES,
     Box,
     Cylinder,
+    MissionField,
     ObstacleSet,
     ShapeTable,
     Sphere,
@@ -49,10 +52,14 @@ def test_every_kind_is_registered_and_under_test():
         assert all(SHAPES[name] is cls for name in cls.names)
     assert set(SHAPES.values()) == set(KINDS)
     assert SHAPES["pillar"] is Cylinder and SHAPES["shelf"] is Box
-    # Every kind can be written in a mission, with the keys the shape declares.
+    # Every kind can be written in a mission, with the keys the shape declares, each of a
+    # form the mission knows how to read.
+    forms = set(typing.get_args(typing.get_type_hints(MissionField)["form"]))
+    assert forms == set(mission._OBSTACLE_FORMS)
     for cls in KINDS:
         model = mission.obstacle_model(cls)
         assert list(model.model_fields) == ["type", *cls.mission, "name"]
+        assert {f.form for f in cls.mission.values()} <= forms
 
 
 @pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.kind)
