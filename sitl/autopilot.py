@@ -293,6 +293,24 @@ SENSORS = (
 (``local_position_estimate`` is XY_POSITION_CONTROL, ``attitude_estimate`` AHRS and
 ATTITUDE_STABILIZATION). PREARM_CHECK is not among them: PX4 sets it in health only."""
 
+HEALTHY_ABSENT = (
+    mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    | mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE
+)
+"""Components PX4's SYS_STATUS stream reports (``fillOutComponent``) that an emulated
+vehicle may lack: PX4 sets a component's health bit whenever no check fails for it,
+present or not, and none fails here (the emulator arms without RC, so RC is not required).
+MAV_SYS_STATUS_GEOFENCE is not among the components PX4 reports: never present, enabled
+or healthy, on PX4 as here. MAVProxy's fence module starts out assuming a healthy fence
+and says "fence breach" when the first SYS_STATUS lacks the health bit: it does so against
+PX4 too, and it is no breach."""
+
+FTP_HEADER = "<HBBBBBBI"
+"""MAVLink FTP payload header: seq_number, session, opcode, size, req_opcode,
+burst_complete, padding, offset; the data follow."""
+FTP_PAYLOAD = 251
+"""Bytes of FILE_TRANSFER_PROTOCOL's payload."""
+
 RESOLVE_FIRST = "Arming denied: Resolve system health failures first"
 """PX4's (v1.14+) answer to an arming request its health checks fail."""
 NOT_READY = "Preflight Fail: ekf2 missing data"
@@ -452,6 +470,7 @@ class Autopilot:
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
+            "FILE_TRANSFER_PROTOCOL": self._on_file_transfer,
         }
         self._enter_hold(now)
 
@@ -672,6 +691,7 @@ class Autopilot:
         if self.battery <= self.params["BAT_CRIT_THR"]:
             health &= ~mavlink.MAV_SYS_STATUS_SENSOR_BATTERY
         enabled = present | (SENSORS & ~health)
+        health |= HEALTHY_ABSENT & ~present
         if self.armed or self._arm_refusal() is None:
             health |= PREARM
         return present, enabled, health
@@ -730,6 +750,24 @@ class Autopilot:
         if msg.tc1 == 0:
             now_ns = int((self.now - self.boot_time) * 1e9)
             self._send(self._mav.timesync_encode(now_ns, msg.ts1), addr)
+
+    def _on_file_transfer(self, msg, addr) -> None:
+        """No MAVLink FTP here: every request is answered at once with a NAK carrying
+        UnknownCommand (the FTP error for an operation the server does not support), so a
+        client falls back at once (MAVProxy and QGroundControl read the parameters with
+        PARAM_REQUEST_LIST) instead of waiting for its FTP timeout. The NAK echoes the
+        session and the request's opcode, with the sequence number one past the request's,
+        as the FTP protocol asks of every reply."""
+        if not self._for_me(msg.target_system, msg.target_component):
+            return
+        seq, session, opcode = struct.unpack_from("<HBB", bytes(msg.payload))
+        if opcode >= mavlink.MAV_FTP_OPCODE_ACK:
+            return  # a reply from some other server, not a request
+        reply = struct.pack(FTP_HEADER, (seq + 1) & 0xFFFF, session, mavlink.MAV_FTP_OPCODE_NAK,
+                            1, opcode, 0, 0, 0) + bytes([mavlink.MAV_FTP_ERR_UNKNOWNCOMMAND])
+        hdr = msg.get_header()
+        self._send(self._mav.file_transfer_protocol_encode(
+            0, hdr.srcSystem, hdr.srcComponent, list(reply.ljust(FTP_PAYLOAD, b"\0"))), addr)
 
     def _on_ping(self, msg, addr) -> None:
         if msg.target_system == 0:
@@ -891,15 +929,29 @@ class Autopilot:
         return self.params["MIS_TAKEOFF_ALT"]
 
     def _cmd_takeoff(self, p):
+        """PX4 (Navigator, ``Takeoff::set_takeoff_position``): param7 is the target altitude
+        AMSL. A target lower than MIS_TAKEOFF_ALT above home is raised to that, with a
+        critical "Using minimum takeoff altitude" when more than 10 cm short, and never
+        refused; NaN takes MIS_TAKEOFF_ALT; a vehicle already higher keeps its altitude.
+        MAVProxy's ``takeoff 3`` sends param7 = 3 (meant above home, as for ArduPilot): on
+        PX4, and here, the vehicle climbs to MIS_TAKEOFF_ALT instead."""
         if not self.armed or self.failed:
             return DENIED, None
+        minimum = self.params["MIS_TAKEOFF_ALT"]
         alt_amsl = p[6]
+        height = minimum
         if math.isfinite(alt_amsl):
             height = alt_amsl - self.home_geo.alt
-            if height <= 0.0:
-                return DENIED, None
-        else:
-            height = self.params["MIS_TAKEOFF_ALT"]
+            if height < minimum:
+                if height < minimum - 0.1:
+                    self._event(self.now, f"Using minimum takeoff altitude: {minimum:.2f} m",
+                                mavlink.MAV_SEVERITY_CRITICAL)
+                height = minimum
+        above_home = float(self.home_local[2] - self._sense.pos[2])
+        if height < above_home:
+            height = above_home
+            self._event(self.now, "Already higher than takeoff altitude",
+                        mavlink.MAV_SEVERITY_CRITICAL)
         self.failsafe = None
         self._enter_takeoff(self.now, height)
         return ACCEPTED, None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import replace
 
 import numpy as np
@@ -216,9 +217,88 @@ def test_takeoff_altitude_param7_is_amsl():
     assert h.run(20.0, until=lambda: h.ap().mode is Mode.HOLD)
     h.run(3.0)
     assert h.local()[2] == pytest.approx(-4.0, abs=0.05)
-    # A takeoff target below home is refused.
+    # In the air above the target: PX4 keeps the altitude (and says so), it never refuses.
+    h.take("STATUSTEXT")
     assert h.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 6,
-                     home_amsl - 1.0) == mavlink.MAV_RESULT_DENIED
+                     home_amsl - 1.0) == mavlink.MAV_RESULT_ACCEPTED
+    texts = [m.text for m in h.take("STATUSTEXT")]
+    assert "Already higher than takeoff altitude" in texts
+    h.run(3.0)
+    assert h.local()[2] == pytest.approx(-4.0, abs=0.05)
+
+
+def test_takeoff_below_the_minimum_climbs_to_mis_takeoff_alt():
+    """MAVProxy's ``takeoff 3`` sends NAV_TAKEOFF with param7 = 3 (ArduPilot reads it above
+    home; PX4 reads AMSL): PX4 accepts it, says it uses the minimum takeoff altitude, and
+    climbs MIS_TAKEOFF_ALT above home."""
+    h = Harness()
+    h.arm()
+    h.take("STATUSTEXT")
+    assert h.ap().home_geo.alt > 3.0 + 2.5  # 3 m AMSL is below home + MIS_TAKEOFF_ALT
+    res = h.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 3.0)
+    assert res == mavlink.MAV_RESULT_ACCEPTED
+    st = h.take("STATUSTEXT")
+    assert [(m.severity, m.text) for m in st if "takeoff altitude" in m.text] == [
+        (mavlink.MAV_SEVERITY_CRITICAL, "Using minimum takeoff altitude: 2.50 m")]
+    assert h.ap().mode is Mode.TAKEOFF
+    assert h.run(20.0, until=lambda: h.ap().mode is Mode.HOLD)
+    h.run(3.0)
+    assert h.est()[2] - h.ap().home_local[2] == pytest.approx(-2.5, abs=0.05)
+    # Within 10 cm of the minimum PX4 raises the target without a word.
+    h2 = Harness()
+    h2.arm()
+    h2.take("STATUSTEXT")
+    res = h2.command(mavlink.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 6,
+                     h2.ap().home_geo.alt + 2.45)
+    assert res == mavlink.MAV_RESULT_ACCEPTED
+    assert not [m for m in h2.take("STATUSTEXT") if "takeoff altitude" in m.text]
+
+
+FTP_OPEN_FILE_RO = 4
+
+
+def _ftp_request(h: Harness, seq: int, opcode: int, data: bytes = b"", target: int = 1):
+    header = struct.pack("<HBBBBBBI", seq, 0, opcode, len(data), 0, 0, 0, 0)
+    payload = (header + data).ljust(251, b"\0")
+    h.send(h.mav.file_transfer_protocol_encode(0, target, 1, list(payload)))
+    return h.take("FILE_TRANSFER_PROTOCOL")
+
+
+def test_ftp_request_gets_a_nak_at_once(h):
+    """No FTP server: the request (MAVProxy's parameter download opens @PARAM/param.pck)
+    is answered NAK UnknownCommand at once, so the client falls back without a timeout."""
+    (reply,) = _ftp_request(h, 41, FTP_OPEN_FILE_RO, b"@PARAM/param.pck\0")
+    assert (reply.target_system, reply.target_component) == (255, 190)
+    seq, session, opcode, size, req_opcode = struct.unpack_from("<HBBBB", bytes(reply.payload))
+    assert (seq, session, opcode, size, req_opcode) == (
+        42, 0, mavlink.MAV_FTP_OPCODE_NAK, 1, FTP_OPEN_FILE_RO)
+    assert reply.payload[12] == mavlink.MAV_FTP_ERR_UNKNOWNCOMMAND
+    # The sequence number wraps; requests for another vehicle and stray replies go unanswered.
+    (reply,) = _ftp_request(h, 0xFFFF, 3)
+    assert struct.unpack_from("<H", bytes(reply.payload))[0] == 0
+    assert _ftp_request(h, 7, FTP_OPEN_FILE_RO, target=2) == []
+    assert _ftp_request(h, 7, mavlink.MAV_FTP_OPCODE_ACK) == []
+
+
+def test_sys_status_component_bits_as_px4(h):
+    """PX4 (SYS_STATUS stream, fillOutComponent) marks a component it reports healthy when
+    no check fails for it, present or not, and never reports the geofence at all: MAVProxy
+    then says "fence breach" at start, on PX4 as here."""
+    h.run(2.0)
+    m = h.sys_status[0]
+    present, enabled, health = (m.onboard_control_sensors_present,
+                                m.onboard_control_sensors_enabled,
+                                m.onboard_control_sensors_health)
+    fence = mavlink.MAV_SYS_STATUS_GEOFENCE
+    assert not (present | enabled | health) & fence
+    for bit in (mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER,
+                mavlink.MAV_SYS_STATUS_SENSOR_DIFFERENTIAL_PRESSURE):
+        assert health & bit and not present & bit and not enabled & bit
+    # Present components keep their own health: GPS unhealthy (and enabled) until ready.
+    gps = mavlink.MAV_SYS_STATUS_SENSOR_GPS
+    assert present & gps and enabled & gps and not health & gps
+    h.wait_ready()
+    assert h.sys_status[0].onboard_control_sensors_health & gps
 
 
 def test_takeoff_altitude_follows_parameter_and_command_int():
