@@ -7,7 +7,8 @@
     swarm mcap RUN_DIR
     swarm placement MISSION.yaml [--format sih|gazebo|json]
     swarm bench table2|table3|convergence|solver [options]
-    swarm sitl [fleet options]
+    swarm sitl [fleet options] [--key FILE]
+    swarm keys new FILE
 
 Exit codes: 0 mission completed (or check passed), 1 mission failed or aborted,
 2 bad input (mission, connection string, arguments), 3 mission degraded (the formation
@@ -115,8 +116,21 @@ def cmd_run(args: argparse.Namespace) -> int:
         except FaultSpecError as e:
             print(f"swarm: {e}", file=sys.stderr)
             return 2
+    key = None
+    if args.key:
+        from .dialect.signing import KeyFileError, load_key
+
+        try:
+            key = load_key(args.key)
+        except KeyFileError as e:
+            print(f"swarm: --key: {e}", file=sys.stderr)
+            return 2
+    elif args.provision:
+        print("swarm: --provision sends the key of --key FILE; give --key", file=sys.stderr)
+        return 2
     display = "json" if args.json else "quiet" if args.quiet else "live"
-    opts = RunOptions(connect=args.connect or None, speed=speed, solver=args.solver,
+    opts = RunOptions(key=key, provision=args.provision,
+                      connect=args.connect or None, speed=speed, solver=args.solver,
                       out_dir=Path(args.out or m.recording.output_dir), display=display,
                       abort_action=args.abort_action, kill_on_abort=args.kill_on_abort,
                       connect_timeout=args.connect_timeout, faults=faults, seed=args.seed,
@@ -229,6 +243,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench.main(args)
 
 
+def cmd_keys(args: argparse.Namespace) -> int:
+    from .dialect.signing import KeyFileError, new_key_file
+
+    try:
+        path = new_key_file(args.file)
+    except (KeyFileError, OSError) as e:
+        print(f"swarm: keys new: {e}", file=sys.stderr)
+        return 2
+    print(f"new 32-byte MAVLink 2 signing key in {path} (mode 0600); keep it secret: "
+          f"whoever holds it can command the vehicles")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="swarm", description="IVYA-Nash swarm commander for PX4.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -256,6 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--mirror-rw", action="store_true",
                    help="pass the --mirror ground station's messages to the vehicles they "
                         "address (each command is logged in the events)")
+    r.add_argument("--key", metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes, mode 0600; `swarm keys new FILE`): "
+                        "sign every frame, believe only correctly signed ones")
+    r.add_argument("--provision", action="store_true",
+                   help="send the --key to vehicles that have none (SETUP_SIGNING; PX4 takes "
+                        "a first key on any link, unsigned, while disarmed; the key travels "
+                        "in clear, so use a trusted link)")
     g = r.add_mutually_exclusive_group()
     g.add_argument("-q", "--quiet", action="store_true", help="only the final result")
     g.add_argument("--json", action="store_true", help="JSON lines on stdout")
@@ -336,6 +370,13 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Emulated PX4 multicopter fleet over MAVLink/UDP.")
     sitl_cli.add_arguments(s)
     s.set_defaults(func=sitl_cli.run_args)
+
+    k = sub.add_parser("keys", help="MAVLink 2 signing keys")
+    ksub = k.add_subparsers(dest="keys_command", required=True)
+    kn = ksub.add_parser("new", help="write a new random 32-byte key to FILE (mode 0600; "
+                                     "an existing file is never overwritten)")
+    kn.add_argument("file", metavar="FILE")
+    kn.set_defaults(func=cmd_keys)
     return p
 
 

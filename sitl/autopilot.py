@@ -63,6 +63,13 @@ air (``false_landing``: landed, then auto-disarm after ``COM_DISARM_LAND``, then
 a pilot taking over by RC (``pilot_takeover``: mode change, no more offboard), and a link
 lost for good with a pilot's RC present (``rc_present``: the offboard-loss failsafe flies
 position mode, i.e. hovers, instead of landing).
+
+**MAVLink 2 signing** as PX4 v1.17+ does it (``commander.dialect.signing``): with a key
+every frame sent is signed, and unsigned or wrongly signed frames (commands, setpoints,
+everything) are refused and counted, except HEARTBEAT, RADIO_STATUS, ADSB_VEHICLE and
+COLLISION; without a key nothing is signed and everything is accepted. SETUP_SIGNING sets,
+changes or clears the key by PX4's rules (``_on_setup_signing``). PX4 keeps the key on its
+SD card; the emulator keeps it for the life of the process.
 """
 
 from __future__ import annotations
@@ -103,6 +110,12 @@ from commander.dialect.px4 import (
     PX4_MAIN_POSCTL,
     decode_custom_mode,
     encode_custom_mode,
+)
+from commander.dialect.signing import (
+    MAVLINK_EPOCH,
+    PX4_UNSIGNED_ALLOWED,
+    Signing,
+    setup_signing_verdict,
 )
 
 
@@ -392,11 +405,18 @@ class Autopilot:
     """PX4-like flight logic and MAVLink endpoint of one vehicle."""
 
     def __init__(self, config: AutopilotConfig, now: float = 0.0, *,
-                 rng: np.random.Generator | None = None):
+                 rng: np.random.Generator | None = None, signing: Signing | None = None):
+        """``signing``: the vehicle's signing state (its key, if it has one, and a Unix
+        clock for the signing timestamps); default: no key, and timestamps counted from
+        the MAVLink epoch on the emulator's clock until a SETUP_SIGNING's initial
+        timestamp (or an accepted signed frame) brings them forward, as on a vehicle
+        without a real-time clock."""
         self.config = config
         self.sysid = config.system_id
         self.compid = config.component_id
-        self.codec = Codec(self.sysid, self.compid)
+        self.signing = signing if signing is not None else Signing(
+            None, lambda: MAVLINK_EPOCH + self.now, allow_unsigned=PX4_UNSIGNED_ALLOWED)
+        self.codec = Codec(self.sysid, self.compid, signing=self.signing)
         self._mav = self.codec.mav
         self.boot_time = now
         self.now = now
@@ -438,7 +458,8 @@ class Autopilot:
         self._last_offboard_sp = -math.inf
         self._offboard_sp: mavlink.MAVLink_set_position_target_local_ned_message | None = None
         self.last_gcs_heartbeat = -math.inf
-        self.counters = {"commands": 0, "setpoints": 0, "foreign": 0, "refused_arming": 0}
+        self.counters = {"commands": 0, "setpoints": 0, "foreign": 0, "refused_arming": 0,
+                         "refused_signing": 0}
         self._out: list[tuple[bytes, Hashable | None]] = []
         self.events: list[tuple[float, str]] = []
         """(time, text) of state changes, also sent as STATUSTEXT."""
@@ -471,6 +492,7 @@ class Autopilot:
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
             "FILE_TRANSFER_PROTOCOL": self._on_file_transfer,
+            "SETUP_SIGNING": self._on_setup_signing,
         }
         self._enter_hold(now)
 
@@ -774,6 +796,28 @@ class Autopilot:
             hdr = msg.get_header()
             self._send(self._mav.ping_encode(msg.time_usec, msg.seq, hdr.srcSystem,
                                              hdr.srcComponent), addr)
+
+    def _on_setup_signing(self, msg, addr) -> None:
+        """PX4's rules (``setup_signing_verdict``): the first key is taken on any link,
+        unsigned; changing or clearing a key needs the message signed with it; never while
+        armed. SETUP_SIGNING is a message, not a command: nothing is acknowledged, a refusal
+        is only counted (``refused_signing``) and logged."""
+        verdict = setup_signing_verdict(msg, has_key=self.signing.active, armed=self.armed,
+                                        sysid=self.sysid, compid=self.compid)
+        if verdict is None:
+            return
+        what, key = verdict
+        if what == "set":
+            changed = self.signing.active
+            self.signing.set_key(key, msg.initial_timestamp)
+            self.events.append((self.now, "signing key changed" if changed else
+                                "signing key set: signing active"))
+        elif what == "clear":
+            self.signing.set_key(None)
+            self.events.append((self.now, "signing key cleared: signing off"))
+        else:
+            self.counters["refused_signing"] += 1
+            self.events.append((self.now, f"SETUP_SIGNING {what}"))
 
     def _ack(self, msg, addr, command: int, result: int) -> None:
         hdr = msg.get_header()

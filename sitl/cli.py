@@ -9,6 +9,10 @@ The vehicles behave like PX4 v1.15 SITL by default (not ready to arm for a few s
 height estimate drift, home reset at arming, spool-up and takeoff ramp, a slow land
 detector, the armed flag only in the next heartbeat); ``--ideal`` switches all of that off,
 for debugging only.
+
+``--key FILE``: every vehicle starts with that MAVLink 2 signing key (as PX4 with the key
+on its SD card): it signs what it sends and refuses unsigned or wrongly signed commands and
+setpoints. Without it the vehicles take a key by SETUP_SIGNING (``swarm run --provision``).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import signal
 import sys
 
 from commander.dialect import DEFAULT_HOME, GeoPoint
+from commander.dialect.signing import KeyFileError, load_key
 
 from .autopilot import DEFAULT_RATES, PARAMS
 from .faults import PILOT_MODES, FaultSpecError, faults_from_flags, load_faults, parse_faults
@@ -106,6 +111,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="from T [s] the link is dead for good both ways; with the pilot's RC "
                         "present the vehicle hovers in position mode indefinitely (--cut: "
                         "hold, then land)")
+    g = p.add_argument_group("security")
+    g.add_argument("--key", metavar="FILE",
+                   help="MAVLink 2 signing key (32 bytes, mode 0600; `swarm keys new FILE`) "
+                        "every vehicle starts with; default: none until SETUP_SIGNING")
     g = p.add_argument_group("output")
     g.add_argument("-q", "--quiet", action="store_true", help="only warnings")
     g.add_argument("--duration", type=float, default=None,
@@ -208,6 +217,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                       speed=speed, rates=rates, params=params, physics=phys, faults=faults,
                       seed=args.seed, px4_quirks=not args.ideal, ready_after=args.ready_after,
                       baro_drift_max=args.baro_drift, land_detect_extra=land_delay)
+    if getattr(args, "key", None):
+        try:
+            cfg.signing_key = load_key(args.key)
+        except KeyFileError as e:
+            raise UsageError(f"--key: {e}") from None
     try:
         cfg.start_positions()
     except ValueError as e:
@@ -247,9 +261,11 @@ async def main(cfg: FleetConfig, duration: float | None = None, stats_file: str 
         stats = fleet.stats()
         stats["cpu_share"] = cpu
         bad = sum(v["rx_bad"] + v["rx_truncated"] for v in stats["vehicles"])
+        refused = sum(sum(v["rx_rejected"].values()) for v in stats["vehicles"])
         logging.getLogger("sitl").info(
-            "stopped at t=%.1f s: %d ticks, %d overruns, %d malformed datagrams dropped",
-            stats["sim_time"], stats["ticks"], stats["overruns"], bad)
+            "stopped at t=%.1f s: %d ticks, %d overruns, %d malformed datagrams dropped, "
+            "%d frames refused by signing", stats["sim_time"], stats["ticks"],
+            stats["overruns"], bad, refused)
         if stats_file:
             with open(stats_file, "w", encoding="utf-8") as f:
                 json.dump(stats, f, indent=1)

@@ -19,6 +19,11 @@ the boundary between what is and what each vehicle believes: physics truth becom
 estimate (``sitl.estimator``'s height bias) on its way into ``Sense``, and position
 setpoints in the estimate become truth on their way to the physics.
 Simulated time runs ``speed`` times faster than the clock (``PX4_SIM_SPEED_FACTOR``).
+
+With ``signing_key`` every vehicle starts with that MAVLink 2 signing key (PX4 with the key
+on its SD card); without it they start with none and take one by SETUP_SIGNING (the
+autopilot holds PX4's rules). Signing timestamps follow the Unix clock, as PX4's follow its
+real-time clock, so they agree with the ground station's.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ import numpy as np
 
 from commander.dialect.geodesy import GeoPoint
 from commander.dialect.px4 import DEFAULT_HOME
+from commander.dialect.signing import PX4_UNSIGNED_ALLOWED, Signing
 
 from . import estimator, physics
 from .autopilot import (
@@ -107,6 +113,9 @@ class FleetConfig:
     """Settling time constant of the bias from boot [s]."""
     baro_walk: float = _DRIFT.walk
     """In-flight random walk of the bias [m/sqrt(s)]; 0 = off."""
+    signing_key: bytes | None = None
+    """MAVLink 2 signing key (32 bytes) every vehicle starts with; None: no signing until a
+    SETUP_SIGNING provides one."""
 
     def drift_params(self) -> estimator.DriftParams:
         if not self.px4_quirks:
@@ -226,7 +235,9 @@ class Fleet:
                 heartbeat_on_change=not quirks,
                 instant_land_detector=not quirks,
                 rc_present=self.faults[i].rc_present,
-            ), now=0.0, rng=ap_rngs[i])
+            ), now=0.0, rng=ap_rngs[i],
+                signing=Signing(config.signing_key, time.time,
+                                allow_unsigned=PX4_UNSIGNED_ALLOWED))
             for i in range(n)
         ]
         self._pilot_done = [False] * n
@@ -498,6 +509,7 @@ class Fleet:
                 "rx_messages": st.rx_messages, "rx_bad": st.rx_bad,
                 "rx_truncated": st.rx_truncated, "rx_unknown": st.rx_unknown,
                 "tx_messages": st.tx_messages, **ap.counters,
+                "signing": ap.signing.active, "rx_rejected": ap.signing.rejected_total(),
                 "position": [round(float(c), 3) for c in self.state.pos[i]],
                 "height_bias": round(float(self.height_bias()[i]), 3),
             })

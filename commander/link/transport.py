@@ -10,6 +10,14 @@ As aioquic's ``QuicConnectionProtocol``: after every datagram, timer and flush t
 station's events are taken (a finished command completes whoever awaits it; all of them
 are queued in ``events`` for the orchestration), and one loop timer is re-armed at the
 station's next deadline (``get_timer``): nothing polls.
+
+With a ``signing`` state every frame sent is signed and only correctly signed frames reach
+the station (``commander.dialect.signing``: refusals counted per vehicle and reason).
+Vehicles in ``provision`` that are heard sending unsigned frames (a PX4 without a key) are
+sent SETUP_SIGNING with the key, at most once per ``PROVISION_RETRY`` seconds. PX4 takes a
+first key unsigned on any link, but never while armed, and once it holds a key it changes
+or clears it only on a SETUP_SIGNING signed with that key; the message carries the key in
+clear, so provision over a link nobody else can listen to.
 """
 
 from __future__ import annotations
@@ -22,13 +30,16 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from ..dialect.codec import Codec, mavlink
-from ..dialect.constants import GCS_COMPONENT_ID, GCS_SYSTEM_ID
+from ..dialect.constants import AUTOPILOT_COMPONENT_ID, GCS_COMPONENT_ID, GCS_SYSTEM_ID
+from ..dialect.signing import Signing
 from .errors import CommandError
 from .events import CommandFinished, LinkEvent
 from .protocol import PendingCommand, Station
 from .urls import ConnectionStringError, Endpoint
 
 EVENT_BACKLOG = 4096
+PROVISION_RETRY = 1.0
+"""[s, commander time] between two SETUP_SIGNING sent to one vehicle still unsigned."""
 """Events kept for the orchestration; the oldest go first when nobody takes them."""
 
 
@@ -56,7 +67,7 @@ class _Conn:
         self.t = transport
         self.endpoint = endpoint
         self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, stream=endpoint.kind in
-                           ("tcpout", "serial"))
+                           ("tcpout", "serial"), signing=transport.signing)
         self.stats = ConnectionStats()
         self.peers: list = []
 
@@ -65,7 +76,10 @@ class _Conn:
         self.stats.rx_datagrams += 1
         if self.t.mirror is not None:
             self.t.mirror(data)
-        self.t._received(self, self.codec.decode(data), addr)
+        msgs = self.codec.decode(data)
+        if self.codec.rejected:
+            self.t._refused(self, self.codec.rejected, addr)
+        self.t._received(self, msgs, addr)
 
     def send(self, data: bytes, addr) -> None:
         raise NotImplementedError
@@ -135,21 +149,29 @@ class Transport:
     def __init__(self, endpoints: list[Endpoint], station: Station, *,
                  clock: Callable[[], float], speed: float = 1.0,
                  tap: Callable[[str, bytes], None] | None = None,
-                 loop: TimerLoop | None = None):
+                 loop: TimerLoop | None = None, signing: Signing | None = None,
+                 provision: set[int] | None = None):
         """``clock()``: commander time [s] (scaled by ``speed`` from the wall clock);
+        ``signing``: sign and check every frame (shared by all connections);
+        ``provision``: system ids to send the key to by SETUP_SIGNING if they send unsigned;
         ``tap(direction, frame)``: sees every frame, direction ``"rx"`` or ``"tx"``;
         ``loop``: where the timer is armed (default: the running event loop)."""
         self.endpoints = endpoints
         self.station = station
         self.clock = clock
         self.speed = speed
+        self.signing = signing
+        self.provision = set(provision or ())
+        self.provisioned: dict[int, int] = {}
+        """SETUP_SIGNING messages sent, by system id."""
+        self._provision_at: dict[int, float] = {}
         self.tap = tap
         self.mirror: Callable[[bytes], None] | None = None
         """Called with every datagram (or stream read) as received, before decoding: the
         ground-station mirror (``commander.link.mirror``)."""
         self.conns: list[_Conn] = []
         self.routes: dict[int, tuple[_Conn, object]] = {}
-        self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+        self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=signing)
         self._waiters: list[tuple[Callable[[], bool], asyncio.Future]] = []
         self._commands: dict[tuple[int, int], list[tuple[PendingCommand, asyncio.Future]]] = {}
         """Awaited commands by (system id, MAV_CMD): completed by CommandFinished."""
@@ -231,6 +253,26 @@ class Transport:
             if self._process_events():
                 self._rearm()
             self._check_waiters()
+
+    def _refused(self, conn: _Conn, refused: list, addr) -> None:
+        """Frames the signing check refused (already counted): answer an unsigned vehicle
+        we are to provision with SETUP_SIGNING, on the route it was heard on."""
+        if not self.provision or self.signing is None or self.signing.key is None:
+            return
+        now = self.clock()
+        for msg, why in refused:
+            sysid = msg.get_srcSystem()
+            if (why != "unsigned" or sysid not in self.provision
+                    or now - self._provision_at.get(sysid, -math.inf) < PROVISION_RETRY):
+                continue
+            self._provision_at[sysid] = now
+            self.provisioned[sysid] = self.provisioned.get(sysid, 0) + 1
+            msg_out = self._encoder.mav.setup_signing_encode(
+                sysid, AUTOPILOT_COMPONENT_ID, list(self.signing.key), self.signing.timestamp)
+            data = self._encoder.encode(msg_out)
+            if self.tap is not None:
+                self.tap("tx", data)
+            conn.send(data, addr)
 
     def _connection_lost(self, conn: _Conn) -> None:
         self.lost_connections.append(str(conn.endpoint))
@@ -404,7 +446,20 @@ class Transport:
                               if lk.counters.rx_second_source},
             **{key: sum(getattr(lk.counters, f"rx_{key}") for lk in self.station.links.values())
                for key in ("out_of_order", "ahead", "non_finite")},
+            "signing": self.signing_stats(),
         }
+
+    def signing_stats(self) -> dict:
+        """Whether frames are signed, and the frames refused by reason, in all and per
+        vehicle (system id as a string, JSON's keys)."""
+        sg = self.signing
+        if sg is None or sg.key is None:
+            return {"active": False}
+        return {"active": True, "rejected": sg.rejected_total(),
+                "rejected_by_vehicle": {str(s): sg.rejected_by(s)
+                                        for s in sorted(sg.rejected)},
+                "unsigned_allowed": sum(sg.unsigned_allowed.values()),
+                "provisioned": {str(s): n for s, n in sorted(self.provisioned.items())}}
 
 
 def mav_factory() -> mavlink.MAVLink:

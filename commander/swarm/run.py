@@ -19,6 +19,7 @@ from sitl.fleet import Fleet
 
 from ..arrival import ArrivalJudge
 from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
+from ..dialect.signing import Signing
 from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
 from ..game import FormationGame
 from ..link import urls
@@ -75,6 +76,13 @@ class RunOptions:
     """Pass the mirror's messages to the vehicles they address (else dropped and counted)."""
     emulator: dict[str, Any] = field(default_factory=dict)
     """Extra FleetConfig fields for the bundled emulator (tests, experiments)."""
+    key: bytes | None = None
+    """MAVLink 2 signing key (``--key FILE``): every frame sent is signed, only correctly
+    signed frames are believed. None: unauthenticated links (warned once per run)."""
+    provision: bool = False
+    """Send the key by SETUP_SIGNING to vehicles heard unsigned (PX4 without a key takes
+    the first key on any link, unsigned, while disarmed). The bundled emulator then starts
+    without a key."""
 
 
 @dataclass
@@ -113,6 +121,7 @@ class SwarmRun:
         self.display = display or Display(options.display)
         self.fleet: Fleet | None = None
         self.transport: Transport | None = None
+        self.signing: Signing | None = None
         self.station: Station | None = None
         self.view: FleetView | None = None
         """The station's telemetry arrays, row i = vehicle i."""
@@ -233,6 +242,12 @@ class SwarmRun:
         assert self.view is not None
         return self.view.velocity.copy()
 
+    def refused_frames(self) -> int | None:
+        """Frames refused by the signing check so far (None: signing off)."""
+        if self.signing is None:
+            return None
+        return sum(self.signing.rejected_total().values())
+
     # --- set-up ---------------------------------------------------------------------------
 
     async def _start_emulator(self) -> list[str]:
@@ -242,6 +257,8 @@ class SwarmRun:
             position_rate=self.position_rate(), takeoff_alt=self.altitude(),
             faults=self.opt.faults,
             seed=self.mission.simulation.seed if self.opt.seed is None else self.opt.seed)
+        if self.opt.key is not None and not self.opt.provision:
+            cfg.signing_key = self.opt.key
         for k, v in self.opt.emulator.items():
             setattr(cfg, k, v)
         self.fleet = Fleet(cfg)
@@ -277,9 +294,22 @@ class SwarmRun:
         endpoints = urls.parse_all(conns)
         self.station = Station(mav_factory())
         self.view = self.station.expect(self.sysids)
+        if self.opt.key is not None:
+            # Signing timestamps count real time (MAVLink: 10 us since 2015), whatever the
+            # speed factor: they must agree with the vehicles' clocks.
+            self.signing = Signing(self.opt.key, time.time)
+            self.event("security", "MAVLink 2 signing on: frames are signed, unsigned or "
+                       "wrongly signed frames from the vehicles are refused"
+                       + ("; vehicles without a key get it by SETUP_SIGNING"
+                          if self.opt.provision else ""))
+        else:
+            self.event("security", "warning: links are unauthenticated (no --key): anyone "
+                       "who can send a datagram to this station or to the vehicles can "
+                       "forge telemetry or command them; see `swarm keys new`")
         self.transport = Transport(endpoints, self.station, clock=self.now, speed=self.opt.speed,
                                    tap=self.recorder.tlog_tap if self.mission.recording.tlog
-                                   else None)
+                                   else None, signing=self.signing,
+                                   provision=set(self.sysids) if self.opt.provision else None)
         await self.transport.open()
         if self.opt.mirror:
             await self._open_mirror(self.opt.mirror)
@@ -413,7 +443,7 @@ class SwarmRun:
             idle = target_wall + dt / self.opt.speed - loop.time()
             if self.display.due(time.monotonic(), idle):
                 self.display.status(time.monotonic(), FleetSnapshot.take(
-                    self, t, err, judge, out.solver_ms))
+                    self, t, err, judge, out.solver_ms, refused=self.refused_frames()))
             if judge.update(t, err, active):
                 self.end_time = judge.end_time
                 self.event("arrived", f"{int(active.sum())} vehicle(s) on their final slots")
@@ -467,6 +497,31 @@ class SwarmRun:
                                "landing (vehicles keep landing on their own)")
         self._abort.set()
 
+    def _authentication_failed(self, failed: PhaseFailed) -> PhaseFailed:
+        """The connect phase's failure, naming the vehicles whose every frame failed the
+        signing check (nothing of theirs was believed, none of them is armed)."""
+        if self.signing is None:
+            return failed
+        bad = self.signing.failing(self.sysids)
+        if not bad:
+            return failed
+        for s, why in bad.items():
+            self.event("security", f"vehicle {s}: fails authentication, every frame refused ("
+                       + ", ".join(f"{r} {n}" for r, n in why.items()) + ")", sysid=s,
+                       rejected=why)
+        hint = ("bad_signature: a different key" if any("bad_signature" in w
+                                                         for w in bad.values())
+                else "unsigned: no key (--provision sends it)")
+        return PhaseFailed("connect", f"vehicle(s) {sorted(bad)} fail authentication "
+                           f"({hint}); no vehicle armed; {failed.reason}")
+
+    def _report_provisioning(self) -> None:
+        if self.transport is None:
+            return
+        for s, n in sorted(self.transport.provisioned.items()):
+            self.event("security", f"vehicle {s}: signing key sent by SETUP_SIGNING "
+                       f"({n} time(s)); its frames are signed now", sysid=s)
+
     def _arrived_outcome(self) -> tuple[str, str]:
         if not self.departures:
             return "completed", "all vehicles reached the final formation"
@@ -480,7 +535,11 @@ class SwarmRun:
         outcome, reason = "failed", ""
         try:
             await self.setup()
-            await phases.connect(self)
+            try:
+                await phases.connect(self)
+            except PhaseFailed as e:
+                raise self._authentication_failed(e) from None
+            self._report_provisioning()
             await phases.preflight(self)
             t_arm = self.now()
             self.airborne = True

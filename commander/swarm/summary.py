@@ -129,5 +129,6 @@ def _vehicles(run: SwarmRun) -> list[dict[str, Any]]:
                          if t is not None and np.all(np.isfinite(pos[i])) else None),
             "battery": t.battery_remaining if t else None,
             "messages": lk.counters.rx_messages if lk else 0,
+            "rejected": run.signing.rejected_by(s) if run.signing is not None else None,
         })
     return out
