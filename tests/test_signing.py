@@ -7,6 +7,7 @@ test can forge, capture and replay exact bytes.
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import json
 import logging
@@ -36,6 +37,7 @@ from commander.link.protocol import Station
 from commander.link.transport import Transport, mav_factory
 from commander.mission import load_mission
 from commander.swarm import RunOptions, main
+from sitl import cli as sitl_cli
 
 KEY = bytes(range(1, 33))
 OTHER_KEY = bytes(range(101, 133))
@@ -101,6 +103,17 @@ def test_swarm_keys_new_cli(tmp_path, capsys):
     assert cli.run(["keys", "new", str(path)]) == 2
     assert "never overwritten" in capsys.readouterr().err
     assert cli.run(["run", str(MISSION), "--key", str(tmp_path / "none.key")]) == 2
+
+
+def test_swarm_sitl_key_option_loads_the_key_and_refuses_a_loose_file(tmp_path):
+    p = argparse.ArgumentParser()
+    sitl_cli.add_arguments(p)
+    path = save_key(tmp_path / "fleet.key", KEY)
+    assert sitl_cli.config_from_args(p.parse_args(["--key", str(path)])).signing_key == KEY
+    assert sitl_cli.config_from_args(p.parse_args([])).signing_key is None
+    path.chmod(0o640)
+    with pytest.raises(sitl_cli.UsageError, match=r"--key: .*chmod 600"):
+        sitl_cli.config_from_args(p.parse_args(["--key", str(path)]))
 
 
 # --- the receive rules (no sockets) ------------------------------------------------------
