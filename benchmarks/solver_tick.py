@@ -20,6 +20,7 @@ import json
 
 from commander.bench.tick_timing import time_tick, timing_plan
 from commander.solvers import available
+from commander.solvers.base import BUDGET
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -28,8 +29,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--modes", default="joint,per-vehicle")
     ap.add_argument("--sizes", default="20,100,500,1000")
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--population", type=int, default=20)
-    ap.add_argument("--iterations", type=int, default=100)
+    ap.add_argument("--population", type=int, default=BUDGET.population)
+    ap.add_argument("--iterations", type=int, default=BUDGET.iterations)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", metavar="FILE")

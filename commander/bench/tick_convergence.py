@@ -75,7 +75,7 @@ def solve_recorded(job: SolveJob) -> tuple[np.ndarray, np.ndarray]:
 
     m = parse_mission(job.mission)
     iters, seeds, probs, method = job.iterations, job.seeds, job.problems, job.method
-    params, dt, obstacles = m.game_params(), 1.0 / m.controller.rate, m.obstacle_set()
+    params, dt, obstacles = m.game_params(), m.dt, m.obstacle_set()
     games = [FormationGame(p.positions, p.v_prev, p.slots, obstacles, dt=dt, params=params)
              for p in probs]
     opts = {k: v for k, v in m.solver_options(method).items() if v is not None}
