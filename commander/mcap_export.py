@@ -15,9 +15,11 @@ topic                      schema                  what
 ``/slots``                 foxglove.SceneUpdate    a small cube per active vehicle's slot
 ``/setpoints``             foxglove.SceneUpdate    an arrow per commanded velocity, from the
                                                    vehicle, 1 m per m/s
-``/vehicle/<sysid>/pose``  foxglove.PoseInFrame    each vehicle's position (Plot panel)
-``/vehicle/<sysid>/tick``  ivyswarm.VehicleTick    position, slot, setpoint, slot error,
-                                                   active: the numbers behind the scene
+``/poses``                 foxglove.PosesInFrame   the positions of the vehicles seen
+``/fleet``                 ivyswarm.FleetTick      per vehicle (in system id order): position,
+                                                   slot, setpoint, slot error, active: the
+                                                   numbers behind the scene, for the Plot
+                                                   panel (``/fleet.vehicles[0].slot_error``)
 =========================  ======================  =========================================
 
 Positions stay in the mission frame (NED) and the ``/tf`` transform turns them up the right
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -106,12 +109,14 @@ SCHEMAS: dict[str, dict[str, Any]] = {
         deletions=_array(_obj("foxglove.SceneEntityDeletion", timestamp=_TIME,
                               type={"type": "integer"}, id={"type": "string"})),
         entities=_array(_ENTITY)),
-    "foxglove.PoseInFrame": _obj(
-        "foxglove.PoseInFrame", timestamp=_TIME, frame_id={"type": "string"}, pose=_POSE),
-    "ivyswarm.VehicleTick": _obj(
-        "ivyswarm.VehicleTick", timestamp=_TIME, t=_num(), sysid={"type": "integer"},
-        active={"type": "boolean"}, position=_VEC3, slot=_VEC3, setpoint=_VEC3,
-        slot_error=_num()),
+    "foxglove.PosesInFrame": _obj(
+        "foxglove.PosesInFrame", timestamp=_TIME, frame_id={"type": "string"},
+        poses=_array(_POSE)),
+    "ivyswarm.FleetTick": _obj(
+        "ivyswarm.FleetTick", timestamp=_TIME, t=_num(), vehicles=_array(_obj(
+            "ivyswarm.VehicleTick", sysid={"type": "integer"}, active={"type": "boolean"},
+            position=_VEC3, slot=_VEC3, setpoint=_VEC3,
+            slot_error={"type": ["number", "null"]}))),
 }
 """JSON schemas by name: Foxglove's well-known ones (the fields used here) and the tick."""
 
@@ -185,13 +190,60 @@ def _mission_wall_ns(run_dir: Path) -> int:
     return 0
 
 
+def _template(obj: Any) -> str:
+    """Compact JSON of ``obj`` in which every string value ``"@name@"`` is a ``%(name)s``
+    slot: a tick's messages are these templates filled with numbers, about twenty times
+    faster than building and encoding a dict per vehicle and tick."""
+    text = json.dumps(obj, separators=(",", ":")).replace("%", "%%")
+    return re.sub(r'"@(\w+)@"', r"%(\1)s", text)
+
+
+def _vectors(a: np.ndarray) -> list[str]:
+    """JSON Vector3 objects of the rows of ``a`` (M, 3); a coordinate not known is null
+    (JSON has no NaN)."""
+    cells = [repr(x) if math.isfinite(x) else "null" for x in a.ravel().tolist()]
+    return [f'{{"x":{x},"y":{y},"z":{z}}}' for x, y, z in zip(*[iter(cells)] * 3, strict=True)]
+
+
+def _quaternions(q: np.ndarray) -> list[str]:
+    return [f'{{"x":{x!r},"y":{y!r},"z":{z!r},"w":{w!r}}}' for x, y, z, w in q.tolist()]
+
+
 def write_mcap(record: FlightRecord, out: Path, wall_t0_ns: int = 0) -> Path:
     """Write ``record``'s mission ticks to ``out`` (see the module docstring)."""
     from mcap.writer import Writer
 
     out = Path(out)
     m = record.mission
-    radius = m.vehicles.radius
+    d = 2 * m.vehicles.radius
+    sysids = record.sysids
+    pose = {"position": "@p@", "orientation": IDENTITY}
+
+    def entity(kind: str, s: int, **prims: Any) -> str:
+        return _template({"timestamp": "@stamp@", "frame_id": NED, "id": f"{kind}/{s}",
+                          "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
+                          "metadata": [{"key": "sysid", "value": str(s)}], **prims})
+
+    sphere = {"x": d, "y": d, "z": d}
+    vehicle_on = [entity("vehicle", s, spheres=[{"pose": pose, "size": sphere,
+                                                 "color": ACTIVE_COLOUR}]) for s in sysids]
+    vehicle_off = [entity("vehicle", s, spheres=[{"pose": pose, "size": sphere,
+                                                  "color": INACTIVE_COLOUR}]) for s in sysids]
+    cube = {"x": SLOT_SIZE, "y": SLOT_SIZE, "z": SLOT_SIZE}
+    slot_t = [entity("slot", s, cubes=[{"pose": pose, "size": cube, "color": SLOT_COLOUR}])
+              for s in sysids]
+    arrow_t = [entity("setpoint", s, arrows=[{
+        "pose": {"position": "@p@", "orientation": "@q@"}, "shaft_length": "@len@",
+        "shaft_diameter": 0.03, "head_length": 0.08, "head_diameter": 0.08,
+        "color": SETPOINT_COLOUR}]) for s in sysids]
+    tick_t = [_template({"sysid": s, "active": "@active@", "position": "@p@", "slot": "@slot@",
+                         "setpoint": "@sp@", "slot_error": "@err@"}) for s in sysids]
+    pose_t = _template(pose)
+    scene_t = _template({"deletions": [{"timestamp": "@stamp@", "type": 1, "id": ""}],
+                         "entities": "@entities@"})
+    poses_t = _template({"timestamp": "@stamp@", "frame_id": NED, "poses": "@poses@"})
+    fleet_t = _template({"timestamp": "@stamp@", "t": "@t@", "vehicles": "@vehicles@"})
+
     with open(out, "wb") as f:
         w = Writer(f)
         w.start(profile="", library="ivyswarm")
@@ -208,71 +260,50 @@ def write_mcap(record: FlightRecord, out: Path, wall_t0_ns: int = 0) -> Path:
         ch_veh = channel("/vehicles", "foxglove.SceneUpdate")
         ch_slot = channel("/slots", "foxglove.SceneUpdate")
         ch_sp = channel("/setpoints", "foxglove.SceneUpdate")
-        ch_pose = {s: channel(f"/vehicle/{s}/pose", "foxglove.PoseInFrame")
-                   for s in record.sysids}
-        ch_tick = {s: channel(f"/vehicle/{s}/tick", "ivyswarm.VehicleTick")
-                   for s in record.sysids}
+        ch_poses = channel("/poses", "foxglove.PosesInFrame")
+        ch_fleet = channel("/fleet", "ivyswarm.FleetTick")
 
-        def put(ch: int, ns: int, msg: dict[str, Any]) -> None:
-            w.add_message(channel_id=ch, log_time=ns, publish_time=ns,
-                          data=json.dumps(msg, allow_nan=False).encode())
+        def put(ch: int, ns: int, text: str) -> None:
+            w.add_message(channel_id=ch, log_time=ns, publish_time=ns, data=text.encode())
 
         t0 = wall_t0_ns + int(round(float(record.t[0]) * 1e9)) if len(record.t) else 0
-        put(ch_tf, t0, {"timestamp": _stamp(t0), "parent_frame_id": WORLD,
-                        "child_frame_id": NED, "translation": {"x": 0.0, "y": 0.0, "z": 0.0},
-                        "rotation": NED_IN_WORLD})
-        put(ch_obs, t0, {"deletions": [],
-                         "entities": [_obstacle_entity(m.obstacle_set().obstacles,
-                                                       _stamp(t0))]})
+        put(ch_tf, t0, json.dumps({
+            "timestamp": _stamp(t0), "parent_frame_id": WORLD, "child_frame_id": NED,
+            "translation": {"x": 0.0, "y": 0.0, "z": 0.0}, "rotation": NED_IN_WORLD}))
+        put(ch_obs, t0, json.dumps({"deletions": [], "entities": [
+            _obstacle_entity(m.obstacle_set().obstacles, _stamp(t0))]}, allow_nan=False))
         slots = (record.slots if record.slots is not None
                  else np.full_like(record.pos, np.nan))
+        seen_all = np.all(np.isfinite(record.pos), axis=-1)  # (T, N)
+        has_slot_all = record.active & np.all(np.isfinite(slots), axis=-1)
+        err_all = np.where(has_slot_all, np.linalg.norm(record.pos - slots, axis=-1), np.nan)
+        cmd0 = np.nan_to_num(record.cmd)
+        speed_all = np.linalg.norm(cmd0, axis=-1)  # (T, N)
+        n = len(sysids)
         for k in range(len(record.t)):
             ns = wall_t0_ns + int(round(float(record.t[k]) * 1e9))
-            stamp = _stamp(ns)
-            pos, cmd, act = record.pos[k], record.cmd[k], record.active[k]
-            seen = np.all(np.isfinite(pos), axis=1)
-            has_slot = act & np.all(np.isfinite(slots[k]), axis=1)
-            quats = arrow_orientations(np.nan_to_num(cmd))
-            speeds = np.linalg.norm(np.nan_to_num(cmd), axis=1)
-
-            def entity(kind: str, s: int, ns_stamp=stamp, **prims: Any) -> dict[str, Any]:
-                return {"timestamp": ns_stamp, "frame_id": NED, "id": f"{kind}/{s}",
-                        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False,
-                        "metadata": [{"key": "sysid", "value": str(s)}], **prims}
-
-            vehicles, slot_ents, arrows = [], [], []
-            for i, s in enumerate(record.sysids):
-                if seen[i]:
-                    vehicles.append(entity("vehicle", s, spheres=[{
-                        "pose": {"position": _vec(pos[i]), "orientation": IDENTITY},
-                        "size": {"x": 2 * radius, "y": 2 * radius, "z": 2 * radius},
-                        "color": ACTIVE_COLOUR if act[i] else INACTIVE_COLOUR}]))
-                if has_slot[i]:
-                    slot_ents.append(entity("slot", s, cubes=[{
-                        "pose": {"position": _vec(slots[k, i]), "orientation": IDENTITY},
-                        "size": {"x": SLOT_SIZE, "y": SLOT_SIZE, "z": SLOT_SIZE},
-                        "color": SLOT_COLOUR}]))
-                if seen[i] and act[i]:
-                    q = dict(zip("xyzw", map(float, quats[i]), strict=True))
-                    arrows.append(entity("setpoint", s, arrows=[{
-                        "pose": {"position": _vec(pos[i]), "orientation": q},
-                        "shaft_length": float(speeds[i]), "shaft_diameter": 0.03,
-                        "head_length": 0.08, "head_diameter": 0.08,
-                        "color": SETPOINT_COLOUR}]))
-                if seen[i]:
-                    put(ch_pose[s], ns, {"timestamp": stamp, "frame_id": NED, "pose": {
-                        "position": _vec(pos[i]), "orientation": IDENTITY}})
-                err = float(np.linalg.norm(pos[i] - slots[k, i])) if has_slot[i] else None
-                put(ch_tick[s], ns, {
-                    "timestamp": stamp, "t": float(record.t[k]), "sysid": s,
-                    "active": bool(act[i]), "position": _vec(pos[i]), "slot": _vec(slots[k, i]),
-                    "setpoint": _vec(cmd[i]),
-                    "slot_error": err if err is not None and math.isfinite(err) else None})
+            sec, nsec = divmod(ns, 1_000_000_000)
+            stamp = f'{{"sec":{sec},"nsec":{nsec}}}'
+            act, seen, has_slot = record.active[k], seen_all[k], has_slot_all[k]
+            p, sl, sp = _vectors(record.pos[k]), _vectors(slots[k]), _vectors(record.cmd[k])
+            q = _quaternions(arrow_orientations(cmd0[k]))
+            err = [repr(e) if math.isfinite(e) else "null" for e in err_all[k].tolist()]
+            speed = speed_all[k].tolist()
+            vehicles = [(vehicle_on if act[i] else vehicle_off)[i] % {"stamp": stamp, "p": p[i]}
+                        for i in range(n) if seen[i]]
+            slot_ents = [slot_t[i] % {"stamp": stamp, "p": sl[i]} for i in range(n)
+                         if has_slot[i]]
+            arrows = [arrow_t[i] % {"stamp": stamp, "p": p[i], "q": q[i], "len": repr(speed[i])}
+                      for i in range(n) if seen[i] and act[i]]
             # Each update replaces the topic's entities: a vehicle that left is not drawn on.
-            clear = [{"timestamp": stamp, "type": 1, "id": ""}]
-            put(ch_veh, ns, {"deletions": clear, "entities": vehicles})
-            put(ch_slot, ns, {"deletions": clear, "entities": slot_ents})
-            put(ch_sp, ns, {"deletions": clear, "entities": arrows})
+            for ch, ents in ((ch_veh, vehicles), (ch_slot, slot_ents), (ch_sp, arrows)):
+                put(ch, ns, scene_t % {"stamp": stamp, "entities": "[" + ",".join(ents) + "]"})
+            put(ch_poses, ns, poses_t % {"stamp": stamp, "poses": "[" + ",".join(
+                pose_t % {"p": p[i]} for i in range(n) if seen[i]) + "]"})
+            rows = [tick_t[i] % {"active": "true" if act[i] else "false", "p": p[i],
+                                 "slot": sl[i], "sp": sp[i], "err": err[i]} for i in range(n)]
+            put(ch_fleet, ns, fleet_t % {"stamp": stamp, "t": repr(float(record.t[k])),
+                                         "vehicles": "[" + ",".join(rows) + "]"})
         w.finish()
     return out
 

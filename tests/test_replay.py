@@ -148,9 +148,13 @@ def test_recorder_writes_exact_tick_inputs(tmp_path: Path):
 def record_flight(dest: Path = FLIGHT) -> Path:
     """Fly MISSION with `swarm run` on the bundled emulator and keep its record in dest."""
     with tempfile.TemporaryDirectory() as tmp:
+        # Any outcome will do (under load the 6 s limit may come first): the record is what
+        # the law did with what it measured.
         subprocess.run([sys.executable, "-m", "commander.cli", "run", str(MISSION),
-                        "--speed", "2", "--no-plots", "--quiet", "--out", tmp], check=True)
+                        "--speed", "2", "--no-plots", "--quiet", "--out", tmp], check=False)
         (run_dir,) = Path(tmp).iterdir()
+        if not (run_dir / "ticks.npz").exists():
+            raise SystemExit(f"{run_dir}: the flight recorded no mission ticks")
         dest.mkdir(parents=True, exist_ok=True)
         for name in RECORDED_FILES:
             shutil.copy2(run_dir / name, dest / name)
