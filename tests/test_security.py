@@ -145,6 +145,24 @@ def test_a_far_future_time_boot_ms_on_the_vehicles_own_route_does_not_freeze_it(
     assert events_of(station, VehicleRebooted) == []
 
 
+def test_an_offset_learnt_while_the_vehicle_clock_lagged_is_relearnt_from_the_stream():
+    station = Station(mav_factory())
+    v = Sender()
+    for k in range(20):  # the first second: the vehicle's clock 3 s behind its pace
+        station.receive(v.position(10_000 + 50 * k, 0.0), k / 20, VEHICLE)
+    lk = station.links[2]
+    # It catches up: ahead of the learnt offset, dropped until a heartbeat shows a steady
+    # stream, then followed.
+    station.receive(v.position(13_000 + 50 * 20, 1.0), 1.2, VEHICLE)
+    station.receive(v.position(13_000 + 50 * 21, 1.0), 1.25, VEHICLE)
+    assert lk.telemetry.position[0] == 0.0 and lk.counters.rx_ahead == 2
+    station.receive(v.heartbeat(), 1.28, VEHICLE)
+    station.receive(v.position(13_000 + 50 * 22, 2.0), 1.3, VEHICLE)
+    assert lk.telemetry.position[0] == 2.0 and lk.counters.clock_resyncs == 1
+    station.receive(v.position(13_000 + 50 * 23, 2.5), 1.35, VEHICLE)
+    assert lk.telemetry.position[0] == 2.5
+
+
 def test_a_reboot_is_told_by_the_clock_going_back_with_a_heartbeat_between():
     station = Station(mav_factory())
     v = Sender()
@@ -178,8 +196,10 @@ def test_non_finite_positions_are_dropped_and_counted():
 
 # --- over real UDP: the attack of the issue ------------------------------------------------
 
-SPEED = 2.0
-"""As tests/test_swarm.py: two cores shared with the emulator hold 2x."""
+SPEED = 1.0
+"""Real time: the emulator, the commander and the forger share the test's process, and a
+faster clock makes the control ticks late whenever the cores are shared (the flight then
+runs out of its time limit, forger or not)."""
 FORGE_HZ = 20.0
 ARMED = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
@@ -216,7 +236,10 @@ async def _forge(run: SwarmRun, sent: list[int]) -> None:
 
 
 def test_forged_position_from_a_second_address_cannot_move_a_vehicle(tmp_path):
-    mission = load_mission(MISSION)
+    # Arrival within 0.5 m instead of 0.2: this test is about what the commander believes,
+    # and on shared cores the control ticks run late and the vehicles hover a few tenths
+    # off their slots (the flight's precision is tests/test_swarm.py's business).
+    mission = load_mission(MISSION).with_overrides(arrival_tolerance=0.5)
     options = RunOptions(speed=SPEED, display="quiet", out_dir=tmp_path, plots=False)
 
     async def attack():
@@ -247,3 +270,30 @@ def test_forged_position_from_a_second_address_cannot_move_a_vehicle(tmp_path):
                    tel["y"][rows, 1] - tel["true_y"][rows, 1])
     assert rows.sum() > 50 and np.median(err) < 0.2 and np.nanmax(err) < 2.0
     assert run.station is not None and run.station.links[2].counters.rx_ahead == 0
+
+
+async def test_a_flooded_port_is_read_dry_at_each_wake_up(udp_ports):
+    """asyncio hands over one datagram per socket per turn of the loop; a flood into a
+    vehicle's port must not queue its telemetry behind it, so the transport drains the
+    socket itself."""
+    from commander.link import urls
+    from commander.link.transport import Transport
+
+    port = udp_ports(1)
+    station = Station(mav_factory())
+    loop = asyncio.get_running_loop()
+    tr = Transport(urls.parse_all([f"udpin://127.0.0.1:{port}"]), station, clock=loop.time)
+    await tr.open()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx = Codec(2, 1)
+        for k in range(40):
+            sock.sendto(tx.encode(tx.mav.local_position_ned_encode(
+                k, float(k), 0, 0, 0, 0, 0)), ("127.0.0.1", port))
+        for _ in range(3):  # a few turns of the loop: without the drain, 3 datagrams
+            await asyncio.sleep(0)
+        assert tr.conns[0].stats.rx_datagrams == 40
+        assert station.links[2].telemetry.position[0] == 39.0
+    finally:
+        sock.close()
+        tr.close()

@@ -225,6 +225,8 @@ class LinkCounters:
     """Timed samples too far ahead of the receive clock (dropped)."""
     rx_non_finite: int = 0
     """Samples with a NaN or infinite position, velocity or attitude (dropped)."""
+    clock_resyncs: int = 0
+    """Times the vehicle clock's offset was re-learnt from a steady stream ahead of it."""
     rx_lost: int = 0
     """Messages missing from the vehicle's sequence numbers (MAVProxy's link loss)."""
 
@@ -240,11 +242,15 @@ class VehicleClock:
     more than ``REBOOT_BACK`` older than the newest, consistent with one another, with a
     heartbeat in between, start the clock afresh (``REBOOTED``). The same rule recovers a
     clock that a sender on the vehicle's own route pushed ahead in small steps: the genuine
-    samples then look like a restart, and after a heartbeat they are believed again.
+    samples then look like a restart, and after a heartbeat they are believed again. Its
+    mirror image re-learns an offset learnt wrong: samples all further ahead than
+    ``MAX_LEAD`` by the same amount, with a heartbeat in between (the vehicle's clock was
+    lagging while the offset was learnt, as an emulator does under load) are a steady
+    stream, not a stray sample, and the clock follows them (``RESYNCED``).
     """
 
-    ACCEPTED, LATE, AHEAD, REWOUND, REBOOTED = "accepted", "late", "ahead", "rewound", \
-        "rebooted"
+    ACCEPTED, LATE, AHEAD, REWOUND, REBOOTED, RESYNCED = (
+        "accepted", "late", "ahead", "rewound", "rebooted", "resynced")
 
     def __init__(self) -> None:
         self.newest: dict[str, int] = {}
@@ -277,6 +283,13 @@ class VehicleClock:
                 self._rewind = (off, False)
             return self.REWOUND
         if now - self.t_first > CLOCK_WARMUP and off < self.offset - MAX_LEAD:
+            rw = self._rewind
+            if rw is not None and rw[1] and abs(off - rw[0]) <= MAX_LEAD:
+                self.newest, self.offset, self.t_first = {name: boot_ms}, off, now
+                self._rewind = None
+                return self.RESYNCED
+            if rw is None or abs(off - rw[0]) > MAX_LEAD:
+                self._rewind = (off, False)
             return self.AHEAD
         self.newest[name] = boot_ms
         self.offset = min(self.offset, off)
@@ -437,6 +450,8 @@ class VehicleLink:
         verdict = self.clock.admit(name, boot, now)
         if verdict == VehicleClock.REBOOTED:
             self.events.append(VehicleRebooted(self.sysid, newest, boot, now))
+        elif verdict == VehicleClock.RESYNCED:
+            self.counters.clock_resyncs += 1
         elif verdict == VehicleClock.AHEAD:
             self.counters.rx_ahead += 1
             return False

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import socket
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -88,23 +89,53 @@ class _Conn:
         raise NotImplementedError
 
 
+UDP_DRAIN = 64
+"""Datagrams read from a socket per wake-up, beyond the one asyncio hands over."""
+
+
 class _UdpConn(_Conn, asyncio.DatagramProtocol):
     def __init__(self, transport: Transport, endpoint: Endpoint):
         _Conn.__init__(self, transport, endpoint)
         self.dt: asyncio.DatagramTransport | None = None
+        self._drain: socket.socket | None = None
         if endpoint.kind == "udpout":
             self.peers = [(endpoint.host, endpoint.port)]
 
     def connection_made(self, transport) -> None:
         self.dt = transport
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            self._drain = socket.fromfd(sock.fileno(), sock.family, sock.type)
+            self._drain.setblocking(False)
 
     def datagram_received(self, data: bytes, addr) -> None:
+        self._datagram(data, addr)
+        # asyncio reads one datagram per socket per turn of the loop: a flood into this
+        # port (forged frames that are dropped anyway) would queue the vehicle's own
+        # telemetry behind it for seconds while the control ticks hold the loop. So the
+        # socket is read dry, up to UDP_DRAIN datagrams, at each wake-up.
+        for _ in range(UDP_DRAIN if self._drain is not None else 0):
+            try:
+                data, addr = self._drain.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                self.stats.send_errors += 1
+                break
+            self._datagram(data, addr)
+
+    def _datagram(self, data: bytes, addr) -> None:
         if addr not in self.peers and self.endpoint.kind == "udpin":
             self.peers.append(addr)
         self.received(data, addr)
 
     def error_received(self, exc: Exception) -> None:
         self.stats.send_errors += 1
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if self._drain is not None:  # the duplicate would keep the port bound
+            self._drain.close()
+            self._drain = None
 
     def send(self, data: bytes, addr) -> None:
         if self.dt is not None and not self.dt.is_closing():
@@ -113,6 +144,9 @@ class _UdpConn(_Conn, asyncio.DatagramProtocol):
             self.stats.tx_datagrams += 1
 
     def close(self) -> None:
+        if self._drain is not None:
+            self._drain.close()
+            self._drain = None
         if self.dt is not None:
             self.dt.close()
 
