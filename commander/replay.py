@@ -229,9 +229,17 @@ def replay(record: FlightRecord, *, method: str | None = None,
     ask what a different solver or setting would have commanded on the same inputs. The
     record's generator is copied, so a record can be replayed more than once.
     """
+    from .mission import MissionError
+    from .solvers import REGISTRY
+
     overrides = dict(overrides or {})
-    mission = record.mission.with_overrides(**overrides) if overrides else record.mission
+    try:
+        mission = record.mission.with_overrides(**overrides) if overrides else record.mission
+    except (TypeError, ValueError, MissionError) as e:
+        raise ReplayError(f"setting {overrides}: {e}") from e
     method = method or record.method
+    if method not in REGISTRY:
+        raise ReplayError(f"unknown solver {method!r} (choose from {', '.join(REGISTRY)})")
     rng = _generator(record.rng.bit_generator.state)
     control = FormationControl(mission, method, rng)
     t_n, n = len(record.t), record.n

@@ -115,6 +115,11 @@ def test_cli_replay_bad_input(tmp_path: Path, capsys):
     assert "mission as flown" in capsys.readouterr().err
     with pytest.raises(ReplayError):
         load_record(FLIGHT, "tlog")
+    assert cli.run(["replay", str(FLIGHT), "--set", "nope=1", "--out", str(tmp_path / "r")]) == 2
+    assert "nope" in capsys.readouterr().err
+    assert cli.run(["replay", str(FLIGHT), "--solver", "nope", "--out", str(tmp_path / "r")]) == 2
+    assert "unknown solver 'nope'" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
 
 
 def test_recorder_writes_exact_tick_inputs(tmp_path: Path):
