@@ -8,11 +8,12 @@ fleet: setpoints per vehicle per second (min / median), control-tick lateness p5
 commander process and of the emulator process.
 
     .venv/bin/python benchmarks/commander_scale.py [--sizes 20 50 100] [--solver apf]
-        [--seconds 20]
+        [--seconds 20] [--display quiet|table]
 
 The default solver is ``apf`` (no game) so that the figures measure the commander and
 its link; ``--solver ivya-nash`` measures the whole tick. Target: 100 vehicles at 50 Hz
-with p99 jitter < 5 ms.
+with p99 jitter < 5 ms. ``--display table`` draws the live fleet table as in a terminal
+(to a discarded 120x50 one), to see what drawing costs the loop.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import time
 from pathlib import Path
 
 from commander.mission import parse_mission
-from commander.swarm import RunOptions, SwarmRun, free_port_base
+from commander.swarm import Display, RunOptions, SwarmRun, free_port_base
 
 
 def grid_mission(n: int, seconds: float, solver: str) -> dict:
@@ -53,7 +54,15 @@ def grid_mission(n: int, seconds: float, solver: str) -> dict:
     }
 
 
-async def one(n: int, seconds: float, solver: str, out: Path) -> dict:
+def table_display() -> Display:
+    """The live table, drawn as to a 120x50 terminal whose output is thrown away."""
+    from rich.console import Console
+
+    console = Console(file=open(os.devnull, "w"), force_terminal=True, width=120, height=50)
+    return Display("live", console=console)
+
+
+async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet") -> dict:
     mission = parse_mission(grid_mission(n, seconds, solver), source=f"scale_{n}")
     base = free_port_base(n)
     positions = out / f"positions_{n}.json"
@@ -65,7 +74,8 @@ async def one(n: int, seconds: float, solver: str, out: Path) -> dict:
         "--param", "MIS_TAKEOFF_ALT=2.0",
         env={**os.environ, "PX4_SIM_SPEED_FACTOR": "1"})
     run = SwarmRun(mission, RunOptions(connect=[f"udpin://127.0.0.1:{base}+{n}"],
-                                       display="quiet", out_dir=out, plots=False))
+                                       display="quiet", out_dir=out, plots=False),
+                   display=table_display() if display == "table" else None)
     cpu0, wall0 = time.process_time(), time.perf_counter()
     result = await run.run()
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
@@ -83,6 +93,7 @@ async def one(n: int, seconds: float, solver: str, out: Path) -> dict:
         "ticks": timing["mission_ticks"],
         "commander_cpu": cpu / wall, "emulator_cpu": emu["cpu_share"],
         "setpoints_sent": result.summary["link"]["setpoints"], "setpoints_received": received,
+        "display": display, "draws": run.display.draws,
     }
 
 
@@ -93,6 +104,7 @@ async def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0, help="mission-loop length [s]")
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--keep", metavar="DIR", help="keep the run directories here")
+    ap.add_argument("--display", choices=["quiet", "table"], default="quiet")
     args = ap.parse_args()
     rows = []
     print(f"{'vehicles':>8} {'solver':>9} {'sp Hz min':>9} {'sp Hz med':>9} "
@@ -102,7 +114,7 @@ async def main() -> None:
         out = Path(args.keep) if args.keep else Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
         for n in args.sizes:
-            r = await one(n, args.seconds, args.solver, out)
+            r = await one(n, args.seconds, args.solver, out, args.display)
             rows.append(r)
             print(f"{n:>8} {r['solver']:>9} {r['setpoint_hz_min']:>9.1f} "
                   f"{r['setpoint_hz_median']:>9.1f} {r['jitter_ms_p50']:>10.2f} "

@@ -16,7 +16,14 @@ from commander.dialect.codec import mavlink
 from commander.dialect.px4 import MODE_IDS, encode_custom_mode
 from commander.failsafe import SafetySettings, Status
 from commander.link.protocol import FleetView, VehicleLink
-from commander.swarm.display import TABLE_RATE, Display, FleetSnapshot, pick_rows, render_table
+from commander.swarm.display import (
+    COST_MARGIN,
+    TABLE_RATE,
+    Display,
+    FleetSnapshot,
+    pick_rows,
+    render_table,
+)
 
 OFFBOARD = encode_custom_mode(*MODE_IDS["OFFBOARD"])
 POSCTL = encode_custom_mode(*MODE_IDS["POSCTL"])
@@ -155,12 +162,24 @@ def test_table_refresh_is_limited_to_four_per_second_on_a_fake_clock():
     assert "released: left OFFBOARD for POSCTL" in console.export_text()
 
 
-def test_table_waits_for_idle_time_of_twice_its_cost():
+def test_table_waits_for_idle_time_enough_for_its_cost():
     d, _ = table_display(cost=0.010)
     d.status(0.0, snapshot())
-    assert d.cost == pytest.approx(0.010)
-    assert not d.due(1.0, idle=0.015)  # would run into the next tick
-    assert d.due(1.0, idle=0.025)
+    assert d.cost == pytest.approx(0.010) and d.expected_cost == pytest.approx(0.010)
+    assert not d.due(1.0, idle=COST_MARGIN * 0.010 - 1e-4)  # would run into the next tick
+    assert d.due(1.0, idle=COST_MARGIN * 0.010 + 1e-4)
+    d.close()
+
+
+def test_one_slow_drawing_does_not_hold_the_table_back():
+    d, _ = table_display(cost=0.002)
+    for k in range(5):
+        d.status(float(k), snapshot())
+    d._timer.cost = 0.050  # another process took the core during this one
+    d.status(5.0, snapshot())
+    d._timer.cost = 0.002
+    assert d.cost == pytest.approx(0.050)
+    assert d.due(6.0, idle=0.010)  # expected: the median of the recent drawings
     d.close()
 
 

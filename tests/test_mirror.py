@@ -8,7 +8,9 @@ QGroundControl on port 14550.
 from __future__ import annotations
 
 import asyncio
+import io
 import math
+import re
 import threading
 import time
 from collections import defaultdict
@@ -18,6 +20,7 @@ import numpy as np
 import pytest
 from conftest import free_udp_ports
 from pymavlink import mavutil
+from rich.console import Console
 
 from commander.dialect import DEFAULT_HOME
 from commander.dialect.codec import Codec
@@ -26,7 +29,7 @@ from commander.link.protocol import Station
 from commander.link.transport import Transport, mav_factory
 from commander.link.urls import Endpoint, parse, parse_all
 from commander.mission import load_mission
-from commander.swarm import RunOptions, SwarmRun
+from commander.swarm import Display, RunOptions, SwarmRun
 from commander.swarm.emulator import emulator_config
 from sitl.fleet import Fleet
 
@@ -184,8 +187,12 @@ def test_every_received_datagram_goes_to_the_peer_unchanged():
 def test_mirror_shows_the_whole_flight_to_the_peer_and_drops_its_command(peer, tmp_path):
     mission = load_mission(MISSION)
     url = f"udpout://127.0.0.1:{peer_port(peer)}"
-    run = SwarmRun(mission, RunOptions(speed=SPEED, display="quiet", out_dir=tmp_path,
-                                       plots=False, mirror=url))
+    # The live table as in a terminal, recorded: the run's wiring of snapshot and drawing.
+    console = Console(record=True, width=100, height=30, file=io.StringIO(),
+                      force_terminal=True)
+    run = SwarmRun(mission, RunOptions(speed=SPEED, display="live", out_dir=tmp_path,
+                                       plots=False, mirror=url),
+                   display=Display("live", console=console))
     sent_at: list[float] = []
 
     async def fly():
@@ -225,6 +232,13 @@ def test_mirror_shows_the_whole_flight_to_the_peer_and_drops_its_command(peer, t
     assert summary["passed"] == 0 and summary["forwarded"] > 300
     events = (res.run_dir / "events.jsonl").read_text()
     assert "MAV_CMD_GET_MESSAGE_INTERVAL from the ground station dropped" in events
+    shown = console.export_text()
+    assert run.display.draws > 10
+    assert "in formation 3/3" in shown and "on slot 3/3" in shown
+    dropped = [int(x) for x in re.findall(r"from the ground station (\d+) dropped", shown)]
+    assert max(dropped) == summary["dropped"] >= 2  # its heartbeat and its command
+    rows = [ln.split() for ln in shown.splitlines() if ln.strip()[:1].isdigit()]
+    assert {r[0] for r in rows if r[1] == "OFFBOARD" and "formation" in r} == {"1", "2", "3"}
 
 
 def test_read_write_mirror_delivers_the_peers_command(peer):

@@ -11,14 +11,15 @@ The table must not disturb the control loop, so drawing is split in two:
 - the loop takes a :class:`FleetSnapshot` (arrays copied, a few microseconds) only when a
   refresh is due (at most ``TABLE_RATE`` per second);
 - the drawing runs in the loop's idle time after the tick's setpoints are out, and only
-  when the time left before the next tick exceeds twice the measured cost of a drawing;
-  otherwise it waits for a later tick. The control loop always wins: a table that cannot
-  be drawn without delaying a tick is drawn late.
+  when the time left before the next tick exceeds ``COST_MARGIN`` times the expected cost
+  of a drawing; otherwise it waits for a later tick. The control loop always wins: a
+  table that cannot be drawn without delaying a tick is drawn late.
 
-Rows are laid out with fixed widths into one ``rich.text.Text`` rather than a
-``rich.table.Table``: the Table measures every cell on every refresh, about 1 ms per row
-here (100 ms for 100 vehicles), the Text about 0.1 ms per row. The rows shown are limited
-to the terminal's height, the vehicles that need attention first (see ``pick_rows``).
+Rows are laid out with fixed widths and handed to rich as styled segments (``Lines``)
+rather than as a ``rich.table.Table``: the Table measures every cell on every refresh,
+about 2.5 ms per row on the 2-core test machine (240 ms for 100 vehicles), the segments
+about 0.1 ms per row (``benchmarks/display_cost.py``). The rows shown are limited to the
+terminal's height, the vehicles that need attention first (see ``pick_rows``).
 
 Every text names vehicles by their MAVLink system id ("vehicle 3" is system id 3), as the
 events, the summary and PX4's own messages do.
@@ -30,14 +31,17 @@ import json
 import math
 import sys
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TextIO
 
 import numpy as np
-from rich.console import Console, Group, RenderableType
+from rich.console import Console, ConsoleOptions, RenderableType, RenderResult
 from rich.live import Live
 from rich.progress_bar import ProgressBar
+from rich.segment import Segment
+from rich.style import Style
 from rich.table import Table
 from rich.text import Text
 from scipy.spatial.distance import pdist
@@ -53,9 +57,12 @@ TABLE_RATE = 4.0
 """[Hz] most refreshes of the live table per second."""
 STATUS_PERIOD = 0.5
 """[s] between JSON status lines (and between progress lines)."""
-COST_MARGIN = 2.0
+COST_MARGIN = 1.5
 """A drawing starts only if the idle time before the next tick is this many times its
-measured cost."""
+expected cost."""
+COST_GUESS = 0.005
+"""[s] expected cost of the first drawing (the median of the last ``COST_MEMORY`` after)."""
+COST_MEMORY = 8
 HEADER_LINES = 6
 """Lines of the table that are not vehicle rows (header, column names, footer, spare)."""
 
@@ -190,43 +197,77 @@ def _fmt(x: float, spec: str, width: int) -> str:
     return f"{x:>{width}{spec}}" if math.isfinite(x) else f"{'-':>{width}}"
 
 
-def render_header(snap: FleetSnapshot) -> RenderableType:
-    grid = Table.grid(padding=(0, 2))
-    grid.add_column()
-    grid.add_column(width=24)
-    grid.add_column()
+_STYLES: dict[str, Style | None] = {}
+
+
+def _style(name: str) -> Style | None:
+    """A parsed style, once per name (parsing is most of the cost of a styled span)."""
+    if name not in _STYLES:
+        _STYLES[name] = Style.parse(name) if name else None
+    return _STYLES[name]
+
+
+class Lines:
+    """Lines of (text, style) pieces, rendered straight to segments.
+
+    The table's columns have fixed widths, so nothing needs measuring or wrapping; a
+    ``Text`` with one span per cell spends most of a refresh finding each span's style.
+    Lines wider than the terminal are cropped by the console.
+    """
+
+    def __init__(self) -> None:
+        self.lines: list[list[tuple[str, Style | None]]] = []
+
+    def add(self, *pieces: str | tuple[str, str]) -> None:
+        line: list[tuple[str, Style | None]] = []
+        for p in pieces:
+            text, style = (p, None) if isinstance(p, str) else (p[0], _style(p[1]))
+            if line and line[-1][1] is style:  # one segment for a run of one style
+                line[-1] = (line[-1][0] + text, style)
+            else:
+                line.append((text, style))
+        self.lines.append(line)
+
+    def __rich_console__(self, console: Console, options: ConsoleOptions) -> RenderResult:
+        new_line = Segment.line()
+        for line in self.lines:
+            for text, style in line:
+                yield Segment(text, style)
+            yield new_line
+
+
+def _bar(share: float, width: int) -> list[tuple[str, str]]:
+    done = round(share * width)
+    return [("━" * done, "green" if share >= 1 else "magenta"), ("─" * (width - done), "grey37")]
+
+
+def render_header(snap: FleetSnapshot, out: Lines) -> None:
     on = int(snap.on_slot.sum())
     k = int(snap.in_formation.sum())
-    grid.add_row(
-        Text.assemble((f"{snap.phase}", "bold"), f"  t {snap.t:6.1f} s  arrival "
-                      f"{snap.arrival_time:.1f} s"),
-        ProgressBar(total=1.0, completed=snap.arrival_progress, width=24),
-        Text(f"{snap.arrival_progress:4.0%}  on slot {on}/{k}"))
-    line = Text.assemble(
-        "in formation ", (f"{k}/{snap.n}", "green" if k == snap.n else "yellow"),
-        f"   formation error {_fmt(snap.formation_error, '.3f', 0)} m"
-        f"   min separation {_fmt(snap.min_separation, '.2f', 0)} m"
-        f"   solver {snap.solver_ms:.1f} ms   overruns ",
-        (str(snap.overruns), "red" if snap.overruns else ""))
-    lines: list[RenderableType] = [grid, line]
-    extra = Text()
+    p = snap.arrival_progress
+    out.add((snap.phase, "bold"), f"  t {snap.t:6.1f} s  arrival {snap.arrival_time:.1f} s  ",
+            *_bar(p, 24), f"  {p:4.0%}  on slot {on}/{k}")
+    out.add("in formation ", (f"{k}/{snap.n}", "green" if k == snap.n else "yellow"),
+            f"   formation error {_fmt(snap.formation_error, '.3f', 0)} m"
+            f"   min separation {_fmt(snap.min_separation, '.2f', 0)} m"
+            f"   solver {snap.solver_ms:.1f} ms   overruns ",
+            (str(snap.overruns), "red" if snap.overruns else ""))
+    extra: list[str | tuple[str, str]] = []
     if snap.refused is not None:
-        extra.append(f"refused frames {snap.refused}   ", style="red" if snap.refused else "")
+        extra.append((f"refused frames {snap.refused}   ", "red" if snap.refused else ""))
     if snap.mirror is not None:
         extra.append(f"mirror: {snap.mirror['forwarded']} datagrams out; from the ground "
                      f"station {snap.mirror['dropped']} dropped, {snap.mirror['passed']} "
                      "passed")
     if extra:
-        lines.append(extra)
-    return Group(*lines)
+        out.add(*extra)
 
 
-def render_rows(snap: FleetSnapshot, rows: np.ndarray, width: int = 100) -> Text:
+def render_rows(snap: FleetSnapshot, rows: np.ndarray, out: Lines, width: int = 100) -> None:
     """The vehicle rows as fixed-width columns; ``width``: characters available."""
     why_w = min(max(width - 66, 16), 48)
-    out = Text(no_wrap=True, overflow="ellipsis")
-    out.append(f"{'sys':>4} {'mode':<13} {'armed':<5} {'formation':<{why_w}} {'slot err':>8} "
-               f"{'age s':>6} {'loss':>6} {'batt':>5}\n", style="bold")
+    out.add((f"{'sys':>4} {'mode':<13} {'armed':<5} {'formation':<{why_w}} {'slot err':>8} "
+             f"{'age s':>6} {'loss':>6} {'batt':>5}", "bold"))
     for i in rows.tolist():
         st = Status(int(snap.status[i]))
         why = "in formation" if st == Status.FORMATION else (
@@ -235,39 +276,34 @@ def render_rows(snap: FleetSnapshot, rows: np.ndarray, width: int = 100) -> Text
             why = why[:why_w - 1] + "…"
         err, age = float(snap.slot_error[i]), float(snap.link_age[i])
         loss, batt = float(snap.link_loss[i]), float(snap.battery[i])
-        out.append(f"{int(snap.sysid[i]):>4} {mode_name(int(snap.custom_mode[i])):<13} "
-                   f"{'yes' if snap.armed[i] else 'no':<5} ")
-        out.append(f"{why:<{why_w}}", style=STATUS_STYLE[st])
-        out.append(" ")
-        out.append(_fmt(err, ".3f", 8), style="" if snap.on_slot[i] or not math.isfinite(err)
-                   else "yellow")
-        out.append(" ")
-        out.append(_fmt(age, ".2f", 6), style="red" if age > snap.stale_timeout else
-                   "yellow" if age > 0.5 * snap.stale_timeout else "")
-        out.append(" ")
-        out.append(_fmt(100 * loss, ".1f", 5) + ("%" if math.isfinite(loss) else " "),
-                   style="yellow" if loss > 0.05 else "")
-        out.append(" ")
-        out.append(_fmt(100 * batt, ".0f", 4) + ("%" if math.isfinite(batt) else " "),
-                   style="red" if batt <= snap.low_battery else
-                   "yellow" if batt <= snap.low_battery + 0.1 else "")
-        out.append("\n")
-    return out
+        out.add(
+            f"{int(snap.sysid[i]):>4} {mode_name(int(snap.custom_mode[i])):<13} "
+            f"{'yes' if snap.armed[i] else 'no':<5} ",
+            (f"{why:<{why_w}}", STATUS_STYLE[st]), " ",
+            (_fmt(err, ".3f", 8), "" if snap.on_slot[i] or not math.isfinite(err)
+             else "yellow"), " ",
+            (_fmt(age, ".2f", 6), "red" if age > snap.stale_timeout else
+             "yellow" if age > 0.5 * snap.stale_timeout else ""), " ",
+            (_fmt(100 * loss, ".1f", 5) + ("%" if math.isfinite(loss) else " "),
+             "yellow" if loss > 0.05 else ""), " ",
+            (_fmt(100 * batt, ".0f", 4) + ("%" if math.isfinite(batt) else " "),
+             "red" if batt <= snap.low_battery else
+             "yellow" if batt <= snap.low_battery + 0.1 else ""))
 
 
 def render_table(snap: FleetSnapshot, width: int = 100,
-                 max_rows: int | None = None) -> RenderableType:
+                 max_rows: int | None = None) -> Lines:
     """Header and vehicle rows; at most ``max_rows`` rows (the rest summed up in a line)."""
     rows = pick_rows(snap, snap.n if max_rows is None else max(max_rows - 1, 1))
-    body = render_rows(snap, rows, width)
+    out = Lines()
+    render_header(snap, out)
+    render_rows(snap, rows, out, width)
     hidden = snap.n - rows.size
     if hidden:
-        body.append(f"… {hidden} more vehicle(s) in the formation and on their slots"
-                    if np.all(snap.on_slot[np.setdiff1d(np.arange(snap.n), rows)])
-                    else f"… {hidden} more vehicle(s) not shown", style="dim")
-    else:
-        body.rstrip()
-    return Group(render_header(snap), body)
+        out.add((f"… {hidden} more vehicle(s) in the formation and on their slots"
+                 if np.all(snap.on_slot[np.setdiff1d(np.arange(snap.n), rows)])
+                 else f"… {hidden} more vehicle(s) not shown", "dim"))
+    return out
 
 
 def render_progress(phase: str, done: int, total: int) -> RenderableType:
@@ -300,8 +336,15 @@ class Display:
         self._last = -math.inf
         self._live: Live | None = None
         self.cost = 0.0
-        """Measured cost of the last drawing [s] (decides whether idle time suffices)."""
+        """Measured cost of the last drawing [s]."""
+        self._costs: deque[float] = deque([COST_GUESS], maxlen=COST_MEMORY)
         self.draws = 0
+
+    @property
+    def expected_cost(self) -> float:
+        """[s] what the next drawing should take: the median of the last few, so that one
+        drawing slowed by another process does not hold the table back for long."""
+        return float(np.median(self._costs))
 
     def due(self, now_wall: float, idle: float = math.inf) -> bool:
         """Whether a status is wanted now; ``idle`` [s]: time left before the next tick."""
@@ -309,7 +352,7 @@ class Display:
             return False
         if now_wall - self._last < self.period:
             return False
-        return not self.table or idle >= COST_MARGIN * self.cost
+        return not self.table or idle >= COST_MARGIN * self.expected_cost
 
     def event(self, t: float, kind: str, text: str, **fields: Any) -> None:
         if self.mode == "json":
@@ -353,6 +396,9 @@ class Display:
             self._live.update(renderable)
         self._live.refresh()
         self.cost = self._timer() - t0
+        if self.draws == 0:
+            self._costs.clear()
+        self._costs.append(self.cost)
         self.draws += 1
 
     def close(self) -> None:
