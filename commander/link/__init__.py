@@ -9,6 +9,8 @@
                completes awaited commands from their events.
 ``frames``     each vehicle's local frame mapped into the mission frame.
 ``urls``       connection strings (MAVSDK and pymavlink forms).
+``mirror``     every vehicle's traffic copied to a ground station (QGroundControl); its
+               messages dropped and counted, or passed with ``read_write``.
 
 Imports go ``transport -> protocol -> events -> errors``; the MAVLink codec, PX4's modes,
 the shared numbers and geodesy come from ``commander.dialect``, never from the emulator.

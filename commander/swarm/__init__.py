@@ -8,7 +8,8 @@ them uses ``run``):
 ``phases``     connect, preflight, arm, home refresh, takeoff, offboard, land: each with
                a timeout and a report naming the vehicle and PX4's reason.
 ``summary``    outcome, exit codes, metrics, summary.json and the figures.
-``display``    what the operator sees (live line, JSON lines, nothing).
+``display``    what the operator sees (a live fleet table, event lines, JSON lines, or
+               nothing).
 ``emulator``   the bundled emulator fleet and its free ports.
 
 The failsafe rules themselves are pure functions in :mod:`commander.failsafe`; the
