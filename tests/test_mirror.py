@@ -290,3 +290,14 @@ def test_read_write_mirror_delivers_the_peers_command(peer):
     assert mirror.stats.passed == 2 and mirror.stats.passed_by_type == {"COMMAND_LONG": 2}
     assert logged[0].endswith("passed to vehicle(s) [2]")
     assert logged[1].endswith("passed to vehicle(s) [1, 2, 3]")
+
+
+def test_mirror_flags_are_checked_before_anything_flies(capsys):
+    from commander import cli
+
+    assert cli.run(["run", str(MISSION), "--mirror-rw"]) == 2
+    assert "--mirror-rw needs --mirror URL" in capsys.readouterr().err
+    assert cli.run(["run", str(MISSION), "--mirror", "udpout://127.0.0.1:14550+3"]) == 2
+    assert "one endpoint, not a range" in capsys.readouterr().err
+    assert cli.run(["run", str(MISSION), "--mirror", "carrier-pigeon://x"]) == 2
+    assert "--mirror:" in capsys.readouterr().err
