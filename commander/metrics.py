@@ -88,6 +88,11 @@ class RunRecord:
         return np.all(np.isfinite(np.asarray(self.pos, float)), axis=-1)
 
 
+POSITION_FILTER_TAU = 0.5
+"""[s] time constant of the smoothing of reported positions for the metrics (a flight
+without true states: real vehicles, or a replayed record)."""
+
+
 def smooth_positions(t: np.ndarray, pos: np.ndarray, tau: float) -> np.ndarray:
     """Zero-phase low-pass of reported positions (T, N, 3) sampled at times t (T,).
 

@@ -293,8 +293,7 @@ def redraw_figures(record: FlightRecord, out_dir: Path | None = None) -> list[Pa
     """The run's figures again, from the record, with the positions the run's metrics used:
     the emulator's true state where it was recorded, else the smoothed reports."""
     from . import plot
-    from .metrics import smooth_positions
-    from .swarm.summary import POSITION_FILTER_TAU
+    from .metrics import POSITION_FILTER_TAU, smooth_positions
 
     m = record.mission
     true = record.true_pos

@@ -10,14 +10,17 @@ what the test process loaded before cannot hide an import.
 
 from __future__ import annotations
 
+import ast
 import json
 import pkgutil
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+import commander
 import commander.dialect
 import commander.link
 import sitl
@@ -69,3 +72,50 @@ def test_the_link_and_the_dialect_load_nothing_of_the_emulator(package):
     if package is commander.dialect:
         ours = {m for m in loaded if m.split(".")[0] == "commander"}
         assert ours <= {"commander", *modules_of(commander.dialect)}
+
+
+def _layout_rows() -> dict[str, int]:
+    """Row of each top-level module of ``commander`` in its package docstring's layout."""
+    rows: dict[str, int] = {}
+    for line in (commander.__doc__ or "").splitlines():
+        if re.match(r"    \w+(\.py|/)", line):
+            names = re.findall(r"(\w+)(?:\.py|/)", line.strip().split("  ")[0])
+            rows.update({name: len(set(rows.values())) for name in names})
+    return rows
+
+
+def _imported_tops(path: Path, parts: tuple[str, ...]) -> list[tuple[int, str]]:
+    """(line, top-level commander module) of every import in a file of the package."""
+    found = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.level:
+            base = list(parts[:len(parts) - node.level]) + ([node.module] if node.module else [])
+            tops = [base[0]] if base else [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and (node.module or "").startswith("commander."):
+            tops = [node.module.split(".")[1]]
+        elif isinstance(node, ast.Import):
+            tops = [a.name.split(".")[1] for a in node.names if a.name.startswith("commander.")]
+        else:
+            continue
+        found.extend((node.lineno, t) for t in tops)
+    return found
+
+
+def test_every_module_sits_in_the_layout_and_imports_only_from_above():
+    """``commander/__init__.py`` lists each module's room; a module imports only from the
+    rows above its own (lazy imports inside functions included)."""
+    rows = _layout_rows()
+    package = ROOT / "commander"
+    tops = {p.stem for p in package.glob("*.py") if p.stem != "__init__"} | {
+        p.name for p in package.iterdir() if (p / "__init__.py").exists()}
+    assert tops - rows.keys() == set(), "add the module to the layout in commander/__init__.py"
+    upward = []
+    for path in package.rglob("*.py"):
+        parts = path.relative_to(package).parts
+        me = parts[0].removesuffix(".py")
+        if me == "__init__":
+            continue
+        upward += [f"{path.relative_to(ROOT)}:{line}: {me} imports {top}"
+                   for line, top in _imported_tops(path, parts)
+                   if top in rows and top != me and rows[top] > rows[me]]
+    assert upward == []

@@ -28,14 +28,12 @@ import numpy as np
 from .. import plot
 from ..failsafe import Status
 from ..mcap_export import write_run_mcap
-from ..metrics import RunRecord, compute_metrics, smooth_positions
+from ..metrics import POSITION_FILTER_TAU, RunRecord, compute_metrics, smooth_positions
 
 if TYPE_CHECKING:
     from .run import SwarmRun
 
 EXIT_CODES = {"completed": 0, "degraded": 3, "failed": 1, "aborted": 1}
-POSITION_FILTER_TAU = 0.5
-"""[s] time constant of the smoothing of reported positions for the metrics."""
 
 
 def metrics_positions(run: SwarmRun, arrays: dict[str, np.ndarray]) -> tuple[np.ndarray, str]:
