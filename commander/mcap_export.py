@@ -41,7 +41,6 @@ from typing import Any
 
 import numpy as np
 
-from .obstacles import Box, Cylinder, Sphere
 from .replay import FlightRecord, ReplayError, load_record
 
 WORLD, NED = "world", "ned"
@@ -150,24 +149,15 @@ def arrow_orientations(d: np.ndarray) -> np.ndarray:
 
 
 def _obstacle_entity(obstacles, stamp: dict[str, int]) -> dict[str, Any]:
-    cylinders, spheres, cubes = [], [], []
+    lists: dict[str, list] = {"cylinder": [], "sphere": [], "cube": []}
     for o in obstacles:
-        if isinstance(o, Cylinder):
-            c = np.array([*o.center_xy, 0.5 * (o.z_min + o.z_max)])
-            cylinders.append({"pose": {"position": _vec(c), "orientation": IDENTITY},
-                              "size": {"x": 2 * o.radius, "y": 2 * o.radius,
-                                       "z": o.z_max - o.z_min},
-                              "bottom_scale": 1.0, "top_scale": 1.0,
-                              "color": OBSTACLE_COLOUR})
-        elif isinstance(o, Sphere):
-            spheres.append({"pose": {"position": _vec(np.asarray(o.center)),
-                                     "orientation": IDENTITY},
-                            "size": {"x": 2 * o.radius, "y": 2 * o.radius, "z": 2 * o.radius},
-                            "color": OBSTACLE_COLOUR})
-        elif isinstance(o, Box):
-            lo, hi = np.asarray(o.lo, float), np.asarray(o.hi, float)
-            cubes.append({"pose": {"position": _vec(0.5 * (lo + hi)), "orientation": IDENTITY},
-                          "size": _vec(hi - lo), "color": OBSTACLE_COLOUR})
+        kind, centre, size = o.scene_primitive()
+        item = {"pose": {"position": _vec(centre), "orientation": IDENTITY},
+                "size": _vec(size), "color": OBSTACLE_COLOUR}
+        if kind == "cylinder":
+            item.update(bottom_scale=1.0, top_scale=1.0)
+        lists[kind].append(item)
+    cylinders, spheres, cubes = lists["cylinder"], lists["sphere"], lists["cube"]
     return {"timestamp": stamp, "frame_id": NED, "id": "obstacles",
             "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": [],
             "cylinders": cylinders, "spheres": spheres, "cubes": cubes}

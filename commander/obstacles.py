@@ -132,6 +132,12 @@ class Shape:
         """3-D artists: (Axes3D method name, positional arguments), in (east, north, up)."""
         raise NotImplementedError
 
+    def scene_primitive(self) -> tuple[str, np.ndarray, np.ndarray]:  # pragma: no cover
+        """The shape as a 3-D scene primitive (Foxglove's scene, ``commander.mcap_export``):
+        ``("sphere" | "cylinder" | "cube", centre (3,) [m, NED], size (3,) [m] along n, e,
+        d)``, the cylinder's axis along d."""
+        raise NotImplementedError
+
 
 KINDS: list[type[Shape]] = []
 """Shape classes by kind code (``KINDS[cls.code] is cls``)."""
@@ -227,6 +233,9 @@ class Sphere(Shape):
         return [("plot_surface", (c[1] + r * np.cos(u) * np.sin(v),
                                   c[0] + r * np.sin(u) * np.sin(v), -c[2] + r * np.cos(v)))]
 
+    def scene_primitive(self):
+        return "sphere", np.asarray(self.center, float), np.full(3, 2.0 * self.radius)
+
 
 @shape("cylinder", "pillar")
 @dataclass(frozen=True)
@@ -306,6 +315,11 @@ class Cylinder(Shape):
         (n, e), r = self.center_xy, self.radius
         return [("plot_surface", (e + r * np.sin(th_g), n + r * np.cos(th_g), z_g))]
 
+    def scene_primitive(self):
+        centre = np.array([*self.center_xy, 0.5 * (self.z_min + self.z_max)])
+        return "cylinder", centre, np.array([2 * self.radius, 2 * self.radius,
+                                             self.z_max - self.z_min])
+
 
 @shape("box", "shelf")
 @dataclass(frozen=True)
@@ -383,6 +397,10 @@ class Box(Shape):
         (x0, y0, z0), (x1, y1, z1) = self.lo, self.hi
         return [("plot", ([y0, y1, y1, y0, y0], [x0, x0, x1, x1, x0], [zz] * 5))
                 for zz in (-z0, -z1)]
+
+    def scene_primitive(self):
+        lo, hi = np.asarray(self.lo, float), np.asarray(self.hi, float)
+        return "cube", 0.5 * (lo + hi), hi - lo
 
 
 Obstacle = Shape
