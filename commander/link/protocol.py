@@ -274,28 +274,27 @@ class VehicleClock:
         if newest is not None and boot_ms < newest:
             if newest - boot_ms <= REBOOT_BACK * 1000.0:
                 return self.LATE
-            rw = self._rewind
-            if rw is not None and rw[1] and abs(off - rw[0]) <= MAX_LEAD:
-                self.newest, self.offset, self.t_first = {name: boot_ms}, off, now
-                self._rewind = None
-                return self.REBOOTED
-            if rw is None or abs(off - rw[0]) > MAX_LEAD:
-                self._rewind = (off, False)
-            return self.REWOUND
+            return self._relearn(name, boot_ms, now, off, self.REBOOTED, self.REWOUND)
         if now - self.t_first > CLOCK_WARMUP and off < self.offset - MAX_LEAD:
-            rw = self._rewind
-            if rw is not None and rw[1] and abs(off - rw[0]) <= MAX_LEAD:
-                self.newest, self.offset, self.t_first = {name: boot_ms}, off, now
-                self._rewind = None
-                return self.RESYNCED
-            if rw is None or abs(off - rw[0]) > MAX_LEAD:
-                self._rewind = (off, False)
-            return self.AHEAD
+            return self._relearn(name, boot_ms, now, off, self.RESYNCED, self.AHEAD)
         self.newest[name] = boot_ms
         self.offset = min(self.offset, off)
         self.t_first = min(self.t_first, now)
         self._rewind = None
         return self.ACCEPTED
+
+    def _relearn(self, name: str, boot_ms: int, now: float, off: float, adopted: str,
+                 held: str) -> str:
+        """A sample off the learnt clock: adopt its offset if a heartbeat has confirmed the
+        same offset since it was first seen (``adopted``), else remember it (``held``)."""
+        rw = self._rewind
+        if rw is not None and rw[1] and abs(off - rw[0]) <= MAX_LEAD:
+            self.newest, self.offset, self.t_first = {name: boot_ms}, off, now
+            self._rewind = None
+            return adopted
+        if rw is None or abs(off - rw[0]) > MAX_LEAD:
+            self._rewind = (off, False)
+        return held
 
 
 class FleetView:
@@ -304,6 +303,7 @@ class FleetView:
     The links write their vehicle's row as messages arrive, so a control tick reads the
     whole fleet with array operations instead of visiting every vehicle.
     """
+
 
     def __init__(self, sysids: list[int]):
         n = len(sysids)
