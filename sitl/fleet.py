@@ -451,33 +451,26 @@ class Fleet:
             out.append(max(0.0, d) / self.config.speed)
         return out
 
-    def _outbound(self, i: int, ep: _Endpoint, data: bytes, dest) -> None:
+    def _through_link(self, i: int, action, *args) -> None:
+        """Do ``action(*args)`` as vehicle ``i``'s link would: now, later, twice or never."""
         f = self.faults[i]
         if not f.any_link_fault:
-            ep.sendto(data, dest)
+            action(*args)
             return
         if not self._link_passes(f, self.now()):
             return
         loop = asyncio.get_running_loop()
         for d in self._delays(f):
             if d > 0:
-                loop.call_later(d, ep.sendto, data, dest)
+                loop.call_later(d, action, *args)
             else:
-                ep.sendto(data, dest)
+                action(*args)
+
+    def _outbound(self, i: int, ep: _Endpoint, data: bytes, dest) -> None:
+        self._through_link(i, ep.sendto, data, dest)
 
     def _inbound(self, i: int, ep: _Endpoint, data: bytes, addr: Hashable) -> None:
-        f = self.faults[i]
-        if not f.any_link_fault:
-            self._deliver(i, ep, data, addr)
-            return
-        if not self._link_passes(f, self.now()):
-            return
-        loop = asyncio.get_running_loop()
-        for d in self._delays(f):
-            if d > 0:
-                loop.call_later(d, self._deliver, i, ep, data, addr)
-            else:
-                self._deliver(i, ep, data, addr)
+        self._through_link(i, self._deliver, i, ep, data, addr)
 
     def receive(self, i: int, data: bytes, addr: Hashable = "memory") -> None:
         """Hand vehicle i a datagram without sockets (lockstep use); replies go to outbox.
