@@ -24,6 +24,7 @@ from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
 from .obstacles import Cylinder, ObstacleSet
+from .prediction import Predictor
 from .solvers import REGISTRY, solve
 
 OVERHEAD = 0.5
@@ -38,7 +39,12 @@ class TickOutput:
     v_formation: np.ndarray
     v_obs: np.ndarray
     slots_next: np.ndarray
-    """Slots P_i(t + dt) the game aimed at."""
+    """Slots the game aimed at: P_i(t + dt), shifted by each vehicle's uplink delay."""
+    predicted: np.ndarray | None = None
+    """Positions the tick planned from (N, 3): each vehicle's filtered state predicted to
+    the instant this tick's setpoint takes effect (:mod:`commander.prediction`)."""
+    margin: np.ndarray | None = None
+    """Per-vehicle prediction uncertainty [m] (N,) the safety filter allowed for."""
     fun: float = math.nan
     nit: float = math.nan
     nfev: float = math.nan
@@ -59,7 +65,12 @@ class FormationControl:
         self.dt = mission.dt
         self.game_params = mission.game_params()
         self.avoidance = mission.avoidance_params()
-        self.controller = Controller(self.n, mission.controller_params())
+        cp = mission.controller_params()
+        self.controller = Controller(self.n, cp)
+        sim = mission.simulation
+        self.predictor = Predictor(self.n, self.dt, getattr(cp, "response_time", 0.25),
+                                   sim.pos_noise,
+                                   sim.vel_noise)
         self.obstacles = mission.obstacle_set()
         self.leader = mission.leader_path()
         self.structure = VirtualStructure(self.leader, mission.formation_schedule(), self.n)
@@ -106,12 +117,20 @@ class FormationControl:
         return ObstacleSet([*self.obstacles.obstacles, *pillars])
 
     def step(self, t: float, positions: np.ndarray, active: np.ndarray,
-             others: tuple[np.ndarray, np.ndarray] | None = None) -> TickOutput:
-        """One tick at mission time ``t`` from measured ``positions`` (N, 3).
+             others: tuple[np.ndarray, np.ndarray] | None = None, *,
+             velocities: np.ndarray | None = None, age: np.ndarray | None = None,
+             uplink: np.ndarray | None = None) -> TickOutput:
+        """One tick at mission time ``t`` from the newest measured ``positions`` (N, 3).
+
+        ``velocities`` (N, 3): the measured velocities of the same samples (None: the
+        vehicles are taken to fly the last command). ``age`` (N,) [s]: how old each sample
+        is at ``t``; ``uplink`` (N,) [s]: when a setpoint sent now takes effect. None means
+        0. The game, the avoider and the safety filter plan from each vehicle's filtered
+        state predicted to ``t + uplink`` (:class:`commander.prediction.Predictor`).
 
         ``others``: vehicles physically present but outside the formation (lost, held,
         released), as (predicted centres (M, 3), uncertainty radii (M,)); they are avoided
-        by the game, the avoider and the separation filter.
+        by the game, the avoider and the safety filter.
         """
         n = self.n
         events: list[str] = []
@@ -129,21 +148,34 @@ class FormationControl:
             self._warm = None
         self._was_active = active.copy()
 
+        zeros = np.zeros(n)
+        age = zeros if age is None else np.asarray(age, dtype=float)
+        uplink = zeros if uplink is None else np.asarray(uplink, dtype=float)
+        vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
+        self.predictor.update(t, positions, vel, age, active)
+        p_hat, v_hat = self.predictor.predict(t, uplink)
+        p_hat = np.where(active[:, None], p_hat, positions)
+        margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
+        # The safety filter keeps min_separation, or contact plus both margins if larger.
+        min_sep = self.controller.params.min_separation
+        margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)
+
+        slots_now = self.structure.slots(t)
         slots_next = self.structure.slots(t + self.dt)  # (N, 3)
+        slot_velocity = (slots_next - slots_now) / self.dt  # (N, 3)
+        slots_next = slots_next + slot_velocity * uplink[:, None]
         idx = np.flatnonzero(active)
         vf = np.full((n, 3), np.nan)
         vo = np.full((n, 3), np.nan)
         out = TickOutput(v_cmd=np.zeros((n, 3)), v_formation=vf, v_obs=vo,
-                         slots_next=slots_next, events=events)
+                         slots_next=slots_next, events=events, predicted=p_hat, margin=margin)
         obstacles = self.obstacles_with(others)
         if idx.size:
-            game = FormationGame(positions[idx], self.v_prev[idx], slots_next[idx],
+            game = FormationGame(p_hat[idx], self.v_prev[idx], slots_next[idx],
                                  obstacles, dt=self.dt, params=self.game_params)
             warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
                                   and self._warm.shape[0] == idx.size) else None
-            ff = None
-            if self.avoidance.feedforward:
-                ff = (slots_next[idx] - self.structure.slots(t)[idx]) / self.dt  # (n, 3)
+            ff = slot_velocity[idx] if self.avoidance.feedforward else None  # (n, 3)
             extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()
             res = solve(game, self.method, self.rng, warm_start=warm, **self.options, **extra)
@@ -154,13 +186,17 @@ class FormationControl:
             if self.gap_every and self.ticks % self.gap_every == 0:
                 out.nash_gap = float(game.nash_gap(self._warm))
             if self.uses_game:
-                vo[idx] = movf(positions[idx], slots_next[idx], obstacles,
+                vo[idx] = movf(p_hat[idx], slots_next[idx], obstacles,
                                self.avoidance, vehicle_radius=self.radius, slot_velocity=ff)
             else:
                 vo[idx] = self._warm
-        v_cmd = self.controller.step(positions, np.nan_to_num(vf), np.nan_to_num(vo), active,
-                                     fixed=others)
+        import inspect  # TEMPORARY until Controller.step takes the predicted state
+        kw = ({"velocities": v_hat, "margin": margin, "obstacles": obstacles}
+              if "velocities" in inspect.signature(self.controller.step).parameters else {})
+        v_cmd = self.controller.step(p_hat, np.nan_to_num(vf), np.nan_to_num(vo), active,
+                                     fixed=others, **kw)
         self.v_prev = v_cmd
+        self.predictor.sent(t, v_cmd)
         out.v_cmd = v_cmd
         out.interventions = self.controller.last_interventions
         self.ticks += 1

@@ -1,0 +1,157 @@
+"""Latency-aware state prediction: where each vehicle will be when its next setpoint acts.
+
+A ground station never sees the present. A position sample is ``age`` seconds old when
+the tick reads it (the vehicle measured it, then it crossed the downlink), and a setpoint
+sent now takes effect ``uplink`` seconds later. Over those ``age + uplink`` seconds the
+vehicle keeps flying the setpoints already sent. The tick therefore plans from the state
+the vehicle will have at the instant the new setpoint acts, not from the newest sample.
+
+Two steps, vectorised over vehicles (sans-IO: the caller passes times, nothing here reads
+a clock):
+
+1. **Filter.** Each new sample ``(z_p, z_v)`` updates a position estimate. The estimate is
+   propagated from the previous sample with the measured velocities (trapezoid) and then
+   pulled towards ``z_p`` by the steady-state Kalman gain of that model::
+
+       q = (sigma_v dt)^2,  r = sigma_p^2,  P- = (q + sqrt(q^2 + 4 q r)) / 2,  K = P- / (P- + r)
+
+   so white position noise of ``sigma_p`` leaves an estimate error of ``sqrt(P- (1 - K))``
+   (1.6 cm for sigma_p = 10 cm, sigma_v = 5 cm/s at 20 Hz). An innovation beyond
+   ``RESET_GATE`` (a restart, a jump of the positioning system) resets the estimate to
+   the sample. The velocity estimate is the newest measured velocity.
+2. **Predict.** From the sample instant ``t - age`` to the effect instant ``t + uplink``
+   the vehicle follows the setpoints sent so far (each acting ``uplink`` after it was
+   sent) through PX4's velocity loop, modelled as a first-order lag of time constant
+   ``tau``. Over a piece of constant setpoint ``u`` lasting ``h`` the lag has the exact
+   solution::
+
+       v(h) = u + (v - u) e^(-h/tau),   p(h) = p + u h + (v - u) tau (1 - e^(-h/tau))
+
+   applied piece by piece (a loop over the few setpoints of the history, not over
+   vehicles).
+
+What it cannot know: a setpoint lost on the link (the vehicle still flies the previous
+one), wind, and a delay that changed since it was measured. :func:`uncertainty` turns the
+remaining error into a per-vehicle margin that the safety filter adds to its distances.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+
+RESET_GATE = 1.0
+"""[m] an innovation this large is not noise: the estimate restarts from the sample."""
+
+SIGMA_K = 2.0
+"""Standard deviations of prediction error covered by :func:`uncertainty`."""
+
+
+def kalman_gain(sigma_p: float, sigma_v: float, dt: float) -> tuple[float, float]:
+    """Steady-state gain and posterior error std [m] of the position filter.
+
+    Model: position integrates the measured velocity (error ``sigma_v`` per sample, over
+    ``dt``), measured with white noise ``sigma_p``. No position noise: gain 1, error 0.
+    """
+    r = sigma_p * sigma_p
+    if r <= 0.0:
+        return 1.0, 0.0
+    q = (sigma_v * dt) ** 2
+    if q <= 0.0:
+        q = 1e-12  # a perfect velocity still lets the estimate follow slowly
+    prior = 0.5 * (q + math.sqrt(q * q + 4.0 * q * r))
+    gain = prior / (prior + r)
+    return gain, math.sqrt(prior * (1.0 - gain))
+
+
+def lag_step(p: np.ndarray, v: np.ndarray, u: np.ndarray, h: np.ndarray, tau: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """Exact first-order-lag flight for ``h`` (N,) [s] under constant setpoints ``u`` (N, 3).
+
+    p, v (N, 3) at the start; returns (p, v) at the end. ``h`` = 0 leaves a vehicle as it is.
+    """
+    decay = np.exp(-h / tau)[:, None]  # (N, 1)
+    dv = v - u
+    return p + u * h[:, None] + dv * (tau * (1.0 - decay)), u + dv * decay
+
+
+class Predictor:
+    """Filtered, delay-compensated state of N vehicles, with the setpoints sent so far.
+
+    ``tau``: PX4's velocity response time [s]; ``dt``: control period [s]; ``sigma_p``,
+    ``sigma_v``: the positioning noise [m, m/s] the filter is tuned for; ``max_lead``: the
+    longest age + uplink it must bridge [s] (setpoints older than that are forgotten).
+    """
+
+    def __init__(self, n: int, dt: float, tau: float, sigma_p: float, sigma_v: float,
+                 max_lead: float = 2.0):
+        self.n, self.dt, self.tau = n, dt, tau
+        self.sigma_p, self.sigma_v = sigma_p, sigma_v
+        self.gain, self.filtered_sigma = kalman_gain(sigma_p, sigma_v, dt)
+        self._keep = max(2, math.ceil(max_lead / dt) + 2)
+        self._sent: deque[tuple[float, np.ndarray]] = deque()
+        self._p = np.full((n, 3), np.nan)  # (N, 3) estimate at the sample instant
+        self._v = np.zeros((n, 3))  # (N, 3) last measured velocity
+        self._t = np.full(n, -np.inf)  # (N,) sample instant of the estimate
+        self.resets = 0
+        """Estimates restarted from a sample (first sample excluded)."""
+
+    def sent(self, t: float, v_cmd: np.ndarray) -> None:
+        """The setpoints ``v_cmd`` (N, 3) went out at tick time ``t``."""
+        self._sent.append((float(t), np.array(v_cmd, dtype=float)))
+        while len(self._sent) > self._keep:
+            self._sent.popleft()
+
+    def update(self, t: float, positions: np.ndarray, velocities: np.ndarray,
+               age: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """Fold in the newest samples (N, 3) measured at ``t - age`` (N,) of the ``active``
+        (N,) vehicles (None: all); a sample no newer than the estimate leaves it alone.
+        Returns the filtered positions at the sample instants, (N, 3)."""
+        t_s = t - age  # (N,)
+        z_p = np.asarray(positions, dtype=float)
+        z_v = np.asarray(velocities, dtype=float)
+        fresh = t_s > self._t + 1e-9
+        if active is not None:
+            fresh &= active
+        new = fresh & ~np.isfinite(self._p[:, 0])
+        h = np.where(fresh & ~new, t_s - self._t, 0.0)[:, None]
+        prior = self._p + 0.5 * h * (self._v + z_v)
+        innov = z_p - prior
+        jump = fresh & ~new & (np.linalg.norm(innov, axis=1) > RESET_GATE)
+        self.resets += int(jump.sum())
+        upd = np.where((new | jump)[:, None], z_p, prior + self.gain * innov)
+        self._p = np.where(fresh[:, None], upd, self._p)
+        self._v = np.where(fresh[:, None], z_v, self._v)
+        self._t = np.where(fresh, t_s, self._t)
+        return self._p.copy()
+
+    def predict(self, t: float, uplink: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """State (p, v), each (N, 3), at ``t + uplink`` (N,): the instant a setpoint sent at
+        ``t`` takes effect. Setpoint ``k`` acts from ``t_k + uplink`` on; before the first
+        one remembered, the vehicle keeps its measured velocity."""
+        t_eff = t + uplink  # (N,)
+        p = np.nan_to_num(self._p)
+        v = self._v.copy()
+        start = self._t.copy()
+        times = [s for s, _ in self._sent]
+        for k, (s, u) in enumerate(self._sent):
+            lo = np.maximum(start, s + uplink)
+            hi = t_eff if k + 1 == len(times) else np.minimum(t_eff, times[k + 1] + uplink)
+            if k == 0:  # the stretch before the first setpoint: measured velocity kept
+                p = p + v * np.clip(np.minimum(s + uplink, t_eff) - start, 0.0, None)[:, None]
+            h = np.clip(hi - lo, 0.0, None)
+            p, v = lag_step(p, v, u, np.where(np.isfinite(h), h, 0.0), self.tau)
+        if not self._sent:
+            p = p + v * np.clip(t_eff - start, 0.0, None)[:, None]
+        return p, v
+
+    def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
+        """How far ahead of the newest sample the prediction reaches [s], (N,)."""
+        return np.clip(t + uplink - self._t, 0.0, None)
+
+    def uncertainty(self, lead: np.ndarray) -> np.ndarray:
+        """Per-vehicle error margin [m], (N,): ``SIGMA_K`` standard deviations of the
+        filtered position plus the velocity noise carried over the prediction ``lead``."""
+        return SIGMA_K * (self.filtered_sigma + self.sigma_v * lead)
