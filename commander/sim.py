@@ -212,7 +212,9 @@ def simulate(
         if flying.any():
             others = dropped_obstacles(meas_p[flying], meas_v[flying],
                                        np.full(int(flying.sum()), delay), dropped_params)
-        out = control.step(t, meas_p, active, others)
+        # The sample is ``delay`` old and the setpoint acts ``delay`` after it is sent.
+        out = control.step(t, meas_p, active, others, velocities=meas_v,
+                           age=np.full(n, delay), uplink=np.full(n, delay))
         events.extend((t, e) for e in out.events)
         stage = control.structure.stage
         v_cmd, vf, vo = out.v_cmd, out.v_formation, out.v_obs
