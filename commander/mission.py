@@ -476,6 +476,34 @@ class Dropout(_Model):
     time: NonNeg
 
 
+class LinkCut(_Model):
+    """The link of one vehicle down both ways over [start, end) (in-process simulation):
+    no setpoint reaches it (PX4's offboard-loss failsafe: hold, then land) and the ground
+    station gets no fresh sample of it (it leaves the formation once its data is older
+    than ``safety.stale_timeout``)."""
+
+    vehicle: Annotated[int, Field(ge=0)]
+    start: NonNeg
+    end: NonNeg
+
+    @field_validator("end")
+    @classmethod
+    def _after_start(cls, v: float, info: Any) -> float:
+        start = info.data.get("start")
+        if start is not None and v <= start:
+            raise ValueError(f"must be > start ({start:g})")
+        return v
+
+
+class FalseLanding(_Model):
+    """The land detector of one vehicle reports landed in the air at a mission time
+    (in-process simulation): PX4 disarms ``COM_DISARM_LAND`` (2 s) later and the vehicle
+    falls; the ground station sees it leave the formation at the report."""
+
+    vehicle: Annotated[int, Field(ge=0)]
+    time: NonNeg
+
+
 class Simulation(section(
     "SimulationFields",
     {"pos_noise": take(PhysicsParams, "pos_noise"),
@@ -503,6 +531,10 @@ class Simulation(section(
     time_limit: Pos | None = None
     """Give up after this mission time [s] (default: 1.5 x arrival time + 30 s)."""
     dropouts: list[Dropout] = Field(default_factory=list)
+    link_cuts: list[LinkCut] = Field(default_factory=list)
+    """In-process only (``swarm run`` injects link faults with ``--cut``)."""
+    false_landings: list[FalseLanding] = Field(default_factory=list)
+    """In-process only (``swarm run``: ``--false-landing``)."""
 
 
 class Recording(_Model):
@@ -1043,8 +1075,10 @@ def _geofence_problems(fence: Geofence, leader: Leader | None,
 
 
 def _dropout_problems(sim: Simulation, veh: Vehicles) -> list[str]:
-    return [f"simulation.dropouts[{i}].vehicle: no such vehicle among {veh.count} "
-            f"(got {d.vehicle})" for i, d in enumerate(sim.dropouts) if d.vehicle >= veh.count]
+    return [f"simulation.{key}[{i}].vehicle: no such vehicle among {veh.count} "
+            f"(got {d.vehicle})"
+            for key in ("dropouts", "link_cuts", "false_landings")
+            for i, d in enumerate(getattr(sim, key)) if d.vehicle >= veh.count]
 
 
 def _min_pair_distance(p: np.ndarray) -> float:

@@ -17,6 +17,20 @@ What the link does to the data is modelled exactly rather than on a grid of tick
   ticks would make it vanish).
 * **Loss.** Each vehicle's setpoint is lost with probability ``packet_loss``; the vehicle
   keeps flying its previous setpoint, as PX4 does in offboard mode.
+* **Link cuts** (``simulation.link_cuts``). Over [start, end) nothing crosses one vehicle's
+  link: a setpoint sent then, or a sample taken then, is lost. The vehicle flies its last
+  setpoint for PX4's offboard-loss timeout ``COM_OF_LOSS_T`` (1 s), then holds where it is
+  and lands in place after ``COM_FAIL_ACT_T`` (5 s); it does not rejoin when the link
+  returns. The ground station keeps the vehicle's last sample, growing older; once it is
+  older than ``safety.stale_timeout`` the vehicle leaves the formation and is avoided as a
+  dropped vehicle (``commander.failsafe.dropped_obstacles`` with the age of its data).
+* **False landings** (``simulation.false_landings``). The land detector reports landed in
+  the air: the vehicle flies on until PX4 disarms it ``COM_DISARM_LAND`` (2 s) later, then
+  falls with its motors off. The ground station sees the report with the sample taken at
+  that instant, takes the vehicle out of the formation and avoids it until it is down.
+
+The ground station stops sending setpoints to a vehicle out of the formation; a vehicle
+dropped by ``simulation.dropouts`` is told to land in place at once.
 
 Take-off is the ground station's job (``commander.swarm``); the simulation starts with the
 vehicles hovering at the first waypoint's altitude above their initial layout.
@@ -113,7 +127,8 @@ def simulate(
     The run stops at arrival, judged by the same rule as ``swarm run``
     (:mod:`commander.arrival`, on the positions the controller sees), or at the time limit
     (not completed). Vehicles that dropped out descend in place and stay in the control
-    law as obstacles until they are on the ground.
+    law as obstacles until they are on the ground; so do vehicles whose link was cut or
+    whose land detector fired in the air (see the module docstring).
     """
     from commander.arrival import ArrivalJudge
     from commander.failsafe import dropped_obstacles
@@ -165,7 +180,17 @@ def simulate(
     drop_time = np.full(n, np.inf)
     for d in sim.dropouts:
         drop_time[d.vehicle] = min(drop_time[d.vehicle], d.time)
-    landing = np.zeros((n, 3))  # pos_sp of dropped vehicles (land where they are)
+    false_landing = np.full(n, np.inf)
+    for f in sim.false_landings:
+        false_landing[f.vehicle] = min(false_landing[f.vehicle], f.time)
+    cuts_of = _LinkCuts(sim.link_cuts, n)
+    vehicles = _Autopilots(n, ground[:, 2], false_landing)
+    stale_timeout = mission.safety.stale_timeout
+    # What the ground station holds of each vehicle: its last sample, taken at sample_t.
+    held_p, held_v = np.zeros((n, 3)), np.zeros((n, 3))
+    held_down = np.zeros(n, dtype=bool)  # that sample shows it on the ground
+    sample_t = np.full(n, -np.inf)
+    left = np.zeros(n, dtype=bool)  # out of the formation for good (stale data, landed)
     was_active = np.ones(n, dtype=bool)
 
     rec_t, rec_pos, rec_slots, rec_active = [], [], [], []
@@ -191,12 +216,27 @@ def simulate(
         else:
             seen = snapshots.pop(k, first_state if t - delay < _EPS_T else state)
         meas_p, meas_v = physics.measure(seen, pp, rng_meas)  # (N, 3) each
+        # A sample taken while a vehicle's link is down never arrives: keep the last one.
+        fresh = ~cuts_of.down(t - delay)  # (N,)
+        held_p = np.where(fresh[:, None], meas_p, held_p)
+        held_v = np.where(fresh[:, None], meas_v, held_v)
+        held_down = np.where(fresh, seen.on_ground, held_down)
+        sample_t = np.where(fresh, t - delay, sample_t)
+        meas_p, meas_v = held_p, held_v
+        age = np.where(fresh, delay, t - sample_t)  # (N,) [s] of the data at t
 
-        active = t < drop_time  # (N,)
+        stale = ~left & (age > stale_timeout + _EPS_T)
+        landed = ~left & (sample_t >= false_landing - _EPS_T)
+        events.extend((t, f"vehicle {i + 1}: no data for {age[i]:.2f} s, out of the "
+                          "formation") for i in np.flatnonzero(stale))
+        events.extend((t, f"vehicle {i + 1} reports landed in the air, out of the formation")
+                      for i in np.flatnonzero(landed & ~stale))
+        left |= stale | landed
+        active = (t < drop_time) & ~left  # (N,)
         newly = was_active & ~active
-        if np.any(newly):
-            landing[newly] = meas_p[newly]
-            landing[newly, 2] = ground[newly, 2]
+        told = newly & (t >= drop_time)  # dropped by the ground station: land in place
+        if np.any(told):
+            vehicles.land(told, meas_p)
         was_active = active
 
         # -- the control tick, the same law the ground station flies -------------------------
@@ -207,14 +247,14 @@ def simulate(
             and int(schedule.index_at(t)) == stage
         )
         # Vehicles that left are still in the air until they touch down: obstacles.
-        flying = ~active & ~seen.on_ground
+        flying = ~active & ~held_down
         others = None
         if flying.any():
-            others = dropped_obstacles(meas_p[flying], meas_v[flying],
-                                       np.full(int(flying.sum()), delay), dropped_params)
-        # The sample is ``delay`` old and the setpoint acts ``delay`` after it is sent.
+            others = dropped_obstacles(meas_p[flying], meas_v[flying], age[flying],
+                                       dropped_params)
+        # The sample is ``age`` old and the setpoint acts ``delay`` after it is sent.
         out = control.step(t, meas_p, active, others, velocities=meas_v,
-                           age=np.full(n, delay), uplink=np.full(n, delay))
+                           age=age, uplink=np.full(n, delay))
         events.extend((t, e) for e in out.events)
         stage = control.structure.stage
         v_cmd, vf, vo = out.v_cmd, out.v_formation, out.v_obs
@@ -225,7 +265,9 @@ def simulate(
         solved_before = bool(idx.size)
 
         received = rng_link.random(n) >= sim.packet_loss  # (N,) bool
-        in_flight.append((t + delay, v_cmd.copy(), received))
+        # Sent only to the formation; nothing crosses a link that is down.
+        delivered = received & active & ~cuts_of.down(t)
+        in_flight.append((t + delay, v_cmd.copy(), delivered))
 
         # -- record the tick (true state at t) ----------------------------------------------
         slots_now = control.slots(t)  # (N, 3) P_i(t)
@@ -264,16 +306,19 @@ def simulate(
             {t + dt}
             | {a for a, _, _ in in_flight if t - _EPS_T <= a < t + dt - _EPS_T}
             | ({t + meas_frac} if delay > _EPS_T else set())
+            | vehicles.switch_times(t, t + dt)
         )
         now = t
         for cut in cuts:
             while in_flight and in_flight[0][0] <= now + _EPS_T:
-                _, v_new, got = in_flight.popleft()
+                at, v_new, got = in_flight.popleft()
                 setpoint = np.where(got[:, None], v_new, setpoint)
+                vehicles.received(got, at)
+            events.extend(vehicles.advance(now, state.pos))
             if delay > _EPS_T and abs(now - (t + meas_frac)) < _EPS_T:
                 snapshots[int(round((now + delay) / dt))] = state
             if cut - now > _EPS_T:
-                cmd = _command(setpoint, active, landing, heading)
+                cmd = vehicles.command(setpoint, heading)
                 state = physics.step(state, cmd, cut - now, pp, rng_phys)
             now = cut
 
@@ -312,17 +357,103 @@ def simulate(
     )
 
 
-def _command(
-    setpoint: np.ndarray, active: np.ndarray, landing: np.ndarray, heading: float
-) -> physics.Command:
-    """The vehicles' command: the setpoint in flight; dropped-out vehicles land in place."""
-    n = setpoint.shape[0]
-    pos_sp = np.where(active[:, None], np.nan, landing)  # (N, 3)
-    vel_sp = np.where(active[:, None], setpoint, 0.0)
-    return physics.Command(
-        vel_sp=vel_sp,
-        pos_sp=pos_sp,
-        yaw_sp=np.full(n, heading),
-        yaw_rate_sp=np.zeros(n),
-        motors_on=np.ones(n, dtype=bool),
-    )
+OFFBOARD, HOLD, LAND, OFF = 0, 1, 2, 3
+"""What each vehicle's autopilot does (:class:`_Autopilots`): fly the offboard setpoint,
+hold its position, land in place, or nothing (disarmed: motors off)."""
+
+
+def _px4_default(name: str) -> float:
+    from sitl.autopilot import PARAMS
+
+    return float(PARAMS[name].default)
+
+
+class _LinkCuts:
+    """``simulation.link_cuts`` as arrays: which vehicles' links are down at a time."""
+
+    def __init__(self, cuts: Any, n: int):
+        self.n = n
+        self.vehicle = np.array([c.vehicle for c in cuts], dtype=int)  # (C,)
+        self.start = np.array([c.start for c in cuts], dtype=float)
+        self.end = np.array([c.end for c in cuts], dtype=float)
+
+    def down(self, t: float) -> np.ndarray:
+        """(N,) bool: the vehicle's link is down at time ``t``."""
+        out = np.zeros(self.n, dtype=bool)
+        if self.vehicle.size:
+            hit = (self.start <= t + _EPS_T) & (t + _EPS_T < self.end)
+            out[self.vehicle[hit]] = True
+        return out
+
+
+class _Autopilots:
+    """PX4's side of the fleet, vectorised: the mode of each vehicle and the failsafes that
+    change it (offboard loss -> hold -> land; a false landing -> disarm)."""
+
+    def __init__(self, n: int, ground_z: np.ndarray, false_landing: np.ndarray):
+        self.n = n
+        self.ground_z = ground_z
+        self.mode = np.full(n, OFFBOARD)
+        self.hold = np.full((n, 3), np.nan)  # pos_sp in HOLD
+        self.landing = np.zeros((n, 3))  # pos_sp in LAND (on the ground below)
+        self.last_sp = np.zeros(n)  # arrival of the last setpoint [s]
+        self.failsafe_since = np.full(n, np.inf)
+        self.disarm_at = false_landing + _px4_default("COM_DISARM_LAND")
+        self.of_loss_t = _px4_default("COM_OF_LOSS_T")
+        self.fail_act_t = _px4_default("COM_FAIL_ACT_T")
+
+    def received(self, got: np.ndarray, at: float) -> None:
+        self.last_sp = np.where(got, at, self.last_sp)
+
+    def land(self, which: np.ndarray, where: np.ndarray) -> None:
+        """Told to land in place (NAV_LAND at ``where``'s north, east)."""
+        which = which & (self.mode != OFF)
+        self.mode[which] = LAND
+        self.landing[which] = where[which]
+        self.landing[which, 2] = self.ground_z[which]
+
+    def _deadlines(self) -> np.ndarray:
+        """(N,) the next instant each vehicle's mode changes by itself (inf: never)."""
+        timeout = np.where(self.mode == OFFBOARD, self.last_sp + self.of_loss_t, np.inf)
+        act = np.where(self.mode == HOLD, self.failsafe_since + self.fail_act_t, np.inf)
+        disarm = np.where(self.mode != OFF, self.disarm_at, np.inf)
+        return np.minimum(np.minimum(timeout, act), disarm)
+
+    def switch_times(self, t0: float, t1: float) -> set[float]:
+        """The instants in (t0, t1) at which a mode may change (physics is cut there)."""
+        d = self._deadlines()
+        return {float(x) for x in d[(d > t0 + _EPS_T) & (d < t1 - _EPS_T)]}
+
+    def advance(self, now: float, pos: np.ndarray) -> list[tuple[float, str]]:
+        """Apply the failsafes due at ``now``, true positions ``pos`` (N, 3)."""
+        events: list[tuple[float, str]] = []
+        if not np.any(self._deadlines() <= now + _EPS_T):
+            return events
+        off = (self.mode != OFF) & (self.disarm_at <= now + _EPS_T)
+        timeout = ~off & (self.mode == OFFBOARD) & (self.last_sp + self.of_loss_t <= now + _EPS_T)
+        self.mode[timeout] = HOLD
+        self.hold[timeout] = pos[timeout]
+        self.failsafe_since[timeout] = now
+        act = ~off & (self.mode == HOLD) & (self.failsafe_since + self.fail_act_t
+                                            <= now + _EPS_T)
+        self.mode[act] = LAND
+        self.landing[act] = pos[act]
+        self.landing[act, 2] = self.ground_z[act]
+        self.mode[off] = OFF
+        for which, what in ((timeout, "no offboard setpoint, hold"),
+                            (act, "failsafe action, land"), (off, "disarmed in the air")):
+            events.extend((now, f"vehicle {i + 1}: {what}") for i in np.flatnonzero(which))
+        return events
+
+    def command(self, setpoint: np.ndarray, heading: float) -> physics.Command:
+        """The vehicles' command: the setpoint in offboard, the hold or landing position in
+        those modes, motors off when disarmed."""
+        mode = self.mode[:, None]
+        pos_sp = np.where(mode == HOLD, self.hold, np.where(mode == LAND, self.landing, np.nan))
+        return physics.Command(
+            vel_sp=np.where(mode == OFFBOARD, setpoint, 0.0),
+            pos_sp=pos_sp,
+            yaw_sp=np.full(self.n, heading),
+            yaw_rate_sp=np.zeros(self.n),
+            motors_on=self.mode != OFF,
+        )
