@@ -7,10 +7,16 @@ One tick, vectorised over vehicles:
 2. smooth ``v_cmd = a_s u + (1 - a_s) v_cmd_prev`` (seed eq. 4), so the setpoint stream has
    bounded jumps whatever the solver returns from one tick to the next;
 3. geofence: no vehicle is commanded through the fence within the prediction horizon;
-4. separation safety filter: any pair predicted closer than ``min_separation`` after the
-   horizon and still closing has its closing speed along the line of centres cut, half by
-   each vehicle, to what brings it exactly to ``min_separation``. This is the last guard
-   against solver or avoider mistakes, so every intervention is counted and reported.
+4. safety filter, the last guard against solver or avoider mistakes, so every
+   intervention is counted and reported. ``safety_filter="cbf"`` (the default,
+   ``commander.cbf``): the smallest change of the commands that meets a control-barrier
+   constraint for every close pair, obstacle, dropped vehicle and fence face at the
+   look-ahead instants (dt, horizon), through the velocity loop's first-order lag, under
+   velocity limits; one OSQP programme, solved only on ticks where some constraint fails at
+   the nominal command. ``"projection"`` (the older filter, :func:`separation_filter`):
+   any pair predicted closer than ``min_separation`` after the horizon and still closing
+   has its closing speed along the line of centres cut, half by each vehicle, to what
+   brings it exactly to ``min_separation``.
 
 Inactive vehicles (out of the game) get a zero command and are forgotten by the smoothing.
 Those still in the air (lost, held, released) are passed in as ``fixed`` points with an
@@ -21,11 +27,14 @@ radius away from them, taking the whole cut itself (the other one does not take 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from commander.avoidance import sat
+from commander.cbf import CbfReport, cbf_filter
+from commander.obstacles import ObstacleSet
 from commander.params import check, param
 
 _TINY = 1e-12
@@ -58,8 +67,28 @@ class ControllerParams:
         "vehicles follow a command with a lag (PX4's velocity loop, ~0.25 s), so the default "
         "is one tick + that lag: with dt alone two vehicles flown head-on at 0.5 m/s touch."))
     filter_iterations: int = param(5, ge=1, doc=(
-        "Passes of the separation filter (it stops early once no pair needs a fix); fixing "
+        "Passes of the projection filter (it stops early once no pair needs a fix); fixing "
         "one pair can make another one close."))
+    safety_filter: Literal["cbf", "projection"] = param("cbf", doc=(
+        "Last safety guard: 'cbf' = the control-barrier-function programme of commander.cbf "
+        "(pairs, obstacles, dropped vehicles and the fence, through the velocity lag, under "
+        "velocity limits); 'projection' = the older filter that cuts the closing speed of "
+        "each close pair along its line of centres (pairs and dropped vehicles only)."))
+    response_time: float = param(0.25, unit="s", ge=0, doc=(
+        "Time constant tau of the vehicles' velocity loop, modelled as a first-order lag "
+        "by the cbf filter (PX4 multicopters ~0.25 s); 0 = instant response."))
+    barrier_rate: float = param(5.0, unit="1/s", gt=0, doc=(
+        "Decay rate gamma of the cbf filter: a clearance h may shrink to no less than "
+        "exp(-gamma s) h over a look-ahead s, so the allowed closing speed is about gamma h. "
+        "Along that bound the closing speed must fall at gamma times itself; the velocity "
+        "loop sheds closing speed c at up to (c + 2 v_max) / tau, which keeps up whenever "
+        "gamma <= 1/tau + 2 v_max / (c tau), i.e. for any c <= 2 v_max when gamma <= 2/tau "
+        "(8 1/s at tau = 0.25 s). 5 keeps a margin below that and only starts slowing a "
+        "head-on pair at 2 m/s about 0.4 m before min_separation."))
+    obstacle_margin: float = param(0.05, unit="m", ge=0, doc=(
+        "Extra clearance the cbf filter keeps from obstacles, on top of the vehicle's radius "
+        "(taken as min_separation / 2, the share of a pair's separation each vehicle "
+        "keeps) and its position uncertainty."))
 
     def __post_init__(self) -> None:
         fence = ""
@@ -198,6 +227,14 @@ class Controller:
         self.geofence_clamps = 0
         """Vehicles whose command the geofence limited, summed over all steps."""
         self.last_geofence_clamps = 0
+        self.last_report: CbfReport | None = None
+        """What the cbf filter did in the last step (None with the projection filter or
+        the filter off)."""
+        self.infeasible_ticks = 0
+        """Steps in which the cbf filter could not meet some constraint (slack needed: its
+        guarantee was void for that step), summed over all steps."""
+        self.qp_solves = 0
+        """Steps in which the cbf filter solved a programme (the fast path did not apply)."""
         self.reset(n)
 
     def reset(self, n: int) -> None:
@@ -215,9 +252,19 @@ class Controller:
         v_obs: np.ndarray,
         active: np.ndarray | None = None,
         fixed: tuple[np.ndarray, np.ndarray] | None = None,
+        *,
+        velocities: np.ndarray | None = None,
+        margin: np.ndarray | None = None,
+        obstacles: ObstacleSet | None = None,
     ) -> np.ndarray:
         """One control tick: positions, v_formation, v_obs (N, 3); active (N,) bool;
         ``fixed``: vehicles outside the formation (centres (M, 3), uncertainty radii (M,)).
+
+        ``positions`` (N, 3) [m] and ``velocities`` (N, 3) [m/s] are the predicted state at
+        the instant the new setpoint takes effect; velocities None = every vehicle already
+        flies its previous command. ``margin`` (N,) [m] bounds each vehicle's predicted
+        position error (None: zeros); ``obstacles`` the static obstacles (None: none). The
+        last three are used by the cbf filter only; the projection filter ignores them.
 
         Returns the velocity setpoints v_cmd (N, 3) [m/s, NED]; zero for inactive vehicles.
         """
@@ -237,13 +284,29 @@ class Controller:
             hi = np.asarray(prm.geofence[1], dtype=float)
             v, clamped = geofence_clamp(p, v, lo, hi, prm.lookahead)
             clamped &= on
-        v, affected = separation_filter(
-            p, v, prm.min_separation, prm.lookahead, on, prm.filter_iterations, fixed
-        )
+        self.last_report = None
+        if prm.safety_filter == "projection" or prm.min_separation <= 0.0:
+            v, affected = separation_filter(
+                p, v, prm.min_separation, prm.lookahead, on, prm.filter_iterations, fixed
+            )
+            n_affected = int(affected.sum())
+        else:
+            vel = self.v_prev if velocities is None else velocities
+            v, report = cbf_filter(
+                p, vel, v, active=on, tau=prm.response_time,
+                lookahead=(prm.dt, prm.lookahead), rate=prm.barrier_rate,
+                min_separation=prm.min_separation, margin=margin, v_max=prm.v_max,
+                obstacles=obstacles, radius=0.5 * prm.min_separation,
+                obstacle_margin=prm.obstacle_margin, fixed=fixed, geofence=prm.geofence,
+            )
+            self.last_report = report
+            self.infeasible_ticks += int(report.infeasible > 0)
+            self.qp_solves += int(report.qp_solved)
+            n_affected = report.interventions
 
         self.last_geofence_clamps = int(clamped.sum())
         self.geofence_clamps += self.last_geofence_clamps
-        self.last_interventions = int(affected.sum())
+        self.last_interventions = n_affected
         self.interventions += self.last_interventions
         self.v_prev = v.copy()
         return v

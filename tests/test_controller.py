@@ -87,6 +87,10 @@ def test_params_are_validated():
         ControllerParams(smoothing=0.0)
     with pytest.raises(ValueError, match="geofence"):
         ControllerParams(geofence=((0.0, 0.0, 0.0), (1.0, -1.0, 1.0)))
+    with pytest.raises(ValueError, match="barrier_rate"):
+        ControllerParams(barrier_rate=0.0)
+    with pytest.raises(ValueError, match="response_time"):
+        ControllerParams(response_time=-0.1)
 
 
 # --- geofence -------------------------------------------------------------------------
@@ -117,9 +121,11 @@ def test_geofence_removes_outward_motion_at_and_before_the_fence():
     np.testing.assert_array_equal(clamped, [True, False, True, False, True])
 
 
-def test_controller_counts_geofence_clamps_and_keeps_vehicles_inside():
+@pytest.mark.parametrize("safety", ["projection", "cbf"])
+def test_controller_counts_geofence_clamps_and_keeps_vehicles_inside(safety):
     fence = ((0.0, 0.0, -5.0), (10.0, 10.0, 0.0))
-    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0, geofence=fence)
+    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0, geofence=fence,
+                           safety_filter=safety, response_time=0.0)
     ctl = Controller(2, prm)
     p = np.array([[9.0, 5.0, -1.0], [5.0, 5.0, -1.0]])
     vf = np.array([[1.0, 0.0, 0.0], [0.0, 0.1, 0.0]])
@@ -130,7 +136,10 @@ def test_controller_counts_geofence_clamps_and_keeps_vehicles_inside():
     assert p[0, 0] > 9.99  # it does get to the fence
     assert ctl.geofence_clamps > 0
     assert ctl.last_geofence_clamps == 1
-    assert ctl.interventions == 0
+    if safety == "projection":
+        assert ctl.interventions == 0
+    else:  # the cbf filter also holds the fence, and more gently than the clamp's horizon
+        assert ctl.interventions > 0 and ctl.infeasible_ticks == 0
 
 
 # --- separation filter ----------------------------------------------------------------
@@ -148,8 +157,11 @@ def _head_on(ctl, speed, steps=200, dt=0.05):
     return dmin
 
 
-def test_separation_filter_stops_a_head_on_collision():
-    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0, min_separation=0.5)
+@pytest.mark.parametrize("safety", ["projection", "cbf"])
+def test_separation_filter_stops_a_head_on_collision(safety):
+    # The plain integration below has no lag: the cbf filter is told so (response_time 0).
+    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0, min_separation=0.5,
+                           safety_filter=safety, response_time=0.0)
     ctl = Controller(2, prm)
     assert _head_on(ctl, 1.0) >= 0.5 - 1e-9
     assert ctl.interventions > 0
@@ -160,12 +172,14 @@ def test_separation_filter_stops_a_head_on_collision():
     assert bare.interventions == 0
 
 
-def test_separation_filter_with_the_emulator_physics():
+@pytest.mark.parametrize("safety", ["projection", "cbf"])
+def test_separation_filter_with_the_emulator_physics(safety):
     """Through sitl.physics (velocity lag, acceleration limits) at the paper's speed."""
     radius = 0.15
 
     def fly(min_sep):
-        prm = ControllerParams(alpha=1.0, smoothing=0.5, v_max=0.3, min_separation=min_sep)
+        prm = ControllerParams(alpha=1.0, smoothing=0.5, v_max=0.3, min_separation=min_sep,
+                               safety_filter=safety)
         ctl = Controller(2, prm)
         state = physics.initial_state(np.array([[0.0, 0.0, -2.0], [3.0, 0.02, -2.0]]))
         state = replace(state, ground_z=np.zeros(2))
@@ -191,8 +205,10 @@ def test_separation_filter_with_the_emulator_physics():
     assert count_bare == 0
 
 
-def test_no_interventions_when_vehicles_are_far_apart():
-    prm = ControllerParams(alpha=0.5, smoothing=0.5, v_max=1.0, min_separation=0.5)
+@pytest.mark.parametrize("safety", ["projection", "cbf"])
+def test_no_interventions_when_vehicles_are_far_apart(safety):
+    prm = ControllerParams(alpha=0.5, smoothing=0.5, v_max=1.0, min_separation=0.5,
+                           safety_filter=safety)
     ctl = Controller(3, prm)
     rng = np.random.default_rng(2)
     p = FAR.copy()
@@ -253,12 +269,14 @@ def test_filter_iterations_resolve_a_converging_ring():
     assert _excess(p, many, 0.3, 0.05) < 1e-9
 
 
-def test_controller_handles_a_large_swarm_in_one_call():
+@pytest.mark.parametrize("safety", ["projection", "cbf"])
+def test_controller_handles_a_large_swarm_in_one_call(safety):
     side = np.arange(32) * 0.52
     gx, gy = np.meshgrid(side, side)
     p = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, -1.0)], axis=-1)[:1000]
     rng = np.random.default_rng(1)
-    ctl = Controller(1000, ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0))
+    ctl = Controller(1000, ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0,
+                                            safety_filter=safety))
     v = ctl.step(p, rng.uniform(-1, 1, (1000, 3)), np.zeros((1000, 3)))
     assert v.shape == (1000, 3) and np.all(np.isfinite(v))
     assert 0 < ctl.last_interventions <= 1000

@@ -1,0 +1,579 @@
+"""Control-barrier-function safety filter: the smallest change of the commanded velocities
+that keeps every vehicle clear of the others, of the obstacles and of the fence, solved as
+one quadratic programme (OSQP).
+
+After the multi-robot safety barrier certificates of Wang, Ames and Egerstedt: minimise
+``sum_i |u_i - u_nom_i|^2`` subject to one linear barrier constraint per close pair (and
+per close obstacle, dropped vehicle or fence face) and to velocity limits. Pure function,
+no I/O and no clock.
+
+Vehicle model
+-------------
+PX4's velocity loop is taken as a first-order lag of time constant ``tau``: a vehicle at
+position p with velocity v, commanded a constant u from now on, is at look-ahead s
+
+    p(s) = p + a(s) v + b(s) u,    a(s) = tau (1 - exp(-s / tau)),    b(s) = s - a(s),
+
+which is affine in u. ``p`` and ``v`` are the *predicted* state at the instant the new
+command takes effect (the caller accounts for the link and tick delay).
+
+Constraints, each at every look-ahead instant s of ``lookahead``
+---------------------------------------------------------------
+With h0 the clearance now and h(s) its (lower-bounded) value at s, every constraint is the
+exponential barrier condition ``h(s) >= exp(-rate s) h0``:
+
+* pair (i, j), n = (p_i - p_j)/|p_i - p_j| (north when they coincide), d0 = |p_i - p_j|,
+  D_ij = min_separation + margin_i + margin_j:
+  ``n.(p_i(s) - p_j(s)) - D_ij >= exp(-rate s) (d0 - D_ij)``. As n.x <= |x| this bounds
+  the true predicted distance from below;
+* obstacle: q the nearest surface point, m the outward unit normal at it, d0 the signed
+  distance, R_i = radius + margin_i + obstacle_margin:
+  ``m.(p_i(s) - q) - R_i >= exp(-rate s) (d0 - R_i)``. A convex obstacle lies entirely
+  behind its tangent plane at q, so this bounds the true distance from below;
+* fixed vehicle k (outside the formation, not controlled): a point obstacle at its centre
+  with R = min_separation + radius_k + margin_i; the active vehicle takes the whole cut;
+* fence: each face is a plane the vehicle keeps margin_i inside of, in the same form.
+
+Velocity limits are hard: ``|u_xy . d| <= v_max`` for d at 0, 45, 90 and 135 degrees (an
+octagon around the v_max disk) and ``|u_z| <= v_max``. Every barrier constraint has its
+own non-negative slack, penalised far above the command change (linearly, 100 times the
+unit weight of the change, plus quadratically at 1e4: an exact penalty, so the slack is
+zero whenever the constraints can be met and no multiplier exceeds that weight), so the
+programme is always feasible.
+
+What is guaranteed, and under which assumptions
+-----------------------------------------------
+If, at a tick, no constraint needs slack (``CbfReport.infeasible == 0``), then at every
+sampled look-ahead instant s, for every candidate pair
+
+    |true p_i(s) - true p_j(s)|  >=  min_separation + exp(-rate s) (d0 - D_ij),
+
+for every candidate obstacle ``true distance >= radius + obstacle_margin + exp(-rate s)
+(d0 - R_i)``, likewise for fixed vehicles, and every vehicle stays inside the fence; so a
+clearance that is not negative now is not negative at s, and one that is negative (a pair
+already too close) is required to shrink in magnitude. This holds provided:
+
+1. the vehicle follows the velocity setpoint as the first-order lag above, with the
+   ``tau`` given (no acceleration or tilt limit reached, no wind, no downwash), from the
+   predicted state p, v;
+2. the true position of vehicle i at each instant is within ``margin_i`` of the one the
+   model predicts from p, v and u (the margins are added to every clearance); nothing
+   else about the prediction error is covered;
+3. the command is held constant over the look-ahead. The filter runs every tick, so only
+   the first instant (one tick ahead) is actually flown with this command; the later ones
+   make the filter act while the lag still leaves time to;
+4. obstacles are convex (for a non-convex one the tangent plane at the nearest point does
+   not bound the distance) and static; fixed vehicles stay inside their radius;
+5. the speeds stay within the bounds used to prune: a pair, obstacle or face is left out
+   only when no command within the limits (and no u_nom given) can break its constraint.
+
+Applied every tick with the first instant equal to the control period, and with no tick
+needing slack, 1-5 give by induction a clearance that is never negative at the tick
+instants. Only the sampled instants are checked: between two of them, s1 < s2, the
+linearised clearance c0 + a(s) alpha + b(s) beta (alpha = n.(v_i - v_j), beta =
+n.(u_i - u_j)) has second derivative (beta - alpha) exp(-s / tau) / tau, so it can fall
+below the straight line between its sampled values by at most
+``(s2 - s1)^2 |beta - alpha| / (8 tau)`` (2.5 mm between 0 and one 0.05 s tick, tau =
+0.25 s, |beta - alpha| = 2 m/s). Nothing is claimed beyond the last instant.
+
+A constraint violated by more than 1e-4 m at the returned command voids the guarantee for
+that tick and is counted (``CbfReport.infeasible``); the counts are computed from the
+returned command, not from the solver's slack. This happens when a pair is already closer
+than D_ij, or closing faster than the lag lets it stop (at one tick ahead, b(dt) is only
+~dt^2 / (2 tau), so the command has almost no effect there), or when the velocity limits
+cannot meet every constraint at once. The command then still pushes apart as hard as the
+limits allow, and nothing is promised. Constraints no command within the limits could
+meet are taken out of the programme and become a push along their direction (their exact
+penalty at a lower weight), so that they do not make the ones that can be met give way.
+
+Solving: candidates are found with a k-d tree over the active vehicles, so the work follows
+the number of close pairs. When every candidate constraint already holds at u_nom (most
+ticks) u_nom is returned unchanged and nothing is solved. Otherwise OSQP solves the
+programme over the constraints violated at u_nom (and those a small correction could
+break), the solution is checked against every candidate, and any it violates are added for
+another round; when it meets them all it is the optimum of the whole programme. OSQP's
+iterations are capped to bound the tick (``_OSQP_SETTINGS``); a programme stopped early is
+still verified and counted as above.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from itertools import combinations
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from commander.obstacles import ObstacleSet
+
+_TINY = 1e-12
+_HOLD_TOL = 1e-10
+"""A constraint holds at u when its value is at least -this [m] (floating-point noise)."""
+_CHANGE_TOL = 1e-6
+"""A command is changed when any component moved by more than this [m/s]."""
+_SLACK_TOL = 1e-4
+"""A constraint needs slack (the guarantee is void) beyond this violation [m]."""
+_ACTIVE_TOL = 1e-6
+"""A constraint is active (binding) within this distance of its bound [m]."""
+_SLACK_LINEAR = 1e2
+"""Linear (exact) penalty of the slack of a normalised row, relative to the unit weight of
+the command change (both in m/s): no slack while the rows can be met."""
+_SLACK_QUADRATIC = 1e4
+"""Quadratic penalty of the slack, relative to the command change: keeps the programme
+strictly convex and, with the hopeless rows taken out, converges in fewest iterations."""
+_PUSH = 10.0
+"""Linear weight of a row no admissible command can meet (below the slack's, so that rows
+that can be met are not given up for it)."""
+_OCTAGON = np.array([[1.0, 0.0], [np.sqrt(0.5), np.sqrt(0.5)], [0.0, 1.0],
+                     [-np.sqrt(0.5), np.sqrt(0.5)]])
+"""Directions d of the horizontal speed limits |u_xy . d| <= v_max, (4, 2)."""
+_VERTICES = np.stack([np.cos(np.pi / 8 + np.arange(8) * np.pi / 4),
+                      np.sin(np.pi / 8 + np.arange(8) * np.pi / 4)], -1) / np.cos(np.pi / 8)
+"""Vertices of the octagon of the horizontal limits, per unit of v_max, (8, 2)."""
+_SPEED_BOUND = float(np.sqrt(1.0 / np.cos(np.pi / 8.0) ** 2 + 1.0))
+"""Largest |u| / v_max inside the octagon-by-box velocity limits."""
+_NORTH = np.array([1.0, 0.0, 0.0])
+_ROUNDS = 20
+"""Most working-set rounds (programmes) per call; each adds the rows the last one broke."""
+_PREFETCH = 1.0
+"""The first round also takes the rows that a change of the relative command by less than
+this could break [m/s] (fewer rounds; the answer is the same)."""
+_OSQP_SETTINGS = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True,
+                  "max_iter": 4000}
+"""Tight tolerances and polishing (the active set solved exactly once ADMM has found it).
+Feasible programmes take ~50-150 iterations; ones where many coupled rows need slack can
+take thousands, so the count is capped to bound the tick: the result is then verified and
+counted like any other (``CbfReport.status`` says OSQP stopped early)."""
+
+Fixed = tuple[np.ndarray, np.ndarray]
+Fence = tuple[Sequence[float], Sequence[float]]
+
+
+@dataclass
+class CbfReport:
+    """What the filter did in one call."""
+
+    interventions: int = 0
+    """Vehicles whose command changed by more than 1e-6 m/s."""
+    constraints: int = 0
+    """Candidate barrier constraints (one per pair, obstacle, fixed vehicle or fence face
+    and look-ahead instant)."""
+    active_constraints: int = 0
+    """Candidate constraints binding (within 1e-6 m) or violated at the returned command."""
+    qp_solved: bool = False
+    """True when a programme was solved (the fast path did not apply)."""
+    infeasible: int = 0
+    """Constraints violated by more than 1e-4 m at the returned command: the guarantee is
+    void for them this tick."""
+    min_predicted_gap: float = float("inf")
+    """Smallest certified clearance over the candidate constraints at the returned command
+    [m] (the linearised lower bound h(s) of the module docstring; inf without candidates)."""
+    qp_vehicles: int = 0
+    """Vehicles in the last programme solved (0 on the fast path)."""
+    qp_rounds: int = 0
+    """Programmes solved (working-set rounds: each adds the rows the previous one broke)."""
+    status: str = "fast path"
+    """OSQP's status, or 'fast path' / 'no candidates'."""
+    changed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    """(N,) bool: the vehicles counted in ``interventions``."""
+
+
+def lag_coefficients(s: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """a(s) = tau (1 - exp(-s/tau)) and b(s) = s - a(s) of the first-order lag, s (S,) [s]
+    -> (a (S,), b (S,)) [s]; tau <= 0 is an instant response (a = 0, b = s)."""
+    s = np.asarray(s, dtype=float)
+    if tau <= 0.0:
+        return np.zeros_like(s), s.copy()
+    a = tau * -np.expm1(-s / tau)
+    return a, s - a
+
+
+@dataclass
+class _Rows:
+    """Base barrier constraints ``n.(p_i(s) - p_j(s)) - h0 - n.(p_i - p_j) >= (exp(-rate s)
+    - 1) h0`` with p_j absent (a fixed point) where j = -1: vehicle i (K,), j (K,), unit
+    direction n (K, 3), clearance now h0 (K,) [m], and the velocity along n, n.(v_i - v_j)
+    (K,) [m/s]."""
+
+    i: np.ndarray
+    j: np.ndarray
+    n: np.ndarray
+    h0: np.ndarray
+    vn: np.ndarray
+
+    @staticmethod
+    def concat(parts: list[_Rows]) -> _Rows:
+        parts = [r for r in parts if r.i.size]
+        if not parts:
+            return _Rows(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros(0),
+                         np.zeros(0))
+        return _Rows(*(np.concatenate([getattr(r, k) for r in parts])
+                       for k in ("i", "j", "n", "h0", "vn")))
+
+
+def _unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of x (K, 3) as unit vectors (north for a zero row) and their norms (K,)."""
+    d = np.linalg.norm(x, axis=-1)
+    ok = d > _TINY
+    u = np.where(ok[:, None], x / np.where(ok, d, 1.0)[:, None], _NORTH)
+    return u, d
+
+
+def _reach(speed: np.ndarray, free: int, a: np.ndarray, b: np.ndarray, decay: np.ndarray,
+           v_reach: float) -> np.ndarray:
+    """Largest clearance h0 [m] at which a constraint can still be violated by some
+    admissible command: max over s of (a(s) speed + free b(s) v_reach) / (1 - exp(-rate s)).
+
+    speed (K,) the present (relative) speed [m/s]; free: vehicles with a command in it.
+    """
+    num = a[:, None] * speed[None, :] + free * b[:, None] * v_reach
+    return (num / (1.0 - decay)[:, None]).max(axis=0)
+
+
+def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
+               min_separation: float, reach: dict, prune: bool) -> _Rows:
+    """Candidate pair constraints among the active vehicles ``idx``."""
+    if idx.size < 2:
+        return _Rows.concat([])
+    if prune:
+        speed = float(np.linalg.norm(v[idx], axis=-1).max())
+        r = (min_separation + 2.0 * float(margin[idx].max())
+             + float(_reach(np.array([2.0 * speed]), 2, **reach)[0]))
+        pairs = cKDTree(p[idx]).query_pairs(r, output_type="ndarray")
+        if pairs.size == 0:
+            return _Rows.concat([])
+        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    else:
+        pairs = np.array(list(combinations(range(idx.size), 2)), dtype=int)
+        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    n, d0 = _unit(p[i] - p[j])
+    h0 = d0 - (min_separation + margin[i] + margin[j])
+    dv = v[i] - v[j]
+    rows = _Rows(i, j, n, h0, (n * dv).sum(-1))
+    if prune:
+        keep = h0 <= _reach(np.linalg.norm(dv, axis=-1), 2, **reach)
+        rows = _Rows(*(getattr(rows, k)[keep] for k in ("i", "j", "n", "h0", "vn")))
+    return rows
+
+
+def _point_rows(p: np.ndarray, v: np.ndarray, i: np.ndarray, q: np.ndarray, m: np.ndarray,
+                clearance: np.ndarray, reach: dict, prune: bool) -> _Rows:
+    """Half-space constraints m.(p_i(s) - q) >= clearance + ..., i (K,), q, m (K, 3)."""
+    h0 = ((p[i] - q) * m).sum(-1) - clearance
+    rows = _Rows(i, np.full(i.size, -1), m, h0, (m * v[i]).sum(-1))
+    if prune and i.size:
+        keep = h0 <= _reach(np.linalg.norm(v[i], axis=-1), 1, **reach)
+        rows = _Rows(*(getattr(rows, k)[keep] for k in ("i", "j", "n", "h0", "vn")))
+    return rows
+
+
+def _obstacle_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
+                   obstacles: ObstacleSet, clearance: float, reach: dict,
+                   prune: bool) -> _Rows:
+    """Tangent-plane constraints of the active vehicles ``idx`` against every obstacle."""
+    dist, near = obstacles.distance(p[idx])  # (A, K), (A, K, 3)
+    k_obs = dist.shape[1]
+    i = np.repeat(idx, k_obs)
+    d0, q = dist.reshape(-1), near.reshape(-1, 3)
+    off = p[i] - q
+    m, length = _unit(off)
+    m = m * np.where(d0 < 0.0, -1.0, 1.0)[:, None]  # outward: towards p outside, away inside
+    flat = length <= 1e-9
+    if np.any(flat):  # on the surface: the normal from the signed distance's gradient
+        m[flat] = _gradient(obstacles, p[i[flat]], np.tile(np.arange(k_obs), idx.size)[flat])
+    return _point_rows(p, v, i, q, m, clearance + margin[i], reach, prune)
+
+
+def _gradient(obstacles: ObstacleSet, pts: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """Unit gradient of the signed distance to obstacle k (F,) at points pts (F, 3)."""
+    h = 1e-6
+    steps = np.concatenate([np.eye(3), -np.eye(3)]) * h  # (6, 3)
+    d, _ = obstacles.distance(pts[:, None, :] + steps[None, :, :])  # (F, 6, K)
+    dk = np.take_along_axis(d, k[:, None, None], axis=-1)[..., 0]  # (F, 6)
+    g, _ = _unit(dk[:, :3] - dk[:, 3:])
+    return g
+
+
+def _fixed_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
+                fixed: Fixed, min_separation: float, reach: dict, prune: bool) -> _Rows:
+    """Constraints of the active vehicles ``idx`` against the fixed points."""
+    centres = np.asarray(fixed[0], dtype=float).reshape(-1, 3)  # (M, 3)
+    radii = np.asarray(fixed[1], dtype=float).reshape(-1)  # (M,)
+    if prune:
+        speed = float(np.linalg.norm(v[idx], axis=-1).max())
+        r = (min_separation + radii + float(margin[idx].max())
+             + float(_reach(np.array([speed]), 1, **reach)[0]))
+        near = cKDTree(p[idx]).query_ball_point(centres, r)
+        counts = np.array([len(x) for x in near], dtype=int)
+        if not counts.any():
+            return _Rows.concat([])
+        k = np.repeat(np.arange(centres.shape[0]), counts)
+        i = idx[np.concatenate([np.asarray(x, dtype=int) for x in near])]
+    else:
+        k = np.tile(np.arange(centres.shape[0]), idx.size)
+        i = np.repeat(idx, centres.shape[0])
+    m, _ = _unit(p[i] - centres[k])
+    return _point_rows(p, v, i, centres[k], m, min_separation + radii[k] + margin[i], reach,
+                       prune)
+
+
+def _fence_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
+                fence: Fence, reach: dict, prune: bool) -> _Rows:
+    """Constraints keeping the active vehicles ``idx`` margin_i inside each fence face."""
+    lo, hi = np.asarray(fence[0], dtype=float), np.asarray(fence[1], dtype=float)
+    eye = np.eye(3)
+    normals = np.concatenate([eye, -eye])  # (6, 3) pointing into the box
+    points = np.concatenate([np.tile(lo, (3, 1)), np.tile(hi, (3, 1))])  # (6, 3) on the face
+    i = np.repeat(idx, 6)
+    f = np.tile(np.arange(6), idx.size)
+    return _point_rows(p, v, i, points[f], normals[f], margin[i], reach, prune)
+
+
+def cbf_filter(
+    p: np.ndarray,
+    v: np.ndarray,
+    u_nom: np.ndarray,
+    *,
+    active: np.ndarray | None = None,
+    tau: float = 0.25,
+    lookahead: Sequence[float] = (0.05, 0.3),
+    rate: float = 5.0,
+    min_separation: float = 0.5,
+    margin: np.ndarray | None = None,
+    v_max: float = 1.0,
+    obstacles: ObstacleSet | None = None,
+    radius: float = 0.25,
+    obstacle_margin: float = 0.05,
+    fixed: Fixed | None = None,
+    geofence: Fence | None = None,
+    prune: bool = True,
+) -> tuple[np.ndarray, CbfReport]:
+    """The command closest to ``u_nom`` that meets every barrier constraint (module doc).
+
+    p (N, 3) [m, NED] and v (N, 3) [m/s]: predicted position and velocity when the command
+    takes effect; u_nom (N, 3) [m/s] the nominal command, expected inside the velocity
+    limits (the controller's blend saturates it to |u| <= v_max); active (N,) bool (None:
+    all); tau the velocity-loop time constant [s]; lookahead the instants s > 0 at which
+    the constraints are imposed [s]; rate the barrier's decay rate gamma [1/s], > 0;
+    min_separation the centre distance kept between two vehicles [m]; margin (N,) bound of
+    each vehicle's predicted-position error [m] (None: zeros); v_max [m/s]; obstacles
+    convex shapes kept ``radius + margin_i + obstacle_margin`` [m] from a vehicle's centre;
+    fixed (centres (M, 3) [m], radii (M,) [m]) vehicles that are not controlled; geofence
+    (lo (3,), hi (3,)) [m, NED]. ``prune`` False checks every pair (for tests).
+
+    Inactive vehicles get u = 0 and are not in any constraint. Returns (u (N, 3) [m/s],
+    CbfReport); u is u_nom itself (values, not the object) when nothing needs a change.
+    """
+    p = np.asarray(p, dtype=float).reshape(-1, 3)
+    n_veh = p.shape[0]
+    v = np.asarray(v, dtype=float).reshape(n_veh, 3)
+    u = np.array(u_nom, dtype=float).reshape(n_veh, 3)
+    on = np.ones(n_veh, bool) if active is None else np.asarray(active, bool).reshape(n_veh)
+    mg = np.zeros(n_veh) if margin is None else np.asarray(margin, float).reshape(n_veh)
+    u[~on] = 0.0
+    s = np.unique(np.asarray(lookahead, dtype=float).reshape(-1))
+    if s.size == 0 or s[0] <= 0.0 or rate <= 0.0:
+        raise ValueError(f"lookahead must be > 0 and rate > 0 (got {lookahead}, {rate})")
+    report = CbfReport(changed=np.zeros(n_veh, dtype=bool), status="no candidates")
+    idx = np.flatnonzero(on)
+    if idx.size == 0:
+        return u, report
+
+    a, b = lag_coefficients(s, tau)
+    decay = np.exp(-rate * s)  # (S,)
+    v_reach = max(_SPEED_BOUND * v_max, float(np.linalg.norm(u[idx], axis=-1).max()))
+    reach = {"a": a, "b": b, "decay": decay, "v_reach": v_reach}
+    parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune)]
+    if obstacles is not None and len(obstacles):
+        parts.append(_obstacle_rows(p, v, idx, mg, obstacles, radius + obstacle_margin,
+                                    reach, prune))
+    if fixed is not None and len(fixed[0]):
+        parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune))
+    if geofence is not None:
+        parts.append(_fence_rows(p, v, idx, mg, geofence, reach, prune))
+    rows = _Rows.concat(parts)
+    if rows.i.size == 0:
+        return u, report
+
+    # Every base row at every instant: b(s) n.(u_i - u_j) >= rhs, (S, K).
+    rhs = (decay - 1.0)[:, None] * rows.h0[None, :] - a[:, None] * rows.vn[None, :]
+    report.constraints = rhs.size
+
+    def value(uu: np.ndarray) -> np.ndarray:
+        """b(s) n.(u_i - u_j) - rhs of every row at the command uu (N, 3), (S, K) [m]."""
+        rel = uu[rows.i] - np.where((rows.j >= 0)[:, None], uu[np.maximum(rows.j, 0)], 0.0)
+        return b[:, None] * (rows.n * rel).sum(-1)[None, :] - rhs
+
+    val = value(u)
+    if np.all(val >= -_HOLD_TOL):
+        report.status = "fast path"
+        _finish(report, val, rows, a, rhs)
+        return u, report
+
+    # Working set: the rows violated so far, and those a correction of _PREFETCH could
+    # break. Solve over them, add the ones the solution violates, repeat (a few rounds at
+    # most); a solution that meets every candidate row is the optimum of the whole
+    # programme (dropping rows can only lower the optimum), so this is exact.
+    work = val < b[:, None] * _PREFETCH
+    out = u
+    for k in range(_ROUNDS):
+        new = (val < -_HOLD_TOL) & ~work if k else work
+        if not new.any() or (k and report.status != "solved"):
+            break  # done, or OSQP ran out of iterations: more rows will not help
+        work |= new
+        out = _solve(u, rows, rhs, b, work, v_max, report)
+        out[~on] = 0.0
+        val = value(out)
+    changed = np.abs(out - u).max(axis=-1) > _CHANGE_TOL
+    u = np.where(changed[:, None], out, u)
+    report.changed = changed
+    report.interventions = int(changed.sum())
+    _finish(report, value(u), rows, a, rhs)
+    return u, report
+
+
+@dataclass
+class _Csc:
+    """A compressed-sparse-column matrix as OSQP's extension reads it (scipy's attribute
+    names; building a scipy matrix costs more than solving a small programme)."""
+
+    shape: tuple[int, int]
+    data: np.ndarray
+    indices: np.ndarray
+    indptr: np.ndarray
+
+    @property
+    def nnz(self) -> int:
+        return int(self.data.size)
+
+    def scipy(self) -> sp.csc_matrix:
+        return sp.csc_matrix((self.data, self.indices, self.indptr), shape=self.shape)
+
+
+def _csc(data: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int, n: int) -> _Csc:
+    """The (m, n) CSC matrix of the triplets (data, rows, cols), without duplicates."""
+    order = np.lexsort((rows, cols))
+    indptr = np.zeros(n + 1, dtype=np.int32)
+    np.cumsum(np.bincount(cols, minlength=n), out=indptr[1:])
+    return _Csc((m, n), np.ascontiguousarray(data[order], dtype=float),
+                rows[order].astype(np.int32), indptr)
+
+
+def _osqp(P: _Csc, q: np.ndarray, A: _Csc, lo: np.ndarray, hi: np.ndarray):
+    """Solve min 1/2 x'Px + q'x s.t. lo <= Ax <= hi with OSQP (P upper triangular):
+    -> (x or None, status text). Calls OSQP's compiled interface directly where it has the
+    layout of osqp 1.x (the Python wrapper's checks and conversions cost several times the
+    solve of a small programme), and the public interface otherwise."""
+    ext = getattr(osqp, "ext_builtin", None)
+    try:
+        settings = ext.OSQPSettings()
+        ext.osqp_set_default_settings(settings)
+        for key, value in _OSQP_SETTINGS.items():
+            setattr(settings, key, value)
+        inf = ext.OSQP_INFTY
+        solver = ext.OSQPSolver(ext.CSC(P), q, ext.CSC(A), np.maximum(lo, -inf),
+                                np.minimum(hi, inf), A.shape[0], A.shape[1], settings)
+    except (AttributeError, TypeError, ValueError):
+        solver = None
+    if solver is not None:
+        solver.solve()
+        x = np.array(solver.solution.x, dtype=float)
+        return x, str(solver.info.status)
+    model = osqp.OSQP()
+    model.setup(P.scipy(), q, A.scipy(), lo, hi, **_OSQP_SETTINGS)
+    res = model.solve(raise_error=False)
+    return res.x, str(res.info.status)
+
+
+def _finish(report: CbfReport, val: np.ndarray, rows: _Rows, a: np.ndarray,
+            rhs: np.ndarray) -> None:
+    """Fill the counts of ``report`` from the row values val (S, K) [m] at the result."""
+    report.active_constraints = int((val <= _ACTIVE_TOL).sum())
+    report.infeasible = int((val < -_SLACK_TOL).sum())
+    # h(s) = h0 + a(s) n.(v_i - v_j) + b(s) n.(u_i - u_j) = val + rhs + h0 + a(s) vn.
+    gap = val + rhs + rows.h0[None, :] + a[:, None] * rows.vn[None, :]
+    report.min_predicted_gap = float(gap.min())
+
+
+def _support(n: np.ndarray, v_max: float) -> np.ndarray:
+    """Largest n.u over the velocity limits (octagon by box), n (C, 3) -> (C,) [m/s]."""
+    return v_max * ((n[:, :2] @ _VERTICES.T).max(axis=-1) + np.abs(n[:, 2]))
+
+
+def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work: np.ndarray,
+           v_max: float, report: CbfReport) -> np.ndarray:
+    """Solve the programme over the rows ``work`` (S, K) bool; the command (N, 3) [m/s].
+
+    Variables: the change du (Q, 3) of the Q vehicles in those rows and one slack per row
+    (C,). Rows are divided by b(s), so both are in m/s and the constraint coefficients unit.
+    A row that no admissible command can meet (even with every other row ignored) has no
+    slack: it is a linear cost pushing its vehicles along n as hard as the limits and the
+    rows that can be met allow (the exact penalty of its violation, at a lower weight).
+    """
+    si, ki = np.nonzero(work)  # instant and base row of each programme row
+    ri, rj = rows.i[ki], rows.j[ki]
+    veh = np.unique(np.concatenate([ri, rj[rj >= 0]]))  # (Q,)
+    q_n = veh.size
+    slot = np.full(u_nom.shape[0], -1)
+    slot[veh] = np.arange(q_n)
+    nrm = rows.n[ki]
+    pair = rj >= 0
+    reach = b[si] * _support(nrm, v_max) * np.where(pair, 2.0, 1.0)
+    hopeless = rhs[si, ki] > reach + _HOLD_TOL
+
+    # Linear push of the hopeless rows: -w n on du_i, +w n on du_j.
+    push = np.zeros((q_n, 3))
+    h = hopeless
+    np.add.at(push, slot[ri[h]], -_PUSH * nrm[h])
+    hp = h & pair
+    np.add.at(push, slot[rj[hp]], _PUSH * nrm[hp])
+
+    keep = ~hopeless
+    si, ki, ri, rj, nrm, pair = si[keep], ki[keep], ri[keep], rj[keep], nrm[keep], pair[keep]
+    C = si.size
+    uj = np.where(pair[:, None], u_nom[np.maximum(rj, 0)], 0.0)
+    nom = (nrm * (u_nom[ri] - uj)).sum(-1)  # (C,)
+    lower_bar = rhs[si, ki] / b[si] - nom  # n.(du_i - du_j) + slack >= this [m/s]
+
+    r = np.arange(C)
+    xyz = np.arange(3)
+    qv = np.arange(q_n)
+    # Octagon (4 rows per vehicle, 2 entries each) and vertical box (1 row, 1 entry).
+    oct_r = np.repeat(2 * C + np.arange(4 * q_n), 2)
+    oct_c = (3 * np.repeat(qv, 4)[:, None] + np.array([0, 1])).reshape(-1)
+    rows_all = np.concatenate([np.repeat(r, 3), np.repeat(r[pair], 3), r, C + r, oct_r,
+                               2 * C + 4 * q_n + qv])
+    cols_all = np.concatenate([(3 * slot[ri][:, None] + xyz).reshape(-1),
+                               (3 * slot[rj[pair]][:, None] + xyz).reshape(-1),
+                               3 * q_n + r, 3 * q_n + r, oct_c, 3 * qv + 2])
+    data = np.concatenate([nrm.reshape(-1), -nrm[pair].reshape(-1), np.ones(2 * C),
+                           np.tile(_OCTAGON.reshape(-1), q_n), np.ones(q_n)])
+    nv = 3 * q_n + C
+    A = _csc(data, rows_all, cols_all, 2 * C + 5 * q_n, nv)
+
+    un = u_nom[veh]  # (Q, 3)
+    oct_nom = (un[:, None, :2] * _OCTAGON[None]).sum(-1).reshape(-1)  # (4Q,)
+    lo = np.concatenate([lower_bar, np.zeros(C), -v_max - oct_nom, -v_max - un[:, 2]])
+    hi = np.concatenate([np.full(2 * C, np.inf), v_max - oct_nom, v_max - un[:, 2]])
+    diag = np.concatenate([np.full(3 * q_n, 2.0), np.full(C, 2.0 * _SLACK_QUADRATIC)])
+    P = _Csc((nv, nv), diag, np.arange(nv, dtype=np.int32), np.arange(nv + 1, dtype=np.int32))
+    qvec = np.concatenate([push.reshape(-1), np.full(C, _SLACK_LINEAR)])
+
+    x, report.status = _osqp(P, qvec, A, lo, hi)
+    report.qp_solved = True
+    report.qp_vehicles = q_n
+    report.qp_rounds += 1
+    out = u_nom.copy()
+    if x is not None and np.all(np.isfinite(x[:3 * q_n])):
+        out[veh] = _into_limits(un + x[:3 * q_n].reshape(q_n, 3), v_max)
+    return out
+
+
+def _into_limits(u: np.ndarray, v_max: float) -> np.ndarray:
+    """u (Q, 3) [m/s] scaled down, where it is outside the velocity limits, onto them (the
+    solver meets them only to its tolerance, or not at all when it ran out of iterations)."""
+    over = np.maximum(np.abs(u[:, :2] @ _OCTAGON.T).max(axis=-1), np.abs(u[:, 2])) / v_max
+    return u / np.maximum(over, 1.0)[:, None]

@@ -1,0 +1,405 @@
+"""Tests of the control-barrier-function safety filter (commander/cbf.py) and of its use by
+the total controller."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from commander.avoidance import sat
+from commander.cbf import cbf_filter, lag_coefficients
+from commander.controller import (
+    Controller,
+    ControllerParams,
+    geofence_clamp,
+    separation_filter,
+)
+from commander.obstacles import Box, Cylinder, ObstacleSet, Sphere
+from sitl import physics
+
+TAU = 0.25
+DT = 0.05
+LOOK = (DT, 0.3)
+D = 0.5
+OCTAGON = np.array([[1.0, 0.0], [np.sqrt(0.5), np.sqrt(0.5)], [0.0, 1.0],
+                    [-np.sqrt(0.5), np.sqrt(0.5)]])
+
+
+def lag_step(p, v, u, dt, tau=TAU):
+    """Exact step of the first-order lag under a constant command u over dt."""
+    a, b = lag_coefficients(np.array([dt]), tau)
+    return p + a[0] * v + b[0] * u, u + (v - u) * np.exp(-dt / tau)
+
+
+def fly(p, v, nominal, steps, filt=True, substeps=5, **kw):
+    """Closed loop of the filter and the exact lag model. nominal(k, p) -> u_nom (N, 3).
+
+    Returns (p, v, smallest pair distance over the flight (also between ticks), reports).
+    """
+    opts = {"tau": TAU, "lookahead": LOOK, "min_separation": D, "v_max": 1.0, **kw}
+    dmin, reports = np.inf, []
+    iu = np.triu_indices(len(p), 1)
+    for k in range(steps):
+        u_nom = nominal(k, p)
+        if filt:
+            u, rep = cbf_filter(p, v, u_nom, **opts)
+            reports.append(rep)
+        else:
+            u = u_nom
+        for _ in range(substeps):  # look between the ticks too
+            p, v = lag_step(p, v, u, DT / substeps)
+            dist = np.linalg.norm(p[:, None] - p[None], axis=-1)[iu]
+            dmin = min(dmin, float(dist.min())) if dist.size else dmin
+    return p, v, dmin, reports
+
+
+def within_limits(u, v_max=1.0, tol=1e-6):
+    xy = np.abs(u[:, :2] @ OCTAGON.T).max() if len(u) else 0.0
+    return xy <= v_max + tol and np.abs(u[:, 2]).max(initial=0.0) <= v_max + tol
+
+
+# --- the lag model --------------------------------------------------------------------
+
+
+def test_lag_coefficients_match_the_first_order_response():
+    s = np.array([0.05, 0.3, 2.0])
+    a, b = lag_coefficients(s, TAU)
+    np.testing.assert_allclose(a + b, s)
+    # Fine Euler integration of dv/dt = (u - v)/tau from v = 1 under u = 3.
+    p, v, h = 0.0, 1.0, 1e-5
+    for _ in range(int(0.3 / h)):
+        p += h * v
+        v += h * (3.0 - v) / TAU
+    assert p == pytest.approx(a[1] * 1.0 + b[1] * 3.0, rel=1e-4)
+    a0, b0 = lag_coefficients(s, 0.0)
+    np.testing.assert_array_equal(a0, 0.0)
+    np.testing.assert_array_equal(b0, s)
+
+
+# --- pairs ----------------------------------------------------------------------------
+
+
+def _head_on_nominal(speed):
+    def nominal(k, p):
+        return np.array([[speed, 0.0, 0.0], [-speed, 0.0, 0.0]])
+    return nominal
+
+
+def test_head_on_pair_at_full_speed_is_kept_apart_through_the_lag():
+    p0 = np.array([[0.0, 0.0, -1.0], [4.0, 0.0, -1.0]])
+    v0 = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    _, _, dmin, reps = fly(p0, v0, _head_on_nominal(1.0), 120)
+    assert dmin >= D - 1e-6
+    assert dmin < D + 0.05  # it does get there
+    assert sum(r.interventions for r in reps) > 0
+    assert not any(r.infeasible for r in reps)
+    assert reps[-1].interventions == 2  # both still held apart, half each
+    # Without the filter the same flight is a collision.
+    _, _, bare, _ = fly(p0, v0, _head_on_nominal(1.0), 120, filt=False)
+    assert bare < 0.1
+
+
+def test_correction_of_a_symmetric_pair_is_equal_and_opposite():
+    p = np.array([[0.0, 0.0, -1.0], [0.9, 0.0, -1.0]])
+    v = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    u_nom = np.array([[1.0, 0.2, 0.0], [-1.0, -0.2, 0.0]])
+    u, rep = cbf_filter(p, v, u_nom, tau=TAU, lookahead=LOOK, min_separation=D)
+    assert rep.qp_solved and rep.interventions == 2 and rep.infeasible == 0
+    np.testing.assert_allclose(u.sum(0), u_nom.sum(0), atol=1e-6)
+    np.testing.assert_allclose(u[:, 1:], u_nom[:, 1:], atol=1e-6)  # only along the line
+    assert rep.min_predicted_gap >= -1e-6
+
+
+def test_the_controller_flies_through_the_emulator_physics():
+    """The emulator's velocity loop is a lag with clipped acceleration: 1 m/s head-on."""
+    def run(filt, min_sep):
+        prm = ControllerParams(alpha=1.0, smoothing=0.5, v_max=1.0, min_separation=min_sep,
+                               safety_filter=filt)
+        ctl = Controller(2, prm)
+        state = physics.initial_state(np.array([[0.0, 0.0, -2.0], [4.0, 0.02, -2.0]]))
+        state = replace(state, ground_z=np.zeros(2))
+        pp = physics.PhysicsParams(pos_noise=0.0, vel_noise=0.0)
+        rng = np.random.default_rng(0)
+        vf = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+        dmin = np.inf
+        for _ in range(200):
+            v = ctl.step(state.pos, vf, vf, velocities=state.vel)
+            cmd = physics.Command(
+                vel_sp=v, pos_sp=np.full((2, 3), np.nan), yaw_sp=np.full(2, np.nan),
+                yaw_rate_sp=np.zeros(2), motors_on=np.ones(2, dtype=bool),
+            )
+            state = physics.step(state, cmd, prm.dt, pp, rng)
+            dmin = min(dmin, float(np.linalg.norm(state.pos[0] - state.pos[1])))
+        return dmin, ctl
+
+    dmin, ctl = run("cbf", 0.5)
+    assert dmin >= 0.5 - 0.01
+    assert ctl.interventions > 0 and ctl.qp_solves > 0
+    assert ctl.infeasible_ticks == 0
+    assert ctl.last_report is not None
+    bare, _ = run("cbf", 0.0)
+    assert bare < 0.3
+
+
+def test_dense_random_swarm_of_20_never_gets_closer_than_min_separation():
+    rng = np.random.default_rng(7)
+    lo, hi = np.array([0.0, 0.0, -2.5]), np.array([3.0, 3.0, -1.0])
+    pts: list[np.ndarray] = []
+    while len(pts) < 20:  # random start at least D apart
+        c = rng.uniform(lo, hi)
+        if all(np.linalg.norm(c - q) >= D + 0.05 for q in pts):
+            pts.append(c)
+    p0 = np.array(pts)
+    goals = rng.uniform(lo, hi, (20, 3))
+
+    def nominal(k, p):
+        if k % 20 == 0:
+            goals[:] = rng.uniform(lo, hi, (20, 3))
+        return sat(2.0 * (goals - p) + rng.normal(scale=0.3, size=p.shape), 1.0)
+
+    _, _, dmin, reps = fly(p0, np.zeros((20, 3)), nominal, 300)
+    assert sum(r.qp_solved for r in reps) > 30  # the filter had real work to do
+    infeasible = sum(r.infeasible > 0 for r in reps)
+    assert infeasible == 0
+    assert dmin >= D - 0.005  # tick instants exact; between ticks the bound of the doc
+
+
+# --- obstacles, fixed vehicles, fence -------------------------------------------------
+
+
+PILLAR = ObstacleSet([Cylinder((3.0, 0.0), 0.5, -5.0, 0.0)])
+R_OBS = 0.25 + 0.05  # radius + obstacle_margin
+
+
+def _towards(direction):
+    def nominal(k, p):
+        return np.tile(direction, (len(p), 1))
+    return nominal
+
+
+def test_a_vehicle_flying_at_a_pillar_stops_short():
+    p0 = np.array([[0.0, 0.0, -1.0]])
+    p, v = p0, np.zeros((1, 3))
+    clear = np.inf
+    for _ in range(150):
+        u, rep = cbf_filter(p, v, np.array([[1.0, 0.0, 0.0]]), tau=TAU, lookahead=LOOK,
+                            obstacles=PILLAR, radius=0.25, obstacle_margin=0.05)
+        assert rep.infeasible == 0
+        for _ in range(5):
+            p, v = lag_step(p, v, u, DT / 5)
+            clear = min(clear, float(PILLAR.clearance(p)[0]))
+    assert clear >= R_OBS - 1e-3
+    assert PILLAR.clearance(p)[0] < R_OBS + 0.02  # it stops right there
+    assert np.linalg.norm(v) < 0.05
+
+
+def test_a_vehicle_slides_around_a_pillar():
+    p, v = np.array([[0.0, 0.0, -1.0]]), np.zeros((1, 3))
+    clear = np.inf
+    u_nom = np.array([[0.95, 0.3, 0.0]]) / np.linalg.norm([0.95, 0.3])
+    for _ in range(300):
+        u, _ = cbf_filter(p, v, u_nom, tau=TAU, lookahead=LOOK, obstacles=PILLAR,
+                          radius=0.25, obstacle_margin=0.05)
+        for _ in range(5):
+            p, v = lag_step(p, v, u, DT / 5)
+            clear = min(clear, float(PILLAR.clearance(p)[0]))
+    assert clear >= R_OBS - 1e-3
+    assert p[0, 0] > 4.0  # past the pillar
+
+
+def test_obstacles_of_every_shape_and_a_vehicle_on_a_surface():
+    obs = ObstacleSet([Sphere((2.0, 0.0, -1.0), 0.4), Box((1.0, 2.0, -3.0), (3.0, 3.0, 0.0))])
+    p = np.array([[1.0, 0.0, -1.0], [2.0, 1.7, -1.0], [2.0, 0.4, -1.0]])  # last on the ball
+    v = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.0]])
+    u_nom = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, -1.0, 0.0]])
+    u, rep = cbf_filter(p, v, u_nom, tau=TAU, lookahead=LOOK, obstacles=obs, radius=0.25,
+                        obstacle_margin=0.05, min_separation=0.2)
+    assert rep.qp_solved and np.all(np.isfinite(u))
+    assert u[0, 0] < 1.0 and u[1, 1] < 1.0  # both braked
+    assert u[2, 1] > 0.0  # the one on the surface is pushed out, along +east
+    assert within_limits(u)
+
+
+def test_a_fixed_vehicle_is_kept_clear_of():
+    centre, radius = np.array([[2.0, 0.05, -1.0]]), np.array([0.2])
+    p, v = np.array([[0.0, 0.0, -1.0]]), np.array([[1.0, 0.0, 0.0]])
+    dmin = np.inf
+    for _ in range(100):
+        u, rep = cbf_filter(p, v, np.array([[1.0, 0.0, 0.0]]), tau=TAU, lookahead=LOOK,
+                            min_separation=D, fixed=(centre, radius))
+        assert rep.infeasible == 0
+        for _ in range(5):
+            p, v = lag_step(p, v, u, DT / 5)
+            dmin = min(dmin, float(np.linalg.norm(p[0] - centre[0])))
+    assert dmin >= D + 0.2 - 1e-3
+
+
+def test_the_geofence_holds_through_the_lag():
+    fence = ((0.0, 0.0, -5.0), (10.0, 10.0, 0.0))
+    p, v = np.array([[8.0, 5.0, -1.0]]), np.array([[1.0, 0.0, 0.0]])
+    top = -np.inf
+    for _ in range(100):
+        u, _ = cbf_filter(p, v, np.array([[1.0, 0.0, 0.0]]), tau=TAU, lookahead=LOOK,
+                          geofence=fence, margin=np.array([0.1]))
+        for _ in range(5):
+            p, v = lag_step(p, v, u, DT / 5)
+            top = max(top, float(p[0, 0]))
+    assert top <= 10.0 - 0.1 + 1e-3
+    assert top > 9.85
+
+
+# --- fast path, limits, infeasibility, pruning, inactive ------------------------------
+
+
+def test_fast_path_returns_u_nom_exactly():
+    rng = np.random.default_rng(3)
+    p = np.stack(np.meshgrid(np.arange(4.0) * 3, np.arange(5.0) * 3, [-1.0]), -1).reshape(-1, 3)
+    v = rng.uniform(-0.5, 0.5, p.shape)
+    u_nom = sat(rng.uniform(-1, 1, p.shape), 1.0)
+    far = ObstacleSet([Cylinder((30.0, 30.0), 0.5, -5.0, 0.0)])
+    u, rep = cbf_filter(p, v, u_nom, tau=TAU, lookahead=LOOK, min_separation=D,
+                        obstacles=far, fixed=(np.array([[50.0, 50.0, -1.0]]), [0.3]))
+    np.testing.assert_array_equal(u, u_nom)
+    assert u is not u_nom
+    assert not rep.qp_solved and rep.interventions == 0 and rep.status != "solved"
+    # Close, but flying apart: candidate constraints that all hold.
+    p2 = np.array([[0.0, 0.0, -1.0], [0.6, 0.0, -1.0]])
+    v2 = np.array([[-0.5, 0.0, 0.0], [0.5, 0.0, 0.0]])
+    u2, rep2 = cbf_filter(p2, v2, v2, tau=TAU, lookahead=LOOK, min_separation=D)
+    np.testing.assert_array_equal(u2, v2)
+    assert rep2.constraints == 2 and not rep2.qp_solved and rep2.status == "fast path"
+
+
+def _dense(n, seed, spacing=0.55):
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(np.sqrt(n)))
+    g = np.stack(np.meshgrid(np.arange(side), np.arange(side), [0.0]), -1).reshape(-1, 3)[:n]
+    p = g * spacing + rng.normal(scale=0.02, size=(n, 3)) + np.array([0.0, 0.0, -2.0])
+    u_nom = sat(rng.uniform(-1, 1, (n, 3)), 1.0)
+    return p, 0.5 * u_nom, u_nom
+
+
+def test_velocity_limits_hold_in_the_output():
+    p, v, u_nom = _dense(20, 1)
+    u, rep = cbf_filter(p, v, u_nom, tau=TAU, lookahead=LOOK, min_separation=D)
+    assert rep.qp_solved and rep.interventions > 3
+    assert within_limits(u)
+    changed = np.abs(u - u_nom).max(axis=1) > 0
+    assert changed.sum() == rep.interventions
+
+
+def test_an_impossible_case_is_reported_not_raised():
+    p = np.array([[0.0, 0.0, -1.0], [0.2, 0.0, -1.0]])  # overlapping (D = 0.5)
+    v = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])  # and closing at v_max
+    u, rep = cbf_filter(p, v, v, tau=TAU, lookahead=LOOK, min_separation=D)
+    assert rep.infeasible > 0 and rep.qp_solved
+    assert rep.min_predicted_gap < 0.0
+    assert np.all(np.isfinite(u)) and within_limits(u)
+    assert u[0, 0] < -0.9 and u[1, 0] > 0.9  # pushes apart as hard as allowed
+
+
+def test_coincident_vehicles_are_separated_along_north():
+    p = np.zeros((2, 3))
+    u, rep = cbf_filter(p, np.zeros((2, 3)), np.zeros((2, 3)), tau=TAU, lookahead=LOOK)
+    assert rep.infeasible > 0
+    assert u[0, 0] > 0.5 and u[1, 0] < -0.5
+    np.testing.assert_allclose(u[:, 1:], 0.0, atol=1e-6)
+
+
+def test_pruning_gives_the_same_answer_as_checking_everything():
+    p, v, u_nom = _dense(16, 4, spacing=0.6)
+    obs = ObstacleSet([Sphere((1.0, 1.0, -3.0), 0.3), Cylinder((-0.6, 1.0), 0.2, -5.0, 0.0)])
+    kw = {"tau": TAU, "lookahead": LOOK, "min_separation": D, "obstacles": obs,
+          "fixed": (np.array([[2.6, 0.0, -2.0]]), np.array([0.1])),
+          "geofence": ((-1.0, -1.0, -3.0), (2.6, 2.6, -1.0)), "margin": np.full(16, 0.02)}
+    u, rep = cbf_filter(p, v, u_nom, **kw)
+    u_all, rep_all = cbf_filter(p, v, u_nom, prune=False, **kw)
+    assert rep.qp_solved and rep_all.qp_solved
+    assert rep_all.constraints > rep.constraints
+    np.testing.assert_allclose(u, u_all, atol=1e-5)
+    assert rep.infeasible == rep_all.infeasible
+    assert rep.min_predicted_gap == pytest.approx(rep_all.min_predicted_gap, abs=1e-5)
+
+
+def test_inactive_vehicles_get_zero_and_are_not_obstacles():
+    p = np.array([[0.0, 0.0, -1.0], [0.6, 0.0, -1.0], [1.2, 0.0, -1.0]])
+    v = np.zeros((3, 3))
+    u_nom = np.array([[1.0, 0.0, 0.0], [0.3, 0.3, 0.0], [-1.0, 0.0, 0.0]])
+    active = np.array([True, False, True])
+    u, _ = cbf_filter(p, v, u_nom, active=active, tau=TAU, lookahead=LOOK)
+    np.testing.assert_array_equal(u[1], 0.0)
+    u2, _ = cbf_filter(p[[0, 2]], v[[0, 2]], u_nom[[0, 2]], tau=TAU, lookahead=LOOK)
+    np.testing.assert_allclose(u[[0, 2]], u2, atol=1e-7)
+
+
+# --- the controller -------------------------------------------------------------------
+
+
+def _reference_projection(prm, v_prev, p, vf, vo, on, fixed):
+    """The controller's tick before the cbf filter existed, written out."""
+    u = sat(prm.alpha * vf + (1.0 - prm.alpha) * vo, prm.v_max)
+    v = prm.smoothing * u + (1.0 - prm.smoothing) * v_prev
+    v[~on] = 0.0
+    if prm.geofence is not None:
+        v, _ = geofence_clamp(p, v, np.asarray(prm.geofence[0]), np.asarray(prm.geofence[1]),
+                              prm.lookahead)
+    v, affected = separation_filter(p, v, prm.min_separation, prm.lookahead, on,
+                                    prm.filter_iterations, fixed)
+    return v, int(affected.sum())
+
+
+def test_projection_controller_is_bit_identical_to_the_separation_filter():
+    prm = ControllerParams(alpha=0.6, smoothing=0.5, v_max=1.0, min_separation=0.5,
+                           geofence=((-1.0, -1.0, -4.0), (4.0, 4.0, 0.0)),
+                           safety_filter="projection")
+    n = 12
+    rng = np.random.default_rng(11)
+    ctl = Controller(n, prm)
+    p = rng.uniform(0.0, 2.0, (n, 3)) + np.array([0.0, 0.0, -2.0])
+    v_prev = np.zeros((n, 3))
+    total = 0
+    for k in range(40):
+        vf, vo = rng.uniform(-1, 1, (n, 3)), rng.uniform(-1, 1, (n, 3))
+        on = rng.uniform(size=n) > 0.1
+        fixed = (rng.uniform(0.0, 2.0, (2, 3)), np.array([0.1, 0.3])) if k % 2 else None
+        expect, count = _reference_projection(prm, v_prev, p, vf, vo, on, fixed)
+        got = ctl.step(p, vf, vo, on, fixed=fixed, velocities=np.ones((n, 3)),
+                       margin=np.ones(n), obstacles=PILLAR)
+        assert np.array_equal(got, expect)
+        assert ctl.last_interventions == count and ctl.last_report is None
+        total += count
+        v_prev = expect
+        p = p + prm.dt * got
+    assert ctl.interventions == total > 0
+    assert ctl.qp_solves == 0
+
+
+def test_controller_cbf_counts_and_reports():
+    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0, min_separation=D)
+    assert prm.safety_filter == "cbf"
+    ctl = Controller(3, prm)
+    p = np.array([[0.0, 0.0, -1.0], [1.2, 0.0, -1.0], [10.0, 0.0, -1.0]])
+    vf = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    v = ctl.step(p, vf, vf, velocities=vf, margin=np.array([0.05, 0.05, 0.0]))
+    rep = ctl.last_report
+    assert rep is not None and rep.qp_solved and rep.interventions == 2
+    assert ctl.last_interventions == 2 and ctl.qp_solves == 1
+    np.testing.assert_array_equal(v[2], vf[2])
+    assert v[0, 0] < 1.0 and v[1, 0] > -1.0
+    # A pair already inside the margin cannot be saved this tick: counted, not raised.
+    ctl.step(np.array([[0.0, 0.0, -1.0], [0.3, 0.0, -1.0], [10.0, 0.0, -1.0]]), vf, vf,
+             velocities=vf)
+    assert ctl.infeasible_ticks == 1 and ctl.qp_solves == 2
+
+
+def test_controller_passes_obstacles_to_the_cbf_filter():
+    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0)
+    ctl = Controller(1, prm)
+    p = np.array([[2.0, 0.0, -1.0]])  # 0.5 m from the pillar's surface, flying at it
+    vf = np.array([[1.0, 0.0, 0.0]])
+    v = ctl.step(p, vf, vf, velocities=vf, obstacles=PILLAR)
+    assert v[0, 0] < 1.0 and ctl.last_interventions == 1
+    v = Controller(1, prm).step(p, vf, vf, velocities=vf)
+    np.testing.assert_array_equal(v, vf)
