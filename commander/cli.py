@@ -6,13 +6,15 @@
     swarm replay RUN_DIR [--tolerance M_S] [--set KEY=VALUE] [--figures]
     swarm mcap RUN_DIR
     swarm placement MISSION.yaml [--format sih|gazebo|json]
-    swarm bench table2|table3|convergence|solver [options]
+    swarm bench table2|table3|convergence|solver|faults [options]
     swarm sitl [fleet options] [--key FILE]
     swarm keys new FILE
 
 Exit codes: 0 mission completed (or check passed), 1 mission failed or aborted,
 2 bad input (mission, connection string, arguments), 3 mission degraded (the formation
 arrived but vehicles dropped out; summary.json ``outcome.dropped`` names each and why).
+``swarm bench faults``: 0 no contact in any run, 1 a contact (two vehicles or a vehicle and
+an obstacle) in some run, 2 bad input (an unknown profile, a malformed profile file).
 """
 
 from __future__ import annotations
@@ -360,7 +362,8 @@ def build_parser() -> argparse.ArgumentParser:
     mc.add_argument("--out", help="MCAP path (default RUN_DIR/flight.mcap)")
     mc.set_defaults(func=cmd_mcap)
 
-    b = sub.add_parser("bench", help="reproduce the paper's tables and figures in simulation")
+    b = sub.add_parser("bench", help="reproduce the paper's tables and figures in simulation; "
+                                     "fault campaigns (bench faults)")
     from . import bench
 
     bench.add_arguments(b)

@@ -15,6 +15,8 @@ before it (and ``conditions``), never the other way:
                       one SolveJob per (mode, method) through the runner
     tick_timing       ``solver_timing``: the per-tick solver benchmark
                       (``benchmarks/solver_tick.py`` is a script over it)
+    faults            ``fault_campaign``: missions x fault profiles x seeds through the runner;
+                      profiles (built in, benchmarks/faults/profiles.yaml, --profile-file)
     cli               ``swarm bench`` arguments (add_arguments) and dispatch (main)
 
 The modules are named after what they hold, not after the command functions, so that
@@ -30,9 +32,12 @@ method; the controller gains are the missions' own and identical for every metho
     swarm bench table3 [--seeds 20]
     swarm bench convergence [--seeds 10] [--problems 8]
     swarm bench solver [--sizes 20,100,500,1000]
+    swarm bench faults [--seeds 200] [--profiles NAME ...|all] [--profile-file F]
+                       [--mission ...] [--time-limit S] [--workers W] [--scheduler ADDR]
 
-Python use: :func:`table2`, :func:`table3`, :func:`convergence`, :func:`solver_timing`
-return plain dicts (the JSON written by ``--json``) and write Markdown/PNG/CSV to ``out``.
+Python use: :func:`table2`, :func:`table3`, :func:`convergence`, :func:`solver_timing`,
+:func:`fault_campaign` return plain dicts (the JSON written by ``--json``) and write
+Markdown/PNG/CSV to ``out``.
 
 Honesty rules kept here, not left to the reader:
 
@@ -73,6 +78,30 @@ from .conditions import (
     TABLE2_METHODS,
     TABLE3_METHODS,
     TABLE3_SCENARIOS,
+)
+from .faults import (
+    BUILTIN_PROFILES,
+    DEFAULT_PROFILES,
+    FAULT_SEEDS,
+    OUT_OF_FORMATION_M,
+    PROFILE_FILE,
+    FaultConfig,
+    FaultJob,
+    FaultProfile,
+    ProfileError,
+    ProfileSet,
+    apply_profile,
+    builtin_profiles,
+    campaign_jobs,
+    exit_status,
+    fault_campaign,
+    faults_markdown,
+    fly_fault_job,
+    load_profiles,
+    parse_profiles,
+    profile_set,
+    profiles_yaml,
+    summarize_runs,
 )
 from .report import (
     CONVERGENCE_LABELS,
@@ -120,15 +149,20 @@ from .tick_timing import solver_timing, tick_problem, time_tick, timing_plan
 
 __all__ = [
     "BUDGET",
+    "BUILTIN_PROFILES",
     "COMMON",
     "CONVERGENCE_LABELS",
     "CONVERGENCE_METHODS",
     "DEFAULT_OUT",
+    "DEFAULT_PROFILES",
     "DOWNWASH",
+    "FAULT_SEEDS",
     "LABELS",
     "MISSIONS",
+    "OUT_OF_FORMATION_M",
     "PAPER_TABLE2",
     "PAPER_TABLE3",
+    "PROFILE_FILE",
     "ROOT",
     "SCENARIOS",
     "SEED_BASE",
@@ -138,21 +172,34 @@ __all__ = [
     "TABLE3_METRICS",
     "TABLE3_SCENARIOS",
     "BenchConfig",
+    "FaultConfig",
+    "FaultJob",
+    "FaultProfile",
     "Instance",
     "Job",
     "Metric",
+    "ProfileError",
+    "ProfileSet",
     "Progress",
     "TickProblem",
     "add_arguments",
     "aggregate",
     "apply_common",
+    "apply_profile",
+    "builtin_profiles",
+    "campaign_jobs",
     "command_line",
     "convergence",
     "default_seeds",
     "error_series",
+    "exit_status",
+    "fault_campaign",
+    "faults_markdown",
+    "fly_fault_job",
     "format_cell",
     "formation_error_figure",
     "jsonable",
+    "load_profiles",
     "machine_info",
     "main",
     "markdown_table",
@@ -162,6 +209,9 @@ __all__ = [
     "metric_value",
     "mission_path",
     "paired_wilcoxon",
+    "parse_profiles",
+    "profile_set",
+    "profiles_yaml",
     "random_obstacle_mission",
     "record_tick_problems",
     "rerender",
@@ -172,6 +222,7 @@ __all__ = [
     "solver_timing",
     "stacked_mission",
     "summarize",
+    "summarize_runs",
     "table2",
     "table2_markdown",
     "table3",

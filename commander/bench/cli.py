@@ -15,6 +15,7 @@ from .conditions import (
     TABLE3_METHODS,
     TABLE3_SCENARIOS,
 )
+from .faults import FAULT_SEEDS, FaultConfig, ProfileError, exit_status, fault_campaign
 from .report import write_json
 from .tables import BenchConfig, table2, table3
 from .tick_convergence import convergence
@@ -69,16 +70,47 @@ def main(args: Any) -> int:
         if out is not None:
             print((out / "solver.md").read_text())
         return 0
+    if what == "faults":
+        return _faults(args, out, cmd)
     raise ValueError(f"unknown bench {what!r}")
+
+
+def _faults(args: Any, out: Path | None, cmd: str) -> int:
+    """``swarm bench faults``: exit 1 if any run had a contact, 2 on bad input."""
+    from commander.mission import MissionError
+
+    if args.methods and len(args.methods) > 1:
+        print("swarm bench faults: --methods: one solver at a time (got "
+              f"{' '.join(args.methods)})", file=sys.stderr)
+        return 2
+    overrides = {k: v for k, v in (("iterations", args.iterations),
+                                   ("time_limit", args.time_limit)) if v is not None}
+    cfg = FaultConfig(
+        seeds=args.seeds, seed_base=args.seed_base,
+        missions=tuple(args.mission) if args.mission else SCENARIOS,
+        profiles=args.profiles, profile_file=args.profile_file,
+        method=args.methods[0] if args.methods else None,
+        out=out, json_path=Path(args.json) if args.json else None,
+        workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
+        overrides=overrides)
+    try:
+        data = fault_campaign(cfg, cmd)
+    except (ProfileError, MissionError) as e:
+        print(f"swarm: bench faults: {e}", file=sys.stderr)
+        return 2
+    print(data["markdown"])
+    return exit_status(data)
 
 
 def add_arguments(p: Any) -> None:
     """The ``swarm bench`` arguments (kept here so the CLI stays a thin parser)."""
-    p.add_argument("what", choices=["table2", "table3", "convergence", "solver"],
+    p.add_argument("what", choices=["table2", "table3", "convergence", "solver", "faults"],
                    help="table2 / table3: the paper's tables; convergence: Figure 9; "
-                        "solver: per-tick timing")
+                        "solver: per-tick timing; faults: fault campaigns (exit 1 if any "
+                        "run had a contact)")
     p.add_argument("--seeds", type=int, default=None,
-                   help="seeds per scenario (default 20; convergence: solver seeds, 10)")
+                   help="seeds per scenario (default 20; convergence: solver seeds, 10; "
+                        f"faults: {FAULT_SEEDS} per mission and profile)")
     p.add_argument("--seed-base", type=int, default=SEED_BASE,
                    help=f"first seed (default {SEED_BASE})")
     p.add_argument("--methods", nargs="+", default=None, help="methods (registry names)")
@@ -87,11 +119,11 @@ def add_arguments(p: Any) -> None:
     p.add_argument("--out", default=str(DEFAULT_OUT), help="output directory")
     p.add_argument("--no-out", action="store_true", help="write nothing but --json")
     p.add_argument("--json", default=None, help="JSON file of every number (default "
-                   "OUT/table2.json, OUT/table3.json)")
+                   "OUT/table2.json, OUT/table3.json, OUT/faults.json)")
     p.add_argument("--workers", type=int, default=None,
                    help="local worker processes (default: one per core; 1: in this process)")
     p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="table2, table3, convergence: run on the Dask cluster whose "
+                   help="table2, table3, convergence, faults: run on the Dask cluster whose "
                         "scheduler is at ADDRESS (e.g. tcp://10.0.0.5:8786, from `dask "
                         "scheduler` and `dask worker`) instead of a local one")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -104,12 +136,20 @@ def add_arguments(p: Any) -> None:
     p.add_argument("--modes", default="joint,per-vehicle",
                    help="convergence, solver: search modes")
     p.add_argument("--repeats", type=int, default=3, help="solver: ticks per size")
+    p.add_argument("--profiles", nargs="+", default=None, metavar="NAME",
+                   help="faults: profiles to fly (default: defaults loss20 delay100 noise10 "
+                        "loss20_delay100_noise10 delay150_loss30, or the --profile-file's "
+                        "default; also gusts downwash dropouts false_landing link_cut; all: "
+                        "every one)")
+    p.add_argument("--profile-file", default=None, metavar="FILE",
+                   help="faults: YAML file of more profiles (format: "
+                        "benchmarks/faults/profiles.yaml)")
 
 
 def command_line(args: Any) -> str:
     """The ``swarm bench`` command that reproduces a run with these arguments."""
     parts = ["swarm", "bench", args.what]
-    if args.seeds != (10 if args.what == "convergence" else 20):
+    if args.seeds != _default_seeds(args.what):
         parts += ["--seeds", str(args.seeds)]
     if args.seed_base != SEED_BASE:
         parts += ["--seed-base", str(args.seed_base)]
@@ -121,10 +161,19 @@ def command_line(args: Any) -> str:
     for flag, value in (("--iterations", args.iterations), ("--time-limit", args.time_limit)):
         if value is not None:
             parts += [flag, f"{value:g}"]
+    if args.what == "faults":
+        if getattr(args, "profiles", None):
+            parts += ["--profiles", *args.profiles]
+        if getattr(args, "profile_file", None):
+            parts += ["--profile-file", args.profile_file]
     return " ".join(parts)
+
+
+def _default_seeds(what: str) -> int:
+    return {"convergence": 10, "faults": FAULT_SEEDS}.get(what, 20)
 
 
 def default_seeds(args: Any) -> None:
     """Fill the per-command default of --seeds."""
     if args.seeds is None:
-        args.seeds = 10 if args.what == "convergence" else 20
+        args.seeds = _default_seeds(args.what)
