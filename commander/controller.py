@@ -85,6 +85,11 @@ class ControllerParams:
         "gamma <= 1/tau + 2 v_max / (c tau), i.e. for any c <= 2 v_max when gamma <= 2/tau "
         "(8 1/s at tau = 0.25 s). 5 keeps a margin below that and only starts slowing a "
         "head-on pair at 2 m/s about 0.4 m before min_separation."))
+    latency_compensation: bool = param(True, doc=(
+        "Plan from each vehicle's filtered state predicted to the instant the new setpoint "
+        "takes effect (its data age plus its uplink delay, through the velocity lag; "
+        "commander.prediction), and widen the safety filter's distances by the prediction's "
+        "uncertainty. False: plan from the newest sample as if it were the present."))
     obstacle_margin: float = param(0.05, unit="m", ge=0, doc=(
         "Extra clearance the cbf filter keeps from obstacles, on top of the vehicle's radius "
         "(taken as min_separation / 2, the share of a pair's separation each vehicle "

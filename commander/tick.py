@@ -68,8 +68,8 @@ class FormationControl:
         cp = mission.controller_params()
         self.controller = Controller(self.n, cp)
         sim = mission.simulation
-        self.predictor = Predictor(self.n, self.dt, getattr(cp, "response_time", 0.25),
-                                   sim.pos_noise,
+        self.compensate = cp.latency_compensation
+        self.predictor = Predictor(self.n, self.dt, cp.response_time, sim.pos_noise,
                                    sim.vel_noise)
         self.obstacles = mission.obstacle_set()
         self.leader = mission.leader_path()
@@ -149,16 +149,19 @@ class FormationControl:
         self._was_active = active.copy()
 
         zeros = np.zeros(n)
-        age = zeros if age is None else np.asarray(age, dtype=float)
-        uplink = zeros if uplink is None else np.asarray(uplink, dtype=float)
-        vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
-        self.predictor.update(t, positions, vel, age, active)
-        p_hat, v_hat = self.predictor.predict(t, uplink)
-        p_hat = np.where(active[:, None], p_hat, positions)
-        margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
-        # The safety filter keeps min_separation, or contact plus both margins if larger.
-        min_sep = self.controller.params.min_separation
-        margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)
+        uplink = zeros if uplink is None or not self.compensate else np.asarray(uplink, float)
+        if self.compensate:
+            age = zeros if age is None else np.asarray(age, dtype=float)
+            vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
+            self.predictor.update(t, positions, vel, age, active)
+            p_hat, v_hat = self.predictor.predict(t, uplink)
+            p_hat = np.where(active[:, None], p_hat, positions)
+            margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
+            # The safety filter keeps min_separation, or contact plus both margins if larger.
+            min_sep = self.controller.params.min_separation
+            margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)
+        else:  # the newest sample taken as the present, flying the last command
+            p_hat, v_hat, margin = np.asarray(positions, dtype=float), None, None
 
         slots_now = self.structure.slots(t)
         slots_next = self.structure.slots(t + self.dt)  # (N, 3)
@@ -190,11 +193,9 @@ class FormationControl:
                                self.avoidance, vehicle_radius=self.radius, slot_velocity=ff)
             else:
                 vo[idx] = self._warm
-        import inspect  # TEMPORARY until Controller.step takes the predicted state
-        kw = ({"velocities": v_hat, "margin": margin, "obstacles": obstacles}
-              if "velocities" in inspect.signature(self.controller.step).parameters else {})
         v_cmd = self.controller.step(p_hat, np.nan_to_num(vf), np.nan_to_num(vo), active,
-                                     fixed=others, **kw)
+                                     fixed=others, velocities=v_hat, margin=margin,
+                                     obstacles=obstacles)
         self.v_prev = v_cmd
         self.predictor.sent(t, v_cmd)
         out.v_cmd = v_cmd
