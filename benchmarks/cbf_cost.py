@@ -51,11 +51,11 @@ def state(n: int, kind: str, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def timed(fn, seconds: float) -> tuple[np.ndarray, object]:
-    """Per-call wall times [us] over about ``seconds`` (at least 5 calls) and the last result."""
+    """Per-call wall times [us] over about ``seconds`` (at least 3 calls) and the last result."""
     out = fn()  # warm-up
     times = []
     start = time.perf_counter()
-    while len(times) < 5 or (time.perf_counter() - start < seconds and len(times) < 2000):
+    while len(times) < 3 or (time.perf_counter() - start < seconds and len(times) < 2000):
         t0 = time.perf_counter()
         out = fn()
         times.append(time.perf_counter() - t0)

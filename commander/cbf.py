@@ -100,7 +100,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from itertools import combinations
 
 import numpy as np
 import osqp
@@ -142,11 +141,13 @@ _PREFETCH = 1.0
 """The first round also takes the rows that a change of the relative command by less than
 this could break [m/s] (fewer rounds; the answer is the same)."""
 _OSQP_SETTINGS = {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6, "polishing": True,
-                  "max_iter": 4000}
-"""Tight tolerances and polishing (the active set solved exactly once ADMM has found it).
-Feasible programmes take ~50-150 iterations; ones where many coupled rows need slack can
-take thousands, so the count is capped to bound the tick: the result is then verified and
-counted like any other (``CbfReport.status`` says OSQP stopped early)."""
+                  "max_iter": 4000, "rho": 0.4, "check_termination": 10}
+"""Tight tolerances and polishing (the active set solved exactly once ADMM has found it);
+rho and the termination check interval as measured fastest on dense swarms (half the
+iterations of OSQP's defaults). Feasible programmes take ~30-60 iterations; ones where
+many coupled rows need slack can take thousands, so the count is capped to bound the tick:
+the result is then verified and counted like any other (``CbfReport.status`` says OSQP
+stopped early)."""
 
 Fixed = tuple[np.ndarray, np.ndarray]
 Fence = tuple[Sequence[float], Sequence[float]]
@@ -246,9 +247,9 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
         if pairs.size == 0:
             return _Rows.concat([])
         i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
-    else:
-        pairs = np.array(list(combinations(range(idx.size), 2)), dtype=int)
-        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    else:  # every pair
+        a, b = np.triu_indices(idx.size, 1)
+        i, j = idx[a], idx[b]
     n, d0 = _unit(p[i] - p[j])
     h0 = d0 - (min_separation + margin[i] + margin[j])
     dv = v[i] - v[j]
@@ -427,12 +428,15 @@ def cbf_filter(
         out = _solve(u, rows, rhs, b, work, v_max, report)
         out[~on] = 0.0
         val = value(out)
-    changed = np.abs(out - u).max(axis=-1) > _CHANGE_TOL
-    u = np.where(changed[:, None], out, u)
+    delta = np.abs(out - u).max(axis=-1)
+    changed = delta > _CHANGE_TOL
+    if np.any(~changed & (delta > 0.0)):  # changes below the tolerance are undone
+        out = np.where(changed[:, None], out, u)
+        val = value(out)
     report.changed = changed
     report.interventions = int(changed.sum())
-    _finish(report, value(u), rows, a, rhs)
-    return u, report
+    _finish(report, val, rows, a, rhs)
+    return out, report
 
 
 @dataclass
@@ -515,7 +519,10 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     """
     si, ki = np.nonzero(work)  # instant and base row of each programme row
     ri, rj = rows.i[ki], rows.j[ki]
-    veh = np.unique(np.concatenate([ri, rj[rj >= 0]]))  # (Q,)
+    mark = np.zeros(u_nom.shape[0], dtype=bool)
+    mark[ri] = True
+    mark[rj[rj >= 0]] = True
+    veh = np.flatnonzero(mark)  # (Q,)
     q_n = veh.size
     slot = np.full(u_nom.shape[0], -1)
     slot[veh] = np.arange(q_n)
@@ -526,10 +533,11 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
 
     # Linear push of the hopeless rows: -w n on du_i, +w n on du_j.
     push = np.zeros((q_n, 3))
-    h = hopeless
-    np.add.at(push, slot[ri[h]], -_PUSH * nrm[h])
-    hp = h & pair
-    np.add.at(push, slot[rj[hp]], _PUSH * nrm[hp])
+    if hopeless.any():
+        h = hopeless
+        np.add.at(push, slot[ri[h]], -_PUSH * nrm[h])
+        hp = h & pair
+        np.add.at(push, slot[rj[hp]], _PUSH * nrm[hp])
 
     keep = ~hopeless
     si, ki, ri, rj, nrm, pair = si[keep], ki[keep], ri[keep], rj[keep], nrm[keep], pair[keep]
