@@ -106,7 +106,7 @@ import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from commander.obstacles import ObstacleSet
+from commander.obstacles import ObstacleSet, Shape, as_obstacle_set
 
 _TINY = 1e-12
 _HOLD_TOL = 1e-10
@@ -345,7 +345,7 @@ def cbf_filter(
     min_separation: float = 0.5,
     margin: np.ndarray | None = None,
     v_max: float = 1.0,
-    obstacles: ObstacleSet | None = None,
+    obstacles: ObstacleSet | Sequence[Shape] | None = None,
     radius: float = 0.25,
     obstacle_margin: float = 0.05,
     fixed: Fixed | None = None,
@@ -389,8 +389,8 @@ def cbf_filter(
     reach = {"a": a, "b": b, "decay": decay, "v_reach": v_reach}
     parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune)]
     if obstacles is not None and len(obstacles):
-        parts.append(_obstacle_rows(p, v, idx, mg, obstacles, radius + obstacle_margin,
-                                    reach, prune))
+        parts.append(_obstacle_rows(p, v, idx, mg, as_obstacle_set(obstacles),
+                                    radius + obstacle_margin, reach, prune))
     if fixed is not None and len(fixed[0]):
         parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune))
     if geofence is not None:

@@ -220,6 +220,9 @@ def test_obstacles_of_every_shape_and_a_vehicle_on_a_surface():
     assert u[0, 0] < 1.0 and u[1, 1] < 1.0  # both braked
     assert u[2, 1] > 0.0  # the one on the surface is pushed out, along +east
     assert within_limits(u)
+    listed, _ = cbf_filter(p, v, u_nom, tau=TAU, lookahead=LOOK, obstacles=list(obs.obstacles),
+                           radius=0.25, obstacle_margin=0.05, min_separation=0.2)
+    np.testing.assert_array_equal(listed, u)  # a plain list of shapes is accepted
 
 
 def test_a_fixed_vehicle_is_kept_clear_of():
