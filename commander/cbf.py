@@ -137,6 +137,9 @@ _SPEED_BOUND = float(np.sqrt(1.0 / np.cos(np.pi / 8.0) ** 2 + 1.0))
 _NORTH = np.array([1.0, 0.0, 0.0])
 _ROUNDS = 20
 """Most working-set rounds (programmes) per call; each adds the rows the last one broke."""
+_HARD_FIRST = True
+"""Try the programme without slack first (smaller, and exact when it is feasible, as on
+most ticks); only if OSQP does not solve it, solve the one with slack."""
 _PREFETCH = 1.0
 """The first round also takes the rows that a change of the relative command by less than
 this could break [m/s] (fewer rounds; the answer is the same)."""
@@ -175,7 +178,8 @@ class CbfReport:
     qp_vehicles: int = 0
     """Vehicles in the last programme solved (0 on the fast path)."""
     qp_rounds: int = 0
-    """Programmes solved (working-set rounds: each adds the rows the previous one broke)."""
+    """Programmes solved: one per working-set round (each adds the rows the previous one
+    broke), two in a round where the programme without slack could not be solved."""
     status: str = "fast path"
     """OSQP's status, or 'fast path' / 'no candidates'."""
     changed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
@@ -541,43 +545,61 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
 
     keep = ~hopeless
     si, ki, ri, rj, nrm, pair = si[keep], ki[keep], ri[keep], rj[keep], nrm[keep], pair[keep]
-    C = si.size
     uj = np.where(pair[:, None], u_nom[np.maximum(rj, 0)], 0.0)
     nom = (nrm * (u_nom[ri] - uj)).sum(-1)  # (C,)
     lower_bar = rhs[si, ki] / b[si] - nom  # n.(du_i - du_j) + slack >= this [m/s]
 
-    r = np.arange(C)
-    xyz = np.arange(3)
-    qv = np.arange(q_n)
-    # Octagon (4 rows per vehicle, 2 entries each) and vertical box (1 row, 1 entry).
-    oct_r = np.repeat(2 * C + np.arange(4 * q_n), 2)
-    oct_c = (3 * np.repeat(qv, 4)[:, None] + np.array([0, 1])).reshape(-1)
-    rows_all = np.concatenate([np.repeat(r, 3), np.repeat(r[pair], 3), r, C + r, oct_r,
-                               2 * C + 4 * q_n + qv])
-    cols_all = np.concatenate([(3 * slot[ri][:, None] + xyz).reshape(-1),
-                               (3 * slot[rj[pair]][:, None] + xyz).reshape(-1),
-                               3 * q_n + r, 3 * q_n + r, oct_c, 3 * qv + 2])
-    data = np.concatenate([nrm.reshape(-1), -nrm[pair].reshape(-1), np.ones(2 * C),
-                           np.tile(_OCTAGON.reshape(-1), q_n), np.ones(q_n)])
-    nv = 3 * q_n + C
-    A = _csc(data, rows_all, cols_all, 2 * C + 5 * q_n, nv)
-
     un = u_nom[veh]  # (Q, 3)
-    oct_nom = (un[:, None, :2] * _OCTAGON[None]).sum(-1).reshape(-1)  # (4Q,)
-    lo = np.concatenate([lower_bar, np.zeros(C), -v_max - oct_nom, -v_max - un[:, 2]])
-    hi = np.concatenate([np.full(2 * C, np.inf), v_max - oct_nom, v_max - un[:, 2]])
-    diag = np.concatenate([np.full(3 * q_n, 2.0), np.full(C, 2.0 * _SLACK_QUADRATIC)])
-    P = _Csc((nv, nv), diag, np.arange(nv, dtype=np.int32), np.arange(nv + 1, dtype=np.int32))
-    qvec = np.concatenate([push.reshape(-1), np.full(C, _SLACK_LINEAR)])
-
-    x, report.status = _osqp(P, qvec, A, lo, hi)
+    x = None
+    for slack in (False, True) if _HARD_FIRST else (True,):
+        P, qvec, A, lo, hi = _programme(slot, ri, rj, nrm, pair, lower_bar, push, un, v_max,
+                                        slack)
+        x, report.status = _osqp(P, qvec, A, lo, hi)
+        report.qp_rounds += 1
+        if report.status == "solved":
+            break  # without slack: every row met exactly, no need for the elastic programme
     report.qp_solved = True
     report.qp_vehicles = q_n
-    report.qp_rounds += 1
     out = u_nom.copy()
     if x is not None and np.all(np.isfinite(x[:3 * q_n])):
         out[veh] = _into_limits(un + x[:3 * q_n].reshape(q_n, 3), v_max)
     return out
+
+
+def _programme(slot: np.ndarray, ri: np.ndarray, rj: np.ndarray, nrm: np.ndarray,
+               pair: np.ndarray, lower_bar: np.ndarray, push: np.ndarray, un: np.ndarray,
+               v_max: float, slack: bool):
+    """OSQP's (P, q, A, lo, hi) over du (Q, 3) and, with ``slack``, one slack per row (C,):
+    rows ``n.(du_i - du_j) [+ slack] >= lower_bar`` [m/s], the velocity limits on
+    u_nom + du, and the pushes (Q, 3) of the hopeless rows as the linear cost of du."""
+    q_n, C = un.shape[0], lower_bar.size
+    ns = C if slack else 0
+    r = np.arange(C)
+    xyz = np.arange(3)
+    qv = np.arange(q_n)
+    base = C + ns  # first limit row
+    # Octagon (4 rows per vehicle, 2 entries each) and vertical box (1 row, 1 entry).
+    oct_r = np.repeat(base + np.arange(4 * q_n), 2)
+    oct_c = (3 * np.repeat(qv, 4)[:, None] + np.array([0, 1])).reshape(-1)
+    parts_r = [np.repeat(r, 3), np.repeat(r[pair], 3), oct_r, base + 4 * q_n + qv]
+    parts_c = [(3 * slot[ri][:, None] + xyz).reshape(-1),
+               (3 * slot[rj[pair]][:, None] + xyz).reshape(-1), oct_c, 3 * qv + 2]
+    parts_d = [nrm.reshape(-1), -nrm[pair].reshape(-1), np.tile(_OCTAGON.reshape(-1), q_n),
+               np.ones(q_n)]
+    if slack:  # the slack in its row and its own bound row
+        parts_r += [r, C + r]
+        parts_c += [3 * q_n + r, 3 * q_n + r]
+        parts_d += [np.ones(2 * C)]
+    nv = 3 * q_n + ns
+    A = _csc(np.concatenate(parts_d), np.concatenate(parts_r), np.concatenate(parts_c),
+             base + 5 * q_n, nv)
+    oct_nom = (un[:, None, :2] * _OCTAGON[None]).sum(-1).reshape(-1)  # (4Q,)
+    lo = np.concatenate([lower_bar, np.zeros(ns), -v_max - oct_nom, -v_max - un[:, 2]])
+    hi = np.concatenate([np.full(C + ns, np.inf), v_max - oct_nom, v_max - un[:, 2]])
+    diag = np.concatenate([np.full(3 * q_n, 2.0), np.full(ns, 2.0 * _SLACK_QUADRATIC)])
+    P = _Csc((nv, nv), diag, np.arange(nv, dtype=np.int32), np.arange(nv + 1, dtype=np.int32))
+    q = np.concatenate([push.reshape(-1), np.full(ns, _SLACK_LINEAR)])
+    return P, q, A, lo, hi
 
 
 def _into_limits(u: np.ndarray, v_max: float) -> np.ndarray:
