@@ -13,7 +13,9 @@ above it; ``sitl``, the emulator, imports only ``commander.dialect`` and
     game.py         the per-tick formation game: costs, potential, Nash gap
     avoidance.py    the improved orthogonal vector field
     solvers/        the solver registry (IVYA-C, IVYA, IPSO, GA, ACO_R, APF)
-    controller.py   blend, smoothing, geofence, separation filter
+    cbf.py          the control-barrier-function safety filter: one QP per tick (OSQP)
+    controller.py   blend, smoothing, geofence, safety filter (cbf or projection)
+    prediction.py   each vehicle's state when its next setpoint acts: filter, delay bridge
     metrics.py      run metrics from true states
     arrival.py, failsafe.py
                     pure rules: when a formation has arrived; what to do with a vehicle
