@@ -90,8 +90,9 @@ Solving: candidates are found with a k-d tree over the active vehicles, so the w
 the number of close pairs. When every candidate constraint already holds at u_nom (most
 ticks) u_nom is returned unchanged and nothing is solved. Otherwise OSQP solves the
 programme over the constraints violated at u_nom (and those a small correction could
-break), the solution is checked against every candidate, and any it violates are added for
-another round; when it meets them all it is the optimum of the whole programme. OSQP's
+break), first without slack (smaller, and exact when feasible) and, only if that fails,
+with it; the solution is checked against every candidate, and any it violates are added
+for another round; when it meets them all it is the optimum of the whole programme. OSQP's
 iterations are capped to bound the tick (``_OSQP_SETTINGS``); a programme stopped early is
 still verified and counted as above.
 """
