@@ -134,7 +134,7 @@ class Predictor:
         t_eff = t + uplink  # (N,)
         p = np.nan_to_num(self._p)
         v = self._v.copy()
-        start = self._t.copy()
+        start = np.where(np.isfinite(self._t), self._t, t_eff)  # never sampled: no bridge
         times = [s for s, _ in self._sent]
         for k, (s, u) in enumerate(self._sent):
             lo = np.maximum(start, s + uplink)
@@ -149,7 +149,7 @@ class Predictor:
 
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
         """How far ahead of the newest sample the prediction reaches [s], (N,)."""
-        return np.clip(t + uplink - self._t, 0.0, None)
+        return np.clip(t + uplink - np.where(np.isfinite(self._t), self._t, t), 0.0, None)
 
     def uncertainty(self, lead: np.ndarray) -> np.ndarray:
         """Per-vehicle error margin [m], (N,): ``SIGMA_K`` standard deviations of the
