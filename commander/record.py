@@ -9,11 +9,15 @@
 - ``flight.tlog``: every MAVLink frame in and out, each after an 8-byte big-endian
   microsecond UNIX timestamp (the format of pymavlink's ``mavlogdump.py`` and MAVExplorer);
 - ``summary.json``: ``metrics`` (the same keys as ``commander.sim.simulate``), ``outcome``,
-  ``vehicles``, ``link``; and the PNG figures of ``commander.plot``;
+  ``vehicles`` (each with its ``latency``), ``latency``, ``link``; and the PNG figures of
+  ``commander.plot``;
 - ``ticks.npz``: every mission tick at full precision, with what the control law was given
-  (positions, active set, the vehicles outside the formation as obstacles) and the solver's
-  random state at the first tick: what ``swarm replay`` needs to run the law again exactly
-  (telemetry.csv is rounded and thinned to ``telemetry_rate``).
+  (positions, velocities, the active set, each vehicle's data age and uplink delay, the
+  vehicles outside the formation as obstacles) and the solver's random state at the first
+  tick: what ``swarm replay`` needs to run the law again exactly (telemetry.csv is rounded
+  and thinned to ``telemetry_rate``). ``meta.format`` is ``TICKS_FORMAT``; format 1 (before
+  data age and uplink were measured) has no ``age`` and ``uplink`` arrays, and its ticks
+  were given neither (nor the velocities).
 
 Ticks are buffered in memory and written in batches by ``flush()``, which the caller runs
 outside its control tick; every file is flushed on close, including after an abort.
@@ -45,6 +49,11 @@ TELEMETRY_COLUMNS = [
 ]
 
 
+TICKS_FORMAT = 2
+"""Version of ``ticks.npz``: 2 added ``age`` and ``uplink`` (T, N) [s], and the tick was
+given ``vel`` (zeros outside the formation) as its velocities."""
+
+
 def run_dir_name(mission_name: str, when: float | None = None) -> str:
     stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(when if when is not None else
                                                           time.time()))
@@ -74,6 +83,10 @@ class TickRecord:
     others: tuple[np.ndarray, np.ndarray] | None = None
     """The ``others`` the control tick was given: vehicles outside the formation as
     obstacles, (centres (M, 3), radii (M,)), in the order the tick saw them."""
+    age: np.ndarray | None = None
+    """(N,) [s] the data age the tick was given (0 outside the formation)."""
+    uplink: np.ndarray | None = None
+    """(N,) [s] the uplink delay the tick was given (0 outside the formation)."""
 
 
 class Recorder:
@@ -185,13 +198,14 @@ class Recorder:
                 m = len(r.others[0])
                 others_c[k, :m], others_r[k, :m], others_n[k] = r.others[0], r.others[1], m
         a = self.arrays("mission")
-        meta = {**(self.control or {}), "sysids": self.sysids, "format": 1}
+        meta = {**(self.control or {}), "sysids": self.sysids, "format": TICKS_FORMAT}
         np.savez_compressed(
             self.dir / "ticks.npz", meta=np.array(json.dumps(meta, default=_jsonable)),
             t=a["t"], pos=a["pos"], vel=a["vel"], cmd=a["cmd"], slots=a["slots"],
             true_pos=a["true_pos"], active=a["active"], solver_ms=a["solver_ms"],
-            nash_gap=a["nash_gap"], interventions=a["interventions"],
-            others_centre=others_c, others_radius=others_r, others_count=others_n)
+            nash_gap=a["nash_gap"], interventions=a["interventions"], age=a["age"],
+            uplink=a["uplink"], others_centre=others_c, others_radius=others_r,
+            others_count=others_n)
 
     # --- arrays for metrics and plots -------------------------------------------------
 
@@ -204,7 +218,8 @@ class Recorder:
             return {"t": np.zeros(0), "pos": empty3, "vel": empty3, "cmd": empty3,
                     "slots": empty3, "true_pos": empty3, "active": np.zeros((0, n), bool),
                     "solver_ms": np.zeros(0), "nash_gap": np.zeros(0),
-                    "interventions": np.zeros(0, int)}
+                    "interventions": np.zeros(0, int), "age": np.zeros((0, n)),
+                    "uplink": np.zeros((0, n))}
         return {
             "t": np.array([r.t for r in recs]),
             "pos": np.stack([r.pos for r in recs]),
@@ -217,6 +232,10 @@ class Recorder:
             "solver_ms": np.array([r.solver_ms for r in recs]),
             "nash_gap": np.array([r.nash_gap for r in recs]),
             "interventions": np.array([r.interventions for r in recs]),
+            "age": np.stack([r.age if r.age is not None else np.full(n, np.nan)
+                             for r in recs]),
+            "uplink": np.stack([r.uplink if r.uplink is not None else np.full(n, np.nan)
+                                for r in recs]),
         }
 
 

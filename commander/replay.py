@@ -1,8 +1,9 @@
 """Replay: the control law of today run again on a recorded flight.
 
 ``swarm replay RUN_DIR`` feeds every recorded mission tick (mission time, the positions
-the tick measured, the active set, the vehicles outside the formation as obstacles)
-through :class:`commander.tick.FormationControl` built from the mission as flown, with the
+and velocities the tick measured, the active set, each vehicle's data age and uplink
+delay, the vehicles outside the formation as obstacles) through
+:class:`commander.tick.FormationControl` built from the mission as flown, with the
 solver's random stream restored to where it stood at the first tick, and compares the
 setpoints it commands with the ones the flight sent. A difference means the law changed
 (or its inputs were not recorded exactly); the first tick where it exceeds a tolerance is
@@ -12,6 +13,10 @@ Sources, best first:
 
 - ``ticks.npz`` (written by :class:`commander.record.Recorder`): every tick at full
   precision with the solver's random state; replaying unchanged code gives exactly zero.
+  Format 1 records (flown before data age and uplink were measured) replay with the
+  tick given no velocities, age or uplink (the control law's defaults: zero), which is
+  what their flight's tick was given; the report says so. A newer format than
+  ``TICKS_FORMAT`` is refused with the version it needs.
 - ``telemetry.csv`` (older run directories): rounded to 1e-4, thinned to the mission's
   ``recording.telemetry_rate`` and without the dropped-vehicle obstacles, so the replay is
   approximate and the report says so. The random stream is the one ``swarm run`` derives
@@ -31,7 +36,7 @@ from typing import Any
 import numpy as np
 
 from .mission import Mission, load_mission
-from .record import read_telemetry
+from .record import TICKS_FORMAT, read_telemetry
 from .tick import FormationControl
 
 REPLAY_TOLERANCE = 1e-9
@@ -77,6 +82,32 @@ class FlightRecord:
     slots: np.ndarray | None = None
     true_pos: np.ndarray | None = None
     solver_ms: np.ndarray | None = None
+    vel: np.ndarray | None = None
+    """(T, N, 3) velocities the tick measured [m/s, NED]."""
+    age: np.ndarray | None = None
+    """(T, N) [s] data age each tick was given; None: not recorded (ticks.npz format 1,
+    telemetry.csv), the tick was given none. A tick whose row is all NaN was given none."""
+    uplink: np.ndarray | None = None
+    """(T, N) [s] uplink delay each tick was given; None as ``age``."""
+    format: int = TICKS_FORMAT
+
+    @property
+    def latency_recorded(self) -> bool:
+        """Whether the ticks' velocities, data age and uplink delay are in the record."""
+        return self.age is not None and self.uplink is not None and self.vel is not None
+
+    def latency_inputs(self, k: int) -> dict[str, np.ndarray]:
+        """The keyword inputs tick ``k`` was given: velocities, age and uplink, as
+        ``swarm run`` passed them (zeros outside the formation); none if not recorded."""
+        if not self.latency_recorded:
+            return {}
+        assert self.age is not None and self.uplink is not None and self.vel is not None
+        age, up = self.age[k], self.uplink[k]
+        if np.isnan(age).all() and np.isnan(up).all():
+            return {}
+        act = self.active[k]
+        return {"velocities": np.where(act[:, None], self.vel[k], 0.0),
+                "age": age.copy(), "uplink": up.copy()}
 
     @property
     def n(self) -> int:
@@ -126,13 +157,21 @@ def _from_ticks(run_dir: Path, mission: Mission, path: Path) -> FlightRecord:
     meta = json.loads(str(data["meta"]))
     if "rng_state" not in meta:
         raise ReplayError(f"{path}: no solver random state recorded")
+    fmt = int(meta.get("format", 1))
+    if fmt > TICKS_FORMAT:
+        raise ReplayError(f"{path}: ticks.npz format {fmt} is newer than this commander "
+                          f"reads (up to {TICKS_FORMAT}); replay it with the ivyswarm "
+                          "version that flew it, or a newer one")
+    latency = fmt >= 2 and "age" in data and "uplink" in data
     return FlightRecord(
         run_dir=run_dir, mission=mission, method=meta["method"], sysids=list(meta["sysids"]),
         t=data["t"], pos=data["pos"], active=data["active"].astype(bool), cmd=data["cmd"],
         others_centre=data["others_centre"], others_radius=data["others_radius"],
         others_count=data["others_count"], rng=_generator(meta["rng_state"]), exact=True,
         source="ticks.npz", slots=data["slots"], true_pos=data["true_pos"],
-        solver_ms=data["solver_ms"])
+        solver_ms=data["solver_ms"], vel=data["vel"] if latency else None,
+        age=data["age"] if latency else None, uplink=data["uplink"] if latency else None,
+        format=fmt)
 
 
 def _from_csv(run_dir: Path, mission: Mission) -> FlightRecord:
@@ -157,7 +196,8 @@ def _from_csv(run_dir: Path, mission: Mission) -> FlightRecord:
         others_count=np.zeros(t_n, dtype=np.int64), rng=_run_rng(mission.simulation.seed),
         exact=False, source="telemetry.csv", slots=vec("slot_x", "slot_y", "slot_z"),
         true_pos=vec("true_x", "true_y", "true_z"),
-        solver_ms=np.nanmax(tel["solver_ms"][mask], axis=1))
+        solver_ms=np.nanmax(tel["solver_ms"][mask], axis=1), vel=vec("vx", "vy", "vz"),
+        format=0)
 
 
 @dataclass
@@ -178,6 +218,9 @@ class ReplayReport:
     first_divergence_t: float | None
     first_divergence_sysids: list[int] = field(default_factory=list)
     overrides: dict[str, Any] = field(default_factory=dict)
+    latency_recorded: bool = True
+    """The ticks' velocities, data age and uplink delay came from the record (else the
+    tick was given none, as the flight's was)."""
     diff: np.ndarray | None = field(default=None, repr=False)
     """(T, N) |v_today - v_recorded| per tick and vehicle, NaN where inactive."""
     v_today: np.ndarray | None = field(default=None, repr=False)
@@ -193,6 +236,7 @@ class ReplayReport:
             "max": self.max, "mean": self.mean, "rms": self.rms,
             "first_divergence_t": self.first_divergence_t,
             "first_divergence_sysids": self.first_divergence_sysids,
+            "latency_recorded": self.latency_recorded,
             "vehicles": self.vehicles,
         }
 
@@ -203,6 +247,8 @@ class ReplayReport:
                 f"solver {self.method}")
         if self.overrides:
             head += ", with " + ", ".join(f"{k}={v}" for k, v in self.overrides.items())
+        if not self.latency_recorded:
+            head += "; no data age or uplink in the record (replayed as 0)"
         rows = [head,
                 f"{'sysid':>5}  {'ticks':>5}  {'max m/s':>10}  {'mean m/s':>10}  "
                 f"{'rms m/s':>10}  {'diverges at':>11}"]
@@ -253,7 +299,8 @@ def replay(record: FlightRecord, *, method: str | None = None,
                   if m else None)
         # The tick is given zeros for the vehicles outside the formation, as in swarm run.
         pos = np.where(act[:, None], record.pos[k], 0.0)
-        v_today[k] = control.step(float(record.t[k]), pos, act, others).v_cmd
+        v_today[k] = control.step(float(record.t[k]), pos, act, others,
+                                  **record.latency_inputs(k)).v_cmd
     diff = np.linalg.norm(v_today - record.cmd, axis=-1)  # (T, N)
     diff = np.where(record.active, diff, np.nan)
     over = np.nan_to_num(diff, nan=0.0) > tolerance  # (T, N)
@@ -279,7 +326,8 @@ def replay(record: FlightRecord, *, method: str | None = None,
         first_divergence_t=float(record.t[first[0]]) if first.size else None,
         first_divergence_sysids=([record.sysids[i] for i in np.flatnonzero(over[first[0]])]
                                  if first.size else []),
-        overrides=overrides, diff=diff, v_today=v_today)
+        overrides=overrides, latency_recorded=record.latency_recorded, diff=diff,
+        v_today=v_today)
 
 
 def write_report(report: ReplayReport, path: Path) -> Path:

@@ -421,6 +421,9 @@ class Autopilot:
         self.boot_time = now
         self.now = now
         self._last_update = now
+        self._update_period = 0.0
+        """[s] between the last two ``update`` calls (the physics step): how far TIMESYNC's
+        clock may run on past the last update (``_timesync_clock``)."""
         self.params: dict[str, float] = {k: float(v.default) for k, v in PARAMS.items()}
         self.params["MAV_SYS_ID"] = float(self.sysid)
         for name, value in config.params.items():
@@ -521,6 +524,8 @@ class Autopilot:
         """Advance flight logic to ``now`` with the vehicle's sensed state; queue streams."""
         dt = max(0.0, now - self._last_update)
         self._last_update = now
+        if dt > 0:
+            self._update_period = dt
         self.now = now
         self._sense = sense
         self._update_landed(now, sense)
@@ -587,8 +592,13 @@ class Autopilot:
         t = self.now if now is None else now
         return t - self.boot_time >= self.config.ready_after
 
+    def time_boot(self) -> float:
+        """[s] since boot: the one clock that stamps the telemetry (``time_boot_ms``) and
+        answers TIMESYNC (``tc1``), as PX4's ``hrt_absolute_time`` does both."""
+        return self.now - self.boot_time
+
     def time_boot_ms(self) -> int:
-        return int((self.now - self.boot_time) * 1000.0) & 0xFFFFFFFF
+        return int(self.time_boot() * 1000.0) & 0xFFFFFFFF
 
     # --- outgoing ---------------------------------------------------------------------
 
@@ -769,9 +779,31 @@ class Autopilot:
             self.last_gcs_heartbeat = self.now
 
     def _on_timesync(self, msg, addr) -> None:
-        if msg.tc1 == 0:
-            now_ns = int((self.now - self.boot_time) * 1e9)
-            self._send(self._mav.timesync_encode(now_ns, msg.ts1), addr)
+        """As PX4's ``MavlinkTimesync``: a request (``tc1 == 0``) is answered to its sender
+        with ``ts1`` echoed and ``tc1`` = time since boot [ns], on the clock of
+        ``time_boot_ms``, so that a ground station's offset maps the telemetry's stamps onto
+        its own clock; targeted at the requester where the dialect has the fields. The
+        emulator sends no requests of its own (PX4 does so in onboard mode only)."""
+        if msg.tc1 != 0 or getattr(msg, "target_system", 0) not in (0, self.sysid):
+            return
+        tc1 = max(int(round(self._timesync_clock() * 1e9)), 1)  # 0 would read as a request
+        reply = self._mav.timesync_encode(tc1, msg.ts1)
+        if hasattr(reply, "target_system"):
+            reply.target_system = msg.get_srcSystem()
+            reply.target_component = msg.get_srcComponent()
+        self._send(reply, addr)
+
+    def _timesync_clock(self) -> float:
+        """[s] since boot on the clock of the telemetry's stamps, as a datagram arrives.
+
+        Telemetry is stamped at ``update`` times (the physics steps); datagrams arrive in
+        between, at the owner's clock, which runs on from the wall. When the physics runs
+        late that clock is ahead of every stamp the telemetry will carry, and an answer on
+        it would make the samples look older by the lag. So the answer is the last update's
+        time plus the time since, at most one step: exact while the physics keeps time,
+        and never more than a step ahead of the stamps when it does not."""
+        ahead = min(max(self.now - self._last_update, 0.0), self._update_period)
+        return self._last_update + ahead - self.boot_time
 
     def _on_file_transfer(self, msg, addr) -> None:
         """No MAVLink FTP here: every request is answered at once with a NAK carrying

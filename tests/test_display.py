@@ -212,7 +212,8 @@ def test_snapshot_is_taken_from_the_run_and_copies_the_arrays():
     run = SimpleNamespace(
         view=view, status=status, now=lambda: 10.0, positions=lambda: pos,
         links=lambda: links, mirror=None, phase="mission", sysids=sysids,
-        why={3: "geofence breach"}, overruns=0, safety=SafetySettings())
+        why={3: "geofence breach"}, overruns=0, safety=SafetySettings(),
+        recent_age=lambda: np.array([0.052, 0.148, np.nan]))
     err = np.array([0.05, 0.3, 0.0])
     snap = FleetSnapshot.take(run, 4.0, err, judge, solver_ms=2.5)
     assert snap.min_separation == pytest.approx(1.2)
@@ -227,3 +228,8 @@ def test_snapshot_is_taken_from_the_run_and_copies_the_arrays():
     assert snap.battery[0] == pytest.approx(0.8) and snap.status[0] == Status.FORMATION
     row = text_of(render_table(snap, 100)).splitlines()
     assert any("out: geofence breach" in ln for ln in row)
+    assert not any("lat ms" in ln for ln in row)  # no room for the data age at 100 columns
+    wide = text_of(render_table(snap, 120), 120).splitlines()
+    assert any("lat ms" in ln for ln in wide)
+    lat = {int(ln.split()[0]): ln.split()[-3] for ln in wide if ln.strip()[:1].isdigit()}
+    assert lat == {1: "52", 2: "148", 3: "-"}  # median data age [ms] in the table

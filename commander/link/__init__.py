@@ -3,6 +3,8 @@
 ``protocol``   ``Station`` and one ``VehicleLink`` per system id: telemetry, commands with
                retries, the setpoint stream, staleness; messages and ``now`` in, messages,
                events and the next deadline out. No I/O, no clock.
+``timesync``   one vehicle's clock by MAVLink TIMESYNC: round trips, and the offset of the
+               least-delayed answer (what turns time_boot_ms into the commander's time).
 ``events``     the typed records the station yields (``next_event()``).
 ``errors``     why a command was not carried out.
 ``transport``  sockets, routing by system id, the one timer re-armed at ``get_timer()``;
@@ -12,6 +14,7 @@
 ``mirror``     every vehicle's traffic copied to a ground station (QGroundControl); its
                messages dropped and counted, or passed with ``read_write``.
 
-Imports go ``transport -> protocol -> events -> errors``; the MAVLink codec, PX4's modes,
-the shared numbers and geodesy come from ``commander.dialect``, never from the emulator.
+Imports go ``transport -> protocol -> events -> errors`` (and ``protocol -> timesync``);
+the MAVLink codec, PX4's modes, the shared numbers and geodesy come from
+``commander.dialect``, never from the emulator.
 """

@@ -142,9 +142,26 @@ class VehicleRebooted:
                 f"{self.new_boot_ms})")
 
 
+@dataclass(frozen=True)
+class TimesyncUnanswered:
+    """The vehicle answered none of the station's first TIMESYNC requests: its data age is
+    taken from receive times from now on (said once per vehicle; if answers come later,
+    they are used)."""
+
+    sysid: int
+    requests: int
+    """Requests sent so far."""
+    t: float
+
+    @property
+    def text(self) -> str:
+        return (f"vehicle {self.sysid}: no answer to {self.requests} TIMESYNC requests; its "
+                "data age is taken from receive times and its uplink delay as 0")
+
+
 LinkEvent = (VehicleHeard | CommandFinished | ModeChanged | ArmedChanged | LandedStateChanged
              | StatusText | VehicleStale | VehicleReturned | SecondSource | RouteChanged
-             | VehicleRebooted)
+             | VehicleRebooted | TimesyncUnanswered)
 
-LINK_NOTICES = (SecondSource, RouteChanged, VehicleRebooted)
+LINK_NOTICES = (SecondSource, RouteChanged, VehicleRebooted, TimesyncUnanswered)
 """Events the run writes to its events log as they are (each has ``sysid`` and ``text``)."""

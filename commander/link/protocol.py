@@ -7,7 +7,11 @@ the system id it is meant for, or ``None`` for every connection), what happened
 255, component 190, MAV_TYPE_GCS) and notices vehicles that fall silent; each vehicle
 link owns that vehicle's telemetry (with receive times), the command protocol
 (COMMAND_LONG with retries and an incrementing ``confirmation``, ACKs matched by command
-and sender, timeouts, typed errors) and the offboard setpoint stream.
+and sender, timeouts, typed errors), the offboard setpoint stream, and TIMESYNC: with a
+``timesync_interval`` each heard vehicle is asked for its clock that often
+(``commander.link.timesync``: round trip, clock offset), and the vehicle's own TIMESYNC
+requests are answered as a ground station must (``tc1`` = commander time [ns], ``ts1``
+echoed). ``FleetView.latency`` turns that into each vehicle's data age and uplink delay.
 
 Nothing here touches a socket, reads a clock or calls back into its driver;
 ``commander.link.transport`` does the I/O and takes the events.
@@ -55,17 +59,19 @@ from .events import (
     RouteChanged,
     SecondSource,
     StatusText,
+    TimesyncUnanswered,
     VehicleHeard,
     VehicleRebooted,
     VehicleReturned,
     VehicleStale,
 )
+from .timesync import TimeSync, ns
 
 __all__ = [
     "VELOCITY_MASK", "VELOCITY_YAW_MASK", "CommandDenied", "CommandError", "CommandFailed",
     "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported", "FleetView",
-    "LinkCounters", "PendingCommand", "Station", "Telemetry", "VehicleClock", "VehicleLink",
-    "describe_source",
+    "LinkCounters", "PendingCommand", "Station", "Telemetry", "TimeSync", "VehicleClock",
+    "VehicleLink", "describe_source",
 ]
 """The link's own names, and the command errors it raises (defined in ``.errors``)."""
 
@@ -120,6 +126,8 @@ class Telemetry:
     """Local NED position [m] (the vehicle's own frame)."""
     velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     t_position: float = -math.inf
+    boot_position: float = math.nan
+    """time_boot_ms of that LOCAL_POSITION_NED [s, vehicle clock]: when it was measured."""
     attitude: tuple[float, float, float] = (math.nan, math.nan, math.nan)
     """roll, pitch, yaw [rad]."""
     t_attitude: float = -math.inf
@@ -314,12 +322,38 @@ class FleetView:
         self.velocity = np.full((n, 3), np.nan)
         self.t_position = np.full(n, -np.inf)
         """Receive time of the last LOCAL_POSITION_NED [s], (N,)."""
+        self.boot_position = np.full(n, np.nan)
+        """Its time_boot_ms [s, each vehicle's clock], (N,): when it was measured."""
+        self.clock_offset = np.full(n, np.nan)
+        """[s] commander time minus vehicle time by TIMESYNC, (N,); NaN while unknown."""
+        self.rtt = np.full(n, np.nan)
+        """[s] round trip by TIMESYNC (lower quartile of the recent answers, see
+        ``commander.link.timesync``), (N,); NaN while unknown."""
         self.armed = np.zeros(n, dtype=bool)
         self.custom_mode = np.zeros(n, dtype=np.int64)
         self.battery = np.full(n, np.nan)
         """Remaining charge [0..1], (N,)."""
         self.landed_state = np.zeros(n, dtype=np.int64)
         """MAV_LANDED_STATE of the last EXTENDED_SYS_STATE (0: undefined), (N,)."""
+
+    def latency(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """(age, uplink) [s], (N,) each, at commander time ``now``.
+
+        ``age``: how old each vehicle's newest position is, ``now`` minus the instant the
+        vehicle measured it (its time_boot_ms on the commander's clock through the TIMESYNC
+        offset), never less than the time since it was received (a sample is measured
+        before it arrives; the bound holds against an offset off by the links' asymmetry).
+        Without a TIMESYNC offset, the time since it was received; inf if none was.
+        ``uplink``: the one-way delay of a setpoint sent now, half the round trip; 0
+        without TIMESYNC (unknown).
+        """
+        received = now - self.t_position
+        measured = self.boot_position + self.clock_offset
+        with np.errstate(invalid="ignore"):
+            age = np.where(np.isfinite(measured), now - measured, received)
+            age = np.maximum(age, received)
+        uplink = np.where(np.isfinite(self.rtt), 0.5 * self.rtt, 0.0)
+        return age, uplink
 
 
 class VehicleLink:
@@ -331,8 +365,11 @@ class VehicleLink:
     def __init__(self, sysid: int, mav: mavlink.MAVLink, *,
                  compid: int = AUTOPILOT_COMPONENT_ID, command_timeout: float = 0.5,
                  command_retries: int = 4, setpoint_rate: float = 20.0,
+                 timesync_interval: float | None = None,
                  events: deque[LinkEvent] | None = None):
-        """``events``: where this link queues what happened (the station's queue)."""
+        """``events``: where this link queues what happened (the station's queue);
+        ``timesync_interval`` [s]: ask the vehicle for its clock by TIMESYNC this often
+        once it is heard (None: never; its own requests are answered either way)."""
         self.sysid = sysid
         self.compid = compid
         self._mav = mav
@@ -359,6 +396,10 @@ class VehicleLink:
         self._sp_interval = 1.0 / setpoint_rate
         self._sp_next = math.inf
         self.streaming = False
+        self.timesync = TimeSync()
+        self.timesync_interval = timesync_interval
+        self._ts_next = math.inf
+        self._ts_reported = False
         self._text_chunks: dict[int, dict[int, str]] = {}
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float], None]] = {
             "HEARTBEAT": self._on_heartbeat,
@@ -371,6 +412,7 @@ class VehicleLink:
             "GPS_GLOBAL_ORIGIN": self._on_gps_global_origin,
             "COMMAND_ACK": self._on_command_ack,
             "STATUSTEXT": self._on_statustext,
+            "TIMESYNC": self._on_timesync,
         }
 
     # --- input ------------------------------------------------------------------------
@@ -423,6 +465,8 @@ class VehicleLink:
         self._rx_seq = seq
         if self.t_heard == -math.inf:
             self.events.append(VehicleHeard(self.sysid, now))
+            if self.timesync_interval is not None:
+                self._ts_next = now  # the first request goes out at once
         elif self.stale:
             self.events.append(VehicleReturned(self.sysid, now - self.t_heard, now))
         self.stale = False
@@ -450,6 +494,8 @@ class VehicleLink:
         verdict = self.clock.admit(name, boot, now)
         if verdict == VehicleClock.REBOOTED:
             self.events.append(VehicleRebooted(self.sysid, newest, boot, now))
+            self.timesync.reset()  # its clock began again: the offset is void
+            self._publish_timesync()
         elif verdict == VehicleClock.RESYNCED:
             self.counters.clock_resyncs += 1
         elif verdict == VehicleClock.AHEAD:
@@ -486,11 +532,13 @@ class VehicleLink:
         t.position = np.array([msg.x, msg.y, msg.z])
         t.velocity = np.array([msg.vx, msg.vy, msg.vz])
         t.t_position = now
+        t.boot_position = msg.time_boot_ms / 1000.0
         if self.view is not None:
             v, i = self.view
             v.position[i] = t.position
             v.velocity[i] = t.velocity
             v.t_position[i] = now
+            v.boot_position[i] = t.boot_position
 
     def _on_attitude(self, msg, now: float) -> None:
         self.telemetry.attitude = (msg.roll, msg.pitch, msg.yaw)
@@ -569,6 +617,40 @@ class VehicleLink:
             self._finish(pc, msg.result, err(self.sysid, pc.command,
                                              f"refused: {name.removeprefix('MAV_RESULT_')}"),
                          now)
+
+    def _on_timesync(self, msg, now: float) -> None:
+        """A request of the vehicle's (``tc1 == 0``) is answered with the commander's clock
+        and its stamp echoed, to the requester (MAVLink: target = the request's sender, where
+        the dialect has the fields); an answer to one of ours moves the clock estimate."""
+        target = getattr(msg, "target_system", 0)
+        if msg.tc1 == 0:
+            if target not in (0, GCS_SYSTEM_ID):
+                return  # asked of another system
+            reply = self._mav.timesync_encode(ns(now), msg.ts1)
+            if hasattr(reply, "target_system"):
+                reply.target_system, reply.target_component = self.sysid, self.compid
+            self._out.append(reply)
+            return
+        if target not in (0, GCS_SYSTEM_ID):
+            return  # an answer to another ground station
+        if self.timesync.answer(msg.tc1, msg.ts1, now) is not None:
+            self._publish_timesync()
+
+    def _publish_timesync(self) -> None:
+        if self.view is not None:
+            v, i = self.view
+            v.clock_offset[i] = self.timesync.offset
+            v.rtt[i] = self.timesync.rtt
+
+    def _send_timesync(self, now: float) -> None:
+        ts1 = self.timesync.request(now)
+        req = self._mav.timesync_encode(0, ts1)
+        if hasattr(req, "target_system"):
+            req.target_system, req.target_component = self.sysid, self.compid
+        self._out.append(req)
+        if self.timesync.silent and not self._ts_reported:
+            self._ts_reported = True
+            self.events.append(TimesyncUnanswered(self.sysid, self.timesync.requests, now))
 
     def _finish(self, pc: PendingCommand, result: int | None, error: CommandError | None,
                 now: float) -> None:
@@ -652,12 +734,18 @@ class VehicleLink:
 
     # --- timers and output ------------------------------------------------------------
 
+    @property
+    def has_output(self) -> bool:
+        """Messages wait to go out (an answer queued while taking a message)."""
+        return bool(self._out)
+
     def next_timer(self) -> float:
         """When this link next needs ``handle_timer`` [s]; -inf (due at once) while
         messages wait to go out."""
         if self._out:
             return -math.inf
         t = min((pc.deadline for pc in self._pending.values()), default=math.inf)
+        t = min(t, self._ts_next)
         return min(t, self._sp_next) if self.streaming else t
 
     def handle_timer(self, now: float) -> None:
@@ -671,6 +759,14 @@ class VehicleLink:
                 else:
                     self.counters.command_retries += 1
                     self._send_command(pc, now)
+        if now >= self._ts_next:
+            assert self.timesync_interval is not None
+            due = self._ts_next
+            self._send_timesync(now)
+            # About once an interval: keep the cadence unless the timer ran a period late.
+            self._ts_next = (due + self.timesync_interval
+                             if now - due < self.timesync_interval
+                             else now + self.timesync_interval)
         if self.streaming and now >= self._sp_next:
             due = self._sp_next
             self._emit_setpoint(now)
@@ -702,7 +798,8 @@ class Station:
         """``stale_timeout`` [s]: a vehicle heard from nothing for this long is reported
         :class:`~commander.link.events.VehicleStale` (inf: never). ``route_timeout`` [s]:
         silence of a vehicle's pinned route before another may take over (default: the
-        stale timeout if finite, else ``ROUTE_TIMEOUT``; see ``VehicleLink.admit``)."""
+        stale timeout if finite, else ``ROUTE_TIMEOUT``; see ``VehicleLink.admit``).
+        ``link_options`` go to every ``VehicleLink`` (e.g. ``timesync_interval``)."""
         if route_timeout is None:
             route_timeout = stale_timeout if math.isfinite(stale_timeout) else ROUTE_TIMEOUT
         self.route_timeout = route_timeout

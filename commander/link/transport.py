@@ -273,19 +273,26 @@ class Transport:
 
     def _received(self, conn: _Conn, msgs: list, addr) -> None:
         now = self.clock()
+        answer = False
         for msg in msgs:
             if self.tap is not None:
                 self.tap("rx", bytes(msg.get_msgbuf()))
             link = self.station.receive(msg, now, source=addr)
             if link is not None:
                 self.routes[link.sysid] = (conn, addr)
-        if msgs:
+                answer = answer or link.has_output
+        if answer:
+            # A message that wants an answer at once (the vehicle's TIMESYNC request: a
+            # late answer would be read as link delay).
+            self.flush()
+        elif msgs:
             # Telemetry moves no deadline; what does (a vehicle heard first or again, a
             # command answered) comes with an event, so only then is the timer looked at.
             # An IN_PROGRESS answer only postpones a retry: the timer then fires once
             # early, finds nothing due, and is re-armed at the new deadline.
             if self._process_events():
                 self._rearm()
+        if msgs:
             self._check_waiters()
 
     def _refused(self, conn: _Conn, refused: list, addr) -> None:

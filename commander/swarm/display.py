@@ -1,8 +1,9 @@
 """What the operator sees during a run: a live fleet table, plain lines, JSON lines, or nothing.
 
 In a terminal the mission loop shows a table with one row per vehicle (mode, armed, in
-the formation or why not, slot error, link age and loss, battery) under a header (phase,
-mission time, arrival progress, formation error, minimum separation, solver time). When
+the formation or why not, slot error, link age, data latency and loss, battery) under a
+header (phase, mission time, arrival progress, formation error, minimum separation, solver
+time). When
 stdout is not a terminal (a pipe, a log file) only the event lines are printed; ``json``
 prints events and statuses as JSON lines; ``quiet`` prints nothing.
 
@@ -63,6 +64,9 @@ expected cost."""
 COST_GUESS = 0.005
 """[s] expected cost of the first drawing (the median of the last ``COST_MEMORY`` after)."""
 COST_MEMORY = 8
+LATENCY_COLUMN_WIDTH = 107
+"""Terminal width from which the table shows the data age column (``lat ms``: the median
+over the vehicle's last ticks): narrower, it would cut the reasons a vehicle is out."""
 HEADER_LINES = 6
 """Lines of the table that are not vehicle rows (header, column names, footer, spare)."""
 
@@ -116,6 +120,9 @@ class FleetSnapshot:
     """The ground-station mirror's counters, if one is attached."""
     refused: int | None = None
     """Frames refused by the signing check so far (None: signing off)."""
+    latency: np.ndarray | None = None
+    """(N,) [s] median data age over the vehicle's last ticks in the formation (now minus
+    the instant its position was measured), NaN if none; None: not measured."""
 
     @property
     def n(self) -> int:
@@ -178,7 +185,8 @@ class FleetSnapshot:
             link_age=now - view.t_position, link_loss=loss, battery=view.battery.copy(),
             min_separation=sep, solver_ms=float(solver_ms), overruns=int(run.overruns),
             stale_timeout=run.safety.stale_timeout,
-            low_battery=run.safety.low_battery_threshold, mirror=mirror, refused=refused)
+            low_battery=run.safety.low_battery_threshold, mirror=mirror, refused=refused,
+            latency=run.recent_age())
 
 
 # --- drawing ------------------------------------------------------------------------------
@@ -265,9 +273,13 @@ def render_header(snap: FleetSnapshot, out: Lines) -> None:
 
 def render_rows(snap: FleetSnapshot, rows: np.ndarray, out: Lines, width: int = 100) -> None:
     """The vehicle rows as fixed-width columns; ``width``: characters available."""
-    why_w = min(max(width - 66, 16), 48)
+    # The data age column only where it leaves the reasons their room.
+    with_lat = snap.latency is not None and width >= LATENCY_COLUMN_WIDTH
+    why_w = min(max(width - (73 if with_lat else 66), 16), 48)
+    lat_head = f"{'lat ms':>6} " if with_lat else ""
     out.add((f"{'sys':>4} {'mode':<13} {'armed':<5} {'formation':<{why_w}} {'slot err':>8} "
-             f"{'age s':>6} {'loss':>6} {'batt':>5}", "bold"))
+             f"{'age s':>6} {lat_head}{'loss':>6} {'batt':>5}", "bold"))
+    lat = snap.latency if snap.latency is not None else np.full(snap.n, np.nan)
     for i in rows.tolist():
         st = Status(int(snap.status[i]))
         why = "in formation" if st == Status.FORMATION else (
@@ -276,6 +288,7 @@ def render_rows(snap: FleetSnapshot, rows: np.ndarray, out: Lines, width: int = 
             why = why[:why_w - 1] + "…"
         err, age = float(snap.slot_error[i]), float(snap.link_age[i])
         loss, batt = float(snap.link_loss[i]), float(snap.battery[i])
+        lat_ms = 1e3 * float(lat[i])
         out.add(
             f"{int(snap.sysid[i]):>4} {mode_name(int(snap.custom_mode[i])):<13} "
             f"{'yes' if snap.armed[i] else 'no':<5} ",
@@ -284,6 +297,7 @@ def render_rows(snap: FleetSnapshot, rows: np.ndarray, out: Lines, width: int = 
              else "yellow"), " ",
             (_fmt(age, ".2f", 6), "red" if age > snap.stale_timeout else
              "yellow" if age > 0.5 * snap.stale_timeout else ""), " ",
+            _fmt(lat_ms, ".0f", 6) + " " if with_lat else "",
             (_fmt(100 * loss, ".1f", 5) + ("%" if math.isfinite(loss) else " "),
              "yellow" if loss > 0.05 else ""), " ",
             (_fmt(100 * batt, ".0f", 4) + ("%" if math.isfinite(batt) else " "),

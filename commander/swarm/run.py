@@ -26,6 +26,7 @@ from ..link import urls
 from ..link.events import LINK_NOTICES, LandedStateChanged
 from ..link.mirror import Mirror
 from ..link.protocol import CommandError, FleetView, Station, VehicleLink
+from ..link.timesync import TIMESYNC_INTERVAL
 from ..link.transport import Transport, mav_factory
 from ..mission import Mission
 from ..record import Recorder, TickRecord, run_dir_name
@@ -41,6 +42,8 @@ STALL_EXCUSE = 0.25
 """A stall of the loop longer than this share of ``stale_timeout`` restarts the vehicles'
 silence clocks; shorter overruns do not (else a loop that is always a little late would
 never declare any vehicle lost)."""
+AGE_WINDOW = 20
+"""Control ticks over which the live table's data age is the median (1 s at 20 Hz)."""
 
 
 class MissionAborted(Exception):
@@ -144,6 +147,9 @@ class SwarmRun:
         self._listening_since = -math.inf
         """Commander time the loop last resumed after stalling (see failsafe_actions)."""
         self.jitter_ms: list[float] = []
+        self.age_recent = np.full((AGE_WINDOW, self.n), np.nan)
+        """[s] the data age each vehicle's last ``AGE_WINDOW`` ticks were given (a ring,
+        row k % AGE_WINDOW; NaN out of the formation): the live table's latency column."""
         self.end_time: float | None = None
         """Mission time the formation arrived (the metrics' end of mission)."""
         self.interventions = 0
@@ -242,6 +248,22 @@ class SwarmRun:
         assert self.view is not None
         return self.view.velocity.copy()
 
+    def latency(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """(data age, uplink delay) [s] of every vehicle, (N,) each (``FleetView.latency``:
+        by TIMESYNC where the vehicle answers, else from receive times)."""
+        assert self.view is not None
+        return self.view.latency(now)
+
+    def recent_age(self) -> np.ndarray:
+        """Median data age [s] of each vehicle over its last ticks in the formation, (N,);
+        NaN for a vehicle with none."""
+        ages = self.age_recent
+        seen = np.isfinite(ages).any(axis=0)
+        out = np.full(self.n, np.nan)
+        if seen.any():
+            out[seen] = np.nanmedian(ages[:, seen], axis=0)
+        return out
+
     def refused_frames(self) -> int | None:
         """Frames refused by the signing check so far (None: signing off)."""
         if self.signing is None:
@@ -292,7 +314,7 @@ class SwarmRun:
         self._warm_up()
         conns = self.opt.connect or await self._start_emulator()
         endpoints = urls.parse_all(conns)
-        self.station = Station(mav_factory())
+        self.station = Station(mav_factory(), timesync_interval=TIMESYNC_INTERVAL)
         self.view = self.station.expect(self.sysids)
         if self.opt.key is not None:
             # Signing timestamps count real time (MAVLink: 10 us since 2015), whatever the
@@ -417,11 +439,19 @@ class SwarmRun:
             now = self.now()
             t = k * dt
             pos = self.positions()
+            vel = self.velocities()
+            age, uplink = self.latency(now)
             self.take_link_events()
             self.apply_failsafes(now, pos)
             active = self.status == Status.FORMATION
             others = self._others(now, pos)
-            out = control.step(t, np.where(active[:, None], pos, 0.0), active, others)
+            # The tick is given zeros for the vehicles outside the formation (as positions).
+            vel_in = np.where(active[:, None], vel, 0.0)
+            age_in = np.where(active, age, 0.0)
+            uplink_in = np.where(active, uplink, 0.0)
+            out = control.step(t, np.where(active[:, None], pos, 0.0), active, others,
+                               velocities=vel_in, age=age_in, uplink=uplink_in)
+            self.age_recent[k % AGE_WINDOW] = np.where(active, age, np.nan)
             for text in out.events:
                 self.event("formation", text)
             for i in np.flatnonzero(active):
@@ -430,11 +460,11 @@ class SwarmRun:
             true = self.fleet.state.pos.copy() if self.fleet is not None else None
             slots_now = control.slots(t)  # (N, 3) P_i(t)
             self.recorder.tick(TickRecord(
-                t=t, phase="mission", active=active.copy(), pos=pos, vel=self.velocities(),
+                t=t, phase="mission", active=active.copy(), pos=pos, vel=vel,
                 cmd=out.v_cmd, slots=np.where(active[:, None], slots_now, np.nan),
                 true_pos=true, solver_ms=out.solver_ms, nash_gap=out.nash_gap, fitness=out.fun,
                 interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
-                armed=self.view.armed.copy(), others=others))
+                armed=self.view.armed.copy(), others=others, age=age_in, uplink=uplink_in))
             self.interventions = control.controller.interventions
             self.t_last_tick = self.now()
             err = np.linalg.norm(pos - slots_now, axis=1)

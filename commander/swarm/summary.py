@@ -16,6 +16,22 @@ the reported positions otherwise, smoothed by a zero-phase low-pass
 length and hide recovery. Contacts count every vehicle physically present, in the
 formation or not (with real vehicles, at its last known position). The trajectory figures
 show the raw positions.
+
+Latency (``vehicles[i].latency``, and ``latency`` for the fleet), all in commander
+milliseconds (scaled time under a speed factor, as every time of the run):
+
+- ``timesync``: the vehicle answered TIMESYNC; if not, its age is the time since its
+  position was received and its uplink 0 (the events log says so once);
+- ``samples``: TIMESYNC answers (``requests`` sent, ``lost`` unanswered);
+- ``rtt_ms``: ``min``, ``p50``, ``p95`` of every round trip of the run;
+- ``uplink_ms``: median one-way delay the control ticks it flew were given (half the
+  lower quartile of the last answers' round trips); the last estimate if it flew no tick;
+- ``age_ms``: ``p50``, ``p95`` of its data age at the ticks it flew (tick time minus the
+  instant its newest position was measured); ``ticks`` it flew;
+- ``clock_offset_s``: commander time minus vehicle boot time, by TIMESYNC.
+
+The fleet's ``latency`` pools the ticks and round trips of every vehicle and names the
+vehicles without TIMESYNC.
 """
 
 from __future__ import annotations
@@ -79,7 +95,8 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
                     "dropped": dropped},
         "metrics": metrics,
         "metrics_source": source,
-        "vehicles": _vehicles(run),
+        "vehicles": _vehicles(run, arrays),
+        "latency": _fleet_latency(run, arrays),
         "link": link,
         "mirror": run.mirror.summary() if run.mirror is not None else None,
         "timing": {"control_rate_hz": m.controller.rate, "speed_factor": run.opt.speed,
@@ -108,7 +125,54 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
     return summary
 
 
-def _vehicles(run: SwarmRun) -> list[dict[str, Any]]:
+def _ms(x: np.ndarray, q: float) -> float | None:
+    return round(float(np.percentile(x, q)) * 1e3, 3) if x.size else None
+
+
+def _flown(arrays: dict[str, np.ndarray], key: str, i: int | None = None) -> np.ndarray:
+    """The values of ``key`` at the mission ticks the vehicle (all vehicles: ``i`` None)
+    flew in the formation, finite only, [s]."""
+    a, act = arrays[key], arrays["active"]
+    if i is not None:
+        a, act = a[:, i], act[:, i]
+    x = a[act]
+    return x[np.isfinite(x)]
+
+
+def vehicle_latency(run: SwarmRun, arrays: dict[str, np.ndarray], i: int) -> dict[str, Any]:
+    """``vehicles[i].latency`` of summary.json (see the module notes)."""
+    lk = run.station.links.get(run.sysids[i]) if run.station is not None else None
+    ts = lk.timesync.stats() if lk is not None else {}
+    age, up = _flown(arrays, "age", i), _flown(arrays, "uplink", i)
+    rtt_window = ts.get("rtt_ms_window")
+    if up.size:
+        uplink = _ms(up, 50)
+    else:
+        uplink = None if rtt_window is None else round(rtt_window / 2, 3)
+    rtt = {k: (None if ts.get(f"rtt_ms_{k}") is None else round(ts[f"rtt_ms_{k}"], 3))
+           for k in ("min", "p50", "p95")}
+    return {"timesync": bool(ts.get("timesync", False)), "samples": ts.get("samples", 0),
+            "requests": ts.get("requests", 0), "lost": ts.get("lost", 0),
+            "rtt_ms": rtt, "uplink_ms": uplink,
+            "age_ms": {"p50": _ms(age, 50), "p95": _ms(age, 95)}, "ticks": int(age.size),
+            "clock_offset_s": ts.get("offset_s")}
+
+
+def _fleet_latency(run: SwarmRun, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
+    links = [run.station.links.get(s) for s in run.sysids] if run.station is not None else []
+    rtts = np.concatenate([np.asarray(lk.timesync.rtts, dtype=float) for lk in links
+                           if lk is not None] or [np.zeros(0)])
+    age, up = _flown(arrays, "age"), _flown(arrays, "uplink")
+    without = [s for s, lk in zip(run.sysids, links, strict=False)
+               if lk is None or not lk.timesync.answered]
+    return {"timesync": len(run.sysids) - len(without), "vehicles": len(run.sysids),
+            "without_timesync": without,
+            "rtt_ms": {"min": _ms(rtts, 0), "p50": _ms(rtts, 50), "p95": _ms(rtts, 95)},
+            "uplink_ms": {"p50": _ms(up, 50), "max": _ms(up, 100)},
+            "age_ms": {"p50": _ms(age, 50), "p95": _ms(age, 95)}, "ticks": int(age.size)}
+
+
+def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, Any]]:
     out = []
     pos = run.positions() if run.view is not None else np.full((run.n, 3), np.nan)
     for i, s in enumerate(run.sysids):
@@ -128,5 +192,6 @@ def _vehicles(run: SwarmRun) -> list[dict[str, Any]]:
             "battery": t.battery_remaining if t else None,
             "messages": lk.counters.rx_messages if lk else 0,
             "rejected": run.signing.rejected_by(s) if run.signing is not None else None,
+            "latency": vehicle_latency(run, arrays, i),
         })
     return out

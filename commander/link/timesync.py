@@ -1,0 +1,206 @@
+"""One vehicle's clock against the commander's, by MAVLink TIMESYNC, sans I/O.
+
+The ground station asks (``tc1 = 0``, ``ts1`` = its own time [ns]); the vehicle answers
+with ``ts1`` echoed and ``tc1`` = its own clock [ns] (PX4: ``hrt_absolute_time``, time
+since boot, the clock that also stamps ``time_boot_ms``). An answer received at ``t1`` to
+a request sent at ``t0`` gives
+
+    rtt    = t1 - t0
+    offset = (t0 + t1) / 2 - tc1          (commander time = vehicle boot time + offset)
+
+exact when both directions take equally long; with an uplink ``u`` and a downlink ``d``
+the offset is off by ``(d - u) / 2``, which no exchange of two timestamps can observe.
+The true offset lies in ``[t0 - tc1, t1 - tc1]`` whatever the split, so the exchange that
+travelled fastest brackets it most tightly: the estimate is the offset of the answer with
+the least round trip among the last ``window`` (a delayed answer, however late, cannot
+move it). Drift of the two clocks over the window is small beside that bracket (50 ppm
+over 16 s is 0.8 ms).
+
+The round trip for the uplink estimate is the lower quartile over the window
+(``RTT_QUANTILE``): a setpoint sent now takes about the typical one-way delay, not the
+luckiest one, but an answer that waited in the commander's socket while a control tick
+held the event loop measures the tick, not the link, and such waits hit a share of the
+answers as large as the share of time the loop is busy; the lower quartile leaves them
+out while following the link's own jitter. A clock that jumps (the
+vehicle restarted, an emulator re-anchored its clock) shows as answers whose brackets no
+longer overlap the estimate's; after ``JUMP_CONFIRM`` of them in a row the window starts
+again from them. Requests unanswered for ``timeout`` are forgotten (``lost``).
+
+Nothing here reads a clock: every call takes ``now``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+TIMESYNC_INTERVAL = 1.0
+"""[s] between two TIMESYNC requests to one vehicle."""
+TIMESYNC_WINDOW = 16
+"""Answers the estimate is taken from (the newest)."""
+TIMESYNC_TIMEOUT = 3.0
+"""[s] after which an unanswered request is given up (its answer, if it comes, is
+ignored)."""
+UNANSWERED_AFTER = 3
+"""Requests given up with no answer ever before the vehicle counts as not answering."""
+RTT_QUANTILE = 25.0
+"""[%] quantile of the window's round trips taken as the round trip (``rtt``)."""
+JUMP_TOLERANCE = 0.005
+"""[s] by which two answers' offset brackets may miss each other before the clock is
+taken to have jumped (timestamp rounding, drift)."""
+JUMP_CONFIRM = 1
+"""Answers in a row off the current estimate that restart the window."""
+MAX_PENDING = 16
+"""Requests awaiting an answer at most (the oldest are given up first)."""
+RTT_HISTORY = 100_000
+"""Round trips kept for the run's statistics (a day at one request a second)."""
+
+
+def ns(t: float) -> int:
+    """Commander time [s] as a TIMESYNC timestamp [ns]."""
+    return int(round(t * 1e9))
+
+
+@dataclass(frozen=True)
+class Exchange:
+    """One answered request."""
+
+    t: float
+    """Receive time of the answer [s, commander]."""
+    rtt: float
+    """[s]"""
+    offset: float
+    """[s] commander time minus vehicle time, assuming equal delays both ways."""
+
+    @property
+    def low(self) -> float:
+        """Least offset consistent with the exchange (all the delay on the uplink)."""
+        return self.offset - self.rtt / 2
+
+    @property
+    def high(self) -> float:
+        return self.offset + self.rtt / 2
+
+
+class TimeSync:
+    """TIMESYNC requests and answers of one vehicle, and the clock estimate from them."""
+
+    def __init__(self, window: int = TIMESYNC_WINDOW, timeout: float = TIMESYNC_TIMEOUT):
+        self.window = window
+        self.timeout = timeout
+        self.pending: dict[int, float] = {}
+        """Requests awaiting an answer: ts1 [ns] -> send time [s]."""
+        self.exchanges: deque[Exchange] = deque(maxlen=window)
+        self.rtts: deque[float] = deque(maxlen=RTT_HISTORY)
+        """Every round trip measured [s] (statistics of the run; not reset by a jump)."""
+        self.requests = 0
+        self.answers = 0
+        """Answers matched to a request of ours."""
+        self.unmatched = 0
+        """Answers to no request of ours (another ground station's, or given up)."""
+        self.lost = 0
+        """Requests given up unanswered."""
+        self.resets = 0
+        """Times the window restarted on a clock jump (or ``reset``)."""
+        self._off: list[Exchange] = []
+        """Answers in a row inconsistent with the estimate."""
+        self.offset = math.nan
+        """[s] commander time minus vehicle time of the least-delayed answer (NaN: none)."""
+        self.rtt = math.nan
+        """[s] round trip: the ``RTT_QUANTILE`` quantile over the window (NaN: no
+        answer)."""
+        self.best_rtt = math.nan
+        """[s] round trip of the answer the offset comes from."""
+
+    @property
+    def answered(self) -> bool:
+        """Some request was ever answered."""
+        return self.answers > 0
+
+    @property
+    def silent(self) -> bool:
+        """Not answering: ``UNANSWERED_AFTER`` requests given up and none ever answered."""
+        return self.answers == 0 and self.lost >= UNANSWERED_AFTER
+
+    def request(self, now: float) -> int:
+        """A request to send now: the ``ts1`` [ns] to put in it (``tc1 = 0``)."""
+        self.expire(now)
+        ts1 = ns(now)
+        while ts1 in self.pending:  # two requests in one nanosecond: keep them apart
+            ts1 += 1
+        if len(self.pending) >= MAX_PENDING:
+            self.pending.pop(next(iter(self.pending)))
+            self.lost += 1
+        self.pending[ts1] = now
+        self.requests += 1
+        return ts1
+
+    def expire(self, now: float) -> None:
+        """Give up the requests older than ``timeout``."""
+        for ts1, t0 in list(self.pending.items()):
+            if now - t0 > self.timeout:
+                del self.pending[ts1]
+                self.lost += 1
+
+    def answer(self, tc1: int, ts1: int, now: float) -> Exchange | None:
+        """An answer (``tc1`` [ns] the vehicle's clock, ``ts1`` our echoed stamp) received
+        ``now``; the exchange it completes, or None if it answers no request of ours."""
+        t0 = self.pending.pop(ts1, None)
+        if t0 is None or now < t0:
+            self.unmatched += 1
+            return None
+        self.answers += 1
+        rtt = now - t0
+        ex = Exchange(now, rtt, (t0 + now) / 2 - tc1 * 1e-9)
+        self.rtts.append(rtt)
+        if self.exchanges and not self._consistent(ex):
+            self._off.append(ex)
+            if len(self._off) < JUMP_CONFIRM:
+                return ex
+            self.exchanges.clear()
+            self.exchanges.extend(self._off)
+            self.resets += 1
+        else:
+            self.exchanges.append(ex)
+        self._off = []
+        self._estimate()
+        return ex
+
+    def _consistent(self, ex: Exchange) -> bool:
+        """The exchange's offset bracket meets the current best one's."""
+        best = min(self.exchanges, key=lambda e: e.rtt)
+        return ex.low <= best.high + JUMP_TOLERANCE and best.low <= ex.high + JUMP_TOLERANCE
+
+    def _estimate(self) -> None:
+        best = min(self.exchanges, key=lambda e: e.rtt)
+        self.offset, self.best_rtt = best.offset, best.rtt
+        self.rtt = float(np.percentile([e.rtt for e in self.exchanges], RTT_QUANTILE))
+
+    def reset(self) -> None:
+        """Forget the estimate (the vehicle restarted: its clock began again); requests
+        still pending are answered on the new clock, so they are kept."""
+        self.exchanges.clear()
+        self._off = []
+        self.offset = self.rtt = self.best_rtt = math.nan
+        self.resets += 1
+
+    def to_vehicle_time(self, t: float) -> float:
+        """Commander time [s] as the vehicle's clock [s] (NaN until answered)."""
+        return t - self.offset
+
+    def stats(self) -> dict[str, float | int | bool | None]:
+        """Round-trip statistics of the whole run [ms], counts, and the estimate."""
+        r = np.asarray(self.rtts, dtype=float) * 1e3
+        q = (np.percentile(r, [50, 95]) if r.size else (math.nan, math.nan))
+        return {
+            "timesync": self.answered, "requests": self.requests, "samples": self.answers,
+            "lost": self.lost, "unmatched": self.unmatched, "resets": self.resets,
+            "rtt_ms_min": float(r.min()) if r.size else None,
+            "rtt_ms_p50": float(q[0]) if r.size else None,
+            "rtt_ms_p95": float(q[1]) if r.size else None,
+            "rtt_ms_window": None if math.isnan(self.rtt) else self.rtt * 1e3,
+            "offset_s": None if math.isnan(self.offset) else self.offset,
+        }
