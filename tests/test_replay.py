@@ -132,15 +132,24 @@ def test_recorder_writes_exact_tick_inputs(tmp_path: Path):
     rng.random(5)  # the run goes on drawing; the record keeps the state it started with
     pos = np.array([[0.123456789, 1.0, -1.5], [1.2, 0.0, -1.5], [2.4, 0.0, -1.5]])
     others = (np.array([[5.0, 5.0, -1.0]]), np.array([0.3]))
+    vel = np.array([[0.3, 0.0, 0.0], [0.2, 0.1, 0.0], [0.1, 0.0, -0.1]])
     for k in range(3):
         active = np.array([True, True, k == 0])
         rec.tick(TickRecord(t=0.05 * k, phase="mission", active=active, pos=pos + k,
-                            vel=np.zeros((3, 3)), cmd=np.full((3, 3), 0.1 * k),
+                            vel=vel, cmd=np.full((3, 3), 0.1 * k),
                             slots=pos, true_pos=None, solver_ms=1.0, nash_gap=np.nan,
                             fitness=0.0, interventions=0,
-                            others=None if k == 0 else others))
+                            others=None if k == 0 else others,
+                            age=np.where(active, 0.1234567 + k, 0.0),
+                            uplink=np.where(active, 0.0765432, 0.0)))
     rec.close()
     record = load_record(tmp_path / "run")
+    # The latency inputs the ticks were given, exactly, and as the tick takes them.
+    assert record.format == 2 and record.latency_recorded
+    assert record.age[0, 0] == 0.1234567 and record.age[1].tolist() == [1.1234567] * 2 + [0.0]
+    tick1 = record.latency_inputs(1)
+    assert tick1["uplink"].tolist() == [0.0765432, 0.0765432, 0.0]
+    assert np.array_equal(tick1["velocities"], np.where(record.active[1][:, None], vel, 0.0))
     assert record.pos[0, 0, 0] == 0.123456789 and record.pos[2, 1, 0] == 3.2
     assert list(record.others_count) == [0, 1, 1]
     assert np.array_equal(record.others_centre[1, :1], others[0])
@@ -148,6 +157,31 @@ def test_recorder_writes_exact_tick_inputs(tmp_path: Path):
     assert record.rng.bit_generator.state == state
     assert record.method == "ivya-nash" and record.sysids == [1, 2, 3]
     assert record.active[:, 2].tolist() == [True, False, False]
+
+
+def _rewrite_ticks(run_dir: Path, fmt: int, drop: tuple[str, ...] = ()) -> None:
+    path = run_dir / "ticks.npz"
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files if k not in drop}
+    meta = json.loads(str(data["meta"]))
+    data["meta"] = np.array(json.dumps({**meta, "format": fmt}))
+    np.savez_compressed(path, **data)
+
+
+def test_a_record_from_before_latency_replays_with_none_and_a_newer_one_is_refused(
+        flight: Path):
+    """ticks.npz format 1 has no age or uplink, and its flight's tick was given neither nor
+    the velocities: replay gives it the same (the control law's defaults), and says so."""
+    _rewrite_ticks(flight, 1, drop=("age", "uplink"))
+    record = load_record(flight)
+    assert record.format == 1 and not record.latency_recorded
+    assert record.latency_inputs(0) == {}
+    report = replay(record)
+    assert not report.latency_recorded and not report.to_dict()["latency_recorded"]
+    assert "no data age or uplink in the record" in report.table()
+    _rewrite_ticks(flight, 99)
+    with pytest.raises(ReplayError, match="format 99 is newer"):
+        load_record(flight)
 
 
 def record_flight(dest: Path = FLIGHT) -> Path:
