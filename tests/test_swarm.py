@@ -248,11 +248,11 @@ def test_a_stall_of_the_commander_itself_does_not_lose_the_vehicles(tmp_path, mo
     real_step = tick.FormationControl.step
     stalled = []
 
-    def slow_first_step(self, t, positions, active, others=None):
+    def slow_first_step(self, t, positions, active, others=None, **latency):
         if not stalled:
             stalled.append(t)
             time.sleep(1.0 / SPEED)  # ~1 s of commander time, as a cold solver once did
-        return real_step(self, t, positions, active, others)
+        return real_step(self, t, positions, active, others, **latency)
 
     monkeypatch.setattr(tick.FormationControl, "step", slow_first_step)
     _, res = fly(tmp_path)
