@@ -25,6 +25,7 @@ from __future__ import annotations
 import functools
 import math
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -1151,21 +1152,25 @@ def _parse_sections(data: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def load_mission(path: str | Path) -> Mission:
-    """Read and validate a mission YAML file."""
+def read_yaml(path: str | Path, error: Callable[[list[str], str], Exception]) -> Any:
+    """The YAML document in ``path``; an unreadable file or a syntax error raises
+    ``error(problems, source)`` with the line and column."""
     p = Path(path)
     try:
         text = p.read_text()
     except OSError as exc:
-        raise MissionError([f"{p}: cannot read ({exc.strerror})"], str(p)) from None
+        raise error([f"{p}: cannot read ({exc.strerror})"], str(p)) from None
     try:
-        data = yaml.safe_load(text)
+        return yaml.safe_load(text)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
         where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown line"
-        raise MissionError(
-            [f"{p.name}: YAML syntax error at {where}: {exc.problem or exc}"], str(p)
-        ) from None
+        raise error([f"{p.name}: YAML syntax error at {where}: {exc.problem or exc}"],
+                    str(p)) from None
     except yaml.YAMLError as exc:
-        raise MissionError([f"{p.name}: YAML error: {exc}"], str(p)) from None
-    return parse_mission(data, source=str(p))
+        raise error([f"{p.name}: YAML error: {exc}"], str(p)) from None
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission YAML file."""
+    return parse_mission(read_yaml(path, MissionError), source=str(Path(path)))

@@ -293,20 +293,10 @@ def builtin_profiles() -> ProfileSet:
 
 def load_profiles(path: str | Path) -> ProfileSet:
     """Read a profile file (see the module docstring); raises :class:`ProfileError`."""
+    from commander.mission import read_yaml
+
     p = Path(path)
-    try:
-        text = p.read_text()
-    except OSError as exc:
-        raise ProfileError([f"{p}: cannot read ({exc.strerror})"], str(p)) from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        at = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "unknown line"
-        raise ProfileError([f"{p.name}: YAML syntax error at {at}: {exc.problem or exc}"],
-                           str(p)) from None
-    except yaml.YAMLError as exc:
-        raise ProfileError([f"{p.name}: YAML error: {exc}"], str(p)) from None
+    data = read_yaml(p, ProfileError)
     return parse_profiles(data, str(p), known=BUILTIN_PROFILES)
 
 
