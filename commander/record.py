@@ -45,7 +45,7 @@ TELEMETRY_COLUMNS = [
     "cmd_vx", "cmd_vy", "cmd_vz",
     "slot_x", "slot_y", "slot_z",
     "true_x", "true_y", "true_z",
-    "solver_ms", "nash_gap", "fitness", "interventions",
+    "solver_ms", "nash_gap", "fitness", "interventions", "age_ms", "uplink_ms",
 ]
 
 
@@ -169,6 +169,8 @@ class Recorder:
                 f"{r.t:.3f}", r.phase, sysid, int(r.active[i]), modes[i], int(armed[i]),
                 *(_cell(v) for v in num[i]),
                 _cell(r.solver_ms), _cell(r.nash_gap), _cell(r.fitness), r.interventions,
+                _cell(None if r.age is None else round(float(r.age[i]) * 1e3, 2)),
+                _cell(None if r.uplink is None else round(float(r.uplink[i]) * 1e3, 2)),
             ])
 
     def write_summary(self, summary: dict) -> None:
@@ -274,7 +276,7 @@ def read_telemetry(run_dir: Path) -> dict[str, np.ndarray]:
         k, i = row_of[float(r["t"])], col[int(r["sysid"])]
         phase[k] = r["phase"]
         for c in num_cols:
-            v = r[c]
+            v = r.get(c) or ""  # age_ms, uplink_ms: absent from older files
             if v != "":
                 out[c][k, i] = float(v)
     out["phase"] = phase

@@ -197,7 +197,17 @@ def _from_csv(run_dir: Path, mission: Mission) -> FlightRecord:
         exact=False, source="telemetry.csv", slots=vec("slot_x", "slot_y", "slot_z"),
         true_pos=vec("true_x", "true_y", "true_z"),
         solver_ms=np.nanmax(tel["solver_ms"][mask], axis=1), vel=vec("vx", "vy", "vz"),
+        age=_ms_column(tel, "age_ms", mask), uplink=_ms_column(tel, "uplink_ms", mask),
         format=0)
+
+
+def _ms_column(tel: dict[str, np.ndarray], name: str, mask: np.ndarray) -> np.ndarray | None:
+    """A latency column of telemetry.csv in seconds (T, N); None when the file predates it.
+    Outside the formation the tick was given 0."""
+    ms = tel[name][mask]
+    if not np.isfinite(ms).any():
+        return None
+    return np.nan_to_num(ms) / 1e3
 
 
 @dataclass

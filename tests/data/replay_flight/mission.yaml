@@ -67,6 +67,11 @@ controller:
   v_max: 1.0
   horizon: 0.3
   filter_iterations: 5
+  safety_filter: cbf
+  response_time: 0.25
+  barrier_rate: 5.0
+  latency_compensation: true
+  obstacle_margin: 0.05
   rate: 20.0
 safety:
   min_separation: 0.5
@@ -116,6 +121,8 @@ simulation:
   physics_rate: 50.0
   time_limit: 6.0
   dropouts: []
+  link_cuts: []
+  false_landings: []
 recording:
   output_dir: runs
   tlog: true
