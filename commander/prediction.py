@@ -135,16 +135,20 @@ class Predictor:
         p = np.nan_to_num(self._p)
         v = self._v.copy()
         start = np.where(np.isfinite(self._t), self._t, t_eff)  # never sampled: no bridge
-        times = [s for s, _ in self._sent]
-        for k, (s, u) in enumerate(self._sent):
-            lo = np.maximum(start, s + uplink)
-            hi = t_eff if k + 1 == len(times) else np.minimum(t_eff, times[k + 1] + uplink)
-            if k == 0:  # the stretch before the first setpoint: measured velocity kept
-                p = p + v * np.clip(np.minimum(s + uplink, t_eff) - start, 0.0, None)[:, None]
-            h = np.clip(hi - lo, 0.0, None)
-            p, v = lag_step(p, v, u, np.where(np.isfinite(h), h, 0.0), self.tau)
         if not self._sent:
-            p = p + v * np.clip(t_eff - start, 0.0, None)[:, None]
+            return p + v * np.clip(t_eff - start, 0.0, None)[:, None], v
+        times = np.array([s for s, _ in self._sent])  # (K,) ascending
+        # Setpoint k acts on [times[k] + uplink, times[k + 1] + uplink); only those still
+        # acting after the oldest sample instant matter (the rest were flown before it).
+        ends = np.append(times[1:], np.inf)
+        first = int(np.searchsorted(ends + float(uplink.max()), float(start.min()), "right"))
+        if first == 0:  # before the first remembered setpoint the measured velocity holds
+            p = p + v * np.clip(np.minimum(times[0] + uplink, t_eff) - start, 0.0, None)[:, None]
+        for k in range(first, len(times)):
+            lo = np.maximum(start, times[k] + uplink)
+            hi = np.minimum(t_eff, ends[k] + uplink)
+            h = np.clip(hi - lo, 0.0, None)
+            p, v = lag_step(p, v, self._sent[k][1], h, self.tau)
         return p, v
 
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
