@@ -84,8 +84,10 @@ class SimRun:
     """Positions the controller saw (delayed, noisy) [m, NED], (T, N, 3)."""
     solver: dict[str, np.ndarray]
     """Per tick (T,): fun, nit, nfev, nash_gap, solver_ms, warm_started (1 if the solve was
-    seeded with the previous tick's solution), interventions (separation filter), lost
-    (setpoints lost on the link)."""
+    seeded with the previous tick's solution), interventions (vehicles the safety filter
+    changed), qp_solved (1 if the cbf filter solved its programme), infeasible (constraints
+    the cbf filter could not meet: its guarantee was void that tick), lost (setpoints lost
+    on the link)."""
     events: list[tuple[float, str]] = field(default_factory=list)
     """(time [s], description) of formation changes, dropouts and the end of the mission."""
 
@@ -198,7 +200,7 @@ def simulate(
     stats: dict[str, list[float]] = {
         k: []
         for k in ("fun", "nit", "nfev", "nash_gap", "solver_ms", "warm_started", "interventions",
-                  "lost")
+                  "qp_solved", "infeasible", "lost")
     }
     events: list[tuple[float, str]] = []
     judge = ArrivalJudge(n, dt, mission.arrival_rule(), leader.arrival_time)
@@ -279,6 +281,7 @@ def simulate(
         rec_vf.append(vf)
         rec_vo.append(vo)
         rec_meas.append(meas_p)
+        report = control.controller.last_report  # the cbf filter's (None: projection)
         for key, val in (
             ("fun", fun),
             ("nit", nit),
@@ -287,6 +290,8 @@ def simulate(
             ("solver_ms", ms),
             ("warm_started", warm_started),
             ("interventions", out.interventions),
+            ("qp_solved", int(report is not None and report.qp_solved)),
+            ("infeasible", 0 if report is None else int(report.infeasible)),
             ("lost", int((~received).sum())),
         ):
             stats[key].append(val)

@@ -27,6 +27,10 @@ def test_gains_stay_stable_at_150_ms_one_way(delay):
     assert r.completed and r.metrics["collisions"] == 0
     assert np.nanmean(err) < 0.12
     assert np.nanmax(err[-20:]) < 0.25  # settled on the slots at the end, not oscillating
+    # The cbf filter's work is recorded per tick: a change needs a solved programme.
+    solved, changed = r.solver["qp_solved"], r.solver["interventions"]
+    assert solved.shape == changed.shape == r.t.shape
+    assert np.all(solved[changed > 0] == 1)
 
     old, err_old, ringing_old = _fly(delay, False)
     # The same link without the prediction: the loop rings (setpoint changes twice as

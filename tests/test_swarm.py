@@ -65,6 +65,9 @@ def test_mission_completes_and_the_run_directory_is_complete(completed_run):
     assert all(v["landed"] and not v["armed"] and v["status"] == "formation"
                for v in summary["vehicles"])
     assert summary["outcome"]["dropped"] == [] and summary["outcome"]["exit_code"] == 0
+    filt = summary["safety_filter"]
+    assert filt["kind"] == "cbf" and filt["interventions"] == m["safety_filter_interventions"]
+    assert 0 <= filt["infeasible_ticks"] <= filt["qp_solves"]
     assert summary["link"]["malformed"] == 0 and summary["link"]["command_timeouts"] == 0
     events = [json.loads(line)["event"] for line in
               (res.run_dir / "events.jsonl").read_text().splitlines()]

@@ -153,6 +153,9 @@ class SwarmRun:
         self.end_time: float | None = None
         """Mission time the formation arrived (the metrics' end of mission)."""
         self.interventions = 0
+        self.safety_filter: dict[str, Any] = {}
+        """What the safety filter did over the mission: kind, interventions (vehicles whose
+        command it changed, summed over ticks), QP solves, infeasible ticks (summary.json)."""
         self.sp0: np.ndarray | None = None  # setpoints sent per vehicle when the loop began
         self.t_last_tick: float | None = None
         self.mission_t0 = 0.0
@@ -466,6 +469,11 @@ class SwarmRun:
                 interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
                 armed=self.view.armed.copy(), others=others, age=age_in, uplink=uplink_in))
             self.interventions = control.controller.interventions
+            self.safety_filter = {
+                "kind": control.controller.params.safety_filter,
+                "interventions": int(control.controller.interventions),
+                "qp_solves": int(control.controller.qp_solves),
+                "infeasible_ticks": int(control.controller.infeasible_ticks)}
             self.t_last_tick = self.now()
             err = np.linalg.norm(pos - slots_now, axis=1)
             self.recorder.flush()

@@ -97,6 +97,7 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
         "metrics_source": source,
         "vehicles": _vehicles(run, arrays),
         "latency": _fleet_latency(run, arrays),
+        "safety_filter": run.safety_filter,
         "link": link,
         "mirror": run.mirror.summary() if run.mirror is not None else None,
         "timing": {"control_rate_hz": m.controller.rate, "speed_factor": run.opt.speed,
