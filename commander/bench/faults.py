@@ -61,6 +61,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
+from commander.mission import MissionError
+
 from .conditions import BUDGET, COMMON, DEFAULT_OUT, DOWNWASH, MISSIONS, ROOT, SCENARIOS, SEED_BASE
 from .report import jsonable, write_json
 from .runner import machine_info, run_map
@@ -130,15 +132,12 @@ DEFAULT_PROFILES = ("defaults", "loss20", "delay100", "noise10", "loss20_delay10
 """Flown without ``--profiles``; the others are chosen by name (or ``--profiles all``)."""
 
 
-class ProfileError(ValueError):
-    """Profiles that cannot be flown; ``problems`` lists every reason with its field path."""
+class ProfileError(MissionError):
+    """Profiles that cannot be flown; ``problems`` lists every reason with its field path
+    (reported like a mission's problems)."""
 
     def __init__(self, problems: list[str], source: str = "<profiles>"):
-        self.problems = list(problems)
-        self.source = source
-        n = len(self.problems)
-        head = f"{source}: {n} problem{'s' if n != 1 else ''}"
-        super().__init__(head + "".join(f"\n  - {p}" for p in self.problems))
+        super().__init__(problems, source)
 
 
 @dataclass(frozen=True)
@@ -361,7 +360,6 @@ def apply_profile(mission: Mission, profile: FaultProfile, overrides: Mapping[st
     """``mission`` under ``profile``'s conditions, then ``overrides`` (``iterations``,
     ``time_limit``, as ``Mission.with_overrides``). A mission problem the conditions cause
     is raised as :class:`ProfileError` naming the profile's field path and the mission."""
-    from commander.mission import MissionError
 
     data = mission.to_dict()
     sections = {sec: _deep_merge(data.get(sec, {}), value)
