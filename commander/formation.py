@@ -189,7 +189,12 @@ def slot_positions(
 
     leader_pos (..., 3), heading (...), offsets (N, 3) -> (..., N, 3).
     """
-    rot = rotation_z(heading)  # (..., 3, 3)
+    psi = np.asarray(heading, dtype=float)
+    if psi.ndim == 0:  # one pose (every control tick): the same numbers, fewer arrays
+        c, s = float(np.cos(psi)), float(np.sin(psi))  # numpy's, as rotation_z
+        rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    else:
+        rot = rotation_z(psi)  # (..., 3, 3)
     return np.asarray(leader_pos, dtype=float)[..., None, :] + np.einsum(
         "...ab,nb->...na", rot, np.asarray(offsets, dtype=float)
     )
@@ -360,6 +365,9 @@ class VirtualStructure:
         self.active = np.ones(n, dtype=bool)
         self.offsets = np.full((n, 3), np.nan)  # (N, 3) leader-frame slot of each vehicle
         self.reassignments = 0
+        # Slots of the last few scalar times, for the current assignment: a control tick
+        # asks for t and t + dt, the next tick for t + dt again, the recorder for t.
+        self._recent: dict[float, np.ndarray] = {}
 
     def update(self, t: float, positions: np.ndarray, active: np.ndarray | None = None) -> bool:
         """Reassign if the formation or the active set changed at ``t``; True if it did.
@@ -372,6 +380,7 @@ class VirtualStructure:
         if stage == self.stage and np.array_equal(act, self.active):
             return False
         self.stage, self.active = stage, act.copy()
+        self._recent.clear()
         self.offsets = np.full((self.n, 3), np.nan)
         n_act = int(act.sum())
         if n_act:
@@ -384,6 +393,20 @@ class VirtualStructure:
         return True
 
     def slots(self, t: np.ndarray | float) -> np.ndarray:
-        """Slot positions at time(s) ``t`` for the current assignment, (..., N, 3)."""
-        pose = self.leader.pose(t)
-        return slot_positions(pose.pos, pose.heading, self.offsets)
+        """Slot positions at time(s) ``t`` for the current assignment, (..., N, 3).
+
+        For a scalar ``t`` the array is read-only: it is kept for the next few calls at
+        the same time."""
+        if np.ndim(t) != 0:
+            pose = self.leader.pose(t)
+            return slot_positions(pose.pos, pose.heading, self.offsets)
+        key = float(t)
+        out = self._recent.get(key)
+        if out is None:
+            pose = self.leader.pose(key)
+            out = slot_positions(pose.pos, pose.heading, self.offsets)
+            out.flags.writeable = False
+            if len(self._recent) >= 4:
+                self._recent.pop(next(iter(self._recent)))
+            self._recent[key] = out
+        return out
