@@ -3,17 +3,28 @@
     python benchmarks/sim_speed.py                       # paper mission, its default solver
     python benchmarks/sim_speed.py --methods             # every registry method
     python benchmarks/sim_speed.py --methods ipso apf --iterations 30 --json out.json
+    python benchmarks/sim_speed.py --breakdown           # + where a tick's time goes
+    python benchmarks/sim_speed.py --root ../other-tree  # time another checkout, same run
 
 The target is a real-time factor of at least 30 (a mission simulated 30x faster than it
 would fly). Each figure is the wall time of one whole ``simulate`` call, measured around
-it with ``time.perf_counter``; the simulation itself never reads a clock.
+it with ``time.perf_counter``; the simulation itself never reads a clock. A one-tick run
+of each method before the timed ones loads the compiled kernels, so that one-off cost
+(numba's disk cache, seconds on a fresh install) is not in the figures.
+
+``--breakdown`` flies one more run of the first method under ``cProfile`` and prints the
+time per tick of each part of the loop (solver, game set-up, Nash gap, avoider, safety
+filter, prediction, slots, physics, the rest). The profiler's own overhead inflates the
+Python-heavy parts, so those figures are shares, not the wall times of the table.
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import platform
+import pstats
 import sys
 import time
 from pathlib import Path
@@ -21,6 +32,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
+if "--root" in sys.argv[:-1]:  # before the project is imported: which checkout to time
+    ROOT = Path(sys.argv[sys.argv.index("--root") + 1]).resolve()
 sys.path.insert(0, str(ROOT))
 
 from commander.mission import load_mission  # noqa: E402
@@ -28,6 +41,41 @@ from commander.sim import simulate  # noqa: E402
 from commander.solvers import available  # noqa: E402
 
 TARGET_RTF = 30.0
+
+PARTS = {  # part of the loop -> (file, function) whose cumulative time it is
+    "solver": [("commander/solvers/__init__.py", "solve")],
+    "game set-up": [("commander/game.py", "__init__")],
+    "Nash gap": [("commander/game.py", "nash_gap")],
+    "avoider": [("commander/avoidance.py", "movf")],
+    "safety filter": [("commander/controller.py", "step")],
+    "prediction": [("commander/prediction.py", name)
+                   for name in ("update", "predict", "uncertainty", "lead", "sent")],
+    "slots": [("commander/formation.py", "slots")],
+    "physics": [("sitl/physics.py", "step"), ("sitl/physics.py", "measure")],
+}
+
+
+def breakdown(mission, method: str, overrides: dict) -> dict[str, float]:
+    """ms per tick of each part of the loop (PARTS) in one profiled run, and the rest."""
+    prof = cProfile.Profile()
+    prof.enable()
+    run = simulate(mission, seed=0, solver=method, **overrides)
+    prof.disable()
+    stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
+    ticks = len(run.t)
+    cum: dict[str, float] = {}
+    total = 0.0
+    for (path, _, name), (_, _, _, ct, _) in stats.items():
+        path = path.replace("\\", "/")
+        if name == "simulate" and path.endswith("commander/sim.py"):
+            total = ct
+        for part, keys in PARTS.items():
+            if any(path.endswith(f) and name == n for f, n in keys):
+                cum[part] = cum.get(part, 0.0) + ct
+    out = {part: 1e3 * cum.get(part, 0.0) / ticks for part in PARTS}
+    out["rest"] = 1e3 * total / ticks - sum(out.values())
+    out["total"] = 1e3 * total / ticks
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -43,6 +91,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-gap", action="store_true",
                     help="skip the per-tick Nash gap (a diagnostic, not part of control)")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also profile one run: ms per tick of each part of the loop")
+    ap.add_argument("--root", type=Path, default=ROOT,
+                    help="project checkout to import and time (default: this one)")
     args = ap.parse_args(argv)
 
     mission = load_mission(args.mission)
@@ -61,12 +113,15 @@ def main(argv: list[str] | None = None) -> int:
           f"physics {mission.simulation.physics_rate:g} Hz, budget population "
           f"{budget.population} x {budget.iterations} iterations"
           f"{', no Nash gap' if args.no_gap else ''}")
-    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}")
+    print(f"python {platform.python_version()}, numpy {np.__version__}, {platform.machine()}, "
+          f"tree {ROOT}")
     head = (f"{'method':<10} {'mission s':>9} {'wall s':>8} {'RTF':>7} {'tick ms':>8} "
             f"{'solver p50':>10} {'p90':>7} {'done':>5} {'coll':>5} {'err cm':>7}")
     print(head)
     print("-" * len(head))
     rows = []
+    for method in methods:  # load the compiled kernels (numba's disk cache) before timing
+        simulate(mission, seed=0, solver=method, **{**overrides, "time_limit": mission.dt})
     for method in methods:
         for seed in range(args.seeds):
             t0 = time.perf_counter()
@@ -100,9 +155,16 @@ def main(argv: list[str] | None = None) -> int:
         spread = f" +- {rtf.std():.1f}" if len(rtf) > 1 else ""
         print(f"{method}: real-time factor {rtf.mean():.1f}x{spread} "
               f"({verdict} the {TARGET_RTF:g}x target)")
+    parts = None
+    if args.breakdown:
+        parts = breakdown(mission, methods[0], overrides)
+        print(f"\nwhere a tick goes ({methods[0]}, seed 0, under cProfile), ms per tick:")
+        for part, ms in parts.items():
+            print(f"  {part:<14} {ms:7.2f}")
     if args.json:
         args.json.write_text(json.dumps({"mission": mission.name, "overrides": overrides,
-                                         "no_gap": args.no_gap, "runs": rows}, indent=2))
+                                         "no_gap": args.no_gap, "tree": str(ROOT),
+                                         "runs": rows, "breakdown_ms": parts}, indent=2))
     return 0
 
 
