@@ -197,3 +197,18 @@ def test_virtual_structure_reassigns_on_shape_change_and_dropout():
     assert np.all(np.isnan(s[2])) and np.all(np.isfinite(s[active]))
     np.testing.assert_allclose(np.sort(np.diff(np.sort(s[active, 0]))), [1.0, 1.0])
     assert vs.reassignments == 3
+
+
+def test_scalar_slots_are_the_batch_slots_bit_for_bit_and_kept_read_only():
+    lp = LeaderPath(np.array([[0, 0, -1.0], [10, 5, -2.0], [3, 12, -2.0]]), speed=1.5)
+    sched = FormationSchedule((FormationStage(FormationSpec(shape="v", spacing=1.2), 0.0),))
+    vs = VirtualStructure(lp, sched, 7)
+    vs.update(0.0, slot_positions(np.zeros(3), 0.0, formation_offsets(sched.stages[0].spec, 7)))
+    times = np.linspace(0.0, 20.0, 81)
+    batch = vs.slots(times)  # (T, N, 3), the general path
+    for k, t in enumerate(times):
+        one = vs.slots(float(t))
+        assert np.array_equal(one, batch[k])
+        assert vs.slots(float(t)) is one  # asked again: the kept array
+        with pytest.raises(ValueError):
+            one[0, 0] = 0.0  # callers cannot change what later calls return
