@@ -414,3 +414,72 @@ def test_new_faults_are_validated_against_the_fleet():
         str(e.value)
     with pytest.raises(MissionError, match=r"false_landings\[0\]\.time: must be >= 0"):
         m.with_overrides(simulation={"false_landings": [{"vehicle": 1, "time": -1.0}]})
+
+
+# -- resuming an interrupted campaign ---------------------------------------------------
+
+
+def _counting(monkeypatch, stop_after: int | None = None) -> list:
+    """Make the campaign fly through a wrapper that records each job (and, with
+    ``stop_after``, is interrupted like Ctrl-C once that many runs are in)."""
+    flown: list = []
+    real = fb.fly_fault_job
+
+    def fly(job):
+        if stop_after is not None and len(flown) >= stop_after:
+            raise KeyboardInterrupt
+        flown.append((job.profile, job.seed))
+        return real(job)
+
+    monkeypatch.setattr(fb, "fly_fault_job", fly)
+    return flown
+
+
+CAMPAIGN = ["--mission", QUICK, "--seeds", "2", "--profiles", "defaults", "loss20", *FAST,
+            "--workers", "1", "--quiet"]
+
+
+def test_an_interrupted_campaign_resumes_from_its_journal(small_campaign, tmp_path,
+                                                          monkeypatch):
+    out = tmp_path / "out"
+    flown = _counting(monkeypatch, stop_after=3)
+    with pytest.raises(KeyboardInterrupt):
+        _bench([*CAMPAIGN, "--out", str(out)])
+    journal = out / fb.JOURNAL
+    assert not (out / "faults.json").exists()
+    lines = journal.read_text().splitlines()
+    assert json.loads(lines[0])["code"] == fb.code_digest() and len(lines) == 1 + 3
+    monkeypatch.undo()
+    again = _counting(monkeypatch)
+    assert _bench([*CAMPAIGN, "--out", str(out)]) == 0
+    assert again == [("loss20", 1001)]  # only the run the journal did not hold
+    assert not journal.exists()
+    data = json.loads((out / "faults.json").read_text())
+    assert data["meta"]["resumed_runs"] == 3
+    assert [(r["profile"], r["seed"]) for r in data["runs"]] == [
+        ("defaults", 1000), ("defaults", 1001), ("loss20", 1000), ("loss20", 1001)]
+    # The same numbers as a campaign flown in one go (small_campaign flew seed 1000).
+    one_go = json.loads((small_campaign[1] / "faults.json").read_text())["runs"]
+    assert _without_times([data["runs"][0], data["runs"][2]]) == _without_times(one_go)
+    assert flown == [("defaults", 1000), ("defaults", 1001), ("loss20", 1000)]
+
+
+def test_a_journal_of_other_code_or_fresh_flies_everything(tmp_path, monkeypatch):
+    out = tmp_path / "out"
+    _counting(monkeypatch, stop_after=2)
+    with pytest.raises(KeyboardInterrupt):
+        _bench([*CAMPAIGN, "--out", str(out)])
+    monkeypatch.undo()
+    flown = _counting(monkeypatch)
+    assert _bench([*CAMPAIGN, "--out", str(out), "--fresh"]) == 0
+    assert len(flown) == 4
+    # A journal written by other code is set aside, not reused.
+    _counting(monkeypatch, stop_after=2)
+    with pytest.raises(KeyboardInterrupt):
+        _bench([*CAMPAIGN, "--out", str(out)])
+    monkeypatch.undo()
+    monkeypatch.setattr(fb, "code_digest", lambda: "other code")
+    flown = _counting(monkeypatch)
+    assert _bench([*CAMPAIGN, "--out", str(out)]) == 0
+    assert len(flown) == 4
+    assert (out / "faults.partial.other-code.jsonl").exists()

@@ -92,7 +92,7 @@ def _faults(args: Any, out: Path | None, cmd: str) -> int:
         method=args.methods[0] if args.methods else None,
         out=out, json_path=Path(args.json) if args.json else None,
         workers=args.workers, scheduler=args.scheduler, quiet=args.quiet,
-        overrides=overrides)
+        overrides=overrides, fresh=args.fresh)
     try:
         data = fault_campaign(cfg, cmd)
     except (ProfileError, MissionError) as e:
@@ -141,6 +141,9 @@ def add_arguments(p: Any) -> None:
                         "loss20_delay100_noise10 delay150_loss30, or the --profile-file's "
                         "default; also gusts downwash dropouts false_landing link_cut; all: "
                         "every one)")
+    p.add_argument("--fresh", action="store_true",
+                   help="faults: fly every run again, even those the journal of an "
+                        "interrupted campaign (OUT/faults.partial.jsonl) holds")
     p.add_argument("--profile-file", default=None, metavar="FILE",
                    help="faults: YAML file of more profiles (format: "
                         "benchmarks/faults/profiles.yaml)")

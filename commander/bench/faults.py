@@ -46,12 +46,24 @@ record's last sample (true states):
 The exit status of ``swarm bench faults`` is 1 if any run had a contact (pair or
 obstacle), 0 otherwise, 2 for bad input (an unknown profile, a malformed profile file or
 mission), before anything flies.
+
+Resuming. A full campaign is thousands of runs, so each finished run is appended to a
+journal, ``OUT/faults.partial.jsonl``, as it arrives. A campaign stopped half-way (Ctrl-C,
+a lost worker, a reboot) and started again with the same ``--out`` flies only the runs
+the journal does not hold. A journal entry is reused only by the same job (mission data,
+profile, seed, solver) flown by the same code (:func:`commander.bench.runner.code_digest`:
+every source file of ``commander`` and ``sitl`` and the numerical libraries' versions);
+a journal of other code is set aside and everything flies again. ``--fresh`` ignores the
+journal. It is removed once ``faults.json`` is written.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 import re
+import sys
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -65,7 +77,7 @@ from commander.mission import MissionError
 
 from .conditions import BUDGET, COMMON, DEFAULT_OUT, DOWNWASH, MISSIONS, ROOT, SCENARIOS, SEED_BASE
 from .report import jsonable, write_json
-from .runner import machine_info, run_map
+from .runner import code_digest, machine_info, run_map
 from .scenarios import apply_common, mission_path, random_obstacle_mission, scenario_name
 
 if TYPE_CHECKING:
@@ -80,6 +92,9 @@ OUT_OF_FORMATION_M = 0.3
 
 GUST_SIGMA = 0.5
 """Gust strength of the ``gusts`` profile [m/s] (``simulation.wind.gust_sigma``)."""
+
+JOURNAL = "faults.partial.jsonl"
+"""The journal of an unfinished campaign, in its output directory."""
 
 PROFILE_FILE = ROOT / "benchmarks" / "faults" / "profiles.yaml"
 """The built-in profiles as a file (a template for one's own)."""
@@ -597,6 +612,8 @@ class FaultConfig:
     quiet: bool = False
     overrides: dict = field(default_factory=dict)
     """Mission overrides applied last (``iterations``, ``time_limit``)."""
+    fresh: bool = False
+    """Fly every run, even those the journal of an interrupted campaign holds."""
 
     def seed_list(self) -> list[int]:
         return list(range(self.seed_base, self.seed_base + self.seeds))
@@ -619,11 +636,27 @@ def fault_campaign(cfg: FaultConfig | None = None, command: str = "swarm bench f
     """
     cfg = cfg or FaultConfig()
     profiles, jobs = plan(cfg)
+    journal = Journal(Path(cfg.out) / JOURNAL) if cfg.out is not None else None
+    keys = [job_key(j) for j in jobs]
+    held = journal.open(fresh=cfg.fresh) if journal is not None else {}
+    todo = [k for k, key in enumerate(keys) if key not in held]
+    if held and not cfg.quiet:
+        print(f"faults: {len(jobs) - len(todo)} of {len(jobs)} runs taken from {journal.path} "
+              "(an interrupted campaign of this code); --fresh flies them again",
+              file=sys.stderr)
     t0 = time.perf_counter()
-    rows = run_map(fly_fault_job, jobs, [f"{j.profile} {j.mission}" for j in jobs],
-                   cfg.workers, scheduler=cfg.scheduler, quiet=cfg.quiet, label="faults")
+
+    def keep(k: int, row: dict) -> None:
+        if journal is not None:
+            journal.add(keys[todo[k]], row)
+
+    flown = run_map(fly_fault_job, [jobs[k] for k in todo],
+                    [f"{jobs[k].profile} {jobs[k].mission}" for k in todo],
+                    cfg.workers, scheduler=cfg.scheduler, quiet=cfg.quiet, label="faults",
+                    on_result=keep)
     wall = time.perf_counter() - t0
-    rows = [jsonable(r) for r in rows]
+    new = dict(zip(todo, flown, strict=True))
+    rows = [jsonable(new[k]) if k in new else held[key] for k, key in enumerate(keys)]
     names = [scenario_name(m) for m in cfg.missions]
     method = rows[0]["method"] if rows else (cfg.method or "mission's own")
     meta = {
@@ -633,7 +666,8 @@ def fault_campaign(cfg: FaultConfig | None = None, command: str = "swarm bench f
         "budget": BUDGET, "common_conditions": COMMON, "overrides": dict(cfg.overrides),
         "degraded_definition": DEGRADED_DEFINITION,
         "out_of_formation_m": OUT_OF_FORMATION_M,
-        "wall_time_s": wall, "machine": machine_info(),
+        "wall_time_s": wall, "resumed_runs": len(jobs) - len(todo),
+        "machine": machine_info(),
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
     }
     data = {
@@ -655,8 +689,62 @@ def fault_campaign(cfg: FaultConfig | None = None, command: str = "swarm bench f
     json_path = cfg.json_path if cfg.json_path is not None else (
         Path(cfg.out) / "faults.json" if cfg.out is not None else None)
     write_json(json_path, data)
+    if journal is not None:
+        journal.remove()
     data["markdown"] = md
     return data
+
+
+def job_key(job: FaultJob) -> str:
+    """What identifies a run in the journal: the job and the code that flies it."""
+    spec = json.dumps([job.mission, job.profile, job.seed, job.method, job.data],
+                      sort_keys=True, default=str)
+    return hashlib.sha256(spec.encode()).hexdigest()
+
+
+class Journal:
+    """The runs of an unfinished campaign, one JSON line each after a header line naming
+    the code that flew them (:func:`commander.bench.runner.code_digest`)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.code = code_digest()
+
+    def open(self, fresh: bool = False) -> dict[str, dict]:
+        """The rows it holds for this code, by job key ({} if none, other code, or
+        ``fresh``); afterwards new rows are appended to it."""
+        held: dict[str, dict] = {}
+        if not fresh and self.path.exists():
+            lines = self.path.read_text().splitlines()
+            try:
+                header = json.loads(lines[0]) if lines else {}
+            except json.JSONDecodeError:
+                header = {}
+            if header.get("code") == self.code:
+                for line in lines[1:]:
+                    try:
+                        entry = json.loads(line)
+                        held[entry["key"]] = entry["row"]
+                    except (json.JSONDecodeError, KeyError, TypeError):
+                        continue  # a line cut short when the campaign was stopped
+            elif lines:
+                aside = self.path.with_suffix(".other-code.jsonl")
+                self.path.replace(aside)
+                print(f"faults: {self.path} was flown by other code; set aside as {aside}",
+                      file=sys.stderr)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with self.path.open("w") as f:
+            f.write(json.dumps({"journal": 1, "code": self.code}) + "\n")
+            for key, row in held.items():
+                f.write(json.dumps({"key": key, "row": row}) + "\n")
+        return held
+
+    def add(self, key: str, row: dict) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps({"key": key, "row": jsonable(row)}) + "\n")
+
+    def remove(self) -> None:
+        self.path.unlink(missing_ok=True)
 
 
 def exit_status(data: dict) -> int:

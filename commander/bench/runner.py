@@ -10,6 +10,7 @@ default, or an existing cluster given by its scheduler's address (``swarm bench 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import logging
 import os
 import platform
@@ -127,7 +128,8 @@ def _distributed():
 
 def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str],
             workers: int | None = None, *, scheduler: str | None = None, quiet: bool = False,
-            label: str = "bench") -> list[Any]:
+            label: str = "bench",
+            on_result: Callable[[int, Any], None] | None = None) -> list[Any]:
     """``[fn(item) for item in items]``, in that order, spread over processes.
 
     ``scheduler`` is the address of a running Dask scheduler (``dask scheduler`` with its
@@ -142,15 +144,25 @@ def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str]
     The local cluster's workers are fresh processes (Dask spawns them), so a script that
     calls this needs the usual ``if __name__ == "__main__":`` guard, and each worker pays
     its imports once: seconds, against the minutes of a table.
+
+    ``on_result(k, result)`` is called here, in this process, as each item finishes (in
+    the order they finish), e.g. to keep a journal that an interrupted campaign resumes
+    from.
     """
     workers = (os.cpu_count() or 1) if workers is None else max(1, int(workers))
     bar = Progress(len(items), label, quiet)
     results: list[Any] = [None] * len(items)
     dd = _distributed()
+
+    def done(k: int, result: Any) -> None:
+        results[k] = result
+        if on_result is not None:
+            on_result(k, result)
+        bar.update(notes[k])
+
     if scheduler is None and (workers == 1 or len(items) <= 1):
         for k, item in enumerate(items):
-            results[k] = fn(item)
-            bar.update(notes[k])
+            done(k, fn(item))
         return results
     if dd is None:
         if scheduler is not None:
@@ -159,9 +171,7 @@ def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str]
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init) as pool:
             futures = {pool.submit(fn, item): k for k, item in enumerate(items)}
             for fut in as_completed(futures):
-                k = futures[fut]
-                results[k] = fut.result()
-                bar.update(notes[k])
+                done(futures[fut], fut.result())
         return results
     with contextlib.ExitStack() as stack:
         if scheduler is None:
@@ -176,10 +186,9 @@ def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str]
         futures = client.map(_on_worker, [fn] * len(items), items, pure=False)
         index = {fut.key: k for k, fut in enumerate(futures)}
         for fut in dd.as_completed(futures):
-            k = index[fut.key]
-            results[k] = fut.result()
+            result = fut.result()
             fut.release()  # the worker may forget a result once it is here
-            bar.update(notes[k])
+            done(index[fut.key], result)
     return results
 
 
@@ -189,6 +198,30 @@ def run_jobs(jobs: Sequence[Job], workers: int | None = None, *, quiet: bool = F
     ``scheduler``); results in job order."""
     return run_map(run_job, jobs, [f"{j.method} {j.instance.scenario}" for j in jobs],
                    workers, scheduler=scheduler, quiet=quiet, label=label)
+
+
+def code_digest() -> str:
+    """SHA-256 of everything that decides how a simulated run flies: every Python source of
+    the ``commander`` and ``sitl`` packages, and the versions of the numerical libraries.
+
+    Deliberately coarse (an edited comment changes it too): a result stamped with it is
+    only ever reused by exactly the code that produced it.
+    """
+    import importlib.metadata as md
+
+    root = Path(__file__).resolve().parents[2]
+    h = hashlib.sha256()
+    for package in ("commander", "sitl"):
+        for path in sorted((root / package).rglob("*.py")):
+            h.update(path.relative_to(root).as_posix().encode() + b"\0")
+            h.update(path.read_bytes() + b"\0")
+    for dist in ("numpy", "scipy", "numba", "osqp"):
+        try:
+            version = md.version(dist)
+        except md.PackageNotFoundError:
+            version = "-"
+        h.update(f"{dist}={version}\0".encode())
+    return h.hexdigest()
 
 
 def machine_info() -> dict:
