@@ -144,6 +144,11 @@ def test_small_campaign_writes_json_and_markdown(small_campaign):
     assert "#### Every mission" in md and "#### Mission `quick_3`" in md
     assert "| `loss20` | 1 | 0 | 0 |" in md
     assert "Degraded:" in md
+    tp = meta["throughput"]
+    assert tp["runs"] == 2 and tp["mission_s"] == pytest.approx(8.0)
+    assert tp["per_core"] == pytest.approx(8.0 / sum(r["wall_s"] for r in runs))
+    assert 0 < tp["campaign"] <= tp["per_core"] * 1.01  # one worker: no faster than a core
+    assert "mission-seconds per wall-second per core" in md
 
 
 def test_a_run_is_the_same_flown_alone(small_campaign):

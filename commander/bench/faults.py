@@ -583,6 +583,12 @@ def faults_markdown(data: dict) -> str:
     c = data["contacts"]
     parts.append(f"Runs with a contact: {c['runs_with_contact']} of {c['runs']} "
                  f"({c['pair_contacts']} pair, {c['obstacle_contacts']} obstacle contacts).")
+    tp = meta.get("throughput") or {}
+    if tp.get("per_core"):
+        parts += ["", f"Throughput: {tp['per_core']:.2f} mission-seconds per wall-second per "
+                      f"core; {tp['campaign']:.2f} for the campaign as a whole "
+                      f"({tp['runs']} runs flown, {tp['mission_s']:.0f} mission-s in "
+                      f"{tp['wall_s']:.0f} s)."]
     return "\n".join(parts) + "\n"
 
 
@@ -667,6 +673,7 @@ def fault_campaign(cfg: FaultConfig | None = None, command: str = "swarm bench f
         "degraded_definition": DEGRADED_DEFINITION,
         "out_of_formation_m": OUT_OF_FORMATION_M,
         "wall_time_s": wall, "resumed_runs": len(jobs) - len(todo),
+        "throughput": throughput([new[k] for k in todo], wall),
         "machine": machine_info(),
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
     }
@@ -693,6 +700,17 @@ def fault_campaign(cfg: FaultConfig | None = None, command: str = "swarm bench f
         journal.remove()
     data["markdown"] = md
     return data
+
+
+def throughput(rows: Sequence[dict], wall: float) -> dict:
+    """How fast the runs of this invocation flew: mission seconds per wall second, per
+    core (each run's mission time over its own wall time on the core that flew it) and
+    for the whole campaign (over the campaign's wall time, every core together)."""
+    mission = float(sum(r["mission_time_s"] for r in rows))
+    busy = float(sum(r["wall_s"] for r in rows))
+    return {"runs": len(rows), "mission_s": mission, "run_wall_s": busy, "wall_s": wall,
+            "per_core": mission / busy if busy > 0 else None,
+            "campaign": mission / wall if rows and wall > 0 else None}
 
 
 def job_key(job: FaultJob) -> str:
