@@ -395,7 +395,7 @@ class Fleet:
             ap.update(now, Sense(pos=pos[i], vel=vel[i], yaw=float(yaw[i]), roll=float(roll[i]),
                                  pitch=float(pitch[i]), on_ground=bool(ground[i])))
             self._log_events(i)
-            self._flush(i)
+            self._flush(i, now)
 
     def _inject(self, now: float) -> None:
         """Vehicle faults due at ``now`` (link faults act on the datagrams instead)."""
@@ -419,7 +419,9 @@ class Fleet:
 
     # --- datagrams --------------------------------------------------------------------
 
-    def _flush(self, i: int) -> None:
+    def _flush(self, i: int, t: float | None = None) -> None:
+        """Send what vehicle i queued; ``t``: the simulated time it was produced at (its
+        stamps' time), which a link cut is judged at (default: now)."""
         ep = self._endpoint_of[i] if self._endpoint_of else None
         out = self.autopilots[i].datagrams_to_send()
         if ep is None:
@@ -432,7 +434,7 @@ class Fleet:
             return
         for data, addr in out:
             for dest in (ep.peers if addr is None else (addr,)):
-                self._outbound(i, ep, data, dest)
+                self._outbound(i, ep, data, dest, t)
 
     def _link_passes(self, f: VehicleFaults, now: float) -> bool:
         if f.link_cut(now):
@@ -451,13 +453,17 @@ class Fleet:
             out.append(max(0.0, d) / self.config.speed)
         return out
 
-    def _through_link(self, i: int, action, *args) -> None:
-        """Do ``action(*args)`` as vehicle ``i``'s link would: now, later, twice or never."""
+    def _through_link(self, i: int, t: float | None, action, *args) -> None:
+        """Do ``action(*args)`` as vehicle ``i``'s link would: now, later, twice or never.
+
+        ``t``: the simulated time the link is judged at (a cut): for a frame the vehicle
+        sent, the time it was produced, since its stamps tell that time (the clock may have
+        run on past the tick that made it while the fleet was busy); None: now."""
         f = self.faults[i]
         if not f.any_link_fault:
             action(*args)
             return
-        if not self._link_passes(f, self.now()):
+        if not self._link_passes(f, self.now() if t is None else t):
             return
         loop = asyncio.get_running_loop()
         for d in self._delays(f):
@@ -466,11 +472,12 @@ class Fleet:
             else:
                 action(*args)
 
-    def _outbound(self, i: int, ep: _Endpoint, data: bytes, dest) -> None:
-        self._through_link(i, ep.sendto, data, dest)
+    def _outbound(self, i: int, ep: _Endpoint, data: bytes, dest,
+                  t: float | None = None) -> None:
+        self._through_link(i, t, ep.sendto, data, dest)
 
     def _inbound(self, i: int, ep: _Endpoint, data: bytes, addr: Hashable) -> None:
-        self._through_link(i, self._deliver, i, ep, data, addr)
+        self._through_link(i, None, self._deliver, i, ep, data, addr)
 
     def receive(self, i: int, data: bytes, addr: Hashable = "memory") -> None:
         """Hand vehicle i a datagram without sockets (lockstep use); replies go to outbox.
@@ -484,11 +491,12 @@ class Fleet:
     def _deliver(self, i: int, ep: _Endpoint | None, data: bytes, addr) -> None:
         ap = self.autopilots[i]
         good_before = ap.codec.stats.rx_messages
-        ap.receive_datagram(data, addr, self.now())
+        now = self.now()
+        ap.receive_datagram(data, addr, now)
         if ep is not None and ap.codec.stats.rx_messages > good_before:
             ep.learn(addr)
         self._log_events(i)
-        self._flush(i)
+        self._flush(i, now)
 
     # --- reporting --------------------------------------------------------------------
 
