@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from commander.dialect import Codec
+from commander.dialect.codec import mavlink as mav
 from commander.dialect.constants import GCS_COMPONENT_ID, GCS_SYSTEM_ID
 from commander.link.protocol import Station
 from commander.link.transport import mav_factory
@@ -248,3 +249,127 @@ def test_fault_specs_give_faults_or_a_fault_spec_error(spec, n):
         assert e.problems and all(isinstance(p, str) and p for p in e.problems)
     else:
         assert len(out) == n and all(isinstance(f, VehicleFaults) for f in out)
+
+
+# --- (e) the codec's fast path: exactly pymavlink's frames and messages ----------------
+
+def _random_fields(cls, rng: np.random.Generator) -> list:
+    """Random values for every field of an array- and string-free message class."""
+    ranges = {"int8_t": (-2**7, 2**7), "uint8_t": (0, 2**8), "int16_t": (-2**15, 2**15),
+              "uint16_t": (0, 2**16), "int32_t": (-2**31, 2**31), "uint32_t": (0, 2**32),
+              "int64_t": (-2**63, 2**63), "uint64_t": (0, 2**64)}
+    out = []
+    for t in cls.fieldtypes:
+        if t in ("float", "double"):
+            special = [math.nan, math.inf, -math.inf, 0.0, -0.0]
+            v = float(np.float32(rng.normal(0, 1e3))) if rng.random() < 0.8 \
+                else special[rng.integers(len(special))]
+            out.append(v)
+        else:
+            lo, hi = ranges[t]
+            # Zeros now and then: MAVLink 2 trims a payload's trailing zero bytes.
+            out.append(0 if rng.random() < 0.3 else int(rng.integers(lo, hi, dtype=np.uint64
+                                                                       if lo == 0 else
+                                                                       np.int64)))
+    return out
+
+
+def _same_message(a, b) -> None:
+    """Field for field, and header, buffer, payload, CRC, signed flag."""
+    assert type(a) is type(b)
+    da, db = dict(a.__dict__), dict(b.__dict__)
+    ha, hb = da.pop("_header"), db.pop("_header")
+    assert ha.__dict__ == hb.__dict__
+    for k in set(da) | set(db):
+        va, vb = da[k], db[k]
+        if isinstance(va, float) and math.isnan(va):
+            assert isinstance(vb, float) and math.isnan(vb), k
+        else:
+            assert va == vb and type(va) is type(vb), k
+
+
+def test_fast_encode_and_decode_are_pymavlinks_for_every_fast_message_type(monkeypatch):
+    from commander.dialect import codec as codec_module
+
+    fast = dict(codec_module.FAST_TYPES)
+    assert {mav.MAVLINK_MSG_ID_HEARTBEAT, mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+            mav.MAVLINK_MSG_ID_ATTITUDE, mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+            mav.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+            mav.MAVLINK_MSG_ID_TIMESYNC, mav.MAVLINK_MSG_ID_COMMAND_LONG} <= set(fast)
+    rng = np.random.default_rng(12)
+    for _, spec in sorted(fast.items()):
+        for _ in range(8):
+            fields = _random_fields(spec.cls, rng)
+            sysid = int(rng.integers(1, 256))
+            seq = int(rng.integers(0, 256))
+            # Encoded by the fast path and by pymavlink: the same bytes, the same message.
+            enc_fast, enc_slow = Codec(sysid, 1), Codec(sysid, 1)
+            enc_fast.mav.seq = enc_slow.mav.seq = seq
+            m_fast, m_slow = spec.cls(*fields), spec.cls(*fields)
+            frame = enc_fast.encode(m_fast)
+            monkeypatch.setattr(codec_module, "FAST_TYPES", {})
+            assert enc_slow.encode(m_slow) == frame, spec.cls.msgname
+            assert enc_slow.mav.seq == enc_fast.mav.seq
+            assert enc_slow.stats == enc_fast.stats
+            _same_message(m_fast, m_slow)
+            # Decoded by pymavlink and by the fast path: the same message objects.
+            dec_slow = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+            (slow,) = dec_slow.decode(frame)
+            monkeypatch.setattr(codec_module, "FAST_TYPES", fast)
+            dec_fast = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+            assert dec_fast._decode_fast(frame) is not None  # it did take the fast path
+            (quick,) = dec_fast.decode(frame)
+            _same_message(quick, slow)
+            assert quick.get_msgbuf() == frame
+            assert dec_fast.stats == dec_slow.stats
+
+
+def test_fast_decode_of_signed_and_several_frame_datagrams_is_pymavlinks(monkeypatch):
+    import time as _time
+
+    from commander.dialect import codec as codec_module
+    from commander.dialect.signing import Signing
+
+    fast = dict(codec_module.FAST_TYPES)
+    key = bytes(range(1, 33))
+    tx = Codec(3, 1, signing=Signing(key, _time.time))
+    m = tx.mav
+    frames = [tx.encode(m.local_position_ned_encode(10 * k, 1.0, 2.0, -3.0, 0, 0, 0.5))
+              for k in range(3)] + [tx.encode(m.heartbeat_encode(2, 12, 1, 2, 3))]
+    datagram = b"".join(frames)
+
+    def run(types, signing):
+        monkeypatch.setattr(codec_module, "FAST_TYPES", types)
+        c = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=signing)
+        return c, c.decode(datagram)
+
+    for signing in (None, lambda: Signing(key, _time.time), lambda: Signing(bytes(32 * [7]),
+                                                                             _time.time)):
+        c_slow, slow = run({}, signing and signing())
+        c_fast, quick = run(fast, signing and signing())
+        assert len(quick) == len(slow) == (4 if signing is None or signing().key == key else 0)
+        for a, b in zip(quick, slow, strict=True):
+            _same_message(a, b)
+        assert c_fast.stats == c_slow.stats
+        assert [why for _, why in c_fast.rejected] == [why for _, why in c_slow.rejected]
+
+
+@FAST
+@given(st.lists(mutated(telemetry_frame()), min_size=1, max_size=20))
+def test_fast_path_counts_and_drops_malformed_datagrams_as_pymavlink_does(datagrams):
+    from commander.dialect import codec as codec_module
+
+    fast = codec_module.FAST_TYPES
+    quick, slow = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID), Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
+    try:
+        for data in datagrams:
+            a = quick.decode(data)
+            codec_module.FAST_TYPES = {}
+            b = slow.decode(data)
+            codec_module.FAST_TYPES = fast
+            assert len(a) == len(b)
+            for x, y in zip(a, b, strict=True):
+                _same_message(x, y)
+            assert quick.stats == slow.stats
+    finally:
+        codec_module.FAST_TYPES = fast

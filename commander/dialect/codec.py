@@ -10,17 +10,79 @@ With a ``signing`` state (``commander.dialect.signing``) every frame sent is sig
 every message received must pass its check (signature, per-stream replay rules, the
 messages allowed unsigned); refused ones are counted there by reason and sending system,
 and dropped here (``rx_rejected``).
+
+The fast path. pymavlink's parser takes about 20 us of pure Python per frame, most of it
+byte-at-a-time buffer handling and generic field shuffling. A datagram made only of
+MAVLink 2 frames of the message types in ``FAST_TYPES`` (every common message without
+arrays or strings: the telemetry streams, setpoints, commands and their answers) is
+decoded here instead: frame by frame, header checked, CRC (with the message's CRC extra)
+checked by the same C CRC pymavlink uses (fastcrc), payload unpacked by the message's own
+precompiled ``struct.Struct`` and the message object built as pymavlink builds it (same
+class, fields, header, buffer, CRC). Anything else in the datagram (a bad CRC or header,
+a stray byte, a truncated frame, an unknown or other message type, MAVLink 1) sends the
+whole datagram through pymavlink's parser as before, so what is counted and dropped, and
+how, does not change. Signed frames take the fast path too; their signature is checked
+afterwards as for every frame (``Signing.check``). Unsigned frames are encoded the same
+way (``encode``); signed ones by pymavlink.
 """
 
 from __future__ import annotations
 
+import struct
 from dataclasses import dataclass
+from operator import attrgetter, itemgetter
 
 from pymavlink.dialects.v20 import common as mavlink
 
 from .signing import Signing
 
-__all__ = ["Codec", "CodecStats", "mavlink"]
+__all__ = ["FAST_TYPES", "Codec", "CodecStats", "mavlink"]
+
+_crc16 = getattr(mavlink, "mcrf4xx", None)
+"""fastcrc's CRC-16/MCRF4XX (C), or None without fastcrc: then there is no fast path."""
+_HEADER = struct.Struct("<BBBBBBBHB")
+_SIGNATURE_LEN = mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+
+
+class _Fast:
+    """One message type's precompiled codec."""
+
+    __slots__ = ("base", "cls", "crc_extra", "extra", "fields", "names", "new", "order",
+                 "pack", "size", "unpack")
+
+    def __init__(self, cls: type) -> None:
+        self.cls = cls
+        self.new = cls.__new__
+        self.names = cls.fieldnames
+        # What the generated constructor puts on every message besides the header, the
+        # buffers and the fields (``MAVLink_message.__init__`` and the subclass's own).
+        self.base = {"_fieldnames": cls.fieldnames, "_type": cls.msgname, "_signed": False,
+                     "_link_id": None, "_instances": None,
+                     "_instance_field": cls.instance_field,
+                     "_instance_offset": cls.instance_offset}
+        self.crc_extra = cls.crc_extra
+        self.extra = bytes((cls.crc_extra,))
+        self.size = cls.unpacker.size
+        self.unpack = cls.unpacker.unpack
+        self.pack = cls.unpacker.pack
+        n = len(cls.ordered_fieldnames)
+        # pack takes the fields in wire order; the constructor in declaration order.
+        self.fields = attrgetter(*cls.ordered_fieldnames) if n > 1 else \
+            (lambda m, f=cls.ordered_fieldnames[0]: (getattr(m, f),))
+        self.order = itemgetter(*cls.orders) if n > 1 else (lambda t: (t[0],))
+
+
+def _fast_types() -> dict[int, _Fast]:
+    out = {}
+    for msg_id, cls in mavlink.mavlink_map.items():
+        if (sum(cls.lengths) == len(cls.lengths) and "char" not in cls.fieldtypes
+                and cls.fieldnames):
+            out[msg_id] = _Fast(cls)
+    return out
+
+
+FAST_TYPES: dict[int, _Fast] = _fast_types() if _crc16 is not None else {}
+"""Message id -> its fast codec: every common message without arrays or strings."""
 
 
 @dataclass
@@ -74,6 +136,14 @@ class Codec:
         """One MAVLink 2 frame for ``msg``, with the next sequence number (signed when
         the signing state has a key)."""
         sg = self.signing
+        fast = FAST_TYPES.get(msg._header.msgId)
+        if fast is not None and (sg is None or not sg.active):
+            buf = self._encode_fast(msg, fast)
+            if buf is not None:
+                self._mav.seq = (self._mav.seq + 1) & 0xFF
+                self.stats.tx_messages += 1
+                self.stats.tx_bytes += len(buf)
+                return buf
         if sg is not None and sg.active:
             if self._signer is None:
                 self._signer = mavlink.MAVLink(None, srcSystem=self._mav.srcSystem,
@@ -88,6 +158,78 @@ class Codec:
         self.stats.tx_bytes += len(buf)
         return bytes(buf)
 
+    def _encode_fast(self, msg: mavlink.MAVLink_message, fast: _Fast) -> bytes | None:
+        """What pymavlink's ``pack`` makes of an unsigned frame (and leaves on ``msg``:
+        header, payload, buffer, CRC); None if the fields do not pack (pymavlink then
+        raises as it always did)."""
+        try:
+            payload = fast.pack(*fast.fields(msg))
+        except (struct.error, TypeError):
+            return None
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
+            plen -= 1
+        payload = payload[:plen]
+        mav = self._mav
+        msg_id = msg._header.msgId
+        msg._header = mavlink.MAVLink_header(msg_id, 0, 0, plen, mav.seq, mav.srcSystem,
+                                             mav.srcComponent)
+        head = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                            msg_id & 0xFFFF, msg_id >> 16)
+        crc = _crc16(fast.extra, _crc16(payload, _crc16(head[1:])))
+        buf = head + payload + bytes((crc & 0xFF, crc >> 8))
+        msg._payload = payload
+        msg._crc = crc
+        msg._msgbuf = bytearray(buf)
+        return buf
+
+    def _decode_fast(self, data: bytes) -> list[mavlink.MAVLink_message] | None:
+        """The messages of a datagram made only of good MAVLink 2 frames of ``FAST_TYPES``,
+        exactly as pymavlink decodes them; None for anything else (pymavlink's turn)."""
+        out = []
+        n = len(data)
+        i = 0
+        header = mavlink.MAVLink_header
+        while i < n:
+            if n - i < 12 or data[i] != 253:
+                return None
+            mlen = data[i + 1]
+            incompat = data[i + 2]
+            if incompat & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                return None
+            sig = _SIGNATURE_LEN if incompat else 0
+            end_payload = i + 10 + mlen
+            end = end_payload + 2 + sig
+            if end > n:
+                return None
+            msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            fast = FAST_TYPES.get(msg_id)
+            if fast is None:
+                return None
+            crc = data[end_payload] | data[end_payload + 1] << 8
+            if _crc16(fast.extra, _crc16(data[i + 1:end_payload])) != crc:
+                return None
+            payload = data[i + 10:end_payload]
+            size = fast.size
+            if mlen < size:
+                payload += bytes(size - mlen)
+            elif mlen > size:
+                payload = payload[:size]
+            # The object pymavlink's constructor would build, without running it.
+            m = fast.new(fast.cls)
+            d = m.__dict__
+            d.update(fast.base)
+            msgbuf = bytearray(data[i:end])
+            d["_header"] = header(msg_id, incompat, data[i + 3], mlen, data[i + 4],
+                                  data[i + 5], data[i + 6])
+            d["_payload"] = msgbuf[6:-(2 + sig)]
+            d["_msgbuf"] = msgbuf
+            d["_crc"] = crc
+            d.update(zip(fast.names, fast.order(fast.unpack(payload)), strict=True))
+            out.append(m)
+            i = end
+        return out
+
     def decode(self, data: bytes) -> list[mavlink.MAVLink_message]:
         """All good messages of one datagram; everything else is counted and dropped."""
         st = self.stats
@@ -97,11 +239,9 @@ class Codec:
         if self.rejected:
             self.rejected = []
         sg = self.signing
-        try:
-            msgs = self._mav.parse_buffer(data) or []
-        except Exception:  # pymavlink raises on some malformed headers despite robust mode
-            msgs = []
-            st.rx_bad += 1
+        msgs = None if self._stream or not FAST_TYPES else self._decode_fast(data)
+        if msgs is None:
+            msgs = self._parse(data)
         for m in msgs:
             name = m.get_type()
             if name == "BAD_DATA":
@@ -113,11 +253,22 @@ class Codec:
                 self.rejected.append((m, sg.last_reason))
             else:
                 out.append(m)
+        st.rx_messages += len(out)
+        return out
+
+    def _parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
+        """pymavlink's parser on one datagram (or stream read); a datagram that ends inside
+        a frame is counted and the partial frame dropped."""
+        st = self.stats
+        try:
+            msgs = self._mav.parse_buffer(data) or []
+        except Exception:  # pymavlink raises on some malformed headers despite robust mode
+            msgs = []
+            st.rx_bad += 1
         if not self._stream and self._mav.buf_len() > 0:
             st.rx_truncated += 1
             self._reset_parser()
-        st.rx_messages += len(out)
-        return out
+        return msgs
 
     def _reset_parser(self) -> None:
         self._mav.buf = bytearray()
