@@ -16,13 +16,20 @@ that the caller passes in, so a seed fixes a whole run.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from commander.params import check, param
+from sitl import physics_kernel as _kernel
 
 GRAVITY = 9.80665  # [m/s^2]
+
+ACCEL = _kernel.AVAILABLE and not os.environ.get("IVYSWARM_NO_NUMBA")
+"""Use the compiled kernels of :mod:`sitl.physics_kernel` in :func:`step` and
+:func:`downwash_accel`. They give bit-identical results; the numpy code here is the
+reference (``IVYSWARM_NO_NUMBA=1`` or ``ACCEL = False`` runs it)."""
 
 
 @dataclass(frozen=True)
@@ -188,6 +195,10 @@ def downwash_accel(pos: np.ndarray, active: np.ndarray, params: PhysicsParams) -
     n = pos.shape[0]
     if params.downwash_radius <= 0.0 or n < 2:
         return np.zeros(n)
+    if ACCEL and _is_f64(pos, (n, 3)):
+        return _kernel.downwash(np.ascontiguousarray(pos), np.asarray(active, dtype=bool),
+                                float(params.downwash_radius), float(params.downwash_depth),
+                                float(params.downwash_accel))
     d = pos[None, :, :] - pos[:, None, :]  # (i, j, 3): from i to j
     dz = d[:, :, 2]  # > 0 when j is below i
     horiz = np.hypot(d[:, :, 0], d[:, :, 1])
@@ -248,16 +259,110 @@ def _substep(
 
 
 def step(
-    state: State, cmd: Command, dt: float, params: PhysicsParams, rng: np.random.Generator
+    state: State,
+    cmd: Command,
+    dt: float,
+    params: PhysicsParams,
+    rng: np.random.Generator,
+    accel: bool | None = None,
 ) -> State:
-    """Advance all vehicles by ``dt`` seconds under ``cmd``; returns the new true state."""
+    """Advance all vehicles by ``dt`` seconds under ``cmd``; returns the new true state.
+
+    ``accel`` picks the compiled kernels (True) or the numpy reference (False); None
+    follows :data:`ACCEL`. Both give the same bits and draw the same random numbers."""
     if dt <= 0.0:
         return state
     k = max(1, int(np.ceil(dt / params.max_substep)))
     h = dt / k
+    if (ACCEL if accel is None else accel) and _kernel.AVAILABLE:
+        fast = _step_compiled(state, cmd, k, h, params, rng)
+        if fast is not None:
+            return fast
     for _ in range(k):
         state = _substep(state, cmd, h, params, rng)
     return state
+
+
+_F64 = np.dtype(np.float64)
+_NO_LIMITS = np.empty((0, 3))
+_PACKED: dict[int, tuple[PhysicsParams, np.ndarray]] = {}
+
+
+def _is_f64(a: object, shape: tuple[int, ...]) -> bool:
+    """``a`` is a plain float64 ndarray of ``shape``, as the kernels take."""
+    return type(a) is np.ndarray and a.dtype is _F64 and a.shape == shape
+
+
+def _packed(params: PhysicsParams) -> np.ndarray:
+    """``params`` as the kernels' coefficient vector (``physics_kernel.advance``), built
+    once per params object."""
+    hit = _PACKED.get(id(params))
+    if hit is not None and hit[0] is params:
+        return hit[1]
+    p = params
+    vec = np.array([
+        *np.asarray(p.wind_mean, dtype=float), p.xy_p, p.xy_p, p.z_p,
+        p.xy_vel_max, p.z_vel_max_up, p.z_vel_max_dn,
+        p.acc_hor_max, p.acc_up_max, p.acc_down_max, p.vel_tau, p.drag,
+        p.downwash_radius, p.downwash_depth, p.downwash_accel, p.yaw_p, p.yaw_rate_max,
+    ], dtype=float)
+    if len(_PACKED) > 64:
+        _PACKED.clear()
+    _PACKED[id(params)] = (params, vec)
+    return vec
+
+
+def _step_compiled(
+    state: State, cmd: Command, k: int, h: float, params: PhysicsParams,
+    rng: np.random.Generator,
+) -> State | None:
+    """``k`` substeps of :func:`_substep` by the compiled kernels, or None (nothing drawn
+    from ``rng``) when an argument is not what they take: float64 ndarrays of the
+    documented shapes. The gusts' normal draws are made here, all ``k`` at once, which is
+    the same stream as ``k`` draws of (N, 3)."""
+    n = state.n
+    on = np.asarray(cmd.motors_on, dtype=bool)
+    v3, v1 = (n, 3), (n,)
+    limits = _NO_LIMITS if cmd.vel_limits is None else cmd.vel_limits
+    gust = state.gust
+    fresh_gust = gust.shape != v3
+    if not (
+        all(_is_f64(a, v3) for a in (state.pos, state.vel, cmd.vel_sp, cmd.pos_sp))
+        and all(_is_f64(a, v1) for a in (state.yaw, state.ground_z, cmd.yaw_sp,
+                                         cmd.yaw_rate_sp))
+        and on.shape == v1
+        and (limits is _NO_LIMITS or _is_f64(limits, v3))
+        and (fresh_gust or _is_f64(gust, v3))
+    ):
+        return None
+    if fresh_gust:
+        gust = np.zeros(v3)
+    if params.gust_sigma > 0.0:  # as in _substep, for the same scalars
+        decay = np.exp(-h / params.gust_tau)
+        gust_c = params.gust_sigma * np.sqrt(1.0 - decay**2)
+        noise = rng.standard_normal((k, n, 3))
+    else:
+        decay = gust_c = 0.0
+        noise = _kernel.NO_NOISE
+    coef = _packed(params)
+    c = np.ascontiguousarray
+    pos, vel, acc, new_gust, any_yaw_sp = _kernel.advance(
+        c(state.pos), c(state.vel), c(gust), c(state.ground_z), c(cmd.vel_sp), c(cmd.pos_sp),
+        on, c(limits), c(cmd.yaw_sp), noise, k, float(h), float(decay), float(gust_c), coef)
+    if noise.shape[0] > 0:
+        gust = new_gust  # else unchanged (the same array), as in _substep
+    # Yaw, whose two angle wraps end in numpy's arctan2 (see sitl.physics_kernel).
+    yaw, yaw_sp, yaw_rate_sp = c(state.yaw), c(cmd.yaw_sp), c(cmd.yaw_rate_sp)
+    err = np.zeros(n)
+    for _ in range(k):
+        if any_yaw_sp:
+            sc = _kernel.yaw_error_arg(yaw_sp, yaw)
+            err = np.arctan2(sc[0], sc[1])
+        sc = _kernel.yaw_next_arg(err, yaw_sp, yaw_rate_sp, on, yaw, float(h), coef)
+        yaw = np.arctan2(sc[0], sc[1])
+    if type(state) is State:
+        return State(pos=pos, vel=vel, yaw=yaw, acc=acc, ground_z=state.ground_z, gust=gust)
+    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust)
 
 
 def measure(

@@ -3,6 +3,7 @@
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -165,3 +166,196 @@ def test_attitude_tilts_into_acceleration():
     s = replace(flying(1), acc=np.array([[2.0, 0.0, 0.0]]))
     roll, pitch = ph.attitude(s)
     assert pitch[0] < 0 and abs(roll[0]) < 1e-12  # nose down to accelerate north
+
+
+# -- compiled kernels (sitl.physics_kernel) against the numpy reference: the same bits --
+
+needs_numba = pytest.mark.skipif(not ph._kernel.AVAILABLE, reason="numba not installed")
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal bit for bit (signed zeros included); any NaN matches any NaN."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    if a.shape != b.shape:
+        return False
+    na, nb = np.isnan(a), np.isnan(b)
+    return bool(np.array_equal(na, nb)
+                and np.array_equal(a[~na].view(np.int64), b[~nb].view(np.int64)))
+
+
+def assert_same_states(a: ph.State, b: ph.State) -> None:
+    for f in ("pos", "vel", "yaw", "acc", "ground_z", "gust"):
+        assert same_bits(getattr(a, f), getattr(b, f)), f
+
+
+def random_case(seed: int, n: int) -> tuple[ph.State, ph.Command, ph.PhysicsParams, float]:
+    """A state and command with every feature on somewhere: NaN and infinite setpoints,
+    per-vehicle limits (some zero), motors off, vehicles on the ground, stacked vehicles
+    under each other's downwash, yaw around +-pi and far outside, signed zeros."""
+    r = np.random.default_rng(seed)
+    pos = r.uniform(-3.0, 3.0, (n, 3))
+    pos[:, 2] = r.uniform(-4.0, 0.5, n)
+    ground = r.choice([0.0, -0.0, 0.3], n)
+    pos[:, 2] = np.minimum(pos[:, 2], ground)
+    grounded = r.random(n) < 0.2
+    pos[grounded, 2] = ground[grounded]
+    stack = r.random(n) < 0.4  # under the vehicle before: in its downwash
+    for j in np.flatnonzero(stack)[1:]:
+        pos[j, :2] = pos[j - 1, :2] + r.normal(0.0, 0.1, 2)
+        pos[j, 2] = min(pos[j - 1, 2] + r.uniform(0.05, 1.4), ground[j])
+    vel = r.normal(0.0, 1.5, (n, 3))
+    vel[grounded] = r.choice([0.0, -0.0, 0.01], (int(grounded.sum()), 3))
+    yaw = np.concatenate([r.uniform(-np.pi, np.pi, n - n // 2),
+                          r.choice([np.pi, -np.pi, 0.0, -0.0, 1e3, -37.0], n // 2)])
+    vel_sp = r.normal(0.0, 4.0, (n, 3))
+    vel_sp[r.random((n, 3)) < 0.2] = np.nan
+    vel_sp[r.random((n, 3)) < 0.03] = np.inf
+    vel_sp[r.random((n, 3)) < 0.05] = -0.0
+    pos_sp = pos + r.normal(0.0, 3.0, (n, 3))
+    pos_sp[r.random((n, 3)) < 0.5] = np.nan
+    pos_sp[r.random((n, 3)) < 0.03] = -np.inf
+    yaw_sp = r.uniform(-10.0, 10.0, n)
+    yaw_sp[r.random(n) < 0.3] = np.nan
+    yaw_sp[r.random(n) < 0.1] = yaw[r.random(n) < 0.1][:1].sum() + np.pi  # at the wrap
+    limits = None
+    if seed % 2:
+        limits = np.abs(r.normal(2.0, 1.5, (n, 3)))
+        limits[r.random((n, 3)) < 0.1] = 0.0
+    cmd = ph.Command(vel_sp=vel_sp, pos_sp=pos_sp, yaw_sp=yaw_sp,
+                     yaw_rate_sp=r.normal(0.0, 5.0, n), motors_on=r.random(n) < 0.8,
+                     vel_limits=limits)
+    gust = r.normal(0.0, 0.5, (n, 3)) if seed % 3 else np.zeros((0, 3))
+    state = ph.State(pos=pos, vel=vel, yaw=yaw, acc=np.zeros((n, 3)), ground_z=ground,
+                     gust=gust)
+    params = ph.PhysicsParams(gust_sigma=[0.0, 0.7][seed % 5 > 1],
+                              downwash_radius=[0.0, 0.3, 1.0][seed % 3],
+                              wind_mean=(1.5, -0.5, 0.2), vel_tau=0.3)
+    dt = float(r.choice([0.001, 0.0167, 0.02, 0.05, 0.13, 0.5]))
+    return state, cmd, params, dt
+
+
+@needs_numba
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the reference on infinite setpoints
+@pytest.mark.parametrize("n", [1, 2, 3, 7, 20, 47, 48, 150, 400])
+def test_compiled_step_is_bit_identical_to_reference(n):
+    for seed in range(12):
+        s, cmd, params, dt = random_case(1000 * n + seed, n)
+        ra, rb = np.random.default_rng(seed), np.random.default_rng(seed)
+        a, b = s, s
+        for _ in range(4):  # a few steps, each from the previous state
+            a = ph.step(a, cmd, dt, params, ra, accel=False)
+            b = ph.step(b, cmd, dt, params, rb, accel=True)
+            assert_same_states(a, b)
+        assert ra.random() == rb.random()  # the same random numbers were drawn
+
+
+@needs_numba
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_compiled_step_takes_strided_inputs_and_falls_back_on_other_dtypes():
+    s, cmd, params, dt = random_case(5, 30)
+    wide = np.zeros((30, 6))
+    wide[:, ::2] = cmd.vel_sp
+    strided = replace(cmd, vel_sp=wide[:, ::2])
+    a = ph.step(s, cmd, dt, params, np.random.default_rng(0), accel=False)
+    assert_same_states(a, ph.step(s, strided, dt, params, np.random.default_rng(0), accel=True))
+    f32 = replace(cmd, vel_sp=cmd.vel_sp.astype(np.float32))
+    assert ph._step_compiled(s, f32, 1, dt, params, np.random.default_rng(0)) is None
+    assert_same_states(ph.step(s, f32, dt, params, np.random.default_rng(0), accel=False),
+                       ph.step(s, f32, dt, params, np.random.default_rng(0), accel=True))
+
+
+@needs_numba
+def test_compiled_step_keeps_the_gust_array_without_gusts():
+    s, cmd, params, dt = random_case(1, 10)  # gusts off, a (10, 3) gust state
+    assert params.gust_sigma == 0.0 and s.gust.shape == (10, 3)
+    assert ph.step(s, cmd, dt, params, np.random.default_rng(0), accel=True).gust is s.gust
+
+
+def test_ground_contact_keeps_numpys_signed_zeros():
+    s = ph.initial_state(np.array([[0.0, 0.0, -0.0], [1.0, 0.0, 0.0]]))
+    s = replace(s, ground_z=np.array([0.0, -0.0]), vel=np.array([[0, 0, -0.0], [0, 0, 0.0]]))
+    cmd = vel_cmd(np.zeros((2, 3)), on=False)
+    a = ph.step(s, cmd, 0.02, P, np.random.default_rng(0), accel=False)
+    if ph._kernel.AVAILABLE:
+        assert_same_states(a, ph.step(s, cmd, 0.02, P, np.random.default_rng(0), accel=True))
+
+
+def stacked_columns(n: int, seed: int, spacing: float = 1.0) -> np.ndarray:
+    """``n`` vehicles in columns of up to 5 under each other (within the downwash
+    depth), the columns on a grid ``spacing`` apart, jittered."""
+    r = np.random.default_rng(seed)
+    cols = int(np.ceil(n / 5))
+    side = int(np.ceil(np.sqrt(cols)))
+    c = np.arange(n) // 5
+    pos = np.stack([c // side * spacing, c % side * spacing, -np.arange(n) % 5 * 0.3 - 1.0], 1)
+    return pos + r.normal(0.0, 0.08, (n, 3))
+
+
+@needs_numba
+@pytest.mark.parametrize("n", [2, 5, 47, 48, 60, 500, 1200])
+@pytest.mark.parametrize("spacing", [0.5, 1.0, 40.0])
+def test_downwash_kernel_is_bit_identical_to_reference(n, spacing):
+    params = replace(P, downwash_radius=0.3, downwash_depth=1.5, downwash_accel=2.0)
+    r = np.random.default_rng(n)
+    pos = stacked_columns(n, n, spacing)
+    active = r.random(n) < 0.9
+    ph.ACCEL = False
+    try:
+        ref = ph.downwash_accel(pos, active, params)
+    finally:
+        ph.ACCEL = ph._kernel.AVAILABLE
+    got = ph._kernel.downwash(pos, active, 0.3, 1.5, 2.0)
+    assert same_bits(ref, got)
+    if n >= 5:
+        assert np.count_nonzero(ref) > 0
+
+
+@needs_numba
+def test_downwash_kernel_handles_odd_coordinates():
+    params = replace(P, downwash_radius=0.4, downwash_depth=1.5, downwash_accel=2.0)
+    for n, odd in [(60, np.nan), (60, np.inf), (60, 1e300), (60, -1e17), (20, np.nan)]:
+        pos = stacked_columns(n, 3)
+        pos[7, 0] = odd  # one vehicle at a NaN, infinite or huge coordinate
+        pos[11, 2] = odd
+        active = np.ones(n, bool)
+        with np.errstate(invalid="ignore"):
+            d = pos[None, :, :] - pos[:, None, :]
+            inside = ((np.hypot(d[:, :, 0], d[:, :, 1]) < 0.4) & (d[:, :, 2] > 0.0)
+                      & (d[:, :, 2] < 1.5))
+            push = np.where(inside, 2.0 * (1.0 - d[:, :, 2] / 1.5), 0.0).sum(axis=0)
+        assert same_bits(push, ph._kernel.downwash(pos, active, 0.4, 1.5, 2.0))
+        assert same_bits(push, ph.downwash_accel(pos, active, params))
+
+
+@needs_numba
+def test_yaw_wrap_matches_numpys_complex_angle():
+    """The reference wraps with np.angle(np.exp(1j * x)); the kernels return sin and cos
+    of x + 0 for np.arctan2."""
+    r = np.random.default_rng(0)
+    x = np.concatenate([
+        r.uniform(-10, 10, 20000), r.uniform(-1e6, 1e6, 5000), r.normal(0, 1e-8, 2000),
+        10.0 ** r.uniform(-320, 300, 5000) * r.choice([-1, 1], 5000),
+        np.pi + np.arange(-40, 40) * 4e-16, -np.pi + np.arange(-40, 40) * 4e-16,
+        [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, 1e308, -1e308, 5e-324, -5e-324, np.inf, np.nan],
+    ])
+    with np.errstate(invalid="ignore"):
+        ref = np.angle(np.exp(1j * x))
+    zeros = np.zeros_like(x)
+    sc = ph._kernel.yaw_error_arg(zeros, -x)  # nan_to_num(0) - (-x) = x
+    assert same_bits(ref, np.arctan2(sc[0], sc[1]))
+    for n in (1, 2, 3, 5, 8, 13, 20):  # numpy's vector loops have tails
+        sc = ph._kernel.yaw_error_arg(zeros[:n], -x[:n])
+        assert same_bits(ref[:n], np.arctan2(sc[0], sc[1]))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_reference_path_without_numba_flag():
+    s, cmd, params, dt = random_case(4, 12)
+    a = ph.step(s, cmd, dt, params, np.random.default_rng(1), accel=False)
+    saved = ph.ACCEL
+    try:
+        ph.ACCEL = False
+        b = ph.step(s, cmd, dt, params, np.random.default_rng(1))
+    finally:
+        ph.ACCEL = saved
+    assert_same_states(a, b)
