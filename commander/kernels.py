@@ -31,6 +31,8 @@ from commander import obstacles as _shapes
 
 try:
     import numba
+    from llvmlite import ir as _ir
+    from numba.extending import intrinsic as _intrinsic
 except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a full path
     numba = None
 
@@ -349,6 +351,49 @@ def best_response_kernel(v, y0, steps, vmax, out, g, pbase) -> float:
         out[i, 0], out[i, 1], out[i, 2] = b0, b1, b2
         gap = max(gap, jv - j0)
     return gap
+
+
+# -- raw words of numpy's PCG64 ----------------------------------------------------------
+# IVYA-C draws raw 64-bit outputs of the caller's Generator (``random_raw``); with numpy's
+# PCG64 (``default_rng``) the same outputs come about twice as fast from this compiled
+# copy of its step (128-bit LCG, XSL-RR output), which starts from and writes back the
+# generator's state: the stream is the same, bit for bit (tests/test_solvers.py).
+_PCG_MULT_HI = 2549297995355413924  # PCG_DEFAULT_MULTIPLIER_128 = hi * 2^64 + lo
+_PCG_MULT_LO = 4865540595714422341
+
+if numba is not None:
+    @_intrinsic
+    def _mulhi64(typingctx, a, b):
+        """High 64 bits of the 128-bit product of two uint64 (one native multiply)."""
+        sig = numba.types.uint64(numba.types.uint64, numba.types.uint64)
+
+        def codegen(context, builder, signature, args):
+            i128 = _ir.IntType(128)
+            prod = builder.mul(builder.zext(args[0], i128), builder.zext(args[1], i128))
+            return builder.trunc(builder.lshr(prod, _ir.Constant(i128, 64)), _ir.IntType(64))
+
+        return sig, codegen
+else:  # pragma: no cover
+    _mulhi64 = None
+
+
+@jit
+def pcg64_fill(st, out):
+    """out[:] = the next ``out.size`` raw outputs of PCG64 from state st = [state_hi,
+    state_lo, inc_hi, inc_lo] (uint64), as ``PCG64.random_raw``; st is advanced in place."""
+    hi, lo, ih, il = st[0], st[1], st[2], st[3]
+    ml = np.uint64(_PCG_MULT_LO)
+    mh = np.uint64(_PCG_MULT_HI)
+    one = np.uint64(1)
+    zero = np.uint64(0)
+    for j in range(out.shape[0]):
+        nhi = _mulhi64(lo, ml) + lo * mh + hi * ml
+        lo = lo * ml + il
+        hi = nhi + ih + (one if lo < il else zero)
+        x = hi ^ lo
+        r = hi >> np.uint64(58)
+        out[j] = (x >> r) | (x << ((np.uint64(64) - r) & np.uint64(63)))
+    st[0], st[1] = hi, lo
 
 
 # -- IVYA-C ------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ from commander.avoidance import AvoidanceParams, movf
 from commander.game import FormationGame, GameParams
 from commander.obstacles import Box, Cylinder, Sphere
 from commander.solvers import REGISTRY, SolverResult, available, make_solver, solve
+from commander.solvers.base import raw_words
 from commander.solvers.ivya import inverse_normal, logistic_seed, word_uniform
 
 GAME_SOLVERS = [name for name in available() if REGISTRY[name].uses_game]
@@ -391,3 +392,26 @@ def test_ivya_c_threads_do_not_change_the_result():
     np.testing.assert_array_equal(one.history, two.history)
     with pytest.raises(ValueError, match="threads"):
         solve(g, "ivya-nash", threads=-1)
+
+
+def test_compiled_raw_words_are_the_generators_stream(monkeypatch):
+    # PCG64 through the compiled step: the same outputs and the same state after, also
+    # with a half-used 32-bit buffer in the generator and into a reused, larger buffer.
+    a, b = np.random.default_rng([5, 3]), np.random.default_rng([5, 3])
+    a.integers(0, 10, 3, dtype=np.int32)
+    b.integers(0, 10, 3, dtype=np.int32)
+    buf = np.zeros(2000, dtype=np.uint64)
+    for count in (0, 1, 7, 1000, 1999):
+        np.testing.assert_array_equal(raw_words(a.bit_generator, count, buf),
+                                      b.bit_generator.random_raw(count))
+    assert a.bit_generator.state == b.bit_generator.state
+    np.testing.assert_array_equal(a.integers(0, 10, 5, dtype=np.int32),
+                                  b.integers(0, 10, 5, dtype=np.int32))
+    assert a.random() == b.random()
+    # any other bit generator, or the numpy path: random_raw itself
+    c, d = np.random.Generator(np.random.MT19937(4)), np.random.Generator(np.random.MT19937(4))
+    np.testing.assert_array_equal(raw_words(c.bit_generator, 9),
+                                  d.bit_generator.random_raw(9))
+    monkeypatch.setattr(game_module, "ACCEL", False)
+    np.testing.assert_array_equal(raw_words(a.bit_generator, 9),
+                                  b.bit_generator.random_raw(9))

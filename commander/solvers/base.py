@@ -31,15 +31,42 @@ G = 1 in joint mode (one fitness per profile), G = N per vehicle; the same index
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from commander import game as _game
+from commander import kernels
 from commander.game import FormationGame
 from commander.params import check, param
 
 MODES = ("joint", "per-vehicle")
+_MASK64 = (1 << 64) - 1
+
+
+def raw_words(bit_generator: np.random.BitGenerator, count: int,
+              buffer: np.ndarray | None = None) -> np.ndarray:
+    """``bit_generator.random_raw(count)``: the next count raw 64-bit outputs, (count,)
+    uint64. numpy's PCG64 runs through the compiled copy of its step
+    (``kernels.pcg64_fill``, about twice as fast), which leaves the generator in the same
+    state as ``random_raw`` would, and writes into ``buffer[:count]`` when given one
+    (uint64, large enough: a fresh array of megabytes costs its page faults every time);
+    any other bit generator calls ``random_raw``."""
+    if type(bit_generator) is not np.random.PCG64 or not _game.ACCEL:
+        return bit_generator.random_raw(count)
+    state = bit_generator.state
+    s, inc = state["state"]["state"], state["state"]["inc"]
+    st = np.array([s >> 64, s & _MASK64, inc >> 64, inc & _MASK64], dtype=np.uint64)
+    if buffer is None or buffer.shape[0] < count:
+        out = np.empty(count, dtype=np.uint64)
+    else:
+        out = buffer[:count]
+    kernels.pcg64_fill(st, out)
+    state["state"]["state"] = (int(st[0]) << 64) | int(st[1])
+    bit_generator.state = state
+    return out
 
 
 @dataclass(frozen=True)
@@ -263,6 +290,7 @@ class PopulationSolver(Solver):
         self._draw_end = 0
         self._draw_start = 0
         self._draw_cache: dict[str, np.ndarray] = {}
+        self._draw_buffers: dict[str, np.ndarray] = {}
         self._started = False
         self._round = 0  # the round being run (== rounds once the budget is spent)
         self._round_end = 0  # generation at which it ends
@@ -341,19 +369,24 @@ class PopulationSolver(Solver):
             per = sum(int(np.prod(shape)) for _, shape in spec.values())
             stop = min(self.iterations, self._round_end)
             b = max(1, min(stop - t, (1 << 20) // max(per, 1)))
-            self._draw_cache = {key: self._draw(kind, (b, *shape))
+            self._draw_cache = {key: self._draw(kind, (b, *shape), key)
                                 for key, (kind, shape) in spec.items()}
             self._draw_start, self._draw_end = t, t + b
         i = t - self._draw_start
         return {key: arr[i:] for key, arr in self._draw_cache.items()}, self._draw_end
 
-    def _draw(self, kind: str, shape: tuple[int, ...]) -> np.ndarray:
+    def _draw(self, kind: str, shape: tuple[int, ...], key: str = "") -> np.ndarray:
         if kind == "u":
             return self.rng.random(shape)
         if kind == "n":
             return self.rng.standard_normal(shape)
-        count = int(np.prod(shape))
-        raw = self.rng.bit_generator.random_raw((count + 1) // 2)  # two words per draw
+        count = math.prod(shape)
+        # Words land in this solver's buffer of the key, reused from block to block (the
+        # previous block is used up once a new one is drawn).
+        buf = self._draw_buffers.get(key)
+        raw = raw_words(self.rng.bit_generator, (count + 1) // 2, buf)  # two words a draw
+        if buf is None or raw.base is not buf:
+            self._draw_buffers[key] = raw
         return raw.view(np.uint32)[:count].reshape(shape)
 
     def _draw_spec(self) -> dict[str, tuple[str, tuple[int, ...]]]:
