@@ -88,21 +88,17 @@ def _clip(x: float, lo: float, hi: float) -> float:
 
 
 @_jit_inline
-def _pair(pos, i, xj, yj, zj, radius, depth, accel, c, buf_i, buf_p):
-    """Add vehicle i's push on the vehicle at (xj, yj, zj), if any, to the ``c`` pushes
-    in ``buf_*`` kept sorted by i; returns the new count."""
-    dz = zj - pos[i, 2]
-    if dz > 0.0 and dz < depth:
-        if math.hypot(xj - pos[i, 0], yj - pos[i, 1]) < radius:
-            b = c
-            while b > 0 and buf_i[b - 1] > i:
-                buf_i[b] = buf_i[b - 1]
-                buf_p[b] = buf_p[b - 1]
-                b -= 1
-            buf_i[b] = i
-            buf_p[b] = accel * (1.0 - dz / depth)
-            return c + 1
-    return c
+def _insert(buf_i, buf_p, c, i, p):
+    """Insert push ``p`` of vehicle ``i`` into the ``c`` pushes in ``buf_*``, kept sorted
+    by vehicle; returns the new count."""
+    b = c
+    while b > 0 and buf_i[b - 1] > i:
+        buf_i[b] = buf_i[b - 1]
+        buf_p[b] = buf_p[b - 1]
+        b -= 1
+    buf_i[b] = i
+    buf_p[b] = p
+    return c + 1
 
 
 @_jit_inline
@@ -123,6 +119,17 @@ def _downwash(pos, active, radius, depth, accel, order, buf_i, buf_p, out):
         out[j] = 0.0
     if radius <= 0.0 or n < 2:
         return
+    if n < BRUTE_MAX:
+        for j in range(n):
+            s = 0.0
+            for i in range(n):
+                if active[i]:
+                    dz = pos[j, 2] - pos[i, 2]
+                    if dz > 0.0 and dz < depth:
+                        if math.hypot(pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1]) < radius:
+                            s += accel * (1.0 - dz / depth)
+            out[j] = s
+        return
     m = 0
     for i in range(n):
         if active[i] and _finite3(pos, i):
@@ -131,18 +138,16 @@ def _downwash(pos, active, radius, depth, accel, order, buf_i, buf_p, out):
     if m == 0:
         return
     cand = order[:m]
-    if n >= BRUTE_MAX and _downwash_grid(pos, cand, radius, depth, accel, buf_i, buf_p, out):
+    if _downwash_grid(pos, cand, radius, depth, accel, buf_i, buf_p, out):
         return
-    for j in range(n):
-        if not _finite3(pos, j):
-            continue
-        xj, yj, zj = pos[j, 0], pos[j, 1], pos[j, 2]
-        c = 0
-        for a in range(m):
-            c = _pair(pos, cand[a], xj, yj, zj, radius, depth, accel, c, buf_i, buf_p)
+    for j in range(n):  # coordinates too large for the grid: every pair, as above
         s = 0.0
-        for b in range(c):
-            s += buf_p[b]
+        for a in range(m):
+            i = cand[a]
+            dz = pos[j, 2] - pos[i, 2]
+            if dz > 0.0 and dz < depth:
+                if math.hypot(pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1]) < radius:
+                    s += accel * (1.0 - dz / depth)
         out[j] = s
 
 
@@ -218,7 +223,10 @@ def _downwash_grid(pos, cand, radius, depth, accel, buf_i, buf_p, out):
             for gy in range(max(ky - 1, 0), min(ky + 2, ny)):
                 i = head[gx * ny + gy]
                 while i >= 0:
-                    c = _pair(pos, i, xj, yj, zj, radius, depth, accel, c, buf_i, buf_p)
+                    dz = zj - pos[i, 2]
+                    if dz > 0.0 and dz < depth:
+                        if math.hypot(xj - pos[i, 0], yj - pos[i, 1]) < radius:
+                            c = _insert(buf_i, buf_p, c, i, accel * (1.0 - dz / depth))
                     i = nxt[i]
         s = 0.0
         for b in range(c):
