@@ -536,6 +536,24 @@ class Simulation(section(
     """In-process only (``swarm run`` injects link faults with ``--cut``)."""
     false_landings: list[FalseLanding] = Field(default_factory=list)
     """In-process only (``swarm run``: ``--false-landing``)."""
+    station_lag: NonNeg | Annotated[list[NonNeg], Field(min_length=2, max_length=2)] = 0.0
+    """In-process only: how long after a tick reads its samples its setpoints leave [s],
+    a fixed time or ``[min, max]`` drawn uniformly each tick (a busy ground station: its
+    tick starts late and computes slowly). The ground station estimates it from the
+    ticks before, as ``swarm run`` does from its own clock."""
+
+    @field_validator("station_lag")
+    @classmethod
+    def _lag_range(cls, v: Any) -> Any:
+        if isinstance(v, list) and v[0] > v[1]:
+            raise ValueError(f"[min, max] with min <= max (got {v})")
+        return v
+
+    @property
+    def station_lag_range(self) -> tuple[float, float]:
+        """(min, max) of ``station_lag`` [s]."""
+        v = self.station_lag
+        return (float(v[0]), float(v[1])) if isinstance(v, list) else (float(v), float(v))
 
 
 class Recording(_Model):

@@ -17,6 +17,11 @@ What the link does to the data is modelled exactly rather than on a grid of tick
   ticks would make it vanish).
 * **Loss.** Each vehicle's setpoint is lost with probability ``packet_loss``; the vehicle
   keeps flying its previous setpoint, as PX4 does in offboard mode.
+* **A busy ground station** (``simulation.station_lag``). A tick's setpoints leave
+  ``station_lag`` after its samples were read (a fixed time or drawn in [min, max] each
+  tick; never before the previous tick's), then cross the link. The tick is told the
+  link delay plus its own lag as estimated from the ticks before
+  (:class:`commander.tick.StationLag`), as ``swarm run`` measures it on its clock.
 * **Link cuts** (``simulation.link_cuts``). Over [start, end) nothing crosses one vehicle's
   link: a setpoint sent then, or a sample taken then, is lost. The vehicle flies its last
   setpoint for PX4's offboard-loss timeout ``COM_OF_LOSS_T`` (1 s), then holds where it is
@@ -36,7 +41,8 @@ Take-off is the ground station's job (``commander.swarm``); the simulation start
 vehicles hovering at the first waypoint's altitude above their initial layout.
 
 Randomness comes from one ``numpy.random.SeedSequence(seed)`` spawned into independent
-streams (physics, measurement, link, solver), so a seed fixes the trajectory bit for bit.
+streams (physics, measurement, link, solver, station lag), so a seed fixes the trajectory
+bit for bit.
 The tick reads ``time.perf_counter`` only to report the solver's time; it never feeds back
 into the run. The Nash gap of each tick's solution is measured here, outside that timing
 (``recording.nash_gap_every``), without drawing random numbers, so measuring it or not
@@ -135,7 +141,7 @@ def simulate(
     from commander.arrival import ArrivalJudge
     from commander.failsafe import dropped_obstacles
     from commander.metrics import RunRecord, compute_metrics
-    from commander.tick import FormationControl
+    from commander.tick import FormationControl, StationLag
 
     if isinstance(mission, str):
         mission = load_mission(mission)
@@ -146,8 +152,9 @@ def simulate(
     sim = mission.simulation
     n = mission.n
 
-    streams = np.random.SeedSequence(seed).spawn(4)
-    rng_phys, rng_meas, rng_link, rng_solver = (np.random.default_rng(s) for s in streams)
+    streams = np.random.SeedSequence(seed).spawn(5)  # the first four as before a fifth
+    rng_phys, rng_meas, rng_link, rng_solver = (np.random.default_rng(s) for s in streams[:4])
+    rng_lag = np.random.default_rng(streams[4])
 
     pp = mission.physics_params()
     obstacles = mission.obstacle_set()
@@ -170,6 +177,9 @@ def simulate(
     pose0 = leader.pose(0.0)
     state = replace(state, yaw=np.full(n, float(pose0.heading)))
 
+    lag_lo, lag_hi = sim.station_lag_range
+    lag_seen = StationLag()
+    last_send = -math.inf
     # Link state: the setpoint each vehicle flies, commands in flight, delayed snapshots.
     setpoint = np.zeros((n, 3))  # (N, 3)
     in_flight: deque[tuple[float, np.ndarray, np.ndarray]] = deque()  # (arrival, v, received)
@@ -256,7 +266,7 @@ def simulate(
                                        dropped_params)
         # The sample is ``age`` old and the setpoint acts ``delay`` after it is sent.
         out = control.step(t, meas_p, active, others, velocities=meas_v,
-                           age=age, uplink=np.full(n, delay))
+                           age=age, uplink=np.full(n, delay + lag_seen.estimate()))
         events.extend((t, e) for e in out.events)
         stage = control.structure.stage
         v_cmd, vf, vo = out.v_cmd, out.v_formation, out.v_obs
@@ -267,9 +277,13 @@ def simulate(
         solved_before = bool(idx.size)
 
         received = rng_link.random(n) >= sim.packet_loss  # (N,) bool
+        lag = lag_lo if lag_hi <= lag_lo else float(rng_lag.uniform(lag_lo, lag_hi))
+        send = max(t + lag, last_send)  # one tick's setpoints leave after the previous ones
+        last_send = send
+        lag_seen.add(send - t)
         # Sent only to the formation; nothing crosses a link that is down.
-        delivered = received & active & ~cuts_of.down(t)
-        in_flight.append((t + delay, v_cmd.copy(), delivered))
+        delivered = received & active & ~cuts_of.down(send)
+        in_flight.append((send + delay, v_cmd.copy(), delivered))
 
         # -- record the tick (true state at t) ----------------------------------------------
         slots_now = control.slots(t)  # (N, 3) P_i(t)

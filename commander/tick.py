@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,6 +30,24 @@ from .solvers import REGISTRY, solve
 
 OVERHEAD = 0.5
 """[m] a vehicle outside the formation is kept clear of from this far above it."""
+
+
+class StationLag:
+    """How long the ground station itself takes from reading a tick's samples to sending
+    its setpoints [s]: the median of the last ``window`` ticks (sans-IO: the caller
+    measures). On a loaded machine this is tens of milliseconds, and it adds to the link's
+    uplink delay: a setpoint computed from a sample acts that much later again, so the
+    tick predicts that much further ahead."""
+
+    def __init__(self, window: int = 20):
+        self._recent: deque[float] = deque(maxlen=window)
+
+    def add(self, seconds: float) -> None:
+        self._recent.append(max(0.0, float(seconds)))
+
+    def estimate(self) -> float:
+        """The median of the recent lags; 0 before the first."""
+        return float(np.median(self._recent)) if self._recent else 0.0
 
 
 @dataclass

@@ -482,3 +482,21 @@ def test_with_overrides_moves_old_controller_keys():
     with pytest.warns(MissionDeprecationWarning, match=r"controller\.eta2 -> game\.eta2"):
         m2 = m.with_overrides(controller={"eta2": 20.0, "rate": 10.0})
     assert (m2.game.eta2, m2.controller.rate) == (20.0, 10.0)
+
+
+@pytest.mark.parametrize("lag, expected", [
+    ([0.3, 0.1], "simulation.station_lag: [min, max] with min <= max (got [0.3, 0.1])"),
+    (-0.1, "simulation.station_lag"),
+    ([0.1], "simulation.station_lag"),
+])
+def test_station_lag_is_a_time_or_a_range(lag, expected):
+    data = small()
+    data["simulation"] = {"station_lag": lag}
+    assert any(p.startswith(expected) for p in problems_of(data)), problems_of(data)
+
+
+def test_station_lag_range():
+    data = small()
+    for lag, rng in ((0.05, (0.05, 0.05)), ([0.0, 0.2], (0.0, 0.2))):
+        data["simulation"] = {"station_lag": lag}
+        assert parse_mission(data).simulation.station_lag_range == rng
