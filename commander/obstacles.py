@@ -168,22 +168,43 @@ def shape(*names: str):
     return deco
 
 
-def _inside_pick(inside: np.ndarray, d_out: np.ndarray, q_out: np.ndarray,
-                 candidates: np.ndarray, nearest_candidates: np.ndarray):
-    """Signed distance and nearest point of a solid bounded by faces: outside, the given
-    (d_out (...), q_out (..., 3)); inside, the face with the smallest depth, negated.
+def norm(u: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis of u (..., D), (...).
 
-    candidates (..., F) depths to each face, nearest_candidates (..., F, 3) the nearest
-    point of each face. Returns (dist (...), point (..., 3)).
+    For D <= 3 the squares are summed left to right, as ``np.linalg.norm(u, axis=-1)``
+    does, so the result has the same bits (``tests/test_obstacles.py`` holds the two
+    together) at a fraction of the cost: numpy reduces a short axis element by element.
     """
-    idx = np.argmin(candidates, axis=-1)
-    depth = np.take_along_axis(candidates, idx[..., None], axis=-1)[..., 0]
-    point = np.take_along_axis(nearest_candidates, idx[..., None, None], axis=-2)[..., 0, :]
-    return np.where(inside, -depth, d_out), np.where(inside[..., None], point, q_out)
+    if u.shape[-1] > 3:
+        return np.linalg.norm(u, axis=-1)
+    s = u[..., 0] * u[..., 0]
+    for k in range(1, u.shape[-1]):
+        s += u[..., k] * u[..., k]
+    return np.sqrt(s)
+
+
+def _hypot(x: np.ndarray, y: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+    """``norm`` of the vectors with components x, y[, z] (each (...)), (...)."""
+    s = x * x + y * y
+    if z is not None:
+        s += z * z
+    return np.sqrt(s)
+
+
+def _face_pick(depths: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For points inside a solid: the face of smallest depth (the first on a tie), its
+    depth negated and its nearest point. depths (M, F), faces (M, F, 3) -> ((M,), (M, 3))."""
+    idx = np.argmin(depths, axis=-1)
+    rows = np.arange(depths.shape[0])
+    return -depths[rows, idx], faces[rows, idx]
 
 
 def _norm_last(u: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("...k,...k->...", u, u))
+
+
+_UP = np.array([0.0, 0.0, -1.0])
+_NORTH2 = np.array([1.0, 0.0])
 
 
 @shape("sphere")
@@ -210,9 +231,12 @@ class Sphere(Shape):
     def surface(p, rows):
         c, rad = rows[:, :3], rows[:, 3]
         v = p[..., None, :] - c  # (..., S, 3)
-        r = np.linalg.norm(v, axis=-1)
-        safe = np.where(r > 1e-12, r, 1.0)
-        u = np.where((r > 1e-12)[..., None], v / safe[..., None], np.array([0.0, 0.0, -1.0]))
+        r = norm(v)  # (..., S)
+        if r.min(initial=np.inf) > 1e-12:  # the usual case: no point at a centre
+            u = v / r[..., None]
+        else:  # straight up from a centre
+            ok = r > 1e-12
+            u = np.where(ok[..., None], v / np.where(ok, r, 1.0)[..., None], _UP)
         return r - rad, c + rad[:, None] * u
 
     @staticmethod
@@ -270,26 +294,38 @@ class Cylinder(Shape):
 
     @staticmethod
     def surface(p, rows):
-        cc, cr, zmin, zmax = rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4]
-        h = p[..., None, :2] - cc  # (..., C, 2)
-        rho = np.linalg.norm(h, axis=-1)
-        safe = np.where(rho > 1e-12, rho, 1.0)
-        dirn = np.where((rho > 1e-12)[..., None], h / safe[..., None], np.array([1.0, 0.0]))
-        z = np.broadcast_to(p[..., None, 2], rho.shape)
+        cx, cy, cr, zmin, zmax = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4]
+        px, py, pz = p[..., 0, None], p[..., 1, None], p[..., 2, None]  # (..., 1)
+        hx, hy = px - cx, py - cy  # (..., C) from the axis
+        rho = _hypot(hx, hy)
+        if rho.min(initial=np.inf) > 1e-12:  # the usual case: no point on an axis
+            ux, uy = hx / rho, hy / rho
+        else:  # north from the axis
+            ok = rho > 1e-12
+            safe = np.where(ok, rho, 1.0)
+            ux, uy = np.where(ok, hx / safe, 1.0), np.where(ok, hy / safe, 0.0)
         # Outside: the closest point of the solid.
-        q_xy = cc + dirn * np.minimum(rho, cr)[..., None]
-        q_z = np.clip(z, zmin, zmax)
-        q = np.concatenate([q_xy, q_z[..., None]], axis=-1)
-        d_out = np.linalg.norm(p[..., None, :] - q, axis=-1)
-        inside = (rho < cr) & (z > zmin) & (z < zmax)
-        # Inside: nearest of side wall, top cap, bottom cap.
-        side = np.concatenate([cc + dirn * cr[:, None], z[..., None]], axis=-1)
-        top = np.concatenate([np.broadcast_to(p[..., None, :2], h.shape),
-                              np.broadcast_to(zmin, rho.shape)[..., None]], axis=-1)
-        bottom = top.copy()
-        bottom[..., 2] = np.broadcast_to(zmax, rho.shape)
-        depths = np.stack([cr - rho, z - zmin, zmax - z], axis=-1)
-        return _inside_pick(inside, d_out, q, depths, np.stack([side, top, bottom], axis=-2))
+        m = np.minimum(rho, cr)
+        q = np.empty((*rho.shape, 3))
+        q[..., 0], q[..., 1] = cx + ux * m, cy + uy * m
+        q[..., 2] = np.clip(pz, zmin, zmax)
+        dist = _hypot(px - q[..., 0], py - q[..., 1], pz - q[..., 2])
+        inside = rho < cr
+        if inside.any():
+            inside &= (pz > zmin) & (pz < zmax)
+        if inside.any():  # nearest of side wall, top cap, bottom cap
+            k = np.nonzero(inside)[-1]  # (M,) cylinder of each point inside
+            r_in, z_in = rho[inside], np.broadcast_to(pz, rho.shape)[inside]
+            faces = np.empty((k.size, 3, 3))
+            faces[:, 0, 0] = cx[k] + ux[inside] * cr[k]
+            faces[:, 0, 1] = cy[k] + uy[inside] * cr[k]
+            faces[:, 0, 2] = z_in
+            faces[:, 1:, 0] = np.broadcast_to(px, rho.shape)[inside][:, None]
+            faces[:, 1:, 1] = np.broadcast_to(py, rho.shape)[inside][:, None]
+            faces[:, 1, 2], faces[:, 2, 2] = zmin[k], zmax[k]
+            depths = np.stack([cr[k] - r_in, z_in - zmin[k], zmax[k] - z_in], axis=-1)
+            dist[inside], q[inside] = _face_pick(depths, faces)
+        return dist, q
 
     @staticmethod
     def sdf(q, prm):
@@ -365,15 +401,19 @@ class Box(Shape):
         blo, bhi = rows[:, :3], rows[:, 3:]
         pe = p[..., None, :]  # (..., 1, 3)
         q = np.clip(pe, blo, bhi)  # (..., B, 3)
-        d_out = np.linalg.norm(pe - q, axis=-1)
-        inside = np.all((pe > blo) & (pe < bhi), axis=-1)
-        depths = np.concatenate([pe - blo, bhi - pe], axis=-1)  # (..., B, 6)
-        base = np.broadcast_to(pe, q.shape)
-        cands = np.repeat(base[..., None, :], 6, axis=-2).copy()  # (..., B, 6, 3)
-        for a in range(3):
-            cands[..., a, a] = blo[:, a]
-            cands[..., 3 + a, a] = bhi[:, a]
-        return _inside_pick(inside, d_out, q, depths, cands)
+        dist = norm(pe - q)  # (..., B)
+        if not dist.min(initial=np.inf) > 0.0:  # some point in a closed box: inside?
+            inside = ((pe > blo) & (pe < bhi)).all(axis=-1)
+            if inside.any():  # nearest of the six faces
+                k = np.nonzero(inside)[-1]  # (M,) box of each point inside
+                p_in = np.broadcast_to(pe, q.shape)[inside]  # (M, 3)
+                depths = np.concatenate([p_in - blo[k], bhi[k] - p_in], axis=-1)  # (M, 6)
+                faces = np.repeat(p_in[:, None, :], 6, axis=1)  # (M, 6, 3)
+                axes = np.arange(3)
+                faces[:, axes, axes] = blo[k]
+                faces[:, 3 + axes, axes] = bhi[k]
+                dist[inside], q[inside] = _face_pick(depths, faces)
+        return dist, q
 
     @staticmethod
     def sdf(q, prm):
@@ -430,6 +470,8 @@ class ObstacleSet:
         groups = _kind_groups(obs)
         self.order = np.array([i for _, idx in groups for i in idx], dtype=int)
         self._groups = [(cls, cls.table([obs[i] for i in idx])) for cls, idx in groups]
+        self._last: tuple[tuple, np.ndarray, np.ndarray] | None = None
+        """The last call of ``distance``: ((shape, bytes) of its points, dist, nearest)."""
 
     def __len__(self) -> int:
         return len(self.obstacles)
@@ -441,14 +483,28 @@ class ObstacleSet:
         """Signed distance to each surface and the nearest surface point.
 
         points (..., 3) -> (dist (..., K), nearest (..., K, 3)), K = len(self);
-        dist < 0 inside an obstacle.
+        dist < 0 inside an obstacle. The arrays are read-only: the last answer is kept
+        and given again for the same points (a tick asks three times, for the game, the
+        avoider and the safety filter, about the same positions).
         """
         p = np.asarray(points, dtype=float)
+        key = (p.shape, p.tobytes())
+        last = self._last
+        if last is not None and last[0] == key:
+            return last[1], last[2]
         if not self._groups:
-            return np.zeros((*p.shape[:-1], 0)), np.zeros((*p.shape[:-1], 0, 3))
-        parts = [cls.surface(p, rows) for cls, rows in self._groups]
-        return (np.concatenate([d for d, _ in parts], axis=-1),
-                np.concatenate([q for _, q in parts], axis=-2))
+            dist, near = np.zeros((*p.shape[:-1], 0)), np.zeros((*p.shape[:-1], 0, 3))
+        elif len(self._groups) == 1:
+            cls, rows = self._groups[0]
+            dist, near = cls.surface(p, rows)
+        else:
+            parts = [cls.surface(p, rows) for cls, rows in self._groups]
+            dist = np.concatenate([d for d, _ in parts], axis=-1)
+            near = np.concatenate([q for _, q in parts], axis=-2)
+        dist.flags.writeable = False
+        near.flags.writeable = False
+        self._last = (key, dist, near)
+        return dist, near
 
     def clearance(self, points: np.ndarray) -> np.ndarray:
         """Distance from each point to the nearest obstacle surface, (...); +inf if none."""

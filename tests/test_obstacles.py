@@ -27,6 +27,7 @@ from commander.obstacles import (
     ObstacleSet,
     ShapeTable,
     Sphere,
+    norm,
 )
 
 SHAPES_UNDER_TEST = {
@@ -150,3 +151,108 @@ def test_shapes_draw_themselves():
     plot.draw_obstacles_3d(ax, oset)
     assert len(ax.collections) == 2 and len(ax.lines) == 2  # two surfaces, a box's outline
     plt.close(fig)
+
+
+# --- the fast numpy paths hold the same bits as the plain formulations ---------------
+
+
+def _dense_cylinder(p, rows):
+    """Cylinder.surface written out plainly (every face of every point, then picked)."""
+    cc, cr, zmin, zmax = rows[:, :2], rows[:, 2], rows[:, 3], rows[:, 4]
+    h = p[..., None, :2] - cc
+    rho = np.linalg.norm(h, axis=-1)
+    safe = np.where(rho > 1e-12, rho, 1.0)
+    dirn = np.where((rho > 1e-12)[..., None], h / safe[..., None], np.array([1.0, 0.0]))
+    z = np.broadcast_to(p[..., None, 2], rho.shape)
+    q = np.concatenate([cc + dirn * np.minimum(rho, cr)[..., None],
+                        np.clip(z, zmin, zmax)[..., None]], axis=-1)
+    d_out = np.linalg.norm(p[..., None, :] - q, axis=-1)
+    inside = (rho < cr) & (z > zmin) & (z < zmax)
+    side = np.concatenate([cc + dirn * cr[:, None], z[..., None]], axis=-1)
+    top = np.concatenate([np.broadcast_to(p[..., None, :2], h.shape),
+                          np.broadcast_to(zmin, rho.shape)[..., None]], axis=-1)
+    bottom = top.copy()
+    bottom[..., 2] = np.broadcast_to(zmax, rho.shape)
+    return _dense_pick(inside, d_out, q, np.stack([cr - rho, z - zmin, zmax - z], axis=-1),
+                       np.stack([side, top, bottom], axis=-2))
+
+
+def _dense_box(p, rows):
+    """Box.surface written out plainly."""
+    blo, bhi = rows[:, :3], rows[:, 3:]
+    pe = p[..., None, :]
+    q = np.clip(pe, blo, bhi)
+    d_out = np.linalg.norm(pe - q, axis=-1)
+    inside = np.all((pe > blo) & (pe < bhi), axis=-1)
+    cands = np.repeat(np.broadcast_to(pe, q.shape)[..., None, :], 6, axis=-2).copy()
+    for a in range(3):
+        cands[..., a, a] = blo[:, a]
+        cands[..., 3 + a, a] = bhi[:, a]
+    return _dense_pick(inside, d_out, q, np.concatenate([pe - blo, bhi - pe], axis=-1), cands)
+
+
+def _dense_sphere(p, rows):
+    """Sphere.surface written out plainly."""
+    c, rad = rows[:, :3], rows[:, 3]
+    v = p[..., None, :] - c
+    r = np.linalg.norm(v, axis=-1)
+    safe = np.where(r > 1e-12, r, 1.0)
+    u = np.where((r > 1e-12)[..., None], v / safe[..., None], np.array([0.0, 0.0, -1.0]))
+    return r - rad, c + rad[:, None] * u
+
+
+def _dense_pick(inside, d_out, q_out, depths, faces):
+    idx = np.argmin(depths, axis=-1)
+    depth = np.take_along_axis(depths, idx[..., None], axis=-1)[..., 0]
+    point = np.take_along_axis(faces, idx[..., None, None], axis=-2)[..., 0, :]
+    return np.where(inside, -depth, d_out), np.where(inside[..., None], point, q_out)
+
+
+DENSE = {Sphere: _dense_sphere, Cylinder: _dense_cylinder, Box: _dense_box}
+
+
+@pytest.mark.parametrize("cls", KINDS, ids=lambda c: c.kind)
+def test_surface_has_the_bits_of_the_plain_formulation(cls):
+    # Outside, inside, on an axis or centre, on a face and corner, at -0.0 and NaN, for
+    # several shapes at once and points of several leading shapes.
+    shapes = {Sphere: [Sphere((0.2, -0.1, -1.0), 0.4), Sphere((0.0, 0.0, 0.0), 0.3)],
+              Cylinder: [Cylinder((1.0, 1.0), 0.3, -3.0, 0.0), Cylinder((0.0, 0.0), 0.5, -2.0,
+                                                                         -0.0)],
+              Box: [Box((-1.2, -1.0, -1.5), (-0.6, 0.2, -0.5)), Box((0.0, 0.0, -1.0),
+                                                                     (1.0, 1.0, 0.0))]}[cls]
+    rows = cls.table(shapes)
+    rng = np.random.default_rng(7)
+    q = rng.uniform([-2.0, -2.0, -3.2], [2.0, 2.0, 0.3], (3000, 3))
+    special = [[0.2, -0.1, -1.0], [0.0, 0.0, 0.0], [-0.0, 0.0, -0.0], [1.0, 1.0, -1.0],
+               [0.0, 0.0, -1.0], [-1.2, -1.0, -1.5], [-0.9, -0.4, -1.0], [0.5, 0.5, -0.5],
+               [0.5, 0.5, -0.25], [1.0, 1.3, -1.0], [0.5, 0.0, -1.0], [np.nan, 0.0, 0.0]]
+    q = np.concatenate([q, special])
+    for pts in (q, q.reshape(-1, 1, 3), q[:3009].reshape(-1, 3, 3)):
+        with np.errstate(invalid="ignore"):
+            got, want = cls.surface(pts, rows), DENSE[cls](pts, rows)
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == w.shape and g.tobytes() == w.tobytes()
+    d, _ = cls.surface(q[:3000], rows)
+    assert (d < 0).sum() > 10  # the inside branch was taken
+
+
+def test_norm_has_the_bits_of_numpys():
+    rng = np.random.default_rng(8)
+    for width in (1, 2, 3, 4):
+        u = rng.normal(size=(50, 7, width)) * rng.uniform(0.0, 1e3, (50, 7, 1))
+        for x in (u, np.asfortranarray(u), u[::2, 1:], np.broadcast_to(u[:1], u.shape)):
+            assert norm(x).tobytes() == np.linalg.norm(x, axis=-1).tobytes()
+
+
+def test_distance_repeats_its_last_answer_read_only():
+    oset = ObstacleSet(list(SHAPES_UNDER_TEST.values()))
+    q = np.random.default_rng(9).uniform(-2.0, 2.0, (40, 3))
+    d, near = oset.distance(q)
+    assert not d.flags.writeable and not near.flags.writeable
+    again = oset.distance(q.copy())  # the same points: the same arrays
+    assert again[0] is d and again[1] is near
+    moved, _ = oset.distance(q + 0.1)  # other points: computed afresh
+    np.testing.assert_array_equal(moved, ObstacleSet(oset.obstacles).distance(q + 0.1)[0])
+    np.testing.assert_array_equal(oset.distance(q)[0], d)
+    shaped, _ = oset.distance(q.reshape(4, 10, 3))  # same values, another shape
+    assert shaped.shape == (4, 10, 3) and np.array_equal(shaped.reshape(40, 3), d)
