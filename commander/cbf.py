@@ -107,7 +107,7 @@ import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
-from commander.obstacles import ObstacleSet, Shape, as_obstacle_set
+from commander.obstacles import ObstacleSet, Shape, as_obstacle_set, norm
 
 _TINY = 1e-12
 _HOLD_TOL = 1e-10
@@ -216,16 +216,32 @@ class _Rows:
         if not parts:
             return _Rows(np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)), np.zeros(0),
                          np.zeros(0))
+        if len(parts) == 1:
+            return parts[0]
         return _Rows(*(np.concatenate([getattr(r, k) for r in parts])
                        for k in ("i", "j", "n", "h0", "vn")))
 
 
-def _unit(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rows of x (K, 3) as unit vectors (north for a zero row) and their norms (K,)."""
-    d = np.linalg.norm(x, axis=-1)
+_PRUNE_SLACK = 1e-6
+"""[m] Obstacle rows are first pruned on the signed distance, which equals the row's
+clearance m.(p - q) up to rounding (~1e-12 m); this slack keeps every row the exact test
+keeps, so the candidates are the same as without the first pruning."""
+
+
+def _unit(x: np.ndarray, d: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of x (K, 3) as unit vectors (north for a zero row) and their norms (K,) (d:
+    the norms, if already computed)."""
+    d = norm(x) if d is None else d
+    if d.min(initial=np.inf) > _TINY:  # the usual case: no zero row
+        return x / d[:, None], d
     ok = d > _TINY
     u = np.where(ok[:, None], x / np.where(ok, d, 1.0)[:, None], _NORTH)
     return u, d
+
+
+def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of x, y (K, 3), (K,)."""
+    return np.add.reduce(x * y, axis=-1)
 
 
 def _reach(speed: np.ndarray, free: int, a: np.ndarray, b: np.ndarray, decay: np.ndarray,
@@ -245,7 +261,7 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
     if idx.size < 2:
         return _Rows.concat([])
     if prune:
-        speed = float(np.linalg.norm(v[idx], axis=-1).max())
+        speed = float(norm(v[idx]).max())
         r = (min_separation + 2.0 * float(margin[idx].max())
              + float(_reach(np.array([2.0 * speed]), 2, **reach)[0]))
         pairs = cKDTree(p[idx]).query_pairs(r, output_type="ndarray")
@@ -255,25 +271,34 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
     else:  # every pair
         a, b = np.triu_indices(idx.size, 1)
         i, j = idx[a], idx[b]
-    n, d0 = _unit(p[i] - p[j])
+    x = p[i] - p[j]
+    d0 = norm(x)
     h0 = d0 - (min_separation + margin[i] + margin[j])
     dv = v[i] - v[j]
-    rows = _Rows(i, j, n, h0, (n * dv).sum(-1))
     if prune:
-        keep = h0 <= _reach(np.linalg.norm(dv, axis=-1), 2, **reach)
-        rows = _Rows(*(getattr(rows, k)[keep] for k in ("i", "j", "n", "h0", "vn")))
-    return rows
+        keep = np.flatnonzero(h0 <= _reach(norm(dv), 2, **reach))
+        if keep.size < i.size:
+            i, j, x, d0, h0, dv = i[keep], j[keep], x[keep], d0[keep], h0[keep], dv[keep]
+    n, _ = _unit(x, d0)
+    return _Rows(i, j, n, h0, _dot(n, dv))
 
 
 def _point_rows(p: np.ndarray, v: np.ndarray, i: np.ndarray, q: np.ndarray, m: np.ndarray,
-                clearance: np.ndarray, reach: dict, prune: bool) -> _Rows:
-    """Half-space constraints m.(p_i(s) - q) >= clearance + ..., i (K,), q, m (K, 3)."""
-    h0 = ((p[i] - q) * m).sum(-1) - clearance
-    rows = _Rows(i, np.full(i.size, -1), m, h0, (m * v[i]).sum(-1))
-    if prune and i.size:
-        keep = h0 <= _reach(np.linalg.norm(v[i], axis=-1), 1, **reach)
-        rows = _Rows(*(getattr(rows, k)[keep] for k in ("i", "j", "n", "h0", "vn")))
-    return rows
+                clearance: np.ndarray, limit: np.ndarray | None) -> _Rows:
+    """Half-space constraints m.(p_i(s) - q) >= clearance + ..., i (K,), q, m (K, 3);
+    ``limit`` (K,) the reach of each row's vehicle [m] (rows beyond it are left out), or
+    None to keep every row."""
+    h0 = _dot(p[i] - q, m) - clearance
+    if limit is not None and i.size:
+        keep = np.flatnonzero(h0 <= limit)
+        if keep.size < i.size:
+            i, m, h0 = i[keep], m[keep], h0[keep]
+    return _Rows(i, np.full(i.size, -1), m, h0, _dot(m, v[i]))
+
+
+def _vehicle_reach(v: np.ndarray, idx: np.ndarray, reach: dict) -> np.ndarray:
+    """Reach (``_reach``) of one half-space row of each active vehicle ``idx``, (A,) [m]."""
+    return _reach(norm(v[idx]), 1, **reach)
 
 
 def _obstacle_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
@@ -281,16 +306,19 @@ def _obstacle_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.nda
                    prune: bool) -> _Rows:
     """Tangent-plane constraints of the active vehicles ``idx`` against every obstacle."""
     dist, near = obstacles.distance(p[idx])  # (A, K), (A, K, 3)
-    k_obs = dist.shape[1]
-    i = np.repeat(idx, k_obs)
-    d0, q = dist.reshape(-1), near.reshape(-1, 3)
-    off = p[i] - q
-    m, length = _unit(off)
+    clr = clearance + margin[idx]  # (A,)
+    if prune:  # (vehicle, obstacle) pairs that can be in reach, vehicle-major
+        limit = _vehicle_reach(v, idx, reach)  # (A,)
+        va, k = np.nonzero(dist - clr[:, None] <= (limit + _PRUNE_SLACK)[:, None])
+    else:
+        va, k = np.divmod(np.arange(dist.size), dist.shape[1])
+    i, d0, q = idx[va], dist[va, k], near[va, k]
+    m, length = _unit(p[i] - q)
     m = m * np.where(d0 < 0.0, -1.0, 1.0)[:, None]  # outward: towards p outside, away inside
     flat = length <= 1e-9
     if np.any(flat):  # on the surface: the normal from the signed distance's gradient
-        m[flat] = _gradient(obstacles, p[i[flat]], np.tile(np.arange(k_obs), idx.size)[flat])
-    return _point_rows(p, v, i, q, m, clearance + margin[i], reach, prune)
+        m[flat] = _gradient(obstacles, p[i[flat]], k[flat])
+    return _point_rows(p, v, i, q, m, clr[va], limit[va] if prune else None)
 
 
 def _gradient(obstacles: ObstacleSet, pts: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -309,7 +337,7 @@ def _fixed_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarra
     centres = np.asarray(fixed[0], dtype=float).reshape(-1, 3)  # (M, 3)
     radii = np.asarray(fixed[1], dtype=float).reshape(-1)  # (M,)
     if prune:
-        speed = float(np.linalg.norm(v[idx], axis=-1).max())
+        speed = float(norm(v[idx]).max())
         r = (min_separation + radii + float(margin[idx].max())
              + float(_reach(np.array([speed]), 1, **reach)[0]))
         near = cKDTree(p[idx]).query_ball_point(centres, r)
@@ -322,20 +350,27 @@ def _fixed_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarra
         k = np.tile(np.arange(centres.shape[0]), idx.size)
         i = np.repeat(idx, centres.shape[0])
     m, _ = _unit(p[i] - centres[k])
-    return _point_rows(p, v, i, centres[k], m, min_separation + radii[k] + margin[i], reach,
-                       prune)
+    limit = _reach(norm(v[i]), 1, **reach) if prune else None
+    return _point_rows(p, v, i, centres[k], m, min_separation + radii[k] + margin[i], limit)
+
+
+_FENCE_NORMALS = np.concatenate([np.eye(3), -np.eye(3)])
+"""Normals of the six fence faces, pointing into the box, (6, 3): lo faces, then hi."""
 
 
 def _fence_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
                 fence: Fence, reach: dict, prune: bool) -> _Rows:
     """Constraints keeping the active vehicles ``idx`` margin_i inside each fence face."""
     lo, hi = np.asarray(fence[0], dtype=float), np.asarray(fence[1], dtype=float)
-    eye = np.eye(3)
-    normals = np.concatenate([eye, -eye])  # (6, 3) pointing into the box
-    points = np.concatenate([np.tile(lo, (3, 1)), np.tile(hi, (3, 1))])  # (6, 3) on the face
-    i = np.repeat(idx, 6)
-    f = np.tile(np.arange(6), idx.size)
-    return _point_rows(p, v, i, points[f], normals[f], margin[i], reach, prune)
+    points = np.repeat(np.stack([lo, hi]), 3, axis=0)  # (6, 3) a point on each face
+    h0 = (np.add.reduce((p[idx][:, None, :] - points) * _FENCE_NORMALS, axis=-1)
+          - margin[idx][:, None])  # (A, 6)
+    if prune:  # vehicle-major, face-minor, as every row
+        va, f = np.nonzero(h0 <= _vehicle_reach(v, idx, reach)[:, None])
+    else:
+        va, f = np.divmod(np.arange(h0.size), 6)
+    i, n = idx[va], _FENCE_NORMALS[f]
+    return _Rows(i, np.full(i.size, -1), n, h0[va, f], _dot(n, v[i]))
 
 
 def cbf_filter(
@@ -390,7 +425,7 @@ def cbf_filter(
 
     a, b = lag_coefficients(s, tau)
     decay = np.exp(-rate * s)  # (S,)
-    v_reach = max(_SPEED_BOUND * v_max, float(np.linalg.norm(u[idx], axis=-1).max()))
+    v_reach = max(_SPEED_BOUND * v_max, float(norm(u[idx]).max()))
     reach = {"a": a, "b": b, "decay": decay, "v_reach": v_reach}
     parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune)]
     if obstacles is not None and len(obstacles):
@@ -408,13 +443,15 @@ def cbf_filter(
     rhs = (decay - 1.0)[:, None] * rows.h0[None, :] - a[:, None] * rows.vn[None, :]
     report.constraints = rhs.size
 
+    pair, jj = (rows.j >= 0)[:, None], np.maximum(rows.j, 0)
+
     def value(uu: np.ndarray) -> np.ndarray:
         """b(s) n.(u_i - u_j) - rhs of every row at the command uu (N, 3), (S, K) [m]."""
-        rel = uu[rows.i] - np.where((rows.j >= 0)[:, None], uu[np.maximum(rows.j, 0)], 0.0)
-        return b[:, None] * (rows.n * rel).sum(-1)[None, :] - rhs
+        rel = uu[rows.i] - np.where(pair, uu[jj], 0.0)
+        return b[:, None] * _dot(rows.n, rel)[None, :] - rhs
 
     val = value(u)
-    if np.all(val >= -_HOLD_TOL):
+    if val.min() >= -_HOLD_TOL:
         report.status = "fast path"
         _finish(report, val, rows, a, rhs)
         return u, report

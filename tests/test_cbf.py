@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from commander import cbf
 from commander.avoidance import sat
 from commander.cbf import cbf_filter, lag_coefficients
 from commander.controller import (
@@ -406,3 +407,68 @@ def test_controller_passes_obstacles_to_the_cbf_filter():
     assert v[0, 0] < 1.0 and ctl.last_interventions == 1
     v = Controller(1, prm).step(p, vf, vf, velocities=vf)
     np.testing.assert_array_equal(v, vf)
+
+
+def _rows_reach(u_nom, v_max=1.0):
+    """The reach arguments cbf_filter gives its row builders."""
+    s = np.unique(np.asarray(LOOK))
+    a, b = lag_coefficients(s, TAU)
+    v_reach = max(cbf._SPEED_BOUND * v_max, float(np.linalg.norm(u_nom, axis=-1).max()))
+    return {"a": a, "b": b, "decay": np.exp(-5.0 * s), "v_reach": v_reach}
+
+
+def _rows(r, keep=slice(None)):
+    return [np.asarray(getattr(r, k))[keep] for k in ("i", "j", "n", "h0", "vn")]
+
+
+def _assert_same_rows(got, want, order=False):
+    """Rows bit for bit; ``order``: also in the same order (else sorted by vehicles)."""
+    if not order:
+        sg, sw = np.lexsort((got[1], got[0])), np.lexsort((want[1], want[0]))
+        got, want = [x[sg] for x in got], [x[sw] for x in want]
+    for g, w in zip(got, want, strict=True):
+        assert g.shape == w.shape and g.tobytes() == w.tobytes()
+
+
+def test_pruned_rows_are_the_full_rows_within_reach_bit_for_bit():
+    # Obstacles near and far (so pruning removes whole obstacles), a vehicle inside a box,
+    # one on a ball's surface (normal from the gradient), fixed points and the fence.
+    rng = np.random.default_rng(11)
+    n = 24
+    p = rng.uniform([-1.0, -1.0, -2.5], [6.0, 6.0, -0.5], (n, 3))
+    p[0] = (2.0, 0.4, -1.0)  # on the ball
+    p[1] = (4.5, 4.5, -1.0)  # inside the box
+    p[2] = (0.0, 2.55, -1.0)  # just outside the pillar
+    p[3] = (3.4, 3.0, -1.5)  # near a fixed point
+    v = rng.uniform(-0.5, 0.5, (n, 3))
+    u_nom = sat(rng.uniform(-1.0, 1.0, (n, 3)), 1.0)
+    margin = rng.uniform(0.0, 0.05, n)
+    obs = ObstacleSet([Sphere((2.0, 0.0, -1.0), 0.4), Cylinder((0.0, 3.0), 0.3, -3.0, 0.0),
+                       Box((4.0, 4.0, -3.0), (5.0, 5.0, 0.0)),
+                       Cylinder((40.0, 40.0), 0.5, -3.0, 0.0), Sphere((-30.0, 0.0, -1.0), 1.0)])
+    fixed = (np.array([[3.0, 3.0, -1.5], [30.0, 0.0, -1.0]]), np.array([0.2, 0.1]))
+    fence = ((-1.5, -1.5, -3.0), (6.5, 6.5, -0.2))
+    idx = np.flatnonzero(np.arange(n) != 5)  # one inactive
+    reach = _rows_reach(u_nom[idx])
+    speed = np.linalg.norm(v, axis=-1)
+
+    def half_space(builder, *args):
+        full = builder(p, v, idx, margin, *args, reach, False)
+        keep = full.h0 <= cbf._reach(speed[full.i], 1, **reach)
+        return builder(p, v, idx, margin, *args, reach, True), full, keep
+
+    pruned, full, keep = half_space(cbf._obstacle_rows, obs, 0.3)
+    assert 0 < pruned.i.size < full.i.size and full.i.size == idx.size * len(obs)
+    assert {0, 1, 2} <= set(pruned.i.tolist())
+    _assert_same_rows(_rows(pruned), _rows(full, keep), order=True)
+    pruned, full, keep = half_space(cbf._fence_rows, fence)
+    assert 0 < pruned.i.size < full.i.size
+    _assert_same_rows(_rows(pruned), _rows(full, keep), order=True)
+    pruned, full, keep = half_space(cbf._fixed_rows, fixed, D)
+    assert 0 < pruned.i.size < full.i.size
+    _assert_same_rows(_rows(pruned), _rows(full, keep))
+    pruned = cbf._pair_rows(p, v, idx, margin, D, reach, True)
+    full = cbf._pair_rows(p, v, idx, margin, D, reach, False)
+    keep = full.h0 <= cbf._reach(np.linalg.norm(v[full.i] - v[full.j], axis=-1), 2, **reach)
+    assert 0 < pruned.i.size < full.i.size
+    _assert_same_rows(_rows(pruned), _rows(full, keep))
