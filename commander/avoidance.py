@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from commander.obstacles import Obstacle, ObstacleSet, as_obstacle_set
+from commander.obstacles import Obstacle, ObstacleSet, as_obstacle_set, norm
 from commander.params import check, param
 
 _TINY = 1e-12
@@ -120,7 +120,7 @@ def sigma(x: np.ndarray | float, d1: float, d2: float) -> np.ndarray:
 def sat(x: np.ndarray, limit: float) -> np.ndarray:
     """Radial saturation of vectors (..., 3): x if |x| <= limit, else limit * x / |x|."""
     x = np.asarray(x, dtype=float)
-    n = np.linalg.norm(x, axis=-1, keepdims=True)
+    n = norm(x)[..., None]
     return x * np.minimum(1.0, limit / np.maximum(n, _TINY))
 
 
@@ -141,11 +141,11 @@ def _outward_normals(
     field, by central differences (rare, so computed only for those points).
     """
     v = q[:, None, :] - nearest  # (N, K, 3)
-    n = np.linalg.norm(v, axis=-1)  # (N, K)
+    n = norm(v)  # (N, K)
     sign = np.where(dist < 0.0, -1.0, 1.0)
     normals = sign[..., None] * v / np.maximum(n, _TINY)[..., None]
-    on_surface = n < 1e-9
-    if np.any(on_surface):
+    if n.min(initial=np.inf) < 1e-9:
+        on_surface = n < 1e-9
         rows, cols = np.nonzero(on_surface)
         h = 1e-6
         grad = np.zeros((rows.size, 3))
@@ -157,7 +157,7 @@ def _outward_normals(
             grad[:, axis] = (hi[np.arange(rows.size), cols] - lo[np.arange(rows.size), cols]) / (
                 2 * h
             )
-        gn = np.linalg.norm(grad, axis=-1, keepdims=True)
+        gn = norm(grad)[:, None]
         normals[rows, cols] = np.where(gn > _TINY, grad / np.maximum(gn, _TINY), [0.0, 0.0, -1.0])
     return normals
 
@@ -182,7 +182,7 @@ def _neighbour_terms(
         return push, dmin, nmin
     i, j = pairs[:, 0], pairs[:, 1]  # (M,), i < j
     diff = q[i] - q[j]  # (M, 3): from j to i
-    dist = np.linalg.norm(diff, axis=-1)
+    dist = norm(diff)
     # Coincident vehicles: separate along north (i) / south (j), deterministically.
     unit = np.where(
         (dist > _TINY)[:, None], diff / np.maximum(dist, _TINY)[:, None], [1.0, 0.0, 0.0]
@@ -205,8 +205,11 @@ def _horizontal_tangent(a: np.ndarray) -> np.ndarray:
 
     For a vertical or zero pull, east.
     """
-    t = np.stack([-a[:, 1], a[:, 0], np.zeros(a.shape[0])], axis=-1)
-    tn = np.linalg.norm(t, axis=-1, keepdims=True)
+    t = np.zeros_like(a)
+    t[:, 0], t[:, 1] = -a[:, 1], a[:, 0]
+    tn = norm(t)[:, None]
+    if tn.min(initial=np.inf) > 1e-9:  # the usual case: a horizontal part in every pull
+        return t / tn
     return np.where(tn > 1e-9, t / np.maximum(tn, _TINY), [0.0, 1.0, 0.0])
 
 
@@ -256,8 +259,8 @@ def movf(
         nmin = np.where(closer[:, None], nn, nmin)
 
     rs = sat(r, params.v_m)  # (N, 3)
-    na = np.linalg.norm(a, axis=-1)  # (N,)
-    nr = np.linalg.norm(rs, axis=-1)
+    na = norm(a)  # (N,)
+    nr = norm(rs)
     both = (na > _TINY) & (nr > _TINY)
     cos_chi = np.where(both, (a * rs).sum(-1) / np.maximum(na * nr, _TINY), 1.0)
     gamma = sigma(np.clip(cos_chi, -1.0, 1.0), params.mu, params.d2)  # (N,)
@@ -275,13 +278,13 @@ def movf(
     projected = rs - (gamma * r_along)[:, None] * a_hat  # P sat(Phi_r), P = I - g a a^T/|a|^2
 
     # Tie-break: keep a sideways push of at least tie_break x the removed opposing push.
-    perp = np.linalg.norm(r_perp, axis=-1)
+    perp = norm(r_perp)
     floor = params.tie_break * gamma * np.maximum(0.0, -r_along)
     # Side: the push's own lean, or the deterministic tangent when it leans by less than
     # _TIE_LEAN. Normalising by at least _TIE_LEAN |push| (not to unit length) makes the
     # added push fade out, instead of flipping, at the watershed between the two sides.
     lean = r_perp + _TIE_LEAN * nr[:, None] * _horizontal_tangent(a)
-    lean /= np.maximum(np.linalg.norm(lean, axis=-1), np.maximum(_TIE_LEAN * nr, _TINY))[:, None]
+    lean /= np.maximum(norm(lean), np.maximum(_TIE_LEAN * nr, _TINY))[:, None]
     projected += np.maximum(0.0, floor - perp)[:, None] * lean
 
     # Hard zone: drop the part of the pull that points into the nearest surface.
