@@ -58,3 +58,7 @@ profiles:
     description: the link of vehicle 2 is down both ways from 12 s to 22 s (offboard loss, hold, then land)
     conditions:
       simulation: {delay: 0.02, packet_loss: 0.0, pos_noise: 0.05, link_cuts: [{vehicle: 2, start: 12.0, end: 22.0}]}
+  - name: station_lag
+    description: 'a busy ground station: each tick''s setpoints leave 50-200 ms after its samples were read, 20 ms one way, σ 5 cm'
+    conditions:
+      simulation: {delay: 0.02, packet_loss: 0.0, pos_noise: 0.05, station_lag: [0.05, 0.2]}

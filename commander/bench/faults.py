@@ -139,6 +139,10 @@ BUILTIN_PROFILES: dict[str, dict[str, Any]] = {
                                 "22 s (offboard loss, hold, then land)",
                  "conditions": _sim(0.02, 0.0, 0.05,
                                     link_cuts=[{"vehicle": 2, "start": 12.0, "end": 22.0}])},
+    "station_lag": {"description": "a busy ground station: each tick's setpoints leave "
+                                   "50-200 ms after its samples were read, 20 ms one way, "
+                                   "σ 5 cm",
+                    "conditions": _sim(0.02, 0.0, 0.05, station_lag=[0.05, 0.2])},
 }
 """The built-in profiles (name -> description and conditions)."""
 
