@@ -193,12 +193,21 @@ def downwash_accel(pos: np.ndarray, active: np.ndarray, params: PhysicsParams) -
     depth below i. Contributions of several vehicles above add up.
     """
     n = pos.shape[0]
-    if params.downwash_radius <= 0.0 or n < 2:
-        return np.zeros(n)
-    if ACCEL and _is_f64(pos, (n, 3)):
-        return _kernel.downwash(np.ascontiguousarray(pos), np.asarray(active, dtype=bool),
+    if ACCEL and params.downwash_radius > 0.0 and _is_f64(pos, (n, 3)) \
+            and type(active) is np.ndarray and active.dtype == np.bool_ and active.shape == (n,):
+        return _kernel.downwash(np.ascontiguousarray(pos), np.ascontiguousarray(active),
                                 float(params.downwash_radius), float(params.downwash_depth),
                                 float(params.downwash_accel))
+    return _downwash_reference(pos, active, params)
+
+
+def _downwash_reference(
+    pos: np.ndarray, active: np.ndarray, params: PhysicsParams
+) -> np.ndarray:
+    """:func:`downwash_accel` in numpy: all (N, N) pairs at once."""
+    n = pos.shape[0]
+    if params.downwash_radius <= 0.0 or n < 2:
+        return np.zeros(n)
     d = pos[None, :, :] - pos[:, None, :]  # (i, j, 3): from i to j
     dz = d[:, :, 2]  # > 0 when j is below i
     horiz = np.hypot(d[:, :, 0], d[:, :, 1])
@@ -234,7 +243,7 @@ def _substep(
     # hover thrust tilt); wind and gusts remain as disturbance.
     control = _clip_acc(control + params.drag * state.vel, params)
     acc = np.where(on[:, None], control, 0.0) + drag
-    acc[:, 2] += downwash_accel(state.pos, on & ~state.on_ground, params)
+    acc[:, 2] += _downwash_reference(state.pos, on & ~state.on_ground, params)
     # Unpowered vehicles fall.
     acc[:, 2] += np.where(on, 0.0, GRAVITY)
 
@@ -321,7 +330,7 @@ def _step_compiled(
     documented shapes. The gusts' normal draws are made here, all ``k`` at once, which is
     the same stream as ``k`` draws of (N, 3)."""
     n = state.n
-    on = np.asarray(cmd.motors_on, dtype=bool)
+    on = np.ascontiguousarray(cmd.motors_on, dtype=bool)
     v3, v1 = (n, 3), (n,)
     limits = _NO_LIMITS if cmd.vel_limits is None else cmd.vel_limits
     gust = state.gust

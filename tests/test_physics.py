@@ -299,13 +299,9 @@ def test_downwash_kernel_is_bit_identical_to_reference(n, spacing):
     r = np.random.default_rng(n)
     pos = stacked_columns(n, n, spacing)
     active = r.random(n) < 0.9
-    ph.ACCEL = False
-    try:
-        ref = ph.downwash_accel(pos, active, params)
-    finally:
-        ph.ACCEL = ph._kernel.AVAILABLE
-    got = ph._kernel.downwash(pos, active, 0.3, 1.5, 2.0)
-    assert same_bits(ref, got)
+    ref = ph._downwash_reference(pos, active, params)
+    assert same_bits(ref, ph._kernel.downwash(pos, active, 0.3, 1.5, 2.0))
+    assert same_bits(ref, ph.downwash_accel(pos, active, params))
     if n >= 5:
         assert np.count_nonzero(ref) > 0
 
@@ -324,7 +320,8 @@ def test_downwash_kernel_handles_odd_coordinates():
                       & (d[:, :, 2] < 1.5))
             push = np.where(inside, 2.0 * (1.0 - d[:, :, 2] / 1.5), 0.0).sum(axis=0)
         assert same_bits(push, ph._kernel.downwash(pos, active, 0.4, 1.5, 2.0))
-        assert same_bits(push, ph.downwash_accel(pos, active, params))
+        with np.errstate(invalid="ignore"):
+            assert same_bits(push, ph._downwash_reference(pos, active, params))
 
 
 @needs_numba
@@ -346,6 +343,14 @@ def test_yaw_wrap_matches_numpys_complex_angle():
     for n in (1, 2, 3, 5, 8, 13, 20):  # numpy's vector loops have tails
         sc = ph._kernel.yaw_error_arg(zeros[:n], -x[:n])
         assert same_bits(ref[:n], np.arctan2(sc[0], sc[1]))
+
+
+def test_empty_fleet():
+    s = ph.initial_state(np.zeros((0, 3)))
+    for accel in (False, True):
+        out = ph.step(s, ph.idle_command(0), 0.05, replace(P, gust_sigma=1.0),
+                      np.random.default_rng(0), accel=accel)
+        assert out.pos.shape == (0, 3) and out.yaw.shape == (0,)
 
 
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")
