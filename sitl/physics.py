@@ -299,7 +299,7 @@ _PACKED: dict[int, tuple[PhysicsParams, np.ndarray]] = {}
 
 def _is_f64(a: object, shape: tuple[int, ...]) -> bool:
     """``a`` is a plain float64 ndarray of ``shape``, as the kernels take."""
-    return type(a) is np.ndarray and a.dtype is _F64 and a.shape == shape
+    return type(a) is np.ndarray and a.dtype == _F64 and a.shape == shape
 
 
 def _packed(params: PhysicsParams) -> np.ndarray:

@@ -244,6 +244,7 @@ def test_compiled_step_is_bit_identical_to_reference(n):
         a, b = s, s
         for _ in range(4):  # a few steps, each from the previous state
             a = ph.step(a, cmd, dt, params, ra, accel=False)
+            assert ph._step_compiled(b, cmd, 1, 0.0, params, np.random.default_rng(0))
             b = ph.step(b, cmd, dt, params, rb, accel=True)
             assert_same_states(a, b)
         assert ra.random() == rb.random()  # the same random numbers were drawn
@@ -257,6 +258,7 @@ def test_compiled_step_takes_strided_inputs_and_falls_back_on_other_dtypes():
     wide[:, ::2] = cmd.vel_sp
     strided = replace(cmd, vel_sp=wide[:, ::2])
     a = ph.step(s, cmd, dt, params, np.random.default_rng(0), accel=False)
+    assert ph._step_compiled(s, strided, 1, dt, params, np.random.default_rng(0))
     assert_same_states(a, ph.step(s, strided, dt, params, np.random.default_rng(0), accel=True))
     f32 = replace(cmd, vel_sp=cmd.vel_sp.astype(np.float32))
     assert ph._step_compiled(s, f32, 1, dt, params, np.random.default_rng(0)) is None
@@ -277,6 +279,7 @@ def test_ground_contact_keeps_numpys_signed_zeros():
     cmd = vel_cmd(np.zeros((2, 3)), on=False)
     a = ph.step(s, cmd, 0.02, P, np.random.default_rng(0), accel=False)
     if ph._kernel.AVAILABLE:
+        assert ph._step_compiled(s, cmd, 1, 0.02, P, np.random.default_rng(0))
         assert_same_states(a, ph.step(s, cmd, 0.02, P, np.random.default_rng(0), accel=True))
 
 
