@@ -5,7 +5,7 @@ one quadratic programme (OSQP).
 After the multi-robot safety barrier certificates of Wang, Ames and Egerstedt: minimise
 ``sum_i |u_i - u_nom_i|^2`` subject to one linear barrier constraint per close pair (and
 per close obstacle, dropped vehicle or fence face) and to velocity limits. Pure function,
-no I/O and no clock.
+no I/O, and no clock unless a time budget is given (``time_budget``).
 
 Vehicle model
 -------------
@@ -93,12 +93,28 @@ programme over the constraints violated at u_nom (and those a small correction c
 break), first without slack (smaller, and exact when feasible) and, only if that fails,
 with it; the solution is checked against every candidate, and any it violates are added
 for another round; when it meets them all it is the optimum of the whole programme. OSQP's
-iterations are capped to bound the tick (``_OSQP_SETTINGS``); a programme stopped early is
-still verified and counted as above.
+iterations are capped to bound the tick (``_OSQP_SETTINGS``, ``max_iter``); a programme
+stopped early is still verified and counted as above.
+
+Time budget
+-----------
+A dense crowd can need thousands of iterations per programme (N = 1000 vehicles closing
+at 0.55 m spacing: seconds). ``time_budget`` [s] bounds the wall time of the programmes of
+one call: each OSQP call is given what is left of it as its run time limit (its set-up
+included), no programme is started once it is spent, and the first is always started.
+When the budget stops the filter (``CbfReport.budget_exhausted``) the command is the last
+programme's answer as OSQP left it (ADMM's iterate, put within the velocity limits; u_nom
+where it is not finite), verified against every candidate row like any other: the rows it
+breaks are counted in ``CbfReport.infeasible`` and void the guarantee for that tick. The
+budget does not bound the work before the programme (finding the rows, a few ms at
+N = 1000). A budget that is hit makes the command depend on the machine's speed, so runs
+are no longer reproducible bit for bit; ``max_iter`` is the deterministic bound.
 """
 
 from __future__ import annotations
 
+import functools
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -153,6 +169,12 @@ many coupled rows need slack can take thousands, so the count is capped to bound
 the result is then verified and counted like any other (``CbfReport.status`` says OSQP
 stopped early)."""
 
+_TIME_LIMIT_STATUS = "run time limit reached"
+"""OSQP's status when its run time limit (``time_limit``) stopped it."""
+_MIN_TIME_LIMIT = 1e-4
+"""[s] The run time limit given to a programme started with (almost) no budget left (0
+would mean none to OSQP)."""
+
 Fixed = tuple[np.ndarray, np.ndarray]
 Fence = tuple[Sequence[float], Sequence[float]]
 
@@ -183,8 +205,26 @@ class CbfReport:
     broke), two in a round where the programme without slack could not be solved."""
     status: str = "fast path"
     """OSQP's status, or 'fast path' / 'no candidates'."""
+    budget_exhausted: bool = False
+    """The time budget stopped the filter: OSQP reached its run time limit, or a programme
+    was not started for want of time (module doc, Time budget)."""
     changed: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
     """(N,) bool: the vehicles counted in ``interventions``."""
+
+
+@functools.lru_cache(maxsize=32)
+def _instants(lookahead: tuple[float, ...], tau: float, rate: float
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """a(s), b(s) and exp(-rate s) at the distinct look-ahead instants s, ascending, each
+    (S,) (read-only: the same few are asked for every tick)."""
+    s = np.unique(np.asarray(lookahead, dtype=float))
+    if s.size == 0 or s[0] <= 0.0 or rate <= 0.0:
+        raise ValueError(f"lookahead must be > 0 and rate > 0 (got {lookahead}, {rate})")
+    a, b = lag_coefficients(s, tau)
+    out = (a, b, np.exp(-rate * s))
+    for x in out:
+        x.flags.writeable = False
+    return out
 
 
 def lag_coefficients(s: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
@@ -391,6 +431,8 @@ def cbf_filter(
     fixed: Fixed | None = None,
     geofence: Fence | None = None,
     prune: bool = True,
+    max_iter: int | None = None,
+    time_budget: float | None = None,
 ) -> tuple[np.ndarray, CbfReport]:
     """The command closest to ``u_nom`` that meets every barrier constraint (module doc).
 
@@ -403,7 +445,9 @@ def cbf_filter(
     each vehicle's predicted-position error [m] (None: zeros); v_max [m/s]; obstacles
     convex shapes kept ``radius + margin_i + obstacle_margin`` [m] from a vehicle's centre;
     fixed (centres (M, 3) [m], radii (M,) [m]) vehicles that are not controlled; geofence
-    (lo (3,), hi (3,)) [m, NED]. ``prune`` False checks every pair (for tests).
+    (lo (3,), hi (3,)) [m, NED]. ``prune`` False checks every pair (for tests). max_iter:
+    OSQP's iteration cap per programme (None: ``_OSQP_SETTINGS``'s); time_budget [s] the
+    wall time the programmes of this call may take (None: no budget; module doc).
 
     Inactive vehicles get u = 0 and are not in any constraint. Returns (u (N, 3) [m/s],
     CbfReport); u is u_nom itself (values, not the object) when nothing needs a change.
@@ -415,16 +459,13 @@ def cbf_filter(
     on = np.ones(n_veh, bool) if active is None else np.asarray(active, bool).reshape(n_veh)
     mg = np.zeros(n_veh) if margin is None else np.asarray(margin, float).reshape(n_veh)
     u[~on] = 0.0
-    s = np.unique(np.asarray(lookahead, dtype=float).reshape(-1))
-    if s.size == 0 or s[0] <= 0.0 or rate <= 0.0:
-        raise ValueError(f"lookahead must be > 0 and rate > 0 (got {lookahead}, {rate})")
+    a, b, decay = _instants(tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()),
+                            float(tau), float(rate))
     report = CbfReport(changed=np.zeros(n_veh, dtype=bool), status="no candidates")
     idx = np.flatnonzero(on)
     if idx.size == 0:
         return u, report
 
-    a, b = lag_coefficients(s, tau)
-    decay = np.exp(-rate * s)  # (S,)
     v_reach = max(_SPEED_BOUND * v_max, float(norm(u[idx]).max()))
     reach = {"a": a, "b": b, "decay": decay, "v_reach": v_reach}
     parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune)]
@@ -461,13 +502,19 @@ def cbf_filter(
     # most); a solution that meets every candidate row is the optimum of the whole
     # programme (dropping rows can only lower the optimum), so this is exact.
     work = val < b[:, None] * _PREFETCH
+    settings = _OSQP_SETTINGS if max_iter is None else {**_OSQP_SETTINGS,
+                                                         "max_iter": int(max_iter)}
+    deadline = None if time_budget is None else time.perf_counter() + time_budget
     out = u
     for k in range(_ROUNDS):
         new = (val < -_HOLD_TOL) & ~work if k else work
         if not new.any() or (k and report.status != "solved"):
             break  # done, or OSQP ran out of iterations: more rows will not help
+        if k and deadline is not None and time.perf_counter() >= deadline:
+            report.budget_exhausted = True
+            break
         work |= new
-        out = _solve(u, rows, rhs, b, work, v_max, report)
+        out = _solve(u, rows, rhs, b, work, v_max, report, settings, deadline)
         out[~on] = 0.0
         val = value(out)
     delta = np.abs(out - u).max(axis=-1)
@@ -508,16 +555,18 @@ def _csc(data: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int, n: int) -
                 rows[order].astype(np.int32), indptr)
 
 
-def _osqp(P: _Csc, q: np.ndarray, A: _Csc, lo: np.ndarray, hi: np.ndarray):
-    """Solve min 1/2 x'Px + q'x s.t. lo <= Ax <= hi with OSQP (P upper triangular):
-    -> (x or None, status text). Calls OSQP's compiled interface directly where it has the
-    layout of osqp 1.x (the Python wrapper's checks and conversions cost several times the
-    solve of a small programme), and the public interface otherwise."""
+def _osqp(P: _Csc, q: np.ndarray, A: _Csc, lo: np.ndarray, hi: np.ndarray,
+          options: dict = _OSQP_SETTINGS):
+    """Solve min 1/2 x'Px + q'x s.t. lo <= Ax <= hi with OSQP (P upper triangular) and the
+    settings ``options``: -> (x or None, status text). Calls OSQP's compiled interface
+    directly where it has the layout of osqp 1.x (the Python wrapper's checks and
+    conversions cost several times the solve of a small programme), and the public
+    interface otherwise."""
     ext = getattr(osqp, "ext_builtin", None)
     try:
         settings = ext.OSQPSettings()
         ext.osqp_set_default_settings(settings)
-        for key, value in _OSQP_SETTINGS.items():
+        for key, value in options.items():
             setattr(settings, key, value)
         inf = ext.OSQP_INFTY
         solver = ext.OSQPSolver(ext.CSC(P), q, ext.CSC(A), np.maximum(lo, -inf),
@@ -529,7 +578,7 @@ def _osqp(P: _Csc, q: np.ndarray, A: _Csc, lo: np.ndarray, hi: np.ndarray):
         x = np.array(solver.solution.x, dtype=float)
         return x, str(solver.info.status)
     model = osqp.OSQP()
-    model.setup(P.scipy(), q, A.scipy(), lo, hi, **_OSQP_SETTINGS)
+    model.setup(P.scipy(), q, A.scipy(), lo, hi, **options)
     res = model.solve(raise_error=False)
     return res.x, str(res.info.status)
 
@@ -550,8 +599,11 @@ def _support(n: np.ndarray, v_max: float) -> np.ndarray:
 
 
 def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work: np.ndarray,
-           v_max: float, report: CbfReport) -> np.ndarray:
+           v_max: float, report: CbfReport, settings: dict = _OSQP_SETTINGS,
+           deadline: float | None = None) -> np.ndarray:
     """Solve the programme over the rows ``work`` (S, K) bool; the command (N, 3) [m/s].
+    ``settings``: OSQP's; ``deadline``: the ``time.perf_counter()`` by which to stop (None:
+    no time limit).
 
     Variables: the change du (Q, 3) of the Q vehicles in those rows and one slack per row
     (C,). Rows are divided by b(s), so both are in m/s and the constraint coefficients unit.
@@ -590,9 +642,17 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     un = u_nom[veh]  # (Q, 3)
     x = None
     for slack in (False, True) if _HARD_FIRST else (True,):
+        options = settings
+        if deadline is not None:
+            left = deadline - time.perf_counter()
+            if x is not None and left <= 0.0:  # no time for the programme with slack
+                report.budget_exhausted = True
+                break
+            options = {**settings, "time_limit": max(left, _MIN_TIME_LIMIT)}
         P, qvec, A, lo, hi = _programme(slot, ri, rj, nrm, pair, lower_bar, push, un, v_max,
                                         slack)
-        x, report.status = _osqp(P, qvec, A, lo, hi)
+        x, report.status = _osqp(P, qvec, A, lo, hi, options)
+        report.budget_exhausted |= report.status == _TIME_LIMIT_STATUS
         report.qp_rounds += 1
         if report.status == "solved":
             break  # without slack: every row met exactly, no need for the elastic programme

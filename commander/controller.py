@@ -94,6 +94,17 @@ class ControllerParams:
         "Extra clearance the cbf filter keeps from obstacles, on top of the vehicle's radius "
         "(taken as min_separation / 2, the share of a pair's separation each vehicle "
         "keeps) and its position uncertainty."))
+    qp_max_iter: int = param(4000, ge=1, doc=(
+        "OSQP iterations one programme of the cbf filter may take. Feasible programmes take "
+        "~30-60; a dense crowd that needs slack can take thousands. A programme stopped "
+        "by the cap is still verified: the constraints its answer breaks are counted as "
+        "infeasible."))
+    qp_time_budget: float | None = param(None, unit="s", gt=0, doc=(
+        "Wall time the cbf filter's programmes may take in one tick (OSQP's run time "
+        "limit); once spent, the last programme's answer is used, verified and counted "
+        "(commander.cbf, Time budget), and the tick is counted in qp_budget_ticks. None = "
+        "no budget. A budget that is hit makes the run depend on the machine's speed; "
+        "e.g. a fifth of the control period leaves the tick its solver."))
 
     def __post_init__(self) -> None:
         fence = ""
@@ -240,6 +251,8 @@ class Controller:
         guarantee was void for that step), summed over all steps."""
         self.qp_solves = 0
         """Steps in which the cbf filter solved a programme (the fast path did not apply)."""
+        self.qp_budget_ticks = 0
+        """Steps in which the cbf filter's time budget (``qp_time_budget``) stopped it."""
         self.reset(n)
 
     def reset(self, n: int) -> None:
@@ -303,10 +316,12 @@ class Controller:
                 min_separation=prm.min_separation, margin=margin, v_max=prm.v_max,
                 obstacles=obstacles, radius=0.5 * prm.min_separation,
                 obstacle_margin=prm.obstacle_margin, fixed=fixed, geofence=prm.geofence,
+                max_iter=prm.qp_max_iter, time_budget=prm.qp_time_budget,
             )
             self.last_report = report
             self.infeasible_ticks += int(report.infeasible > 0)
             self.qp_solves += int(report.qp_solved)
+            self.qp_budget_ticks += int(report.budget_exhausted)
             n_affected = report.interventions
 
         self.last_geofence_clamps = int(clamped.sum())

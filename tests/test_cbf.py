@@ -472,3 +472,51 @@ def test_pruned_rows_are_the_full_rows_within_reach_bit_for_bit():
     keep = full.h0 <= cbf._reach(np.linalg.norm(v[full.i] - v[full.j], axis=-1), 2, **reach)
     assert 0 < pruned.i.size < full.i.size
     _assert_same_rows(_rows(pruned), _rows(full, keep))
+
+
+def _violations(p, v, u, kw, monkeypatch):
+    """Constraints the command u breaks by more than 1e-4 m, counted afresh: the report of
+    the filter asked to keep u (its programme replaced by one that changes nothing)."""
+    with monkeypatch.context() as m:
+        m.setattr(cbf, "_solve", lambda u_nom, *args, **kwargs: u_nom.copy())
+        kept, rep = cbf_filter(p, v, u, **kw)
+    np.testing.assert_array_equal(kept, u)
+    return rep.infeasible
+
+
+def test_a_spent_time_budget_returns_the_last_iterate_verified_and_counted(monkeypatch):
+    p, v, u_nom = _dense(100, 5)  # a crowd at 0.55 m: thousands of OSQP iterations
+    kw = {"tau": TAU, "lookahead": LOOK, "min_separation": D, "v_max": 1.0}
+    u, rep = cbf_filter(p, v, u_nom, **kw, time_budget=1e-9)
+    assert rep.budget_exhausted and rep.status == "run time limit reached"
+    assert rep.qp_solved and rep.qp_rounds == 1  # the first programme, and no other
+    assert np.all(np.isfinite(u)) and within_limits(u)
+    assert rep.infeasible > 0 and rep.infeasible == _violations(p, v, u, kw, monkeypatch)
+    # A budget that is not reached changes nothing.
+    p2, v2, u2 = _dense(20, 1)
+    want, rep_want = cbf_filter(p2, v2, u2, **kw)
+    got, rep_got = cbf_filter(p2, v2, u2, **kw, time_budget=60.0)
+    assert rep_want.status == rep_got.status == "solved" and not rep_got.budget_exhausted
+    np.testing.assert_array_equal(got, want)
+
+
+def test_an_iteration_cap_stops_osqp_and_is_verified(monkeypatch):
+    p, v, u_nom = _dense(100, 5)
+    kw = {"tau": TAU, "lookahead": LOOK, "min_separation": D, "v_max": 1.0}
+    u, rep = cbf_filter(p, v, u_nom, **kw, max_iter=20)
+    assert rep.status == "maximum iterations reached" and not rep.budget_exhausted
+    assert np.all(np.isfinite(u)) and within_limits(u)
+    assert rep.infeasible == _violations(p, v, u, kw, monkeypatch)
+
+
+def test_controller_counts_ticks_stopped_by_the_time_budget():
+    p, v, u_nom = _dense(100, 5)
+    prm = ControllerParams(alpha=1.0, smoothing=1.0, v_max=1.0, min_separation=D,
+                           qp_time_budget=1e-9)
+    ctl = Controller(100, prm)
+    ctl.step(p, u_nom, u_nom, velocities=v)
+    assert ctl.last_report.budget_exhausted and ctl.qp_budget_ticks == 1
+    ctl.step(p + np.array([0.0, 0.0, -50.0]) * np.arange(100)[:, None], u_nom, u_nom,
+             velocities=v)  # spread out: fast path, nothing to stop
+    assert not ctl.last_report.budget_exhausted and ctl.qp_budget_ticks == 1
+    assert Controller(1).params.qp_time_budget is None  # off by default
