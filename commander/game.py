@@ -378,20 +378,23 @@ class FormationGame:
         return _ResponseView(self, np.asarray(rows, dtype=int))
 
     def response_costs(self, y: np.ndarray, v: np.ndarray,
-                       view: _ResponseView | None = None) -> np.ndarray:
+                       view: _ResponseView | None = None, *,
+                       pbase: np.ndarray | None = None) -> np.ndarray:
         """J_i(y_i, v_-i): each vehicle's cost of candidate y with the others held at v.
 
         y (B, K, 3) candidates for the view's K vehicles (all N by default), v (N, 3) the
         profile the others play -> (B, K). Row b of vehicle i is a candidate for vehicle i
-        alone, so one call scores B candidates for every vehicle at once.
+        alone, so one call scores B candidates for every vehicle at once. ``pbase``: the
+        compiled path's ``tables.pair_base(v)`` if the caller already has it.
         """
         if ACCEL and (view is None or view is self._full_view):
             b = y.shape[0]
             out = np.empty((b, self.n))
-            v = np.asarray(v, dtype=float).reshape(self.n, 3)
+            if pbase is None:
+                pbase = self.tables.pair_base(np.asarray(v, dtype=float).reshape(self.n, 3))
             kernels.response_costs_kernel(
                 np.ascontiguousarray(y, dtype=float).reshape(b, self.n, 3), out, self.tables,
-                self.tables.pair_base(v))
+                pbase)
             return out
         vw = self.response_view() if view is None else view
         b = y.shape[0]

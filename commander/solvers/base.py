@@ -31,6 +31,7 @@ G = 1 in joint mode (one fitness per profile), G = N per vehicle; the same index
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -85,6 +86,13 @@ class Budget:
 
 BUDGET = Budget()
 """The default budget; the solvers' ``population`` and ``iterations`` default to it."""
+
+
+@functools.lru_cache(maxsize=64)
+def _budget(population: int, iterations: int) -> Budget:
+    """``Budget(population, iterations)``, validated once per distinct value (a solver is
+    built every control tick; the check costs more than a short solve's bookkeeping)."""
+    return Budget(population, iterations)
 
 
 @dataclass
@@ -177,7 +185,7 @@ class Solver:
             rng = np.random.default_rng()
         if not isinstance(rng, np.random.Generator):
             raise TypeError(f"rng must be a numpy.random.Generator (got {type(rng).__name__})")
-        budget = Budget(int(population), int(iterations))  # raises for a budget out of range
+        budget = _budget(int(population), int(iterations))  # raises for one out of range
         mode = self.default_mode if mode is None else mode
         if mode not in self.modes:
             raise ValueError(f"{self.name}: mode must be one of {self.modes} (got {mode!r})")
@@ -290,7 +298,9 @@ class PopulationSolver(Solver):
         self._draw_end = 0
         self._draw_start = 0
         self._draw_cache: dict[str, np.ndarray] = {}
-        self._draw_buffers: dict[str, np.ndarray] = {}
+        self._word_buffer: np.ndarray | None = None
+        self._pbase_of: np.ndarray | None = None  # the context whose pair base is _pbase
+        self._pbase: np.ndarray | None = None
         self._started = False
         self._round = 0  # the round being run (== rounds once the budget is spent)
         self._round_end = 0  # generation at which it ends
@@ -310,8 +320,18 @@ class PopulationSolver(Solver):
         """Fitness of candidates x (K, N, 3) in this mode, (K, G)."""
         self.nfev += x.shape[0]
         if self.per_vehicle:
-            return self.game.response_costs(x, self.context)
+            return self.game.response_costs(x, self.context, pbase=self.context_pair_base())
         return self.game.fitness(x)[:, None]
+
+    def context_pair_base(self) -> np.ndarray | None:
+        """``game.tables.pair_base(context)``, computed once per context (the context is
+        replaced, never written in place); None on the numpy path."""
+        if not _game.ACCEL:
+            return None
+        if self._pbase_of is not self.context:
+            self._pbase = self.game.tables.pair_base(self.context)
+            self._pbase_of = self.context
+        return self._pbase
 
     def project(self, x: np.ndarray) -> np.ndarray:
         return self.game.project(x)
@@ -366,28 +386,43 @@ class PopulationSolver(Solver):
         """
         if t >= self._draw_end:
             spec = self._draw_spec()
-            per = sum(int(np.prod(shape)) for _, shape in spec.values())
+            per = sum(math.prod(shape) for _, shape in spec.values())
             stop = min(self.iterations, self._round_end)
             b = max(1, min(stop - t, (1 << 20) // max(per, 1)))
-            self._draw_cache = {key: self._draw(kind, (b, *shape), key)
-                                for key, (kind, shape) in spec.items()}
+            if all(kind == "w" for kind, _ in spec.values()):
+                self._draw_cache = self._draw_words({key: (b, *shape)
+                                                     for key, (_, shape) in spec.items()})
+            else:
+                self._draw_cache = {key: self._draw(kind, (b, *shape))
+                                    for key, (kind, shape) in spec.items()}
             self._draw_start, self._draw_end = t, t + b
         i = t - self._draw_start
         return {key: arr[i:] for key, arr in self._draw_cache.items()}, self._draw_end
 
-    def _draw(self, kind: str, shape: tuple[int, ...], key: str = "") -> np.ndarray:
+    def _draw(self, kind: str, shape: tuple[int, ...]) -> np.ndarray:
         if kind == "u":
             return self.rng.random(shape)
         if kind == "n":
             return self.rng.standard_normal(shape)
         count = math.prod(shape)
-        # Words land in this solver's buffer of the key, reused from block to block (the
-        # previous block is used up once a new one is drawn).
-        buf = self._draw_buffers.get(key)
-        raw = raw_words(self.rng.bit_generator, (count + 1) // 2, buf)  # two words a draw
-        if buf is None or raw.base is not buf:
-            self._draw_buffers[key] = raw
+        raw = self.rng.bit_generator.random_raw((count + 1) // 2)  # two words per draw
         return raw.view(np.uint32)[:count].reshape(shape)
+
+    def _draw_words(self, shapes: dict[str, tuple[int, ...]]) -> dict[str, np.ndarray]:
+        """A block whose draws are all raw words: {key: shape} -> {key: uint32 words}, the
+        same words as one ``_draw`` per key in order (each key takes ceil(count / 2) raw
+        outputs), from one generator call into this solver's buffer, reused from block to
+        block (the previous block is used up once a new one is drawn)."""
+        counts = [math.prod(shape) for shape in shapes.values()]
+        raws = [(count + 1) // 2 for count in counts]
+        raw = raw_words(self.rng.bit_generator, sum(raws), self._word_buffer)
+        if raw.base is None:
+            self._word_buffer = raw
+        out, start = {}, 0
+        for (key, shape), count, r in zip(shapes.items(), counts, raws, strict=True):
+            out[key] = raw[start:start + r].view(np.uint32)[:count].reshape(shape)
+            start += r
+        return out
 
     def _draw_spec(self) -> dict[str, tuple[str, tuple[int, ...]]]:
         """Per-generation draws: name -> (kind "u" | "n" | "w", shape)."""

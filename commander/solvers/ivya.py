@@ -62,6 +62,8 @@ from commander.kernels import (  # constants shared with the kernels
 )
 from commander.solvers.base import PopulationSolver, register
 
+_DEGENERATE_ARRAY = np.array(_DEGENERATE)
+
 
 def word_uniform(w: np.ndarray) -> np.ndarray:
     """Raw 32-bit words (...,) -> uniforms in (0, 1), the midpoints (w + 1/2) 2^-32."""
@@ -86,9 +88,7 @@ def inverse_normal(u: np.ndarray) -> np.ndarray:
 def logistic_seed(u: np.ndarray) -> np.ndarray:
     """Map uniform draws in [0, 1) to logistic-map seeds away from the degenerate points."""
     x = 0.01 + 0.98 * u
-    near = np.zeros(x.shape, dtype=bool)
-    for s in _DEGENERATE:
-        near |= np.abs(x - s) < 1e-6
+    near = (np.abs(x[..., None] - _DEGENERATE_ARRAY) < 1e-6).any(axis=-1)
     return np.where(near, x + 1e-3, x)
 
 
@@ -184,9 +184,10 @@ class IvyaC(PopulationSolver):
         end = min(end, stop)
         hw, w = block["h"][: end - t], block["w"][: end - t]
         tables = self.game.tables
-        pbase = tables.pair_base(self.context)
+        pbase = self.context_pair_base()
         hb = np.empty((end - t, self.n))  # best J_i per generation and vehicle
-        chunks = min(self.threads or kern.threads(), kern.threads())
+        # (numba's thread count is asked only when threads may be used: the call is slow)
+        chunks = 1 if self.threads == 1 else min(self.threads or kern.threads(), kern.threads())
         if chunks > 1 and self.n >= 2 * chunks and hb.size * self.m >= _PARALLEL_WORK:
             kern.ivya_c_parallel(chunks, self.X, self.F, self.C, hw, w, self.p_chaos,
                                  self.span, self.vmax, hb, tables, pbase)
@@ -194,9 +195,14 @@ class IvyaC(PopulationSolver):
             kern.ivya_c_range(0, self.n, self.X, self.F, self.C, hw, w, self.p_chaos,
                               self.span, self.vmax, hb, tables, pbase)
         history[t:end] = hb.sum(axis=1)
-        hits = int(np.count_nonzero(word_uniform(hw[:, 1:]) < self.p_chaos))
-        self.nfev += hits + (end - t) * self.m
+        self.nfev += self._hits(hw) + (end - t) * self.m
         return end
+
+    def _hits(self, hw: np.ndarray) -> int:
+        """Chaotic perturbations in the chaos-test words hw (T, M): rows 1.. whose uniform
+        (w + 1/2) 2^-32 is below p_chaos, i.e. w < p_chaos 2^32 - 1/2 (exact in floating
+        point), counted without converting the words."""
+        return int(np.count_nonzero(hw[:, 1:] < self.p_chaos * 2.0**32 - 0.5))
 
     def _block_joint(self, t: int, stop: int, history: np.ndarray) -> int | None:
         game = self.game
@@ -208,8 +214,7 @@ class IvyaC(PopulationSolver):
         hw, wu, wz = block["h"][:b], block["u"][:b].reshape(b, self.m, 2), block["z"][:b]
         kern.ivya_c_joint(self.X, self.F.reshape(self.m), self.C, hw, wu, wz, self.p_chaos,
                           self.span, self.vmax, history[t:end], game.tables)
-        hits = int(np.count_nonzero(word_uniform(hw[:, 1:]) < self.p_chaos))
-        self.nfev += hits + b * self.m
+        self.nfev += self._hits(hw) + b * self.m
         return end
 
     def _step(self, t: int) -> None:
