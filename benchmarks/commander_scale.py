@@ -1,25 +1,30 @@
-"""How many vehicles the commander drives at 50 Hz: setpoint rate, tick jitter, CPU.
+"""How many vehicles the commander drives at a control rate: setpoint rate, tick jitter, CPU.
 
 For fleets of 20, 50 and 100 vehicles the emulator runs as a separate process
 (``python -m sitl``) and the commander flies a straight-line grid mission at a 50 Hz
-control rate against it over UDP, exactly as it would fly real vehicles. Printed per
+control rate (``--rate HZ``) against it over UDP, exactly as it would fly real vehicles.
+The commander asks every vehicle for LOCAL_POSITION_NED at max(rate, 20) Hz. Printed per
 fleet: setpoints per vehicle per second (min / median), control-tick lateness p50 / p99
 (the time between a tick's due time and its start), overruns, and the CPU share of the
 commander process and of the emulator process.
 
     .venv/bin/python benchmarks/commander_scale.py [--sizes 20 50 100] [--solver apf]
-        [--seconds 20] [--display quiet|table]
+        [--rate 50] [--seconds 20] [--display quiet|table] [--profile FILE]
 
 The default solver is ``apf`` (no game) so that the figures measure the commander and
 its link; ``--solver ivya-nash`` measures the whole tick. Target: 100 vehicles at 50 Hz
 with p99 jitter < 5 ms. ``--display table`` draws the live fleet table as in a terminal
-(to a discarded 120x50 one), to see what drawing costs the loop.
+(to a discarded 120x50 one), to see what drawing costs the loop. ``--profile FILE`` runs
+the commander (this process) under cProfile and writes its statistics to FILE.N (one per
+fleet size; ``python -m pstats``), and prints the share of the commander's CPU time spent
+decoding, in the link's state machines, solving, encoding and sending.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import cProfile
 import json
 import math
 import os
@@ -28,12 +33,19 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import ClassVar
 
+import numpy as np
+
+from commander.dialect.codec import Codec, mavlink
+from commander.link import transport
+from commander.link.protocol import Station, VehicleLink
 from commander.mission import parse_mission
 from commander.swarm import Display, RunOptions, SwarmRun, free_port_base
+from commander.tick import FormationControl
 
 
-def grid_mission(n: int, seconds: float, solver: str) -> dict:
+def grid_mission(n: int, seconds: float, solver: str, rate: float = 50.0) -> dict:
     # The grid must hold exactly n slots: the divisor of n nearest to its square root.
     cols = min((c for c in range(1, n + 1) if n % c == 0), key=lambda c: abs(c - math.sqrt(n)))
     rows = n // cols
@@ -47,7 +59,7 @@ def grid_mission(n: int, seconds: float, solver: str) -> dict:
         "leader": {"waypoints": [[0.0, 0.0], [speed * seconds, 0.0]], "speed": speed,
                    "altitude": 2.0},
         "solver": {"name": solver, "population": 20, "iterations": 100},
-        "controller": {"rate": 50.0},
+        "controller": {"rate": rate},
         "safety": {"min_vehicles": 1},
         "simulation": {"time_limit": seconds + 30.0},
         "recording": {"tlog": False, "plots": False},
@@ -62,8 +74,72 @@ def table_display() -> Display:
     return Display("live", console=console)
 
 
-async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet") -> dict:
-    mission = parse_mission(grid_mission(n, seconds, solver), source=f"scale_{n}")
+class Accounting:
+    """Wall time spent inside the commander's hot paths, by wrapping them (in this process
+    only: the emulator runs in its own). Costs about a microsecond per call."""
+
+    PARTS: ClassVar[dict[str, tuple[type, str]]] = {
+        "decode": (Codec, "decode"),
+        "link_rx": (Station, "receive"),
+        "solver": (FormationControl, "step"),
+        "setpoints": (VehicleLink, "set_velocity"),
+        "link_tx": (Station, "messages_to_send"),
+        "encode": (Codec, "encode"),
+        "send": (transport._UdpConn, "send"),
+    }
+
+    def __init__(self, clock=time.perf_counter) -> None:
+        self.clock = clock
+        self.seconds = dict.fromkeys(self.PARTS, 0.0)
+        self.calls = dict.fromkeys(self.PARTS, 0)
+        self._saved: list[tuple[type, str, object]] = []
+        self.loop: dict = {}
+        """The same over the mission loop alone: cpu and wall [s], and seconds by part."""
+
+    def __enter__(self) -> Accounting:
+        for part, (cls, name) in self.PARTS.items():
+            orig = cls.__dict__[name]
+            self._saved.append((cls, name, orig))
+            setattr(cls, name, self._wrap(part, orig))
+        fly = SwarmRun.__dict__["fly_mission"]
+        self._saved.append((SwarmRun, "fly_mission", fly))
+        acct = self
+
+        async def fly_mission(run):
+            parts0 = dict(acct.seconds)
+            cpu0, wall0 = time.process_time(), time.perf_counter()
+            try:
+                return await fly(run)
+            finally:
+                acct.loop = {"cpu": time.process_time() - cpu0,
+                             "wall": time.perf_counter() - wall0,
+                             "parts": {k: v - parts0[k] for k, v in acct.seconds.items()}}
+
+        SwarmRun.fly_mission = fly_mission
+        return self
+
+    def _wrap(self, part: str, fn):
+        seconds, calls, clock = self.seconds, self.calls, self.clock
+
+        def wrapped(*args, **kwargs):
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                seconds[part] += clock() - t0
+                calls[part] += 1
+
+        return wrapped
+
+    def __exit__(self, *exc) -> None:
+        for cls, name, orig in reversed(self._saved):
+            setattr(cls, name, orig)
+        self._saved = []
+
+
+async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet",
+              rate: float = 50.0, profile: str | None = None) -> dict:
+    mission = parse_mission(grid_mission(n, seconds, solver, rate), source=f"scale_{n}")
     base = free_port_base(n)
     positions = out / f"positions_{n}.json"
     positions.write_text(json.dumps(mission.initial_positions().tolist()))
@@ -76,9 +152,18 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
     run = SwarmRun(mission, RunOptions(connect=[f"udpin://127.0.0.1:{base}+{n}"],
                                        display="quiet", out_dir=out, plots=False),
                    display=table_display() if display == "table" else None)
+    prof = cProfile.Profile() if profile else None
+    acct = Accounting()
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    result = await run.run()
+    with acct:
+        if prof is not None:
+            prof.enable()
+        result = await run.run()
+        if prof is not None:
+            prof.disable()
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    if prof is not None:
+        prof.dump_stats(f"{profile}.{n}")
     proc.send_signal(signal.SIGINT)
     await proc.wait()
     emu = json.loads(stats_file.read_text())
@@ -93,7 +178,192 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
         "ticks": timing["mission_ticks"],
         "commander_cpu": cpu / wall, "emulator_cpu": emu["cpu_share"],
         "setpoints_sent": result.summary["link"]["setpoints"], "setpoints_received": received,
-        "display": display, "draws": run.display.draws,
+        "display": display, "draws": run.display.draws, "rate": rate,
+        "load_average": os.getloadavg(),
+        "cpu_seconds": cpu, "wall_seconds": wall,
+        "breakdown_s": dict(acct.seconds), "breakdown_calls": dict(acct.calls),
+        "mission_loop": acct.loop,
+    }
+
+
+MAX_SYSID = 254
+"""System ids a MAVLink network has for vehicles (255 is the ground station's)."""
+STREAMS = {"LOCAL_POSITION_NED": None, "GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 10.0,
+           "EXTENDED_SYS_STATE": 2.0, "HEARTBEAT": 1.0, "SYS_STATUS": 1.0,
+           "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.2}
+"""What each emulated vehicle sends per second (``sitl.autopilot.DEFAULT_RATES``), with
+LOCAL_POSITION_NED at the rate the commander asks for (None here)."""
+
+
+def telemetry(sysid: int, rate: float, seconds: float) -> list[bytes]:
+    """One vehicle's telemetry datagrams (one frame each, as the emulator sends them) for
+    ``seconds``, in time order."""
+    c = Codec(sysid, 1)
+    m = c.mav
+    build = {
+        "LOCAL_POSITION_NED": lambda ms: m.local_position_ned_encode(
+            ms, 1.0 + sysid, 2.0, -2.0, 0.5, 0.01, -0.02),
+        "GLOBAL_POSITION_INT": lambda ms: m.global_position_int_encode(
+            ms, 473977420 + sysid, 85455940, 490000, 2000, 50, 1, -2, 9000),
+        "ATTITUDE": lambda ms: m.attitude_encode(ms, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0),
+        "EXTENDED_SYS_STATE": lambda ms: m.extended_sys_state_encode(0, 2),
+        "HEARTBEAT": lambda ms: m.heartbeat_encode(2, 12, 157, 393216, 4),
+        "SYS_STATUS": lambda ms: m.sys_status_encode(1, 1, 1, 100, 16000, -1, 90, 0, 0, 0,
+                                                     0, 0, 0),
+        "BATTERY_STATUS": lambda ms: m.battery_status_encode(
+            0, 1, 1, 2500, [4000] * 10, -1, -1, -1, 90),
+        "HOME_POSITION": lambda ms: m.home_position_encode(
+            473977420, 85455940, 490000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
+        "GPS_GLOBAL_ORIGIN": lambda ms: m.gps_global_origin_encode(473977420, 85455940, 490000),
+    }
+    events = []
+    for name, hz in STREAMS.items():
+        hz = max(rate, 20.0) if hz is None else hz
+        k = 0
+        while k / hz < seconds:
+            events.append((k / hz, name))
+            k += 1
+    events.sort()
+    return [c.encode(build[name](int(1000 * t) + 5000)) for t, name in events]
+
+
+async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict:
+    """CPU time of ``seconds`` of flight at ``n`` vehicles, by part, without an emulator:
+    the vehicles' telemetry (pre-encoded) goes through the transport's receive path as
+    datagrams would, every tick runs the formation control and sends every vehicle's
+    setpoint through the transport to a UDP sink. What it measures is the commander's
+    cost, not whether an emulator keeps up."""
+    import socket
+
+    from commander.link.transport import Transport, mav_factory
+    from commander.link.urls import parse
+
+    mission = parse_mission(grid_mission(n, 10.0, solver, rate), source=f"budget_{n}")
+    # A MAVLink system id is 8 bits (1..254 for vehicles): a larger fleet needs one network
+    # (here: one station and transport) per 254 vehicles, vehicle i being system id
+    # 1 + i % 254 on network i // 254.
+    sysid = [1 + i % MAX_SYSID for i in range(n)]
+    shard = [i // MAX_SYSID for i in range(n)]
+    streams = [telemetry(sysid[i], rate, seconds) for i in range(n)]
+    sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sink.bind(("127.0.0.1", 0))
+    sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
+    t_now = [0.0]
+    transports = []
+    for k in range(shard[-1] + 1):
+        station = Station(mav_factory(), timesync_interval=None)
+        station.expect(sorted({sysid[i] for i in range(n) if shard[i] == k}))
+        tr = Transport(parse(f"udpin://127.0.0.1:{free_port_base(1)}"), station,
+                       clock=lambda: t_now[0])
+        await tr.open()
+        transports.append(tr)
+    conns = [transports[shard[i]].conns[0] for i in range(n)]
+    addrs = [("127.0.0.1", sink.getsockname()[1])] * n
+    rng = np.random.default_rng(0)
+    control = FormationControl(mission, solver, rng)
+    pos0 = mission.initial_positions()
+    links = [transports[shard[i]].station.link(sysid[i]) for i in range(n)]
+    # Warm up: the first solve of a process loads the compiled solver (SwarmRun does this
+    # before connecting, too).
+    control.step(0.0, pos0, np.ones(n, dtype=bool), None, velocities=np.zeros((n, 3)),
+                 age=np.zeros(n), uplink=np.zeros(n))
+    acct = Accounting(clock=time.process_time)
+    rx_cpu = tick_cpu = 0.0
+    per = [len(st) / seconds for st in streams]
+    idx = [0] * n
+    dt = 1.0 / rate
+    with acct:
+        cpu0 = time.process_time()
+        for k in range(int(seconds * rate)):
+            t_now[0] = t = k * dt
+            # The telemetry sent since the last tick, vehicle after vehicle.
+            c0 = time.process_time()
+            for i in range(n):
+                stop = min(len(streams[i]), int((t + dt) * per[i]))
+                conn = conns[i]
+                for data in streams[i][idx[i]:stop]:
+                    conn.received(data, addrs[i])
+                idx[i] = stop
+            c1 = time.process_time()
+            rx_cpu += c1 - c0
+            active = np.ones(n, dtype=bool)
+            pos = pos0.copy()  # the layout: the telemetry above is stationary
+            out = control.step(t, pos, active, None, velocities=np.zeros((n, 3)),
+                               age=np.zeros(n), uplink=np.zeros(n))
+            for i in range(n):
+                links[i].set_velocity(out.v_cmd[i], t)
+            for tr in transports:
+                tr.flush()
+            tick_cpu += time.process_time() - c1
+        cpu = time.process_time() - cpu0
+    for tr in transports:
+        tr.close()
+    sink.close()
+    parts = {k: v / seconds for k, v in acct.seconds.items()}
+    return {"vehicles": n, "rate": rate, "solver": solver, "cpu_per_s": cpu / seconds,
+            "rx_per_s": rx_cpu / seconds, "tick_per_s": tick_cpu / seconds,
+            "messages_per_s": sum(len(st) for st in streams) / seconds,
+            "parts_per_s": parts, "tick_ms": 1e3 * tick_cpu / (seconds * rate),
+            "networks": len(transports),
+            "load_average": os.getloadavg()}
+
+
+def decode_limit(rate: float, repeats: int = 20000) -> list[dict]:
+    """Frames per CPU second one core decodes, per message type of the emulator's mix
+    (``STREAMS``), unsigned and signed: pymavlink's ``parse_buffer`` alone (no CRC-free
+    mode: pymavlink always checks the CRC), this project's ``Codec.decode`` through
+    pymavlink (the fast path off) and through its fast path; each frame is one datagram.
+    With signing, ``Codec.decode`` also checks the signature (SHA-256): a repeated frame
+    is a replay and refused, which costs the same check."""
+    from commander.dialect import codec as codec_module
+    from commander.dialect.signing import Signing
+
+    key = bytes(range(1, 33))
+    rows = []
+    for signed in (False, True):
+        sg = Signing(key if signed else None, time.time)
+        tx = Codec(7, 1, signing=sg)
+        frames = {name: tx.encode(msg) for name, msg in sample_messages(tx.mav).items()}
+        for name, data in frames.items():
+            hz = max(rate, 20.0) if STREAMS[name] is None else STREAMS[name]
+
+            def per_s(fn, data=data) -> float:
+                t0 = time.process_time()
+                for _ in range(repeats):
+                    fn(data)
+                return repeats / (time.process_time() - t0)
+
+            raw = mavlink.MAVLink(None)
+            raw.robust_parsing = True
+            fast_types = codec_module.FAST_TYPES
+            codec_module.FAST_TYPES = {}
+            try:
+                slow = per_s(Codec(255, 190, signing=Signing(key, time.time) if signed
+                                   else None).decode)
+            finally:
+                codec_module.FAST_TYPES = fast_types
+            fast = per_s(Codec(255, 190, signing=Signing(key, time.time) if signed
+                               else None).decode)
+            rows.append({"message": name, "signed": signed, "bytes": len(data), "hz": hz,
+                         "pymavlink": per_s(raw.parse_buffer), "codec_pymavlink": slow,
+                         "codec_fast": fast, "load_average": os.getloadavg()})
+    return rows
+
+
+def sample_messages(m: mavlink.MAVLink) -> dict[str, mavlink.MAVLink_message]:
+    """One message of each stream of ``STREAMS``, with plausible values."""
+    return {
+        "LOCAL_POSITION_NED": m.local_position_ned_encode(5000, 1.0, 2.0, -2.0, 0.5, 0.01, 0),
+        "GLOBAL_POSITION_INT": m.global_position_int_encode(
+            5000, 473977420, 85455940, 490000, 2000, 50, 1, -2, 9000),
+        "ATTITUDE": m.attitude_encode(5000, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0),
+        "EXTENDED_SYS_STATE": m.extended_sys_state_encode(0, 2),
+        "HEARTBEAT": m.heartbeat_encode(2, 12, 157, 393216, 4),
+        "SYS_STATUS": m.sys_status_encode(1, 1, 1, 100, 16000, -1, 90, 0, 0, 0, 0, 0, 0),
+        "BATTERY_STATUS": m.battery_status_encode(0, 1, 1, 2500, [4000] * 10, -1, -1, -1, 90),
+        "HOME_POSITION": m.home_position_encode(
+            473977420, 85455940, 490000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
+        "GPS_GLOBAL_ORIGIN": m.gps_global_origin_encode(473977420, 85455940, 490000),
     }
 
 
@@ -105,7 +375,48 @@ async def main() -> None:
     ap.add_argument("--json", metavar="FILE")
     ap.add_argument("--keep", metavar="DIR", help="keep the run directories here")
     ap.add_argument("--display", choices=["quiet", "table"], default="quiet")
+    ap.add_argument("--rate", type=float, default=50.0, help="control rate [Hz] (default 50)")
+    ap.add_argument("--profile", metavar="FILE",
+                    help="cProfile the commander, statistics to FILE.<vehicles>")
+    ap.add_argument("--budget", action="store_true",
+                    help="no emulator: the commander's CPU per second of flight, by part")
+    ap.add_argument("--decode-limit", action="store_true",
+                    help="frames per CPU second one core decodes, by message type")
     args = ap.parse_args()
+    if args.decode_limit:
+        rows = decode_limit(args.rate)
+        print(f"{'message':>20} {'signed':>6} {'bytes':>5} {'Hz':>5} {'pymavlink/s':>11} "
+              f"{'Codec (pymavlink)/s':>19} {'Codec (fast)/s':>14}")
+        for signed in (False, True):
+            mix = [r for r in rows if r["signed"] == signed]
+            for r in mix:
+                print(f"{r['message']:>20} {signed!s:>6} {r['bytes']:>5} {r['hz']:>5g} "
+                      f"{r['pymavlink']:>11.0f} {r['codec_pymavlink']:>19.0f} "
+                      f"{r['codec_fast']:>14.0f}")
+            total = sum(r["hz"] for r in mix)
+            print(f"{'the mix':>20} {signed!s:>6} {'':>5} {total:>5g} " + " ".join(
+                f"{total / sum(r['hz'] / r[k] for r in mix):>{w}.0f}" for k, w in
+                (("pymavlink", 11), ("codec_pymavlink", 19), ("codec_fast", 14)))
+                + "   (vehicles per core, decoding alone on the fast path: "
+                f"{1 / sum(r['hz'] / r['codec_fast'] for r in mix):.0f})")
+        print("load average", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return
+    if args.budget:
+        print(f"{'vehicles':>8} {'msg/s':>7} {'CPU s/s':>7} {'rx':>6} {'tick':>6} "
+              f"{'tick ms':>7} " + " ".join(f"{k:>9}" for k in Accounting.PARTS))
+        rows = []
+        for n in args.sizes:
+            r = await budget(n, args.rate, args.solver, min(args.seconds, 2.0))
+            rows.append(r)
+            print(f"{n:>8} {r['messages_per_s']:>7.0f} {r['cpu_per_s']:>7.3f} "
+                  f"{r['rx_per_s']:>6.3f} {r['tick_per_s']:>6.3f} {r['tick_ms']:>7.1f} "
+                  + " ".join(f"{v:>9.3f}" for v in r["parts_per_s"].values())
+                  + "   load " + " ".join(f"{x:.2f}" for x in r["load_average"]), flush=True)
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return
     rows = []
     print(f"{'vehicles':>8} {'solver':>9} {'sp Hz min':>9} {'sp Hz med':>9} "
           f"{'jit p50 ms':>10} {'jit p99 ms':>10} {'overruns':>8} {'cmdr CPU %':>10} "
@@ -114,7 +425,8 @@ async def main() -> None:
         out = Path(args.keep) if args.keep else Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
         for n in args.sizes:
-            r = await one(n, args.seconds, args.solver, out, args.display)
+            r = await one(n, args.seconds, args.solver, out, args.display, args.rate,
+                          args.profile)
             rows.append(r)
             print(f"{n:>8} {r['solver']:>9} {r['setpoint_hz_min']:>9.1f} "
                   f"{r['setpoint_hz_median']:>9.1f} {r['jitter_ms_p50']:>10.2f} "
@@ -123,6 +435,15 @@ async def main() -> None:
                   f"{r['outcome']:>9}", flush=True)
             if r["outcome"] != "completed":
                 print(f"         ({r['reason']})", flush=True)
+            lp = r["mission_loop"]
+            if lp:
+                parts = lp["parts"]
+                print(f"         mission loop: commander {lp['cpu']:.2f} CPU s in "
+                      f"{lp['wall']:.2f} s; wall s in " + ", ".join(
+                          f"{k} {v:.2f}" for k, v in parts.items())
+                      + f", other {lp['wall'] - sum(parts.values()):.2f} (incl. idle); "
+                      "load average " + " ".join(f"{x:.2f}" for x in r["load_average"]),
+                      flush=True)
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
 

@@ -31,7 +31,7 @@ from commander.dialect.signing import KeyFileError, load_key
 
 from .autopilot import DEFAULT_RATES, PARAMS
 from .faults import PILOT_MODES, FaultSpecError, faults_from_flags, load_faults, parse_faults
-from .fleet import Fleet, FleetConfig
+from .fleet import MAX_VEHICLES, Fleet, FleetConfig
 from .physics import PhysicsParams
 
 _DEFAULTS = FleetConfig()
@@ -169,6 +169,9 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             raise ValueError
     except ValueError:
         raise UsageError(f"--wind: expected N,E,D (got {args.wind!r})") from None
+    if not 1 <= args.count <= MAX_VEHICLES:
+        raise UsageError(f"--count: 1 to {MAX_VEHICLES} vehicles (MAVLink system ids are 8 "
+                         f"bits and 255 is the ground station's; got {args.count})")
     rates = dict(DEFAULT_RATES)
     for name, hz in _pairs(args.rate, "--rate").items():
         if name not in DEFAULT_RATES:

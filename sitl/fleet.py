@@ -29,6 +29,7 @@ real-time clock, so they agree with the ground station's.
 from __future__ import annotations
 
 import asyncio
+import copy
 import logging
 import math
 import time
@@ -57,6 +58,8 @@ log = logging.getLogger("sitl")
 
 PX4_BIND_BASE = 14580
 """PX4 SITL's local port of the offboard link of instance 0 (instance i: 14580 + i)."""
+MAX_VEHICLES = 254
+"""Vehicle i is system id 1 + i: MAVLink's are 8 bits, and 255 is the ground station."""
 IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0,
                                   "COM_HOME_EN": 0}
 """Parameters of the idealised vehicle (``px4_quirks=False``): no spool-up, no takeoff
@@ -200,8 +203,9 @@ class Fleet:
     def __init__(self, config: FleetConfig, *, clock: Callable[[], float] | None = None):
         self.config = config
         n = config.count
-        if n < 1:
-            raise ValueError("count must be >= 1")
+        if not 1 <= n <= MAX_VEHICLES:
+            raise ValueError(f"count must be 1 to {MAX_VEHICLES} (system ids 1 + i are 8 bits, "
+                             f"255 is the ground station's), not {n}")
         conflict = config.port_conflict()
         if conflict is not None:
             raise ValueError(f"bind_base_port: {conflict}")
@@ -289,6 +293,7 @@ class Fleet:
         for ep in self.endpoints:
             for i in ep.indices:
                 self._endpoint_of[i] = ep
+        self.warm_up()
         self._t0 = self._clock_now() - self.sim_time / cfg.speed
         self._cpu0 = time.process_time()
         self._wall0 = time.perf_counter()
@@ -366,18 +371,7 @@ class Fleet:
         now = self.sim_time + dt
         aps = self.autopilots
         self._inject(now)
-        sps = [ap.setpoint() for ap in aps]
-        # Setpoints are in each vehicle's estimate: the physics needs them in truth.
-        est_to_truth = self.origins.copy()
-        est_to_truth[:, 2] -= self.height_bias()
-        cmd = physics.Command(
-            vel_sp=np.array([sp.vel for sp in sps]),
-            pos_sp=np.array([sp.pos for sp in sps]) + est_to_truth,
-            yaw_sp=np.array([sp.yaw for sp in sps]),
-            yaw_rate_sp=np.array([sp.yaw_rate for sp in sps]),
-            motors_on=np.array([sp.motors_on for sp in sps]),
-            vel_limits=np.array([sp.vel_limits for sp in sps]),
-        )
+        cmd = self._command()
         self.state = physics.step(self.state, cmd, dt, self.config.physics, self._rng)
         self.sim_time = now
         self.ticks += 1
@@ -396,6 +390,32 @@ class Fleet:
                                  pitch=float(pitch[i]), on_ground=bool(ground[i])))
             self._log_events(i)
             self._flush(i, now)
+
+    def _command(self) -> physics.Command:
+        """The autopilots' setpoints as the physics' command."""
+        sps = [ap.setpoint() for ap in self.autopilots]
+        # Setpoints are in each vehicle's estimate: the physics needs them in truth.
+        est_to_truth = self.origins.copy()
+        est_to_truth[:, 2] -= self.height_bias()
+        return physics.Command(
+            vel_sp=np.array([sp.vel for sp in sps]),
+            pos_sp=np.array([sp.pos for sp in sps]) + est_to_truth,
+            yaw_sp=np.array([sp.yaw for sp in sps]),
+            yaw_rate_sp=np.array([sp.yaw_rate for sp in sps]),
+            motors_on=np.array([sp.motors_on for sp in sps]),
+            vel_limits=np.array([sp.vel_limits for sp in sps]),
+        )
+
+    def warm_up(self) -> None:
+        """Run the physics once on a copy of the state, with a random generator of its own:
+        its first step in a process loads the compiled kernels (seconds on a busy machine),
+        which must not happen inside the first tick, with the fleet's clock running. The
+        fleet's state and random streams are left as they were."""
+        rng = np.random.default_rng(0)
+        state = physics.step(copy.deepcopy(self.state), self._command(), 1.0 / self.config.rate,
+                             self.config.physics, rng)
+        physics.measure(state, self.config.physics, rng)
+        physics.attitude(state)
 
     def _inject(self, now: float) -> None:
         """Vehicle faults due at ``now`` (link faults act on the datagrams instead)."""

@@ -580,6 +580,7 @@ def test_cli_runs_for_a_duration_and_writes_stats(command, tmp_path):
 @pytest.mark.parametrize(("argv", "field"), [
     (["--loss", "2"], "loss"),
     (["--count", "0"], "--count"),
+    (["--count", "255"], "--count"),
     (["--rate", "FOO=3"], "FOO"),
     (["--rate", "LOCAL_POSITION_NED"], "--rate"),
     (["--speed", "0"], "--speed"),
@@ -837,3 +838,9 @@ async def test_false_landing_pilot_and_lost_link_over_udp(start_fleet):
     ap = rig.fleet.autopilots[2]
     assert ap.mode.name == "POSCTL" and ap.armed and not ap.landed
     assert rig.fleet.state.height[2] > 2.0
+
+
+def test_a_fleet_has_at_most_254_vehicles():
+    # Vehicle i is system id 1 + i: MAVLink's are 8 bits and 255 is the ground station.
+    with pytest.raises(ValueError, match="1 to 254"):
+        Fleet(FleetConfig(count=255))

@@ -348,3 +348,68 @@ def test_fleet_view_holds_the_expected_vehicles_telemetry_as_arrays():
     p.exchange()
     assert p.run(2.0, until=lambda: bool(view.armed[1]))
     assert not view.armed[0] and not view.armed[2]
+
+
+class _Loop:
+    """A loop clock set by hand and the one timer armed on it."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+        self.armed: list = []
+
+    def time(self) -> float:
+        return self.t
+
+    def call_at(self, when, callback):
+        loop = self
+
+        class Handle:
+            def cancel(self) -> None:
+                loop.armed.remove(entry)
+
+        entry = (when, callback)
+        self.armed.append(entry)
+        return Handle()
+
+    def fire(self) -> None:
+        """Run the one armed timer at its time."""
+        (entry,) = self.armed
+        self.armed.remove(entry)
+        self.t = max(self.t, entry[0])
+        entry[1]()
+
+
+async def test_first_messages_of_many_vehicles_arm_the_timer_where_the_station_wants_it():
+    # The events of a vehicle heard for the first time (and of its first heartbeat and
+    # landed state) re-arm the timer from that vehicle's deadlines alone: it must still
+    # be armed exactly at the station's next deadline, as a full look would arm it.
+    loop = _Loop()
+    station = Station(mav_factory(), stale_timeout=2.0, timesync_interval=0.5)
+    tr = Transport([], station, clock=loop.time, loop=loop)
+    await tr.open()
+    loop.fire()  # the first heartbeat
+
+    class Conn:
+        peers = ()
+        sent = 0
+
+        def send(self, data, addr) -> None:
+            Conn.sent += 1
+
+    conn = Conn()
+    for k, sysid in enumerate(range(1, 30)):
+        loop.t = 0.01 * (k + 1)
+        v = Codec(sysid, 1)
+        msgs = v.decode(b"".join([
+            v.encode(v.mav.heartbeat_encode(2, 12, 157, 393216, 4)),
+            v.encode(v.mav.extended_sys_state_encode(0, 1)),
+            v.encode(v.mav.local_position_ned_encode(100 + k, 1.0, 2.0, -3.0, 0, 0, 0))]))
+        tr._received(conn, msgs, ("127.0.0.1", 20000 + sysid))
+        armed = [w for w, _ in loop.armed]
+        assert armed == [pytest.approx(station.get_timer())], sysid
+    # Run the timers for a while: always one, always at the station's deadline.
+    for _ in range(20):
+        loop.fire()
+        assert [w for w, _ in loop.armed] == [pytest.approx(station.get_timer())]
+    assert Conn.sent > 29  # the TIMESYNC requests went out
+    tr.close()

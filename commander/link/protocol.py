@@ -23,6 +23,7 @@ import math
 from collections import deque
 from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field
+from operator import attrgetter
 
 import numpy as np
 
@@ -107,6 +108,9 @@ _FINITE_FIELDS = {
 }
 """Float fields that must be finite for a message to be believed (PX4 never sends NaN in
 them; a NaN position would poison the fleet's arrays and every tick after)."""
+
+
+_FINITE_GETTERS = {name: attrgetter(*fields) for name, fields in _FINITE_FIELDS.items()}
 
 
 def describe_source(source: Hashable) -> str:
@@ -480,8 +484,8 @@ class VehicleLink:
 
     def _believable(self, name: str, msg: mavlink.MAVLink_message, now: float) -> bool:
         """Finite values, and in time order on the vehicle's clock (``VehicleClock``)."""
-        fields = _FINITE_FIELDS.get(name)
-        if fields is not None and not all(math.isfinite(getattr(msg, f)) for f in fields):
+        fields = _FINITE_GETTERS.get(name)
+        if fields is not None and not all(map(math.isfinite, fields(msg))):
             self.counters.rx_non_finite += 1
             return False
         if name == "HEARTBEAT":
@@ -490,9 +494,10 @@ class VehicleLink:
         boot = getattr(msg, "time_boot_ms", None)
         if boot is None:
             return True
-        newest = max(self.clock.newest.values(), default=0)
+        before = self.clock.newest  # a restart replaces this dict, it does not change it
         verdict = self.clock.admit(name, boot, now)
         if verdict == VehicleClock.REBOOTED:
+            newest = max(before.values(), default=0)
             self.events.append(VehicleRebooted(self.sysid, newest, boot, now))
             self.timesync.reset()  # its clock began again: the offset is void
             self._publish_timesync()
@@ -858,6 +863,11 @@ class Station:
     def next_event(self) -> LinkEvent | None:
         """The oldest event not taken yet, or None."""
         return self._events.popleft() if self._events else None
+
+    def own_deadline(self) -> float:
+        """When the station's own heartbeat or staleness check is next due [s] (``get_timer``
+        without the vehicle links)."""
+        return min(self._hb_next, self._stale_check)
 
     def get_timer(self) -> float:
         """When ``handle_timer`` is next due [s]: heartbeat, command retries and timeouts,

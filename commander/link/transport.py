@@ -34,10 +34,28 @@ from ..dialect.codec import Codec, mavlink
 from ..dialect.constants import AUTOPILOT_COMPONENT_ID, GCS_COMPONENT_ID, GCS_SYSTEM_ID
 from ..dialect.signing import Signing
 from .errors import CommandError
-from .events import CommandFinished, LinkEvent
+from .events import (
+    ArmedChanged,
+    CommandFinished,
+    LandedStateChanged,
+    LinkEvent,
+    ModeChanged,
+    RouteChanged,
+    SecondSource,
+    StatusText,
+    VehicleHeard,
+    VehicleRebooted,
+    VehicleReturned,
+)
 from .protocol import PendingCommand, Station
 from .urls import ConnectionStringError, Endpoint
 
+EARLIER_ONLY_EVENTS = frozenset({VehicleHeard, VehicleReturned, ModeChanged, ArmedChanged,
+                                 LandedStateChanged, StatusText, SecondSource, RouteChanged,
+                                 VehicleRebooted})
+"""Events of a received message after which no deadline is later than before: at most the
+receiving vehicle's own (a first TIMESYNC request due at once) and the staleness check
+move earlier. After others (a command answered) the timer is re-armed in full."""
 EVENT_BACKLOG = 4096
 PROVISION_RETRY = 1.0
 """[s, commander time] between two SETUP_SIGNING sent to one vehicle still unsigned."""
@@ -207,6 +225,8 @@ class Transport:
         self.routes: dict[int, tuple[_Conn, object]] = {}
         self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=signing)
         self._waiters: list[tuple[Callable[[], bool], asyncio.Future]] = []
+        self._waiter_check: asyncio.Handle | None = None
+        """The waiters' check due once the loop has read the datagrams ready now."""
         self._commands: dict[tuple[int, int], list[tuple[PendingCommand, asyncio.Future]]] = {}
         """Awaited commands by (system id, MAV_CMD): completed by CommandFinished."""
         self.events: deque[LinkEvent] = deque(maxlen=EVENT_BACKLOG)
@@ -256,6 +276,9 @@ class Transport:
         if self._timer is not None:
             self._timer.cancel()
             self._timer, self._timer_at = None, math.inf
+        if self._waiter_check is not None:
+            self._waiter_check.cancel()
+            self._waiter_check = None
         for c in self.conns:
             c.close()
         self.conns = []
@@ -274,12 +297,17 @@ class Transport:
     def _received(self, conn: _Conn, msgs: list, addr) -> None:
         now = self.clock()
         answer = False
+        touched = []
+        routes = self.routes
         for msg in msgs:
             if self.tap is not None:
                 self.tap("rx", bytes(msg.get_msgbuf()))
             link = self.station.receive(msg, now, source=addr)
             if link is not None:
-                self.routes[link.sysid] = (conn, addr)
+                route = routes.get(link.sysid)
+                if route is None or route[0] is not conn or route[1] != addr:
+                    routes[link.sysid] = (conn, addr)
+                touched.append(link)
                 answer = answer or link.has_output
         if answer:
             # A message that wants an answer at once (the vehicle's TIMESYNC request: a
@@ -290,10 +318,14 @@ class Transport:
             # command answered) comes with an event, so only then is the timer looked at.
             # An IN_PROGRESS answer only postpones a retry: the timer then fires once
             # early, finds nothing due, and is re-armed at the new deadline.
-            if self._process_events():
-                self._rearm()
-        if msgs:
-            self._check_waiters()
+            kinds: set[type] = set()
+            if self._process_events(kinds):
+                if kinds <= EARLIER_ONLY_EVENTS:
+                    self._rearm_earlier(touched)
+                else:
+                    self._rearm()
+        if msgs and self._waiters:
+            self._check_waiters_soon()
 
     def _refused(self, conn: _Conn, refused: list, addr) -> None:
         """Frames the signing check refused (already counted): answer an unsigned vehicle
@@ -318,6 +350,24 @@ class Transport:
     def _connection_lost(self, conn: _Conn) -> None:
         self.lost_connections.append(str(conn.endpoint))
 
+    def _check_waiters_soon(self) -> None:
+        """Check the waiters once the loop has read what is ready now: once per batch of
+        datagrams, not per message. A predicate that visits every vehicle, checked on each
+        of a thousand vehicles' messages, would cost more than the messages themselves and
+        back the sockets up until datagrams are lost."""
+        if self._waiter_check is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # driven by hand, outside a loop
+            self._check_waiters()
+            return
+        self._waiter_check = loop.call_soon(self._run_waiter_check)
+
+    def _run_waiter_check(self) -> None:
+        self._waiter_check = None
+        self._check_waiters()
+
     def _check_waiters(self) -> None:
         if not self._waiters:
             return
@@ -338,12 +388,14 @@ class Transport:
 
     # --- events -----------------------------------------------------------------------
 
-    def _process_events(self) -> int:
+    def _process_events(self, kinds: set[type] | None = None) -> int:
         """Take the station's events: complete the awaited commands, queue all of them.
-        Returns how many there were."""
+        Returns how many there were; ``kinds`` collects their types."""
         n = 0
         while (ev := self.station.next_event()) is not None:
             n += 1
+            if kinds is not None:
+                kinds.add(type(ev))
             if isinstance(ev, CommandFinished):
                 key = (ev.sysid, ev.command)
                 waiting = self._commands.get(key)
@@ -385,6 +437,26 @@ class Transport:
             when = self._loop.time() + max(0.0, at - self.clock()) / self.speed
             self._timer = self._loop.call_at(when, self._on_timer)
 
+    def _rearm_earlier(self, links: list) -> None:
+        """Re-arm after events that can only have moved deadlines earlier, and only those of
+        ``links`` and the station's own (``EARLIER_ONLY_EVENTS``): the new deadline is the
+        earlier of the armed one and theirs, found without visiting every vehicle (with a
+        thousand vehicles heard for the first time, a full ``get_timer`` per datagram is a
+        million calls). Should the armed time be earlier than needed, the timer fires,
+        finds nothing due and is re-armed in full."""
+        if not self._open or self._loop is None:
+            return
+        at = min(self.station.own_deadline(), *(lk.next_timer() for lk in links)) \
+            if links else self.station.own_deadline()
+        if at >= self._timer_at:
+            return
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self._timer_at = at
+        when = self._loop.time() + max(0.0, at - self.clock()) / self.speed
+        self._timer = self._loop.call_at(when, self._on_timer)
+
     def _on_timer(self) -> None:
         # Retries, setpoint repeats, heartbeats, staleness; new commands and setpoints
         # went out at once through flush().
@@ -421,8 +493,9 @@ class Transport:
     # --- awaiting ---------------------------------------------------------------------
 
     async def wait_for(self, predicate: Callable[[], bool], timeout: float) -> bool:
-        """Wait until ``predicate()`` holds (checked on every message), at most ``timeout``
-        commander seconds. Returns False on timeout."""
+        """Wait until ``predicate()`` holds (checked after every batch of datagrams the
+        loop reads at once, and after every timer), at most ``timeout`` commander seconds.
+        Returns False on timeout."""
         if predicate():
             return True
         fut = asyncio.get_running_loop().create_future()

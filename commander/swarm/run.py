@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from sitl.faults import VehicleFaults
-from sitl.fleet import Fleet
+from sitl.fleet import MAX_VEHICLES, Fleet
 
 from ..arrival import ArrivalJudge
 from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
@@ -314,6 +314,11 @@ class SwarmRun:
         self.event("start", f"mission {self.mission.name}: {self.n} vehicles (system ids "
                    f"{self.sysids[0]}..{self.sysids[-1]}), solver {self.method}, run "
                    f"directory {out}", run_dir=str(out))
+        if self.n > MAX_VEHICLES:
+            # Vehicle i is system id 1 + i, and the station tells vehicles apart by it.
+            raise PhaseFailed("setup", f"{self.n} vehicles: MAVLink system ids are 8 bits "
+                              f"(255 is the ground station's), so one run flies at most "
+                              f"{MAX_VEHICLES}")
         self._warm_up()
         conns = self.opt.connect or await self._start_emulator()
         endpoints = urls.parse_all(conns)
