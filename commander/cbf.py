@@ -284,26 +284,40 @@ def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.add.reduce(x * y, axis=-1)
 
 
-def _reach(speed: np.ndarray, free: int, a: np.ndarray, b: np.ndarray, decay: np.ndarray,
-           v_reach: float) -> np.ndarray:
+class _Reach:
     """Largest clearance h0 [m] at which a constraint can still be violated by some
     admissible command: max over s of (a(s) speed + free b(s) v_reach) / (1 - exp(-rate s)).
 
-    speed (K,) the present (relative) speed [m/s]; free: vehicles with a command in it.
+    Built from a(s), b(s), exp(-rate s) (S,) and v_reach [m/s]; called with speed (K,) the
+    present (relative) speed [m/s] and free, the vehicles with a command in the row (1, 2).
     """
-    num = a[:, None] * speed[None, :] + free * b[:, None] * v_reach
-    return (num / (1.0 - decay)[:, None]).max(axis=0)
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, decay: np.ndarray, v_reach: float):
+        self._a = a[:, None]
+        self._push = {free: free * b[:, None] * v_reach for free in (1, 2)}
+        self._den = (1.0 - decay)[:, None]
+
+    def __call__(self, speed: np.ndarray, free: int) -> np.ndarray:
+        return ((self._a * speed + self._push[free]) / self._den).max(axis=0)
+
+
+@functools.lru_cache(maxsize=32)
+def _reach_of(lookahead: tuple[float, ...], tau: float, rate: float, v_reach: float) -> _Reach:
+    """The ``_Reach`` of the look-ahead instants (the same few every tick)."""
+    return _Reach(*_instants(lookahead, tau, rate), v_reach)
 
 
 def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
-               min_separation: float, reach: dict, prune: bool) -> _Rows:
-    """Candidate pair constraints among the active vehicles ``idx``."""
+               min_separation: float, reach: _Reach, prune: bool,
+               speed: np.ndarray | None = None) -> _Rows:
+    """Candidate pair constraints among the active vehicles ``idx``; speed (A,) their
+    speeds [m/s] (None: computed)."""
     if idx.size < 2:
         return _Rows.concat([])
     if prune:
-        speed = float(norm(v[idx]).max())
+        top = float((norm(v[idx]) if speed is None else speed).max())
         r = (min_separation + 2.0 * float(margin[idx].max())
-             + float(_reach(np.array([2.0 * speed]), 2, **reach)[0]))
+             + float(reach(np.array([2.0 * top]), 2)[0]))
         pairs = cKDTree(p[idx]).query_pairs(r, output_type="ndarray")
         if pairs.size == 0:
             return _Rows.concat([])
@@ -316,7 +330,9 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
     h0 = d0 - (min_separation + margin[i] + margin[j])
     dv = v[i] - v[j]
     if prune:
-        keep = np.flatnonzero(h0 <= _reach(norm(dv), 2, **reach))
+        keep = np.flatnonzero(h0 <= reach(norm(dv), 2))
+        if keep.size == 0:
+            return _Rows.concat([])
         if keep.size < i.size:
             i, j, x, d0, h0, dv = i[keep], j[keep], x[keep], d0[keep], h0[keep], dv[keep]
     n, _ = _unit(x, d0)
@@ -336,20 +352,23 @@ def _point_rows(p: np.ndarray, v: np.ndarray, i: np.ndarray, q: np.ndarray, m: n
     return _Rows(i, np.full(i.size, -1), m, h0, _dot(m, v[i]))
 
 
-def _vehicle_reach(v: np.ndarray, idx: np.ndarray, reach: dict) -> np.ndarray:
-    """Reach (``_reach``) of one half-space row of each active vehicle ``idx``, (A,) [m]."""
-    return _reach(norm(v[idx]), 1, **reach)
+def _vehicle_reach(v: np.ndarray, idx: np.ndarray, reach: _Reach) -> np.ndarray:
+    """Reach of one half-space row of each active vehicle ``idx``, (A,) [m]."""
+    return reach(norm(v[idx]), 1)
 
 
 def _obstacle_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
-                   obstacles: ObstacleSet, clearance: float, reach: dict,
-                   prune: bool) -> _Rows:
-    """Tangent-plane constraints of the active vehicles ``idx`` against every obstacle."""
+                   obstacles: ObstacleSet, clearance: float, reach: _Reach,
+                   prune: bool, limit: np.ndarray | None = None) -> _Rows:
+    """Tangent-plane constraints of the active vehicles ``idx`` against every obstacle;
+    limit (A,) ``_vehicle_reach`` (None: computed)."""
     dist, near = obstacles.distance(p[idx])  # (A, K), (A, K, 3)
     clr = clearance + margin[idx]  # (A,)
     if prune:  # (vehicle, obstacle) pairs that can be in reach, vehicle-major
-        limit = _vehicle_reach(v, idx, reach)  # (A,)
+        limit = _vehicle_reach(v, idx, reach) if limit is None else limit  # (A,)
         va, k = np.nonzero(dist - clr[:, None] <= (limit + _PRUNE_SLACK)[:, None])
+        if va.size == 0:
+            return _Rows.concat([])
     else:
         va, k = np.divmod(np.arange(dist.size), dist.shape[1])
     i, d0, q = idx[va], dist[va, k], near[va, k]
@@ -372,25 +391,29 @@ def _gradient(obstacles: ObstacleSet, pts: np.ndarray, k: np.ndarray) -> np.ndar
 
 
 def _fixed_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
-                fixed: Fixed, min_separation: float, reach: dict, prune: bool) -> _Rows:
-    """Constraints of the active vehicles ``idx`` against the fixed points."""
+                fixed: Fixed, min_separation: float, reach: _Reach, prune: bool,
+                limit: np.ndarray | None = None) -> _Rows:
+    """Constraints of the active vehicles ``idx`` against the fixed points; limit (A,)
+    ``_vehicle_reach`` (None: computed)."""
     centres = np.asarray(fixed[0], dtype=float).reshape(-1, 3)  # (M, 3)
     radii = np.asarray(fixed[1], dtype=float).reshape(-1)  # (M,)
     if prune:
         speed = float(norm(v[idx]).max())
         r = (min_separation + radii + float(margin[idx].max())
-             + float(_reach(np.array([speed]), 1, **reach)[0]))
+             + float(reach(np.array([speed]), 1)[0]))
         near = cKDTree(p[idx]).query_ball_point(centres, r)
         counts = np.array([len(x) for x in near], dtype=int)
         if not counts.any():
             return _Rows.concat([])
         k = np.repeat(np.arange(centres.shape[0]), counts)
-        i = idx[np.concatenate([np.asarray(x, dtype=int) for x in near])]
+        local = np.concatenate([np.asarray(x, dtype=int) for x in near])
+        limit = (_vehicle_reach(v, idx, reach) if limit is None else limit)[local]
+        i = idx[local]
     else:
         k = np.tile(np.arange(centres.shape[0]), idx.size)
         i = np.repeat(idx, centres.shape[0])
+        limit = None
     m, _ = _unit(p[i] - centres[k])
-    limit = _reach(norm(v[i]), 1, **reach) if prune else None
     return _point_rows(p, v, i, centres[k], m, min_separation + radii[k] + margin[i], limit)
 
 
@@ -399,14 +422,19 @@ _FENCE_NORMALS = np.concatenate([np.eye(3), -np.eye(3)])
 
 
 def _fence_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
-                fence: Fence, reach: dict, prune: bool) -> _Rows:
-    """Constraints keeping the active vehicles ``idx`` margin_i inside each fence face."""
+                fence: Fence, reach: _Reach, prune: bool,
+                limit: np.ndarray | None = None) -> _Rows:
+    """Constraints keeping the active vehicles ``idx`` margin_i inside each fence face;
+    limit (A,) ``_vehicle_reach`` (None: computed)."""
     lo, hi = np.asarray(fence[0], dtype=float), np.asarray(fence[1], dtype=float)
     points = np.repeat(np.stack([lo, hi]), 3, axis=0)  # (6, 3) a point on each face
     h0 = (np.add.reduce((p[idx][:, None, :] - points) * _FENCE_NORMALS, axis=-1)
           - margin[idx][:, None])  # (A, 6)
     if prune:  # vehicle-major, face-minor, as every row
-        va, f = np.nonzero(h0 <= _vehicle_reach(v, idx, reach)[:, None])
+        limit = _vehicle_reach(v, idx, reach) if limit is None else limit
+        va, f = np.nonzero(h0 <= limit[:, None])
+        if va.size == 0:
+            return _Rows.concat([])
     else:
         va, f = np.divmod(np.arange(h0.size), 6)
     i, n = idx[va], _FENCE_NORMALS[f]
@@ -459,23 +487,26 @@ def cbf_filter(
     on = np.ones(n_veh, bool) if active is None else np.asarray(active, bool).reshape(n_veh)
     mg = np.zeros(n_veh) if margin is None else np.asarray(margin, float).reshape(n_veh)
     u[~on] = 0.0
-    a, b, decay = _instants(tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()),
-                            float(tau), float(rate))
+    instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), float(tau),
+                float(rate))
+    a, b, decay = _instants(*instants)
     report = CbfReport(changed=np.zeros(n_veh, dtype=bool), status="no candidates")
     idx = np.flatnonzero(on)
     if idx.size == 0:
         return u, report
 
     v_reach = max(_SPEED_BOUND * v_max, float(norm(u[idx]).max()))
-    reach = {"a": a, "b": b, "decay": decay, "v_reach": v_reach}
-    parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune)]
+    reach = _reach_of(*instants, v_reach)
+    speed = norm(v[idx])  # (A,)
+    limit = reach(speed, 1) if prune else None  # (A,) = _vehicle_reach
+    parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune, speed)]
     if obstacles is not None and len(obstacles):
         parts.append(_obstacle_rows(p, v, idx, mg, as_obstacle_set(obstacles),
-                                    radius + obstacle_margin, reach, prune))
+                                    radius + obstacle_margin, reach, prune, limit))
     if fixed is not None and len(fixed[0]):
-        parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune))
+        parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune, limit))
     if geofence is not None:
-        parts.append(_fence_rows(p, v, idx, mg, geofence, reach, prune))
+        parts.append(_fence_rows(p, v, idx, mg, geofence, reach, prune, limit))
     rows = _Rows.concat(parts)
     if rows.i.size == 0:
         return u, report

@@ -410,11 +410,11 @@ def test_controller_passes_obstacles_to_the_cbf_filter():
 
 
 def _rows_reach(u_nom, v_max=1.0):
-    """The reach arguments cbf_filter gives its row builders."""
+    """The reach cbf_filter gives its row builders."""
     s = np.unique(np.asarray(LOOK))
     a, b = lag_coefficients(s, TAU)
     v_reach = max(cbf._SPEED_BOUND * v_max, float(np.linalg.norm(u_nom, axis=-1).max()))
-    return {"a": a, "b": b, "decay": np.exp(-5.0 * s), "v_reach": v_reach}
+    return cbf._Reach(a, b, np.exp(-5.0 * s), v_reach)
 
 
 def _rows(r, keep=slice(None)):
@@ -454,7 +454,7 @@ def test_pruned_rows_are_the_full_rows_within_reach_bit_for_bit():
 
     def half_space(builder, *args):
         full = builder(p, v, idx, margin, *args, reach, False)
-        keep = full.h0 <= cbf._reach(speed[full.i], 1, **reach)
+        keep = full.h0 <= reach(speed[full.i], 1)
         return builder(p, v, idx, margin, *args, reach, True), full, keep
 
     pruned, full, keep = half_space(cbf._obstacle_rows, obs, 0.3)
@@ -469,7 +469,7 @@ def test_pruned_rows_are_the_full_rows_within_reach_bit_for_bit():
     _assert_same_rows(_rows(pruned), _rows(full, keep))
     pruned = cbf._pair_rows(p, v, idx, margin, D, reach, True)
     full = cbf._pair_rows(p, v, idx, margin, D, reach, False)
-    keep = full.h0 <= cbf._reach(np.linalg.norm(v[full.i] - v[full.j], axis=-1), 2, **reach)
+    keep = full.h0 <= reach(np.linalg.norm(v[full.i] - v[full.j], axis=-1), 2)
     assert 0 < pruned.i.size < full.i.size
     _assert_same_rows(_rows(pruned), _rows(full, keep))
 
