@@ -14,9 +14,16 @@ altitude:
 
 Printed per case: median and p90 wall time per call [us], and for the CBF the share of
 calls that solved a programme, programmes per call, candidate constraints, vehicles
-changed and constraints that needed slack. Target: <= 1 ms at N = 20 with the programme.
+changed, constraints that needed slack and the share of calls its time budget stopped.
+Target: <= 1 ms at N = 20 with the programme.
+
+``--budget MS`` gives the CBF that time budget per call (``cbf_filter(time_budget=)``,
+the mission's ``controller.qp_time_budget``): the crowded states, whose programmes run
+into OSQP's iteration cap without it, then stop at about the budget plus the set-up of
+the rows and of the programme (commander.cbf, Time budget).
 
     .venv/bin/python benchmarks/cbf_cost.py [--sizes 20 100 1000] [--seconds 1.0]
+                                            [--budget MS]
 """
 
 from __future__ import annotations
@@ -66,10 +73,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 100, 1000])
     ap.add_argument("--seconds", type=float, default=1.0, help="time budget per case [s]")
+    ap.add_argument("--budget", type=float, default=None,
+                    help="the CBF's time budget per call [ms] (default: none)")
     args = ap.parse_args()
+    budget = None if args.budget is None else 1e-3 * args.budget
 
     head = (f"{'N':>5} {'state':>8} {'filter':>10} {'median us':>10} {'p90 us':>10} "
-            f"{'QP share':>8} {'QPs/call':>8} {'constr':>7} {'changed':>7} {'slack':>5}")
+            f"{'QP share':>8} {'QPs/call':>8} {'constr':>7} {'changed':>7} {'slack':>5} "
+            f"{'budget':>6}")
     print(head)
     print("-" * len(head))
     for n in args.sizes:
@@ -79,16 +90,18 @@ def main() -> None:
 
             def cbf(p=p, v=v, u=u, calls=calls):
                 out = cbf_filter(p, v, u, tau=TAU, lookahead=LOOK, min_separation=D,
-                                 v_max=1.0)
+                                 v_max=1.0, time_budget=budget)
                 calls.append(out[1])
                 return out
 
             t, (_, rep) = timed(cbf, args.seconds)
             share = np.mean([r.qp_solved for r in calls])
             rounds = np.mean([r.qp_rounds for r in calls])
+            stopped = np.mean([r.budget_exhausted for r in calls])
             print(f"{n:>5} {kind:>8} {'cbf':>10} {np.median(t):>10.0f} "
                   f"{np.percentile(t, 90):>10.0f} {share:>8.2f} {rounds:>8.1f} "
-                  f"{rep.constraints:>7} {rep.interventions:>7} {rep.infeasible:>5}")
+                  f"{rep.constraints:>7} {rep.interventions:>7} {rep.infeasible:>5} "
+                  f"{stopped:>6.2f}")
             t, (_, hit) = timed(lambda p=p, u=u: separation_filter(p, u, D, LOOK[1]),
                                 args.seconds)
             print(f"{n:>5} {kind:>8} {'projection':>10} {np.median(t):>10.0f} "
