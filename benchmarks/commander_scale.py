@@ -168,11 +168,11 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
     await proc.wait()
     emu = json.loads(stats_file.read_text())
     timing = result.summary["timing"]
-    rate = timing.get("setpoint_rate_hz") or {"min": 0.0, "median": 0.0}
+    sp_rate = timing.get("setpoint_rate_hz") or {"min": 0.0, "median": 0.0}
     received = sum(v["setpoints"] for v in emu["vehicles"])
     return {
         "vehicles": n, "solver": solver, "outcome": result.outcome, "reason": result.reason,
-        "setpoint_hz_min": rate["min"], "setpoint_hz_median": rate["median"],
+        "setpoint_hz_min": sp_rate["min"], "setpoint_hz_median": sp_rate["median"],
         "jitter_ms_p50": timing["tick_jitter_ms_p50"],
         "jitter_ms_p99": timing["tick_jitter_ms_p99"], "overruns": timing["overruns"],
         "ticks": timing["mission_ticks"],
