@@ -12,6 +12,10 @@ All arrays are over vehicles: ``(N, 3)`` vectors are in one common NED world fra
 (x north, y east, z down) [m, m/s, m/s^2]; ``(N,)`` arrays are per vehicle. Nothing
 here reads a clock or does I/O; randomness comes from the ``numpy.random.Generator``
 that the caller passes in, so a seed fixes a whole run.
+
+With numba installed, :func:`step` runs as compiled kernels (:mod:`sitl.physics_kernel`,
+one pass over the vehicles per substep, the downwash by a neighbour grid); the numpy code
+here is their reference, which they match bit for bit (:data:`ACCEL`).
 """
 
 from __future__ import annotations
