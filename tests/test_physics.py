@@ -367,3 +367,33 @@ def test_reference_path_without_numba_flag():
     finally:
         ph.ACCEL = saved
     assert_same_states(a, b)
+
+
+@needs_numba
+def test_downwash_grid_sums_in_the_references_order():
+    """Pushers in two grid cells, the later vehicles in the cell searched first: the
+    kernel must still add them in vehicle order, as the reference's sum does."""
+    params = replace(P, downwash_radius=0.3, downwash_depth=1.5, downwash_accel=2.0)
+    n = 60  # above BRUTE_MAX: the grid
+    found_order_sensitive = False
+    for seed in range(20):
+        r = np.random.default_rng(seed)
+        pos = np.column_stack([r.uniform(2.0, 6.0, n), r.uniform(2.0, 6.0, n),
+                               np.full(n, -1.0)])  # compact: cells of 2 * radius
+        j = 0
+        pos[j] = [0.6, 0.0, -1.0]  # on a cell boundary (cells are 0.6 m)
+        early, late = [1, 2, 3], [50, 51, 52, 53]
+        pos[early] = np.column_stack([r.uniform(0.61, 0.7, 3), r.uniform(-0.1, 0.1, 3),
+                                      -1.0 - r.uniform(0.01, 1.4, 3)])
+        pos[late] = np.column_stack([r.uniform(0.5, 0.59, 4), r.uniform(-0.1, 0.1, 4),
+                                     -1.0 - r.uniform(0.01, 1.4, 4)])
+        active = np.ones(n, bool)
+        ref = ph._downwash_reference(pos, active, params)
+        got = ph._kernel.downwash(pos, active, 0.3, 1.5, 2.0)
+        assert same_bits(ref, got)
+        pushes = 2.0 * (1.0 - (pos[j, 2] - pos[late + early, 2]) / 1.5)
+        cell_order = 0.0
+        for p in pushes:  # the order the cells are searched in
+            cell_order += p
+        found_order_sensitive |= cell_order != ref[j]
+    assert found_order_sensitive  # the test can tell the orders apart
