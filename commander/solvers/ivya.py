@@ -62,8 +62,6 @@ from commander.kernels import (  # constants shared with the kernels
 )
 from commander.solvers.base import PopulationSolver, register
 
-_DEGENERATE_ARRAY = np.array(_DEGENERATE)
-
 
 def word_uniform(w: np.ndarray) -> np.ndarray:
     """Raw 32-bit words (...,) -> uniforms in (0, 1), the midpoints (w + 1/2) 2^-32."""
@@ -88,7 +86,9 @@ def inverse_normal(u: np.ndarray) -> np.ndarray:
 def logistic_seed(u: np.ndarray) -> np.ndarray:
     """Map uniform draws in [0, 1) to logistic-map seeds away from the degenerate points."""
     x = 0.01 + 0.98 * u
-    near = (np.abs(x[..., None] - _DEGENERATE_ARRAY) < 1e-6).any(axis=-1)
+    near = np.zeros(x.shape, dtype=bool)
+    for s in _DEGENERATE:
+        near |= np.abs(x - s) < 1e-6
     return np.where(near, x + 1e-3, x)
 
 
