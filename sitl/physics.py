@@ -306,6 +306,14 @@ def _is_f64(a: object, shape: tuple[int, ...]) -> bool:
     return type(a) is np.ndarray and a.dtype == _F64 and a.shape == shape
 
 
+def _all_f64(arrays: tuple[object, ...], shape: tuple[int, ...]) -> bool:
+    """Every one of ``arrays`` is a plain float64 ndarray of ``shape``."""
+    for a in arrays:
+        if type(a) is not np.ndarray or a.dtype != _F64 or a.shape != shape:
+            return False
+    return True
+
+
 def _packed(params: PhysicsParams) -> np.ndarray:
     """``params`` as the kernels' coefficient vector (``physics_kernel.advance``), built
     once per params object."""
@@ -340,9 +348,8 @@ def _step_compiled(
     gust = state.gust
     fresh_gust = gust.shape != v3
     if not (
-        all(_is_f64(a, v3) for a in (state.pos, state.vel, cmd.vel_sp, cmd.pos_sp))
-        and all(_is_f64(a, v1) for a in (state.yaw, state.ground_z, cmd.yaw_sp,
-                                         cmd.yaw_rate_sp))
+        _all_f64((state.pos, state.vel, cmd.vel_sp, cmd.pos_sp), v3)
+        and _all_f64((state.yaw, state.ground_z, cmd.yaw_sp, cmd.yaw_rate_sp), v1)
         and on.shape == v1
         and (limits is _NO_LIMITS or _is_f64(limits, v3))
         and (fresh_gust or _is_f64(gust, v3))
