@@ -288,6 +288,27 @@ class FormationGame:
         out[self._obs_vehicle] = True
         return out
 
+    @property
+    def coupled(self) -> np.ndarray:
+        """Vehicles with a pair or an obstacle within reach this tick, (N,) bool. The cost
+        of any other vehicle is its own quadratic alone, whatever the others do, so its
+        best response is :meth:`free_response`, exactly."""
+        out = self.near_obstacle
+        out[self.pairs.reshape(-1)] = True
+        return out
+
+    def subgame(self, idx: np.ndarray) -> FormationGame:
+        """The game of vehicles ``idx`` alone (an index array), with the same costs for
+        them as here: the own weights are rescaled so that ``w_i / n`` is unchanged.
+
+        Exact for a set closed under coupling (every pair of a vehicle in ``idx`` within
+        ``idx``, as for ``coupled``): their costs depend on no vehicle outside it."""
+        idx = np.asarray(idx, dtype=int)
+        m = idx.size
+        return FormationGame(self.positions[idx], self.velocities[idx], self.slots[idx],
+                             self.obstacles, dt=self.dt, params=self.params,
+                             weights=self.weights[idx] * (m / max(self.n, 1)))
+
     def project(self, v: np.ndarray) -> np.ndarray:
         """Radial projection onto |v_i| <= v_max, any (..., N, 3)."""
         return project_ball(np.asarray(v, dtype=float), self.params.v_max)

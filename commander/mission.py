@@ -323,6 +323,10 @@ class Solver(section("SolverFields", {
         "None: the solver's own default."))),
     "warm_start": (bool, Field(False, description=(
         "Seed each tick's search with the previous tick's solution (reported as such)."))),
+    "uncoupled": (Literal["closed_form", "search"], Field("closed_form", description=(
+        "Per-vehicle mode: a vehicle with no other vehicle and no obstacle within reach "
+        "this tick takes its exact closed-form best response and the search runs for "
+        "the others only (closed_form), or the search runs for every vehicle (search)."))),
     "p_chaos": (Unit | None, Field(None, description=(
         "Chaotic perturbation probability of IVYA-C (None: solver default)."))),
     "options": (dict[str, Any], Field({}, description=(

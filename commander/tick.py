@@ -13,6 +13,7 @@ telemetry of real (or emulated) vehicles, so both fly exactly the same law.
 from __future__ import annotations
 
 import math
+import statistics
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -41,13 +42,17 @@ class StationLag:
 
     def __init__(self, window: int = 20):
         self._recent: deque[float] = deque(maxlen=window)
+        self._median: float | None = 0.0
 
     def add(self, seconds: float) -> None:
         self._recent.append(max(0.0, float(seconds)))
+        self._median = None
 
     def estimate(self) -> float:
         """The median of the recent lags; 0 before the first."""
-        return float(np.median(self._recent)) if self._recent else 0.0
+        if self._median is None:
+            self._median = float(statistics.median(self._recent))
+        return self._median
 
 
 @dataclass
@@ -108,12 +113,33 @@ class FormationControl:
             self.options["vehicle_radius"] = self.radius
         # The Nash gap is measured below, outside the solver's timing, every k-th tick.
         self.options["compute_gap"] = False
+        # Per-vehicle mode: vehicles far from every other and every obstacle are solved in
+        # closed form, the search runs on the game of the rest (mission solver.uncoupled).
+        mode = self.options.get("mode") or spec.default_mode
+        self.decouple = (spec.uses_game and spec.searches and mode == "per-vehicle"
+                         and mission.solver.uncoupled == "closed_form")
         self.gap_every = mission.recording.nash_gap_every
         self.ticks = 0
         self.v_prev = np.zeros((self.n, 3))  # (N, 3) last command, the game's v_prev
         self._warm: np.ndarray | None = None
         self._was_active = np.ones(self.n, dtype=bool)
         self._stage: int | None = None
+
+    def _solve_coupled(self, game: FormationGame, warm: np.ndarray | None
+                       ) -> tuple[np.ndarray, int, int]:
+        """The per-vehicle solution of ``game``: the closed form for the vehicles nothing
+        couples to this tick (their exact best response, whatever the others do), the
+        search on the game of the coupled ones (their costs involve only each other).
+        -> (profile (n, 3), generations, evaluations)."""
+        x = game.free_response()
+        coupled = np.flatnonzero(game.coupled)
+        if coupled.size == 0:
+            return x, 0, 0
+        sub = game.subgame(coupled)
+        res = solve(sub, self.method, self.rng,
+                    warm_start=None if warm is None else warm[coupled], **self.options)
+        x[coupled] = res.x
+        return x, res.nit, res.nfev + 1  # + the potential of the whole profile
 
     def slots(self, t: float) -> np.ndarray:
         """Slots of every vehicle at mission time ``t``, (N, 3)."""
@@ -200,10 +226,15 @@ class FormationControl:
             ff = slot_velocity[idx] if self.avoidance.feedforward else None  # (n, 3)
             extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()
-            res = solve(game, self.method, self.rng, warm_start=warm, **self.options, **extra)
+            if self.decouple:
+                x, out.nit, out.nfev = self._solve_coupled(game, warm)
+                out.fun = float(game.fitness(x[None])[0])
+            else:
+                res = solve(game, self.method, self.rng, warm_start=warm, **self.options,
+                            **extra)
+                x, out.fun, out.nit, out.nfev = res.x, float(res.fun), res.nit, res.nfev
             out.solver_ms = (time.perf_counter() - t0) * 1e3
-            out.fun, out.nit, out.nfev = float(res.fun), res.nit, res.nfev
-            self._warm = np.asarray(res.x, dtype=float)
+            self._warm = np.asarray(x, dtype=float)
             vf[idx] = self._warm
             if self.gap_every and self.ticks % self.gap_every == 0:
                 out.nash_gap = float(game.nash_gap(self._warm))

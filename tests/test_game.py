@@ -191,3 +191,26 @@ def test_compiled_kernels_equal_numpy_path(monkeypatch):
     jf, jr = g.response_costs(np.stack([fast[2], ref[2]]), v)
     np.testing.assert_allclose(jf, jr, rtol=1e-9, atol=1e-12)
     assert fast[3] == pytest.approx(ref[3], rel=1e-8)
+
+
+def test_coupled_vehicles_and_their_subgame_have_the_same_costs():
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.5, 2.0, 40)
+    g = random_game(rng, n=40, spread=4.0, w=w, params=GameParams(d_sep=0.8))
+    coupled = g.coupled
+    assert 0 < coupled.sum() < g.n  # some vehicles are far from everything, some are not
+    assert set(np.flatnonzero(coupled)) == set(g.pairs.reshape(-1)) | set(
+        np.flatnonzero(g.near_obstacle))
+    idx = np.flatnonzero(coupled)
+    sub = g.subgame(idx)
+    assert sub.n == idx.size and np.array_equal(sub.coupled, np.ones(idx.size, bool))
+    for v in g.project(rng.normal(0.0, 1.0, (5, g.n, 3))):
+        # A coupled vehicle's cost depends only on the coupled ones: the same in the subgame.
+        np.testing.assert_allclose(sub.costs(v[idx]), g.costs(v)[idx], rtol=1e-12)
+        # An uncoupled vehicle's cost is its own quadratic: the closed form is its exact
+        # best response, whatever the others do.
+        free = ~coupled
+        best = g.free_response()
+        y = v.copy()
+        y[free] = best[free]
+        assert np.all(g.costs(y)[free] <= g.costs(v)[free] + 1e-15)

@@ -175,3 +175,43 @@ def test_paper_mission_flies_with_every_method(method):
 def test_unknown_method_is_a_mission_error():
     with pytest.raises(ValueError, match="unknown solver"):
         simulate(parse_mission(tiny()), solver="simplex")
+
+
+def test_uncoupled_vehicles_take_the_closed_form_and_the_rest_are_searched():
+    from commander.game import FormationGame
+    from commander.tick import FormationControl
+
+    mission = load_mission(MISSIONS / "paper_20.yaml")
+    control = FormationControl(mission, "ivya-nash", np.random.default_rng(0))
+    assert control.decouple
+    rng = np.random.default_rng(1)
+    p = mission.initial_positions() + np.array([0.0, 0.0, -2.0])
+    p[:3] = p[0] + rng.normal(0.0, 0.2, (3, 3))  # three vehicles crowded together
+
+    def game_of(pos):
+        return FormationGame(pos, np.zeros_like(pos), pos + 0.3, control.obstacles,
+                             dt=control.dt, params=control.game_params)
+
+    game = game_of(p)
+    x, nit, nfev = control._solve_coupled(game, None)
+    coupled = game.coupled
+    assert coupled[:3].all() and not coupled.all()
+    free = ~coupled
+    np.testing.assert_array_equal(x[free], game.free_response()[free])
+    assert nit > 0 and nfev > 1
+    assert game.nash_gap(x) < 1e-3  # an equilibrium of the whole game
+    # Nothing coupled: no search at all, the closed form for everyone.
+    far = game_of(p[3:])
+    assert not far.coupled.any()
+    x2, nit2, nfev2 = control._solve_coupled(far, None)
+    assert nit2 == 0 and nfev2 == 0 and far.nash_gap(x2) == 0.0
+    np.testing.assert_array_equal(x2, far.free_response())
+
+
+def test_searching_every_vehicle_is_still_available():
+    # solver.uncoupled: search flies the earlier law, every vehicle searched.
+    a = simulate(parse_mission(tiny(solver={"uncoupled": "search"})), seed=3)
+    b = simulate(parse_mission(tiny()), seed=3)
+    assert a.completed and b.completed
+    assert not np.array_equal(a.v_cmd, b.v_cmd)
+    assert np.nanmean(b.solver["nash_gap"]) <= np.nanmean(a.solver["nash_gap"])
