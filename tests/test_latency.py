@@ -312,10 +312,18 @@ def test_swarm_run_measures_a_150_ms_link_as_uplink_and_data_age(tmp_path):
         lat = v["latency"]
         assert lat["timesync"] is True and lat["samples"] >= 3, v["sysid"]
         assert 300.0 <= lat["rtt_ms"]["min"] <= lat["rtt_ms"]["p50"] <= lat["rtt_ms"]["p95"]
-        assert 145.0 <= lat["uplink_ms"] <= 175.0, json.dumps(lat)
+        assert 145.0 <= lat["link_uplink_ms"] <= 175.0, json.dumps(lat)
+        # The ticks were told the link's delay plus the station's own lag.
+        assert lat["uplink_ms"] >= 145.0, json.dumps(lat)
         assert 145.0 <= lat["age_ms"]["p50"] <= 225.0, json.dumps(lat)
         assert lat["ticks"] > 50
-    assert 145.0 <= fleet["age_ms"]["p50"] <= 225.0 and 145.0 <= fleet["uplink_ms"]["p50"] <= 175.0
+    assert 145.0 <= fleet["age_ms"]["p50"] <= 225.0 and fleet["uplink_ms"]["p50"] >= 145.0
+    timing = summary["timing"]
+    assert 0.0 < timing["station_lag_ms_p50"] <= timing["station_lag_ms_p95"]
+    # What the ticks were given is the link's delay and the station's lag together.
+    assert fleet["uplink_ms"]["p50"] == pytest.approx(
+        np.median([v["latency"]["link_uplink_ms"] for v in summary["vehicles"]])
+        + timing["station_lag_ms_p50"], abs=15.0)
     # The tick was given what summary.json reports, and ticks.npz keeps it for replay.
     with np.load(res.run_dir / "ticks.npz") as z:
         age, uplink, active = z["age"], z["uplink"], z["active"]

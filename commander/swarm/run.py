@@ -31,7 +31,7 @@ from ..link.transport import Transport, mav_factory
 from ..mission import Mission
 from ..record import Recorder, TickRecord, run_dir_name
 from ..solvers import solve
-from ..tick import FormationControl
+from ..tick import FormationControl, StationLag
 from . import phases
 from .display import Display, FleetSnapshot
 from .emulator import emulator_config, free_port_base
@@ -147,6 +147,9 @@ class SwarmRun:
         self._listening_since = -math.inf
         """Commander time the loop last resumed after stalling (see failsafe_actions)."""
         self.jitter_ms: list[float] = []
+        self.station_lag_ms: list[float] = []
+        """Per mission tick: from reading the samples to the setpoints sent [ms, commander
+        time, as every time of the run]."""
         self.age_recent = np.full((AGE_WINDOW, self.n), np.nan)
         """[s] the data age each vehicle's last ``AGE_WINDOW`` ticks were given (a ring,
         row k % AGE_WINDOW; NaN out of the formation): the live table's latency column."""
@@ -422,6 +425,10 @@ class SwarmRun:
         self.mission_t0 = self.now()
         self.sp0 = np.array([lk.counters.setpoints for lk in self.links()])
         judge = ArrivalJudge(self.n, dt, m.arrival_rule(), m.arrival_time)
+        # The station's own lag (solving, encoding, a loaded CPU) delays every setpoint
+        # after the samples it was computed from, as the link's uplink does: the tick is
+        # told both (commander.tick.StationLag, measured on this clock).
+        lag = StationLag()
         links = self.links()
         k = 0
         self.event("mission", f"mission loop at {m.controller.rate:g} Hz, arrival due at "
@@ -456,7 +463,7 @@ class SwarmRun:
             # The tick is given zeros for the vehicles outside the formation (as positions).
             vel_in = np.where(active[:, None], vel, 0.0)
             age_in = np.where(active, age, 0.0)
-            uplink_in = np.where(active, uplink, 0.0)
+            uplink_in = np.where(active, uplink + lag.estimate(), 0.0)
             out = control.step(t, np.where(active[:, None], pos, 0.0), active, others,
                                velocities=vel_in, age=age_in, uplink=uplink_in)
             self.age_recent[k % AGE_WINDOW] = np.where(active, age, np.nan)
@@ -465,6 +472,9 @@ class SwarmRun:
             for i in np.flatnonzero(active):
                 links[i].set_velocity(out.v_cmd[i], now)
             self.transport.flush()
+            sent_after = self.now() - now  # mission seconds, as age and uplink
+            lag.add(sent_after)
+            self.station_lag_ms.append(sent_after * 1e3)
             true = self.fleet.state.pos.copy() if self.fleet is not None else None
             slots_now = control.slots(t)  # (N, 3) P_i(t)
             self.recorder.tick(TickRecord(

@@ -24,8 +24,12 @@ milliseconds (scaled time under a speed factor, as every time of the run):
   position was received and its uplink 0 (the events log says so once);
 - ``samples``: TIMESYNC answers (``requests`` sent, ``lost`` unanswered);
 - ``rtt_ms``: ``min``, ``p50``, ``p95`` of every round trip of the run;
-- ``uplink_ms``: median one-way delay the control ticks it flew were given (half the
-  lower quartile of the last answers' round trips); the last estimate if it flew no tick;
+- ``uplink_ms``: median delay until a setpoint acts that the control ticks it flew were
+  given: the link's one-way delay plus the station's own lag from reading the samples to
+  sending the setpoints (``timing.station_lag_ms_*``); the link's alone if it flew no
+  tick;
+- ``link_uplink_ms``: the link's one-way delay at the end of the run (half the lower
+  quartile of the last TIMESYNC answers' round trips);
 - ``age_ms``: ``p50``, ``p95`` of its data age at the ticks it flew (tick time minus the
   instant its newest position was measured); ``ticks`` it flew;
 - ``clock_offset_s``: commander time minus vehicle boot time, by TIMESYNC.
@@ -83,6 +87,7 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
         metrics = compute_metrics(record)
     link = run.transport.stats() if run.transport is not None else {}
     jit = np.array(run.jitter_ms) if run.jitter_ms else np.zeros(1)
+    lag = np.array(run.station_lag_ms) if run.station_lag_ms else np.zeros(1)
     sp_rate = None
     if run.sp0 is not None and run.t_last_tick is not None:
         span = max(run.t_last_tick - run.mission_t0, 1e-9)
@@ -105,6 +110,8 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
                    "tick_jitter_ms_p50": float(np.percentile(jit, 50)),
                    "tick_jitter_ms_p99": float(np.percentile(jit, 99)),
                    "mission_ticks": len(run.jitter_ms),
+                   "station_lag_ms_p50": float(np.percentile(lag, 50)),
+                   "station_lag_ms_p95": float(np.percentile(lag, 95)),
                    "setpoint_rate_hz": sp_rate},
         "emulator": run.fleet.stats() if run.fleet is not None else None,
     }
@@ -146,15 +153,13 @@ def vehicle_latency(run: SwarmRun, arrays: dict[str, np.ndarray], i: int) -> dic
     ts = lk.timesync.stats() if lk is not None else {}
     age, up = _flown(arrays, "age", i), _flown(arrays, "uplink", i)
     rtt_window = ts.get("rtt_ms_window")
-    if up.size:
-        uplink = _ms(up, 50)
-    else:
-        uplink = None if rtt_window is None else round(rtt_window / 2, 3)
+    link_uplink = None if rtt_window is None else round(rtt_window / 2, 3)
+    uplink = _ms(up, 50) if up.size else link_uplink
     rtt = {k: (None if ts.get(f"rtt_ms_{k}") is None else round(ts[f"rtt_ms_{k}"], 3))
            for k in ("min", "p50", "p95")}
     return {"timesync": bool(ts.get("timesync", False)), "samples": ts.get("samples", 0),
             "requests": ts.get("requests", 0), "lost": ts.get("lost", 0),
-            "rtt_ms": rtt, "uplink_ms": uplink,
+            "rtt_ms": rtt, "uplink_ms": uplink, "link_uplink_ms": link_uplink,
             "age_ms": {"p50": _ms(age, 50), "p95": _ms(age, 95)}, "ticks": int(age.size),
             "clock_offset_s": ts.get("offset_s")}
 
