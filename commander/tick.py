@@ -78,6 +78,23 @@ class TickOutput:
     events: list[str] = field(default_factory=list)
 
 
+def solve_decoupled(game: FormationGame, method: str, rng: np.random.Generator,
+                    warm: np.ndarray | None = None, **options) -> tuple[np.ndarray, int, int]:
+    """The per-vehicle solution of ``game`` as the tick flies it: the closed form for the
+    vehicles nothing couples to this tick (their exact best response, whatever the others
+    do), the search (``solve(..., **options)``) on the game of the coupled ones, whose
+    costs involve only each other. ``warm`` (n, 3) seeds the search with the coupled rows.
+    -> (profile (n, 3), generations, evaluations)."""
+    x = game.free_response()
+    coupled = np.flatnonzero(game.coupled)
+    if coupled.size == 0:
+        return x, 0, 0
+    res = solve(game.subgame(coupled), method, rng,
+                warm_start=None if warm is None else warm[coupled], **options)
+    x[coupled] = res.x
+    return x, res.nit, res.nfev + 1  # + the potential of the whole profile
+
+
 class FormationControl:
     """The formation law of one mission, with the state it carries between ticks."""
 
@@ -127,19 +144,7 @@ class FormationControl:
 
     def _solve_coupled(self, game: FormationGame, warm: np.ndarray | None
                        ) -> tuple[np.ndarray, int, int]:
-        """The per-vehicle solution of ``game``: the closed form for the vehicles nothing
-        couples to this tick (their exact best response, whatever the others do), the
-        search on the game of the coupled ones (their costs involve only each other).
-        -> (profile (n, 3), generations, evaluations)."""
-        x = game.free_response()
-        coupled = np.flatnonzero(game.coupled)
-        if coupled.size == 0:
-            return x, 0, 0
-        sub = game.subgame(coupled)
-        res = solve(sub, self.method, self.rng,
-                    warm_start=None if warm is None else warm[coupled], **self.options)
-        x[coupled] = res.x
-        return x, res.nit, res.nfev + 1  # + the potential of the whole profile
+        return solve_decoupled(game, self.method, self.rng, warm, **self.options)
 
     def slots(self, t: float) -> np.ndarray:
         """Slots of every vehicle at mission time ``t``, (N, 3)."""

@@ -289,3 +289,15 @@ def test_direction_survives_ties_and_rerender_reproduces_the_markdown(small_tabl
     copy = tmp_path / "t2.json"
     copy.write_text((out / "t2.json").read_text())
     assert bench.rerender(copy) == (out / "table2.md").read_text()
+
+
+def test_decoupled_timing_is_the_ticks_solve():
+    # The tick problem's pillar couples a vehicle or two of the front row; the others
+    # take the closed form and contribute nothing to the Nash gap.
+    assert ("ivya-nash", "decoupled", 12) in bench.timing_plan(["ivya-nash"], ["decoupled"],
+                                                               [12])
+    assert bench.timing_plan(["apf"], ["decoupled"], [12]) == [("apf", "field", 12)]
+    row = bench.time_tick("ivya-nash", "decoupled", 12, 2, 20, 20, 0)
+    full = bench.time_tick("ivya-nash", "per-vehicle", 12, 2, 20, 20, 0)
+    assert 1 <= row["coupled"] < 12 and row["coupled"] == full["coupled"]
+    assert row["nash_gap"] < 1e-3 and full["nash_gap"] < 1e-2

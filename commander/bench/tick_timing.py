@@ -9,6 +9,12 @@ building the FormationGame plus one solve (population 20, 100 iterations by defa
 Nash gap of the result is computed afterwards and timed separately (``gap_ms``), since the
 commander does not need it to fly.
 
+Mode ``decoupled`` is per-vehicle mode as the control tick flies it
+(``commander.tick.solve_decoupled``, mission ``solver.uncoupled: closed_form``): vehicles
+with no other vehicle and no obstacle within reach take their closed-form best response
+and the search runs on the rest (``coupled`` reports how many); ``per-vehicle`` searches
+for every vehicle, the cost when every vehicle is coupled.
+
 Each (method, mode, N) first runs one untimed tick: the compiled kernels load from
 numba's disk cache (or compile, on a fresh checkout) on first use, once per process;
 ``first_ms`` reports that tick.
@@ -59,31 +65,41 @@ def time_tick(method: str, mode: str, n: int, repeats: int, population: int, ite
     """
     from commander.game import FormationGame, GameParams
     from commander.solvers import solve
+    from commander.tick import solve_decoupled
 
-    times, gap_times, gaps, nfev = [], [], [], 0
+    times, gap_times, gaps, nfev, coupled = [], [], [], 0, 0
     options = {"threads": threads} if method == "ivya-nash" else {}
+
+    def one(game: FormationGame, rng: np.random.Generator, **extra) -> tuple[np.ndarray, int]:
+        if mode == "decoupled":
+            x, _, evals = solve_decoupled(game, method, rng, population=population,
+                                          iterations=iterations, mode="per-vehicle",
+                                          **extra, **options)
+            return x, evals
+        res = solve(game, method, rng, population=population, iterations=iterations,
+                    mode=mode, **extra, **options)
+        return res.x, res.nfev
+
     p, v, slots, obs = tick_problem(n, np.random.default_rng([seed, n, repeats]))
     t0 = time.perf_counter()
-    game = FormationGame(p, v, slots, obs, dt=DT, params=GameParams())
-    res = solve(game, method, np.random.default_rng(seed), population=population,
-                iterations=iterations, mode=mode, **options)
+    one(FormationGame(p, v, slots, obs, dt=DT, params=GameParams()),
+        np.random.default_rng(seed))
     first = (time.perf_counter() - t0) * 1e3
     for r in range(repeats):
         rng = np.random.default_rng([seed, n, r])
         p, v, slots, obs = tick_problem(n, rng)
         t0 = time.perf_counter()
         game = FormationGame(p, v, slots, obs, dt=DT, params=GameParams())
-        res = solve(game, method, np.random.default_rng([seed, r]), population=population,
-                    iterations=iterations, mode=mode, compute_gap=False, **options)
+        x, nfev = one(game, np.random.default_rng([seed, r]), compute_gap=False)
         t1 = time.perf_counter()
-        gaps.append(game.nash_gap(res.x))
+        gaps.append(game.nash_gap(x))
         t2 = time.perf_counter()
         times.append((t1 - t0) * 1e3)
         gap_times.append((t2 - t1) * 1e3)
-        nfev = res.nfev
+        coupled = int(game.coupled.sum())
     return {"ms_p50": float(np.percentile(times, 50)), "ms_p90": float(np.percentile(times, 90)),
             "nash_gap": float(np.median(gaps)), "gap_ms": float(np.median(gap_times)),
-            "nfev": int(nfev), "first_ms": first}
+            "nfev": int(nfev), "first_ms": first, "coupled": coupled}
 
 
 def timing_plan(methods: Sequence[str] | None, modes: Sequence[str],
@@ -95,7 +111,9 @@ def timing_plan(methods: Sequence[str] | None, modes: Sequence[str],
     plan = []
     for method in list(methods or available()):
         spec = REGISTRY[method]
-        for mode in [m for m in modes if m in spec.modes] or [spec.default_mode]:
+        offered = [m for m in modes if m in spec.modes
+                   or (m == "decoupled" and "per-vehicle" in spec.modes)]
+        for mode in offered or [spec.default_mode]:
             plan += [(method, mode, int(n)) for n in sizes]
     return plan
 
