@@ -64,7 +64,10 @@ def test_tiny_mission_completes_safely(tiny_run):
     assert run.record.pos.shape == (t, 3, 3)
     assert all(v.shape == (t,) for v in run.solver.values())
     assert np.all(np.linalg.norm(run.v_cmd, axis=-1) <= run.mission.controller.v_max + 1e-9)
-    assert np.all(run.solver["nit"] == 15)
+    # The search runs its 15 generations on the ticks where a vehicle is coupled (the
+    # pillar, a neighbour); on the others every vehicle takes the closed form.
+    nit = run.solver["nit"]
+    assert set(np.unique(nit)) <= {0.0, 15.0} and np.any(nit == 15)
 
 
 def test_same_seed_same_trajectory_bit_for_bit(tiny_run):
@@ -133,11 +136,15 @@ def test_formation_change_is_reassigned():
 
 
 def test_warm_start_is_used_and_reported(tiny_run):
-    run = simulate(parse_mission(tiny(solver={"warm_start": True})), time_limit=2.0)
+    # Every vehicle searched (in the first 2 s nothing is coupled, so the default law
+    # would give every vehicle its closed form and search nothing to warm-start).
+    solver = {"uncoupled": "search"}
+    run = simulate(parse_mission(tiny(solver={**solver, "warm_start": True})), time_limit=2.0)
+    cold = simulate(parse_mission(tiny(solver=solver)), time_limit=2.0)
     warm = run.solver["warm_started"]
     assert warm[0] == 0 and np.all(warm[1:] == 1)
     assert np.all(tiny_run.solver["warm_started"] == 0)
-    assert not np.array_equal(run.v_formation, tiny_run.v_formation[: len(run.t)])
+    assert not np.array_equal(run.v_formation, cold.v_formation)
 
 
 def test_nash_gap_is_measured_on_the_ticks_asked_for(tiny_run):
