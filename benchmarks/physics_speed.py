@@ -1,7 +1,7 @@
 """Cost of one ``sitl.physics.step`` call against fleet size, in this tree and another.
 
-    python benchmarks/physics_speed.py                         # this tree vs ../baseline
-    python benchmarks/physics_speed.py --other /path/to/tree   # vs another checkout
+    git worktree add ../before <commit>                        # the checkout to compare
+    python benchmarks/physics_speed.py --other ../before
     python benchmarks/physics_speed.py --sizes 20 100 --rounds 7
 
 Each round times this tree and the other one in fresh processes, alternately (the two
@@ -80,8 +80,8 @@ def run(root: Path, sizes: list[int], env: dict[str, str] | None = None) -> dict
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--other", type=Path, default=ROOT.parent / "baseline",
-                    help="the other checkout (default: ../baseline)")
+    ap.add_argument("--other", type=Path, required=True,
+                    help="the other checkout (e.g. a git worktree of an older commit)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[20, 100, 1000])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--reference", action="store_true",
