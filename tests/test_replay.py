@@ -71,11 +71,13 @@ def test_replay_detects_a_changed_gain():
 
 def test_replay_detects_a_different_solver_stream():
     """Same law, solver random stream advanced by one draw: the stochastic solver commands
-    differently from the first tick, which is why the stream is part of the record."""
+    differently from the first tick it searches on (a tick where no vehicle is coupled
+    draws nothing), which is why the stream is part of the record."""
     record = load_record(FLIGHT)
     record.rng.random()
     report = replay(record)
-    assert report.diverged and report.first_divergence_t == pytest.approx(record.t[0])
+    assert report.diverged and record.t[0] <= report.first_divergence_t < record.t[-1]
+    assert replay(load_record(FLIGHT)).max == 0.0  # the stream as recorded: no divergence
 
 
 def test_csv_source_is_approximate():

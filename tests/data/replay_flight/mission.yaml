@@ -40,6 +40,7 @@ solver:
   population: 20
   iterations: 30
   warm_start: false
+  uncoupled: closed_form
   options: {}
 game:
   eta1: 1.0
@@ -72,6 +73,7 @@ controller:
   barrier_rate: 5.0
   latency_compensation: true
   obstacle_margin: 0.05
+  qp_max_iter: 4000
   rate: 20.0
 safety:
   min_separation: 0.5
@@ -123,6 +125,7 @@ simulation:
   dropouts: []
   link_cuts: []
   false_landings: []
+  station_lag: 0.0
 recording:
   output_dir: runs
   tlog: true
