@@ -47,6 +47,47 @@ def exchange(ts: TimeSync, t0: float, up: float, down: float, offset: float = OF
 
 # --- the estimator, on a fake clock -------------------------------------------------------
 
+
+def test_a_vehicle_clock_at_another_rate_is_followed_by_its_drift():
+    """PX4 SITL short of CPU ran its clock at 0.77x the wall clock (measured against PX4
+    v1.15 SIH on a loaded 2-core machine): the offset then changes by 0.23 s every second,
+    and an offset held between answers makes the data look up to a quarter of a second
+    too old or too young. The estimate follows the drift: a sample's age is right."""
+    rng = np.random.default_rng(5)
+    rate = 0.77
+    ts = TimeSync()
+
+    def vehicle(t: float) -> float:  # the vehicle's clock at commander time t
+        return rate * t - 40.0
+
+    worst = []
+    for k in range(40):
+        t0 = 100.0 + k + rng.uniform(0.0, 0.1)
+        up, down = 0.004 + abs(rng.normal(0, 0.002)), 0.004 + abs(rng.normal(0, 0.002))
+        if k % 7 == 3:
+            down += 0.08  # an answer that waited behind a control tick
+        ts1 = ts.request(t0)
+        ts.answer(ns(vehicle(t0 + up)), ts1, t0 + up + down)
+        if k >= 8:  # a sample measured 50 ms before a tick at t0 + 0.9
+            t_meas, now = t0 + 0.85, t0 + 0.9
+            age = now - ts.to_commander_time(vehicle(t_meas))
+            worst.append(abs(age - 0.05))
+    assert ts.rate == pytest.approx(rate, abs=0.005)
+    assert max(worst) < 0.01  # within 10 ms; with a held offset it was off by up to 0.2 s
+    assert ts.stats()["clock_rate"] == pytest.approx(rate, abs=0.005)
+
+
+def test_the_same_rate_keeps_no_drift_and_a_jump_is_not_taken_for_one():
+    ts = TimeSync()
+    for k in range(12):
+        exchange(ts, 10.0 + k, 0.01, 0.01)
+    assert ts.drift == 0.0 or abs(ts.drift) < 1e-9
+    assert ts.to_commander_time(5.0) == pytest.approx(5.0 + OFFSET, abs=1e-6)
+    for k in range(12, 20):  # the vehicle restarted: its clock 300 s behind
+        exchange(ts, 10.0 + k, 0.01, 0.01, offset=OFFSET + 300.0)
+    assert abs(ts.drift) < 1e-9 and ts.offset == pytest.approx(OFFSET + 300.0, abs=1e-6)
+
+
 def test_asymmetric_jittered_delays_give_the_least_delayed_exchanges_offset_and_rtt():
     rng = np.random.default_rng(3)
     ts = TimeSync()
@@ -333,3 +374,37 @@ def test_swarm_run_measures_a_150_ms_link_as_uplink_and_data_age(tmp_path):
     # swarm replay gives the tick the same velocities, ages and uplinks: the same commands.
     report = replay(load_record(res.run_dir))
     assert report.latency_recorded and report.max == 0.0, report.table()
+
+
+def test_a_vehicle_clock_slower_than_the_station_is_measured_and_named(tmp_path):
+    """The emulator run at 0.8x real time against a station at 1x: what PX4 SITL does when
+    the machine is short of CPU (its lockstep clock and physics fall behind the wall
+    clock). The station measures each vehicle's clock rate, keeps the data ages right
+    (samples are tens of milliseconds old, not a drifting quarter second), and says so."""
+    text = MISSION.read_text()
+    for old, new in (("time_limit: 6.0", "time_limit: 20.0"), ("population: 20", "population: 8"),
+                     ("iterations: 30", "iterations: 8"), ("[2.0, 0.0]]", "[4.0, 0.0]]")):
+        assert old in text
+        text = text.replace(old, new)
+    (tmp_path / "slow_3.yaml").write_text(text)
+    mission = load_mission(tmp_path / "slow_3.yaml")
+    options = RunOptions(speed=1.0, display="quiet", out_dir=tmp_path, plots=False,
+                         emulator={"px4_quirks": False, "speed": 0.8})
+    res = asyncio.run(main(mission, options))
+    summary = json.loads((res.run_dir / "summary.json").read_text())
+    for v in summary["vehicles"]:
+        lat = v["latency"]
+        assert lat["clock_rate"] == pytest.approx(0.8, abs=0.02), json.dumps(lat)
+    # Positions stream every 50 ms of emulator time (62.5 ms of the station's) and the link
+    # is local: once the rate is known (four answers over four seconds; the mission here
+    # starts a few seconds after connecting, PX4 takes half a minute to be ready) a sample
+    # is 0..70 ms old when a tick reads it. With the offset held between answers, the age
+    # swung by 0.2 s every second instead.
+    with np.load(res.run_dir / "ticks.npz") as z:
+        age, t = z["age"], z["t"]
+    late = age[t >= t[-1] - 2.0]
+    assert np.all(late < 0.1) and np.median(late) < 0.07, np.round(late * 1e3)
+    events = [json.loads(line) for line in (res.run_dir / "events.jsonl").read_text().splitlines()]
+    slow = [e for e in events if "clock runs at" in e.get("text", "")]
+    assert len(slow) == mission.n, [e["text"] for e in slow]
+    assert "0.80x" in slow[0]["text"]

@@ -331,6 +331,10 @@ class FleetView:
         self.clock_offset = np.full(n, np.nan)
         """[s] commander time minus vehicle time by TIMESYNC, (N,); NaN while unknown."""
         self.rtt = np.full(n, np.nan)
+        self.clock_drift = np.zeros(n)
+        """[s/s] rate of change of ``clock_offset`` (TIMESYNC), (N,)."""
+        self.clock_ref = np.zeros(n)
+        """[s] commander time at which ``clock_offset`` holds, (N,)."""
         """[s] round trip by TIMESYNC (lower quartile of the recent answers, see
         ``commander.link.timesync``), (N,); NaN while unknown."""
         self.armed = np.zeros(n, dtype=bool)
@@ -352,7 +356,8 @@ class FleetView:
         without TIMESYNC (unknown).
         """
         received = now - self.t_position
-        measured = self.boot_position + self.clock_offset
+        d = self.clock_drift  # offset(t) = offset + d (t - ref): solve t = boot + offset(t)
+        measured = (self.boot_position + self.clock_offset - d * self.clock_ref) / (1.0 - d)
         with np.errstate(invalid="ignore"):
             age = np.where(np.isfinite(measured), now - measured, received)
             age = np.maximum(age, received)
@@ -645,6 +650,8 @@ class VehicleLink:
         if self.view is not None:
             v, i = self.view
             v.clock_offset[i] = self.timesync.offset
+            v.clock_drift[i] = self.timesync.drift
+            v.clock_ref[i] = self.timesync.t_ref
             v.rtt[i] = self.timesync.rtt
 
     def _send_timesync(self, now: float) -> None:

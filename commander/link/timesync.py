@@ -26,6 +26,17 @@ vehicle restarted, an emulator re-anchored its clock) shows as answers whose bra
 longer overlap the estimate's; after ``JUMP_CONFIRM`` of them in a row the window starts
 again from them. Requests unanswered for ``timeout`` are forgotten (``lost``).
 
+A vehicle clock that runs at another rate than the commander's (PX4 SITL short of CPU
+runs its lockstep clock, and its physics, slower than real time: 0.77x was measured on a
+loaded 2-core machine) makes the offset drift: ``offset(t) = offset + drift (t - t_ref)``.
+The drift is the slope of a least-squares line through the offsets of the recent answers
+that travelled about as fast as the fastest (round trip at most twice the least plus
+``DRIFT_RTT_SLACK``), once they
+span ``DRIFT_SPAN`` seconds and the line fits them within ``DRIFT_FIT``; otherwise it is 0.
+The answers it comes from survive the window's restarts (every answer looks like a jump
+until the drift is known), but not a fit that fails (a real jump). ``rate`` = 1 - drift is
+the vehicle clock's speed against the commander's.
+
 Nothing here reads a clock: every call takes ``now``.
 """
 
@@ -51,6 +62,14 @@ RTT_QUANTILE = 25.0
 JUMP_TOLERANCE = 0.005
 """[s] by which two answers' offset brackets may miss each other before the clock is
 taken to have jumped (timestamp rounding, drift)."""
+DRIFT_SPAN = 4.0
+"""[s] the recent answers must span this much before a drift is estimated."""
+DRIFT_FIT = 0.02
+"""[s] largest residual of the drift line (larger: the clock jumped, no drift is taken)."""
+DRIFT_RTT_SLACK = 0.005
+"""[s] answers up to twice the least round trip plus this go into the drift line."""
+MAX_DRIFT = 0.5
+"""[s/s] a steeper line is a jump, not a clock running at another rate."""
 JUMP_CONFIRM = 1
 """Answers in a row off the current estimate that restart the window."""
 MAX_PENDING = 16
@@ -114,6 +133,12 @@ class TimeSync:
         answer)."""
         self.best_rtt = math.nan
         """[s] round trip of the answer the offset comes from."""
+        self.t_ref = math.nan
+        """[s] commander time at which ``offset`` holds (that answer's receive time)."""
+        self.drift = 0.0
+        """[s/s] rate of change of the offset (0: the clocks run at the same rate)."""
+        self.recent: deque[Exchange] = deque(maxlen=window)
+        """The newest answers, kept through the window's restarts (for the drift)."""
 
     @property
     def answered(self) -> bool:
@@ -156,6 +181,8 @@ class TimeSync:
         rtt = now - t0
         ex = Exchange(now, rtt, (t0 + now) / 2 - tc1 * 1e-9)
         self.rtts.append(rtt)
+        self.recent.append(ex)
+        self._fit_drift()
         if self.exchanges and not self._consistent(ex):
             self._off.append(ex)
             if len(self._off) < JUMP_CONFIRM:
@@ -170,26 +197,61 @@ class TimeSync:
         return ex
 
     def _consistent(self, ex: Exchange) -> bool:
-        """The exchange's offset bracket meets the current best one's."""
+        """The exchange's offset bracket meets the current best one's, carried to its
+        time by the drift."""
         best = min(self.exchanges, key=lambda e: e.rtt)
-        return ex.low <= best.high + JUMP_TOLERANCE and best.low <= ex.high + JUMP_TOLERANCE
+        shift = self.drift * (ex.t - best.t)
+        return (ex.low <= best.high + shift + JUMP_TOLERANCE
+                and best.low + shift <= ex.high + JUMP_TOLERANCE)
+
+    def _fit_drift(self) -> None:
+        """The drift from the recent answers (see the module notes)."""
+        least = min(x.rtt for x in self.recent)
+        fast = [e for e in self.recent if e.rtt <= 2.0 * least + DRIFT_RTT_SLACK]
+        if len(fast) < 4 or fast[-1].t - fast[0].t < DRIFT_SPAN:
+            return  # keep the last estimate until there is enough to fit
+        t = np.array([e.t for e in fast])
+        o = np.array([e.offset for e in fast])
+        slope, icpt = np.polyfit(t - t[0], o, 1)
+        resid = np.abs(o - (icpt + slope * (t - t[0]))).max()
+        if resid > DRIFT_FIT + 2.0 * min(e.rtt for e in fast) or abs(slope) > MAX_DRIFT:
+            self.drift = 0.0  # not a line: the clock jumped; fit again from here
+            self.recent.clear()
+            self.recent.append(fast[-1])
+        else:
+            self.drift = float(slope)
+
+    @property
+    def rate(self) -> float:
+        """Speed of the vehicle's clock against the commander's (1: the same)."""
+        return 1.0 - self.drift
+
+    def offset_at(self, t: float) -> float:
+        """[s] commander time minus vehicle time at commander time ``t`` (NaN: none)."""
+        return self.offset + self.drift * (t - self.t_ref)
 
     def _estimate(self) -> None:
         best = min(self.exchanges, key=lambda e: e.rtt)
-        self.offset, self.best_rtt = best.offset, best.rtt
+        self.offset, self.best_rtt, self.t_ref = best.offset, best.rtt, best.t
         self.rtt = float(np.percentile([e.rtt for e in self.exchanges], RTT_QUANTILE))
 
     def reset(self) -> None:
         """Forget the estimate (the vehicle restarted: its clock began again); requests
         still pending are answered on the new clock, so they are kept."""
         self.exchanges.clear()
+        self.recent.clear()
         self._off = []
-        self.offset = self.rtt = self.best_rtt = math.nan
+        self.offset = self.rtt = self.best_rtt = self.t_ref = math.nan
+        self.drift = 0.0
         self.resets += 1
 
     def to_vehicle_time(self, t: float) -> float:
         """Commander time [s] as the vehicle's clock [s] (NaN until answered)."""
-        return t - self.offset
+        return t - self.offset_at(t)
+
+    def to_commander_time(self, tv: float) -> float:
+        """Vehicle time [s] as commander time [s]: the t with t - offset_at(t) = tv."""
+        return (tv + self.offset - self.drift * self.t_ref) / (1.0 - self.drift)
 
     def stats(self) -> dict[str, float | int | bool | None]:
         """Round-trip statistics of the whole run [ms], counts, and the estimate."""
@@ -203,4 +265,5 @@ class TimeSync:
             "rtt_ms_p95": float(q[1]) if r.size else None,
             "rtt_ms_window": None if math.isnan(self.rtt) else self.rtt * 1e3,
             "offset_s": None if math.isnan(self.offset) else self.offset,
+            "clock_rate": self.rate,
         }

@@ -50,6 +50,10 @@ class MissionAborted(Exception):
     """The operator (or a failsafe) ended the mission."""
 
 
+CLOCK_RATE_TOLERANCE = 0.02
+"""A vehicle clock faster or slower than the station's by more than this is named."""
+
+
 @dataclass
 class RunOptions:
     """How ``swarm run`` flies a mission."""
@@ -148,6 +152,7 @@ class SwarmRun:
         """Commander time the loop last resumed after stalling (see failsafe_actions)."""
         self.jitter_ms: list[float] = []
         self.station_lag_ms: list[float] = []
+        self._rate_named: set[int] = set()
         """Per mission tick: from reading the samples to the setpoints sent [ms, commander
         time, as every time of the run]."""
         self.age_recent = np.full((AGE_WINDOW, self.n), np.nan)
@@ -259,6 +264,23 @@ class SwarmRun:
         by TIMESYNC where the vehicle answers, else from receive times)."""
         assert self.view is not None
         return self.view.latency(now)
+
+    def _check_clock_rates(self) -> None:
+        """Say once per vehicle when its clock runs at another rate than the station's
+        (beyond ``CLOCK_RATE_TOLERANCE``): a simulator that cannot keep real time (PX4
+        SITL short of CPU) or a wrong speed factor. Its data ages stay right (TIMESYNC
+        follows the drift), but it lives on another time base than the mission's
+        schedule."""
+        for lk in self.links():
+            ts = lk.timesync
+            if lk.sysid in self._rate_named or len(ts.recent) < 4 or ts.drift == 0.0:
+                continue
+            if abs(ts.rate - 1.0) > CLOCK_RATE_TOLERANCE:
+                self._rate_named.add(lk.sysid)
+                self.event("warning", f"vehicle {lk.sysid}: its clock runs at {ts.rate:.2f}x "
+                           "the station's (a simulator that cannot keep real time, e.g. PX4 "
+                           "SITL short of CPU, or a wrong --speed): it flies slower than the "
+                           "mission's schedule", sysid=lk.sysid, clock_rate=ts.rate)
 
     def recent_age(self) -> np.ndarray:
         """Median data age [s] of each vehicle over its last ticks in the formation, (N,);
@@ -472,6 +494,8 @@ class SwarmRun:
             for i in np.flatnonzero(active):
                 links[i].set_velocity(out.v_cmd[i], now)
             self.transport.flush()
+            if k % 20 == 0:
+                self._check_clock_rates()
             sent_after = self.now() - now  # mission seconds, as age and uplink
             lag.add(sent_after)
             self.station_lag_ms.append(sent_after * 1e3)

@@ -32,7 +32,9 @@ milliseconds (scaled time under a speed factor, as every time of the run):
   quartile of the last TIMESYNC answers' round trips);
 - ``age_ms``: ``p50``, ``p95`` of its data age at the ticks it flew (tick time minus the
   instant its newest position was measured); ``ticks`` it flew;
-- ``clock_offset_s``: commander time minus vehicle boot time, by TIMESYNC.
+- ``clock_offset_s``: commander time minus vehicle boot time, by TIMESYNC;
+- ``clock_rate``: the vehicle clock's speed against the commander's (1 for real vehicles;
+  PX4 SITL short of CPU runs slower, and so does its physics).
 
 The fleet's ``latency`` pools the ticks and round trips of every vehicle and names the
 vehicles without TIMESYNC.
@@ -161,7 +163,7 @@ def vehicle_latency(run: SwarmRun, arrays: dict[str, np.ndarray], i: int) -> dic
             "requests": ts.get("requests", 0), "lost": ts.get("lost", 0),
             "rtt_ms": rtt, "uplink_ms": uplink, "link_uplink_ms": link_uplink,
             "age_ms": {"p50": _ms(age, 50), "p95": _ms(age, 95)}, "ticks": int(age.size),
-            "clock_offset_s": ts.get("offset_s")}
+            "clock_offset_s": ts.get("offset_s"), "clock_rate": ts.get("clock_rate")}
 
 
 def _fleet_latency(run: SwarmRun, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
