@@ -61,7 +61,10 @@ def test_the_emulator_loads_only_the_dialect_and_params_of_the_commander():
                or m == "commander.dialect" or m.startswith("commander.dialect.")}
     assert ours == allowed, f"the emulator imports {sorted(ours - allowed)}"
     assert "commander.dialect.codec" in ours  # the check sees what the emulator does load
-    assert "numba" not in {m.split(".")[0] for m in loaded}  # the game's compiled kernels
+    # The game's compiled kernels are the commander's (not loaded above); numba itself only
+    # for the emulator's own compiled physics.
+    if "numba" in {m.split(".")[0] for m in loaded}:
+        assert "sitl.physics_kernel" in loaded
 
 
 @pytest.mark.parametrize("package", [commander.link, commander.dialect],
