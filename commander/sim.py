@@ -152,7 +152,7 @@ def simulate(
     sim = mission.simulation
     n = mission.n
 
-    streams = np.random.SeedSequence(seed).spawn(5)  # the first four as before a fifth
+    streams = np.random.SeedSequence(seed).spawn(5)  # the first four: as when there were four
     rng_phys, rng_meas, rng_link, rng_solver = (np.random.default_rng(s) for s in streams[:4])
     rng_lag = np.random.default_rng(streams[4])
 

@@ -142,10 +142,6 @@ class FormationControl:
         self._was_active = np.ones(self.n, dtype=bool)
         self._stage: int | None = None
 
-    def _solve_coupled(self, game: FormationGame, warm: np.ndarray | None
-                       ) -> tuple[np.ndarray, int, int]:
-        return solve_decoupled(game, self.method, self.rng, warm, **self.options)
-
     def slots(self, t: float) -> np.ndarray:
         """Slots of every vehicle at mission time ``t``, (N, 3)."""
         return self.structure.slots(t)
@@ -232,7 +228,8 @@ class FormationControl:
             extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()
             if self.decouple:
-                x, out.nit, out.nfev = self._solve_coupled(game, warm)
+                x, out.nit, out.nfev = solve_decoupled(game, self.method, self.rng, warm,
+                                                       **self.options)
                 out.fun = float(game.fitness(x[None])[0])
             else:
                 res = solve(game, self.method, self.rng, warm_start=warm, **self.options,

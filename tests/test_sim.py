@@ -186,7 +186,7 @@ def test_unknown_method_is_a_mission_error():
 
 def test_uncoupled_vehicles_take_the_closed_form_and_the_rest_are_searched():
     from commander.game import FormationGame
-    from commander.tick import FormationControl
+    from commander.tick import FormationControl, solve_decoupled
 
     mission = load_mission(MISSIONS / "paper_20.yaml")
     control = FormationControl(mission, "ivya-nash", np.random.default_rng(0))
@@ -200,7 +200,7 @@ def test_uncoupled_vehicles_take_the_closed_form_and_the_rest_are_searched():
                              dt=control.dt, params=control.game_params)
 
     game = game_of(p)
-    x, nit, nfev = control._solve_coupled(game, None)
+    x, nit, nfev = solve_decoupled(game, control.method, control.rng, None, **control.options)
     coupled = game.coupled
     assert coupled[:3].all() and not coupled.all()
     free = ~coupled
@@ -210,7 +210,7 @@ def test_uncoupled_vehicles_take_the_closed_form_and_the_rest_are_searched():
     # Nothing coupled: no search at all, the closed form for everyone.
     far = game_of(p[3:])
     assert not far.coupled.any()
-    x2, nit2, nfev2 = control._solve_coupled(far, None)
+    x2, nit2, nfev2 = solve_decoupled(far, control.method, control.rng, None, **control.options)
     assert nit2 == 0 and nfev2 == 0 and far.nash_gap(x2) == 0.0
     np.testing.assert_array_equal(x2, far.free_response())
 

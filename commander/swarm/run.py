@@ -152,9 +152,10 @@ class SwarmRun:
         """Commander time the loop last resumed after stalling (see failsafe_actions)."""
         self.jitter_ms: list[float] = []
         self.station_lag_ms: list[float] = []
-        self._rate_named: set[int] = set()
         """Per mission tick: from reading the samples to the setpoints sent [ms, commander
         time, as every time of the run]."""
+        self._rate_named: set[int] = set()
+        """System ids whose clock rate was reported (once each)."""
         self.age_recent = np.full((AGE_WINDOW, self.n), np.nan)
         """[s] the data age each vehicle's last ``AGE_WINDOW`` ticks were given (a ring,
         row k % AGE_WINDOW; NaN out of the formation): the live table's latency column."""
@@ -273,9 +274,7 @@ class SwarmRun:
         schedule."""
         for lk in self.links():
             ts = lk.timesync
-            if lk.sysid in self._rate_named or len(ts.recent) < 4 or ts.drift == 0.0:
-                continue
-            if abs(ts.rate - 1.0) > CLOCK_RATE_TOLERANCE:
+            if lk.sysid not in self._rate_named and abs(ts.rate - 1.0) > CLOCK_RATE_TOLERANCE:
                 self._rate_named.add(lk.sysid)
                 self.event("warning", f"vehicle {lk.sysid}: its clock runs at {ts.rate:.2f}x "
                            "the station's (a simulator that cannot keep real time, e.g. PX4 "
@@ -494,11 +493,11 @@ class SwarmRun:
             for i in np.flatnonzero(active):
                 links[i].set_velocity(out.v_cmd[i], now)
             self.transport.flush()
-            if k % 20 == 0:
-                self._check_clock_rates()
             sent_after = self.now() - now  # mission seconds, as age and uplink
             lag.add(sent_after)
             self.station_lag_ms.append(sent_after * 1e3)
+            if k % 20 == 0:
+                self._check_clock_rates()
             true = self.fleet.state.pos.copy() if self.fleet is not None else None
             slots_now = control.slots(t)  # (N, 3) P_i(t)
             self.recorder.tick(TickRecord(
