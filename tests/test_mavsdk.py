@@ -64,7 +64,12 @@ async def bounded(aw, timeout: float, what: str):
 
 
 async def discover(drone: Mavsdk, count: int, timeout: float) -> dict[int, Any]:
-    """The autopilot systems by system id, once ``count`` are known."""
+    """The connected autopilot systems by system id, once ``count`` are known.
+
+    MAVSDK creates a system, with its autopilot component, when the first datagram arrives,
+    and marks it connected only when its own thread has processed the heartbeat (which is
+    when ``on_new_system`` fires): on a busy machine ``has_autopilot`` is true well before
+    ``is_connected``, so both are waited for, as a MAVSDK user must."""
     news = drone.on_new_system()
     loop = asyncio.get_running_loop()
     deadline = loop.time() + timeout
@@ -72,7 +77,7 @@ async def discover(drone: Mavsdk, count: int, timeout: float) -> dict[int, Any]:
         while True:
             systems = {}
             for s in await drone.get_systems():
-                if await s.has_autopilot():
+                if await s.has_autopilot() and await s.is_connected():
                     systems[await s.get_system_id()] = s
             if len(systems) >= count:
                 return systems
