@@ -90,6 +90,13 @@ class ControllerParams:
         "takes effect (its data age plus its uplink delay, through the velocity lag; "
         "commander.prediction), and widen the safety filter's distances by the prediction's "
         "uncertainty. False: plan from the newest sample as if it were the present."))
+    estimator_accuracy: bool = param(True, doc=(
+        "Widen each vehicle's safety distances by the position error its autopilot reports "
+        "beyond the mission's simulation.pos_noise (ESTIMATOR_STATUS pos_horiz_accuracy; "
+        "PX4's EKF2 error is a slowly varying offset that no filtering removes): "
+        "SIGMA_K x its standard deviation per axis, as the prediction's uncertainty. Needs "
+        "latency_compensation. False: the margins assume pos_noise whatever the vehicle "
+        "says."))
     obstacle_margin: float = param(0.05, unit="m", ge=0, doc=(
         "Extra clearance the cbf filter keeps from obstacles, on top of the vehicle's radius "
         "(taken as min_separation / 2, the share of a pair's separation each vehicle "

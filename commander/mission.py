@@ -628,6 +628,12 @@ class Mission(_Model):
             stages.append(fm.FormationStage(spec=f.spec(), start_time=t0))
         return fm.FormationSchedule(tuple(stages))
 
+    def closest_slots(self) -> float:
+        """[m] the smallest distance between two slots of any of the mission's formations
+        (inf for one vehicle)."""
+        return min((_min_pair_distance(f.spec().slots(self.n)) for f in self.formations),
+                   default=math.inf)
+
     @property
     def arrival_time(self) -> float:
         return self.leader_path().arrival_time

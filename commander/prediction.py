@@ -49,6 +49,27 @@ SIGMA_K = 2.0
 """Standard deviations of prediction error covered by :func:`uncertainty`."""
 
 
+ACCURACY_RTOL = 1e-6
+"""Relative excess of a reported variance over the mission's noise taken as rounding."""
+
+
+def estimate_offset_sigma(accuracy: np.ndarray, sigma_p: float) -> np.ndarray:
+    """Per-axis standard deviation [m], (N,), of the part of each vehicle's reported
+    position error that the white noise ``sigma_p`` (per axis) does not explain.
+
+    ``accuracy`` (N,) [m]: the autopilot's 1-STD horizontal accuracy (ESTIMATOR_STATUS
+    ``pos_horiz_accuracy``: the root of the north and east variances, so sqrt(2) sigma_p
+    for white noise alone); NaN where unknown, which gives 0. An estimator's error is
+    mostly a slowly varying offset (PX4 EKF2 on SIH: 0.2 m median, 0.8 m p95, changing
+    over tens of seconds), which averaging samples does not shrink: it is added to the
+    margin whole, not through the filter's gain.
+    """
+    a = np.nan_to_num(np.asarray(accuracy, dtype=float), nan=0.0, posinf=0.0)
+    # A report of the white noise itself, rounded (MAVLink sends float32), adds nothing.
+    explained = sigma_p * sigma_p * (1.0 + ACCURACY_RTOL) + 1e-12
+    return np.sqrt(np.maximum(0.5 * a * a - explained, 0.0))
+
+
 def kalman_gain(sigma_p: float, sigma_v: float, dt: float) -> tuple[float, float]:
     """Steady-state gain and posterior error std [m] of the position filter.
 

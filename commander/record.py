@@ -17,7 +17,8 @@
   tick: what ``swarm replay`` needs to run the law again exactly (telemetry.csv is rounded
   and thinned to ``telemetry_rate``). ``meta.format`` is ``TICKS_FORMAT``; format 1 (before
   data age and uplink were measured) has no ``age`` and ``uplink`` arrays, and its ticks
-  were given neither (nor the velocities).
+  were given neither (nor the velocities); format 2 has no ``accuracy`` (its ticks were
+  given none).
 
 Ticks are buffered in memory and written in batches by ``flush()``, which the caller runs
 outside its control tick; every file is flushed on close, including after an abort.
@@ -49,9 +50,10 @@ TELEMETRY_COLUMNS = [
 ]
 
 
-TICKS_FORMAT = 2
+TICKS_FORMAT = 3
 """Version of ``ticks.npz``: 2 added ``age`` and ``uplink`` (T, N) [s], and the tick was
-given ``vel`` (zeros outside the formation) as its velocities."""
+given ``vel`` (zeros outside the formation) as its velocities; 3 added ``accuracy`` (T, N)
+[m], the autopilots' reported horizontal accuracy the tick was given (NaN: none)."""
 
 
 def run_dir_name(mission_name: str, when: float | None = None) -> str:
@@ -87,6 +89,8 @@ class TickRecord:
     """(N,) [s] the data age the tick was given (0 outside the formation)."""
     uplink: np.ndarray | None = None
     """(N,) [s] the uplink delay the tick was given (0 outside the formation)."""
+    accuracy: np.ndarray | None = None
+    """(N,) [m] the reported horizontal accuracy the tick was given (NaN: none)."""
 
 
 class Recorder:
@@ -206,8 +210,8 @@ class Recorder:
             t=a["t"], pos=a["pos"], vel=a["vel"], cmd=a["cmd"], slots=a["slots"],
             true_pos=a["true_pos"], active=a["active"], solver_ms=a["solver_ms"],
             nash_gap=a["nash_gap"], interventions=a["interventions"], age=a["age"],
-            uplink=a["uplink"], others_centre=others_c, others_radius=others_r,
-            others_count=others_n)
+            uplink=a["uplink"], accuracy=a["accuracy"], others_centre=others_c,
+            others_radius=others_r, others_count=others_n)
 
     # --- arrays for metrics and plots -------------------------------------------------
 
@@ -221,7 +225,7 @@ class Recorder:
                     "slots": empty3, "true_pos": empty3, "active": np.zeros((0, n), bool),
                     "solver_ms": np.zeros(0), "nash_gap": np.zeros(0),
                     "interventions": np.zeros(0, int), "age": np.zeros((0, n)),
-                    "uplink": np.zeros((0, n))}
+                    "uplink": np.zeros((0, n)), "accuracy": np.zeros((0, n))}
         return {
             "t": np.array([r.t for r in recs]),
             "pos": np.stack([r.pos for r in recs]),
@@ -238,6 +242,8 @@ class Recorder:
                              for r in recs]),
             "uplink": np.stack([r.uplink if r.uplink is not None else np.full(n, np.nan)
                                 for r in recs]),
+            "accuracy": np.stack([r.accuracy if r.accuracy is not None
+                                  else np.full(n, np.nan) for r in recs]),
         }
 
 

@@ -89,6 +89,9 @@ class FlightRecord:
     telemetry.csv), the tick was given none. A tick whose row is all NaN was given none."""
     uplink: np.ndarray | None = None
     """(T, N) [s] uplink delay each tick was given; None as ``age``."""
+    accuracy: np.ndarray | None = None
+    """(T, N) [m] reported horizontal accuracy each tick was given (NaN: none); None: not
+    recorded (ticks.npz before format 3, telemetry.csv), the ticks were given none."""
     format: int = TICKS_FORMAT
 
     @property
@@ -106,8 +109,11 @@ class FlightRecord:
         if np.isnan(age).all() and np.isnan(up).all():
             return {}
         act = self.active[k]
-        return {"velocities": np.where(act[:, None], self.vel[k], 0.0),
-                "age": age.copy(), "uplink": up.copy()}
+        inputs = {"velocities": np.where(act[:, None], self.vel[k], 0.0),
+                  "age": age.copy(), "uplink": up.copy()}
+        if self.accuracy is not None:
+            inputs["accuracy"] = self.accuracy[k].copy()
+        return inputs
 
     @property
     def n(self) -> int:
@@ -171,7 +177,7 @@ def _from_ticks(run_dir: Path, mission: Mission, path: Path) -> FlightRecord:
         source="ticks.npz", slots=data["slots"], true_pos=data["true_pos"],
         solver_ms=data["solver_ms"], vel=data["vel"] if latency else None,
         age=data["age"] if latency else None, uplink=data["uplink"] if latency else None,
-        format=fmt)
+        accuracy=data["accuracy"] if fmt >= 3 and "accuracy" in data else None, format=fmt)
 
 
 def _from_csv(run_dir: Path, mission: Mission) -> FlightRecord:

@@ -26,7 +26,7 @@ from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
 from .obstacles import Cylinder, ObstacleSet
-from .prediction import Predictor
+from .prediction import SIGMA_K, Predictor, estimate_offset_sigma
 from .solvers import REGISTRY, solve
 
 OVERHEAD = 0.5
@@ -110,6 +110,8 @@ class FormationControl:
         self.controller = Controller(self.n, cp)
         sim = mission.simulation
         self.compensate = cp.latency_compensation
+        self.use_accuracy = cp.estimator_accuracy
+        self.pos_noise = sim.pos_noise
         self.predictor = Predictor(self.n, self.dt, cp.response_time, sim.pos_noise,
                                    sim.vel_noise)
         self.obstacles = mission.obstacle_set()
@@ -165,7 +167,8 @@ class FormationControl:
     def step(self, t: float, positions: np.ndarray, active: np.ndarray,
              others: tuple[np.ndarray, np.ndarray] | None = None, *,
              velocities: np.ndarray | None = None, age: np.ndarray | None = None,
-             uplink: np.ndarray | None = None) -> TickOutput:
+             uplink: np.ndarray | None = None,
+             accuracy: np.ndarray | None = None) -> TickOutput:
         """One tick at mission time ``t`` from the newest measured ``positions`` (N, 3).
 
         ``velocities`` (N, 3): the measured velocities of the same samples (None: the
@@ -173,6 +176,11 @@ class FormationControl:
         is at ``t``; ``uplink`` (N,) [s]: when a setpoint sent now takes effect. None means
         0. The game, the avoider and the safety filter plan from each vehicle's filtered
         state predicted to ``t + uplink`` (:class:`commander.prediction.Predictor`).
+
+        ``accuracy`` (N,) [m]: each autopilot's own 1-STD horizontal accuracy of the
+        position it reports (ESTIMATOR_STATUS; NaN: not reported; None: none known): with
+        ``controller.estimator_accuracy`` the safety distances grow by the error it implies
+        beyond ``simulation.pos_noise`` (:func:`commander.prediction.estimate_offset_sigma`).
 
         ``others``: vehicles physically present but outside the formation (lost, held,
         released), as (predicted centres (M, 3), uncertainty radii (M,)); they are avoided
@@ -203,6 +211,8 @@ class FormationControl:
             p_hat, v_hat = self.predictor.predict(t, uplink)
             p_hat = np.where(active[:, None], p_hat, positions)
             margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
+            if accuracy is not None and self.use_accuracy:
+                margin = margin + SIGMA_K * estimate_offset_sigma(accuracy, self.pos_noise)
             # The safety filter keeps min_separation, or contact plus both margins if larger.
             min_sep = self.controller.params.min_separation
             margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)

@@ -143,15 +143,19 @@ def test_recorder_writes_exact_tick_inputs(tmp_path: Path):
                             fitness=0.0, interventions=0,
                             others=None if k == 0 else others,
                             age=np.where(active, 0.1234567 + k, 0.0),
-                            uplink=np.where(active, 0.0765432, 0.0)))
+                            uplink=np.where(active, 0.0765432, 0.0),
+                            accuracy=None if k == 2 else np.where(active, 0.291 + k, np.nan)))
     rec.close()
     record = load_record(tmp_path / "run")
     # The latency inputs the ticks were given, exactly, and as the tick takes them.
-    assert record.format == 2 and record.latency_recorded
+    assert record.format == 3 and record.latency_recorded
     assert record.age[0, 0] == 0.1234567 and record.age[1].tolist() == [1.1234567] * 2 + [0.0]
     tick1 = record.latency_inputs(1)
     assert tick1["uplink"].tolist() == [0.0765432, 0.0765432, 0.0]
     assert np.array_equal(tick1["velocities"], np.where(record.active[1][:, None], vel, 0.0))
+    # The estimator accuracy each tick was given (NaN where it was given none).
+    assert np.array_equal(tick1["accuracy"], [1.291, 1.291, np.nan], equal_nan=True)
+    assert np.isnan(record.latency_inputs(2)["accuracy"]).all()
     assert record.pos[0, 0, 0] == 0.123456789 and record.pos[2, 1, 0] == 3.2
     assert list(record.others_count) == [0, 1, 1]
     assert np.array_equal(record.others_centre[1, :1], others[0])

@@ -159,6 +159,15 @@ class Telemetry:
     """(time, severity, text) of the vehicle's STATUSTEXT messages."""
     sensors: tuple[int, int, int] | None = None
     """SYS_STATUS (present, enabled, health) bit sets, once heard."""
+    horizontal_accuracy: float = math.nan
+    """ESTIMATOR_STATUS ``pos_horiz_accuracy`` [m]: the autopilot's own 1-STD horizontal
+    accuracy of the position it reports (PX4's EKF2: the root of the north and east
+    position variances); NaN until heard."""
+    vertical_accuracy: float = math.nan
+    """ESTIMATOR_STATUS ``pos_vert_accuracy`` [m], NaN until heard."""
+    estimator_flags: int = 0
+    """ESTIMATOR_STATUS ``flags`` (ESTIMATOR_STATUS_FLAGS) of the last report."""
+    t_estimator: float = -math.inf
 
     @property
     def prearm_ok(self) -> bool | None:
@@ -343,6 +352,9 @@ class FleetView:
         """Remaining charge [0..1], (N,)."""
         self.landed_state = np.zeros(n, dtype=np.int64)
         """MAV_LANDED_STATE of the last EXTENDED_SYS_STATE (0: undefined), (N,)."""
+        self.horizontal_accuracy = np.full(n, np.nan)
+        """[m] each autopilot's own 1-STD horizontal accuracy of its position (the last
+        ESTIMATOR_STATUS ``pos_horiz_accuracy``), (N,); NaN while none was heard."""
 
     def latency(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """(age, uplink) [s], (N,) each, at commander time ``now``.
@@ -422,6 +434,7 @@ class VehicleLink:
             "COMMAND_ACK": self._on_command_ack,
             "STATUSTEXT": self._on_statustext,
             "TIMESYNC": self._on_timesync,
+            "ESTIMATOR_STATUS": self._on_estimator_status,
         }
 
     # --- input ------------------------------------------------------------------------
@@ -573,6 +586,19 @@ class VehicleLink:
         t.t_battery = now
         if self.view is not None:
             self.view[0].battery[self.view[1]] = t.battery_remaining
+
+    def _on_estimator_status(self, msg, now: float) -> None:
+        t = self.telemetry
+        h, v = float(msg.pos_horiz_accuracy), float(msg.pos_vert_accuracy)
+        # A negative, infinite or NaN accuracy says nothing: the last one stands.
+        if math.isfinite(h) and h >= 0.0:
+            t.horizontal_accuracy = h
+            if self.view is not None:
+                self.view[0].horizontal_accuracy[self.view[1]] = h
+        if math.isfinite(v) and v >= 0.0:
+            t.vertical_accuracy = v
+        t.estimator_flags = int(msg.flags)
+        t.t_estimator = now
 
     def _on_global_position(self, msg, now: float) -> None:
         self.telemetry.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,

@@ -32,6 +32,7 @@ from ..link.protocol import (
     PendingCommand,
     VehicleLink,
 )
+from ..prediction import SIGMA_K, estimate_offset_sigma
 
 if TYPE_CHECKING:
     from .run import SwarmRun
@@ -39,6 +40,9 @@ if TYPE_CHECKING:
 LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
 HOME_ID = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 ORIGIN_ID = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+ESTIMATOR_ID = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+ESTIMATOR_RATE = 1.0
+"""[Hz] ESTIMATOR_STATUS asked of every vehicle (PX4's onboard-link default)."""
 RUN_PREARM_CHECKS = mavlink.MAV_CMD_RUN_PREARM_CHECKS
 WARNING = mavlink.MAV_SEVERITY_WARNING
 """PX4 reports refusals at this severity or above."""
@@ -94,6 +98,7 @@ async def connect(run: SwarmRun) -> None:
         if lk.telemetry.home_local is None:
             lk.request_message(HOME_ID, now)
         lk.set_message_interval(LPN_ID, run.position_rate(), now)
+        lk.set_message_interval(ESTIMATOR_ID, ESTIMATOR_RATE, now)
     run.transport.flush()
     ok = await run.wait(lambda: all(lk.telemetry.frame_origin() is not None
                                     and math.isfinite(lk.telemetry.t_position)
@@ -143,6 +148,41 @@ def build_frame(run: SwarmRun, warn: bool = True) -> None:
     if far.size and warn:
         run.event("warning", "vehicles far from their layout positions: " + ", ".join(
             f"{run.sysids[i]} ({dev[i]:.1f} m)" for i in far))
+
+
+def estimate_check(run: SwarmRun) -> None:
+    """Say which vehicles report no estimator accuracy, and which report one worse than
+    the mission assumed, with what that costs the formation (its closest slots against
+    the distance the safety filter will keep)."""
+    assert run.view is not None
+    m = run.mission
+    acc = run.view.horizontal_accuracy
+    sigma = m.simulation.pos_noise
+    silent = [run.sysids[i] for i in np.flatnonzero(~np.isfinite(acc))]
+    if silent:
+        run.event("warning", f"vehicle(s) {silent} report no estimator accuracy "
+                  f"(ESTIMATOR_STATUS): their safety margins assume the mission's "
+                  f"simulation.pos_noise ({sigma:g} m per axis)", sysids=silent)
+    cp = m.controller_params()
+    if not (cp.estimator_accuracy and cp.latency_compensation):
+        return
+    extra = SIGMA_K * estimate_offset_sigma(acc, sigma)
+    poor = np.flatnonzero(extra > 0.005)
+    if poor.size == 0:
+        return
+    names = ", ".join(f"{run.sysids[i]} (+-{acc[i]:.2f} m)" for i in poor)
+    worst = np.sort(extra)[-2:].sum() if run.n > 1 else 0.0
+    keep = max(cp.min_separation, 2.0 * m.vehicles.radius + worst)
+    closest = m.closest_slots()
+    text = (f"vehicle(s) {names}: the autopilot reports its position good to that (1 sigma, "
+            f"horizontal), worse than the mission's simulation.pos_noise ({sigma:g} m per "
+            f"axis); the safety filter widens their distances by up to {extra.max():.2f} m "
+            f"and keeps at least {keep:.2f} m between the two least accurate")
+    if keep > closest:
+        text += (f", more than the {closest:.2f} m between the formation's closest slots: "
+                 "where they meet, separation wins and the formation will not close")
+    run.event("warning", text, sysids=[run.sysids[i] for i in poor],
+              accuracy_m=[round(float(acc[i]), 3) for i in poor], keep_m=round(keep, 3))
 
 
 # --- preflight -------------------------------------------------------------------------
@@ -197,6 +237,7 @@ async def preflight(run: SwarmRun) -> None:
                                                   if lk.telemetry.t_home <= t1])
                   + " sent no fresh home position; the frame uses the one heard before")
     build_frame(run)
+    estimate_check(run)
     run.event("preflight", "all vehicles ready")
 
 

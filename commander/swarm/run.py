@@ -485,8 +485,10 @@ class SwarmRun:
             vel_in = np.where(active[:, None], vel, 0.0)
             age_in = np.where(active, age, 0.0)
             uplink_in = np.where(active, uplink + lag.estimate(), 0.0)
+            acc_in = np.where(active, self.view.horizontal_accuracy, np.nan)
             out = control.step(t, np.where(active[:, None], pos, 0.0), active, others,
-                               velocities=vel_in, age=age_in, uplink=uplink_in)
+                               velocities=vel_in, age=age_in, uplink=uplink_in,
+                               accuracy=acc_in)
             self.age_recent[k % AGE_WINDOW] = np.where(active, age, np.nan)
             for text in out.events:
                 self.event("formation", text)
@@ -505,7 +507,8 @@ class SwarmRun:
                 cmd=out.v_cmd, slots=np.where(active[:, None], slots_now, np.nan),
                 true_pos=true, solver_ms=out.solver_ms, nash_gap=out.nash_gap, fitness=out.fun,
                 interventions=out.interventions, custom_mode=self.view.custom_mode.copy(),
-                armed=self.view.armed.copy(), others=others, age=age_in, uplink=uplink_in))
+                armed=self.view.armed.copy(), others=others, age=age_in, uplink=uplink_in,
+                accuracy=acc_in))
             self.interventions = control.controller.interventions
             self.safety_filter = {
                 "kind": control.controller.params.safety_filter,

@@ -38,6 +38,13 @@ milliseconds (scaled time under a speed factor, as every time of the run):
 
 The fleet's ``latency`` pools the ticks and round trips of every vehicle and names the
 vehicles without TIMESYNC.
+
+Estimate (``vehicles[i].estimate``): what the vehicle's autopilot said of its own position
+estimate (ESTIMATOR_STATUS), in metres: ``horizontal_accuracy_m`` (``p50`` and ``max`` of
+what the ticks it flew were given; ``last``: the last report) and ``vertical_accuracy_m``
+(last report); ``reported``: whether it ever sent one. ``margin_m``: what the accuracy
+added to each of its safety distances (``p50``, ``max``; 0 when the report is within the
+mission's ``simulation.pos_noise`` or ``controller.estimator_accuracy`` is off).
 """
 
 from __future__ import annotations
@@ -51,6 +58,7 @@ from .. import plot
 from ..failsafe import Status
 from ..mcap_export import write_run_mcap
 from ..metrics import POSITION_FILTER_TAU, RunRecord, compute_metrics, smooth_positions
+from ..prediction import SIGMA_K, estimate_offset_sigma
 
 if TYPE_CHECKING:
     from .run import SwarmRun
@@ -166,6 +174,30 @@ def vehicle_latency(run: SwarmRun, arrays: dict[str, np.ndarray], i: int) -> dic
             "clock_offset_s": ts.get("offset_s"), "clock_rate": ts.get("clock_rate")}
 
 
+def vehicle_estimate(run: SwarmRun, arrays: dict[str, np.ndarray], i: int) -> dict[str, Any]:
+    """``vehicles[i].estimate`` of summary.json (see the module notes)."""
+    lk = run.station.links.get(run.sysids[i]) if run.station is not None else None
+    t = lk.telemetry if lk is not None else None
+    acc = _flown(arrays, "accuracy", i)
+    m = run.mission
+    extra = (SIGMA_K * estimate_offset_sigma(acc, m.simulation.pos_noise)
+             if m.controller_params().estimator_accuracy and
+             m.controller_params().latency_compensation else np.zeros(acc.size))
+
+    def stat(x: np.ndarray) -> dict[str, float | None]:
+        return {"p50": round(float(np.median(x)), 4) if x.size else None,
+                "max": round(float(x.max()), 4) if x.size else None}
+
+    def last(x: float | None) -> float | None:
+        return round(x, 4) if x is not None and np.isfinite(x) else None
+
+    return {"reported": bool(t is not None and np.isfinite(t.horizontal_accuracy)),
+            "horizontal_accuracy_m": {**stat(acc),
+                                      "last": last(t.horizontal_accuracy if t else None)},
+            "vertical_accuracy_m": last(t.vertical_accuracy if t else None),
+            "margin_m": stat(extra)}
+
+
 def _fleet_latency(run: SwarmRun, arrays: dict[str, np.ndarray]) -> dict[str, Any]:
     links = [run.station.links.get(s) for s in run.sysids] if run.station is not None else []
     rtts = np.concatenate([np.asarray(lk.timesync.rtts, dtype=float) for lk in links
@@ -201,5 +233,6 @@ def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, An
             "messages": lk.counters.rx_messages if lk else 0,
             "rejected": run.signing.rejected_by(s) if run.signing is not None else None,
             "latency": vehicle_latency(run, arrays, i),
+            "estimate": vehicle_estimate(run, arrays, i),
         })
     return out
