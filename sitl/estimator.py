@@ -1,4 +1,5 @@
-"""What each vehicle believes about its own height: the estimator's altitude bias.
+"""What each vehicle believes about its own position: the estimator's height bias, and a
+slowly varying horizontal bias (the ``estimate_error`` fault).
 
 PX4's EKF2 holds height from the barometer, and on PX4 v1.15 SIH SITL the local z of a
 vehicle standing on the ground starts at 0 at boot and then drifts away (0 to 1.7 m was
@@ -13,12 +14,25 @@ flies (a few cm per minute). The estimate is ``truth + bias`` on the down axis (
 bias: the vehicle believes it is lower than it is), so a vehicle that holds its estimate at
 a setpoint sits ``-bias`` from it in truth.
 
-Pure and vectorised over vehicles, like ``sitl.physics``: ``(N,)`` arrays [m, NED down];
-randomness from the caller's ``numpy.random.Generator``; time is passed in.
+Horizontally, real PX4 SIH's EKF2 position was seen 0.2 m (median) to 0.8 m (p95) off
+the truth, varying over tens of seconds, while it reported ``pos_horiz_accuracy`` of about
+0.29 m in ESTIMATOR_STATUS. The model (:func:`initial_position_error`,
+:func:`advance_position_error`): per vehicle and horizontal axis (north, east), a
+first-order Gauss-Markov process with time constant ``tau`` and stationary standard
+deviation ``sigma / sqrt(2)``, so that its horizontal RMS is ``sigma``; it starts from its
+stationary distribution and is stepped exactly (``b' = a b + sqrt(1 - a^2) s w``,
+``a = exp(-dt / tau)``), so its statistics do not depend on the step. There is no vertical
+part (the height has its own bias above) and the velocity estimate does not carry it (its
+rate is about ``sigma / tau``, a centimetre per second for the default ``tau``).
+
+Pure and vectorised over vehicles, like ``sitl.physics``: ``(N,)`` arrays [m, NED down],
+``(N, 2)`` arrays [m, north, east]; randomness from the caller's
+``numpy.random.Generator``; time is passed in.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -79,3 +93,28 @@ def bias_rate(drift: Drift, t: float, params: DriftParams) -> np.ndarray:
     if params.tau <= 0:
         return np.zeros_like(drift.settled)
     return drift.settled / params.tau * np.exp(-max(t, 0.0) / params.tau)
+
+
+POSITION_ERROR_TAU = 20.0
+"""Default time constant of the horizontal estimate bias [s] (tens of seconds on PX4 SIH)."""
+
+
+def initial_position_error(sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Horizontal estimate bias drawn from its stationary distribution [m, north/east],
+    (N, 2); ``sigma`` (N,) its horizontal RMS [m] (0: no bias, nothing drawn for it)."""
+    sigma = np.asarray(sigma, dtype=float)
+    if not sigma.any():
+        return np.zeros((sigma.shape[0], 2))
+    return (sigma / math.sqrt(2.0))[:, None] * rng.standard_normal((sigma.shape[0], 2))
+
+
+def advance_position_error(bias: np.ndarray, dt: float, sigma: np.ndarray, tau: np.ndarray,
+                           rng: np.random.Generator) -> np.ndarray:
+    """The horizontal bias ``dt`` seconds later, (N, 2): exact Gauss-Markov step per axis;
+    ``sigma`` (N,) horizontal RMS [m], ``tau`` (N,) time constant [s] (> 0)."""
+    sigma = np.asarray(sigma, dtype=float)
+    if dt <= 0.0 or not sigma.any():
+        return bias
+    a = np.exp(-dt / np.asarray(tau, dtype=float))  # (N,)
+    kick = sigma / math.sqrt(2.0) * np.sqrt(1.0 - a * a)  # (N,)
+    return a[:, None] * bias + kick[:, None] * rng.standard_normal(bias.shape)

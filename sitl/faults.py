@@ -1,4 +1,5 @@
-"""Fault injection for the emulator fleet: lossy links, delays, cuts and vehicle failures.
+"""Fault injection for the emulator fleet: lossy links, delays, cuts, vehicle failures and
+a wandering position estimate.
 
 Faults come from CLI flags or from YAML, the same list a mission's ``simulation.faults``
 holds, so a mission can replay the faults it was tested with::
@@ -24,14 +25,22 @@ holds, so a mission can replay the faults it was tested with::
         lose_link: 12.0      # link dead for good both ways from t = 12 s; a pilot's RC is
                              # present, so PX4's offboard-loss failsafe hovers in position
                              # mode indefinitely (instead of the hold-then-land of a cut)
+      - vehicles: all
+        estimate_error: 0.3  # the vehicle's position estimate wanders off the truth: a
+                             # horizontal bias of RMS 0.3 m, correlated over tau = 20 s
+      - vehicles: [0, 1]
+        estimate_error: {sigma: 0.3, tau: 40.0}   # or with its time constant [s]
 
 All times are simulated seconds since the fleet started. ``false_landing`` fires at T if
 the vehicle is then armed in the air, else as soon as it is after T. A pilot who took over
 keeps the vehicle: offboard setpoints are ignored and OFFBOARD is refused from then on.
+``estimate_error`` (``sitl.estimator``) acts from boot on what the vehicle believes, never
+on where it is: it reports and controls on its biased estimate, and says how large the
+error is in ESTIMATOR_STATUS ``pos_horiz_accuracy``, as PX4's EKF2 does.
 
 Entries for the same vehicle combine: rates and delays take the larger value, cuts add up,
 of two times for the same event (``fail_at``, ``false_landing``, ``pilot``, ``lose_link``)
-the earlier wins.
+the earlier wins, of two ``estimate_error`` the larger ``sigma`` (with its ``tau``).
 """
 
 from __future__ import annotations
@@ -42,6 +51,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import yaml
+
+from .estimator import POSITION_ERROR_TAU
 
 PILOT_MODES = ("POSCTL", "HOLD", "LAND")
 """Modes a pilot's RC can put a vehicle in (``pilot`` faults); the first is the default."""
@@ -74,6 +85,10 @@ class VehicleFaults:
     """... into this mode (one of PILOT_MODES)."""
     lose_link_at: float | None = None
     """The link dies for good both ways [s]; the vehicle has a pilot's RC, so it hovers."""
+    estimate_error: float = 0.0
+    """Horizontal RMS of the position estimate's slowly varying bias [m]; 0 = none."""
+    estimate_error_tau: float = POSITION_ERROR_TAU
+    """Its time constant [s]."""
 
     def link_cut(self, t: float) -> bool:
         if self.lose_link_at is not None and t >= self.lose_link_at:
@@ -87,7 +102,8 @@ class VehicleFaults:
 
     def merge(self, other: VehicleFaults) -> VehicleFaults:
         """Add ``other``'s faults to these: rates and delays take the larger value, cuts
-        add up, of two times for the same event the earlier wins. Returns self."""
+        add up, of two times for the same event the earlier wins, of two estimate errors
+        the larger sigma (with its tau). Returns self."""
         self.loss = max(self.loss, other.loss)
         self.duplicate = max(self.duplicate, other.duplicate)
         self.latency = max(self.latency, other.latency)
@@ -96,6 +112,9 @@ class VehicleFaults:
         self.fail_at = _earlier(self.fail_at, other.fail_at)
         self.false_landing_at = _earlier(self.false_landing_at, other.false_landing_at)
         self.lose_link_at = _earlier(self.lose_link_at, other.lose_link_at)
+        if other.estimate_error > self.estimate_error:
+            self.estimate_error = other.estimate_error
+            self.estimate_error_tau = other.estimate_error_tau
         if other.pilot_at is not None and (self.pilot_at is None
                                            or other.pilot_at < self.pilot_at):
             self.pilot_at, self.pilot_mode = other.pilot_at, other.pilot_mode
@@ -114,7 +133,7 @@ def _earlier(a: float | None, b: float | None) -> float | None:
 
 
 _KEYS = {"vehicles", "loss", "latency", "jitter", "duplicate", "cut", "fail_at",
-         "false_landing", "pilot", "lose_link"}
+         "false_landing", "pilot", "lose_link", "estimate_error"}
 
 
 def _number(v: Any) -> bool:
@@ -170,6 +189,8 @@ def parse_faults(data: Any, n_vehicles: int, path: str = "faults") -> list[Vehic
                     setattr(spec, attr, t)
         if "pilot" in entry:
             _pilot(entry["pilot"], f"{where}.pilot", spec, problems)
+        if "estimate_error" in entry:
+            _estimate_error(entry["estimate_error"], f"{where}.estimate_error", spec, problems)
         for i in targets:
             out[i].merge(spec)
     if problems:
@@ -203,6 +224,41 @@ def _pilot(v: Any, where: str, spec: VehicleFaults, problems: list[str]) -> None
         t, mode = _time(v, where, problems), PILOT_MODES[0]
     if t is not None:
         spec.pilot_at, spec.pilot_mode = t, mode
+
+
+def _finite(v: Any) -> bool:
+    return _number(v) and math.isfinite(v)
+
+
+def _estimate_error(v: Any, where: str, spec: VehicleFaults, problems: list[str]) -> None:
+    """``estimate_error: SIGMA`` or ``estimate_error: {sigma: SIGMA, tau: TAU}``."""
+    tau = POSITION_ERROR_TAU
+    if isinstance(v, dict):
+        for key in sorted(set(v) - {"sigma", "tau"}):
+            problems.append(f"{where}.{key}: unknown key (got {v[key]!r})")
+        ok = True
+        if "sigma" not in v:
+            problems.append(f"{where}.sigma: missing (the horizontal RMS error [m])")
+            ok = False
+        elif not _finite(v["sigma"]) or v["sigma"] < 0:
+            problems.append(f"{where}.sigma: must be a number >= 0 [m] (got {v['sigma']!r})")
+            ok = False
+        if "tau" in v:
+            if not _finite(v["tau"]) or v["tau"] <= 0:
+                problems.append(f"{where}.tau: must be a number > 0 [s] (got {v['tau']!r})")
+                ok = False
+            else:
+                tau = float(v["tau"])
+        if not ok:
+            return
+        sigma = float(v["sigma"])
+    elif _finite(v) and v >= 0:
+        sigma = float(v)
+    else:
+        problems.append(f"{where}: must be a number >= 0 [m] or {{sigma: M, tau: S}} "
+                        f"(got {v!r})")
+        return
+    spec.estimate_error, spec.estimate_error_tau = sigma, tau
 
 
 def _targets(v: Any, n: int, where: str, problems: list[str]) -> list[int]:
