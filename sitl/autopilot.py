@@ -57,12 +57,23 @@ of them off for debugging):
   ``LNDMC_TRIG_TIME`` even if still falling. DISARM is accepted from "maybe landed" on.
 - **Refusals say why** in a STATUSTEXT (``Disarming denied! Not landed`` and the arming
   texts above).
+- **The estimator reports its accuracy**: ESTIMATOR_STATUS at 1 Hz (PX4's onboard-mode
+  rate), ``time_usec`` on the vehicle clock, ``flags`` as EKF2's solution status (without
+  horizontal aiding, CONST_POS_MODE, until ``ready_after``; then GPS-aided, see
+  ``ESTIMATOR_AIDING``), every test ratio ``ESTIMATOR_TEST_RATIO`` (not modelled), and
+  ``pos_horiz_accuracy`` / ``pos_vert_accuracy`` from ``Sense``, which the fleet fills
+  with the 1-sigma error of what it reports. Vertically that leaves the baro drift out,
+  as PX4 does (EKF2 reports the height state's variance, "TODO - allow for baro drift";
+  0.03 m was seen while the height was metres off). Not modelled: the AGL flag, and the
+  CONST_POS_MODE that newer EKF2 versions also set while the vehicle is at rest.
 
 Injected faults the fleet can trigger (``sitl.faults``): a false landing detection in the
 air (``false_landing``: landed, then auto-disarm after ``COM_DISARM_LAND``, then a fall),
 a pilot taking over by RC (``pilot_takeover``: mode change, no more offboard), and a link
 lost for good with a pilot's RC present (``rc_present``: the offboard-loss failsafe flies
-position mode, i.e. hovers, instead of landing).
+position mode, i.e. hovers, instead of landing). An ``estimate_error`` fault lives in the
+fleet's estimate (``sitl.estimator``): the autopilot only sees its biased ``Sense`` and
+passes on the accuracy that comes with it.
 
 **MAVLink 2 signing** as PX4 v1.17+ does it (``commander.dialect.signing``): with a key
 every frame sent is signed, and unsigned or wrongly signed frames (commands, setpoints,
@@ -213,8 +224,26 @@ DEFAULT_RATES: dict[str, float] = {
     "BATTERY_STATUS": 0.5,
     "HOME_POSITION": 0.5,
     "GPS_GLOBAL_ORIGIN": 0.2,
+    "ESTIMATOR_STATUS": 1.0,
 }
 """Telemetry stream rates [Hz] by message name."""
+
+
+ESTIMATOR_AIDING = (
+    mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_HORIZ
+    | mavlink.ESTIMATOR_VELOCITY_VERT | mavlink.ESTIMATOR_POS_HORIZ_REL
+    | mavlink.ESTIMATOR_POS_HORIZ_ABS | mavlink.ESTIMATOR_POS_VERT_ABS
+    | mavlink.ESTIMATOR_PRED_POS_HORIZ_REL | mavlink.ESTIMATOR_PRED_POS_HORIZ_ABS
+)
+"""ESTIMATOR_STATUS ``flags`` of EKF2 fusing GPS and baro (once ready)."""
+ESTIMATOR_NOT_AIDING = (
+    mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_VERT
+    | mavlink.ESTIMATOR_POS_VERT_ABS | mavlink.ESTIMATOR_CONST_POS_MODE
+)
+"""... and before (the first ``ready_after`` seconds): baro height only, no horizontal
+aiding, so EKF2 holds a constant position."""
+ESTIMATOR_TEST_RATIO = 0.1
+"""Every innovation test ratio of ESTIMATOR_STATUS (not modelled: a healthy filter's)."""
 
 
 READY_AFTER = 4.0
@@ -274,6 +303,10 @@ class Sense:
     yaw_rate: float = 0.0
     on_ground: bool = True
     """At rest on the ground (physical contact): the land detector's input, not its output."""
+    pos_horiz_accuracy: float = 0.0
+    """1-sigma horizontal error of ``pos`` the estimator claims [m] (RMS over both axes)."""
+    pos_vert_accuracy: float = 0.0
+    """1-sigma vertical error of ``pos`` the estimator claims [m]."""
 
 
 @dataclass
@@ -481,6 +514,7 @@ class Autopilot:
             mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
+            mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._estimator_status,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, Hashable], None]] = {
@@ -759,6 +793,16 @@ class Autopilot:
         return self._mav.gps_global_origin_encode(
             int(round(o.lat * 1e7)), int(round(o.lon * 1e7)), int(round(o.alt * 1000)),
             int((self.now - self.boot_time) * 1e6),
+        )
+
+    def _estimator_status(self) -> mavlink.MAVLink_message:
+        """As PX4's ESTIMATOR_STATUS stream fills it from EKF2's ``estimator_status``."""
+        s = self._sense
+        flags = ESTIMATOR_AIDING if self.ready() else ESTIMATOR_NOT_AIDING
+        r = ESTIMATOR_TEST_RATIO
+        return self._mav.estimator_status_encode(
+            int(round(self.time_boot() * 1e6)), flags, r, r, r, r, r, r,
+            s.pos_horiz_accuracy, s.pos_vert_accuracy,
         )
 
     def _autopilot_version(self) -> mavlink.MAVLink_message:

@@ -16,8 +16,12 @@ range meets the send range is an error (``FleetConfig.port_conflict``).
 This module is the thin I/O shell: the flight logic is ``sitl.autopilot`` and the
 dynamics ``sitl.physics``; here are sockets, the clock, fault injection and logging, and
 the boundary between what is and what each vehicle believes: physics truth becomes the
-estimate (``sitl.estimator``'s height bias) on its way into ``Sense``, and position
-setpoints in the estimate become truth on their way to the physics.
+estimate (``sitl.estimator``'s height bias, and the horizontal bias of an
+``estimate_error`` fault) on its way into ``Sense``, and position setpoints in the estimate
+become truth on their way to the physics. ``Sense`` also carries the accuracy the vehicle
+reports for its estimate (ESTIMATOR_STATUS): ``sqrt(2 pos_noise^2 + sigma^2)``
+horizontally (RMS over both axes of the white noise and the bias), ``pos_noise``
+vertically (PX4's vertical figure leaves its baro drift out, too).
 Simulated time runs ``speed`` times faster than the clock (``PX4_SIM_SPEED_FACTOR``).
 
 With ``signing_key`` every vehicle starts with that MAVLink 2 signing key (PX4 with the key
@@ -210,10 +214,13 @@ class Fleet:
         if conflict is not None:
             raise ValueError(f"bind_base_port: {conflict}")
         self._clock = clock
-        seeds = np.random.SeedSequence(config.seed).spawn(4)
+        # One stream per concern; a child added at the end leaves the others' draws as
+        # they were (a fleet without an estimate error repeats its earlier runs exactly).
+        seeds = np.random.SeedSequence(config.seed).spawn(5)
         self._rng = np.random.default_rng(seeds[0])
         self._fault_rng = np.random.default_rng(seeds[1])
         self._drift_rng = np.random.default_rng(seeds[2])
+        self._estimate_rng = np.random.default_rng(seeds[4])
         self.drift_params = config.drift_params()
         self.drift = estimator.initial_drift(n, self.drift_params, self._drift_rng)
         """Each vehicle's height-estimate bias (``sitl.estimator``)."""
@@ -224,6 +231,16 @@ class Fleet:
         self.faults = list(config.faults) if config.faults else [VehicleFaults() for _ in range(n)]
         if len(self.faults) != n:
             raise ValueError(f"faults: need one entry per vehicle ({n})")
+        self._error_sigma = np.array([f.estimate_error for f in self.faults], dtype=float)
+        self._error_tau = np.array([f.estimate_error_tau for f in self.faults], dtype=float)
+        self._position_error = estimator.initial_position_error(self._error_sigma,
+                                                                self._estimate_rng)
+        noise = config.physics.pos_noise
+        self.pos_accuracy = (np.sqrt(2.0 * noise ** 2 + self._error_sigma ** 2),
+                             np.full(n, float(noise)))
+        """What each vehicle reports of its estimate's 1-sigma error [m], (N,) each:
+        (horizontal RMS, vertical), as ESTIMATOR_STATUS ``pos_horiz_accuracy`` and
+        ``pos_vert_accuracy``."""
         quirks = config.px4_quirks
         params = dict(config.params) if quirks else {**IDEAL_PARAMS, **config.params}
         ap_rngs = [np.random.default_rng(s) for s in seeds[3].spawn(n)]
@@ -366,6 +383,12 @@ class Fleet:
         t = self.sim_time if t is None else t
         return estimator.bias(self.drift, t, self.drift_params)
 
+    def estimate_bias(self) -> np.ndarray:
+        """Each vehicle's horizontal estimate bias now [m, north/east], (N, 2): estimate =
+        truth + bias (+ white noise); zero without an ``estimate_error`` fault. (A state,
+        not a function of time like ``height_bias``: only the current value is known.)"""
+        return self._position_error.copy()
+
     def tick(self, dt: float) -> None:
         """One physics/autopilot step of ``dt`` simulated seconds (public for lockstep use)."""
         now = self.sim_time + dt
@@ -378,16 +401,22 @@ class Fleet:
         flying = cmd.motors_on & ~self.state.on_ground
         self.drift = estimator.advance(self.drift, dt, flying, self.drift_params,
                                        self._drift_rng)
+        self._position_error = estimator.advance_position_error(
+            self._position_error, dt, self._error_sigma, self._error_tau, self._estimate_rng)
         pos, vel = physics.measure(self.state, self.config.physics, self._rng)
         pos -= self.origins
+        pos[:, :2] += self._position_error
         pos[:, 2] += self.height_bias(now)
         vel[:, 2] += estimator.bias_rate(self.drift, now, self.drift_params)
         roll, pitch = physics.attitude(self.state)
         ground = self.state.on_ground
         yaw = self.state.yaw
+        acc_h, acc_v = self.pos_accuracy
         for i, ap in enumerate(aps):
             ap.update(now, Sense(pos=pos[i], vel=vel[i], yaw=float(yaw[i]), roll=float(roll[i]),
-                                 pitch=float(pitch[i]), on_ground=bool(ground[i])))
+                                 pitch=float(pitch[i]), on_ground=bool(ground[i]),
+                                 pos_horiz_accuracy=float(acc_h[i]),
+                                 pos_vert_accuracy=float(acc_v[i])))
             self._log_events(i)
             self._flush(i, now)
 
@@ -396,6 +425,7 @@ class Fleet:
         sps = [ap.setpoint() for ap in self.autopilots]
         # Setpoints are in each vehicle's estimate: the physics needs them in truth.
         est_to_truth = self.origins.copy()
+        est_to_truth[:, :2] -= self._position_error
         est_to_truth[:, 2] -= self.height_bias()
         return physics.Command(
             vel_sp=np.array([sp.vel for sp in sps]),
@@ -533,6 +563,7 @@ class Fleet:
                 "signing": ap.signing.active, "rx_rejected": ap.signing.rejected_total(),
                 "position": [round(float(c), 3) for c in self.state.pos[i]],
                 "height_bias": round(float(self.height_bias()[i]), 3),
+                "estimate_bias": [round(float(c), 3) for c in self._position_error[i]],
             })
         return {"sim_time": self.sim_time, "ticks": self.ticks, "overruns": self.overruns,
                 "dropped": dict(self.dropped), "vehicles": vehicles}
