@@ -30,6 +30,7 @@ from commander.dialect import DEFAULT_HOME, GeoPoint
 from commander.dialect.signing import KeyFileError, load_key
 
 from .autopilot import DEFAULT_RATES, PARAMS
+from .estimator import POSITION_ERROR_TAU
 from .faults import PILOT_MODES, FaultSpecError, faults_from_flags, load_faults, parse_faults
 from .fleet import MAX_VEHICLES, Fleet, FleetConfig
 from .physics import PhysicsParams
@@ -111,6 +112,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="from T [s] the link is dead for good both ways; with the pilot's RC "
                         "present the vehicle hovers in position mode indefinitely (--cut: "
                         "hold, then land)")
+    g.add_argument("--estimate-error", action="append", default=[],
+                   metavar="VEH:SIGMA[:TAU]",
+                   help="the position estimate of vehicles VEH wanders off the truth: a "
+                        "horizontal bias of RMS SIGMA [m], correlated over TAU [s] (default "
+                        f"{POSITION_ERROR_TAU:g}), reported in ESTIMATOR_STATUS")
     g = p.add_argument_group("security")
     g.add_argument("--key", metavar="FILE",
                    help="MAVLink 2 signing key (32 bytes, mode 0600; `swarm keys new FILE`) "
@@ -206,7 +212,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                                 jitter=args.jitter, duplicate=args.duplicate,
                                 cuts=args.cut, failures=args.fail,
                                 false_landings=args.false_landing, pilots=args.pilot,
-                                lose_links=args.lose_link)
+                                lose_links=args.lose_link,
+                                estimate_errors=args.estimate_error)
     faults = parse_faults(entries, args.count, path="flags")
     if args.faults:
         from_file = load_faults(args.faults, args.count)

@@ -310,9 +310,11 @@ def faults_from_flags(
     false_landings: Iterable[str] = (),
     pilots: Iterable[str] = (),
     lose_links: Iterable[str] = (),
+    estimate_errors: Iterable[str] = (),
 ) -> list[dict[str, Any]]:
     """CLI flags -> fault entries (``--cut VEH:T1:T2``, ``--fail VEH:T``,
-    ``--false-landing VEH:T``, ``--pilot VEH:T[:MODE]``, ``--lose-link VEH:T``)."""
+    ``--false-landing VEH:T``, ``--pilot VEH:T[:MODE]``, ``--lose-link VEH:T``,
+    ``--estimate-error VEH:SIGMA[:TAU]``); values are checked by ``parse_faults``."""
     entries: list[dict[str, Any]] = []
     link = {k: v for k, v in
             (("loss", loss), ("latency", latency), ("jitter", jitter), ("duplicate", duplicate))
@@ -349,6 +351,19 @@ def faults_from_flags(
             entries.append({"vehicles": veh, "pilot": t})
         else:
             raise FaultSpecError([f"--pilot: expected VEHICLES:TIME[:MODE] (got {item!r})"])
+    for item in estimate_errors:
+        parts = item.split(":")
+        if len(parts) not in (2, 3):
+            raise FaultSpecError([f"--estimate-error: expected VEHICLES:SIGMA[:TAU] "
+                                  f"(got {item!r})"])
+        try:
+            numbers = [float(x) for x in parts[1:]]
+        except ValueError as e:
+            raise FaultSpecError([f"--estimate-error: SIGMA and TAU must be numbers "
+                                  f"(got {item!r})"]) from e
+        spec = dict(zip(("sigma", "tau"), numbers, strict=False))
+        entries.append({"vehicles": _vehicle_list(parts[0], n_vehicles, "--estimate-error"),
+                        "estimate_error": spec})
     return entries
 
 

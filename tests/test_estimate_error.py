@@ -12,6 +12,7 @@ the error of what is reported.
 
 from __future__ import annotations
 
+import argparse
 import math
 
 import numpy as np
@@ -21,9 +22,9 @@ from pymavlink import mavutil
 from test_autopilot import DT, Harness
 
 from commander.dialect import Codec
-from sitl import estimator
+from sitl import cli, estimator
 from sitl.autopilot import ESTIMATOR_AIDING, ESTIMATOR_NOT_AIDING, Mode
-from sitl.faults import FaultSpecError, VehicleFaults, parse_faults
+from sitl.faults import FaultSpecError, VehicleFaults, faults_from_flags, parse_faults
 from sitl.fleet import Fleet, FleetConfig
 from sitl.physics import PhysicsParams
 
@@ -94,6 +95,26 @@ def test_every_bad_field_is_reported_at_once():
         "faults[1].estimate_error: must be a number >= 0 [m] or {sigma: M, tau: S} "
         "(got 'x')",
     ]
+
+
+def test_estimate_error_from_flags():
+    entries = faults_from_flags(3, estimate_errors=["all:0.3", "1:0.5:40"])
+    assert entries == [{"vehicles": "all", "estimate_error": {"sigma": 0.3}},
+                       {"vehicles": [1], "estimate_error": {"sigma": 0.5, "tau": 40.0}}]
+    args = argparse.ArgumentParser()
+    cli.add_arguments(args)
+    cfg = cli.config_from_args(args.parse_args(
+        ["-n", "3", "--estimate-error", "all:0.3", "--estimate-error", "1:0.5:40"]))
+    assert [(f.estimate_error, f.estimate_error_tau) for f in cfg.faults] == [
+        (0.3, 20.0), (0.5, 40.0), (0.3, 20.0)]
+    for bad, text in (("0", "--estimate-error: expected VEHICLES:SIGMA[:TAU] (got '0')"),
+                      ("0:x", "--estimate-error: SIGMA and TAU must be numbers (got '0:x')")):
+        with pytest.raises(FaultSpecError) as e:
+            faults_from_flags(1, estimate_errors=[bad])
+        assert e.value.problems == [text]
+    with pytest.raises(FaultSpecError) as e:
+        parse_faults(faults_from_flags(1, estimate_errors=["0:0.3:0"]), 1, path="flags")
+    assert e.value.problems == ["flags[0].estimate_error.tau: must be a number > 0 [s] (got 0.0)"]
 
 
 # --- the bias as a process --------------------------------------------------------------
