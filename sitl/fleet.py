@@ -233,6 +233,10 @@ class Fleet:
             raise ValueError(f"faults: need one entry per vehicle ({n})")
         self._error_sigma = np.array([f.estimate_error for f in self.faults], dtype=float)
         self._error_tau = np.array([f.estimate_error_tau for f in self.faults], dtype=float)
+        if not (np.isfinite(self._error_sigma).all() and (self._error_sigma >= 0).all()
+                and (self._error_tau > 0).all()):
+            raise ValueError("faults: estimate_error must be >= 0 [m] and its tau > 0 [s] "
+                             f"(got {self._error_sigma.tolist()}, {self._error_tau.tolist()})")
         self._position_error = estimator.initial_position_error(self._error_sigma,
                                                                 self._estimate_rng)
         noise = config.physics.pos_noise

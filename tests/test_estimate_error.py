@@ -85,6 +85,13 @@ def test_bad_estimate_error_is_named_with_its_value(value, text):
     assert e.value.problems == [text]
 
 
+def test_a_fleet_refuses_an_estimate_error_built_wrong_in_code():
+    for bad in (VehicleFaults(estimate_error=-0.1), VehicleFaults(estimate_error_tau=0.0),
+                VehicleFaults(estimate_error=math.nan)):
+        with pytest.raises(ValueError, match="estimate_error must be >= 0"):
+            Fleet(FleetConfig(count=1, faults=[bad]))
+
+
 def test_every_bad_field_is_reported_at_once():
     with pytest.raises(FaultSpecError) as e:
         parse_faults([{"estimate_error": {"sigma": -1, "tau": 0}},
