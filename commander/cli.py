@@ -104,17 +104,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     faults = None
     if (args.cut or args.fail or args.loss or args.false_landing or args.pilot
-            or args.lose_link):
+            or args.lose_link or args.estimate_error):
         if args.connect:
-            print("swarm: --cut/--fail/--loss/--false-landing/--pilot/--lose-link inject "
-                  "faults into the bundled emulator; they cannot be used with --connect",
-                  file=sys.stderr)
+            print("swarm: --cut/--fail/--loss/--false-landing/--pilot/--lose-link/"
+                  "--estimate-error inject faults into the bundled emulator; they cannot be "
+                  "used with --connect", file=sys.stderr)
             return 2
         try:
             faults = parse_faults(faults_from_flags(
                 m.n, loss=args.loss, cuts=args.cut, failures=args.fail,
                 false_landings=args.false_landing, pilots=args.pilot,
-                lose_links=args.lose_link), m.n, path="flags")
+                lose_links=args.lose_link, estimate_errors=args.estimate_error), m.n,
+                path="flags")
         except FaultSpecError as e:
             print(f"swarm: {e}", file=sys.stderr)
             return 2
@@ -309,6 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="PX4's land detector fires in the air at T [s]; PX4 disarms")
     f.add_argument("--pilot", action="append", default=[], metavar="VEH:T[:MODE]",
                    help="a pilot takes over at T [s] (MODE POSCTL, HOLD or LAND)")
+    f.add_argument("--estimate-error", action="append", default=[], metavar="VEH:SIGMA[:TAU]",
+                   help="vehicles' position estimates wander off the truth by SIGMA [m] "
+                        "(horizontal RMS, correlated over TAU s), as PX4 reports in "
+                        "ESTIMATOR_STATUS")
     f.add_argument("--loss", type=float, default=0.0, help="datagram loss share")
     r.set_defaults(func=cmd_run)
 

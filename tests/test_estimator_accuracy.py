@@ -9,6 +9,8 @@ costs the formation.
 
 from __future__ import annotations
 
+import asyncio
+import json
 import math
 from pathlib import Path
 
@@ -19,7 +21,10 @@ from commander.dialect import mavlink
 from commander.link.protocol import FleetView, VehicleLink
 from commander.mission import load_mission, parse_mission
 from commander.prediction import SIGMA_K, estimate_offset_sigma
+from commander.replay import load_record, replay
+from commander.swarm.run import RunOptions, main
 from commander.tick import FormationControl
+from sitl.faults import parse_faults
 
 QUICK = Path(__file__).parent / "missions" / "quick_3.yaml"
 
@@ -104,3 +109,58 @@ def test_estimator_status_reaches_telemetry_and_the_fleet_arrays():
     assert view.horizontal_accuracy[1] == pytest.approx(0.29)
     assert lk.telemetry.vertical_accuracy == pytest.approx(0.03)
     assert lk.telemetry.t_estimator == 2.0
+
+
+def _close_pair(tmp_path: Path, use_accuracy: bool):
+    """Two vehicles whose formation holds them 0.6 m apart, with position estimates that
+    sit 0.5 m (RMS) off the truth for the whole flight: PX4 SITL's EKF2, at its worst."""
+    text = QUICK.read_text()
+    for old, new in (("count: 3", "count: 2"), ("columns: 3, spacing: 1.2", "columns: 2, "
+                     "spacing: 0.6"), ("shape: line, spacing: 1.2", "shape: line, spacing: 0.6"),
+                     ("[5.0, 0.0]]", "[2.0, 0.0]]"), ("time_limit: 40.0", "time_limit: 14.0"),
+                     ("seed: 1", "seed: 4")):
+        assert old in text
+        text = text.replace(old, new)
+    text += f"\ncontroller:\n  estimator_accuracy: {str(use_accuracy).lower()}\n"
+    text = text.replace("controller:\n  rate: 20.0\n", "", 1).replace(
+        "controller:\n  estimator_accuracy", "controller:\n  rate: 20.0\n  estimator_accuracy")
+    path = tmp_path / f"close_2_{use_accuracy}.yaml"
+    path.write_text(text)
+    mission = load_mission(path)
+    assert mission.controller_params().estimator_accuracy is use_accuracy
+    faults = parse_faults([{"vehicles": "all", "estimate_error": {"sigma": 0.5, "tau": 1000.0}}],
+                          mission.n)
+    # At twice real time: a tick has 25 ms of wall time, room on a busy machine.
+    options = RunOptions(speed=2.0, display="quiet", out_dir=tmp_path / str(use_accuracy),
+                         plots=False, faults=faults, emulator={"px4_quirks": False})
+    res = asyncio.run(main(mission, options))
+    return mission, res, json.loads((res.run_dir / "summary.json").read_text())
+
+
+def test_reported_accuracy_keeps_the_truth_apart_where_the_estimates_would_touch(tmp_path):
+    """The emulator reproduces what PX4 SITL did: estimates held at the formation's 0.6 m
+    while the truth, half a metre off, touches. Told the accuracy, the station keeps
+    them apart in truth (and says beforehand that the formation will not close)."""
+    mission, _, blind = _close_pair(tmp_path, False)
+    contact = 2 * mission.vehicles.radius
+    # Ignoring the report: the estimates keep their distance, the vehicles do not.
+    assert blind["metrics"]["min_separation_m"] < contact, (blind["metrics"], blind["timing"])
+    assert all(v["estimate"]["margin_m"]["max"] == 0.0 for v in blind["vehicles"])
+
+    _, res, told = _close_pair(tmp_path, True)
+    assert told["metrics"]["collisions"] == 0
+    assert told["metrics"]["min_separation_m"] > contact + 0.2, told["metrics"]
+    accuracy = math.sqrt(2 * 0.05**2 + 0.5**2)  # what the emulator reports (sitl.estimator)
+    extra = SIGMA_K * math.sqrt(accuracy**2 / 2 - 0.05**2)
+    for v in told["vehicles"]:
+        est = v["estimate"]
+        assert est["reported"] and est["horizontal_accuracy_m"]["p50"] == pytest.approx(
+            accuracy, abs=1e-4)
+        assert est["margin_m"]["p50"] == pytest.approx(extra, abs=1e-3)
+    warned = [json.loads(line) for line in (res.run_dir / "events.jsonl").open()
+              if "reports its position good to" in line]
+    assert len(warned) == 1 and warned[0]["sysids"] == [1, 2]
+    assert "the formation will not close" in warned[0]["text"]
+    # What each tick was given is in ticks.npz, and the replay flies the same commands.
+    report = replay(load_record(res.run_dir))
+    assert report.max == 0.0, report.table()
