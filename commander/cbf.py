@@ -272,7 +272,7 @@ def _unit(x: np.ndarray, d: np.ndarray | None = None) -> tuple[np.ndarray, np.nd
     """Rows of x (K, 3) as unit vectors (north for a zero row) and their norms (K,) (d:
     the norms, if already computed)."""
     d = norm(x) if d is None else d
-    if d.min(initial=np.inf) > _TINY:  # the usual case: no zero row
+    if not np.count_nonzero(~(d > _TINY)):  # the usual case: no zero row
         return x / d[:, None], d
     ok = d > _TINY
     u = np.where(ok[:, None], x / np.where(ok, d, 1.0)[:, None], _NORTH)
@@ -296,9 +296,22 @@ class _Reach:
         self._a = a[:, None]
         self._push = {free: free * b[:, None] * v_reach for free in (1, 2)}
         self._den = (1.0 - decay)[:, None]
+        # The same numbers as Python floats, for one speed at a time (the same IEEE
+        # operations, so the same result as the array form).
+        self._terms = {free: tuple(zip(a.tolist(), self._push[free][:, 0].tolist(),
+                                       self._den[:, 0].tolist(), strict=True))
+                       for free in (1, 2)}
 
     def __call__(self, speed: np.ndarray, free: int) -> np.ndarray:
-        return ((self._a * speed + self._push[free]) / self._den).max(axis=0)
+        each = (self._a * speed + self._push[free]) / self._den  # (S, K)
+        out = each[0]
+        for row in each[1:]:  # the few instants: cheaper than a reduction
+            out = np.maximum(out, row)
+        return out
+
+    def one(self, speed: float, free: int) -> float:
+        """The reach at a single speed [m/s] (``float(self(np.array([speed]), free)[0])``)."""
+        return max((a * speed + push) / den for a, push, den in self._terms[free])
 
 
 @functools.lru_cache(maxsize=32)
@@ -316,27 +329,27 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
         return _Rows.concat([])
     if prune:
         top = float((norm(v[idx]) if speed is None else speed).max())
-        r = (min_separation + 2.0 * float(margin[idx].max())
-             + float(reach(np.array([2.0 * top]), 2)[0]))
+        r = min_separation + 2.0 * float(margin[idx].max()) + reach.one(2.0 * top, 2)
         pairs = cKDTree(p[idx]).query_pairs(r, output_type="ndarray")
         if pairs.size == 0:
             return _Rows.concat([])
-        i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
+        ij = idx[pairs.T]  # (2, E)
     else:  # every pair
-        a, b = np.triu_indices(idx.size, 1)
-        i, j = idx[a], idx[b]
-    x = p[i] - p[j]
-    d0 = norm(x)
+        ij = idx[np.array(np.triu_indices(idx.size, 1))]
+    i, j = ij
+    pv = np.concatenate([p, v], axis=1)  # (N, 6): one gather for both differences
+    xv = pv[i] - pv[j]  # (E, 6) p_i - p_j, v_i - v_j
+    d0 = norm(xv[:, :3])
     h0 = d0 - (min_separation + margin[i] + margin[j])
-    dv = v[i] - v[j]
     if prune:
-        keep = np.flatnonzero(h0 <= reach(norm(dv), 2))
+        keep = (h0 <= reach(norm(xv[:, 3:]), 2)).nonzero()[0]
         if keep.size == 0:
             return _Rows.concat([])
         if keep.size < i.size:
-            i, j, x, d0, h0, dv = i[keep], j[keep], x[keep], d0[keep], h0[keep], dv[keep]
-    n, _ = _unit(x, d0)
-    return _Rows(i, j, n, h0, _dot(n, dv))
+            ij, xv, d0, h0 = ij[:, keep], xv[keep], d0[keep], h0[keep]
+            i, j = ij
+    n, _ = _unit(xv[:, :3], d0)
+    return _Rows(i, j, n, h0, _dot(n, xv[:, 3:]))
 
 
 def _point_rows(p: np.ndarray, v: np.ndarray, i: np.ndarray, q: np.ndarray, m: np.ndarray,
@@ -399,8 +412,7 @@ def _fixed_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarra
     radii = np.asarray(fixed[1], dtype=float).reshape(-1)  # (M,)
     if prune:
         speed = float(norm(v[idx]).max())
-        r = (min_separation + radii + float(margin[idx].max())
-             + float(reach(np.array([speed]), 1)[0]))
+        r = min_separation + radii + float(margin[idx].max()) + reach.one(speed, 1)
         near = cKDTree(p[idx]).query_ball_point(centres, r)
         counts = np.array([len(x) for x in near], dtype=int)
         if not counts.any():
@@ -484,26 +496,36 @@ def cbf_filter(
     n_veh = p.shape[0]
     v = np.asarray(v, dtype=float).reshape(n_veh, 3)
     u = np.array(u_nom, dtype=float).reshape(n_veh, 3)
-    on = np.ones(n_veh, bool) if active is None else np.asarray(active, bool).reshape(n_veh)
     mg = np.zeros(n_veh) if margin is None else np.asarray(margin, float).reshape(n_veh)
-    u[~on] = 0.0
+    if active is None:
+        off = None
+        idx = np.arange(n_veh)
+    else:
+        off = ~np.asarray(active, bool).reshape(n_veh)
+        u[off] = 0.0
+        idx = (~off).nonzero()[0]
     instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), float(tau),
                 float(rate))
     a, b, decay = _instants(*instants)
     report = CbfReport(changed=np.zeros(n_veh, dtype=bool), status="no candidates")
-    idx = np.flatnonzero(on)
     if idx.size == 0:
         return u, report
 
-    v_reach = max(_SPEED_BOUND * v_max, float(norm(u[idx]).max()))
+    speeds = norm(np.concatenate([u, v]) if off is None
+                  else np.concatenate([u[idx], v[idx]]))  # (2A,) |u|, then |v|
+    v_reach = max(_SPEED_BOUND * v_max, float(speeds[:idx.size].max()))
     reach = _reach_of(*instants, v_reach)
-    speed = norm(v[idx])  # (A,)
-    limit = reach(speed, 1) if prune else None  # (A,) = _vehicle_reach
+    speed = speeds[idx.size:]  # (A,)
     parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune, speed)]
-    if obstacles is not None and len(obstacles):
+    has_obstacles = obstacles is not None and len(obstacles) > 0
+    has_fixed = fixed is not None and len(fixed[0]) > 0
+    limit = None  # (A,) = _vehicle_reach, for the half-space rows
+    if prune and (has_obstacles or has_fixed or geofence is not None):
+        limit = reach(speed, 1)
+    if has_obstacles:
         parts.append(_obstacle_rows(p, v, idx, mg, as_obstacle_set(obstacles),
                                     radius + obstacle_margin, reach, prune, limit))
-    if fixed is not None and len(fixed[0]):
+    if has_fixed:
         parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune, limit))
     if geofence is not None:
         parts.append(_fence_rows(p, v, idx, mg, geofence, reach, prune, limit))
@@ -512,50 +534,57 @@ def cbf_filter(
         return u, report
 
     # Every base row at every instant: b(s) n.(u_i - u_j) >= rhs, (S, K).
-    rhs = (decay - 1.0)[:, None] * rows.h0[None, :] - a[:, None] * rows.vn[None, :]
+    av = a[:, None] * rows.vn  # (S, K) a(s) n.(v_i - v_j)
+    rhs = (decay - 1.0)[:, None] * rows.h0 - av
     report.constraints = rhs.size
+    b_col = b[:, None]
+    zero = np.zeros((1, 3))
 
-    pair, jj = (rows.j >= 0)[:, None], np.maximum(rows.j, 0)
+    def along(uu: np.ndarray) -> np.ndarray:
+        """n.(u_i - u_j) of every base row at the command uu (N, 3), (K,) [m/s]."""
+        ext = np.concatenate([uu, zero])  # u_j = 0 for the j = -1 of a fixed point
+        return _dot(rows.n, ext[rows.i] - ext[rows.j])
 
     def value(uu: np.ndarray) -> np.ndarray:
         """b(s) n.(u_i - u_j) - rhs of every row at the command uu (N, 3), (S, K) [m]."""
-        rel = uu[rows.i] - np.where(pair, uu[jj], 0.0)
-        return b[:, None] * _dot(rows.n, rel)[None, :] - rhs
+        return b_col * along(uu) - rhs
 
-    val = value(u)
-    if val.min() >= -_HOLD_TOL:
+    nom = along(u)
+    val = b_col * nom - rhs
+    if not np.count_nonzero(~(val >= -_HOLD_TOL)):
         report.status = "fast path"
-        _finish(report, val, rows, a, rhs)
+        _finish(report, val, rows, av, rhs)
         return u, report
 
     # Working set: the rows violated so far, and those a correction of _PREFETCH could
     # break. Solve over them, add the ones the solution violates, repeat (a few rounds at
     # most); a solution that meets every candidate row is the optimum of the whole
     # programme (dropping rows can only lower the optimum), so this is exact.
-    work = val < b[:, None] * _PREFETCH
+    work = val < b_col * _PREFETCH
     settings = _OSQP_SETTINGS if max_iter is None else {**_OSQP_SETTINGS,
                                                          "max_iter": int(max_iter)}
     deadline = None if time_budget is None else time.perf_counter() + time_budget
     out = u
     for k in range(_ROUNDS):
         new = (val < -_HOLD_TOL) & ~work if k else work
-        if not new.any() or (k and report.status != "solved"):
+        if not np.count_nonzero(new) or (k and report.status != "solved"):
             break  # done, or OSQP ran out of iterations: more rows will not help
         if k and deadline is not None and time.perf_counter() >= deadline:
             report.budget_exhausted = True
             break
         work |= new
-        out = _solve(u, rows, rhs, b, work, v_max, report, settings, deadline)
-        out[~on] = 0.0
+        out = _solve(u, rows, rhs, b, work, v_max, report, settings, deadline, nom)
+        if off is not None:
+            out[off] = 0.0
         val = value(out)
     delta = np.abs(out - u).max(axis=-1)
     changed = delta > _CHANGE_TOL
-    if np.any(~changed & (delta > 0.0)):  # changes below the tolerance are undone
-        out = np.where(changed[:, None], out, u)
+    report.interventions = int(np.count_nonzero(changed))
+    if np.count_nonzero(delta > 0.0) > report.interventions:  # changes below the
+        out = np.where(changed[:, None], out, u)  # tolerance are undone
         val = value(out)
     report.changed = changed
-    report.interventions = int(changed.sum())
-    _finish(report, val, rows, a, rhs)
+    _finish(report, val, rows, av, rhs)
     return out, report
 
 
@@ -577,31 +606,151 @@ class _Csc:
         return sp.csc_matrix((self.data, self.indices, self.indptr), shape=self.shape)
 
 
-def _csc(data: np.ndarray, rows: np.ndarray, cols: np.ndarray, m: int, n: int) -> _Csc:
-    """The (m, n) CSC matrix of the triplets (data, rows, cols), without duplicates."""
-    order = np.lexsort((rows, cols))
-    indptr = np.zeros(n + 1, dtype=np.int32)
-    np.cumsum(np.bincount(cols, minlength=n), out=indptr[1:])
-    return _Csc((m, n), np.ascontiguousarray(data[order], dtype=float),
-                rows[order].astype(np.int32), indptr)
+def _frozen(*arrays: np.ndarray) -> None:
+    """Make cached arrays read-only (they are shared by every call)."""
+    for x in arrays:
+        x.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=64)
+def _cost_matrix(q_n: int, ns: int) -> tuple[_Csc, object]:
+    """P of the programme over du (Q, 3) and ns slacks: 2 on du's diagonal, 2e4 on the
+    slacks'; and its OSQP form (None without the compiled extension). Cached: it depends
+    on the sizes only, and OSQP copies its matrices at set-up."""
+    nv = 3 * q_n + ns
+    diag = np.concatenate([np.full(3 * q_n, 2.0), np.full(ns, 2.0 * _SLACK_QUADRATIC)])
+    P = _Csc((nv, nv), diag, np.arange(nv, dtype=np.int32), np.arange(nv + 1, dtype=np.int32))
+    _frozen(P.data, P.indices, P.indptr)
+    ext = getattr(osqp, "ext_builtin", None)
+    try:
+        native = ext.CSC(P)
+    except (AttributeError, TypeError, ValueError):
+        native = None
+    return P, native
+
+
+_LIMIT_COLUMN = np.array([0, 0, 0, 0, 1, 1, 1, 1, 2])
+"""Column (x, y, z of du_q) of each of a vehicle's 9 velocity-limit entries."""
+_LIMIT_BACK = np.array([4, 3, 2, 1, 4, 3, 2, 1, 1])
+"""Place of each limit entry counted back from the end of its column (the limit rows come
+after every barrier row, so they close each column)."""
+_LIMIT_COUNT = np.array([4, 4, 1])
+"""Limit entries in the x, y, z column of a vehicle: the octagon's 4 rows twice, the box."""
+
+
+@functools.lru_cache(maxsize=64)
+def _limit_entries(q_n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The velocity-limit entries of A for Q vehicles, 9 per vehicle: the index into
+    indptr of the end of each entry's column (9Q,), its place counted back from there
+    (9Q,), its row counted from the first limit row (9Q,) and its value (9Q,). Vehicle q
+    has octagon rows 4q..4q+3 (on du_qx, du_qy) and box row 4Q + q (on du_qz)."""
+    qv = np.arange(q_n)[:, None]
+    end = (3 * qv + _LIMIT_COLUMN + 1).reshape(-1)
+    back = np.tile(_LIMIT_BACK, q_n)
+    row = np.concatenate([4 * qv + np.arange(4), 4 * qv + np.arange(4), 4 * q_n + qv],
+                         axis=1).reshape(-1)
+    value = np.tile(np.concatenate([_OCTAGON[:, 0], _OCTAGON[:, 1], [1.0]]), q_n)
+    out = (end, back, row, value)
+    _frozen(*out)
+    return out
+
+
+class _Programme:
+    """The programme over one working set, laid out once for both of its forms (without
+    and with slack): variables du (Q, 3) of the vehicles in the rows, vehicle-major, then
+    (with slack) one slack per row (C,); rows: the C barrier rows ``n.(du_i - du_j) [+
+    slack] >= lower_bar`` [m/s], (with slack) the C rows ``slack >= 0``, then the velocity
+    limits on u_nom + du, 4 octagon rows per vehicle and Q box rows.
+
+    A is built in CSC order directly: a vehicle's three columns hold the same barrier rows
+    (ascending) followed by its limit entries; the slack columns come last, two entries
+    each. Entries are the ones, values and order of the triplets (rows, columns) sorted
+    column-major, explicit zeros included, so OSQP sees the same matrix."""
+
+    def __init__(self, slot: np.ndarray, ri: np.ndarray, rj: np.ndarray, nrm: np.ndarray,
+                 pair: np.ndarray, lower_bar: np.ndarray, push: np.ndarray, un: np.ndarray,
+                 v_max: float):
+        q_n, C = un.shape[0], lower_bar.size
+        self.q_n, self.C = q_n, C
+        # Barrier entries: +n on du_i of every row, -n on du_j of the pair rows, sorted by
+        # (vehicle, row) - the order of the rows within each of the vehicle's columns.
+        rp = pair.nonzero()[0]
+        key = np.concatenate([slot[ri] * C + np.arange(C), slot[rj[rp]] * C + rp])  # (E,)
+        order = key.argsort(kind="stable")
+        key = key[order]
+        veh = key // max(C, 1)
+        deg = np.bincount(veh, minlength=q_n)  # (Q,) barrier rows of each vehicle
+        nnz = np.zeros(3 * q_n + 1, dtype=np.int64)  # column pointers of du's columns
+        nnz[1:] = np.add.accumulate((deg[:, None] + _LIMIT_COUNT).reshape(-1))
+        # Place of a vehicle's e-th sorted entry in its column c: nnz[3q + c] + e - first_q.
+        start = nnz[:-1].reshape(q_n, 3) - (np.add.accumulate(deg) - deg)[:, None]  # (Q, 3)
+        pos = start[veh] + np.arange(key.size)[:, None]  # (E, 3)
+        self.indptr = nnz.astype(np.int32)
+        self.data = np.empty(int(nnz[-1]))
+        self.indices = np.empty(int(nnz[-1]), dtype=np.int32)
+        self.data[pos] = np.concatenate([nrm, -nrm[rp]])[order]
+        self.indices[pos] = (key - veh * C)[:, None]
+        end, back, self._limit_row, limit_value = _limit_entries(q_n)
+        self._limit_at = nnz[end] - back  # (9Q,) places of the limit entries
+        self.data[self._limit_at] = limit_value
+        # d.u_nom of each octagon direction d (Q, 4), then u_nom,z: the limits' offsets.
+        oct_nom = un[:, :1] * _OCTAGON[:, 0] + un[:, 1:2] * _OCTAGON[:, 1]
+        lim = np.concatenate([oct_nom.reshape(-1), un[:, 2]])  # (5Q,)
+        self._limit_lo = -v_max - lim
+        self._limit_hi = v_max - lim
+        self.lower_bar = lower_bar
+        self.push = push.reshape(-1)
+
+    def matrices(self, slack: bool) -> tuple[_Csc, object, np.ndarray, _Csc, np.ndarray,
+                                             np.ndarray]:
+        """OSQP's (P, P's OSQP form or None, q, A, lo, hi), with or without slack."""
+        q_n, C = self.q_n, self.C
+        ns = C if slack else 0
+        base = C + ns  # first limit row
+        self.indices[self._limit_at] = base + self._limit_row
+        nv = 3 * q_n + ns
+        if slack:  # the slack in its row and its own bound row
+            nnz_v = self.data.size
+            r = np.arange(C)
+            indptr = np.concatenate([self.indptr, nnz_v + 2 * r + 2]).astype(np.int32)
+            data = np.concatenate([self.data, np.ones(2 * C)])
+            indices = np.concatenate([self.indices,
+                                      np.stack([r, C + r], axis=1).reshape(-1)]).astype(np.int32)
+            q = np.concatenate([self.push, np.full(ns, _SLACK_LINEAR)])
+        else:
+            indptr, data, indices, q = self.indptr, self.data, self.indices, self.push
+        A = _Csc((base + 5 * q_n, nv), data, indices, indptr)
+        lo = np.concatenate([self.lower_bar, np.zeros(ns), self._limit_lo])
+        hi = np.concatenate([np.full(C + ns, np.inf), self._limit_hi])
+        P, native = _cost_matrix(q_n, ns)
+        return P, native, q, A, lo, hi
+
+
+@functools.lru_cache(maxsize=8)
+def _native_settings(options: tuple[tuple[str, object], ...]) -> object:
+    """OSQP's compiled settings object of ``options`` (cached: OSQP copies it at set-up)."""
+    ext = osqp.ext_builtin
+    settings = ext.OSQPSettings()
+    ext.osqp_set_default_settings(settings)
+    for key, value in options:
+        setattr(settings, key, value)
+    return settings
 
 
 def _osqp(P: _Csc, q: np.ndarray, A: _Csc, lo: np.ndarray, hi: np.ndarray,
-          options: dict = _OSQP_SETTINGS):
+          options: dict = _OSQP_SETTINGS, P_native: object = None):
     """Solve min 1/2 x'Px + q'x s.t. lo <= Ax <= hi with OSQP (P upper triangular) and the
     settings ``options``: -> (x or None, status text). Calls OSQP's compiled interface
     directly where it has the layout of osqp 1.x (the Python wrapper's checks and
     conversions cost several times the solve of a small programme), and the public
-    interface otherwise."""
+    interface otherwise. ``P_native``: P already in the compiled interface's form."""
     ext = getattr(osqp, "ext_builtin", None)
     try:
-        settings = ext.OSQPSettings()
-        ext.osqp_set_default_settings(settings)
-        for key, value in options.items():
-            setattr(settings, key, value)
+        settings = _native_settings(tuple(options.items()))
         inf = ext.OSQP_INFTY
-        solver = ext.OSQPSolver(ext.CSC(P), q, ext.CSC(A), np.maximum(lo, -inf),
-                                np.minimum(hi, inf), A.shape[0], A.shape[1], settings)
+        solver = ext.OSQPSolver(ext.CSC(P) if P_native is None else P_native, q, ext.CSC(A),
+                                np.maximum(lo, -inf), np.minimum(hi, inf), A.shape[0],
+                                A.shape[1], settings)
     except (AttributeError, TypeError, ValueError):
         solver = None
     if solver is not None:
@@ -614,13 +763,14 @@ def _osqp(P: _Csc, q: np.ndarray, A: _Csc, lo: np.ndarray, hi: np.ndarray,
     return res.x, str(res.info.status)
 
 
-def _finish(report: CbfReport, val: np.ndarray, rows: _Rows, a: np.ndarray,
+def _finish(report: CbfReport, val: np.ndarray, rows: _Rows, av: np.ndarray,
             rhs: np.ndarray) -> None:
-    """Fill the counts of ``report`` from the row values val (S, K) [m] at the result."""
-    report.active_constraints = int((val <= _ACTIVE_TOL).sum())
-    report.infeasible = int((val < -_SLACK_TOL).sum())
+    """Fill the counts of ``report`` from the row values val (S, K) [m] at the result; av
+    (S, K) a(s) n.(v_i - v_j) [m]."""
+    report.active_constraints = int(np.count_nonzero(val <= _ACTIVE_TOL))
+    report.infeasible = int(np.count_nonzero(val < -_SLACK_TOL))
     # h(s) = h0 + a(s) n.(v_i - v_j) + b(s) n.(u_i - u_j) = val + rhs + h0 + a(s) vn.
-    gap = val + rhs + rows.h0[None, :] + a[:, None] * rows.vn[None, :]
+    gap = val + rhs + rows.h0 + av
     report.min_predicted_gap = float(gap.min())
 
 
@@ -631,10 +781,11 @@ def _support(n: np.ndarray, v_max: float) -> np.ndarray:
 
 def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work: np.ndarray,
            v_max: float, report: CbfReport, settings: dict = _OSQP_SETTINGS,
-           deadline: float | None = None) -> np.ndarray:
+           deadline: float | None = None, along: np.ndarray | None = None) -> np.ndarray:
     """Solve the programme over the rows ``work`` (S, K) bool; the command (N, 3) [m/s].
     ``settings``: OSQP's; ``deadline``: the ``time.perf_counter()`` by which to stop (None:
-    no time limit).
+    no time limit); ``along`` (K,) n.(u_i - u_j) of every base row at u_nom [m/s] (None:
+    computed).
 
     Variables: the change du (Q, 3) of the Q vehicles in those rows and one slack per row
     (C,). Rows are divided by b(s), so both are in m/s and the constraint coefficients unit.
@@ -642,35 +793,42 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     slack: it is a linear cost pushing its vehicles along n as hard as the limits and the
     rows that can be met allow (the exact penalty of its violation, at a lower weight).
     """
-    si, ki = np.nonzero(work)  # instant and base row of each programme row
+    n_veh = u_nom.shape[0]
+    si, ki = work.nonzero()  # instant and base row of each programme row
     ri, rj = rows.i[ki], rows.j[ki]
-    mark = np.zeros(u_nom.shape[0], dtype=bool)
+    # One extra entry at the end takes the j = -1 of the rows against a fixed point.
+    mark = np.zeros(n_veh + 1, dtype=bool)
     mark[ri] = True
-    mark[rj[rj >= 0]] = True
-    veh = np.flatnonzero(mark)  # (Q,)
+    mark[rj] = True
+    veh = mark[:n_veh].nonzero()[0]  # (Q,)
     q_n = veh.size
-    slot = np.full(u_nom.shape[0], -1)
+    slot = np.full(n_veh + 1, -1)
     slot[veh] = np.arange(q_n)
     nrm = rows.n[ki]
     pair = rj >= 0
-    reach = b[si] * _support(nrm, v_max) * np.where(pair, 2.0, 1.0)
-    hopeless = rhs[si, ki] > reach + _HOLD_TOL
+    bound = rhs[si, ki]
+    reach = b[si] * _support(nrm, v_max) * (pair + 1.0)  # a pair moves both ends
+    hopeless = bound > reach + _HOLD_TOL
 
     # Linear push of the hopeless rows: -w n on du_i, +w n on du_j.
     push = np.zeros((q_n, 3))
-    if hopeless.any():
+    if np.count_nonzero(hopeless):
         h = hopeless
         np.add.at(push, slot[ri[h]], -_PUSH * nrm[h])
         hp = h & pair
         np.add.at(push, slot[rj[hp]], _PUSH * nrm[hp])
-
-    keep = ~hopeless
-    si, ki, ri, rj, nrm, pair = si[keep], ki[keep], ri[keep], rj[keep], nrm[keep], pair[keep]
-    uj = np.where(pair[:, None], u_nom[np.maximum(rj, 0)], 0.0)
-    nom = (nrm * (u_nom[ri] - uj)).sum(-1)  # (C,)
-    lower_bar = rhs[si, ki] / b[si] - nom  # n.(du_i - du_j) + slack >= this [m/s]
+        keep = ~hopeless
+        si, ki, ri, rj, nrm, pair, bound = (si[keep], ki[keep], ri[keep], rj[keep], nrm[keep],
+                                            pair[keep], bound[keep])
+    if along is None:
+        u_ext = np.concatenate([u_nom, np.zeros((1, 3))])  # u_j = 0 for a fixed point
+        nom = _dot(nrm, u_ext[ri] - u_ext[rj])  # (C,)
+    else:
+        nom = along[ki]
+    lower_bar = bound / b[si] - nom  # n.(du_i - du_j) + slack >= this [m/s]
 
     un = u_nom[veh]  # (Q, 3)
+    programme = _Programme(slot, ri, rj, nrm, pair, lower_bar, push, un, v_max)
     x = None
     for slack in (False, True) if _HARD_FIRST else (True,):
         options = settings
@@ -680,9 +838,8 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
                 report.budget_exhausted = True
                 break
             options = {**settings, "time_limit": max(left, _MIN_TIME_LIMIT)}
-        P, qvec, A, lo, hi = _programme(slot, ri, rj, nrm, pair, lower_bar, push, un, v_max,
-                                        slack)
-        x, report.status = _osqp(P, qvec, A, lo, hi, options)
+        P, P_native, qvec, A, lo, hi = programme.matrices(slack)
+        x, report.status = _osqp(P, qvec, A, lo, hi, options, P_native)
         report.budget_exhausted |= report.status == _TIME_LIMIT_STATUS
         report.qp_rounds += 1
         if report.status == "solved":
@@ -690,49 +847,17 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     report.qp_solved = True
     report.qp_vehicles = q_n
     out = u_nom.copy()
-    if x is not None and np.all(np.isfinite(x[:3 * q_n])):
-        out[veh] = _into_limits(un + x[:3 * q_n].reshape(q_n, 3), v_max)
+    if x is not None:
+        du = x[:3 * q_n]
+        if np.count_nonzero(np.isfinite(du)) == du.size:
+            out[veh] = _into_limits(un + du.reshape(q_n, 3), v_max)
     return out
-
-
-def _programme(slot: np.ndarray, ri: np.ndarray, rj: np.ndarray, nrm: np.ndarray,
-               pair: np.ndarray, lower_bar: np.ndarray, push: np.ndarray, un: np.ndarray,
-               v_max: float, slack: bool):
-    """OSQP's (P, q, A, lo, hi) over du (Q, 3) and, with ``slack``, one slack per row (C,):
-    rows ``n.(du_i - du_j) [+ slack] >= lower_bar`` [m/s], the velocity limits on
-    u_nom + du, and the pushes (Q, 3) of the hopeless rows as the linear cost of du."""
-    q_n, C = un.shape[0], lower_bar.size
-    ns = C if slack else 0
-    r = np.arange(C)
-    xyz = np.arange(3)
-    qv = np.arange(q_n)
-    base = C + ns  # first limit row
-    # Octagon (4 rows per vehicle, 2 entries each) and vertical box (1 row, 1 entry).
-    oct_r = np.repeat(base + np.arange(4 * q_n), 2)
-    oct_c = (3 * np.repeat(qv, 4)[:, None] + np.array([0, 1])).reshape(-1)
-    parts_r = [np.repeat(r, 3), np.repeat(r[pair], 3), oct_r, base + 4 * q_n + qv]
-    parts_c = [(3 * slot[ri][:, None] + xyz).reshape(-1),
-               (3 * slot[rj[pair]][:, None] + xyz).reshape(-1), oct_c, 3 * qv + 2]
-    parts_d = [nrm.reshape(-1), -nrm[pair].reshape(-1), np.tile(_OCTAGON.reshape(-1), q_n),
-               np.ones(q_n)]
-    if slack:  # the slack in its row and its own bound row
-        parts_r += [r, C + r]
-        parts_c += [3 * q_n + r, 3 * q_n + r]
-        parts_d += [np.ones(2 * C)]
-    nv = 3 * q_n + ns
-    A = _csc(np.concatenate(parts_d), np.concatenate(parts_r), np.concatenate(parts_c),
-             base + 5 * q_n, nv)
-    oct_nom = (un[:, None, :2] * _OCTAGON[None]).sum(-1).reshape(-1)  # (4Q,)
-    lo = np.concatenate([lower_bar, np.zeros(ns), -v_max - oct_nom, -v_max - un[:, 2]])
-    hi = np.concatenate([np.full(C + ns, np.inf), v_max - oct_nom, v_max - un[:, 2]])
-    diag = np.concatenate([np.full(3 * q_n, 2.0), np.full(ns, 2.0 * _SLACK_QUADRATIC)])
-    P = _Csc((nv, nv), diag, np.arange(nv, dtype=np.int32), np.arange(nv + 1, dtype=np.int32))
-    q = np.concatenate([push.reshape(-1), np.full(ns, _SLACK_LINEAR)])
-    return P, q, A, lo, hi
 
 
 def _into_limits(u: np.ndarray, v_max: float) -> np.ndarray:
     """u (Q, 3) [m/s] scaled down, where it is outside the velocity limits, onto them (the
     solver meets them only to its tolerance, or not at all when it ran out of iterations)."""
     over = np.maximum(np.abs(u[:, :2] @ _OCTAGON.T).max(axis=-1), np.abs(u[:, 2])) / v_max
+    if not np.count_nonzero(over > 1.0):
+        return u  # dividing by 1 changes nothing
     return u / np.maximum(over, 1.0)[:, None]
