@@ -134,20 +134,24 @@ def main(argv: list[str] | None = None) -> int:
     P = np.stack([at(x) for x in truth], 1)
     E = np.stack([at(x) for x in est], 1)
     start = P[: int(2 / STEP), :, 2].mean(axis=0)
-    flying = (P[..., 2] < start[None, :] - 0.5).all(axis=1)
-    print(f"\nall airborne together for {flying.sum() * STEP:.0f} s; contact below "
-          f"{2 * radius:.2f} m (2 x radius)")
-    print(f"{'pair':>6} {'truth 3-D':>10} {'truth horiz':>12} {'estimate 3-D':>13} "
-          f"{'estimate horiz':>15}")
+    airborne = P[..., 2] < start[None, :] - 0.5  # (T, N)
+    print(f"\ncontact below {2 * radius:.2f} m (2 x radius), while both are airborne")
+    print(f"{'pair':>6} {'together':>9} {'truth 3-D':>10} {'truth horiz':>12} "
+          f"{'estimate 3-D':>13} {'estimate horiz':>15}")
     contacts = 0
     n = len(logs)
     for i in range(n):
         for j in range(i + 1, n):
+            flying = airborne[:, i] & airborne[:, j]
+            if not flying.any():
+                print(f"{i + 1:>3}-{j + 1:<2} {'never':>9}")
+                continue
             dt, de = P[flying, i] - P[flying, j], E[flying, i] - E[flying, j]
             t3, th = np.linalg.norm(dt, axis=1).min(), np.linalg.norm(dt[:, :2], axis=1).min()
             e3, eh = np.linalg.norm(de, axis=1).min(), np.linalg.norm(de[:, :2], axis=1).min()
             contacts += t3 < 2 * radius
-            print(f"{i + 1:>3}-{j + 1:<2} {t3:10.2f} {th:12.2f} {e3:13.2f} {eh:15.2f}"
+            print(f"{i + 1:>3}-{j + 1:<2} {flying.sum() * STEP:8.0f}s {t3:10.2f} {th:12.2f} "
+                  f"{e3:13.2f} {eh:15.2f}"
                   + ("   CONTACT" if t3 < 2 * radius else ""))
     print(f"\npairs in contact in truth: {contacts}")
     return 1 if contacts else 0
