@@ -323,26 +323,29 @@ def _reach_of(lookahead: tuple[float, ...], tau: float, rate: float, v_reach: fl
 def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
                min_separation: float, reach: _Reach, prune: bool,
                speed: np.ndarray | None = None) -> _Rows:
-    """Candidate pair constraints among the active vehicles ``idx``; speed (A,) their
-    speeds [m/s] (None: computed)."""
+    """Candidate pair constraints among the active vehicles ``idx`` (ascending); speed
+    (A,) their speeds [m/s] (None: computed)."""
     if idx.size < 2:
         return _Rows.concat([])
+    every = idx.size == p.shape[0]  # then idx is 0..N-1
     if prune:
         top = float((norm(v[idx]) if speed is None else speed).max())
-        r = min_separation + 2.0 * float(margin[idx].max()) + reach.one(2.0 * top, 2)
-        pairs = cKDTree(p[idx]).query_pairs(r, output_type="ndarray")
+        r = (min_separation + 2.0 * float((margin if every else margin[idx]).max())
+             + reach.one(2.0 * top, 2))
+        pairs = cKDTree(p if every else p[idx]).query_pairs(r, output_type="ndarray")
         if pairs.size == 0:
             return _Rows.concat([])
-        ij = idx[pairs.T]  # (2, E)
+        ij = pairs.T if every else idx[pairs.T]  # (2, E)
     else:  # every pair
         ij = idx[np.array(np.triu_indices(idx.size, 1))]
     i, j = ij
     pv = np.concatenate([p, v], axis=1)  # (N, 6): one gather for both differences
     xv = pv[i] - pv[j]  # (E, 6) p_i - p_j, v_i - v_j
-    d0 = norm(xv[:, :3])
+    dist = norm(xv.reshape(-1, 2, 3))  # (E, 2) |p_i - p_j|, |v_i - v_j|
+    d0 = dist[:, 0]
     h0 = d0 - (min_separation + margin[i] + margin[j])
     if prune:
-        keep = (h0 <= reach(norm(xv[:, 3:]), 2)).nonzero()[0]
+        keep = (h0 <= reach(dist[:, 1], 2)).nonzero()[0]
         if keep.size == 0:
             return _Rows.concat([])
         if keep.size < i.size:
@@ -774,6 +777,11 @@ def _finish(report: CbfReport, val: np.ndarray, rows: _Rows, av: np.ndarray,
     report.min_predicted_gap = float(gap.min())
 
 
+_SUPPORT_FLOOR = 1.0 - 1e-9
+"""``_support`` of a unit vector is at least v_max times this (its exact floor, 1, less
+far more than its rounding)."""
+
+
 def _support(n: np.ndarray, v_max: float) -> np.ndarray:
     """Largest n.u over the velocity limits (octagon by box), n (C, 3) -> (C,) [m/s]."""
     return v_max * ((n[:, :2] @ _VERTICES.T).max(axis=-1) + np.abs(n[:, 2]))
@@ -807,25 +815,30 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     nrm = rows.n[ki]
     pair = rj >= 0
     bound = rhs[si, ki]
-    reach = b[si] * _support(nrm, v_max) * (pair + 1.0)  # a pair moves both ends
-    hopeless = bound > reach + _HOLD_TOL
+    bs = b[si]
+    both = pair + 1.0  # a pair's two ends both move
+    # The support of the limits along a unit n is at least v_max (the octagon holds the
+    # disk): a row within that reach is not hopeless, and most ticks have no other.
+    hopeless = None
+    if np.count_nonzero(~(bound <= bs * (v_max * _SUPPORT_FLOOR) * both + _HOLD_TOL)):
+        hopeless = bound > bs * _support(nrm, v_max) * both + _HOLD_TOL
 
     # Linear push of the hopeless rows: -w n on du_i, +w n on du_j.
     push = np.zeros((q_n, 3))
-    if np.count_nonzero(hopeless):
+    if hopeless is not None and np.count_nonzero(hopeless):
         h = hopeless
         np.add.at(push, slot[ri[h]], -_PUSH * nrm[h])
         hp = h & pair
         np.add.at(push, slot[rj[hp]], _PUSH * nrm[hp])
         keep = ~hopeless
-        si, ki, ri, rj, nrm, pair, bound = (si[keep], ki[keep], ri[keep], rj[keep], nrm[keep],
-                                            pair[keep], bound[keep])
+        ki, ri, rj, nrm, pair, bound, bs = (ki[keep], ri[keep], rj[keep], nrm[keep],
+                                            pair[keep], bound[keep], bs[keep])
     if along is None:
         u_ext = np.concatenate([u_nom, np.zeros((1, 3))])  # u_j = 0 for a fixed point
         nom = _dot(nrm, u_ext[ri] - u_ext[rj])  # (C,)
     else:
         nom = along[ki]
-    lower_bar = bound / b[si] - nom  # n.(du_i - du_j) + slack >= this [m/s]
+    lower_bar = bound / bs - nom  # n.(du_i - du_j) + slack >= this [m/s]
 
     un = u_nom[veh]  # (Q, 3)
     programme = _Programme(slot, ri, rj, nrm, pair, lower_bar, push, un, v_max)
