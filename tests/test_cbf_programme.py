@@ -150,3 +150,20 @@ def test_support_of_a_unit_vector_is_at_least_v_max():
                         np.cos(np.pi / 8) * cbf._VERTICES @ np.eye(2, 3)])
     for v_max in (0.5, 1.0, 3.0):
         assert np.all(cbf._support(n, v_max) >= v_max * cbf._SUPPORT_FLOOR)
+
+
+def test_a_programme_whose_rows_are_all_hopeless_has_only_the_limits():
+    # Every row taken out (hopeless): the vehicles stay, with their pushes and limits.
+    rng = np.random.default_rng(5)
+    q_n = 4
+    none = np.zeros(0, dtype=int)
+    args = (np.arange(q_n + 1), none, none, np.zeros((0, 3)), np.zeros(0, dtype=bool),
+            np.zeros(0), rng.normal(size=(q_n, 3)), sat(rng.uniform(-1, 1, (q_n, 3)), 1.0))
+    for slack in (False, True):
+        _, _, q, A, lo, hi = cbf._Programme(*args, v_max=1.0).matrices(slack)
+        _, q_ref, (data, indices, indptr), lo_ref, hi_ref = triplet_programme(
+            *args, v_max=1.0, slack=slack)
+        assert A.shape == (5 * q_n, 3 * q_n)
+        for got, want in ((A.data, data), (A.indices, indices), (A.indptr, indptr),
+                          (q, q_ref), (lo, lo_ref), (hi, hi_ref)):
+            assert got.tobytes() == want.tobytes()
