@@ -55,6 +55,7 @@ from commander.metrics import RunRecord
 from commander.obstacles import REQUIRED, SHAPES, ObstacleSet, Shape
 from commander.params import build, fields_of, section, take
 from commander.solvers import MODES, Budget, available
+from sitl.estimator import POSITION_ERROR_TAU
 from sitl.physics import PhysicsParams
 
 
@@ -545,6 +546,15 @@ class Simulation(section(
     a fixed time or ``[min, max]`` drawn uniformly each tick (a busy ground station: its
     tick starts late and computes slowly). The ground station estimates it from the
     ticks before, as ``swarm run`` does from its own clock."""
+    estimate_error: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+    """In-process only: horizontal RMS [m] of a slowly varying bias of every vehicle's
+    position estimate (PX4's EKF2 on SITL: 0.15-0.55 m median); 0 = off. The reported
+    positions are the truth plus the bias plus ``pos_noise``, and each vehicle reports its
+    accuracy ``sqrt(2 pos_noise^2 + estimate_error^2)`` (ESTIMATOR_STATUS, used by
+    ``controller.estimator_accuracy``). The bias is ``sitl.estimator``'s, the emulator's
+    ``estimate_error`` fault (``swarm sitl`` / ``swarm run --estimate-error``)."""
+    estimate_error_tau: Annotated[float, Field(gt=0, allow_inf_nan=False)] = POSITION_ERROR_TAU
+    """Time constant of the ``estimate_error`` bias [s] (first-order Gauss-Markov per axis)."""
 
     @field_validator("station_lag")
     @classmethod

@@ -33,6 +33,15 @@ What the link does to the data is modelled exactly rather than on a grid of tick
   the air: the vehicle flies on until PX4 disarms it ``COM_DISARM_LAND`` (2 s) later, then
   falls with its motors off. The ground station sees the report with the sample taken at
   that instant, takes the vehicle out of the formation and avoids it until it is down.
+* **Estimate error** (``simulation.estimate_error``, ``estimate_error_tau``). Each
+  vehicle's position estimate is off the truth horizontally by a slowly varying bias, the
+  emulator's (:func:`sitl.estimator.advance_position_error`, stepped with the physics): a
+  sample is the truth plus the bias at the instant it was taken plus the white noise, and
+  the vehicle reports its accuracy ``sqrt(2 pos_noise^2 + sigma^2)`` as PX4's
+  ESTIMATOR_STATUS does (the tick is given it; ``controller.estimator_accuracy`` decides
+  whether the margins use it). PX4 flies its position setpoints (hold, land) in its
+  estimate, so in truth they sit ``-bias`` from where they were set. Contacts, separations
+  and the formation error are judged on the truth.
 
 The ground station stops sending setpoints to a vehicle out of the formation; a vehicle
 dropped by ``simulation.dropouts`` is told to land in place at once.
@@ -41,8 +50,9 @@ Take-off is the ground station's job (``commander.swarm``); the simulation start
 vehicles hovering at the first waypoint's altitude above their initial layout.
 
 Randomness comes from one ``numpy.random.SeedSequence(seed)`` spawned into independent
-streams (physics, measurement, link, solver, station lag), so a seed fixes the trajectory
-bit for bit.
+streams (physics, measurement, link, solver, station lag, estimate error), so a seed fixes
+the trajectory bit for bit; a run without an estimate error draws nothing from its stream
+and repeats the runs of the code before it.
 The tick reads ``time.perf_counter`` only to report the solver's time; it never feeds back
 into the run. The Nash gap of each tick's solution is measured here, outside that timing
 (``recording.nash_gap_every``), without drawing random numbers, so measuring it or not
@@ -59,7 +69,7 @@ from typing import Any
 import numpy as np
 
 from commander.mission import Mission, MissionError, available_solvers, load_mission
-from sitl import physics
+from sitl import estimator, physics
 
 __all__ = ["SimRun", "load_mission", "simulate"]
 
@@ -87,7 +97,7 @@ class SimRun:
     v_obs: np.ndarray
     """Avoidance velocity [m/s], (T, N, 3); NaN if inactive."""
     meas_pos: np.ndarray
-    """Positions the controller saw (delayed, noisy) [m, NED], (T, N, 3)."""
+    """Positions the controller saw (delayed, noisy, biased) [m, NED], (T, N, 3)."""
     solver: dict[str, np.ndarray]
     """Per tick (T,): fun, nit, nfev, nash_gap, solver_ms, warm_started (1 if the solve was
     seeded with the previous tick's solution), interventions (vehicles the safety filter
@@ -96,6 +106,10 @@ class SimRun:
     on the link)."""
     events: list[tuple[float, str]] = field(default_factory=list)
     """(time [s], description) of formation changes, dropouts and the end of the mission."""
+    estimate_bias: np.ndarray | None = None
+    """Horizontal estimate bias of the samples the controller saw [m, north/east],
+    (T, N, 2): ``meas_pos`` = truth at the sample's instant + this + white noise; None
+    without ``simulation.estimate_error``."""
 
     @property
     def completed(self) -> bool:
@@ -152,9 +166,12 @@ def simulate(
     sim = mission.simulation
     n = mission.n
 
-    streams = np.random.SeedSequence(seed).spawn(5)  # the first four: as when there were four
+    # A child's stream does not depend on how many were spawned: each one added at the end
+    # leaves the others' draws as they were.
+    streams = np.random.SeedSequence(seed).spawn(6)
     rng_phys, rng_meas, rng_link, rng_solver = (np.random.default_rng(s) for s in streams[:4])
     rng_lag = np.random.default_rng(streams[4])
+    rng_estimate = np.random.default_rng(streams[5])
 
     pp = mission.physics_params()
     obstacles = mission.obstacle_set()
@@ -176,6 +193,18 @@ def simulate(
     state = replace(physics.initial_state(hover), ground_z=ground[:, 2].copy())
     pose0 = leader.pose(0.0)
     state = replace(state, yaw=np.full(n, float(pose0.heading)))
+
+    # The horizontal estimate bias (None: off, nothing drawn), stepped with the physics.
+    error_sigma = np.full(n, float(sim.estimate_error))  # (N,) [m]
+    error_tau = np.full(n, float(sim.estimate_error_tau))  # (N,) [s]
+    bias: np.ndarray | None = None  # (N, 2) [m, north/east]
+    accuracy: np.ndarray | None = None  # (N,) [m], what each vehicle reports
+    if sim.estimate_error > 0.0:
+        bias = estimator.initial_position_error(error_sigma, rng_estimate)
+        accuracy = np.sqrt(2.0 * sim.pos_noise ** 2 + error_sigma ** 2)  # as sitl.fleet
+    first_bias = bias
+    bias_snapshots: dict[int, np.ndarray] = {}
+    rec_bias: list[np.ndarray] = []
 
     lag_lo, lag_hi = sim.station_lag_range
     lag_seen = StationLag()
@@ -200,6 +229,7 @@ def simulate(
     stale_timeout = mission.safety.stale_timeout
     # What the ground station holds of each vehicle: its last sample, taken at sample_t.
     held_p, held_v = np.zeros((n, 3)), np.zeros((n, 3))
+    held_bias = np.zeros((n, 2))  # the bias in held_p
     held_down = np.zeros(n, dtype=bool)  # that sample shows it on the ground
     sample_t = np.full(n, -np.inf)
     left = np.zeros(n, dtype=bool)  # out of the formation for good (stale data, landed)
@@ -224,13 +254,20 @@ def simulate(
         t = k * dt
         # -- what the ground station sees --------------------------------------------------
         if delay <= _EPS_T:
-            seen = state
+            seen, seen_bias = state, bias
         else:
-            seen = snapshots.pop(k, first_state if t - delay < _EPS_T else state)
+            early = t - delay < _EPS_T
+            seen = snapshots.pop(k, first_state if early else state)
+            seen_bias = bias_snapshots.pop(k, first_bias if early else bias)
         meas_p, meas_v = physics.measure(seen, pp, rng_meas)  # (N, 3) each
+        if seen_bias is not None:
+            meas_p[:, :2] += seen_bias
         # A sample taken while a vehicle's link is down never arrives: keep the last one.
         fresh = ~cuts_of.down(t - delay)  # (N,)
         held_p = np.where(fresh[:, None], meas_p, held_p)
+        if seen_bias is not None:
+            held_bias = np.where(fresh[:, None], seen_bias, held_bias)
+            rec_bias.append(held_bias)
         held_v = np.where(fresh[:, None], meas_v, held_v)
         held_down = np.where(fresh, seen.on_ground, held_down)
         sample_t = np.where(fresh, t - delay, sample_t)
@@ -266,7 +303,8 @@ def simulate(
                                        dropped_params)
         # The sample is ``age`` old and the setpoint acts ``delay`` after it is sent.
         out = control.step(t, meas_p, active, others, velocities=meas_v,
-                           age=age, uplink=np.full(n, delay + lag_seen.estimate()))
+                           age=age, uplink=np.full(n, delay + lag_seen.estimate()),
+                           accuracy=accuracy)
         events.extend((t, e) for e in out.events)
         stage = control.structure.stage
         v_cmd, vf, vo = out.v_cmd, out.v_formation, out.v_obs
@@ -333,12 +371,16 @@ def simulate(
                 at, v_new, got = in_flight.popleft()
                 setpoint = np.where(got[:, None], v_new, setpoint)
                 vehicles.received(got, at)
-            events.extend(vehicles.advance(now, state.pos))
+            events.extend(vehicles.advance(now, _estimate(state.pos, bias)))
             if delay > _EPS_T and abs(now - (t + meas_frac)) < _EPS_T:
                 snapshots[int(round((now + delay) / dt))] = state
+                bias_snapshots[int(round((now + delay) / dt))] = bias
             if cut - now > _EPS_T:
-                cmd = vehicles.command(setpoint, heading)
+                cmd = vehicles.command(setpoint, heading, bias)
                 state = physics.step(state, cmd, cut - now, pp, rng_phys)
+                if bias is not None:
+                    bias = estimator.advance_position_error(bias, cut - now, error_sigma,
+                                                            error_tau, rng_estimate)
             now = cut
 
     record = RunRecord(
@@ -373,6 +415,7 @@ def simulate(
         meas_pos=np.stack(rec_meas),
         solver={k: np.array(v, dtype=float) for k, v in stats.items()},
         events=events,
+        estimate_bias=np.stack(rec_bias) if rec_bias else None,
     )
 
 
@@ -385,6 +428,16 @@ def _px4_default(name: str) -> float:
     from sitl.autopilot import PARAMS
 
     return float(PARAMS[name].default)
+
+
+def _estimate(pos: np.ndarray, bias: np.ndarray | None) -> np.ndarray:
+    """Where each vehicle believes it is, (N, 3) [m, NED], from its true ``pos`` and
+    horizontal estimate ``bias`` (N, 2) (None: the truth itself)."""
+    if bias is None:
+        return pos
+    est = pos.copy()
+    est[:, :2] += bias
+    return est
 
 
 class _LinkCuts:
@@ -407,7 +460,8 @@ class _LinkCuts:
 
 class _Autopilots:
     """PX4's side of the fleet, vectorised: the mode of each vehicle and the failsafes that
-    change it (offboard loss -> hold -> land; a false landing -> disarm)."""
+    change it (offboard loss -> hold -> land; a false landing -> disarm). Position
+    setpoints are held in each vehicle's estimate, as PX4 flies them."""
 
     def __init__(self, n: int, ground_z: np.ndarray, false_landing: np.ndarray):
         self.n = n
@@ -444,7 +498,8 @@ class _Autopilots:
         return {float(x) for x in d[(d > t0 + _EPS_T) & (d < t1 - _EPS_T)]}
 
     def advance(self, now: float, pos: np.ndarray) -> list[tuple[float, str]]:
-        """Apply the failsafes due at ``now``, true positions ``pos`` (N, 3)."""
+        """Apply the failsafes due at ``now``; ``pos`` (N, 3): where the vehicles believe
+        they are (the truth plus the estimate bias)."""
         events: list[tuple[float, str]] = []
         if not np.any(self._deadlines() <= now + _EPS_T):
             return events
@@ -464,11 +519,15 @@ class _Autopilots:
             events.extend((now, f"vehicle {i + 1}: {what}") for i in np.flatnonzero(which))
         return events
 
-    def command(self, setpoint: np.ndarray, heading: float) -> physics.Command:
+    def command(self, setpoint: np.ndarray, heading: float,
+                bias: np.ndarray | None = None) -> physics.Command:
         """The vehicles' command: the setpoint in offboard, the hold or landing position in
-        those modes, motors off when disarmed."""
+        those modes, motors off when disarmed. ``bias`` (N, 2): each estimate's horizontal
+        bias now (None: none); the physics needs the position setpoints in truth."""
         mode = self.mode[:, None]
         pos_sp = np.where(mode == HOLD, self.hold, np.where(mode == LAND, self.landing, np.nan))
+        if bias is not None:
+            pos_sp[:, :2] -= bias
         return physics.Command(
             vel_sp=np.where(mode == OFFBOARD, setpoint, 0.0),
             pos_sp=pos_sp,
