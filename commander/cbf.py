@@ -667,8 +667,9 @@ class _Programme:
 
     A is built in CSC order directly: a vehicle's three columns hold the same barrier rows
     (ascending) followed by its limit entries; the slack columns come last, two entries
-    each. Entries are the ones, values and order of the triplets (rows, columns) sorted
-    column-major, explicit zeros included, so OSQP sees the same matrix."""
+    each. Its entries (explicit zeros included) and their order are those of the (row,
+    column, value) triplets sorted column-major, so OSQP is given the same matrix
+    (``tests/test_cbf_programme.py`` holds the two together)."""
 
     def __init__(self, slot: np.ndarray, ri: np.ndarray, rj: np.ndarray, nrm: np.ndarray,
                  pair: np.ndarray, lower_bar: np.ndarray, push: np.ndarray, un: np.ndarray,
@@ -706,7 +707,9 @@ class _Programme:
 
     def matrices(self, slack: bool) -> tuple[_Csc, object, np.ndarray, _Csc, np.ndarray,
                                              np.ndarray]:
-        """OSQP's (P, P's OSQP form or None, q, A, lo, hi), with or without slack."""
+        """OSQP's (P, P's OSQP form or None, q, A, lo, hi), with or without slack. The form
+        without slack shares the programme's arrays, which the next call rewrites: hand it
+        to OSQP (which copies it) before asking for the other."""
         q_n, C = self.q_n, self.C
         ns = C if slack else 0
         base = C + ns  # first limit row
