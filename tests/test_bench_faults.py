@@ -63,12 +63,14 @@ def test_the_profile_file_holds_the_built_in_profiles():
     every = [p.name for p in built_in.select(["all"])]
     assert every[:6] == list(bench.DEFAULT_PROFILES)
     assert set(every[6:]) == {"gusts", "downwash", "dropouts", "false_landing", "link_cut",
-                              "station_lag"}
+                              "station_lag", "estimate_error"}
     sim = {p.name: p.conditions["simulation"] for p in built_in.select(["all"])}
     assert sim["loss20_delay100_noise10"] == {"delay": 0.1, "packet_loss": 0.2,
                                               "pos_noise": 0.1}
     assert sim["delay150_loss30"] == {"delay": 0.15, "packet_loss": 0.3, "pos_noise": 0.05}
     assert sim["downwash"]["downwash"] == bench.DOWNWASH
+    assert sim["estimate_error"] == {"delay": 0.02, "packet_loss": 0.0, "pos_noise": 0.05,
+                                     "estimate_error": 0.3, "estimate_error_tau": 20.0}
 
 
 def test_every_built_in_profile_applies_to_the_bench_missions():
@@ -263,6 +265,10 @@ def test_unknown_profile_name_is_bad_input(tmp_path, capsys):
     ({"name": "p", "conditions": {"simulation": {
         "link_cuts": [{"vehicle": 1, "start": 3.0, "end": 2.0}]}}},
      "profiles[0] (p).conditions.simulation.link_cuts[0].end: must be > start (3) (got 2.0)"),
+    ({"name": "p", "conditions": {"simulation": {"estimate_error": -0.3}}},
+     "profiles[0] (p).conditions.simulation.estimate_error: must be >= 0 (got -0.3)"),
+    ({"name": "p", "conditions": {"simulation": {"estimate_error_tau": 0}}},
+     "profiles[0] (p).conditions.simulation.estimate_error_tau: must be > 0 (got 0)"),
 ])
 def test_malformed_profile_file_names_the_field_and_value(tmp_path, capsys, profile, expected):
     path = tmp_path / "bad.yaml"
@@ -489,3 +495,28 @@ def test_a_journal_of_other_code_or_fresh_flies_everything(tmp_path, monkeypatch
     assert _bench([*CAMPAIGN, "--out", str(out)]) == 0
     assert len(flown) == 4
     assert (out / "faults.partial.other-code.jsonl").exists()
+
+
+# -- the estimate error -------------------------------------------------------------------
+
+
+def test_the_estimate_error_profile_flies_by_name(tmp_path):
+    """Not in the default set (the committed campaign stays what it was); chosen by name."""
+    assert "estimate_error" not in bench.DEFAULT_PROFILES
+    out = tmp_path / "out"
+    rc = _bench(["--mission", QUICK, "--seeds", "1", "--profiles", "estimate_error", *FAST,
+                 "--workers", "1", "--quiet", "--out", str(out)])
+    assert rc == 0
+    data = json.loads((out / "faults.json").read_text())
+    (row,) = data["runs"]
+    assert row["profile"] == "estimate_error" and row["pair_contacts"] == 0
+    assert row["mission_time_s"] == pytest.approx(4.0)
+    cond = data["meta"]["profiles"]["estimate_error"]["conditions"]["simulation"]
+    assert cond["estimate_error"] == fb.ESTIMATE_ERROR == 0.3
+    assert "`estimate_error`: PX4 SITL's EKF2" in (out / "faults.md").read_text()
+    # The run is the simulator's with the profile's conditions: the bias is on.
+    job = bench.campaign_jobs([QUICK], bench.builtin_profiles().select(["estimate_error"]),
+                              [1000], {"iterations": 3, "time_limit": 4.0})[0]
+    assert job.data["simulation"]["estimate_error"] == 0.3
+    run = simulate(parse_mission(job.data), seed=job.seed)
+    assert run.estimate_bias is not None and np.abs(run.estimate_bias).max() > 0.0

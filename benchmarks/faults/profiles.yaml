@@ -62,3 +62,7 @@ profiles:
     description: 'a busy ground station: each tick''s setpoints leave 50-200 ms after its samples were read, 20 ms one way, σ 5 cm'
     conditions:
       simulation: {delay: 0.02, packet_loss: 0.0, pos_noise: 0.05, station_lag: [0.05, 0.2]}
+  - name: estimate_error
+    description: 'PX4 SITL''s EKF2: position estimates 0.3 m (RMS) off the truth, wandering over 20 s, and reported; 20 ms one way, σ 5 cm'
+    conditions:
+      simulation: {delay: 0.02, packet_loss: 0.0, pos_noise: 0.05, estimate_error: 0.3, estimate_error_tau: 20.0}

@@ -20,6 +20,13 @@ a list such as ``simulation.dropouts`` replaces the mission's). A profile file i
         conditions:
           simulation: {delay: 0.02, packet_loss: 0.2, pos_noise: 0.05}
 
+A profile may set any field of those sections, ``simulation.estimate_error`` and
+``estimate_error_tau`` included. The built-in profiles beyond the default set are flown
+by name, e.g. ``swarm bench faults --profiles estimate_error`` (the position estimates
+off the truth by a slowly varying bias, as PX4's EKF2 on SITL; add ``--profile-file``
+with a profile whose conditions set ``controller: {estimator_accuracy: false}`` to fly it
+with the margins ignoring the reported accuracy), or all of them with ``--profiles all``.
+
 Its profiles are added to the built-in ones (:data:`BUILTIN_PROFILES`, also written as
 ``benchmarks/faults/profiles.yaml``; a file profile of the same name replaces the
 built-in one). Conditions are checked by applying them to each mission flown
@@ -73,7 +80,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import yaml
 
-from commander.mission import MissionError
+from commander.mission import MissionError, Simulation
 
 from .conditions import BUDGET, COMMON, DEFAULT_OUT, DOWNWASH, MISSIONS, ROOT, SCENARIOS, SEED_BASE
 from .report import jsonable, write_json
@@ -92,6 +99,13 @@ OUT_OF_FORMATION_M = 0.3
 
 GUST_SIGMA = 0.5
 """Gust strength of the ``gusts`` profile [m/s] (``simulation.wind.gust_sigma``)."""
+
+ESTIMATE_ERROR = 0.3
+"""Horizontal RMS of the position-estimate bias of the ``estimate_error`` profile [m]
+(``simulation.estimate_error``; PX4 SITL's EKF2 reported about 0.29 m)."""
+
+ESTIMATE_ERROR_TAU: float = Simulation.model_fields["estimate_error_tau"].default
+"""Its time constant [s]: the mission's default (``simulation.estimate_error_tau``)."""
 
 JOURNAL = "faults.partial.jsonl"
 """The journal of an unfinished campaign, in its output directory."""
@@ -143,6 +157,12 @@ BUILTIN_PROFILES: dict[str, dict[str, Any]] = {
                                    "50-200 ms after its samples were read, 20 ms one way, "
                                    "σ 5 cm",
                     "conditions": _sim(0.02, 0.0, 0.05, station_lag=[0.05, 0.2])},
+    "estimate_error": {"description": f"PX4 SITL's EKF2: position estimates "
+                                      f"{ESTIMATE_ERROR:g} m (RMS) off the truth, wandering "
+                                      f"over {ESTIMATE_ERROR_TAU:g} s, and reported; 20 ms "
+                                      "one way, σ 5 cm",
+                       "conditions": _sim(0.02, 0.0, 0.05, estimate_error=ESTIMATE_ERROR,
+                                          estimate_error_tau=ESTIMATE_ERROR_TAU)},
 }
 """The built-in profiles (name -> description and conditions)."""
 
