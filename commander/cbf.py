@@ -813,7 +813,8 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     mark[rj] = True
     veh = mark[:n_veh].nonzero()[0]  # (Q,)
     q_n = veh.size
-    slot = np.full(n_veh + 1, -1)
+    slot = np.empty(n_veh + 1, dtype=np.int64)  # programme index of each vehicle, or -1
+    slot.fill(-1)
     slot[veh] = np.arange(q_n)
     nrm = rows.n[ki]
     pair = rj >= 0
