@@ -201,7 +201,7 @@ def simulate(
     accuracy: np.ndarray | None = None  # (N,) [m], what each vehicle reports
     if sim.estimate_error > 0.0:
         bias = estimator.initial_position_error(error_sigma, rng_estimate)
-        accuracy = np.sqrt(2.0 * sim.pos_noise ** 2 + error_sigma ** 2)  # as sitl.fleet
+        accuracy = estimator.reported_accuracy(sim.pos_noise, error_sigma)[0]
     first_bias = bias
     bias_snapshots: dict[int, np.ndarray] = {}
     rec_bias: list[np.ndarray] = []

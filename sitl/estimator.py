@@ -99,6 +99,17 @@ POSITION_ERROR_TAU = 20.0
 """Default time constant of the horizontal estimate bias [s] (tens of seconds on PX4 SIH)."""
 
 
+def reported_accuracy(pos_noise: float, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """What a vehicle reports of its estimate's 1-sigma error [m] (ESTIMATOR_STATUS), for
+    white noise ``pos_noise`` per axis and a horizontal bias of RMS ``sigma`` (N,):
+    (``pos_horiz_accuracy`` = sqrt(2 pos_noise^2 + sigma^2), the RMS over north and east as
+    PX4's EKF2 computes it; ``pos_vert_accuracy`` = pos_noise, which leaves the baro drift
+    out, as PX4 does), (N,) each."""
+    sigma = np.asarray(sigma, dtype=float)
+    return (np.sqrt(2.0 * pos_noise ** 2 + sigma ** 2),
+            np.full(sigma.shape, float(pos_noise)))
+
+
 def initial_position_error(sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Horizontal estimate bias drawn from its stationary distribution [m, north/east],
     (N, 2); ``sigma`` (N,) its horizontal RMS [m] (0: no bias, nothing drawn for it)."""

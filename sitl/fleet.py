@@ -240,8 +240,7 @@ class Fleet:
         self._position_error = estimator.initial_position_error(self._error_sigma,
                                                                 self._estimate_rng)
         noise = config.physics.pos_noise
-        self.pos_accuracy = (np.sqrt(2.0 * noise ** 2 + self._error_sigma ** 2),
-                             np.full(n, float(noise)))
+        self.pos_accuracy = estimator.reported_accuracy(noise, self._error_sigma)
         """What each vehicle reports of its estimate's 1-sigma error [m], (N,) each:
         (horizontal RMS, vertical), as ESTIMATOR_STATUS ``pos_horiz_accuracy`` and
         ``pos_vert_accuracy``."""
