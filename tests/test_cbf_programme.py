@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_cbf import _dense
 
 from commander import cbf
 from commander.avoidance import sat
@@ -106,12 +107,7 @@ def test_settings_are_cached_per_option_set():
 
 
 def dense_state(n, seed, spacing=0.6):
-    rng = np.random.default_rng(seed)
-    side = int(np.ceil(np.sqrt(n)))
-    g = np.stack(np.meshgrid(np.arange(side), np.arange(side), [0.0]), -1).reshape(-1, 3)[:n]
-    p = spacing * g + rng.normal(scale=0.02, size=(n, 3)) + np.array([0.0, 0.0, -2.0])
-    u = sat(rng.uniform(-1.0, 1.0, (n, 3)), 1.0)
-    return p, 0.5 * u, u
+    return _dense(n, seed, spacing)
 
 
 def test_the_filter_answers_the_same_whatever_ran_before():
