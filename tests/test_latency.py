@@ -368,7 +368,11 @@ def test_swarm_run_measures_a_150_ms_link_as_uplink_and_data_age(tmp_path):
     # The tick was given what summary.json reports, and ticks.npz keeps it for replay.
     with np.load(res.run_dir / "ticks.npz") as z:
         age, uplink, active = z["age"], z["uplink"], z["active"]
-        assert json.loads(str(z["meta"]))["format"] == 2
+        assert json.loads(str(z["meta"]))["format"] == 3
+        # Each vehicle's reported accuracy (the emulator's white noise alone): recorded,
+        # and it widens nothing.
+        accuracy = z["accuracy"][active]
+        assert np.allclose(accuracy, np.sqrt(2) * mission.simulation.pos_noise, atol=1e-6)
     assert np.median(age[active]) * 1e3 == pytest.approx(fleet["age_ms"]["p50"], abs=1e-3)
     assert np.all(uplink[active] > 0.14)
     # swarm replay gives the tick the same velocities, ages and uplinks: the same commands.
