@@ -13,8 +13,9 @@ import contextlib
 import os
 import random
 import socket
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 # pymavlink picks the wire protocol from the environment when a dialect is loaded; the
@@ -296,3 +297,23 @@ def geo_offset(lat0: float, lon0: float, lat1: float, lon1: float) -> tuple[floa
     """(north, east) of point 1 from point 0 [m], local tangent plane (as the emulator)."""
     north, east, _ = geo_to_ned(lat1, lon1, 0.0, GeoPoint(lat0, lon0, 0.0))
     return float(north), float(east)
+
+
+def edited_mission(source: Path, out: Path, edits: Iterable[tuple[str, str]]) -> Path:
+    """A copy of the mission file ``source`` written to ``out`` with each ``(old, new)``
+    text edit made; every ``old`` must be in the file (a test mission that changed shape
+    fails here, not in a flight that no longer tests what it says)."""
+    text = source.read_text()
+    for old, new in edits:
+        assert old in text, f"{source.name}: no {old!r}"
+        text = text.replace(old, new)
+    out.write_text(text)
+    return out
+
+
+CLOSE_PAIR_EDITS = (("count: 3", "count: 2"),
+                    ("columns: 3, spacing: 1.2", "columns: 2, spacing: 0.6"),
+                    ("shape: line, spacing: 1.2", "shape: line, spacing: 0.6"),
+                    ("[5.0, 0.0]]", "[2.0, 0.0]]"), ("time_limit: 40.0", "time_limit: 14.0"))
+"""tests/missions/quick_3.yaml as two vehicles 0.6 m apart in a line on a 2 m leg: a pair
+held closer than two estimates 0.5 m off the truth can tell apart."""

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import CLOSE_PAIR_EDITS, edited_mission
 
 from commander.dialect import mavlink
 from commander.link.protocol import FleetView, VehicleLink
@@ -113,20 +114,15 @@ def test_estimator_status_reaches_telemetry_and_the_fleet_arrays():
 
 def _close_pair(tmp_path: Path, use_accuracy: bool):
     """Two vehicles whose formation holds them 0.6 m apart, with position estimates that
-    sit 0.5 m (RMS) off the truth for the whole flight: PX4 SITL's EKF2, at its worst."""
-    text = QUICK.read_text()
-    for old, new in (("count: 3", "count: 2"), ("columns: 3, spacing: 1.2", "columns: 2, "
-                     "spacing: 0.6"), ("shape: line, spacing: 1.2", "shape: line, spacing: 0.6"),
-                     ("[5.0, 0.0]]", "[2.0, 0.0]]"), ("time_limit: 40.0", "time_limit: 14.0"),
-                     ("seed: 1", "seed: 4")):
-        assert old in text
-        text = text.replace(old, new)
-    text += f"\ncontroller:\n  estimator_accuracy: {str(use_accuracy).lower()}\n"
-    text = text.replace("controller:\n  rate: 20.0\n", "", 1).replace(
-        "controller:\n  estimator_accuracy", "controller:\n  rate: 20.0\n  estimator_accuracy")
-    path = tmp_path / f"close_2_{use_accuracy}.yaml"
-    path.write_text(text)
-    mission = load_mission(path)
+    sit 0.5 m (RMS) off the truth for the whole flight: PX4 SITL's EKF2, at its worst.
+    Seed 22 draws offsets (``sitl.estimator``, the emulator's own stream) whose difference
+    shows vehicle 1 0.63 m further west of vehicle 2 than it is: in the estimates it is so
+    clearly the western one that no slot assignment swaps them, and with the estimates
+    0.6 m apart the truth is 0.6 - 0.63 m."""
+    edits = (*CLOSE_PAIR_EDITS, ("seed: 1", "seed: 22"), (
+        "rate: 20.0", f"rate: 20.0\n  estimator_accuracy: {str(use_accuracy).lower()}"))
+    mission = load_mission(edited_mission(QUICK, tmp_path / f"close_2_{use_accuracy}.yaml",
+                                          edits))
     assert mission.controller_params().estimator_accuracy is use_accuracy
     faults = parse_faults([{"vehicles": "all", "estimate_error": {"sigma": 0.5, "tau": 1000.0}}],
                           mission.n)

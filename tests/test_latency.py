@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import edited_mission
 
 from commander.dialect import Codec
 from commander.dialect.constants import GCS_COMPONENT_ID, GCS_SYSTEM_ID
@@ -309,6 +310,13 @@ def test_the_emulators_answer_does_not_run_ahead_of_a_late_physics_step():
 # --- over UDP: a 150 ms link each way -------------------------------------------------------
 
 MISSION = Path(__file__).parent / "data" / "replay_3.yaml"
+
+
+def _quick_link_edits(leg_end: str) -> tuple[tuple[str, str], ...]:
+    """replay_3 with a leg ending at ``leg_end``, a small solver budget and time to arrive:
+    flights whose link is measured, not the flight."""
+    return (("time_limit: 6.0", "time_limit: 20.0"), ("population: 20", "population: 8"),
+            ("iterations: 30", "iterations: 8"), ("[2.0, 0.0]]", leg_end))
 LATENCY = 0.15
 SPEED = 1.0
 """Real time. Emulator and commander share one process: when the machine is busy (these
@@ -331,15 +339,8 @@ def test_swarm_run_measures_a_150_ms_link_as_uplink_and_data_age(tmp_path):
     and under 1 ms of time_boot_ms rounding: median 145..225 ms. (The commander's
     receive-time age alone would say 0..60 ms: the link's delay is invisible to it.)
     """
-    # replay_3 with a 1 m leg, a small solver budget and time to arrive: the flight is not
-    # what is measured, only its link.
-    text = MISSION.read_text()
-    for old, new in (("time_limit: 6.0", "time_limit: 20.0"), ("population: 20", "population: 8"),
-                     ("iterations: 30", "iterations: 8"), ("[2.0, 0.0]]", "[1.0, 0.0]]")):
-        assert old in text
-        text = text.replace(old, new)
-    (tmp_path / "latency_3.yaml").write_text(text)
-    mission = load_mission(tmp_path / "latency_3.yaml")
+    mission = load_mission(edited_mission(MISSION, tmp_path / "latency_3.yaml",
+                                          _quick_link_edits("[1.0, 0.0]]")))
     faults = parse_faults([{"vehicles": "all", "latency": LATENCY}], mission.n)
     # PX4's spool-up, takeoff ramp and slow land detector only cost wall time here.
     options = RunOptions(speed=SPEED, display="quiet", out_dir=tmp_path, plots=False,
@@ -385,13 +386,8 @@ def test_a_vehicle_clock_slower_than_the_station_is_measured_and_named(tmp_path)
     the machine is short of CPU (its lockstep clock and physics fall behind the wall
     clock). The station measures each vehicle's clock rate, keeps the data ages right
     (samples are tens of milliseconds old, not a drifting quarter second), and says so."""
-    text = MISSION.read_text()
-    for old, new in (("time_limit: 6.0", "time_limit: 20.0"), ("population: 20", "population: 8"),
-                     ("iterations: 30", "iterations: 8"), ("[2.0, 0.0]]", "[4.0, 0.0]]")):
-        assert old in text
-        text = text.replace(old, new)
-    (tmp_path / "slow_3.yaml").write_text(text)
-    mission = load_mission(tmp_path / "slow_3.yaml")
+    mission = load_mission(edited_mission(MISSION, tmp_path / "slow_3.yaml",
+                                          _quick_link_edits("[4.0, 0.0]]")))
     options = RunOptions(speed=1.0, display="quiet", out_dir=tmp_path, plots=False,
                          emulator={"px4_quirks": False, "speed": 0.8})
     res = asyncio.run(main(mission, options))

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from conftest import CLOSE_PAIR_EDITS, edited_mission
 
 from commander.cli import build_parser
 from commander.mission import MissionError, load_mission, parse_mission
@@ -172,15 +173,7 @@ def test_hold_flies_in_the_estimate():
 def _close_pair(tmp_path: Path, use_accuracy: bool):
     """Two vehicles held 0.6 m apart, estimates 0.5 m (RMS) off the truth for the whole
     flight; seed 25 draws biases that point them at each other."""
-    text = QUICK.read_text()
-    for old, new in (("count: 3", "count: 2"),
-                     ("columns: 3, spacing: 1.2", "columns: 2, spacing: 0.6"),
-                     ("shape: line, spacing: 1.2", "shape: line, spacing: 0.6"),
-                     ("[5.0, 0.0]]", "[2.0, 0.0]]"), ("time_limit: 40.0", "time_limit: 14.0")):
-        assert old in text
-        text = text.replace(old, new)
-    path = tmp_path / "close_2.yaml"
-    path.write_text(text)
+    path = edited_mission(QUICK, tmp_path / "close_2.yaml", CLOSE_PAIR_EDITS)
     return simulate(load_mission(path), seed=25,
                     simulation={"estimate_error": 0.5, "estimate_error_tau": 1000.0},
                     controller={"estimator_accuracy": use_accuracy})
