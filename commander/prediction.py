@@ -70,6 +70,13 @@ def estimate_offset_sigma(accuracy: np.ndarray, sigma_p: float) -> np.ndarray:
     return np.sqrt(np.maximum(0.5 * a * a - explained, 0.0))
 
 
+def accuracy_margin(accuracy: np.ndarray, sigma_p: float) -> np.ndarray:
+    """What each vehicle's reported accuracy adds to its safety distances [m], (N,):
+    ``SIGMA_K`` standard deviations of :func:`estimate_offset_sigma`, as
+    :func:`Predictor.uncertainty` counts the filtered noise."""
+    return SIGMA_K * estimate_offset_sigma(accuracy, sigma_p)
+
+
 def kalman_gain(sigma_p: float, sigma_v: float, dt: float) -> tuple[float, float]:
     """Steady-state gain and posterior error std [m] of the position filter.
 

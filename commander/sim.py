@@ -371,7 +371,7 @@ def simulate(
                 at, v_new, got = in_flight.popleft()
                 setpoint = np.where(got[:, None], v_new, setpoint)
                 vehicles.received(got, at)
-            events.extend(vehicles.advance(now, _estimate(state.pos, bias)))
+            events.extend(vehicles.advance(now, state.pos, bias))
             if delay > _EPS_T and abs(now - (t + meas_frac)) < _EPS_T:
                 snapshots[int(round((now + delay) / dt))] = state
                 bias_snapshots[int(round((now + delay) / dt))] = bias
@@ -497,12 +497,15 @@ class _Autopilots:
         d = self._deadlines()
         return {float(x) for x in d[(d > t0 + _EPS_T) & (d < t1 - _EPS_T)]}
 
-    def advance(self, now: float, pos: np.ndarray) -> list[tuple[float, str]]:
-        """Apply the failsafes due at ``now``; ``pos`` (N, 3): where the vehicles believe
-        they are (the truth plus the estimate bias)."""
+    def advance(self, now: float, pos: np.ndarray, bias: np.ndarray | None = None
+                ) -> list[tuple[float, str]]:
+        """Apply the failsafes due at ``now``; ``pos`` (N, 3) the true positions, ``bias``
+        (N, 2) each estimate's horizontal bias (None: none): a hold or landing position is
+        set where the vehicle believes it is."""
         events: list[tuple[float, str]] = []
         if not np.any(self._deadlines() <= now + _EPS_T):
             return events
+        pos = _estimate(pos, bias)
         off = (self.mode != OFF) & (self.disarm_at <= now + _EPS_T)
         timeout = ~off & (self.mode == OFFBOARD) & (self.last_sp + self.of_loss_t <= now + _EPS_T)
         self.mode[timeout] = HOLD

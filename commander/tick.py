@@ -26,7 +26,7 @@ from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
 from .obstacles import Cylinder, ObstacleSet
-from .prediction import SIGMA_K, Predictor, estimate_offset_sigma
+from .prediction import Predictor, accuracy_margin
 from .solvers import REGISTRY, solve
 
 OVERHEAD = 0.5
@@ -95,6 +95,23 @@ def solve_decoupled(game: FormationGame, method: str, rng: np.random.Generator,
     return x, res.nit, res.nfev + 1  # + the potential of the whole profile
 
 
+def uses_accuracy(mission: Mission) -> bool:
+    """Whether the mission's ticks widen the margins by the reported estimator accuracy
+    (``controller.estimator_accuracy``; the margins exist only with
+    ``latency_compensation``)."""
+    cp = mission.controller_params()
+    return cp.estimator_accuracy and cp.latency_compensation
+
+
+def reported_accuracy_margin(mission: Mission, accuracy: np.ndarray) -> np.ndarray:
+    """What the mission's ticks add to each vehicle's safety distances [m], (N,), for the
+    reported horizontal ``accuracy`` (N,) [m] (zeros where the margins ignore it)."""
+    accuracy = np.asarray(accuracy, dtype=float)
+    if not uses_accuracy(mission):
+        return np.zeros(accuracy.shape)
+    return accuracy_margin(accuracy, mission.simulation.pos_noise)
+
+
 class FormationControl:
     """The formation law of one mission, with the state it carries between ticks."""
 
@@ -110,7 +127,7 @@ class FormationControl:
         self.controller = Controller(self.n, cp)
         sim = mission.simulation
         self.compensate = cp.latency_compensation
-        self.use_accuracy = cp.estimator_accuracy
+        self.use_accuracy = uses_accuracy(mission)
         self.pos_noise = sim.pos_noise
         self.predictor = Predictor(self.n, self.dt, cp.response_time, sim.pos_noise,
                                    sim.vel_noise)
@@ -212,7 +229,7 @@ class FormationControl:
             p_hat = np.where(active[:, None], p_hat, positions)
             margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
             if accuracy is not None and self.use_accuracy:
-                margin = margin + SIGMA_K * estimate_offset_sigma(accuracy, self.pos_noise)
+                margin = margin + accuracy_margin(accuracy, self.pos_noise)
             # The safety filter keeps min_separation, or contact plus both margins if larger.
             min_sep = self.controller.params.min_separation
             margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)

@@ -32,7 +32,7 @@ from ..link.protocol import (
     PendingCommand,
     VehicleLink,
 )
-from ..prediction import SIGMA_K, estimate_offset_sigma
+from ..tick import reported_accuracy_margin
 
 if TYPE_CHECKING:
     from .run import SwarmRun
@@ -163,16 +163,13 @@ def estimate_check(run: SwarmRun) -> None:
         run.event("warning", f"vehicle(s) {silent} report no estimator accuracy "
                   f"(ESTIMATOR_STATUS): their safety margins assume the mission's "
                   f"simulation.pos_noise ({sigma:g} m per axis)", sysids=silent)
-    cp = m.controller_params()
-    if not (cp.estimator_accuracy and cp.latency_compensation):
-        return
-    extra = SIGMA_K * estimate_offset_sigma(acc, sigma)
+    extra = reported_accuracy_margin(m, acc)
     poor = np.flatnonzero(extra > 0.005)
     if poor.size == 0:
         return
     names = ", ".join(f"{run.sysids[i]} (+-{acc[i]:.2f} m)" for i in poor)
     worst = np.sort(extra)[-2:].sum() if run.n > 1 else 0.0
-    keep = max(cp.min_separation, 2.0 * m.vehicles.radius + worst)
+    keep = max(m.controller_params().min_separation, 2.0 * m.vehicles.radius + worst)
     closest = m.closest_slots()
     text = (f"vehicle(s) {names}: the autopilot reports its position good to that (1 sigma, "
             f"horizontal), worse than the mission's simulation.pos_noise ({sigma:g} m per "

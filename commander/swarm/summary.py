@@ -58,7 +58,7 @@ from .. import plot
 from ..failsafe import Status
 from ..mcap_export import write_run_mcap
 from ..metrics import POSITION_FILTER_TAU, RunRecord, compute_metrics, smooth_positions
-from ..prediction import SIGMA_K, estimate_offset_sigma
+from ..tick import reported_accuracy_margin
 
 if TYPE_CHECKING:
     from .run import SwarmRun
@@ -179,10 +179,7 @@ def vehicle_estimate(run: SwarmRun, arrays: dict[str, np.ndarray], i: int) -> di
     lk = run.station.links.get(run.sysids[i]) if run.station is not None else None
     t = lk.telemetry if lk is not None else None
     acc = _flown(arrays, "accuracy", i)
-    m = run.mission
-    extra = (SIGMA_K * estimate_offset_sigma(acc, m.simulation.pos_noise)
-             if m.controller_params().estimator_accuracy and
-             m.controller_params().latency_compensation else np.zeros(acc.size))
+    extra = reported_accuracy_margin(run.mission, acc)
 
     def stat(x: np.ndarray) -> dict[str, float | None]:
         return {"p50": round(float(np.median(x)), 4) if x.size else None,
