@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field, replace
+from typing import Literal
 
 import numpy as np
 
@@ -41,8 +42,39 @@ class PhysicsParams:
     """Vehicle and environment parameters (PX4 names in brackets where one exists); the
     mission's ``simulation`` section sets the environment and the noise."""
 
+    velocity_loop: Literal["lag", "px4"] = param("lag", doc=(
+        "How a vehicle follows its velocity setpoint: 'lag' = a first-order lag of vel_tau "
+        "that cancels its own drag (an idealised PX4); 'px4' = PX4's velocity PID "
+        "(mc_pos_control) with the *_vel_*_acc gains below, which does not cancel drag: "
+        "after a step it reaches about P / (P + drag) of the setpoint at once and the "
+        "integrator closes the rest over seconds, and after a stop it keeps creeping while "
+        "the integrator unwinds (PX4 v1.15 SIH SITL flew like this, rms 0.05 m/s against "
+        "0.12 m/s for the lag)."))
     vel_tau: float = param(0.25, unit="s", gt=0, doc=(
-        "Time constant of velocity tracking (the closed velocity loop of PX4)."))
+        "Time constant of velocity tracking (the closed velocity loop of PX4); "
+        "velocity_loop 'lag' only."))
+    xy_vel_p_acc: float = param(1.8, unit="1/s", gt=0, doc=(
+        "Horizontal velocity P gain (MPC_XY_VEL_P_ACC); velocity_loop 'px4'."))
+    xy_vel_i_acc: float = param(0.4, unit="1/s^2", ge=0, doc=(
+        "Horizontal velocity I gain (MPC_XY_VEL_I_ACC); velocity_loop 'px4'."))
+    xy_vel_d_acc: float = param(0.2, unit="s/s", ge=0, doc=(
+        "Horizontal velocity D gain on the vehicle's acceleration (MPC_XY_VEL_D_ACC); "
+        "velocity_loop 'px4'."))
+    z_vel_p_acc: float = param(4.0, unit="1/s", gt=0, doc=(
+        "Vertical velocity P gain (MPC_Z_VEL_P_ACC); velocity_loop 'px4'."))
+    z_vel_i_acc: float = param(2.0, unit="1/s^2", ge=0, doc=(
+        "Vertical velocity I gain (MPC_Z_VEL_I_ACC); velocity_loop 'px4'."))
+    z_vel_d_acc: float = param(0.0, unit="s/s", ge=0, doc=(
+        "Vertical velocity D gain (MPC_Z_VEL_D_ACC); velocity_loop 'px4'."))
+    tilt_max: float = param(np.deg2rad(45.0), unit="rad", gt=0, lt=np.pi / 2, doc=(
+        "Largest tilt (MPC_TILTMAX_AIR, 45 deg): the horizontal acceleration of "
+        "velocity_loop 'px4' is at most g tan(tilt_max)."))
+    thr_hover: float = param(0.5, gt=0, lt=1, doc=(
+        "Hover thrust (MPC_THR_HOVER): with the thrust range [thr_min, 1] it bounds the "
+        "vertical acceleration of velocity_loop 'px4' to g (1 / thr_hover - 1) up and "
+        "g (1 - thr_min / thr_hover) down."))
+    thr_min: float = param(0.12, ge=0, lt=1, doc=(
+        "Least collective thrust in flight (MPC_THR_MIN); velocity_loop 'px4'."))
     xy_vel_max: float = param(12.0, unit="m/s", gt=0, doc=(
         "Horizontal speed limit (MPC_XY_VEL_MAX)."))
     z_vel_max_up: float = param(3.0, unit="m/s", gt=0, doc="Climb speed limit (MPC_Z_VEL_MAX_UP).")
@@ -80,7 +112,23 @@ class PhysicsParams:
         "Longest internal integration step; longer steps are subdivided."))
 
     def __post_init__(self) -> None:
-        check(self)
+        check(self, "" if self.velocity_loop in ("lag", "px4") else
+              f"velocity_loop must be 'lag' or 'px4' (got {self.velocity_loop!r})",
+              "" if self.thr_min < self.thr_hover else
+              f"thr_min must be < thr_hover ({self.thr_hover}) (got {self.thr_min})")
+
+    def px4_gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """P, I and D of the 'px4' velocity loop per NED axis, each (3,)."""
+        return (np.array([self.xy_vel_p_acc, self.xy_vel_p_acc, self.z_vel_p_acc]),
+                np.array([self.xy_vel_i_acc, self.xy_vel_i_acc, self.z_vel_i_acc]),
+                np.array([self.xy_vel_d_acc, self.xy_vel_d_acc, self.z_vel_d_acc]))
+
+    def px4_acc_limits(self) -> tuple[float, float, float]:
+        """Horizontal, upward and downward acceleration limits of the 'px4' loop [m/s^2]:
+        the tilt limit and the thrust range around hover."""
+        return (GRAVITY * float(np.tan(self.tilt_max)),
+                GRAVITY * (1.0 / self.thr_hover - 1.0),
+                GRAVITY * (1.0 - self.thr_min / self.thr_hover))
 
 
 @dataclass(frozen=True)
@@ -99,6 +147,9 @@ class State:
     """Ground height under each vehicle [m, world NED down], (N,)."""
     gust: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     """Gust state [m/s, NED], (N, 3)."""
+    vel_int: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    """Integrator of the 'px4' velocity loop [m/s^2, NED], (N, 3) (PX4's _vel_int); empty
+    until that loop runs, and 0 for a vehicle that rests or has its motors off."""
 
     @property
     def n(self) -> int:
@@ -242,10 +293,14 @@ def _substep(
     drag = params.drag * air  # (N, 3)
 
     target = velocity_target(state, cmd, params)
-    control = _clip_acc((target - state.vel) / params.vel_tau, params)
-    # The controller cancels the drag it expects at the current speed (feed-forward of the
-    # hover thrust tilt); wind and gusts remain as disturbance.
-    control = _clip_acc(control + params.drag * state.vel, params)
+    vel_int = state.vel_int
+    if params.velocity_loop == "px4":
+        control, vel_int = _px4_velocity_loop(state, target, dt, params)
+    else:
+        control = _clip_acc((target - state.vel) / params.vel_tau, params)
+        # The controller cancels the drag it expects at the current speed (feed-forward of
+        # the hover thrust tilt); wind and gusts remain as disturbance.
+        control = _clip_acc(control + params.drag * state.vel, params)
     acc = np.where(on[:, None], control, 0.0) + drag
     acc[:, 2] += _downwash_reference(state.pos, on & ~state.on_ground, params)
     # Unpowered vehicles fall.
@@ -267,8 +322,40 @@ def _substep(
     resting = below & (~on | (target[:, 2] >= 0.0))
     vel[resting] = 0.0
     acc[resting] = 0.0
+    if params.velocity_loop == "px4":  # PX4 starts the integrator afresh when landed
+        vel_int[resting | ~on] = 0.0
 
-    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust)
+    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust, vel_int=vel_int)
+
+
+def _px4_velocity_loop(state: State, target: np.ndarray, dt: float, params: PhysicsParams
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """PX4's velocity PID (PositionControl::_velocityControl, v1.15) over one substep:
+    the acceleration it asks for (N, 3), after the tilt and thrust limits, and its
+    integrator at the end of the substep (N, 3).
+
+    ``a_sp = P e + I - D a`` with e = target - velocity and a the vehicle's acceleration
+    of the substep before (PX4's vel_dot); the vertical integrator is held in [-g, g] and
+    stops while the thrust is saturated the way e pushes; the horizontal one unwinds by
+    the tracking anti-windup 2 / P (a_sp - a_limited), as PX4 does. No drag feed-forward.
+    """
+    n = state.n
+    gain_p, gain_i, gain_d = params.px4_gains()
+    a_hor, a_up, a_dn = params.px4_acc_limits()
+    vel_int = state.vel_int.copy() if state.vel_int.shape == (n, 3) else np.zeros((n, 3))
+    vel_int[:, 2] = np.clip(vel_int[:, 2], -GRAVITY, GRAVITY)
+    err = target - state.vel
+    acc_sp = gain_p * err + vel_int - gain_d * state.acc
+    horiz = np.linalg.norm(acc_sp[:, :2], axis=1)
+    scale = np.minimum(1.0, a_hor / np.maximum(horiz, 1e-12))
+    out = acc_sp.copy()
+    out[:, :2] *= scale[:, None]
+    out[:, 2] = np.clip(acc_sp[:, 2], -a_up, a_dn)
+    stop_z = ((acc_sp[:, 2] >= a_dn) & (err[:, 2] >= 0.0)) | (
+        (acc_sp[:, 2] <= -a_up) & (err[:, 2] <= 0.0))
+    err[:, 2] = np.where(stop_z, 0.0, err[:, 2])
+    err[:, :2] = err[:, :2] - (2.0 / params.xy_vel_p_acc) * (acc_sp[:, :2] - out[:, :2])
+    return out, vel_int + (gain_i * err) * dt
 
 
 def step(
@@ -326,6 +413,8 @@ def _packed(params: PhysicsParams) -> np.ndarray:
         p.xy_vel_max, p.z_vel_max_up, p.z_vel_max_dn,
         p.acc_hor_max, p.acc_up_max, p.acc_down_max, p.vel_tau, p.drag,
         p.downwash_radius, p.downwash_depth, p.downwash_accel, p.yaw_p, p.yaw_rate_max,
+        1.0 if p.velocity_loop == "px4" else 0.0, *np.concatenate(p.px4_gains()),
+        2.0 / p.xy_vel_p_acc, *p.px4_acc_limits(),
     ], dtype=float)
     if len(_PACKED) > 64:
         _PACKED.clear()
@@ -347,16 +436,22 @@ def _step_compiled(
     limits = _NO_LIMITS if cmd.vel_limits is None else cmd.vel_limits
     gust = state.gust
     fresh_gust = gust.shape != v3
+    px4 = params.velocity_loop == "px4"
+    vel_int = state.vel_int
+    fresh_int = px4 and vel_int.shape != v3
     if not (
         _all_f64((state.pos, state.vel, cmd.vel_sp, cmd.pos_sp), v3)
         and _all_f64((state.yaw, state.ground_z, cmd.yaw_sp, cmd.yaw_rate_sp), v1)
         and on.shape == v1
         and (limits is _NO_LIMITS or _is_f64(limits, v3))
         and (fresh_gust or _is_f64(gust, v3))
+        and (not px4 or ((fresh_int or _is_f64(vel_int, v3)) and _is_f64(state.acc, v3)))
     ):
         return None
     if fresh_gust:
         gust = np.zeros(v3)
+    if fresh_int:
+        vel_int = np.zeros(v3)
     if params.gust_sigma > 0.0:  # as in _substep, for the same scalars
         decay = np.exp(-h / params.gust_tau)
         gust_c = params.gust_sigma * np.sqrt(1.0 - decay**2)
@@ -366,9 +461,13 @@ def _step_compiled(
         noise = _kernel.NO_NOISE
     coef = _packed(params)
     c = np.ascontiguousarray
-    pos, vel, acc, new_gust, any_yaw_sp = _kernel.advance(
-        c(state.pos), c(state.vel), c(gust), c(state.ground_z), c(cmd.vel_sp), c(cmd.pos_sp),
-        on, c(limits), c(cmd.yaw_sp), noise, k, float(h), float(decay), float(gust_c), coef)
+    acc0 = c(state.acc) if px4 else _NO_LIMITS
+    pos, vel, acc, new_gust, new_int, any_yaw_sp = _kernel.advance(
+        c(state.pos), c(state.vel), c(gust), acc0, c(vel_int), c(state.ground_z),
+        c(cmd.vel_sp), c(cmd.pos_sp), on, c(limits), c(cmd.yaw_sp), noise, k, float(h),
+        float(decay), float(gust_c), coef)
+    if px4:
+        vel_int = new_int
     if noise.shape[0] > 0:
         gust = new_gust  # else unchanged (the same array), as in _substep
     # Yaw, whose two angle wraps end in numpy's arctan2 (see sitl.physics_kernel).
@@ -381,8 +480,9 @@ def _step_compiled(
         sc = _kernel.yaw_next_arg(err, yaw_sp, yaw_rate_sp, on, yaw, float(h), coef)
         yaw = np.arctan2(sc[0], sc[1])
     if type(state) is State:
-        return State(pos=pos, vel=vel, yaw=yaw, acc=acc, ground_z=state.ground_z, gust=gust)
-    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust)
+        return State(pos=pos, vel=vel, yaw=yaw, acc=acc, ground_z=state.ground_z, gust=gust,
+                     vel_int=vel_int)
+    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust, vel_int=vel_int)
 
 
 def measure(

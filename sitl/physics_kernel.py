@@ -248,23 +248,35 @@ def downwash(pos, active, radius, depth, accel):
 # Layout of the coefficient vector ``coef`` (``physics._packed``).
 WIND, GAINS, VEL_LIM, ACC_LIM, VEL_TAU, DRAG, DOWNWASH, YAW_P, YAW_RATE_MAX = (
     0, 3, 6, 9, 12, 13, 14, 17, 18)
+# The 'px4' velocity loop: PX4 (1 = on), P, I, D per axis, the horizontal anti-windup gain
+# 2 / P, and the horizontal, upward and downward acceleration limits.
+PX4, PX4_P, PX4_I, PX4_D, PX4_ARW, PX4_ACC = 19, 20, 23, 26, 29, 30
 NO_NOISE = np.empty((0, 0, 3))
 
 
 @_jit
-def advance(pos0, vel0, gust0, ground_z, vel_sp, pos_sp, on, limits, yaw_sp,
+def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits, yaw_sp,
             noise, k, h, decay, gust_c, coef):
     """``k`` substeps of ``h`` seconds of ``physics._substep`` without the yaw.
 
     ``limits`` (N, 3) are per-vehicle speed limits, or (0, 3) for those of ``coef``;
     ``noise`` (k, N, 3) the gusts' standard normal draws, or (0, 0, 3) without gusts
-    (then ``decay`` and ``gust_c`` are unused). Returns new (pos, vel, acc, gust) and
-    whether any ``yaw_sp`` is finite (``gust0`` itself without gusts)."""
+    (then ``decay`` and ``gust_c`` are unused); ``acc0`` the acceleration of the substep
+    before and ``int0`` the integrator of the 'px4' velocity loop, both (N, 3) (unused by
+    the lag). Returns new (pos, vel, acc, gust, integrator) and whether any ``yaw_sp`` is
+    finite (``gust0`` itself without gusts, ``int0`` itself with the lag)."""
     n = pos0.shape[0]
     gusts = noise.shape[0] > 0
     pos = pos0.copy()
     vel = vel0.copy()
-    acc = np.zeros((n, 3))
+    px4 = coef[PX4] > 0.0
+    acc = acc0.copy() if px4 else np.zeros((n, 3))
+    vint = int0.copy() if px4 else int0
+    kp = coef[PX4_P:PX4_P + 3]
+    ki = coef[PX4_I:PX4_I + 3]
+    kd = coef[PX4_D:PX4_D + 3]
+    arw = coef[PX4_ARW]
+    a_hor4, a_up4, a_dn4 = coef[PX4_ACC], coef[PX4_ACC + 1], coef[PX4_ACC + 2]
     gust = gust0.copy() if gusts else gust0
     active = np.empty(n, dtype=np.bool_)
     push = np.empty(n)
@@ -317,23 +329,47 @@ def advance(pos0, vel0, gust0, ground_z, vel_sp, pos_sp, on, limits, yaw_sp,
             ty = ty * scale
             tz = _clip(tz, -up, dn)
 
-            # control = _clip_acc((target - vel) / tau), then + drag * vel, clipped again.
-            cx = (tx - vx) / vel_tau
-            cy = (ty - vy) / vel_tau
-            cz = (tz - vz) / vel_tau
-            horiz = math.sqrt(cx * cx + cy * cy)
-            scale = _minimum(1.0, acc_hor / _maximum(horiz, 1e-12))
-            cx = cx * scale
-            cy = cy * scale
-            cz = _clip(cz, -acc_up, acc_dn)
-            cx = cx + drag * vx
-            cy = cy + drag * vy
-            cz = cz + drag * vz
-            horiz = math.sqrt(cx * cx + cy * cy)
-            scale = _minimum(1.0, acc_hor / _maximum(horiz, 1e-12))
-            cx = cx * scale
-            cy = cy * scale
-            cz = _clip(cz, -acc_up, acc_dn)
+            if px4:
+                # physics._px4_velocity_loop.
+                ix, iy = vint[i, 0], vint[i, 1]
+                iz = _clip(vint[i, 2], -GRAVITY, GRAVITY)
+                ex = tx - vx
+                ey = ty - vy
+                ez = tz - vz
+                sx = kp[0] * ex + ix - kd[0] * acc[i, 0]
+                sy = kp[1] * ey + iy - kd[1] * acc[i, 1]
+                sz = kp[2] * ez + iz - kd[2] * acc[i, 2]
+                horiz = math.sqrt(sx * sx + sy * sy)
+                scale = _minimum(1.0, a_hor4 / _maximum(horiz, 1e-12))
+                cx = sx * scale
+                cy = sy * scale
+                cz = _clip(sz, -a_up4, a_dn4)
+                if (sz >= a_dn4 and ez >= 0.0) or (sz <= -a_up4 and ez <= 0.0):
+                    ez = 0.0
+                ex = ex - arw * (sx - cx)
+                ey = ey - arw * (sy - cy)
+                vint[i, 0] = ix + (ki[0] * ex) * h
+                vint[i, 1] = iy + (ki[1] * ey) * h
+                vint[i, 2] = iz + (ki[2] * ez) * h
+            else:
+                # control = _clip_acc((target - vel) / tau), then + drag * vel, clipped
+                # again.
+                cx = (tx - vx) / vel_tau
+                cy = (ty - vy) / vel_tau
+                cz = (tz - vz) / vel_tau
+                horiz = math.sqrt(cx * cx + cy * cy)
+                scale = _minimum(1.0, acc_hor / _maximum(horiz, 1e-12))
+                cx = cx * scale
+                cy = cy * scale
+                cz = _clip(cz, -acc_up, acc_dn)
+                cx = cx + drag * vx
+                cy = cy + drag * vy
+                cz = cz + drag * vz
+                horiz = math.sqrt(cx * cx + cy * cy)
+                scale = _minimum(1.0, acc_hor / _maximum(horiz, 1e-12))
+                cx = cx * scale
+                cy = cy * scale
+                cz = _clip(cz, -acc_up, acc_dn)
 
             powered = on[i]
             ax = (cx if powered else 0.0) + dx
@@ -355,9 +391,12 @@ def advance(pos0, vel0, gust0, ground_z, vel_sp, pos_sp, on, limits, yaw_sp,
             pz = _minimum(pz, g)
             if below:
                 vz = _minimum(vz, 0.0)
-            if below and (not powered or tz >= 0.0):
+            resting = below and (not powered or tz >= 0.0)
+            if resting:
                 vx = vy = vz = 0.0
                 ax = ay = az = 0.0
+            if px4 and (resting or not powered):
+                vint[i, 0] = vint[i, 1] = vint[i, 2] = 0.0
             pos[i, 0], pos[i, 1], pos[i, 2] = px, py, pz
             vel[i, 0], vel[i, 1], vel[i, 2] = vx, vy, vz
             acc[i, 0], acc[i, 1], acc[i, 2] = ax, ay, az
@@ -366,7 +405,7 @@ def advance(pos0, vel0, gust0, ground_z, vel_sp, pos_sp, on, limits, yaw_sp,
         if math.isfinite(yaw_sp[i]):
             any_yaw_sp = True
             break
-    return pos, vel, acc, gust, any_yaw_sp
+    return pos, vel, acc, gust, vint, any_yaw_sp
 
 
 @_jit

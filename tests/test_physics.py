@@ -184,7 +184,7 @@ def same_bits(a: np.ndarray, b: np.ndarray) -> bool:
 
 
 def assert_same_states(a: ph.State, b: ph.State) -> None:
-    for f in ("pos", "vel", "yaw", "acc", "ground_z", "gust"):
+    for f in ("pos", "vel", "yaw", "acc", "ground_z", "gust", "vel_int"):
         assert same_bits(getattr(a, f), getattr(b, f)), f
 
 
@@ -248,6 +248,48 @@ def test_compiled_step_is_bit_identical_to_reference(n):
             b = ph.step(b, cmd, dt, params, rb, accel=True)
             assert_same_states(a, b)
         assert ra.random() == rb.random()  # the same random numbers were drawn
+
+
+def px4_case(seed: int, n: int) -> tuple[ph.State, ph.Command, ph.PhysicsParams, float]:
+    """:func:`random_case` flown by the 'px4' velocity loop, from a state with an
+    acceleration and an integrator (some at the vertical integrator's clamp, some empty)."""
+    s, cmd, params, dt = random_case(seed, n)
+    r = np.random.default_rng(seed + 7)
+    acc = r.normal(0.0, 3.0, (n, 3))
+    vel_int = r.normal(0.0, 2.0, (n, 3)) if seed % 4 else np.zeros((0, 3))
+    if vel_int.size:
+        vel_int[r.random(n) < 0.2, 2] = r.choice([12.0, -12.0])
+    s = replace(s, acc=acc, vel_int=vel_int)
+    params = replace(params, velocity_loop="px4", drag=[0.35, 1.0][seed % 2],
+                     xy_vel_d_acc=[0.2, 0.0][seed % 3 == 0], z_vel_d_acc=[0.0, 0.1][seed % 2],
+                     tilt_max=[np.deg2rad(45.0), 0.3][seed % 5 == 0])
+    return s, cmd, params, dt
+
+
+@needs_numba
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the reference on infinite setpoints
+@pytest.mark.parametrize("n", [1, 2, 7, 20, 48, 150])
+def test_compiled_px4_loop_is_bit_identical_to_reference(n):
+    for seed in range(12):
+        s, cmd, params, dt = px4_case(1000 * n + seed, n)
+        ra, rb = np.random.default_rng(seed), np.random.default_rng(seed)
+        a, b = s, s
+        for _ in range(4):
+            a = ph.step(a, cmd, dt, params, ra, accel=False)
+            assert ph._step_compiled(b, cmd, 1, 0.0, params, np.random.default_rng(0))
+            b = ph.step(b, cmd, dt, params, rb, accel=True)
+            assert_same_states(a, b)
+            assert a.vel_int.shape == (n, 3)
+        assert ra.random() == rb.random()
+
+
+@needs_numba
+def test_lag_loop_leaves_the_integrator_alone():
+    s, cmd, params, dt = random_case(3, 10)
+    out = ph.step(s, cmd, dt, params, np.random.default_rng(0), accel=True)
+    assert out.vel_int is s.vel_int and out.vel_int.shape == (0, 3)
+    ref = ph.step(s, cmd, dt, params, np.random.default_rng(0), accel=False)
+    assert ref.vel_int is s.vel_int
 
 
 @needs_numba
