@@ -475,6 +475,25 @@ class Wind(section(
     """Steady wind and gusts (``sitl.physics``); ``mean`` may be a {north, east, alt} mapping."""
 
 
+class Vehicle(section(
+    "VehicleFields",
+    {name: take(PhysicsParams, name) for name in (
+        "velocity_loop", "vel_tau", "drag", "xy_vel_p_acc", "xy_vel_i_acc", "xy_vel_d_acc",
+        "z_vel_p_acc", "z_vel_i_acc", "z_vel_d_acc", "tilt_max", "thr_hover", "thr_min")},
+    base=_Model,
+)):
+    """How the simulated vehicles follow their velocity setpoints (``sitl.physics``): the
+    idealised lag, or PX4's velocity PID against the airframe's drag (PX4's SIH SITL:
+    ``velocity_loop: px4``, ``drag: 1.0``, its SIH_KDV / SIH_MASS)."""
+
+    @model_validator(mode="after")
+    def _thrust(self) -> Vehicle:
+        if self.thr_min >= self.thr_hover:
+            raise ValueError(f"thr_min must be < thr_hover ({self.thr_hover:g}) "
+                             f"(got {self.thr_min:g})")
+        return self
+
+
 class Dropout(_Model):
     """A vehicle leaving the formation (lands in place) at a mission time."""
 
@@ -529,6 +548,7 @@ class Simulation(section(
     """Probability that a setpoint is lost (the vehicle keeps its previous one)."""
     downwash: Downwash = Downwash()
     wind: Wind = Wind()
+    vehicle: Vehicle = Vehicle()
     seed: Annotated[int, Field(ge=0)] = 0
     speed_factor: Pos = 1.0
     """Emulator/commander time scale (PX4_SIM_SPEED_FACTOR); no effect in-process."""
@@ -696,7 +716,7 @@ class Mission(_Model):
 
     def physics_params(self) -> PhysicsParams:
         s = self.simulation
-        return build(PhysicsParams, s, s.wind, s.downwash,
+        return build(PhysicsParams, s, s.wind, s.downwash, s.vehicle,
                      max_substep=(1.0 + 1e-9) / s.physics_rate)
 
     @property

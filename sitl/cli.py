@@ -36,6 +36,7 @@ from .fleet import MAX_VEHICLES, Fleet, FleetConfig
 from .physics import PhysicsParams
 
 _DEFAULTS = FleetConfig()
+_PHYS = PhysicsParams()
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,6 +89,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--vel-noise", type=float, default=0.05, help="velocity noise sigma [m/s]")
     g.add_argument("--wind", default="0,0,0", help="steady wind N,E,D [m/s]")
     g.add_argument("--gust", type=float, default=0.0, help="gust sigma [m/s]")
+    g.add_argument("--velocity-loop", choices=("lag", "px4"), default="lag",
+                   help="how vehicles follow velocity setpoints: 'lag' (idealised, default) "
+                        "or 'px4' (PX4's velocity PID, drag not compensated, as SITL flies)")
+    g.add_argument("--drag", type=float, default=_PHYS.drag,
+                   help=f"linear drag [1/s] (default {_PHYS.drag:g}; PX4 SIH: 1.0)")
     g.add_argument("--downwash", type=float, default=0.0,
                    help="downwash cylinder radius [m] (0 = off)")
     g = p.add_argument_group("faults")
@@ -218,8 +224,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     if args.faults:
         from_file = load_faults(args.faults, args.count)
         faults = [a.merge(b) for a, b in zip(faults, from_file, strict=True)]
+    if not args.drag >= 0.0:
+        raise UsageError(f"--drag: must be >= 0 1/s (got {args.drag})")
     phys = PhysicsParams(pos_noise=args.pos_noise, vel_noise=args.vel_noise, wind_mean=wind,
-                         gust_sigma=args.gust, downwash_radius=args.downwash)
+                         gust_sigma=args.gust, downwash_radius=args.downwash,
+                         velocity_loop=args.velocity_loop, drag=args.drag)
     cfg = FleetConfig(count=args.count, host=args.host, base_port=args.base_port,
                       bind_base_port=args.bind_port, shared_port=args.shared_port,
                       spacing=args.spacing, columns=args.columns, positions=positions,
