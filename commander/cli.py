@@ -103,6 +103,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print("swarm: --mirror-rw needs --mirror URL", file=sys.stderr)
         return 2
     faults = None
+    if args.connect and m.simulation.faults:
+        print("swarm: note: the mission's simulation.faults are for the bundled emulator; "
+              "with --connect they are not used", file=sys.stderr)
     if (args.cut or args.fail or args.loss or args.false_landing or args.pilot
             or args.lose_link or args.estimate_error):
         if args.connect:

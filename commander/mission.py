@@ -56,6 +56,7 @@ from commander.obstacles import REQUIRED, SHAPES, ObstacleSet, Shape
 from commander.params import build, fields_of, section, take
 from commander.solvers import MODES, Budget, available
 from sitl.estimator import POSITION_ERROR_TAU
+from sitl.faults import FaultSpecError, VehicleFaults, parse_faults
 from sitl.physics import PhysicsParams
 
 
@@ -575,6 +576,12 @@ class Simulation(section(
     ``estimate_error`` fault (``swarm sitl`` / ``swarm run --estimate-error``)."""
     estimate_error_tau: Annotated[float, Field(gt=0, allow_inf_nan=False)] = POSITION_ERROR_TAU
     """Time constant of the ``estimate_error`` bias [s] (first-order Gauss-Markov per axis)."""
+    faults: list[Any] = Field(default_factory=list)
+    """Faults of the bundled emulator (``swarm run`` without ``--connect``): the list of
+    ``sitl.faults``, as ``swarm sitl --faults FILE`` takes it (loss, latency, cuts,
+    failures, false landings, pilots, lost links, estimate errors), added to those of the
+    command line's flags. The in-process ``simulate`` does not read it; it has
+    ``dropouts``, ``link_cuts``, ``false_landings`` and ``estimate_error``."""
 
     @field_validator("station_lag")
     @classmethod
@@ -713,6 +720,13 @@ class Mission(_Model):
 
     def dropped_obstacle_params(self) -> DroppedObstacleParams:
         return build(DroppedObstacleParams, self.safety)
+
+    def emulator_faults(self) -> list[VehicleFaults] | None:
+        """``simulation.faults`` per vehicle (validated with the mission), or None when
+        the mission has none."""
+        if not self.simulation.faults:
+            return None
+        return parse_faults(self.simulation.faults, self.n, path="simulation.faults")
 
     def physics_params(self) -> PhysicsParams:
         s = self.simulation
@@ -979,7 +993,20 @@ def _semantic_problems(sec: dict[str, Any]) -> list[str]:
         out += _geofence_problems(safety.geofence, leader, start)
     if sim is not None and veh is not None:
         out += _dropout_problems(sim, veh)
+        out += _emulator_fault_problems(sim, veh)
     return out
+
+
+def _emulator_fault_problems(sim: Simulation, veh: Vehicles) -> list[str]:
+    """``simulation.faults`` as ``sitl.faults.parse_faults`` checks it, each problem with
+    its field path."""
+    if not sim.faults:
+        return []
+    try:
+        parse_faults(sim.faults, veh.count, path="simulation.faults")
+    except FaultSpecError as e:
+        return list(e.problems)
+    return []
 
 
 def _vehicle_problems(veh: Vehicles) -> tuple[list[str], np.ndarray | None]:

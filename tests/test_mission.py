@@ -31,6 +31,7 @@ from commander.mission import (
 )
 from commander.obstacles import Box, Cylinder, ObstacleSet, Sphere
 from commander.params import fields_of, info, owned_fields
+from sitl.faults import parse_faults
 from sitl.physics import PhysicsParams
 
 MISSIONS = sorted((Path(__file__).resolve().parent.parent / "missions").glob("*.yaml"))
@@ -500,3 +501,39 @@ def test_station_lag_range():
     for lag, rng in ((0.05, (0.05, 0.05)), ([0.0, 0.2], (0.0, 0.2))):
         data["simulation"] = {"station_lag": lag}
         assert parse_mission(data).simulation.station_lag_range == rng
+
+
+def test_simulation_faults_reach_the_bundled_emulator_with_the_flags():
+    from commander.dialect import DEFAULT_HOME
+    from commander.swarm.emulator import emulator_config
+
+    data = small()
+    data["simulation"] = {"faults": [{"vehicles": [1], "fail_at": 12.0},
+                                     {"vehicles": "all", "loss": 0.05}]}
+    m = parse_mission(data)
+    own = m.emulator_faults()
+    assert own is not None and own[1].fail_at == 12.0 and own[0].fail_at is None
+    assert all(f.loss == 0.05 for f in own)
+    flags = parse_faults([{"vehicles": [2], "cut": [3.0, 4.0]},
+                          {"vehicles": "all", "loss": 0.1}], m.n, path="flags")
+    cfg = emulator_config(m, 15000, DEFAULT_HOME, speed=1.0, position_rate=20.0,
+                          takeoff_alt=1.5, faults=flags, seed=0)
+    assert cfg.faults is not None
+    assert cfg.faults[1].fail_at == 12.0 and cfg.faults[2].cuts == [(3.0, 4.0)]
+    assert all(f.loss == 0.1 for f in cfg.faults)  # the larger share of the two
+    cfg = emulator_config(m, 15000, DEFAULT_HOME, speed=1.0, position_rate=20.0,
+                          takeoff_alt=1.5, faults=None, seed=0)
+    assert cfg.faults is not None and cfg.faults[1].fail_at == 12.0
+    assert parse_mission(small()).emulator_faults() is None
+
+
+@pytest.mark.parametrize("faults, field", [
+    ([{"vehicles": [9], "fail_at": 3.0}], "simulation.faults[0].vehicles"),
+    ([{"vehicles": "all", "loss": 1.5}], "simulation.faults[0].loss"),
+    ([{"vehicles": "all", "melt": 1.0}], "simulation.faults[0].melt"),
+])
+def test_bad_simulation_faults_name_the_field(faults, field):
+    data = small()
+    data["simulation"] = {"faults": faults}
+    found = problems_of(data)
+    assert any(field in p for p in found), found

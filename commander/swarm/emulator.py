@@ -39,9 +39,14 @@ def emulator_config(mission: Mission, base_port: int, home: GeoPoint, *, speed: 
                     faults: list[VehicleFaults] | None, seed: int) -> FleetConfig:
     """The fleet a mission flies on: its layout, physics and faults, PX4's defaults else.
 
-    The vehicles listen on free ports (``bind_base_port=0``) and send to
+    ``faults`` (the command line's) are added to the mission's ``simulation.faults``. The
+    vehicles listen on free ports (``bind_base_port=0``) and send to
     ``127.0.0.1:base_port + i``, where the commander listens.
     """
+    own = mission.emulator_faults()
+    if own is not None:
+        faults = own if faults is None else [a.merge(b) for a, b in zip(own, faults,
+                                                                        strict=True)]
     return FleetConfig(
         count=mission.n, base_port=base_port, bind_base_port=0, host="127.0.0.1",
         positions=mission.initial_positions().tolist(), home=home, speed=speed,
