@@ -63,7 +63,8 @@ def test_the_profile_file_holds_the_built_in_profiles():
     every = [p.name for p in built_in.select(["all"])]
     assert every[:6] == list(bench.DEFAULT_PROFILES)
     assert set(every[6:]) == {"gusts", "downwash", "dropouts", "false_landing", "link_cut",
-                              "station_lag", "estimate_error"}
+                              "station_lag", "estimate_error", "px4_loop",
+                              "px4_loop_delay150_loss30"}
     sim = {p.name: p.conditions["simulation"] for p in built_in.select(["all"])}
     assert sim["loss20_delay100_noise10"] == {"delay": 0.1, "packet_loss": 0.2,
                                               "pos_noise": 0.1}

@@ -66,3 +66,11 @@ profiles:
     description: 'PX4 SITL''s EKF2: position estimates 0.3 m (RMS) off the truth, wandering over 20 s, and reported; 20 ms one way, σ 5 cm'
     conditions:
       simulation: {delay: 0.02, packet_loss: 0.0, pos_noise: 0.05, estimate_error: 0.3, estimate_error_tau: 20.0}
+  - name: px4_loop
+    description: the vehicles fly PX4's velocity PID against SIH's drag (1 /s, not cancelled) instead of the idealised lag; 20 ms one way, σ 5 cm
+    conditions:
+      simulation: {delay: 0.02, packet_loss: 0.0, pos_noise: 0.05, vehicle: {velocity_loop: px4, drag: 1.0}}
+  - name: px4_loop_delay150_loss30
+    description: 'the px4_loop vehicles on the worst link: 150 ms one way, 30 % loss, σ 5 cm'
+    conditions:
+      simulation: {delay: 0.15, packet_loss: 0.3, pos_noise: 0.05, vehicle: {velocity_loop: px4, drag: 1.0}}

@@ -140,7 +140,8 @@ def add_arguments(p: Any) -> None:
                    help="faults: profiles to fly (default: defaults loss20 delay100 noise10 "
                         "loss20_delay100_noise10 delay150_loss30, or the --profile-file's "
                         "default; also gusts downwash dropouts false_landing link_cut "
-                        "station_lag estimate_error; all: every one)")
+                        "station_lag estimate_error px4_loop px4_loop_delay150_loss30; all: "
+                        "every one)")
     p.add_argument("--fresh", action="store_true",
                    help="faults: fly every run again, even those the journal of an "
                         "interrupted campaign (OUT/faults.partial.jsonl) holds")

@@ -107,6 +107,14 @@ ESTIMATE_ERROR = 0.3
 ESTIMATE_ERROR_TAU: float = Simulation.model_fields["estimate_error_tau"].default
 """Its time constant [s]: the mission's default (``simulation.estimate_error_tau``)."""
 
+PX4_SIH_DRAG = 1.0
+"""Linear drag of PX4's SIH quadrotor [1/s] (SIH_KDV / SIH_MASS), for the ``px4_loop``
+profiles."""
+
+PX4_SIH_VEHICLE = {"velocity_loop": "px4", "drag": PX4_SIH_DRAG}
+"""``simulation.vehicle`` of the ``px4_loop`` profiles: PX4's velocity PID with its
+default gains (``sitl.physics``)."""
+
 JOURNAL = "faults.partial.jsonl"
 """The journal of an unfinished campaign, in its output directory."""
 
@@ -163,6 +171,14 @@ BUILTIN_PROFILES: dict[str, dict[str, Any]] = {
                                       "one way, σ 5 cm",
                        "conditions": _sim(0.02, 0.0, 0.05, estimate_error=ESTIMATE_ERROR,
                                           estimate_error_tau=ESTIMATE_ERROR_TAU)},
+    "px4_loop": {"description": "the vehicles fly PX4's velocity PID against SIH's drag "
+                                f"({PX4_SIH_DRAG:g} /s, not cancelled) instead of the "
+                                "idealised lag; 20 ms one way, σ 5 cm",
+                 "conditions": _sim(0.02, 0.0, 0.05, vehicle=dict(PX4_SIH_VEHICLE))},
+    "px4_loop_delay150_loss30": {"description": "the px4_loop vehicles on the worst link: "
+                                                "150 ms one way, 30 % loss, σ 5 cm",
+                                 "conditions": _sim(0.15, 0.3, 0.05,
+                                                    vehicle=dict(PX4_SIH_VEHICLE))},
 }
 """The built-in profiles (name -> description and conditions)."""
 
