@@ -13,6 +13,7 @@ above it; ``sitl``, the emulator, imports only ``commander.dialect`` and
     game.py         the per-tick formation game: costs, potential, Nash gap
     avoidance.py    the improved orthogonal vector field
     solvers/        the solver registry (IVYA-C, IVYA, IPSO, GA, ACO_R, APF)
+    response.py     the station's model of the velocity loop: lag, or PX4's PID with drag
     cbf.py          the control-barrier-function safety filter: one QP per tick (OSQP)
     controller.py   blend, smoothing, geofence, safety filter (cbf or projection)
     prediction.py   each vehicle's state when its next setpoint acts: filter, delay bridge

@@ -9,13 +9,31 @@ no I/O, and no clock unless a time budget is given (``time_budget``).
 
 Vehicle model
 -------------
-PX4's velocity loop is taken as a first-order lag of time constant ``tau``: a vehicle at
-position p with velocity v, commanded a constant u from now on, is at look-ahead s
+How a vehicle follows its velocity setpoint is the ``model`` given
+(:class:`commander.response.ResponseModel`), one of two:
 
-    p(s) = p + a(s) v + b(s) u,    a(s) = tau (1 - exp(-s / tau)),    b(s) = s - a(s),
+* the first-order lag of time constant ``tau`` (the default, and what ``tau=`` alone
+  gives): a vehicle at position p with velocity v, commanded a constant u from now on, is
+  at look-ahead s
 
-which is affine in u. ``p`` and ``v`` are the *predicted* state at the instant the new
-command takes effect (the caller accounts for the link and tick delay).
+      p(s) = p + a(s) v + b(s) u,    a(s) = tau (1 - exp(-s / tau)),    b(s) = s - a(s);
+
+* PX4's velocity PID with the airframe's drag it does not compensate (``"px4"``: per
+  axis v' = (P (u - v) + I - d v) / (1 + D), I' = Ki (u - v), with the horizontal gains on
+  x, y and the vertical ones on z), whose state adds the integrator I:
+
+      p(s) = p + alpha(s) v + gamma(s) I + beta(s) u    (per axis: alpha, gamma, beta (3,)),
+
+  the exact solution of that linear system (``commander.response``).
+
+Both are affine in u. ``p``, ``v`` (and ``integrator``, I) are the *predicted* state at
+the instant the new command takes effect (the caller accounts for the link and tick
+delay). For the lag everything below is computed exactly as it always was (the same
+floats). For the PX4 model a row's free drift is sum_k n_k (alpha_k(s) (v_i - v_j)_k +
+gamma_k(s) (I_i - I_j)_k) and its command term sum_k beta_k(s) n_k (u_i - u_j)_k: the
+rows are divided by b(s) = min_k beta_k(s), so the command's coefficients are n_k
+beta_k(s) / b(s) (>= |n_k|), and wherever the text below says a(s) n.(v_i - v_j) or
+b(s) n.(u_i - u_j) read these sums.
 
 Constraints, each at every look-ahead instant s of ``lookahead``
 ---------------------------------------------------------------
@@ -53,9 +71,11 @@ for every candidate obstacle ``true distance >= radius + obstacle_margin + exp(-
 clearance that is not negative now is not negative at s, and one that is negative (a pair
 already too close) is required to shrink in magnitude. This holds provided:
 
-1. the vehicle follows the velocity setpoint as the first-order lag above, with the
-   ``tau`` given (no acceleration or tilt limit reached, no wind, no downwash), from the
-   predicted state p, v;
+1. the vehicle follows the velocity setpoint as the model given, the first-order lag of
+   ``tau`` or PX4's PID with the gains and drag given (no acceleration or tilt limit
+   reached, no wind, no downwash), from the predicted state p, v and, for the PID, the
+   estimated integrator I (an error of the estimate moves p(s) by gamma(s) times it,
+   ~s^2 / (2 (1 + D)), and is not covered unless the margins allow for it);
 2. the true position of vehicle i at each instant is within ``margin_i`` of the one the
    model predicts from p, v and u (the margins are added to every clearance); nothing
    else about the prediction error is covered;
@@ -65,22 +85,34 @@ already too close) is required to shrink in magnitude. This holds provided:
 4. obstacles are convex (for a non-convex one the tangent plane at the nearest point does
    not bound the distance) and static; fixed vehicles stay inside their radius;
 5. the speeds stay within the bounds used to prune: a pair, obstacle or face is left out
-   only when no command within the limits (and no u_nom given) can break its constraint.
+   only when no command within the limits (and no u_nom given) can break its constraint
+   (for the PID, with the largest |alpha_k|, |gamma_k| and beta_k over the axes times the
+   relative speed, integrator and command, an upper bound of each term).
 
 Applied every tick with the first instant equal to the control period, and with no tick
 needing slack, 1-5 give by induction a clearance that is never negative at the tick
 instants. Only the sampled instants are checked: between two of them, s1 < s2, the
-linearised clearance c0 + a(s) alpha + b(s) beta (alpha = n.(v_i - v_j), beta =
-n.(u_i - u_j)) has second derivative (beta - alpha) exp(-s / tau) / tau, so it can fall
-below the straight line between its sampled values by at most
-``(s2 - s1)^2 |beta - alpha| / (8 tau)`` (2.5 mm between 0 and one 0.05 s tick, tau =
-0.25 s, |beta - alpha| = 2 m/s). Nothing is claimed beyond the last instant.
+linearised clearance can fall below the straight line between its sampled values by at
+most ``(s2 - s1)^2 / 8`` times the largest relative acceleration along n the model
+gives over [s1, s2]. For the lag, c0 + a(s) alpha + b(s) beta (alpha = n.(v_i - v_j),
+beta = n.(u_i - u_j)) has second derivative (beta - alpha) exp(-s / tau) / tau, so the
+bound is ``(s2 - s1)^2 |beta - alpha| / (8 tau)`` (2.5 mm between 0 and one 0.05 s tick,
+tau = 0.25 s, |beta - alpha| = 2 m/s). For the PID model the acceleration of an axis is
+r_v(s) (v - u) + r_I(s) (I - d u) with (r_v, r_I) the first row of M exp(M s)
+(``commander.response``); for PX4's default gains and drag 0.35 or 1 /s both |r_v| and
+|r_I| are largest at s = 0 over the whole default look-ahead (checked on 0..0.3 s), so
+the bound is ``(s2 - s1)^2 ((P + d) |n.((u - v)_i - (u - v)_j)| + |n.((I - d u)_i - (I -
+d u)_j)|) / (8 (1 + D))`` with the largest P, d, 1 / (1 + D) of the axes: 1.3 mm (xy) and
+2.9 mm (z) over one 0.05 s tick at drag 0.35 for a relative |u - v| of 2 m/s and an
+integrator 2 d m/s^2 off its equilibrium; for other gains (an underdamped loop) it is not
+checked. Nothing is claimed beyond the last instant.
 
 A constraint violated by more than 1e-4 m at the returned command voids the guarantee for
 that tick and is counted (``CbfReport.infeasible``); the counts are computed from the
 returned command, not from the solver's slack. This happens when a pair is already closer
-than D_ij, or closing faster than the lag lets it stop (at one tick ahead, b(dt) is only
-~dt^2 / (2 tau), so the command has almost no effect there), or when the velocity limits
+than D_ij, or closing faster than the velocity loop lets it stop (at one tick ahead, b(dt)
+is only ~dt^2 / (2 tau) for the lag, ~P dt^2 / (2 (1 + D)) for the PID, so the command
+has almost no effect there), or when the velocity limits
 cannot meet every constraint at once. The command then still pushes apart as hard as the
 limits allow, and nothing is promised. Constraints no command within the limits could
 meet are taken out of the programme and become a push along their direction (their exact
@@ -124,6 +156,9 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from commander.obstacles import ObstacleSet, Shape, as_obstacle_set, norm
+from commander.response import ResponseModel, lag, lag_coefficients
+
+__all__ = ["CbfReport", "cbf_filter", "lag_coefficients"]
 
 _TINY = 1e-12
 _HOLD_TOL = 1e-10
@@ -227,14 +262,47 @@ def _instants(lookahead: tuple[float, ...], tau: float, rate: float
     return out
 
 
-def lag_coefficients(s: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """a(s) = tau (1 - exp(-s/tau)) and b(s) = s - a(s) of the first-order lag, s (S,) [s]
-    -> (a (S,), b (S,)) [s]; tau <= 0 is an instant response (a = 0, b = s)."""
-    s = np.asarray(s, dtype=float)
-    if tau <= 0.0:
-        return np.zeros_like(s), s.copy()
-    a = tau * -np.expm1(-s / tau)
-    return a, s - a
+@dataclass(frozen=True)
+class _Model:
+    """The look-ahead coefficients of a vehicle model at the distinct instants s (S,),
+    ascending: ``a`` (S,), ``b`` (S,), ``decay`` (S,) = exp(-rate s). For the lag
+    (``axes`` False) a and b are the lag's own. Otherwise ``alpha``, ``gamma``, ``beta``
+    (S, 3) per axis; b = the smallest beta over the axes (the rows are divided by it) and
+    ``ratio`` (S, 3) = beta / b >= 1, the coefficient of each axis of the command in a
+    divided row; for the pruning reach a = max |alpha|, ``g`` = max |gamma| and ``bmax``
+    = max beta over the axes (S,)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    decay: np.ndarray
+    alpha: np.ndarray | None = None
+    gamma: np.ndarray | None = None
+    ratio: np.ndarray | None = None
+    g: np.ndarray | None = None
+    bmax: np.ndarray | None = None
+
+    @property
+    def axes(self) -> bool:
+        """The coefficients differ per axis (the PX4 model)."""
+        return self.alpha is not None
+
+
+@functools.lru_cache(maxsize=32)
+def _model_instants(lookahead: tuple[float, ...], model: ResponseModel, rate: float) -> _Model:
+    """The ``_Model`` of ``model`` at the look-ahead instants (cached; read-only arrays)."""
+    if model.is_lag:
+        return _Model(*_instants(lookahead, model.tau, rate))
+    _, _, decay = _instants(lookahead, 0.0, rate)  # the checks, and exp(-rate s)
+    s = np.unique(np.asarray(lookahead, dtype=float))
+    alpha, gamma, beta = model.coefficients(s)
+    b = beta.min(axis=1)
+    if not np.all(b > 0.0):
+        raise ValueError(f"the vehicle model's command coefficient is not > 0 at {lookahead}")
+    out = _Model(np.abs(alpha).max(axis=1), b, decay, alpha, gamma, beta / b[:, None],
+                 np.abs(gamma).max(axis=1), beta.max(axis=1))
+    for x in (out.a, out.b, out.ratio, out.g, out.bmax):
+        x.flags.writeable = False
+    return out
 
 
 @dataclass
@@ -286,14 +354,21 @@ def _dot(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 class _Reach:
     """Largest clearance h0 [m] at which a constraint can still be violated by some
-    admissible command: max over s of (a(s) speed + free b(s) v_reach) / (1 - exp(-rate s)).
+    admissible command: max over s of (a(s) speed + g(s) integrator + free b(s) v_reach)
+    / (1 - exp(-rate s)).
 
-    Built from a(s), b(s), exp(-rate s) (S,) and v_reach [m/s]; called with speed (K,) the
-    present (relative) speed [m/s] and free, the vehicles with a command in the row (1, 2).
+    Built from a(s), b(s), exp(-rate s) (S,), v_reach [m/s] and, for a model with an
+    integrator, g(s) (S,) (None: none); called with speed (K,) the present (relative)
+    speed [m/s], free, the vehicles with a command in the row (1, 2), and integ (K,) the
+    (relative) integrator's magnitude [m/s^2] (ignored without g). With per-axis
+    coefficients a, g, b are their largest magnitudes over the axes, so that each term
+    bounds its part of the row (|sum_k c_k n_k x_k| <= max_k |c_k| |x|).
     """
 
-    def __init__(self, a: np.ndarray, b: np.ndarray, decay: np.ndarray, v_reach: float):
+    def __init__(self, a: np.ndarray, b: np.ndarray, decay: np.ndarray, v_reach: float,
+                 g: np.ndarray | None = None):
         self._a = a[:, None]
+        self._g = None if g is None else g[:, None]
         self._push = {free: free * b[:, None] * v_reach for free in (1, 2)}
         self._den = (1.0 - decay)[:, None]
         # The same numbers as Python floats, for one speed at a time (the same IEEE
@@ -301,37 +376,51 @@ class _Reach:
         self._terms = {free: tuple(zip(a.tolist(), self._push[free][:, 0].tolist(),
                                        self._den[:, 0].tolist(), strict=True))
                        for free in (1, 2)}
+        self._gs = None if g is None else g.tolist()
 
-    def __call__(self, speed: np.ndarray, free: int) -> np.ndarray:
-        each = (self._a * speed + self._push[free]) / self._den  # (S, K)
+    def __call__(self, speed: np.ndarray, free: int, integ: np.ndarray | None = None
+                 ) -> np.ndarray:
+        if self._g is None or integ is None:
+            each = (self._a * speed + self._push[free]) / self._den  # (S, K)
+        else:
+            each = (self._a * speed + self._g * integ + self._push[free]) / self._den
         out = each[0]
         for row in each[1:]:  # the few instants: cheaper than a reduction
             out = np.maximum(out, row)
         return out
 
-    def one(self, speed: float, free: int) -> float:
+    def one(self, speed: float, free: int, integ: float = 0.0) -> float:
         """The reach at a single speed [m/s] (``float(self(np.array([speed]), free)[0])``)."""
-        return max((a * speed + push) / den for a, push, den in self._terms[free])
+        if self._gs is None or not integ:
+            return max((a * speed + push) / den for a, push, den in self._terms[free])
+        return max((a * speed + g * integ + push) / den
+                   for (a, push, den), g in zip(self._terms[free], self._gs, strict=True))
 
 
 @functools.lru_cache(maxsize=32)
-def _reach_of(lookahead: tuple[float, ...], tau: float, rate: float, v_reach: float) -> _Reach:
+def _reach_of(lookahead: tuple[float, ...], model: ResponseModel, rate: float,
+              v_reach: float) -> _Reach:
     """The ``_Reach`` of the look-ahead instants (the same few every tick)."""
-    return _Reach(*_instants(lookahead, tau, rate), v_reach)
+    m = _model_instants(lookahead, model, rate)
+    if not m.axes:
+        return _Reach(m.a, m.b, m.decay, v_reach)
+    return _Reach(m.a, m.bmax, m.decay, v_reach, m.g)
 
 
 def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
                min_separation: float, reach: _Reach, prune: bool,
-               speed: np.ndarray | None = None) -> _Rows:
+               speed: np.ndarray | None = None, integ: np.ndarray | None = None) -> _Rows:
     """Candidate pair constraints among the active vehicles ``idx`` (ascending); speed
-    (A,) their speeds [m/s] (None: computed)."""
+    (A,) their speeds [m/s] (None: computed); integ (N, 3) the integrators [m/s^2] the
+    reach allows for (None: none)."""
     if idx.size < 2:
         return _Rows.concat([])
     every = idx.size == p.shape[0]  # then idx is 0..N-1
     if prune:
         top = float((norm(v[idx]) if speed is None else speed).max())
+        itop = 0.0 if integ is None else float(norm(integ[idx]).max())
         r = (min_separation + 2.0 * float((margin if every else margin[idx]).max())
-             + reach.one(2.0 * top, 2))
+             + reach.one(2.0 * top, 2, 2.0 * itop))
         pairs = cKDTree(p if every else p[idx]).query_pairs(r, output_type="ndarray")
         if pairs.size == 0:
             return _Rows.concat([])
@@ -345,7 +434,8 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
     d0 = dist[:, 0]
     h0 = d0 - (min_separation + margin[i] + margin[j])
     if prune:
-        keep = (h0 <= reach(dist[:, 1], 2)).nonzero()[0]
+        di = None if integ is None else norm(integ[i] - integ[j])
+        keep = (h0 <= reach(dist[:, 1], 2, di)).nonzero()[0]
         if keep.size == 0:
             return _Rows.concat([])
         if keep.size < i.size:
@@ -368,20 +458,23 @@ def _point_rows(p: np.ndarray, v: np.ndarray, i: np.ndarray, q: np.ndarray, m: n
     return _Rows(i, np.full(i.size, -1), m, h0, _dot(m, v[i]))
 
 
-def _vehicle_reach(v: np.ndarray, idx: np.ndarray, reach: _Reach) -> np.ndarray:
-    """Reach of one half-space row of each active vehicle ``idx``, (A,) [m]."""
-    return reach(norm(v[idx]), 1)
+def _vehicle_reach(v: np.ndarray, idx: np.ndarray, reach: _Reach,
+                   integ: np.ndarray | None = None) -> np.ndarray:
+    """Reach of one half-space row of each active vehicle ``idx``, (A,) [m]; integ (N, 3)
+    the integrators (None: none)."""
+    return reach(norm(v[idx]), 1, None if integ is None else norm(integ[idx]))
 
 
 def _obstacle_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
                    obstacles: ObstacleSet, clearance: float, reach: _Reach,
-                   prune: bool, limit: np.ndarray | None = None) -> _Rows:
+                   prune: bool, limit: np.ndarray | None = None,
+                   integ: np.ndarray | None = None) -> _Rows:
     """Tangent-plane constraints of the active vehicles ``idx`` against every obstacle;
     limit (A,) ``_vehicle_reach`` (None: computed)."""
     dist, near = obstacles.distance(p[idx])  # (A, K), (A, K, 3)
     clr = clearance + margin[idx]  # (A,)
     if prune:  # (vehicle, obstacle) pairs that can be in reach, vehicle-major
-        limit = _vehicle_reach(v, idx, reach) if limit is None else limit  # (A,)
+        limit = _vehicle_reach(v, idx, reach, integ) if limit is None else limit  # (A,)
         va, k = np.nonzero(dist - clr[:, None] <= (limit + _PRUNE_SLACK)[:, None])
         if va.size == 0:
             return _Rows.concat([])
@@ -408,21 +501,23 @@ def _gradient(obstacles: ObstacleSet, pts: np.ndarray, k: np.ndarray) -> np.ndar
 
 def _fixed_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
                 fixed: Fixed, min_separation: float, reach: _Reach, prune: bool,
-                limit: np.ndarray | None = None) -> _Rows:
+                limit: np.ndarray | None = None, integ: np.ndarray | None = None) -> _Rows:
     """Constraints of the active vehicles ``idx`` against the fixed points; limit (A,)
     ``_vehicle_reach`` (None: computed)."""
     centres = np.asarray(fixed[0], dtype=float).reshape(-1, 3)  # (M, 3)
     radii = np.asarray(fixed[1], dtype=float).reshape(-1)  # (M,)
     if prune:
         speed = float(norm(v[idx]).max())
-        r = min_separation + radii + float(margin[idx].max()) + reach.one(speed, 1)
+        itop = 0.0 if integ is None else float(norm(integ[idx]).max())
+        r = (min_separation + radii + float(margin[idx].max())
+             + reach.one(speed, 1, itop))
         near = cKDTree(p[idx]).query_ball_point(centres, r)
         counts = np.array([len(x) for x in near], dtype=int)
         if not counts.any():
             return _Rows.concat([])
         k = np.repeat(np.arange(centres.shape[0]), counts)
         local = np.concatenate([np.asarray(x, dtype=int) for x in near])
-        limit = (_vehicle_reach(v, idx, reach) if limit is None else limit)[local]
+        limit = (_vehicle_reach(v, idx, reach, integ) if limit is None else limit)[local]
         i = idx[local]
     else:
         k = np.tile(np.arange(centres.shape[0]), idx.size)
@@ -438,7 +533,7 @@ _FENCE_NORMALS = np.concatenate([np.eye(3), -np.eye(3)])
 
 def _fence_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray,
                 fence: Fence, reach: _Reach, prune: bool,
-                limit: np.ndarray | None = None) -> _Rows:
+                limit: np.ndarray | None = None, integ: np.ndarray | None = None) -> _Rows:
     """Constraints keeping the active vehicles ``idx`` margin_i inside each fence face;
     limit (A,) ``_vehicle_reach`` (None: computed)."""
     lo, hi = np.asarray(fence[0], dtype=float), np.asarray(fence[1], dtype=float)
@@ -446,7 +541,7 @@ def _fence_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarra
     h0 = (np.add.reduce((p[idx][:, None, :] - points) * _FENCE_NORMALS, axis=-1)
           - margin[idx][:, None])  # (A, 6)
     if prune:  # vehicle-major, face-minor, as every row
-        limit = _vehicle_reach(v, idx, reach) if limit is None else limit
+        limit = _vehicle_reach(v, idx, reach, integ) if limit is None else limit
         va, f = np.nonzero(h0 <= limit[:, None])
         if va.size == 0:
             return _Rows.concat([])
@@ -476,6 +571,8 @@ def cbf_filter(
     prune: bool = True,
     max_iter: int | None = None,
     time_budget: float | None = None,
+    model: ResponseModel | None = None,
+    integrator: np.ndarray | None = None,
 ) -> tuple[np.ndarray, CbfReport]:
     """The command closest to ``u_nom`` that meets every barrier constraint (module doc).
 
@@ -491,6 +588,10 @@ def cbf_filter(
     (lo (3,), hi (3,)) [m, NED]. ``prune`` False checks every pair (for tests). max_iter:
     OSQP's iteration cap per programme (None: ``_OSQP_SETTINGS``'s); time_budget [s] the
     wall time the programmes of this call may take (None: no budget; module doc).
+    model: how the vehicles follow a command (``commander.response``; None: the
+    first-order lag of time constant ``tau``, which is then the only use of ``tau``);
+    integrator (N, 3) [m/s^2]: each vehicle's estimated velocity-loop integrator at the
+    instant the command takes effect, used by the PX4 model (None: zeros).
 
     Inactive vehicles get u = 0 and are not in any constraint. Returns (u (N, 3) [m/s],
     CbfReport); u is u_nom itself (values, not the object) when nothing needs a change.
@@ -507,9 +608,19 @@ def cbf_filter(
         off = ~np.asarray(active, bool).reshape(n_veh)
         u[off] = 0.0
         idx = (~off).nonzero()[0]
-    instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), float(tau),
+    if model is None:
+        model = lag(float(tau))
+    instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), model,
                 float(rate))
-    a, b, decay = _instants(*instants)
+    coef = _model_instants(*instants)
+    a, b, decay = coef.a, coef.b, coef.decay
+    integ = None  # (N, 3) the integrators, for a model that has them
+    if coef.axes and integrator is not None:
+        integ = np.asarray(integrator, dtype=float).reshape(n_veh, 3)
+        if not np.count_nonzero(integ):
+            integ = None
+        elif off is not None:
+            integ = np.where(off[:, None], 0.0, integ)
     report = CbfReport(changed=np.zeros(n_veh, dtype=bool), status="no candidates")
     if idx.size == 0:
         return u, report
@@ -519,34 +630,49 @@ def cbf_filter(
     v_reach = max(_SPEED_BOUND * v_max, float(speeds[:idx.size].max()))
     reach = _reach_of(*instants, v_reach)
     speed = speeds[idx.size:]  # (A,)
-    parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune, speed)]
+    parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune, speed, integ)]
     has_obstacles = obstacles is not None and len(obstacles) > 0
     has_fixed = fixed is not None and len(fixed[0]) > 0
     limit = None  # (A,) = _vehicle_reach, for the half-space rows
     if prune and (has_obstacles or has_fixed or geofence is not None):
-        limit = reach(speed, 1)
+        limit = reach(speed, 1, None if integ is None else norm(integ[idx]))
     if has_obstacles:
         parts.append(_obstacle_rows(p, v, idx, mg, as_obstacle_set(obstacles),
-                                    radius + obstacle_margin, reach, prune, limit))
+                                    radius + obstacle_margin, reach, prune, limit, integ))
     if has_fixed:
-        parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune, limit))
+        parts.append(_fixed_rows(p, v, idx, mg, fixed, min_separation, reach, prune, limit,
+                                 integ))
     if geofence is not None:
-        parts.append(_fence_rows(p, v, idx, mg, geofence, reach, prune, limit))
+        parts.append(_fence_rows(p, v, idx, mg, geofence, reach, prune, limit, integ))
     rows = _Rows.concat(parts)
     if rows.i.size == 0:
         return u, report
 
-    # Every base row at every instant: b(s) n.(u_i - u_j) >= rhs, (S, K).
-    av = a[:, None] * rows.vn  # (S, K) a(s) n.(v_i - v_j)
+    # Every base row at every instant: b(s) n.(u_i - u_j) >= rhs, (S, K); with per-axis
+    # coefficients b(s) sum_k ratio_k(s) n_k (u_i - u_j)_k >= rhs.
+    zero = np.zeros((1, 3))
+    if coef.axes:  # free drift sum_k n_k (alpha_k (v_i - v_j)_k + gamma_k (I_i - I_j)_k)
+        ve = np.concatenate([v, zero])
+        av = (rows.n * (ve[rows.i] - ve[rows.j])) @ coef.alpha.T  # (K, S)
+        if integ is not None:
+            ie = np.concatenate([integ, zero])
+            av += (rows.n * (ie[rows.i] - ie[rows.j])) @ coef.gamma.T
+        av = np.ascontiguousarray(av.T)  # (S, K)
+        n_s = rows.n[None, :, :] * coef.ratio[:, None, :]  # (S, K, 3)
+    else:
+        av = a[:, None] * rows.vn  # (S, K) a(s) n.(v_i - v_j)
+        n_s = None
     rhs = (decay - 1.0)[:, None] * rows.h0 - av
     report.constraints = rhs.size
     b_col = b[:, None]
-    zero = np.zeros((1, 3))
 
     def along(uu: np.ndarray) -> np.ndarray:
-        """n.(u_i - u_j) of every base row at the command uu (N, 3), (K,) [m/s]."""
+        """n.(u_i - u_j) of every base row at the command uu (N, 3), (K,) [m/s]; with
+        per-axis coefficients the ratio-weighted n_s(s).(u_i - u_j), (S, K)."""
         ext = np.concatenate([uu, zero])  # u_j = 0 for the j = -1 of a fixed point
-        return _dot(rows.n, ext[rows.i] - ext[rows.j])
+        if n_s is None:
+            return _dot(rows.n, ext[rows.i] - ext[rows.j])
+        return _dot(n_s, (ext[rows.i] - ext[rows.j])[None])
 
     def value(uu: np.ndarray) -> np.ndarray:
         """b(s) n.(u_i - u_j) - rhs of every row at the command uu (N, 3), (S, K) [m]."""
@@ -576,7 +702,8 @@ def cbf_filter(
             report.budget_exhausted = True
             break
         work |= new
-        out = _solve(u, rows, rhs, b, work, v_max, report, settings, deadline, nom)
+        out = _solve(u, rows, rhs, b, work, v_max, report, settings, deadline, nom,
+                     coef.ratio)
         if off is not None:
             out[off] = 0.0
         val = value(out)
@@ -792,11 +919,13 @@ def _support(n: np.ndarray, v_max: float) -> np.ndarray:
 
 def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work: np.ndarray,
            v_max: float, report: CbfReport, settings: dict = _OSQP_SETTINGS,
-           deadline: float | None = None, along: np.ndarray | None = None) -> np.ndarray:
+           deadline: float | None = None, along: np.ndarray | None = None,
+           ratio: np.ndarray | None = None) -> np.ndarray:
     """Solve the programme over the rows ``work`` (S, K) bool; the command (N, 3) [m/s].
     ``settings``: OSQP's; ``deadline``: the ``time.perf_counter()`` by which to stop (None:
     no time limit); ``along`` (K,) n.(u_i - u_j) of every base row at u_nom [m/s] (None:
-    computed).
+    computed; (S, K) with ``ratio``); ``ratio`` (S, 3) the per-axis command coefficient
+    of a row divided by b(s) (None: 1 on every axis, the lag).
 
     Variables: the change du (Q, 3) of the Q vehicles in those rows and one slack per row
     (C,). Rows are divided by b(s), so both are in m/s and the constraint coefficients unit.
@@ -816,7 +945,7 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     slot = np.empty(n_veh + 1, dtype=np.int64)  # programme index of each vehicle, or -1
     slot.fill(-1)
     slot[veh] = np.arange(q_n)
-    nrm = rows.n[ki]
+    nrm = rows.n[ki] if ratio is None else rows.n[ki] * ratio[si]
     pair = rj >= 0
     bound = rhs[si, ki]
     bs = b[si]
@@ -835,13 +964,14 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
         hp = h & pair
         np.add.at(push, slot[rj[hp]], _PUSH * nrm[hp])
         keep = ~hopeless
-        ki, ri, rj, nrm, pair, bound, bs = (ki[keep], ri[keep], rj[keep], nrm[keep],
-                                            pair[keep], bound[keep], bs[keep])
+        ki, si, ri, rj, nrm, pair, bound, bs = (ki[keep], si[keep], ri[keep], rj[keep],
+                                                nrm[keep], pair[keep], bound[keep],
+                                                bs[keep])
     if along is None:
         u_ext = np.concatenate([u_nom, np.zeros((1, 3))])  # u_j = 0 for a fixed point
         nom = _dot(nrm, u_ext[ri] - u_ext[rj])  # (C,)
     else:
-        nom = along[ki]
+        nom = along[ki] if along.ndim == 1 else along[si, ki]
     lower_bar = bound / bs - nom  # n.(du_i - du_j) + slack >= this [m/s]
 
     un = u_nom[veh]  # (Q, 3)

@@ -11,12 +11,14 @@ One tick, vectorised over vehicles:
    intervention is counted and reported. ``safety_filter="cbf"`` (the default,
    ``commander.cbf``): the smallest change of the commands that meets a control-barrier
    constraint for every close pair, obstacle, dropped vehicle and fence face at the
-   look-ahead instants (dt, horizon), through the velocity loop's first-order lag, under
-   velocity limits; one OSQP programme, solved only on ticks where some constraint fails at
-   the nominal command. ``"projection"`` (the older filter, :func:`separation_filter`):
-   any pair predicted closer than ``min_separation`` after the horizon and still closing
-   has its closing speed along the line of centres cut, half by each vehicle, to what
-   brings it exactly to ``min_separation``.
+   look-ahead instants (dt, horizon), through the station's model of the velocity loop
+   (``vehicle_model``: a first-order lag, or PX4's PID with drag and each vehicle's
+   estimated integrator; ``commander.response``), under velocity limits; one OSQP
+   programme, solved only on ticks where some constraint fails at the nominal command.
+   ``"projection"`` (the older filter, :func:`separation_filter`): any pair predicted
+   closer than ``min_separation`` after the horizon and still closing has its closing
+   speed along the line of centres cut, half by each vehicle, to what brings it exactly
+   to ``min_separation``.
 
 Inactive vehicles (out of the game) get a zero command and are forgotten by the smoothing.
 Those still in the air (lost, held, released) are passed in as ``fixed`` points with an
@@ -36,6 +38,7 @@ from commander.avoidance import sat
 from commander.cbf import CbfReport, cbf_filter
 from commander.obstacles import ObstacleSet
 from commander.params import check, param
+from commander.response import ResponseModel, lag, px4
 
 _TINY = 1e-12
 
@@ -75,16 +78,50 @@ class ControllerParams:
         "velocity limits); 'projection' = the older filter that cuts the closing speed of "
         "each close pair along its line of centres (pairs and dropped vehicles only)."))
     response_time: float = param(0.25, unit="s", ge=0, doc=(
-        "Time constant tau of the vehicles' velocity loop, modelled as a first-order lag "
-        "by the cbf filter (PX4 multicopters ~0.25 s); 0 = instant response."))
+        "Time constant tau of the vehicles' velocity loop when it is modelled as a "
+        "first-order lag (vehicle_model 'lag'), by the prediction and the cbf filter (PX4 "
+        "multicopters ~0.25 s); 0 = instant response."))
+    vehicle_model: Literal["lag", "px4"] = param("lag", doc=(
+        "How the station models the vehicles' velocity loop (commander.response), in the "
+        "prediction and the cbf filter: 'lag' = a first-order lag of response_time; 'px4' "
+        "= PX4's velocity PID (mc_pos_control: a_sp = P e + I - D a, I' = Ki e) with the "
+        "airframe's drag it does not compensate (a = a_sp - vehicle_drag v), gains "
+        "xy_vel_* / z_vel_*, and each vehicle's integrator estimated from its telemetry. "
+        "PX4 follows the PID model 2.3 times closer than the lag (SITL, rms 0.05 vs "
+        "0.12 m/s)."))
+    xy_vel_p_acc: float = param(1.8, unit="1/s", ge=0, doc=(
+        "The station's belief of PX4's MPC_XY_VEL_P_ACC (vehicle_model 'px4')."))
+    xy_vel_i_acc: float = param(0.4, unit="1/s^2", gt=0, doc=(
+        "The station's belief of PX4's MPC_XY_VEL_I_ACC (vehicle_model 'px4'; 0, no "
+        "integrator, is not modelled)."))
+    xy_vel_d_acc: float = param(0.2, ge=0, doc=(
+        "The station's belief of PX4's MPC_XY_VEL_D_ACC (vehicle_model 'px4')."))
+    z_vel_p_acc: float = param(4.0, unit="1/s", ge=0, doc=(
+        "The station's belief of PX4's MPC_Z_VEL_P_ACC (vehicle_model 'px4')."))
+    z_vel_i_acc: float = param(2.0, unit="1/s^2", gt=0, doc=(
+        "The station's belief of PX4's MPC_Z_VEL_I_ACC (vehicle_model 'px4'; 0 is not "
+        "modelled)."))
+    z_vel_d_acc: float = param(0.0, ge=0, doc=(
+        "The station's belief of PX4's MPC_Z_VEL_D_ACC (vehicle_model 'px4')."))
+    vehicle_drag: float = param(0.35, unit="1/s", ge=0, doc=(
+        "The station's belief of the vehicles' linear drag d (acceleration per unit of "
+        "velocity), which PX4's velocity loop leaves to its integrator (vehicle_model "
+        "'px4'): a small quad ~0.3-0.5 1/s, PX4's SIH simulator SIH_KDV / SIH_MASS = 1."))
     barrier_rate: float = param(5.0, unit="1/s", gt=0, doc=(
         "Decay rate gamma of the cbf filter: a clearance h may shrink to no less than "
         "exp(-gamma s) h over a look-ahead s, so the allowed closing speed is about gamma h. "
-        "Along that bound the closing speed must fall at gamma times itself; the velocity "
-        "loop sheds closing speed c at up to (c + 2 v_max) / tau, which keeps up whenever "
-        "gamma <= 1/tau + 2 v_max / (c tau), i.e. for any c <= 2 v_max when gamma <= 2/tau "
-        "(8 1/s at tau = 0.25 s). 5 keeps a margin below that and only starts slowing a "
-        "head-on pair at 2 m/s about 0.4 m before min_separation."))
+        "Along that bound the closing speed must fall at gamma times itself. With the lag "
+        "the velocity loop sheds closing speed c at up to (c + 2 v_max) / tau, which keeps "
+        "up whenever gamma <= 1/tau + 2 v_max / (c tau), i.e. for any c <= 2 v_max when "
+        "gamma <= 2/tau (8 1/s at tau = 0.25 s). With the PX4 model the first response to "
+        "a command is P / (1 + D) per second (the integrator, holding ~d c from the "
+        "approach, cancels the drag's help), so the same argument gives gamma <= "
+        "2 P / (1 + D): 3 1/s horizontally and 8 1/s vertically with PX4's defaults, "
+        "whatever the drag; the closed loop's slowest pole, the creep of the integrator, "
+        "is 0.21 1/s (xy) and 0.52 1/s (z) at vehicle_drag 0.35, 0.15 and 0.44 1/s at 1.0. "
+        "5 keeps a margin below the lag's bound and only starts slowing a head-on pair at "
+        "2 m/s about 0.4 m before min_separation; with the PX4 model above 3 the filter "
+        "relies on its later look-ahead instants and may need slack."))
     latency_compensation: bool = param(True, doc=(
         "Plan from each vehicle's filtered state predicted to the instant the new setpoint "
         "takes effect (its data age plus its uplink delay, through the velocity lag; "
@@ -120,6 +157,13 @@ class ControllerParams:
             if lo.shape != (3,) or hi.shape != (3,) or np.any(lo >= hi):
                 fence = f"geofence must be (lo, hi) with lo < hi (got {self.geofence})"
         check(self, fence)
+
+    def response_model(self) -> ResponseModel:
+        """The vehicle model of ``vehicle_model`` with these gains (commander.response)."""
+        if self.vehicle_model == "lag":
+            return lag(self.response_time)
+        return px4(self.xy_vel_p_acc, self.xy_vel_i_acc, self.xy_vel_d_acc,
+                   self.z_vel_p_acc, self.z_vel_i_acc, self.z_vel_d_acc, self.vehicle_drag)
 
     @property
     def lookahead(self) -> float:
@@ -260,6 +304,8 @@ class Controller:
         """Steps in which the cbf filter solved a programme (the fast path did not apply)."""
         self.qp_budget_ticks = 0
         """Steps in which the cbf filter's time budget (``qp_time_budget``) stopped it."""
+        self.model = params.response_model()
+        """The vehicle model the cbf filter uses (``ControllerParams.vehicle_model``)."""
         self.reset(n)
 
     def reset(self, n: int) -> None:
@@ -281,6 +327,7 @@ class Controller:
         velocities: np.ndarray | None = None,
         margin: np.ndarray | None = None,
         obstacles: ObstacleSet | None = None,
+        integrator: np.ndarray | None = None,
     ) -> np.ndarray:
         """One control tick: positions, v_formation, v_obs (N, 3); active (N,) bool;
         ``fixed``: vehicles outside the formation (centres (M, 3), uncertainty radii (M,)).
@@ -288,8 +335,10 @@ class Controller:
         ``positions`` (N, 3) [m] and ``velocities`` (N, 3) [m/s] are the predicted state at
         the instant the new setpoint takes effect; velocities None = every vehicle already
         flies its previous command. ``margin`` (N,) [m] bounds each vehicle's predicted
-        position error (None: zeros); ``obstacles`` the static obstacles (None: none). The
-        last three are used by the cbf filter only; the projection filter ignores them.
+        position error (None: zeros); ``obstacles`` the static obstacles (None: none);
+        ``integrator`` (N, 3) [m/s^2] each vehicle's estimated velocity-loop integrator at
+        that instant (vehicle_model 'px4'; None: zeros). The last four are used by the cbf
+        filter only; the projection filter ignores them.
 
         Returns the velocity setpoints v_cmd (N, 3) [m/s, NED]; zero for inactive vehicles.
         """
@@ -318,7 +367,8 @@ class Controller:
         else:
             vel = self.v_prev if velocities is None else velocities
             v, report = cbf_filter(
-                p, vel, v, active=on, tau=prm.response_time,
+                p, vel, v, active=on, tau=prm.response_time, model=self.model,
+                integrator=integrator,
                 lookahead=(prm.dt, prm.lookahead), rate=prm.barrier_rate,
                 min_separation=prm.min_separation, margin=margin, v_max=prm.v_max,
                 obstacles=obstacles, radius=0.5 * prm.min_separation,

@@ -21,14 +21,39 @@ a clock):
    the sample. The velocity estimate is the newest measured velocity.
 2. **Predict.** From the sample instant ``t - age`` to the effect instant ``t + uplink``
    the vehicle follows the setpoints sent so far (each acting ``uplink`` after it was
-   sent) through PX4's velocity loop, modelled as a first-order lag of time constant
-   ``tau``. Over a piece of constant setpoint ``u`` lasting ``h`` the lag has the exact
-   solution::
+   sent) through PX4's velocity loop, as the vehicle model says
+   (:class:`commander.response.ResponseModel`): a first-order lag of time constant
+   ``tau`` (the default), whose exact solution over a piece of constant setpoint ``u``
+   lasting ``h`` is::
 
        v(h) = u + (v - u) e^(-h/tau),   p(h) = p + u h + (v - u) tau (1 - e^(-h/tau))
 
-   applied piece by piece (a loop over the few setpoints of the history, not over
-   vehicles).
+   or PX4's velocity PID with the drag it does not compensate, whose state adds the
+   integrator I (:meth:`ResponseModel.step`, also exact). Applied piece by piece (a loop
+   over the few setpoints of the history, not over vehicles).
+3. **Integrator (PX4 model only).** PX4's integrator is not reported, so it is
+   estimated per vehicle and axis at the sample instant. Between two samples it is
+   integrated as the vehicle does, ``I' = Ki (u - v)``, with the setpoints as the
+   vehicle applied them (each from ``uplink`` after it was sent) and the trapezoid of
+   the two measured velocities; this needs no drag, and holds whatever force (wind) acts.
+   What it cannot know (the value at the start, a setpoint lost on the link, the noise
+   it sums) is corrected towards the integrator the measured acceleration implies,
+   ``I_a = (1 + D) a - P (u - v) + d v`` (``a`` the velocity difference of the two
+   samples over their interval, ``u`` the mean applied setpoint, ``v`` the mean
+   velocity; it is the mean integrator over the interval, compared with the estimate's
+   at mid-interval), by a first-order filter of time constant ``INTEGRATOR_TIME``:
+   ``I += (1 - exp(-h / T)) (I_a - I_mid)``. A steady wind w makes I_a = I + d w, which
+   is the integrator that predicts the motion right.
+
+   The gain: I_a differentiates the velocity noise, ``(1 + D) sigma_v / h`` per sample
+   (24 m/s^2 x sigma_v at 20 Hz), but successive differences telescope, so the filtered
+   estimate's error is ~``(1 + D) sigma_v / T`` whatever the rate: 0.03 m/s^2 for
+   sigma_v = 0.05 m/s, D = 0.2 and T = 2 s, plus ~0.01 m/s^2 from the P (u - v) term.
+   That moves a 0.3 s prediction by ~1 mm (gamma(0.3 s) ~ 0.04 s^2), while the
+   integrated part carries the integrator's real changes at once; the correction only
+   has to remove the start-up error (PX4 starts at 0 on the ground, the station at 0 at
+   the first sample), which it does with time constant T. A vehicle not active (on the
+   ground, out of the game) has I = 0.
 
 What it cannot know: a setpoint lost on the link (the vehicle still flies the previous
 one), wind, and a delay that changed since it was measured. :func:`uncertainty` turns the
@@ -42,12 +67,21 @@ from collections import deque
 
 import numpy as np
 
+from commander.response import ResponseModel, lag, lag_step
+
+__all__ = ["INTEGRATOR_TIME", "Predictor", "accuracy_margin", "estimate_offset_sigma",
+           "kalman_gain", "lag_step"]
+
 RESET_GATE = 1.0
 """[m] an innovation this large is not noise: the estimate restarts from the sample."""
 
 SIGMA_K = 2.0
 """Standard deviations of prediction error covered by :func:`uncertainty`."""
 
+
+INTEGRATOR_TIME = 2.0
+"""[s] Time constant of the correction of the integrator estimate towards the one the
+measured acceleration implies (module doc, 3)."""
 
 ACCURACY_RTOL = 1e-6
 """Relative excess of a reported variance over the mission's noise taken as rounding."""
@@ -94,28 +128,22 @@ def kalman_gain(sigma_p: float, sigma_v: float, dt: float) -> tuple[float, float
     return gain, math.sqrt(prior * (1.0 - gain))
 
 
-def lag_step(p: np.ndarray, v: np.ndarray, u: np.ndarray, h: np.ndarray, tau: float
-             ) -> tuple[np.ndarray, np.ndarray]:
-    """Exact first-order-lag flight for ``h`` (N,) [s] under constant setpoints ``u`` (N, 3).
-
-    p, v (N, 3) at the start; returns (p, v) at the end. ``h`` = 0 leaves a vehicle as it is.
-    """
-    decay = np.exp(-h / tau)[:, None]  # (N, 1)
-    dv = v - u
-    return p + u * h[:, None] + dv * (tau * (1.0 - decay)), u + dv * decay
-
-
 class Predictor:
     """Filtered, delay-compensated state of N vehicles, with the setpoints sent so far.
 
     ``tau``: PX4's velocity response time [s]; ``dt``: control period [s]; ``sigma_p``,
     ``sigma_v``: the positioning noise [m, m/s] the filter is tuned for; ``max_lead``: the
-    longest age + uplink it must bridge [s] (setpoints older than that are forgotten).
+    longest age + uplink it must bridge [s] (setpoints older than that are forgotten);
+    ``model``: the vehicle model (None: the lag of ``tau``); ``integrator_time``: T of the
+    integrator estimate's correction [s] (module doc, 3).
     """
 
     def __init__(self, n: int, dt: float, tau: float, sigma_p: float, sigma_v: float,
-                 max_lead: float = 2.0):
+                 max_lead: float = 2.0, model: ResponseModel | None = None,
+                 integrator_time: float = INTEGRATOR_TIME):
         self.n, self.dt, self.tau = n, dt, tau
+        self.model = lag(tau) if model is None else model
+        self.integrator_time = float(integrator_time)
         self.sigma_p, self.sigma_v = sigma_p, sigma_v
         self.gain, self.filtered_sigma = kalman_gain(sigma_p, sigma_v, dt)
         self._keep = max(2, math.ceil(max_lead / dt) + 2)
@@ -123,6 +151,8 @@ class Predictor:
         self._p = np.full((n, 3), np.nan)  # (N, 3) estimate at the sample instant
         self._v = np.zeros((n, 3))  # (N, 3) last measured velocity
         self._t = np.full(n, -np.inf)  # (N,) sample instant of the estimate
+        self._i = np.zeros((n, 3))  # (N, 3) integrator estimate at the sample instant
+        self._uplink = np.zeros(n)  # (N,) the last uplink delay given [s]
         self.resets = 0
         """Estimates restarted from a sample (first sample excluded)."""
 
@@ -133,10 +163,13 @@ class Predictor:
             self._sent.popleft()
 
     def update(self, t: float, positions: np.ndarray, velocities: np.ndarray,
-               age: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+               age: np.ndarray, active: np.ndarray | None = None,
+               uplink: np.ndarray | None = None) -> np.ndarray:
         """Fold in the newest samples (N, 3) measured at ``t - age`` (N,) of the ``active``
         (N,) vehicles (None: all); a sample no newer than the estimate leaves it alone.
-        Returns the filtered positions at the sample instants, (N, 3)."""
+        ``uplink`` (N,) [s]: when the setpoints took effect after they were sent, for the
+        integrator estimate (None: the last given to :meth:`predict`, else 0). Returns the
+        filtered positions at the sample instants, (N, 3)."""
         t_s = t - age  # (N,)
         z_p = np.asarray(positions, dtype=float)
         z_v = np.asarray(velocities, dtype=float)
@@ -150,21 +183,79 @@ class Predictor:
         jump = fresh & ~new & (np.linalg.norm(innov, axis=1) > RESET_GATE)
         self.resets += int(jump.sum())
         upd = np.where((new | jump)[:, None], z_p, prior + self.gain * innov)
+        if not self.model.is_lag:
+            if uplink is not None:
+                self._uplink = np.broadcast_to(np.asarray(uplink, dtype=float),
+                                               (self.n,)).copy()
+            self._integrate(fresh & ~new, h[:, 0], t_s, z_v, active)
         self._p = np.where(fresh[:, None], upd, self._p)
         self._v = np.where(fresh[:, None], z_v, self._v)
         self._t = np.where(fresh, t_s, self._t)
         return self._p.copy()
 
+    def _integrate(self, step: np.ndarray, h: np.ndarray, t_s: np.ndarray, z_v: np.ndarray,
+                   active: np.ndarray | None) -> None:
+        """Carry the integrator estimate of the vehicles ``step`` (N,) from their previous
+        sample instant to ``t_s`` (N,), ``h`` (N,) later, where the velocity measured is
+        ``z_v`` (N, 3) (module doc, 3); zero it for vehicles not ``active``."""
+        model, up = self.model, self._uplink
+        t0 = t_s - h
+        applied = np.zeros((self.n, 3))  # (N, 3) integral of the applied setpoint
+        covered = np.zeros(self.n)  # (N,) part of the interval with a known setpoint [s]
+        if self._sent and np.count_nonzero(step):
+            times = np.array([s for s, _ in self._sent])
+            ends = np.append(times[1:], np.inf)
+            # Only the setpoints acting somewhere in some vehicle's interval.
+            first = int(np.searchsorted(ends, float((t0 - up)[step].min()), "right"))
+            last = int(np.searchsorted(times, float((t_s - up)[step].max()), "left"))
+            for k in range(first, last):
+                lo = np.maximum(t0, times[k] + up)
+                hi = np.minimum(t_s, ends[k] + up)
+                w = np.where(step, np.clip(hi - lo, 0.0, None), 0.0)
+                applied += self._sent[k][1] * w[:, None]
+                covered += w
+        v_mean = 0.5 * (self._v + z_v)  # (N, 3)
+        # Where no setpoint is known the vehicle is taken to hold the integrator.
+        incr = model.integrator_rate(applied, covered[:, None] * v_mean)  # Ki int (u - v)
+        full = step & (covered >= h - 1e-9) & (h > 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hh = np.where(full, h, 1.0)[:, None]
+            accel = (z_v - self._v) / hh
+            implied = model.implied_integrator(accel, applied / hh, v_mean)
+        mid = self._i + 0.5 * incr
+        gain = -np.expm1(-h / self.integrator_time)[:, None]  # (N, 1)
+        corr = np.where(full[:, None], gain * (implied - mid), 0.0)
+        new_i = np.where(step[:, None], self._i + incr + corr, self._i)
+        if active is not None:
+            new_i = np.where(np.asarray(active, bool)[:, None], new_i, 0.0)
+        self._i = np.nan_to_num(new_i)
+
+    @property
+    def integrator(self) -> np.ndarray:
+        """The integrator estimate at each vehicle's sample instant, (N, 3) [m/s^2] (zeros
+        for the lag)."""
+        return self._i.copy()
+
     def predict(self, t: float, uplink: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """State (p, v), each (N, 3), at ``t + uplink`` (N,): the instant a setpoint sent at
         ``t`` takes effect. Setpoint ``k`` acts from ``t_k + uplink`` on; before the first
         one remembered, the vehicle keeps its measured velocity."""
+        p, v, _ = self.predict_state(t, uplink)
+        return p, v
+
+    def predict_state(self, t: float, uplink: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(p, v, I), each (N, 3), at ``t + uplink`` (N,), as :meth:`predict`; I is the
+        velocity loop's integrator (zeros for the lag, which has none)."""
+        uplink = np.broadcast_to(np.asarray(uplink, dtype=float), (self.n,))
+        self._uplink = uplink.copy()
         t_eff = t + uplink  # (N,)
         p = np.nan_to_num(self._p)
         v = self._v.copy()
+        i = self._i.copy()
         start = np.where(np.isfinite(self._t), self._t, t_eff)  # never sampled: no bridge
         if not self._sent:
-            return p + v * np.clip(t_eff - start, 0.0, None)[:, None], v
+            return p + v * np.clip(t_eff - start, 0.0, None)[:, None], v, i
         times = np.array([s for s, _ in self._sent])  # (K,) ascending
         # Setpoint k acts on [times[k] + uplink, times[k + 1] + uplink); only those still
         # acting after the oldest sample instant matter (the rest were flown before it).
@@ -176,8 +267,8 @@ class Predictor:
             lo = np.maximum(start, times[k] + uplink)
             hi = np.minimum(t_eff, ends[k] + uplink)
             h = np.clip(hi - lo, 0.0, None)
-            p, v = lag_step(p, v, self._sent[k][1], h, self.tau)
-        return p, v
+            p, v, i = self.model.step(p, v, i, self._sent[k][1], h)
+        return p, v, i
 
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
         """How far ahead of the newest sample the prediction reaches [s], (N,)."""

@@ -130,7 +130,7 @@ class FormationControl:
         self.use_accuracy = uses_accuracy(mission)
         self.pos_noise = sim.pos_noise
         self.predictor = Predictor(self.n, self.dt, cp.response_time, sim.pos_noise,
-                                   sim.vel_noise)
+                                   sim.vel_noise, model=cp.response_model())
         self.obstacles = mission.obstacle_set()
         self.leader = mission.leader_path()
         self.structure = VirtualStructure(self.leader, mission.formation_schedule(), self.n)
@@ -224,8 +224,12 @@ class FormationControl:
         if self.compensate:
             age = zeros if age is None else np.asarray(age, dtype=float)
             vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
-            self.predictor.update(t, positions, vel, age, active)
-            p_hat, v_hat = self.predictor.predict(t, uplink)
+            self.predictor.update(t, positions, vel, age, active, uplink)
+            p_hat, v_hat, i_hat = self.predictor.predict_state(t, uplink)
+            if self.predictor.model.is_lag or velocities is None:
+                i_hat = None  # no integrator, or no measured velocity to estimate it from
+            else:
+                i_hat = np.where(active[:, None], i_hat, 0.0)
             p_hat = np.where(active[:, None], p_hat, positions)
             margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
             if accuracy is not None and self.use_accuracy:
@@ -235,6 +239,7 @@ class FormationControl:
             margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)
         else:  # the newest sample taken as the present, flying the last command
             p_hat, v_hat, margin = np.asarray(positions, dtype=float), None, None
+            i_hat = None
 
         slots_now = self.structure.slots(t)
         slots_next = self.structure.slots(t + self.dt)  # (N, 3)
@@ -274,7 +279,7 @@ class FormationControl:
                 vo[idx] = self._warm
         v_cmd = self.controller.step(p_hat, np.nan_to_num(vf), np.nan_to_num(vo), active,
                                      fixed=others, velocities=v_hat, margin=margin,
-                                     obstacles=obstacles)
+                                     obstacles=obstacles, integrator=i_hat)
         self.v_prev = v_cmd
         self.predictor.sent(t, v_cmd)
         out.v_cmd = v_cmd
