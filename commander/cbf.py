@@ -156,7 +156,7 @@ import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from commander.obstacles import ObstacleSet, Shape, as_obstacle_set, norm
-from commander.response import ResponseModel, lag, lag_coefficients
+from commander.response import ResponseModel, lag_coefficients
 
 __all__ = ["CbfReport", "cbf_filter", "lag_coefficients"]
 
@@ -288,8 +288,12 @@ class _Model:
 
 
 @functools.lru_cache(maxsize=32)
-def _model_instants(lookahead: tuple[float, ...], model: ResponseModel, rate: float) -> _Model:
-    """The ``_Model`` of ``model`` at the look-ahead instants (cached; read-only arrays)."""
+def _model_instants(lookahead: tuple[float, ...], model: ResponseModel | float, rate: float
+                    ) -> _Model:
+    """The ``_Model`` of ``model`` at the look-ahead instants (cached; read-only arrays);
+    a float is the lag of that time constant (a cheaper cache key than the model)."""
+    if isinstance(model, float):
+        return _Model(*_instants(lookahead, model, rate))
     if model.is_lag:
         return _Model(*_instants(lookahead, model.tau, rate))
     _, _, decay = _instants(lookahead, 0.0, rate)  # the checks, and exp(-rate s)
@@ -398,7 +402,7 @@ class _Reach:
 
 
 @functools.lru_cache(maxsize=32)
-def _reach_of(lookahead: tuple[float, ...], model: ResponseModel, rate: float,
+def _reach_of(lookahead: tuple[float, ...], model: ResponseModel | float, rate: float,
               v_reach: float) -> _Reach:
     """The ``_Reach`` of the look-ahead instants (the same few every tick)."""
     m = _model_instants(lookahead, model, rate)
@@ -608,9 +612,8 @@ def cbf_filter(
         off = ~np.asarray(active, bool).reshape(n_veh)
         u[off] = 0.0
         idx = (~off).nonzero()[0]
-    if model is None:
-        model = lag(float(tau))
-    instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), model,
+    key = float(tau) if model is None else float(model.tau) if model.is_lag else model
+    instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), key,
                 float(rate))
     coef = _model_instants(*instants)
     a, b, decay = coef.a, coef.b, coef.decay
