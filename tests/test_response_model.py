@@ -349,3 +349,26 @@ def test_a_mission_picks_the_pid_model_and_the_tick_flies_it(tmp_path, monkeypat
     assert seen and all(m == px4(drag=1.0) for m, _ in seen)
     integ = np.array([i for _, i in seen[-10:]])
     assert np.isfinite(integ).all() and np.abs(integ).max() > 0.0
+
+
+def test_emulated_px4_vehicles_keep_min_separation_with_the_pid_model_not_the_lag():
+    """demo_5 on the emulator's PX4 velocity PID with SIH's drag (1 /s): the station's
+    PID model keeps every pair at min_separation (0.5 m); its lag model, which believes
+    the vehicles answer 2.4 times faster than they do, lets pairs inside it."""
+    import yaml
+
+    from commander.mission import parse_mission
+    from commander.sim import simulate
+
+    root = Path(__file__).parent.parent
+    seen = {}
+    for model in ("lag", "px4"):
+        data = yaml.safe_load((root / "missions" / "demo_5.yaml").read_text())
+        data.setdefault("controller", {}).update({"vehicle_model": model, "vehicle_drag": 1.0})
+        data.setdefault("simulation", {}).setdefault("vehicle", {}).update(
+            {"velocity_loop": "px4", "drag": 1.0})
+        run = simulate(parse_mission(data, f"demo_5 {model}"))
+        assert run.metrics["collisions"] == 0 and run.metrics["completed"]
+        seen[model] = run.metrics["min_separation_m"]
+    assert seen["px4"] >= 0.5
+    assert seen["lag"] < 0.5 < seen["px4"]
