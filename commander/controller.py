@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from commander.avoidance import sat
 from commander.cbf import CbfReport, cbf_filter
+from commander.dialect.px4 import VELOCITY_PID
 from commander.obstacles import ObstacleSet
 from commander.params import check, param
 from commander.response import ResponseModel, lag, px4
@@ -89,19 +90,19 @@ class ControllerParams:
         "xy_vel_* / z_vel_*, and each vehicle's integrator estimated from its telemetry. "
         "PX4 follows the PID model 2.3 times closer than the lag (SITL, rms 0.05 vs "
         "0.12 m/s)."))
-    xy_vel_p_acc: float = param(1.8, unit="1/s", ge=0, doc=(
+    xy_vel_p_acc: float = param(VELOCITY_PID["MPC_XY_VEL_P_ACC"], unit="1/s", ge=0, doc=(
         "The station's belief of PX4's MPC_XY_VEL_P_ACC (vehicle_model 'px4')."))
-    xy_vel_i_acc: float = param(0.4, unit="1/s^2", gt=0, doc=(
+    xy_vel_i_acc: float = param(VELOCITY_PID["MPC_XY_VEL_I_ACC"], unit="1/s^2", gt=0, doc=(
         "The station's belief of PX4's MPC_XY_VEL_I_ACC (vehicle_model 'px4'; 0, no "
         "integrator, is not modelled)."))
-    xy_vel_d_acc: float = param(0.2, ge=0, doc=(
+    xy_vel_d_acc: float = param(VELOCITY_PID["MPC_XY_VEL_D_ACC"], ge=0, doc=(
         "The station's belief of PX4's MPC_XY_VEL_D_ACC (vehicle_model 'px4')."))
-    z_vel_p_acc: float = param(4.0, unit="1/s", ge=0, doc=(
+    z_vel_p_acc: float = param(VELOCITY_PID["MPC_Z_VEL_P_ACC"], unit="1/s", ge=0, doc=(
         "The station's belief of PX4's MPC_Z_VEL_P_ACC (vehicle_model 'px4')."))
-    z_vel_i_acc: float = param(2.0, unit="1/s^2", gt=0, doc=(
+    z_vel_i_acc: float = param(VELOCITY_PID["MPC_Z_VEL_I_ACC"], unit="1/s^2", gt=0, doc=(
         "The station's belief of PX4's MPC_Z_VEL_I_ACC (vehicle_model 'px4'; 0 is not "
         "modelled)."))
-    z_vel_d_acc: float = param(0.0, ge=0, doc=(
+    z_vel_d_acc: float = param(VELOCITY_PID["MPC_Z_VEL_D_ACC"], ge=0, doc=(
         "The station's belief of PX4's MPC_Z_VEL_D_ACC (vehicle_model 'px4')."))
     vehicle_drag: float = param(0.35, unit="1/s", ge=0, doc=(
         "The station's belief of the vehicles' linear drag d (acceleration per unit of "

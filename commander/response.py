@@ -50,6 +50,8 @@ from typing import Literal
 
 import numpy as np
 
+from commander.dialect.px4 import VELOCITY_PID
+
 Kind = Literal["lag", "px4"]
 
 
@@ -161,9 +163,11 @@ class AxisLoop:
         return (1.0 + self.d_acc) * a - self.p_acc * (u - v) + self.drag * v
 
 
-PX4_XY = AxisLoop(1.8, 0.4, 0.2, 0.35)
+PX4_XY = AxisLoop(VELOCITY_PID["MPC_XY_VEL_P_ACC"], VELOCITY_PID["MPC_XY_VEL_I_ACC"],
+                  VELOCITY_PID["MPC_XY_VEL_D_ACC"], 0.35)
 """PX4's horizontal defaults (MPC_XY_VEL_P/I/D_ACC) with a small quad's drag."""
-PX4_Z = AxisLoop(4.0, 2.0, 0.0, 0.35)
+PX4_Z = AxisLoop(VELOCITY_PID["MPC_Z_VEL_P_ACC"], VELOCITY_PID["MPC_Z_VEL_I_ACC"],
+                 VELOCITY_PID["MPC_Z_VEL_D_ACC"], 0.35)
 """PX4's vertical defaults (MPC_Z_VEL_P/I/D_ACC) with a small quad's drag."""
 
 
@@ -256,9 +260,10 @@ def lag(tau: float) -> ResponseModel:
     return ResponseModel("lag", tau=float(tau))
 
 
-def px4(xy_vel_p_acc: float = 1.8, xy_vel_i_acc: float = 0.4, xy_vel_d_acc: float = 0.2,
-        z_vel_p_acc: float = 4.0, z_vel_i_acc: float = 2.0, z_vel_d_acc: float = 0.0,
-        drag: float = 0.35) -> ResponseModel:
+def px4(xy_vel_p_acc: float = PX4_XY.p_acc, xy_vel_i_acc: float = PX4_XY.i_acc,
+        xy_vel_d_acc: float = PX4_XY.d_acc, z_vel_p_acc: float = PX4_Z.p_acc,
+        z_vel_i_acc: float = PX4_Z.i_acc, z_vel_d_acc: float = PX4_Z.d_acc,
+        drag: float = PX4_XY.drag) -> ResponseModel:
     """PX4's velocity PID with these gains and the airframe's drag [1/s] (module doc)."""
     return ResponseModel("px4", xy=AxisLoop(xy_vel_p_acc, xy_vel_i_acc, xy_vel_d_acc, drag),
                          z=AxisLoop(z_vel_p_acc, z_vel_i_acc, z_vel_d_acc, drag))

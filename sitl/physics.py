@@ -26,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 
+from commander.dialect.px4 import THR_HOVER, THR_MIN, TILTMAX_AIR_DEG, VELOCITY_PID
 from commander.params import check, param
 from sitl import physics_kernel as _kernel
 
@@ -53,27 +54,27 @@ class PhysicsParams:
     vel_tau: float = param(0.25, unit="s", gt=0, doc=(
         "Time constant of velocity tracking (the closed velocity loop of PX4); "
         "velocity_loop 'lag' only."))
-    xy_vel_p_acc: float = param(1.8, unit="1/s", gt=0, doc=(
+    xy_vel_p_acc: float = param(VELOCITY_PID["MPC_XY_VEL_P_ACC"], unit="1/s", gt=0, doc=(
         "Horizontal velocity P gain (MPC_XY_VEL_P_ACC); velocity_loop 'px4'."))
-    xy_vel_i_acc: float = param(0.4, unit="1/s^2", ge=0, doc=(
+    xy_vel_i_acc: float = param(VELOCITY_PID["MPC_XY_VEL_I_ACC"], unit="1/s^2", ge=0, doc=(
         "Horizontal velocity I gain (MPC_XY_VEL_I_ACC); velocity_loop 'px4'."))
-    xy_vel_d_acc: float = param(0.2, unit="s/s", ge=0, doc=(
+    xy_vel_d_acc: float = param(VELOCITY_PID["MPC_XY_VEL_D_ACC"], unit="s/s", ge=0, doc=(
         "Horizontal velocity D gain on the vehicle's acceleration (MPC_XY_VEL_D_ACC); "
         "velocity_loop 'px4'."))
-    z_vel_p_acc: float = param(4.0, unit="1/s", gt=0, doc=(
+    z_vel_p_acc: float = param(VELOCITY_PID["MPC_Z_VEL_P_ACC"], unit="1/s", gt=0, doc=(
         "Vertical velocity P gain (MPC_Z_VEL_P_ACC); velocity_loop 'px4'."))
-    z_vel_i_acc: float = param(2.0, unit="1/s^2", ge=0, doc=(
+    z_vel_i_acc: float = param(VELOCITY_PID["MPC_Z_VEL_I_ACC"], unit="1/s^2", ge=0, doc=(
         "Vertical velocity I gain (MPC_Z_VEL_I_ACC); velocity_loop 'px4'."))
-    z_vel_d_acc: float = param(0.0, unit="s/s", ge=0, doc=(
+    z_vel_d_acc: float = param(VELOCITY_PID["MPC_Z_VEL_D_ACC"], unit="s/s", ge=0, doc=(
         "Vertical velocity D gain (MPC_Z_VEL_D_ACC); velocity_loop 'px4'."))
-    tilt_max: float = param(np.deg2rad(45.0), unit="rad", gt=0, lt=np.pi / 2, doc=(
+    tilt_max: float = param(np.deg2rad(TILTMAX_AIR_DEG), unit="rad", gt=0, lt=np.pi / 2, doc=(
         "Largest tilt (MPC_TILTMAX_AIR, 45 deg): the horizontal acceleration of "
         "velocity_loop 'px4' is at most g tan(tilt_max)."))
-    thr_hover: float = param(0.5, gt=0, lt=1, doc=(
+    thr_hover: float = param(THR_HOVER, gt=0, lt=1, doc=(
         "Hover thrust (MPC_THR_HOVER): with the thrust range [thr_min, 1] it bounds the "
         "vertical acceleration of velocity_loop 'px4' to g (1 / thr_hover - 1) up and "
         "g (1 - thr_min / thr_hover) down."))
-    thr_min: float = param(0.12, ge=0, lt=1, doc=(
+    thr_min: float = param(THR_MIN, ge=0, lt=1, doc=(
         "Least collective thrust in flight (MPC_THR_MIN); velocity_loop 'px4'."))
     xy_vel_max: float = param(12.0, unit="m/s", gt=0, doc=(
         "Horizontal speed limit (MPC_XY_VEL_MAX)."))

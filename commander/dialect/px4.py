@@ -1,4 +1,5 @@
-"""PX4's flavour of MAVLink: its ``custom_mode`` encoding, its mode names, its SITL home.
+"""PX4's flavour of MAVLink: its ``custom_mode`` encoding, its mode names, its SITL home,
+and the defaults of the PX4 parameters both ends model.
 
 PX4 packs its flight mode into HEARTBEAT's ``custom_mode``: the main mode in bits 16..23,
 the sub mode (only meaningful under AUTO) in bits 24..31. The emulator encodes its modes
@@ -71,3 +72,25 @@ def mode_name(custom_mode: int) -> str:
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (Zurich)."""
+
+
+VELOCITY_PID: dict[str, float] = {
+    "MPC_XY_VEL_P_ACC": 1.8,
+    "MPC_XY_VEL_I_ACC": 0.4,
+    "MPC_XY_VEL_D_ACC": 0.2,
+    "MPC_Z_VEL_P_ACC": 4.0,
+    "MPC_Z_VEL_I_ACC": 2.0,
+    "MPC_Z_VEL_D_ACC": 0.0,
+}
+"""PX4 v1.15's defaults of its multicopter velocity PID (mc_pos_control): P [1/s], I
+[1/s^2] and D [-] gains from velocity error to acceleration, horizontal and vertical. The
+emulator's ``velocity_loop: px4`` flies them (``sitl.physics``) and the station's
+``vehicle_model: px4`` models them (``commander.response``)."""
+
+TILTMAX_AIR_DEG = 45.0
+"""MPC_TILTMAX_AIR [deg]: the largest tilt, which bounds the velocity loop's horizontal
+acceleration to g tan(tilt)."""
+THR_HOVER = 0.5
+"""MPC_THR_HOVER: collective thrust that holds the vehicle (PX4 SITL's quadrotors)."""
+THR_MIN = 0.12
+"""MPC_THR_MIN: the least collective thrust in flight."""
