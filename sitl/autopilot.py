@@ -119,6 +119,7 @@ from commander.dialect.px4 import (
     PX4_MAIN_AUTO,
     PX4_MAIN_OFFBOARD,
     PX4_MAIN_POSCTL,
+    VELOCITY_PID,
     decode_custom_mode,
     encode_custom_mode,
 )
@@ -196,6 +197,10 @@ PARAMS: dict[str, ParamSpec] = {
     "LNDMC_TRIG_TIME": ParamSpec(
         1.0, REAL32, 0.1, 10.0, "Land detector: rest time, over its three stages [s]"),
     "COM_HOME_EN": ParamSpec(1, INT32, 0, 1, "Set home to the current position on arming"),
+    **{name: ParamSpec(value, REAL32, 0.0 if "_D_" in name else 0.01, 50.0,
+                       f"Velocity PID {'horizontal' if '_XY_' in name else 'vertical'} "
+                       f"{name.split('_')[-2]} gain (the physics' velocity_loop 'px4' only)")
+       for name, value in VELOCITY_PID.items()},
 }
 
 
@@ -321,6 +326,11 @@ class Setpoint:
     """Motors producing thrust. Off also while spooling up / waiting on the ground for a
     takeoff: idling propellers lift nothing, and PX4 outputs no thrust before its ramp."""
     vel_limits: np.ndarray = field(default_factory=lambda: np.array([12.0, 3.0, 1.5]))
+
+
+LOOP_GAIN_PARAMS = ("MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC",
+                    "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_D_ACC")
+"""The parameters of the velocity PID, in the order of ``physics.Command.loop_gains``."""
 
 
 SENSORS = (

@@ -50,6 +50,7 @@ from . import estimator, physics
 from .autopilot import (
     DEFAULT_RATES,
     LAND_DETECT_EXTRA,
+    LOOP_GAIN_PARAMS,
     READY_AFTER,
     Autopilot,
     AutopilotConfig,
@@ -245,7 +246,13 @@ class Fleet:
         (horizontal RMS, vertical), as ESTIMATOR_STATUS ``pos_horiz_accuracy`` and
         ``pos_vert_accuracy``."""
         quirks = config.px4_quirks
-        params = dict(config.params) if quirks else {**IDEAL_PARAMS, **config.params}
+        # The vehicles' velocity PID parameters start as the physics' gains.
+        pp = config.physics
+        gains = dict(zip(LOOP_GAIN_PARAMS, (pp.xy_vel_p_acc, pp.xy_vel_i_acc, pp.xy_vel_d_acc,
+                                            pp.z_vel_p_acc, pp.z_vel_i_acc, pp.z_vel_d_acc),
+                         strict=True))
+        params = {**gains, **config.params} if quirks else {**gains, **IDEAL_PARAMS,
+                                                            **config.params}
         ap_rngs = [np.random.default_rng(s) for s in seeds[3].spawn(n)]
         self.autopilots = [
             Autopilot(AutopilotConfig(
@@ -437,6 +444,9 @@ class Fleet:
             yaw_rate_sp=np.array([sp.yaw_rate for sp in sps]),
             motors_on=np.array([sp.motors_on for sp in sps]),
             vel_limits=np.array([sp.vel_limits for sp in sps]),
+            loop_gains=np.array([[ap.params[k] for k in LOOP_GAIN_PARAMS]
+                                 for ap in self.autopilots])
+            if self.config.physics.velocity_loop == "px4" else None,
         )
 
     def warm_up(self) -> None:

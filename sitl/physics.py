@@ -188,6 +188,9 @@ class Command:
     """Motors spinning (armed and not failed), (N,) bool; off means free fall."""
     vel_limits: np.ndarray | None = None
     """Per-vehicle speed limits [m/s], (N, 3): horizontal, climb, descent; None = params."""
+    loop_gains: np.ndarray | None = None
+    """Per-vehicle gains of the 'px4' velocity loop, (N, 6): horizontal P, I, D, then
+    vertical P, I, D (each vehicle's MPC_*_VEL_*_ACC); None = params."""
 
 
 def initial_state(positions: np.ndarray, yaw: np.ndarray | None = None) -> State:
@@ -296,7 +299,7 @@ def _substep(
     target = velocity_target(state, cmd, params)
     vel_int = state.vel_int
     if params.velocity_loop == "px4":
-        control, vel_int = _px4_velocity_loop(state, target, dt, params)
+        control, vel_int = _px4_velocity_loop(state, cmd, target, dt, params)
     else:
         control = _clip_acc((target - state.vel) / params.vel_tau, params)
         # The controller cancels the drag it expects at the current speed (feed-forward of
@@ -329,8 +332,8 @@ def _substep(
     return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust, vel_int=vel_int)
 
 
-def _px4_velocity_loop(state: State, target: np.ndarray, dt: float, params: PhysicsParams
-                       ) -> tuple[np.ndarray, np.ndarray]:
+def _px4_velocity_loop(state: State, cmd: Command, target: np.ndarray, dt: float,
+                       params: PhysicsParams) -> tuple[np.ndarray, np.ndarray]:
     """PX4's velocity PID (PositionControl::_velocityControl, v1.15) over one substep:
     the acceleration it asks for (N, 3), after the tilt and thrust limits, and its
     integrator at the end of the substep (N, 3).
@@ -341,7 +344,13 @@ def _px4_velocity_loop(state: State, target: np.ndarray, dt: float, params: Phys
     the tracking anti-windup 2 / P (a_sp - a_limited), as PX4 does. No drag feed-forward.
     """
     n = state.n
-    gain_p, gain_i, gain_d = params.px4_gains()
+    if cmd.loop_gains is None:
+        gain_p, gain_i, gain_d = params.px4_gains()
+        arw = 2.0 / params.xy_vel_p_acc
+    else:
+        g = cmd.loop_gains
+        gain_p, gain_i, gain_d = (g[:, [k, k, k + 3]] for k in range(3))
+        arw = (2.0 / g[:, 0])[:, None]
     a_hor, a_up, a_dn = params.px4_acc_limits()
     vel_int = state.vel_int.copy() if state.vel_int.shape == (n, 3) else np.zeros((n, 3))
     vel_int[:, 2] = np.clip(vel_int[:, 2], -GRAVITY, GRAVITY)
@@ -355,7 +364,7 @@ def _px4_velocity_loop(state: State, target: np.ndarray, dt: float, params: Phys
     stop_z = ((acc_sp[:, 2] >= a_dn) & (err[:, 2] >= 0.0)) | (
         (acc_sp[:, 2] <= -a_up) & (err[:, 2] <= 0.0))
     err[:, 2] = np.where(stop_z, 0.0, err[:, 2])
-    err[:, :2] = err[:, :2] - (2.0 / params.xy_vel_p_acc) * (acc_sp[:, :2] - out[:, :2])
+    err[:, :2] = err[:, :2] - arw * (acc_sp[:, :2] - out[:, :2])
     return out, vel_int + (gain_i * err) * dt
 
 
@@ -386,6 +395,7 @@ def step(
 
 _F64 = np.dtype(np.float64)
 _NO_LIMITS = np.empty((0, 3))
+_NO_GAINS = np.empty((0, 6))
 _PACKED: dict[int, tuple[PhysicsParams, np.ndarray]] = {}
 
 
@@ -447,6 +457,7 @@ def _step_compiled(
         and (limits is _NO_LIMITS or _is_f64(limits, v3))
         and (fresh_gust or _is_f64(gust, v3))
         and (not px4 or ((fresh_int or _is_f64(vel_int, v3)) and _is_f64(state.acc, v3)))
+        and (not px4 or cmd.loop_gains is None or _is_f64(cmd.loop_gains, (n, 6)))
     ):
         return None
     if fresh_gust:
@@ -463,10 +474,11 @@ def _step_compiled(
     coef = _packed(params)
     c = np.ascontiguousarray
     acc0 = c(state.acc) if px4 else _NO_LIMITS
+    gains = _NO_GAINS if not px4 or cmd.loop_gains is None else c(cmd.loop_gains)
     pos, vel, acc, new_gust, new_int, any_yaw_sp = _kernel.advance(
         c(state.pos), c(state.vel), c(gust), acc0, c(vel_int), c(state.ground_z),
-        c(cmd.vel_sp), c(cmd.pos_sp), on, c(limits), c(cmd.yaw_sp), noise, k, float(h),
-        float(decay), float(gust_c), coef)
+        c(cmd.vel_sp), c(cmd.pos_sp), on, c(limits), gains, c(cmd.yaw_sp), noise, k,
+        float(h), float(decay), float(gust_c), coef)
     if px4:
         vel_int = new_int
     if noise.shape[0] > 0:

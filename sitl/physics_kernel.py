@@ -255,16 +255,17 @@ NO_NOISE = np.empty((0, 0, 3))
 
 
 @_jit
-def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits, yaw_sp,
-            noise, k, h, decay, gust_c, coef):
+def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits,
+            loop_gains, yaw_sp, noise, k, h, decay, gust_c, coef):
     """``k`` substeps of ``h`` seconds of ``physics._substep`` without the yaw.
 
     ``limits`` (N, 3) are per-vehicle speed limits, or (0, 3) for those of ``coef``;
     ``noise`` (k, N, 3) the gusts' standard normal draws, or (0, 0, 3) without gusts
     (then ``decay`` and ``gust_c`` are unused); ``acc0`` the acceleration of the substep
     before and ``int0`` the integrator of the 'px4' velocity loop, both (N, 3) (unused by
-    the lag). Returns new (pos, vel, acc, gust, integrator) and whether any ``yaw_sp`` is
-    finite (``gust0`` itself without gusts, ``int0`` itself with the lag)."""
+    the lag), and ``loop_gains`` its per-vehicle gains (N, 6), or (0, 6) for those of
+    ``coef``. Returns new (pos, vel, acc, gust, integrator) and whether any ``yaw_sp``
+    is finite (``gust0`` itself without gusts, ``int0`` itself with the lag)."""
     n = pos0.shape[0]
     gusts = noise.shape[0] > 0
     pos = pos0.copy()
@@ -272,10 +273,11 @@ def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits,
     px4 = coef[PX4] > 0.0
     acc = acc0.copy() if px4 else np.zeros((n, 3))
     vint = int0.copy() if px4 else int0
-    kp = coef[PX4_P:PX4_P + 3]
-    ki = coef[PX4_I:PX4_I + 3]
-    kd = coef[PX4_D:PX4_D + 3]
+    kp = coef[PX4_P:PX4_P + 3].copy()
+    ki = coef[PX4_I:PX4_I + 3].copy()
+    kd = coef[PX4_D:PX4_D + 3].copy()
     arw = coef[PX4_ARW]
+    per_vehicle = loop_gains.shape[0] > 0
     a_hor4, a_up4, a_dn4 = coef[PX4_ACC], coef[PX4_ACC + 1], coef[PX4_ACC + 2]
     gust = gust0.copy() if gusts else gust0
     active = np.empty(n, dtype=np.bool_)
@@ -331,6 +333,17 @@ def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits,
 
             if px4:
                 # physics._px4_velocity_loop.
+                if per_vehicle:
+                    kp[0] = loop_gains[i, 0]
+                    kp[1] = loop_gains[i, 0]
+                    kp[2] = loop_gains[i, 3]
+                    ki[0] = loop_gains[i, 1]
+                    ki[1] = loop_gains[i, 1]
+                    ki[2] = loop_gains[i, 4]
+                    kd[0] = loop_gains[i, 2]
+                    kd[1] = loop_gains[i, 2]
+                    kd[2] = loop_gains[i, 5]
+                    arw = 2.0 / loop_gains[i, 0]
                 ix, iy = vint[i, 0], vint[i, 1]
                 iz = _clip(vint[i, 2], -GRAVITY, GRAVITY)
                 ex = tx - vx

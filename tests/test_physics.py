@@ -260,6 +260,9 @@ def px4_case(seed: int, n: int) -> tuple[ph.State, ph.Command, ph.PhysicsParams,
     if vel_int.size:
         vel_int[r.random(n) < 0.2, 2] = r.choice([12.0, -12.0])
     s = replace(s, acc=acc, vel_int=vel_int)
+    if seed % 3 == 1:  # per-vehicle gains (each vehicle's MPC_*_VEL_*_ACC)
+        gains = np.abs(r.normal([1.8, 0.4, 0.2, 4.0, 2.0, 0.0], 0.5, (n, 6))) + 0.01
+        cmd = replace(cmd, loop_gains=gains)
     params = replace(params, velocity_loop="px4", drag=[0.35, 1.0][seed % 2],
                      xy_vel_d_acc=[0.2, 0.0][seed % 3 == 0], z_vel_d_acc=[0.0, 0.1][seed % 2],
                      tilt_max=[np.deg2rad(45.0), 0.3][seed % 5 == 0])

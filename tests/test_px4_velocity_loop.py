@@ -173,3 +173,19 @@ def test_bad_vehicle_model_names_the_field(vehicle, field):
     with pytest.raises(MissionError) as info:
         parse_mission(small_mission(vehicle))
     assert any(field in p for p in info.value.problems), info.value.problems
+
+
+def test_per_vehicle_gains_are_each_vehicles_own():
+    # Two vehicles, one with PX4's defaults given per vehicle, one with a doubled P: the
+    # first flies exactly as with the fleet's parameters, the second responds faster.
+    s = hovering(2)
+    cmd = velocity_command(np.array([[1.0, 0.0], [1.0, 0.0]]))
+    p, i, d = PX4_SIH.px4_gains()
+    gains = np.array([[p[0], i[0], d[0], p[2], i[2], d[2]]] * 2)
+    gains[1, 0] *= 2.0
+    a = b = s
+    for _ in range(20):
+        a = ph.step(a, cmd, DT, PX4_SIH, np.random.default_rng(0))
+        b = ph.step(b, replace(cmd, loop_gains=gains), DT, PX4_SIH, np.random.default_rng(0))
+    assert np.array_equal(a.vel[0], b.vel[0]) and np.array_equal(a.vel_int[0], b.vel_int[0])
+    assert b.vel[1, 0] > a.vel[1, 0] + 0.05
