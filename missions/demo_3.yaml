@@ -1,5 +1,6 @@
 # demo_5 with three vehicles, for PX4 SITL on a small machine (three SIH instances and the
 # station kept real time on 2 cores, five did not). Same path, pillar and V, 40 s of mission time.
+# The station models PX4's velocity loop and the bundled emulator flies it, as SIH does.
 name: demo_3
 description: three vehicles in a V around a pillar and a corner
 vehicles:
@@ -26,6 +27,8 @@ solver:
 # of commander/game.py and commander/avoidance.py.
 controller:
   rate: 20.0
+  vehicle_model: px4     # PX4's velocity PID (MPC_*_VEL_*_ACC at PX4's defaults) ...
+  vehicle_drag: 1.0      # ... against SIH's drag (SIH_KDV / SIH_MASS), as SITL flies
 safety:
   geofence: {north: [-3.0, 12.0], east: [-5.0, 10.0], alt: [0.0, 3.0]}
 metrics:
@@ -36,3 +39,4 @@ simulation:
   delay: 0.02
   seed: 0
   time_limit: 90.0
+  vehicle: {velocity_loop: px4, drag: 1.0}   # the bundled emulator flies like PX4 SIH
