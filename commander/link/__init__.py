@@ -7,6 +7,7 @@
                least-delayed answer (what turns time_boot_ms into the commander's time).
 ``events``     the typed records the station yields (``next_event()``).
 ``errors``     why a command was not carried out.
+``params``     PX4 parameters on the wire: PARAM_VALUE decoded (bytewise integers).
 ``transport``  sockets, routing by system id, the one timer re-armed at ``get_timer()``;
                completes awaited commands from their events.
 ``frames``     each vehicle's local frame mapped into the mission frame.
@@ -14,7 +15,7 @@
 ``mirror``     every vehicle's traffic copied to a ground station (QGroundControl); its
                messages dropped and counted, or passed with ``read_write``.
 
-Imports go ``transport -> protocol -> events -> errors`` (and ``protocol -> timesync``);
-the MAVLink codec, PX4's modes, the shared numbers and geodesy come from
-``commander.dialect``, never from the emulator.
+Imports go ``transport -> protocol -> events -> errors`` (and ``protocol -> timesync``,
+``protocol -> params``); the MAVLink codec, PX4's modes, the shared numbers and geodesy
+come from ``commander.dialect``, never from the emulator.
 """

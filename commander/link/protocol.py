@@ -12,6 +12,8 @@ and sender, timeouts, typed errors), the offboard setpoint stream, and TIMESYNC:
 (``commander.link.timesync``: round trip, clock offset), and the vehicle's own TIMESYNC
 requests are answered as a ground station must (``tc1`` = commander time [ns], ``ts1``
 echoed). ``FleetView.latency`` turns that into each vehicle's data age and uplink delay.
+Parameters are read by name (PARAM_REQUEST_READ); the PARAM_VALUE answers, decoded by
+``commander.link.params``, are kept per vehicle in ``Telemetry.params``.
 
 Nothing here touches a socket, reads a clock or calls back into its driver;
 ``commander.link.transport`` does the I/O and takes the events.
@@ -66,6 +68,7 @@ from .events import (
     VehicleReturned,
     VehicleStale,
 )
+from .params import decode_param_value, encode_param_id
 from .timesync import TimeSync, ns
 
 __all__ = [
@@ -168,6 +171,12 @@ class Telemetry:
     estimator_flags: int = 0
     """ESTIMATOR_STATUS ``flags`` (ESTIMATOR_STATUS_FLAGS) of the last report."""
     t_estimator: float = -math.inf
+    params: dict[str, float] = field(default_factory=dict)
+    """The vehicle's parameters as its PARAM_VALUE messages gave them, name -> value
+    (integers decoded from PX4's bytewise wire form): the last value of each name heard,
+    asked for or not (PX4 also sends one when a parameter changes)."""
+    t_params: dict[str, float] = field(default_factory=dict)
+    """Receive time [s] of each of ``params``."""
 
     @property
     def prearm_ok(self) -> bool | None:
@@ -250,6 +259,12 @@ class LinkCounters:
     """Times the vehicle clock's offset was re-learnt from a steady stream ahead of it."""
     rx_lost: int = 0
     """Messages missing from the vehicle's sequence numbers (MAVProxy's link loss)."""
+    param_requests: int = 0
+    """PARAM_REQUEST_READ sent."""
+    param_values: int = 0
+    """PARAM_VALUE taken into ``Telemetry.params``."""
+    rx_bad_params: int = 0
+    """PARAM_VALUE without a usable name or value (ignored)."""
 
 
 class VehicleClock:
@@ -422,6 +437,8 @@ class VehicleLink:
         self._ts_next = math.inf
         self._ts_reported = False
         self._text_chunks: dict[int, dict[int, str]] = {}
+        self.params_asked: dict[str, float] = {}
+        """When each parameter was last asked for [s]."""
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "LOCAL_POSITION_NED": self._on_local_position,
@@ -435,6 +452,7 @@ class VehicleLink:
             "STATUSTEXT": self._on_statustext,
             "TIMESYNC": self._on_timesync,
             "ESTIMATOR_STATUS": self._on_estimator_status,
+            "PARAM_VALUE": self._on_param_value,
         }
 
     # --- input ------------------------------------------------------------------------
@@ -600,6 +618,16 @@ class VehicleLink:
         t.estimator_flags = int(msg.flags)
         t.t_estimator = now
 
+    def _on_param_value(self, msg, now: float) -> None:
+        got = decode_param_value(msg)
+        if got is None:
+            self.counters.rx_bad_params += 1
+            return
+        name, value = got
+        self.telemetry.params[name] = value
+        self.telemetry.t_params[name] = now
+        self.counters.param_values += 1
+
     def _on_global_position(self, msg, now: float) -> None:
         self.telemetry.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
                                           msg.relative_alt * 1e-3)
@@ -747,6 +775,23 @@ class VehicleLink:
     def set_message_interval(self, msg_id: int, hz: float, now: float) -> PendingCommand:
         return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id,
                             1e6 / hz if hz > 0 else -1, now=now)
+
+    # --- parameters -------------------------------------------------------------------
+
+    def request_params(self, names: Iterable[str], now: float) -> None:
+        """Ask the vehicle for each named parameter (PARAM_REQUEST_READ by name,
+        ``param_index`` -1); the answers land in ``telemetry.params``. Unanswered requests
+        are not retried here: the caller asks again for what ``missing_params`` names."""
+        for name in names:
+            self._out.append(self._mav.param_request_read_encode(
+                self.sysid, self.compid, encode_param_id(name), -1))
+            self.counters.param_requests += 1
+            self.params_asked[name] = now
+
+    def missing_params(self, names: Iterable[str], since: float = -math.inf) -> list[str]:
+        """Those of ``names`` with no value received at or after ``since`` [s]."""
+        t = self.telemetry.t_params
+        return [n for n in names if n not in t or t[n] < since]
 
     # --- setpoints --------------------------------------------------------------------
 

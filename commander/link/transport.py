@@ -560,6 +560,8 @@ class Transport:
                               if lk.counters.rx_second_source},
             **{key: sum(getattr(lk.counters, f"rx_{key}") for lk in self.station.links.values())
                for key in ("out_of_order", "ahead", "non_finite")},
+            "param_values": sum(lk.counters.param_values for lk in self.station.links.values()),
+            "bad_params": sum(lk.counters.rx_bad_params for lk in self.station.links.values()),
             "signing": self.signing_stats(),
         }
 

@@ -14,7 +14,10 @@ What real PX4 does that these phases allow for (and the bundled emulator reprodu
   that same home, so the two agree;
 - the motors spool up and the takeoff ramps its climb speed before the vehicle lifts;
 - the land detector takes seconds to tens of seconds to report the landing after
-  touchdown, and PX4 disarms COM_DISARM_LAND after that.
+  touchdown, and PX4 disarms COM_DISARM_LAND after that;
+- the velocity loop is a PID tuned by parameters (MPC_XY_VEL_P_ACC ... MPC_Z_VEL_D_ACC)
+  that may differ from PX4's defaults and from what the mission models: preflight reads
+  them from every vehicle (PARAM_REQUEST_READ) and says so.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..dialect import GeoPoint, mavlink, ned_to_geo
+from ..dialect.px4 import VELOCITY_PID
 from ..link.frames import origin_offset
 from ..link.protocol import (
     CommandError,
@@ -43,6 +47,15 @@ ORIGIN_ID = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 ESTIMATOR_ID = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 ESTIMATOR_RATE = 1.0
 """[Hz] ESTIMATOR_STATUS asked of every vehicle (PX4's onboard-link default)."""
+PID_PARAMS = tuple(VELOCITY_PID)
+"""PX4's velocity-PID parameters, read from every vehicle before flight."""
+PARAM_TIMEOUT = 2.0
+"""[s, commander time] for all of them to answer, re-asks included; the flight does not
+wait longer."""
+PARAM_TRIES = 3
+"""Times the missing parameters are asked for within ``PARAM_TIMEOUT``."""
+PARAM_RTOL = 1e-3
+"""Relative difference of a vehicle's gain from the mission's belief that is reported."""
 RUN_PREARM_CHECKS = mavlink.MAV_CMD_RUN_PREARM_CHECKS
 WARNING = mavlink.MAV_SEVERITY_WARNING
 """PX4 reports refusals at this severity or above."""
@@ -99,6 +112,7 @@ async def connect(run: SwarmRun) -> None:
             lk.request_message(HOME_ID, now)
         lk.set_message_interval(LPN_ID, run.position_rate(), now)
         lk.set_message_interval(ESTIMATOR_ID, ESTIMATOR_RATE, now)
+        lk.request_params(PID_PARAMS, now)  # answered while preflight waits for PX4
     run.transport.flush()
     ok = await run.wait(lambda: all(lk.telemetry.frame_origin() is not None
                                     and math.isfinite(lk.telemetry.t_position)
@@ -182,6 +196,99 @@ def estimate_check(run: SwarmRun) -> None:
               accuracy_m=[round(float(acc[i]), 3) for i in poor], keep_m=round(keep, 3))
 
 
+def controller_field(param: str) -> str:
+    """The mission's belief of a PX4 velocity-PID parameter: MPC_XY_VEL_P_ACC ->
+    ``xy_vel_p_acc`` (of ``controller``)."""
+    return param.removeprefix("MPC_").lower()
+
+
+async def read_velocity_pid(run: SwarmRun) -> None:
+    """Have every vehicle's velocity-PID parameters (asked for at connect): ask again for
+    what is missing, ``PARAM_TRIES`` times within ``PARAM_TIMEOUT``, and go on without
+    what still is."""
+    assert run.transport is not None
+
+    def missing() -> list[VehicleLink]:
+        return [lk for lk in run.links() if lk.missing_params(PID_PARAMS)]
+
+    for _ in range(PARAM_TRIES):
+        if not missing():
+            return
+        now = run.now()
+        for lk in missing():
+            lk.request_params(lk.missing_params(PID_PARAMS), now)
+        run.transport.flush()
+        await run.wait(lambda: not missing(), PARAM_TIMEOUT / PARAM_TRIES, "preflight")
+
+
+def velocity_pid(lk: VehicleLink | None) -> dict[str, float | None] | None:
+    """The vehicle's velocity-PID parameters as it reported them, name -> value (None for
+    one it did not send), or None if it sent none. Values are PARAM_VALUE's float32,
+    given to 7 significant digits (1.8, not 1.7999999523)."""
+    got = lk.telemetry.params if lk is not None else {}
+    if not any(n in got for n in PID_PARAMS):
+        return None
+    return {n: float(f"{got[n]:.7g}") if n in got else None for n in PID_PARAMS}
+
+
+def _gains(values: dict[str, float | None]) -> str:
+    return ", ".join(f"{name} {values[name]:g}" for name in PID_PARAMS)
+
+
+def velocity_pid_check(run: SwarmRun) -> None:
+    """Say which vehicles did not tell their velocity-PID gains, and how the others' gains
+    compare with what the mission models: with ``controller.vehicle_model: px4``, which
+    vehicles fly other gains than its beliefs (``controller.xy_vel_p_acc`` ...); with
+    ``lag``, that they fly PX4's PID, which ``px4`` would model."""
+    cp = run.mission.controller_params()
+    read = {lk.sysid: pid for lk in run.links()
+            if (pid := velocity_pid(lk)) is not None and None not in pid.values()}
+    silent = [s for s in run.sysids if s not in read]
+    if silent:
+        run.event("preflight", f"vehicle(s) {silent} did not send their velocity PID "
+                  f"parameters ({', '.join(PID_PARAMS)}) within {PARAM_TIMEOUT:g} s; flying "
+                  "on without them", sysids=silent)
+    if not read:
+        return
+    if cp.vehicle_model == "lag":
+        groups: dict[str, list[int]] = {}
+        for s, values in read.items():
+            groups.setdefault(_gains(values), []).append(s)
+        said = "; ".join(f"vehicle(s) {ids}: {g}" for g, ids in groups.items())
+        run.event("preflight", f"the vehicles fly PX4's velocity PID ({said}); the mission "
+                  "models a first-order lag (controller.vehicle_model: lag): "
+                  "controller.vehicle_model: px4, with controller.xy_vel_p_acc ... "
+                  "z_vel_d_acc set to these gains, would model it", velocity_pid=read)
+        return
+    belief = {n: float(getattr(cp, controller_field(n))) for n in PID_PARAMS}
+    off: dict[str, dict[int, float]] = {}
+    for s, values in read.items():
+        for n in PID_PARAMS:
+            v, b = values[n], belief[n]
+            if abs(v - b) > PARAM_RTOL * max(abs(v), abs(b)):
+                off.setdefault(n, {})[s] = v
+    if not off:
+        run.event("preflight", f"vehicle(s) {sorted(read)} fly the velocity PID gains the "
+                  f"mission models (controller.vehicle_model: px4; {_gains(belief)})")
+        return
+    parts = []
+    for n, by in off.items():
+        by_value: dict[float, list[int]] = {}
+        for s, v in by.items():
+            by_value.setdefault(v, []).append(s)
+        flown = ", ".join(f"{v:g} on vehicle(s) {ids}" for v, ids in by_value.items())
+        parts.append(f"{n} {flown}, the mission's controller.{controller_field(n)} "
+                     f"{belief[n]:g}")
+    bad = sorted({s for by in off.values() for s in by})
+    run.event("warning", f"vehicle(s) {bad} fly other velocity PID gains than the mission "
+              f"models (controller.vehicle_model: px4): {'; '.join(parts)}; the prediction "
+              "and the safety filter assume the mission's: set "
+              f"{', '.join(f'controller.{controller_field(n)}' for n in off)} to what the "
+              "vehicles fly", sysids=bad,
+              params={n: {"mission": belief[n], "vehicles": {str(s): v for s, v in by.items()}}
+                      for n, by in off.items()})
+
+
 # --- preflight -------------------------------------------------------------------------
 
 async def preflight(run: SwarmRun) -> None:
@@ -235,6 +342,8 @@ async def preflight(run: SwarmRun) -> None:
                   + " sent no fresh home position; the frame uses the one heard before")
     build_frame(run)
     estimate_check(run)
+    await read_velocity_pid(run)
+    velocity_pid_check(run)
     run.event("preflight", "all vehicles ready")
 
 

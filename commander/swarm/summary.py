@@ -45,6 +45,12 @@ what the ticks it flew were given; ``last``: the last report) and ``vertical_acc
 (last report); ``reported``: whether it ever sent one. ``margin_m``: what the accuracy
 added to each of its safety distances (``p50``, ``max``; 0 when the report is within the
 mission's ``simulation.pos_noise`` or ``controller.estimator_accuracy`` is off).
+
+Velocity PID (``vehicles[i].velocity_pid``): the vehicle's PX4 velocity-PID parameters as
+it answered the preflight's PARAM_REQUEST_READ (or told later), name -> value:
+``MPC_XY_VEL_P_ACC``, ``MPC_XY_VEL_I_ACC``, ``MPC_XY_VEL_D_ACC``, ``MPC_Z_VEL_P_ACC``,
+``MPC_Z_VEL_I_ACC``, ``MPC_Z_VEL_D_ACC`` (None for one it did not send); null when it sent
+none of them.
 """
 
 from __future__ import annotations
@@ -59,6 +65,7 @@ from ..failsafe import Status
 from ..mcap_export import write_run_mcap
 from ..metrics import POSITION_FILTER_TAU, RunRecord, compute_metrics, smooth_positions
 from ..tick import reported_accuracy_margin
+from .phases import velocity_pid
 
 if TYPE_CHECKING:
     from .run import SwarmRun
@@ -231,5 +238,6 @@ def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, An
             "rejected": run.signing.rejected_by(s) if run.signing is not None else None,
             "latency": vehicle_latency(run, arrays, i),
             "estimate": vehicle_estimate(run, arrays, i),
+            "velocity_pid": velocity_pid(lk),
         })
     return out
