@@ -170,7 +170,7 @@ def test_the_summary_holds_each_vehicles_velocity_pid(tmp_path):
     assert res.outcome == "completed", res.reason
     for v in summary["vehicles"]:
         assert v["velocity_pid"] == VELOCITY_PID, v["sysid"]
-    said = [e for e in events if "fly PX4's velocity PID" in e.get("text", "")]
+    said = [e for e in events if "report PX4's velocity PID" in e.get("text", "")]
     assert len(said) == 1 and said[0]["event"] == "preflight"
     assert not [e for e in events if "did not send their velocity PID" in e.get("text", "")]
     assert summary["link"]["param_values"] >= len(PID_PARAMS) * mission.n

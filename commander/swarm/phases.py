@@ -255,7 +255,7 @@ def velocity_pid_check(run: SwarmRun) -> None:
         for s, values in read.items():
             groups.setdefault(_gains(values), []).append(s)
         said = "; ".join(f"vehicle(s) {ids}: {g}" for g, ids in groups.items())
-        run.event("preflight", f"the vehicles fly PX4's velocity PID ({said}); the mission "
+        run.event("preflight", f"the vehicles report PX4's velocity PID ({said}); the mission "
                   "models a first-order lag (controller.vehicle_model: lag): "
                   "controller.vehicle_model: px4, with controller.xy_vel_p_acc ... "
                   "z_vel_d_acc set to these gains, would model it", velocity_pid=read)
