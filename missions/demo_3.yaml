@@ -1,6 +1,8 @@
 # demo_5 with three vehicles, for PX4 SITL on a small machine (three SIH instances and the
 # station kept real time on 2 cores, five did not). Same path, pillar and V, 40 s of mission time.
-# The station models PX4's velocity loop and the bundled emulator flies it, as SIH does.
+# The bundled emulator flies PX4's velocity PID against SIH's drag, as SIH does. The V's
+# neighbours are 1.5 m apart where demo_5's are 1 m: SIH's estimates are ~0.3 m off
+# (reported), the margins then keep neighbours ~1.3 m apart, and a 1 m V would never close.
 name: demo_3
 description: three vehicles in a V around a pillar and a corner
 vehicles:
@@ -10,7 +12,7 @@ vehicles:
     type: explicit
     positions: [[0.0, -1.5], [0.0, 0.0], [0.0, 1.5]]
 formations:
-  - {shape: v, spacing: 1.0, angle: 50.0, at: start}
+  - {shape: v, spacing: 1.5, angle: 50.0, at: start}
 leader:
   waypoints: [[0.0, 0.0], [8.0, 0.0], [8.0, 6.0]]
   altitude: 1.5
@@ -27,8 +29,8 @@ solver:
 # of commander/game.py and commander/avoidance.py.
 controller:
   rate: 20.0
-  vehicle_model: px4     # PX4's velocity PID (MPC_*_VEL_*_ACC at PX4's defaults) ...
-  vehicle_drag: 1.0      # ... against SIH's drag (SIH_KDV / SIH_MASS), as SITL flies
+  # vehicle_model: px4 with vehicle_drag: 1.0 models SIH's loop; on SITL it flew no
+  # better than the default lag (README, "What PX4 SITL really did"), so the lag stays.
 safety:
   geofence: {north: [-3.0, 12.0], east: [-5.0, 10.0], alt: [0.0, 3.0]}
 metrics:
