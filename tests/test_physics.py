@@ -287,6 +287,7 @@ def test_compiled_px4_loop_is_bit_identical_to_reference(n):
 
 
 @needs_numba
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the reference on infinite setpoints
 def test_lag_loop_leaves_the_integrator_alone():
     s, cmd, params, dt = random_case(3, 10)
     out = ph.step(s, cmd, dt, params, np.random.default_rng(0), accel=True)

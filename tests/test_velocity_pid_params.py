@@ -181,8 +181,7 @@ def test_gains_other_than_the_missions_beliefs_are_named(tmp_path):
     mission = load_mission(edited_mission(QUICK, tmp_path / "px4.yaml", [(
         "rate: 20.0", "rate: 20.0\n  vehicle_model: px4")]))
     assert mission.controller_params().xy_vel_p_acc == 1.8
-    res, summary, events = _fly(mission, tmp_path / "run", params={
-        "MIS_TAKEOFF_ALT": 1.5, "MPC_XY_VEL_P_ACC": 2.5})
+    res, summary, events = _fly(mission, tmp_path / "run", params={"MPC_XY_VEL_P_ACC": 2.5})
     assert res.outcome == "completed", res.reason  # a warning, not a refusal to fly
     warned = [e for e in events if "other velocity PID gains" in e.get("text", "")]
     assert len(warned) == 1, [e["text"] for e in events]

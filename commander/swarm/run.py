@@ -82,7 +82,8 @@ class RunOptions:
     mirror_rw: bool = False
     """Pass the mirror's messages to the vehicles they address (else dropped and counted)."""
     emulator: dict[str, Any] = field(default_factory=dict)
-    """Extra FleetConfig fields for the bundled emulator (tests, experiments)."""
+    """Extra FleetConfig fields for the bundled emulator (tests, experiments); ``params``
+    (PX4 parameters) is added to the ones the run sets, the others replace the field."""
     key: bytes | None = None
     """MAVLink 2 signing key (``--key FILE``): every frame sent is signed, only correctly
     signed frames are believed. None: unauthenticated links (warned once per run)."""
@@ -309,7 +310,8 @@ class SwarmRun:
         if self.opt.key is not None and not self.opt.provision:
             cfg.signing_key = self.opt.key
         for k, v in self.opt.emulator.items():
-            setattr(cfg, k, v)
+            # PX4 parameters add to those the mission sets (MIS_TAKEOFF_ALT, ...).
+            setattr(cfg, k, {**cfg.params, **v} if k == "params" else v)
         self.fleet = Fleet(cfg)
         await self.fleet.start()
         self.event("emulator", f"bundled emulator: {self.n} vehicles on UDP "
