@@ -203,8 +203,7 @@ class Predictor:
         applied = np.zeros((self.n, 3))  # (N, 3) integral of the applied setpoint
         covered = np.zeros(self.n)  # (N,) part of the interval with a known setpoint [s]
         if self._sent and np.count_nonzero(step):
-            times = np.array([s for s, _ in self._sent])
-            ends = np.append(times[1:], np.inf)
+            times, ends = self._schedule()
             # Only the setpoints acting somewhere in some vehicle's interval.
             first = int(np.searchsorted(ends, float((t0 - up)[step].min()), "right"))
             last = int(np.searchsorted(times, float((t_s - up)[step].max()), "left"))
@@ -229,6 +228,13 @@ class Predictor:
         if active is not None:
             new_i = np.where(np.asarray(active, bool)[:, None], new_i, 0.0)
         self._i = np.nan_to_num(new_i)
+
+    def _schedule(self) -> tuple[np.ndarray, np.ndarray]:
+        """When each remembered setpoint was sent and when the next one was, (K,) each,
+        ascending (the last: inf): setpoint k acts on [times[k] + uplink, ends[k] +
+        uplink)."""
+        times = np.array([s for s, _ in self._sent])
+        return times, np.append(times[1:], np.inf)
 
     @property
     def integrator(self) -> np.ndarray:
@@ -256,10 +262,9 @@ class Predictor:
         start = np.where(np.isfinite(self._t), self._t, t_eff)  # never sampled: no bridge
         if not self._sent:
             return p + v * np.clip(t_eff - start, 0.0, None)[:, None], v, i
-        times = np.array([s for s, _ in self._sent])  # (K,) ascending
-        # Setpoint k acts on [times[k] + uplink, times[k + 1] + uplink); only those still
-        # acting after the oldest sample instant matter (the rest were flown before it).
-        ends = np.append(times[1:], np.inf)
+        times, ends = self._schedule()
+        # Only the setpoints still acting after the oldest sample instant matter (the rest
+        # were flown before it).
         first = int(np.searchsorted(ends + float(uplink.max()), float(start.min()), "right"))
         if first == 0:  # before the first remembered setpoint the measured velocity holds
             p = p + v * np.clip(np.minimum(times[0] + uplink, t_eff) - start, 0.0, None)[:, None]

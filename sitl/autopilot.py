@@ -328,8 +328,7 @@ class Setpoint:
     vel_limits: np.ndarray = field(default_factory=lambda: np.array([12.0, 3.0, 1.5]))
 
 
-LOOP_GAIN_PARAMS = ("MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "MPC_XY_VEL_D_ACC",
-                    "MPC_Z_VEL_P_ACC", "MPC_Z_VEL_I_ACC", "MPC_Z_VEL_D_ACC")
+LOOP_GAIN_PARAMS = tuple(VELOCITY_PID)
 """The parameters of the velocity PID, in the order of ``physics.Command.loop_gains``."""
 
 

@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from commander.dialect.geodesy import GeoPoint
-from commander.dialect.px4 import DEFAULT_HOME
+from commander.dialect.px4 import DEFAULT_HOME, param_field
 from commander.dialect.signing import PX4_UNSIGNED_ALLOWED, Signing
 
 from . import estimator, physics
@@ -247,10 +247,7 @@ class Fleet:
         ``pos_vert_accuracy``."""
         quirks = config.px4_quirks
         # The vehicles' velocity PID parameters start as the physics' gains.
-        pp = config.physics
-        gains = dict(zip(LOOP_GAIN_PARAMS, (pp.xy_vel_p_acc, pp.xy_vel_i_acc, pp.xy_vel_d_acc,
-                                            pp.z_vel_p_acc, pp.z_vel_i_acc, pp.z_vel_d_acc),
-                         strict=True))
+        gains = {k: getattr(config.physics, param_field(k)) for k in LOOP_GAIN_PARAMS}
         params = {**gains, **config.params} if quirks else {**gains, **IDEAL_PARAMS,
                                                             **config.params}
         ap_rngs = [np.random.default_rng(s) for s in seeds[3].spawn(n)]

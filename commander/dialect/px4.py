@@ -85,7 +85,15 @@ VELOCITY_PID: dict[str, float] = {
 """PX4 v1.15's defaults of its multicopter velocity PID (mc_pos_control): P [1/s], I
 [1/s^2] and D [-] gains from velocity error to acceleration, horizontal and vertical. The
 emulator's ``velocity_loop: px4`` flies them (``sitl.physics``) and the station's
-``vehicle_model: px4`` models them (``commander.response``)."""
+``vehicle_model: px4`` models them (``commander.response``). Their order is the order of
+``sitl.physics.Command.loop_gains``."""
+
+
+def param_field(name: str) -> str:
+    """The field that holds PX4 parameter ``name`` in the parameter dataclasses
+    (``sitl.physics.PhysicsParams``, ``commander.controller.ControllerParams``):
+    MPC_XY_VEL_P_ACC -> ``xy_vel_p_acc``."""
+    return name.removeprefix("MPC_").lower()
 
 TILTMAX_AIR_DEG = 45.0
 """MPC_TILTMAX_AIR [deg]: the largest tilt, which bounds the velocity loop's horizontal

@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ..dialect import GeoPoint, mavlink, ned_to_geo
-from ..dialect.px4 import VELOCITY_PID
+from ..dialect.px4 import VELOCITY_PID, param_field
 from ..link.frames import origin_offset
 from ..link.protocol import (
     CommandError,
@@ -196,12 +196,6 @@ def estimate_check(run: SwarmRun) -> None:
               accuracy_m=[round(float(acc[i]), 3) for i in poor], keep_m=round(keep, 3))
 
 
-def controller_field(param: str) -> str:
-    """The mission's belief of a PX4 velocity-PID parameter: MPC_XY_VEL_P_ACC ->
-    ``xy_vel_p_acc`` (of ``controller``)."""
-    return param.removeprefix("MPC_").lower()
-
-
 async def read_velocity_pid(run: SwarmRun) -> None:
     """Have every vehicle's velocity-PID parameters (asked for at connect): ask again for
     what is missing, ``PARAM_TRIES`` times within ``PARAM_TIMEOUT``, and go on without
@@ -260,7 +254,7 @@ def velocity_pid_check(run: SwarmRun) -> None:
                   "controller.vehicle_model: px4, with controller.xy_vel_p_acc ... "
                   "z_vel_d_acc set to these gains, would model it", velocity_pid=read)
         return
-    belief = {n: float(getattr(cp, controller_field(n))) for n in PID_PARAMS}
+    belief = {n: float(getattr(cp, param_field(n))) for n in PID_PARAMS}
     off: dict[str, dict[int, float]] = {}
     for s, values in read.items():
         for n in PID_PARAMS:
@@ -277,13 +271,13 @@ def velocity_pid_check(run: SwarmRun) -> None:
         for s, v in by.items():
             by_value.setdefault(v, []).append(s)
         flown = ", ".join(f"{v:g} on vehicle(s) {ids}" for v, ids in by_value.items())
-        parts.append(f"{n} {flown}, the mission's controller.{controller_field(n)} "
+        parts.append(f"{n} {flown}, the mission's controller.{param_field(n)} "
                      f"{belief[n]:g}")
     bad = sorted({s for by in off.values() for s in by})
     run.event("warning", f"vehicle(s) {bad} fly other velocity PID gains than the mission "
               f"models (controller.vehicle_model: px4): {'; '.join(parts)}; the prediction "
               "and the safety filter assume the mission's: set "
-              f"{', '.join(f'controller.{controller_field(n)}' for n in off)} to what the "
+              f"{', '.join(f'controller.{param_field(n)}' for n in off)} to what the "
               "vehicles fly", sysids=bad,
               params={n: {"mission": belief[n], "vehicles": {str(s): v for s, v in by.items()}}
                       for n, by in off.items()})
