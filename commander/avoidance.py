@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from commander import avoid_kernels
 from commander.obstacles import Obstacle, ObstacleSet, as_obstacle_set, norm
 from commander.params import check, param
 
@@ -236,6 +237,10 @@ def movf(
     slot = np.asarray(slots, dtype=float).reshape(-1, 3)  # (N, 3)
     obs = as_obstacle_set(obstacles)
     n = q.shape[0]
+    if not neighbours and avoid_kernels.accel():
+        out = _movf_compiled(q, slot, obs, params, slot_velocity)
+        if out is not None:
+            return out
 
     a = -params.k_a * (q - slot)  # (N, 3) attraction
     if slot_velocity is not None:
@@ -292,6 +297,51 @@ def movf(
     a_eff = a - (hard * into)[:, None] * nmin
 
     return params.k_v * sat(a_eff + projected, params.v_m)
+
+
+def _kernel_constants(params: AvoidanceParams) -> tuple[np.ndarray, np.ndarray]:
+    """The scalars and the three cubic steps' coefficients ``movf_kernel`` reads, (14,)
+    and (3, 4) (cached per parameter set)."""
+    got = _CONSTANTS.get(params)
+    if got is None:
+        hard_hi = params.hard_radius + params.hard_ramp
+        pull_hi = 2.0 * params.pull_ramp
+        prm = np.array([params.k_a, params.k_r, params.k_v, params.d_safe, params.v_m,
+                        params.hard_radius, params.hard_ramp, params.tie_break,
+                        params.pull_ramp, params.mu, params.d2, hard_hi, pull_hi, _TIE_LEAN])
+        cub = np.zeros((3, 4))
+        cub[0] = cubic_coefficients(params.mu, params.d2)
+        if params.hard_ramp > 0.0:
+            cub[1] = cubic_coefficients(params.hard_radius, hard_hi)
+        if params.pull_ramp > 0.0:
+            cub[2] = cubic_coefficients(params.pull_ramp, pull_hi)
+        got = _CONSTANTS[params] = (prm, cub)
+    return got
+
+
+_CONSTANTS: dict[AvoidanceParams, tuple[np.ndarray, np.ndarray]] = {}
+_NO_FEED = np.zeros((0, 3))
+
+
+def _movf_compiled(q: np.ndarray, slot: np.ndarray, obs: ObstacleSet,
+                   params: AvoidanceParams, slot_velocity: np.ndarray | None
+                   ) -> np.ndarray | None:
+    """``movf`` without neighbours by ``avoid_kernels.movf_kernel`` (the same bits); None
+    when the kernel leaves the call to the numpy path (a vehicle on a surface)."""
+    n = q.shape[0]
+    if obs:
+        dist, nearest = obs.distance(q)
+    else:
+        dist, nearest = np.zeros((n, 0)), np.zeros((n, 0, 3))
+    sv = (_NO_FEED if slot_velocity is None
+          else np.ascontiguousarray(slot_velocity, dtype=float).reshape(n, 3))
+    prm, cub = _kernel_constants(params)
+    out = np.empty((n, 3))
+    if not avoid_kernels.movf_kernel(np.ascontiguousarray(q), np.ascontiguousarray(slot), sv,
+                                     np.ascontiguousarray(dist),
+                                     np.ascontiguousarray(nearest), prm, cub, out):
+        return None
+    return out
 
 
 def influence(

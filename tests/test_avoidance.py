@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from commander.avoidance import (
     AvoidanceParams,
+    _kernel_constants,
     cubic_coefficients,
     influence,
     movf,
@@ -300,3 +301,51 @@ def test_slot_velocity_feed_forward_removes_the_lag_of_a_moving_slot():
     np.testing.assert_allclose(movf(q, q, [], params, slot_velocity=v), v)
     lagging = q - v / params.k_a  # where a pure pull settles behind the slot
     np.testing.assert_allclose(movf(lagging, q, [], params), v, atol=1e-12)
+
+
+# --- the compiled path ------------------------------------------------------------------
+
+
+_KERNEL_OBSTACLES = [Cylinder((3.0, 0.0), 0.3, -5.0, 0.0), Cylinder((5.0, 2.0), 0.25, -5.0, 0.0),
+                     Sphere((2.0, 3.0, -2.0), 0.4), Box((6.0, -2.0, -3.0), (7.0, -1.0, 0.0))]
+
+
+@pytest.mark.parametrize("params", [AvoidanceParams(), SOFT,
+                                    AvoidanceParams(hard_ramp=0.0, pull_ramp=0.0)])
+def test_compiled_movf_has_the_bits_of_the_numpy_path(monkeypatch, params):
+    """avoid_kernels.movf_kernel computes the numpy path's operations in its order: the
+    same bits, for vehicles inside, outside, on an axis, at a slot and far from all."""
+    from commander import avoid_kernels
+
+    if not avoid_kernels.accel():
+        pytest.skip("numba path switched off")
+    rng = np.random.default_rng(3)
+    for trial in range(60):
+        n = int(rng.integers(1, 25))
+        q = np.column_stack([rng.uniform(0, 8, n), rng.uniform(-3, 4, n),
+                             rng.uniform(-4, 0.5, n)])
+        q[0] = [3.0, 0.0, -2.0] if trial % 5 == 0 else q[0]  # on a cylinder's axis
+        slots = q + rng.normal(size=(n, 3)) * (rng.random((n, 1)) < 0.8)  # some on the slot
+        obs = [None, ObstacleSet(_KERNEL_OBSTACLES), _KERNEL_OBSTACLES[:2]][trial % 3]
+        sv = rng.normal(scale=0.3, size=(n, 3)) if trial % 2 else None
+        fast = movf(q, slots, obs, params, slot_velocity=sv)
+        monkeypatch.setenv("IVYSWARM_NO_NUMBA", "1")
+        ref = movf(q, slots, obs, params, slot_velocity=sv)
+        monkeypatch.delenv("IVYSWARM_NO_NUMBA")
+        assert fast.tobytes() == ref.tobytes()
+
+
+def test_compiled_movf_leaves_a_vehicle_on_a_surface_to_the_numpy_path():
+    from commander import avoid_kernels
+
+    if not avoid_kernels.accel():
+        pytest.skip("numba path switched off")
+    obs = ObstacleSet([Sphere((0.0, 0.0, -2.0), 0.5)])
+    q = np.array([[0.5, 0.0, -2.0], [3.0, 0.0, -2.0]])  # the first on the surface
+    dist, near = obs.distance(q)
+    out = np.empty((2, 3))
+    prm, cub = _kernel_constants(AvoidanceParams())
+    assert not avoid_kernels.movf_kernel(q, q + 1.0, np.zeros((0, 3)), np.asarray(dist),
+                                         np.asarray(near), prm, cub, out)
+    v = movf(q, q + 1.0, obs)
+    assert np.all(np.isfinite(v))
