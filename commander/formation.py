@@ -13,6 +13,7 @@ Everything here is a pure function of arrays; nothing reads a clock.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -286,6 +287,9 @@ class LeaderPath:
         object.__setattr__(self, "_cum", np.concatenate([[0.0], np.cumsum(length)]))
         object.__setattr__(self, "_dirs", dirs)
         object.__setattr__(self, "_psi", psi_filled)
+        # The same as Python floats, for one time at a time (pose, heading_at).
+        object.__setattr__(self, "_cum_list", [float(c) for c in self._cum])
+        object.__setattr__(self, "_psi_list", [float(p) for p in psi_filled])
 
     @property
     def length(self) -> float:
@@ -302,8 +306,29 @@ class LeaderPath:
         n = len(self.waypoints)
         return self.start_delay + self._cum[:n] / self.speed
 
+    def _segment(self, t: float) -> tuple[float, int]:
+        """Arc length and segment index at one time ``t``: :meth:`pose`'s, in floats."""
+        s = min(max((t - self.start_delay) * self.speed, 0.0), self._cum_list[-1])
+        idx = bisect.bisect_right(self._cum_list, s) - 1
+        return s, min(max(idx, 0), len(self._dirs) - 1)
+
+    def heading_at(self, t: float) -> float:
+        """``float(self.pose(t).heading)`` for one time ``t``."""
+        if self.heading is not None:
+            return float(self.heading)
+        return self._psi_list[self._segment(float(t))[1]]
+
     def pose(self, t: np.ndarray | float) -> LeaderPose:
         """Leader position, heading and velocity at mission time(s) ``t`` (...)."""
+        if isinstance(t, float | int):  # one time: the same values in fewer passes
+            t = float(t)
+            s, idx = self._segment(t)
+            pos = self.waypoints[idx] + self._dirs[idx] * (s - self._cum_list[idx])
+            moving = self.start_delay <= t < self.arrival_time
+            vel = self._dirs[idx] * self.speed if moving else np.zeros(3)
+            psi = (self._psi[idx] if self.heading is None
+                   else np.full((), float(self.heading)))
+            return LeaderPose(pos=pos, heading=psi, vel=vel)
         t = np.asarray(t, dtype=float)
         s = np.clip((t - self.start_delay) * self.speed, 0.0, self.length)  # arc length (...)
         nseg = len(self._dirs)

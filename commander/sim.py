@@ -225,7 +225,10 @@ def simulate(
     for f in sim.false_landings:
         false_landing[f.vehicle] = min(false_landing[f.vehicle], f.time)
     cuts_of = _LinkCuts(sim.link_cuts, n)
+    any_false_landing = bool(np.isfinite(false_landing).any())
     vehicles = _Autopilots(n, ground[:, 2], false_landing)
+    everyone = np.ones(n, dtype=bool)  # read-only below: every vehicle's sample got through
+    everyone.flags.writeable = False
     stale_timeout = mission.safety.stale_timeout
     # What the ground station holds of each vehicle: its last sample, taken at sample_t.
     held_p, held_v = np.zeros((n, 3)), np.zeros((n, 3))
@@ -263,24 +266,40 @@ def simulate(
         if seen_bias is not None:
             meas_p[:, :2] += seen_bias
         # A sample taken while a vehicle's link is down never arrives: keep the last one.
-        fresh = ~cuts_of.down(t - delay)  # (N,)
-        held_p = np.where(fresh[:, None], meas_p, held_p)
-        if seen_bias is not None:
-            held_bias = np.where(fresh[:, None], seen_bias, held_bias)
-            rec_bias.append(held_bias)
-        held_v = np.where(fresh[:, None], meas_v, held_v)
-        held_down = np.where(fresh, seen.on_ground, held_down)
-        sample_t = np.where(fresh, t - delay, sample_t)
+        fresh = cuts_of.up(t - delay, everyone)  # (N,)
+        if fresh is everyone:  # every sample got through (the same values, fewer passes)
+            held_p = meas_p
+            if seen_bias is not None:
+                held_bias = seen_bias.copy()
+                rec_bias.append(held_bias)
+            held_v = meas_v
+            held_down = seen.on_ground
+            sample_t = np.full(n, t - delay)
+            age = np.full(n, delay)  # (N,) [s] of the data at t
+        else:
+            held_p = np.where(fresh[:, None], meas_p, held_p)
+            if seen_bias is not None:
+                held_bias = np.where(fresh[:, None], seen_bias, held_bias)
+                rec_bias.append(held_bias)
+            held_v = np.where(fresh[:, None], meas_v, held_v)
+            held_down = np.where(fresh, seen.on_ground, held_down)
+            sample_t = np.where(fresh, t - delay, sample_t)
+            age = np.where(fresh, delay, t - sample_t)  # (N,) [s] of the data at t
         meas_p, meas_v = held_p, held_v
-        age = np.where(fresh, delay, t - sample_t)  # (N,) [s] of the data at t
 
         stale = ~left & (age > stale_timeout + _EPS_T)
-        landed = ~left & (sample_t >= false_landing - _EPS_T)
-        events.extend((t, f"vehicle {i + 1}: no data for {age[i]:.2f} s, out of the "
-                          "formation") for i in np.flatnonzero(stale))
-        events.extend((t, f"vehicle {i + 1} reports landed in the air, out of the formation")
-                      for i in np.flatnonzero(landed & ~stale))
-        left |= stale | landed
+        if any_false_landing:
+            landed = ~left & (sample_t >= false_landing - _EPS_T)
+            stale_or_landed = stale | landed
+        else:
+            landed = stale_or_landed = stale
+        if stale_or_landed.any():
+            events.extend((t, f"vehicle {i + 1}: no data for {age[i]:.2f} s, out of the "
+                              "formation") for i in np.flatnonzero(stale))
+            if any_false_landing:
+                events.extend((t, f"vehicle {i + 1} reports landed in the air, out of the "
+                                  "formation") for i in np.flatnonzero(landed & ~stale))
+            left |= stale_or_landed
         active = (t < drop_time) & ~left  # (N,)
         newly = was_active & ~active
         told = newly & (t >= drop_time)  # dropped by the ground station: land in place
@@ -314,20 +333,22 @@ def simulate(
         warm_started = warm_started if idx.size else 0
         solved_before = bool(idx.size)
 
-        received = rng_link.random(n) >= sim.packet_loss  # (N,) bool
+        # (N,) bool; nothing else draws from rng_link, and no draw is below a loss of 0.
+        received = rng_link.random(n) >= sim.packet_loss if sim.packet_loss > 0.0 else everyone
         lag = lag_lo if lag_hi <= lag_lo else float(rng_lag.uniform(lag_lo, lag_hi))
         send = max(t + lag, last_send)  # one tick's setpoints leave after the previous ones
         last_send = send
         lag_seen.add(send - t)
         # Sent only to the formation; nothing crosses a link that is down.
-        delivered = received & active & ~cuts_of.down(send)
+        delivered = received & active & cuts_of.up(send, everyone)
         in_flight.append((send + delay, v_cmd.copy(), delivered))
 
         # -- record the tick (true state at t) ----------------------------------------------
         slots_now = control.slots(t)  # (N, 3) P_i(t)
         rec_t.append(t)
         rec_pos.append(state.pos.copy())
-        rec_slots.append(np.where(active[:, None], slots_now, np.nan))
+        rec_slots.append(slots_now if active.all() else np.where(active[:, None], slots_now,
+                                                                   np.nan))
         rec_active.append(active.copy())
         rec_cmd.append(v_cmd)
         rec_vf.append(vf)
@@ -344,7 +365,7 @@ def simulate(
             ("interventions", out.interventions),
             ("qp_solved", int(report is not None and report.qp_solved)),
             ("infeasible", 0 if report is None else int(report.infeasible)),
-            ("lost", int((~received).sum())),
+            ("lost", 0 if received is everyone else int((~received).sum())),
         ):
             stats[key].append(val)
 
@@ -358,7 +379,7 @@ def simulate(
             break
 
         # -- physics over [t, t + dt], piecewise at setpoint arrivals and sample instants --
-        heading = float(leader.pose(t).heading)
+        heading = leader.heading_at(t)
         cuts = sorted(
             {t + dt}
             | {a for a, _, _ in in_flight if t - _EPS_T <= a < t + dt - _EPS_T}
@@ -377,7 +398,8 @@ def simulate(
                 bias_snapshots[int(round((now + delay) / dt))] = bias
             if cut - now > _EPS_T:
                 cmd = vehicles.command(setpoint, heading, bias)
-                state = physics.step(state, cmd, cut - now, pp, rng_phys)
+                # Nothing here reads the heading: the physics leaves the yaw alone.
+                state = physics.step(state, cmd, cut - now, pp, rng_phys, yaw=False)
                 if bias is not None:
                     bias = estimator.advance_position_error(bias, cut - now, error_sigma,
                                                             error_tau, rng_estimate)
@@ -449,6 +471,14 @@ class _LinkCuts:
         self.start = np.array([c.start for c in cuts], dtype=float)
         self.end = np.array([c.end for c in cuts], dtype=float)
 
+    def up(self, t: float, everyone: np.ndarray) -> np.ndarray:
+        """(N,) bool: the vehicle's link is up at time ``t``; ``everyone`` itself (all
+        True, not to be written) when every link is."""
+        if self.vehicle.size == 0:
+            return everyone
+        down = self.down(t)
+        return everyone if not down.any() else ~down
+
     def down(self, t: float) -> np.ndarray:
         """(N,) bool: the vehicle's link is down at time ``t``."""
         out = np.zeros(self.n, dtype=bool)
@@ -474,26 +504,52 @@ class _Autopilots:
         self.disarm_at = false_landing + _px4_default("COM_DISARM_LAND")
         self.of_loss_t = _px4_default("COM_OF_LOSS_T")
         self.fail_act_t = _px4_default("COM_FAIL_ACT_T")
+        # What stays the same until a mode changes or a setpoint arrives: the deadlines
+        # and their earliest, and the last command built (with what it was built from).
+        self._dl: np.ndarray | None = None
+        self._dl_min = -math.inf
+        self._cmd: tuple[Any, ...] | None = None
+        self._nan3 = np.full((n, 3), np.nan)
+        self._zeros = np.zeros(n)
+        self._on = np.ones(n, dtype=bool)
+        for a in (self._nan3, self._zeros, self._on):
+            a.flags.writeable = False
+
+    def _changed(self) -> None:
+        self._dl = None
+        self._cmd = None
 
     def received(self, got: np.ndarray, at: float) -> None:
         self.last_sp = np.where(got, at, self.last_sp)
+        self._dl = None
 
     def land(self, which: np.ndarray, where: np.ndarray) -> None:
         """Told to land in place (NAV_LAND at ``where``'s north, east)."""
         which = which & (self.mode != OFF)
+        self._changed()
         self.mode[which] = LAND
         self.landing[which] = where[which]
         self.landing[which, 2] = self.ground_z[which]
 
     def _deadlines(self) -> np.ndarray:
         """(N,) the next instant each vehicle's mode changes by itself (inf: never)."""
-        timeout = np.where(self.mode == OFFBOARD, self.last_sp + self.of_loss_t, np.inf)
-        act = np.where(self.mode == HOLD, self.failsafe_since + self.fail_act_t, np.inf)
-        disarm = np.where(self.mode != OFF, self.disarm_at, np.inf)
-        return np.minimum(np.minimum(timeout, act), disarm)
+        if self._dl is None:
+            timeout = np.where(self.mode == OFFBOARD, self.last_sp + self.of_loss_t, np.inf)
+            act = np.where(self.mode == HOLD, self.failsafe_since + self.fail_act_t, np.inf)
+            disarm = np.where(self.mode != OFF, self.disarm_at, np.inf)
+            self._dl = np.minimum(np.minimum(timeout, act), disarm)
+            self._dl_min = float(self._dl.min())  # never NaN
+        return self._dl
+
+    def _earliest(self) -> float:
+        """The earliest of :meth:`_deadlines`."""
+        self._deadlines()
+        return self._dl_min
 
     def switch_times(self, t0: float, t1: float) -> set[float]:
         """The instants in (t0, t1) at which a mode may change (physics is cut there)."""
+        if self._earliest() >= t1 - _EPS_T:
+            return set()
         d = self._deadlines()
         return {float(x) for x in d[(d > t0 + _EPS_T) & (d < t1 - _EPS_T)]}
 
@@ -503,8 +559,9 @@ class _Autopilots:
         (N, 2) each estimate's horizontal bias (None: none): a hold or landing position is
         set where the vehicle believes it is."""
         events: list[tuple[float, str]] = []
-        if not np.any(self._deadlines() <= now + _EPS_T):
+        if self._earliest() > now + _EPS_T:
             return events
+        self._changed()
         pos = _estimate(pos, bias)
         off = (self.mode != OFF) & (self.disarm_at <= now + _EPS_T)
         timeout = ~off & (self.mode == OFFBOARD) & (self.last_sp + self.of_loss_t <= now + _EPS_T)
@@ -527,6 +584,20 @@ class _Autopilots:
         """The vehicles' command: the setpoint in offboard, the hold or landing position in
         those modes, motors off when disarmed. ``bias`` (N, 2): each estimate's horizontal
         bias now (None: none); the physics needs the position setpoints in truth."""
+        hit = self._cmd
+        if hit is not None and hit[0] is setpoint and hit[1] == heading and hit[2] is bias:
+            return hit[3]
+        if not np.any(self.mode):  # all in offboard: the same values, fewer passes
+            cmd = physics.Command(vel_sp=setpoint, pos_sp=self._nan3,
+                                  yaw_sp=np.full(self.n, heading), yaw_rate_sp=self._zeros,
+                                  motors_on=self._on)
+        else:
+            cmd = self._command(setpoint, heading, bias)
+        self._cmd = (setpoint, heading, bias, cmd)
+        return cmd
+
+    def _command(self, setpoint: np.ndarray, heading: float,
+                 bias: np.ndarray | None) -> physics.Command:
         mode = self.mode[:, None]
         pos_sp = np.where(mode == HOLD, self.hold, np.where(mode == LAND, self.landing, np.nan))
         if bias is not None:

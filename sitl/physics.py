@@ -375,22 +375,27 @@ def step(
     params: PhysicsParams,
     rng: np.random.Generator,
     accel: bool | None = None,
+    *,
+    yaw: bool = True,
 ) -> State:
     """Advance all vehicles by ``dt`` seconds under ``cmd``; returns the new true state.
 
     ``accel`` picks the compiled kernels (True) or the numpy reference (False); None
-    follows :data:`ACCEL`. Both give the same bits and draw the same random numbers."""
+    follows :data:`ACCEL`. Both give the same bits and draw the same random numbers.
+    ``yaw`` False leaves ``state.yaw`` as it is, for a caller that never reads it (nothing
+    else depends on the heading; the rest of the state is the same)."""
     if dt <= 0.0:
         return state
     k = max(1, int(np.ceil(dt / params.max_substep)))
     h = dt / k
     if (ACCEL if accel is None else accel) and _kernel.AVAILABLE:
-        fast = _step_compiled(state, cmd, k, h, params, rng)
+        fast = _step_compiled(state, cmd, k, h, params, rng, yaw)
         if fast is not None:
             return fast
+    start = state
     for _ in range(k):
         state = _substep(state, cmd, h, params, rng)
-    return state
+    return state if yaw else replace(state, yaw=start.yaw)
 
 
 _F64 = np.dtype(np.float64)
@@ -435,7 +440,7 @@ def _packed(params: PhysicsParams) -> np.ndarray:
 
 def _step_compiled(
     state: State, cmd: Command, k: int, h: float, params: PhysicsParams,
-    rng: np.random.Generator,
+    rng: np.random.Generator, with_yaw: bool = True,
 ) -> State | None:
     """``k`` substeps of :func:`_substep` by the compiled kernels, or None (nothing drawn
     from ``rng``) when an argument is not what they take: float64 ndarrays of the
@@ -486,7 +491,7 @@ def _step_compiled(
     # Yaw, whose two angle wraps end in numpy's arctan2 (see sitl.physics_kernel).
     yaw, yaw_sp, yaw_rate_sp = c(state.yaw), c(cmd.yaw_sp), c(cmd.yaw_rate_sp)
     err = np.zeros(n)
-    for _ in range(k):
+    for _ in range(k if with_yaw else 0):
         if any_yaw_sp:
             sc = _kernel.yaw_error_arg(yaw_sp, yaw)
             err = np.arctan2(sc[0], sc[1])
