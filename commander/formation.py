@@ -14,6 +14,7 @@ Everything here is a pure function of arrays; nothing reads a clock.
 from __future__ import annotations
 
 import bisect
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -360,11 +361,17 @@ class FormationSchedule:
 
     def index_at(self, t: np.ndarray | float) -> np.ndarray:
         """Index of the formation in force at time(s) ``t``, (...) int."""
+        if isinstance(t, float | int):  # one time: the same index without arrays
+            return np.intp(max(bisect.bisect_right(self._starts, float(t)) - 1, 0))
         starts = np.array([s.start_time for s in self.stages])
         return np.clip(np.searchsorted(starts, np.asarray(t, float), side="right") - 1, 0, None)
 
     def spec_at(self, t: float) -> FormationSpec:
         return self.stages[int(self.index_at(t))].spec
+
+    @functools.cached_property
+    def _starts(self) -> list[float]:
+        return [float(s.start_time) for s in self.stages]
 
 
 class VirtualStructure:
@@ -402,7 +409,7 @@ class VirtualStructure:
         """
         act = self.active if active is None else np.asarray(active, dtype=bool)
         stage = int(self.schedule.index_at(t))
-        if stage == self.stage and np.array_equal(act, self.active):
+        if stage == self.stage and bool((act == self.active).all()):
             return False
         self.stage, self.active = stage, act.copy()
         self._recent.clear()

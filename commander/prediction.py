@@ -87,6 +87,14 @@ ACCURACY_RTOL = 1e-6
 """Relative excess of a reported variance over the mission's noise taken as rounding."""
 
 
+def nan_to_num(x: np.ndarray) -> np.ndarray:
+    """``np.nan_to_num(x)`` (a copy, NaN -> 0, +-inf -> +-max), in one pass over ``x``
+    when it is all finite (the common case)."""
+    if np.isfinite(x).all():
+        return np.array(x, copy=True)
+    return np.nan_to_num(x)
+
+
 def estimate_offset_sigma(accuracy: np.ndarray, sigma_p: float) -> np.ndarray:
     """Per-axis standard deviation [m], (N,), of the part of each vehicle's reported
     position error that the white noise ``sigma_p`` (per axis) does not explain.
@@ -210,7 +218,7 @@ class Predictor:
             for k in range(first, last):
                 lo = np.maximum(t0, times[k] + up)
                 hi = np.minimum(t_s, ends[k] + up)
-                w = np.where(step, np.clip(hi - lo, 0.0, None), 0.0)
+                w = np.where(step, np.maximum(hi - lo, 0.0), 0.0)
                 applied += self._sent[k][1] * w[:, None]
                 covered += w
         v_mean = 0.5 * (self._v + z_v)  # (N, 3)
@@ -227,7 +235,7 @@ class Predictor:
         new_i = np.where(step[:, None], self._i + incr + corr, self._i)
         if active is not None:
             new_i = np.where(np.asarray(active, bool)[:, None], new_i, 0.0)
-        self._i = np.nan_to_num(new_i)
+        self._i = nan_to_num(new_i)
 
     def _schedule(self) -> tuple[np.ndarray, np.ndarray]:
         """When each remembered setpoint was sent and when the next one was, (K,) each,
@@ -256,28 +264,28 @@ class Predictor:
         uplink = np.broadcast_to(np.asarray(uplink, dtype=float), (self.n,))
         self._uplink = uplink.copy()
         t_eff = t + uplink  # (N,)
-        p = np.nan_to_num(self._p)
+        p = nan_to_num(self._p)
         v = self._v.copy()
         i = self._i.copy()
         start = np.where(np.isfinite(self._t), self._t, t_eff)  # never sampled: no bridge
         if not self._sent:
-            return p + v * np.clip(t_eff - start, 0.0, None)[:, None], v, i
+            return p + v * np.maximum(t_eff - start, 0.0)[:, None], v, i
         times, ends = self._schedule()
         # Only the setpoints still acting after the oldest sample instant matter (the rest
         # were flown before it).
         first = int(np.searchsorted(ends + float(uplink.max()), float(start.min()), "right"))
         if first == 0:  # before the first remembered setpoint the measured velocity holds
-            p = p + v * np.clip(np.minimum(times[0] + uplink, t_eff) - start, 0.0, None)[:, None]
+            p = p + v * np.maximum(np.minimum(times[0] + uplink, t_eff) - start, 0.0)[:, None]
         for k in range(first, len(times)):
             lo = np.maximum(start, times[k] + uplink)
             hi = np.minimum(t_eff, ends[k] + uplink)
-            h = np.clip(hi - lo, 0.0, None)
+            h = np.maximum(hi - lo, 0.0)
             p, v, i = self.model.step(p, v, i, self._sent[k][1], h)
         return p, v, i
 
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
         """How far ahead of the newest sample the prediction reaches [s], (N,)."""
-        return np.clip(t + uplink - np.where(np.isfinite(self._t), self._t, t), 0.0, None)
+        return np.maximum(t + uplink - np.where(np.isfinite(self._t), self._t, t), 0.0)
 
     def uncertainty(self, lead: np.ndarray) -> np.ndarray:
         """Per-vehicle error margin [m], (N,): ``SIGMA_K`` standard deviations of the

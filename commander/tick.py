@@ -26,7 +26,7 @@ from .formation import VirtualStructure
 from .game import FormationGame
 from .mission import Mission
 from .obstacles import Cylinder, ObstacleSet
-from .prediction import Predictor, accuracy_margin
+from .prediction import Predictor, accuracy_margin, nan_to_num
 from .solvers import REGISTRY, solve
 
 OVERHEAD = 0.5
@@ -226,17 +226,21 @@ class FormationControl:
             vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
             self.predictor.update(t, positions, vel, age, active, uplink)
             p_hat, v_hat, i_hat = self.predictor.predict_state(t, uplink)
+            everyone = bool(active.all())  # then the np.where below would copy
             if self.predictor.model.is_lag or velocities is None:
                 i_hat = None  # no integrator, or no measured velocity to estimate it from
-            else:
+            elif not everyone:
                 i_hat = np.where(active[:, None], i_hat, 0.0)
-            p_hat = np.where(active[:, None], p_hat, positions)
+            if not everyone:
+                p_hat = np.where(active[:, None], p_hat, positions)
             margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
             if accuracy is not None and self.use_accuracy:
                 margin = margin + accuracy_margin(accuracy, self.pos_noise)
             # The safety filter keeps min_separation, or contact plus both margins if larger.
             min_sep = self.controller.params.min_separation
-            margin = np.where(active, np.maximum(0.0, self.radius + margin - 0.5 * min_sep), 0.0)
+            margin = np.maximum(0.0, self.radius + margin - 0.5 * min_sep)
+            if not everyone:
+                margin = np.where(active, margin, 0.0)
         else:  # the newest sample taken as the present, flying the last command
             p_hat, v_hat, margin = np.asarray(positions, dtype=float), None, None
             i_hat = None
@@ -277,7 +281,7 @@ class FormationControl:
                                self.avoidance, vehicle_radius=self.radius, slot_velocity=ff)
             else:
                 vo[idx] = self._warm
-        v_cmd = self.controller.step(p_hat, np.nan_to_num(vf), np.nan_to_num(vo), active,
+        v_cmd = self.controller.step(p_hat, nan_to_num(vf), nan_to_num(vo), active,
                                      fixed=others, velocities=v_hat, margin=margin,
                                      obstacles=obstacles, integrator=i_hat)
         self.v_prev = v_cmd
