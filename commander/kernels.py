@@ -164,41 +164,44 @@ def own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki):
 
 
 @jit
-def coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc):
-    """(pair sum, obstacle sum) of vehicle i at y: sum phi over its pairs (pbase (E, 3) =
-    p_i - p_j - dt v_j) and sum phi_o over its near obstacles; sc = [dt, d_sep, d_obs,
-    eta3, eta4]. J_i = own + eta3 * pair sum + eta4 * obstacle sum."""
+def add_coupling(i, y0s, y1s, y2s, out, rows, count, pptr, pbase, optr, okind, oprm, pos,
+                 sc):
+    """out[j] += eta3 * (sum phi over vehicle i's pairs) and then += eta4 * (sum phi_o over
+    its near obstacles), at candidate (y0s[j], y1s[j], y2s[j]), for j = rows[:count];
+    pbase (E, 3) = p_i - p_j - dt v_j, sc = [dt, d_sep, d_obs, eta3, eta4]. With out[j]
+    holding the own quadratic this makes J_i = own + eta3 * pair sum + eta4 * obstacle sum.
+
+    One call scores a batch of one vehicle's candidates: the pair and obstacle loops are
+    written out here, once, instead of in a helper called per candidate, since numba
+    reference-counts every array handed to a call (inlined or not) at each call, which
+    costs several times the arithmetic of a candidate."""
     dt = sc[0]
-    pa = 0.0
-    for e in range(pptr[i], pptr[i + 1]):
-        q0 = pbase[e, 0] + dt * y0
-        q1 = pbase[e, 1] + dt * y1
-        q2 = pbase[e, 2] + dt * y2
-        h = sc[1] - math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        if h > 0.0:
-            pa += h * h
-    po = 0.0
-    if optr[i + 1] > optr[i]:
-        q0 = pos[i, 0] + dt * y0
-        q1 = pos[i, 1] + dt * y1
-        q2 = pos[i, 2] + dt * y2
-        for o in range(optr[i], optr[i + 1]):
-            h = sc[2] - sdf_one(okind[o], oprm[o, 0], oprm[o, 1], oprm[o, 2], oprm[o, 3],
-                                oprm[o, 4], oprm[o, 5], q0, q1, q2)
+    p_lo, p_hi, o_lo, o_hi = pptr[i], pptr[i + 1], optr[i], optr[i + 1]
+    for r in range(count):
+        j = rows[r]
+        y0, y1, y2 = y0s[j], y1s[j], y2s[j]
+        pa = 0.0
+        for e in range(p_lo, p_hi):
+            q0 = pbase[e, 0] + dt * y0
+            q1 = pbase[e, 1] + dt * y1
+            q2 = pbase[e, 2] + dt * y2
+            h = sc[1] - math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
             if h > 0.0:
-                po += h * h
-    return pa, po
-
-
-@jit
-def vehicle_cost(i, y0, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc):
-    """J_i of candidate y for vehicle i, the others fixed (folded into pbase)."""
-    out = own_cost(y0, y1, y2, a[i], c[i, 0], c[i, 1], c[i, 2], k[i])
-    if pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]:
-        pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
-        out += sc[3] * pa
-        out += sc[4] * po
-    return out
+                pa += h * h
+        po = 0.0
+        if o_hi > o_lo:
+            q0 = pos[i, 0] + dt * y0
+            q1 = pos[i, 1] + dt * y1
+            q2 = pos[i, 2] + dt * y2
+            for o in range(o_lo, o_hi):
+                h = sc[2] - sdf_one(okind[o], oprm[o, 0], oprm[o, 1], oprm[o, 2], oprm[o, 3],
+                                    oprm[o, 4], oprm[o, 5], q0, q1, q2)
+                if h > 0.0:
+                    po += h * h
+        f = out[j]
+        f += sc[3] * pa
+        f += sc[4] * po
+        out[j] = f
 
 
 @jit
@@ -207,17 +210,15 @@ def response_costs_kernel(y, out, g, pbase):
     g the GameTables, pbase (E, 3) = ``g.pair_base(v)``."""
     a, c, k, pptr, optr, okind, oprm, pos, sc = (g.a, g.c, g.k, g.pptr, g.optr, g.okind,
                                                 g.oprm, g.pos, g.sc)
+    nb = y.shape[0]
+    rows = np.arange(nb)
     for i in range(y.shape[1]):
         ai, ki, ci0, ci1, ci2 = a[i], k[i], c[i, 0], c[i, 1], c[i, 2]
-        coupled = pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]
-        for b in range(y.shape[0]):
-            y0, y1, y2 = y[b, i, 0], y[b, i, 1], y[b, i, 2]
-            f = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
-            if coupled:
-                pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
-                f += sc[3] * pa
-                f += sc[4] * po
-            out[b, i] = f
+        for b in range(nb):
+            out[b, i] = own_cost(y[b, i, 0], y[b, i, 1], y[b, i, 2], ai, ci0, ci1, ci2, ki)
+        if pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]:
+            add_coupling(i, y[:, i, 0], y[:, i, 1], y[:, i, 2], out[:, i], rows, nb, pptr,
+                         pbase, optr, okind, oprm, pos, sc)
 
 
 @jit
@@ -265,13 +266,21 @@ def _refine1(i, vi0, vi1, vi2, b0, b1, b2, steps, vmax, a, c, k, pptr, pbase, op
              oprm, pos, sc):
     """Best response of one coupled vehicle, as ``FormationGame._refine``: projected descent
     with central differences and adaptive steps from eight starts (closed form, current
-    strategy, closed form +- 0.5 vmax along each axis); -> (y0, y1, y2, J_i)."""
+    strategy, closed form +- 0.5 vmax along each axis); -> (y0, y1, y2, J_i).
+
+    Each step scores its 48 probes (six per start), then its eight trial points, as one
+    batch each (``add_coupling``)."""
     dt = sc[0]
     ys = np.empty((8, 3))
     fs = np.empty(8)
     al = np.empty(8)
-    tr = np.empty((8, 3))
+    tr0, tr1, tr2 = np.empty(8), np.empty(8), np.empty(8)
     ft = np.empty(8)
+    q0, q1, q2 = np.empty(48), np.empty(48), np.empty(48)  # probes: start s, 6 s + 2 d (+1)
+    fq = np.empty(48)
+    rows = np.arange(48)
+    ai, ki, ci0, ci1, ci2 = a[i], k[i], c[i, 0], c[i, 1], c[i, 2]
+    coupled = pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]
     h = 1e-6 * vmax
     ys[0, 0], ys[0, 1], ys[0, 2] = b0, b1, b2
     ys[1, 0], ys[1, 1], ys[1, 2] = vi0, vi1, vi2
@@ -281,32 +290,41 @@ def _refine1(i, vi0, vi1, vi2, b0, b1, b2, steps, vmax, a, c, k, pptr, pbase, op
     lip = 2.0 * a[i] + 2.0 * dt * dt * (sc[3] * (pptr[i + 1] - pptr[i])
                                         + sc[4] * (optr[i + 1] - optr[i]))
     for s in range(8):
-        ys[s, 0], ys[s, 1], ys[s, 2] = project3(ys[s, 0], ys[s, 1], ys[s, 2], vmax)
-        fs[s] = vehicle_cost(i, ys[s, 0], ys[s, 1], ys[s, 2], a, c, k, pptr, pbase, optr,
-                             okind, oprm, pos, sc)
+        y0, y1, y2 = project3(ys[s, 0], ys[s, 1], ys[s, 2], vmax)
+        ys[s, 0], ys[s, 1], ys[s, 2] = y0, y1, y2
+        tr0[s], tr1[s], tr2[s] = y0, y1, y2
+        fs[s] = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
         al[s] = 1.0 / lip
+    if coupled:
+        add_coupling(i, tr0, tr1, tr2, fs, rows, 8, pptr, pbase, optr, okind, oprm, pos, sc)
     quiet = 0
     for _ in range(steps):
+        for s in range(8):
+            y0, y1, y2 = ys[s, 0], ys[s, 1], ys[s, 2]
+            for d in range(3):
+                for sign in range(2):
+                    e = 6 * s + 2 * d + sign
+                    step = h if sign == 0 else -h
+                    q0[e] = y0 + step if d == 0 else y0
+                    q1[e] = y1 + step if d == 1 else y1
+                    q2[e] = y2 + step if d == 2 else y2
+                    fq[e] = own_cost(q0[e], q1[e], q2[e], ai, ci0, ci1, ci2, ki)
+        if coupled:
+            add_coupling(i, q0, q1, q2, fq, rows, 48, pptr, pbase, optr, okind, oprm, pos, sc)
+        for s in range(8):
+            y0, y1, y2 = ys[s, 0], ys[s, 1], ys[s, 2]
+            g0 = (fq[6 * s] - fq[6 * s + 1]) / (2.0 * h)
+            g1 = (fq[6 * s + 2] - fq[6 * s + 3]) / (2.0 * h)
+            g2 = (fq[6 * s + 4] - fq[6 * s + 5]) / (2.0 * h)
+            tr0[s], tr1[s], tr2[s] = project3(y0 - al[s] * g0, y1 - al[s] * g1,
+                                              y2 - al[s] * g2, vmax)
+            ft[s] = own_cost(tr0[s], tr1[s], tr2[s], ai, ci0, ci1, ci2, ki)
+        if coupled:
+            add_coupling(i, tr0, tr1, tr2, ft, rows, 8, pptr, pbase, optr, okind, oprm, pos,
+                         sc)
         gain = 0.0
         fmax = 0.0
         for s in range(8):
-            y0, y1, y2 = ys[s, 0], ys[s, 1], ys[s, 2]
-            g0 = (vehicle_cost(i, y0 + h, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm,
-                               pos, sc)
-                  - vehicle_cost(i, y0 - h, y1, y2, a, c, k, pptr, pbase, optr, okind, oprm,
-                                 pos, sc)) / (2.0 * h)
-            g1 = (vehicle_cost(i, y0, y1 + h, y2, a, c, k, pptr, pbase, optr, okind, oprm,
-                               pos, sc)
-                  - vehicle_cost(i, y0, y1 - h, y2, a, c, k, pptr, pbase, optr, okind, oprm,
-                                 pos, sc)) / (2.0 * h)
-            g2 = (vehicle_cost(i, y0, y1, y2 + h, a, c, k, pptr, pbase, optr, okind, oprm,
-                               pos, sc)
-                  - vehicle_cost(i, y0, y1, y2 - h, a, c, k, pptr, pbase, optr, okind, oprm,
-                                 pos, sc)) / (2.0 * h)
-            tr[s, 0], tr[s, 1], tr[s, 2] = project3(y0 - al[s] * g0, y1 - al[s] * g1,
-                                                    y2 - al[s] * g2, vmax)
-            ft[s] = vehicle_cost(i, tr[s, 0], tr[s, 1], tr[s, 2], a, c, k, pptr, pbase, optr,
-                                 okind, oprm, pos, sc)
             if ft[s] < fs[s]:
                 gain = max(gain, fs[s] - ft[s])
             fmax = max(fmax, abs(fs[s]))
@@ -315,7 +333,7 @@ def _refine1(i, vi0, vi1, vi2, b0, b1, b2, steps, vmax, a, c, k, pptr, pbase, op
             break
         for s in range(8):
             if ft[s] < fs[s]:
-                ys[s, 0], ys[s, 1], ys[s, 2] = tr[s, 0], tr[s, 1], tr[s, 2]
+                ys[s, 0], ys[s, 1], ys[s, 2] = tr0[s], tr1[s], tr2[s]
                 fs[s] = ft[s]
                 al[s] *= 1.5
             else:
@@ -339,12 +357,19 @@ def best_response_kernel(v, y0, steps, vmax, out, g, pbase) -> float:
     a, c, k, pptr, optr, okind, oprm, pos, sc = (g.a, g.c, g.k, g.pptr, g.optr, g.okind,
                                                 g.oprm, g.pos, g.sc)
     gap = 0.0
+    p0, p1, p2, fj = np.empty(2), np.empty(2), np.empty(2), np.empty(2)  # y0 and v of i
+    rows = np.arange(2)
     for i in range(v.shape[0]):
         b0, b1, b2 = y0[i, 0], y0[i, 1], y0[i, 2]
-        own0 = own_cost(b0, b1, b2, a[i], c[i, 0], c[i, 1], c[i, 2], k[i])
-        j0 = vehicle_cost(i, b0, b1, b2, a, c, k, pptr, pbase, optr, okind, oprm, pos, sc)
-        jv = vehicle_cost(i, v[i, 0], v[i, 1], v[i, 2], a, c, k, pptr, pbase, optr, okind,
-                          oprm, pos, sc)
+        ai, ki, ci0, ci1, ci2 = a[i], k[i], c[i, 0], c[i, 1], c[i, 2]
+        own0 = own_cost(b0, b1, b2, ai, ci0, ci1, ci2, ki)
+        j0 = own0
+        jv = own_cost(v[i, 0], v[i, 1], v[i, 2], ai, ci0, ci1, ci2, ki)
+        if pptr[i + 1] > pptr[i] or optr[i + 1] > optr[i]:
+            p0[0], p1[0], p2[0], fj[0] = b0, b1, b2, j0
+            p0[1], p1[1], p2[1], fj[1] = v[i, 0], v[i, 1], v[i, 2], jv
+            add_coupling(i, p0, p1, p2, fj, rows, 2, pptr, pbase, optr, okind, oprm, pos, sc)
+            j0, jv = fj[0], fj[1]
         if j0 - own0 > 0.0:
             b0, b1, b2, j0 = _refine1(i, v[i, 0], v[i, 1], v[i, 2], b0, b1, b2, steps, vmax,
                                       a, c, k, pptr, pbase, optr, okind, oprm, pos, sc)
@@ -460,6 +485,7 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
     f = np.empty(m2)
     c0, c1, c2 = np.empty(m_n), np.empty(m_n), np.empty(m_n)
     idx = np.empty(m2, dtype=np.int64)
+    rows = np.empty(m2, dtype=np.int64)
     n0, n1, n2, nf = np.empty(m2), np.empty(m2), np.empty(m2), np.empty(m2)
     kick = 0.1 * span
     cm = (m_n - 1) * _WORD
@@ -472,6 +498,7 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
             c0[m], c1[m], c2[m] = C[m, i, 0], C[m, i, 1], C[m, i, 2]
         for t in range(t_n):
             # Step 8: chaotic perturbation of rank slot m (not the best), re-scored.
+            nr = 0  # rows to score with the coupling (a batch per vehicle, see add_coupling)
             for m in range(1, m_n):
                 if (hw[t, m] + 0.5) * _WORD < p_chaos:
                     c0[m] = _logistic1(c0[m])
@@ -481,17 +508,17 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
                                           x1[m] + kick * (c1[m] - 0.5),
                                           x2[m] + kick * (c2[m] - 0.5), vmax)
                     x0[m], x1[m], x2[m] = y0, y1, y2
-                    fy = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
-                    if coupled:
-                        pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos,
-                                          sc)
-                        fy += sc[3] * pa
-                        fy += sc[4] * po
-                    f[m] = fy
+                    f[m] = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+                    rows[nr] = m
+                    nr += 1
+            if coupled and nr:
+                add_coupling(i, x0, x1, x2, f, rows, nr, pptr, pbase, optr, okind, oprm, pos,
+                             sc)
             # Steps 9-17: growth vector, random neighbour, follow or chaotic jump.
             b0, b1, b2 = x0[0], x1[0], x2[0]
             # The best's child is an exact copy (its growth vector is 0): no draw needed.
             x0[m_n], x1[m_n], x2[m_n], f[m_n] = b0, b1, b2, f[0]
+            nr = 0
             for m in range(1, m_n):
                 ch = m_n + m
                 if x0[m] == b0 and x1[m] == b1 and x2[m] == b2:
@@ -504,12 +531,9 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
                     if y0 == x0[m] and y1 == x1[m] and y2 == x2[m]:
                         f[ch] = f[m]
                         continue
-                    fy = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
-                    if coupled:
-                        pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
-                        fy += sc[3] * pa
-                        fy += sc[4] * po
-                    f[ch] = fy
+                    f[ch] = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+                    rows[nr] = ch
+                    nr += 1
                     continue
                 r = (w[t, i, m, 0] + 0.5) * _WORD
                 # (m + 1 + offset) mod M without an integer division (slow in a loop)
@@ -532,12 +556,12 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
                     s2 = ((c2[m] - 0.5) * span) * d2
                 y0, y1, y2 = project3(s0 + x0[m], s1 + x1[m], s2 + x2[m], vmax)
                 x0[ch], x1[ch], x2[ch] = y0, y1, y2
-                fy = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
-                if coupled:
-                    pa, po = coupling(i, y0, y1, y2, pptr, pbase, optr, okind, oprm, pos, sc)
-                    fy += sc[3] * pa
-                    fy += sc[4] * po
-                f[ch] = fy
+                f[ch] = own_cost(y0, y1, y2, ai, ci0, ci1, ci2, ki)
+                rows[nr] = ch
+                nr += 1
+            if coupled and nr:
+                add_coupling(i, x0, x1, x2, f, rows, nr, pptr, pbase, optr, okind, oprm, pos,
+                             sc)
             # Steps 22-25: the best M of parents and children, in the order of a stable
             # sort of the concatenation. Parents are insertion-sorted (only the kicked
             # rows moved); a child at least as bad as the worst parent ranks >= M, so only
