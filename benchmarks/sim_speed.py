@@ -5,6 +5,7 @@
     python benchmarks/sim_speed.py --methods ipso apf --iterations 30 --json out.json
     python benchmarks/sim_speed.py --breakdown           # + where a tick's time goes
     python benchmarks/sim_speed.py --root ../other-tree  # time another checkout, same run
+    python benchmarks/sim_speed.py --batch 8 --workers 2 # campaign throughput (simulate_batch)
 
 The target is a real-time factor of at least 30 (a mission simulated 30x faster than it
 would fly). Each figure is the wall time of one whole ``simulate`` call, measured around
@@ -16,6 +17,11 @@ of each method before the timed ones loads the compiled kernels, so that one-off
 time per tick of each part of the loop (solver, game set-up, Nash gap, avoider, safety
 filter, prediction, slots, physics, the rest). The profiler's own overhead inflates the
 Python-heavy parts, so those figures are shares, not the wall times of the table.
+
+``--batch K`` flies seeds 0..K-1 of the first method in one ``simulate_batch`` call
+(``--workers W`` processes) and prints the campaign's throughput: mission seconds flown
+per wall second per worker process (with ``--workers`` at most the free cores, per core).
+Each worker's first run also loads the compiled kernels, which is in that wall time.
 """
 
 from __future__ import annotations
@@ -38,6 +44,11 @@ sys.path.insert(0, str(ROOT))
 
 from commander.mission import load_mission  # noqa: E402
 from commander.sim import simulate  # noqa: E402
+
+try:  # a checkout from before batch mode (--root) has no simulate_batch
+    from commander.sim import simulate_batch
+except ImportError:  # pragma: no cover
+    simulate_batch = None
 from commander.solvers import available  # noqa: E402
 
 TARGET_RTF = 30.0
@@ -78,6 +89,24 @@ def breakdown(mission, method: str, overrides: dict) -> dict[str, float]:
     return out
 
 
+def run_batch(mission, method: str, overrides: dict, k: int, workers: int) -> dict:
+    """Fly seeds 0..k-1 in one simulate_batch call and print its throughput."""
+    if simulate_batch is None:
+        raise SystemExit(f"{ROOT} has no commander.sim.simulate_batch")
+    t0 = time.perf_counter()
+    runs = simulate_batch(mission, range(k), method, workers=workers, **overrides)
+    wall = time.perf_counter() - t0
+    flown = sum(r.mission_time for r in runs)
+    out = {"method": method, "seeds": k, "workers": workers, "mission_time_s": flown,
+           "wall_time_s": wall, "mission_s_per_wall_s": flown / wall,
+           "mission_s_per_wall_s_per_core": flown / wall / workers,
+           "completed": sum(bool(r.completed) for r in runs)}
+    print(f"\nbatch ({method}, seeds 0..{k - 1}, {workers} worker{'s' * (workers > 1)}): "
+          f"{flown:.1f} mission s in {wall:.1f} wall s = {flown / wall:.2f} mission s per "
+          f"wall s, {flown / wall / workers:.2f} per core; {out['completed']}/{k} completed")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mission", default=str(ROOT / "missions" / "paper_20.yaml"))
@@ -93,6 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     ap.add_argument("--breakdown", action="store_true",
                     help="also profile one run: ms per tick of each part of the loop")
+    ap.add_argument("--batch", type=int, default=0, metavar="K",
+                    help="also fly seeds 0..K-1 in one simulate_batch call: throughput")
+    ap.add_argument("--workers", type=int, default=1, help="processes of --batch")
     ap.add_argument("--root", type=Path, default=ROOT,
                     help="project checkout to import and time (default: this one)")
     args = ap.parse_args(argv)
@@ -155,6 +187,9 @@ def main(argv: list[str] | None = None) -> int:
         spread = f" +- {rtf.std():.1f}" if len(rtf) > 1 else ""
         print(f"{method}: real-time factor {rtf.mean():.1f}x{spread} "
               f"({verdict} the {TARGET_RTF:g}x target)")
+    batch = None
+    if args.batch > 0:
+        batch = run_batch(mission, methods[0], overrides, args.batch, args.workers)
     parts = None
     if args.breakdown:
         parts = breakdown(mission, methods[0], overrides)
@@ -164,7 +199,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps({"mission": mission.name, "overrides": overrides,
                                          "no_gap": args.no_gap, "tree": str(ROOT),
-                                         "runs": rows, "breakdown_ms": parts}, indent=2))
+                                         "runs": rows, "breakdown_ms": parts,
+                                         "batch": batch}, indent=2))
     return 0
 
 

@@ -68,10 +68,16 @@ from typing import Any
 
 import numpy as np
 
-from commander.mission import Mission, MissionError, available_solvers, load_mission
+from commander.mission import (
+    Mission,
+    MissionError,
+    available_solvers,
+    load_mission,
+    parse_mission,
+)
 from sitl import estimator, physics
 
-__all__ = ["SimRun", "load_mission", "simulate"]
+__all__ = ["SimRun", "load_mission", "simulate", "simulate_batch"]
 
 _EPS_T = 1e-9
 
@@ -439,6 +445,60 @@ def simulate(
         events=events,
         estimate_bias=np.stack(rec_bias) if rec_bias else None,
     )
+
+
+def simulate_batch(
+    mission: Mission | str,
+    seeds: Any,
+    solver: str | None = None,
+    *,
+    workers: int = 1,
+    solver_options: dict[str, Any] | None = None,
+    **overrides: Any,
+) -> list[SimRun]:
+    """Fly ``mission`` once per seed of ``seeds`` and return the runs in that order.
+
+    The mission is loaded, overridden and checked once (``solver``, ``solver_options``
+    and ``overrides`` as in :func:`simulate`), then each seed is flown as
+    ``simulate(mission, seed, ...)`` would fly it: run ``k`` is bit for bit that of
+    :func:`simulate` with ``seeds[k]``, whatever ``workers`` is. ``workers`` > 1 flies
+    the seeds in that many processes (each parses the mission once and flies the seeds
+    handed to it; a process's first run also loads the compiled kernels).
+    """
+    if isinstance(mission, str):
+        mission = load_mission(mission)
+    if overrides:
+        mission = mission.with_overrides(**overrides)
+    _resolve_method(mission, solver)  # a bad name fails before anything flies
+    seeds = [int(s) for s in seeds]
+    workers = max(1, min(int(workers), len(seeds)))
+    if workers == 1:
+        return [simulate(mission, seed, solver, solver_options=solver_options)
+                for seed in seeds]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # The mission crosses to the workers as plain data (its classes are built at run
+    # time and do not pickle) and each run comes back without it.
+    with ProcessPoolExecutor(max_workers=workers,
+                             mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_batch_init,
+                             initargs=(mission.to_dict(), mission.name)) as pool:
+        runs = list(pool.map(_batch_run, [(seed, solver, solver_options) for seed in seeds]))
+    return [replace(run, mission=mission) for run in runs]
+
+
+_BATCH: dict[str, Mission] = {}
+
+
+def _batch_init(data: dict, name: str) -> None:
+    _BATCH["mission"] = parse_mission(data, source=f"{name} (batch)")
+
+
+def _batch_run(job: tuple[int, str | None, dict[str, Any] | None]) -> SimRun:
+    seed, solver, solver_options = job
+    run = simulate(_BATCH["mission"], seed, solver, solver_options=solver_options)
+    return replace(run, mission=None)
 
 
 OFFBOARD, HOLD, LAND, OFF = 0, 1, 2, 3

@@ -222,3 +222,28 @@ def test_searching_every_vehicle_is_still_available():
     assert a.completed and b.completed
     assert not np.array_equal(a.v_cmd, b.v_cmd)
     assert np.nanmean(b.solver["nash_gap"]) <= np.nanmean(a.solver["nash_gap"])
+
+
+def _same_run(a: SimRun, b: SimRun) -> None:
+    for name in ("t", "v_cmd", "v_formation", "v_obs", "meas_pos"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    np.testing.assert_array_equal(a.record.pos, b.record.pos)
+    np.testing.assert_array_equal(a.record.slots, b.record.slots)
+    for key in a.solver:
+        if key != "solver_ms":
+            np.testing.assert_array_equal(a.solver[key], b.solver[key])
+    assert a.events == b.events and a.seed == b.seed
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_batch_is_simulate_per_seed(workers):
+    """simulate_batch flies each seed exactly as simulate does, in order, in one process
+    or several."""
+    from commander.sim import simulate_batch
+
+    mission = parse_mission(tiny(simulation={"time_limit": 3.0, "packet_loss": 0.1}))
+    runs = simulate_batch(mission, [5, 2], workers=workers, iterations=5)
+    assert [r.seed for r in runs] == [5, 2]
+    for run in runs:
+        assert run.mission.to_dict() == mission.with_overrides(iterations=5).to_dict()
+        _same_run(run, simulate(mission, run.seed, iterations=5))
