@@ -9,8 +9,9 @@ loop does not cover (a vehicle exactly on a surface, say) says so, and the calle
 the numpy path for that call.
 
 Kept out of ``commander.kernels`` (the game's) so that numba's disk cache of either is
-keyed on its own source only. ``ACCEL`` is read at call time: ``IVYSWARM_NO_NUMBA=1``
-switches the numpy path on, as for the game.
+keyed on its own source only. ``ACCEL`` says whether the kernels are used (False without
+numba or with ``IVYSWARM_NO_NUMBA`` set, as for the game); callers read it at call time,
+so it can be switched per test.
 """
 
 from __future__ import annotations
@@ -26,15 +27,13 @@ except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a
     numba = None
 
 
-def accel() -> bool:
-    """True when the compiled kernels are to be used (numba installed and
-    IVYSWARM_NO_NUMBA unset)."""
-    return numba is not None and not os.environ.get("IVYSWARM_NO_NUMBA")
+ACCEL = numba is not None and not os.environ.get("IVYSWARM_NO_NUMBA")
+"""True: ``movf``, the cbf filter's fast path and the controller's blend run compiled."""
 
 
 def _jit(fn=None, *, inline: bool = False):
     """numba.njit with the project's settings (disk cache, strict IEEE semantics); plain
-    Python without numba (then never called: callers check ``accel``)."""
+    Python without numba (then never called: callers check ``ACCEL``)."""
     if fn is None:
         return lambda f: _jit(f, inline=inline)
     if numba is None:  # pragma: no cover
@@ -44,6 +43,19 @@ def _jit(fn=None, *, inline: bool = False):
 
 
 _TINY = 1e-12
+
+
+@_jit(inline=True)
+def _max(a, b):
+    """``np.maximum`` of two floats: NaN if either is, else the second when they are equal
+    (so ``np.maximum(0.0, -0.0)`` is -0.0; Python's ``max`` would give the first)."""
+    return a if a > b or a != a else b
+
+
+@_jit(inline=True)
+def _min(a, b):
+    """``np.minimum`` of two floats (NaN if either is, else the second when equal)."""
+    return a if a < b or a != a else b
 
 
 @_jit(inline=True)
@@ -68,7 +80,8 @@ def _nrm(x, y, z):
 @_jit
 def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
     """``avoidance.movf`` without neighbours, into out (N, 3); False (out unfinished) when
-    a vehicle is on an obstacle surface (the numpy path then computes the gradient).
+    a vehicle is on an obstacle surface (the numpy path then computes the gradient) or a
+    distance is NaN.
 
     q, slot (N, 3); sv (N, 3) slot velocity or (0, 3) for none; dist (N, K), nearest
     (N, K, 3) from ``ObstacleSet.distance``; prm: k_a, k_r, k_v, d_safe, v_m, hard_radius,
@@ -106,13 +119,15 @@ def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
             if nv < 1e-9:
                 return False
             d = dist[i, k]
+            if d != d:  # NaN: np.argmin would pick it
+                return False
             sign = -1.0 if d < 0.0 else 1.0
-            den = max(nv, _TINY)
+            den = _max(nv, _TINY)
             nx = sign * vx / den
             ny = sign * vy / den
             nz = sign * vz / den
             if d <= d_safe:
-                dc = max(d, 1e-3)
+                dc = _max(d, 1e-3)
                 mag = k_r * (1.0 / dc - inv_safe) / (dc * dc)
             else:
                 mag = 0.0
@@ -138,17 +153,17 @@ def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
             ry = 0.0
             rz = 0.0
         # rs = sat(r, v_m)
-        f = min(1.0, v_m / max(_nrm(rx, ry, rz), _TINY))
+        f = _min(1.0, v_m / _max(_nrm(rx, ry, rz), _TINY))
         rx = rx * f
         ry = ry * f
         rz = rz * f
         na = _nrm(ax, ay, az)
         nr = _nrm(rx, ry, rz)
         if na > _TINY and nr > _TINY:
-            cos_chi = (ax * rx + ay * ry + az * rz) / max(na * nr, _TINY)
+            cos_chi = (ax * rx + ay * ry + az * rz) / _max(na * nr, _TINY)
         else:
             cos_chi = 1.0
-        cos_chi = min(max(cos_chi, -1.0), 1.0)
+        cos_chi = _min(_max(cos_chi, -1.0), 1.0)
         gamma = _step(cos_chi, mu, d2, cub[0, 0], cub[0, 1], cub[0, 2], cub[0, 3])
         if hard_ramp > 0.0:
             hard = _step(dmin, hard_radius, hard_hi, cub[1, 0], cub[1, 1], cub[1, 2],
@@ -159,7 +174,7 @@ def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
         if pull_ramp > 0.0:
             gamma = gamma * (1.0 - _step(na, pull_ramp, pull_hi, cub[2, 0], cub[2, 1],
                                          cub[2, 2], cub[2, 3]))
-        da = max(na, _TINY)
+        da = _max(na, _TINY)
         hx = ax / da
         hy = ay / da
         hz = az / da
@@ -172,7 +187,7 @@ def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
         oy = ry - g_along * hy
         oz = rz - g_along * hz
         perp = _nrm(px, py, pz)
-        floor = tie_break * gamma * max(0.0, -r_along)
+        floor = tie_break * gamma * _max(0.0, -r_along)
         # Tangent z_down x a, east for a vertical or zero pull.
         tx = -ay
         ty = ax
@@ -189,21 +204,218 @@ def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
         lx = px + w * tx
         ly = py + w * ty
         lz = pz + w * tz
-        dl = max(_nrm(lx, ly, lz), max(w, _TINY))
+        dl = _max(_nrm(lx, ly, lz), _max(w, _TINY))
         lx /= dl
         ly /= dl
         lz /= dl
-        add = max(0.0, floor - perp)
+        add = _max(0.0, floor - perp)
         ox += add * lx
         oy += add * ly
         oz += add * lz
-        into = min(0.0, ax * mx + ay * my + az * mz)
+        into = _min(0.0, ax * mx + ay * my + az * mz)
         hi = hard * into
         ex = ax - hi * mx + ox
         ey = ay - hi * my + oy
         ez = az - hi * mz + oz
-        f = min(1.0, v_m / max(_nrm(ex, ey, ez), _TINY))
+        f = _min(1.0, v_m / _max(_nrm(ex, ey, ez), _TINY))
         out[i, 0] = k_v * (ex * f)
         out[i, 1] = k_v * (ey * f)
         out[i, 2] = k_v * (ez * f)
     return True
+
+
+@_jit(inline=True)
+def _reach(speed, a_s, push, den):
+    """``cbf._Reach`` of one speed: max over s of (a(s) speed + push(s)) / den(s), the
+    instants' maximum taken left to right."""
+    out = (a_s[0] * speed + push[0]) / den[0]
+    for s in range(1, a_s.size):
+        out = _max(out, (a_s[s] * speed + push[s]) / den[s])
+    return out
+
+
+@_jit(inline=True)
+def _row_values(h0, vn, nom, a_s, b_s, decay, acc):
+    """Accumulate one base row's values at every instant into acc: [violated, active,
+    infeasible, min gap] (``cbf.cbf_filter``'s val = b nom - rhs, rhs = (decay
+    - 1) h0 - a vn, and ``cbf._finish``'s gap = val + rhs + h0 + a vn)."""
+    for s in range(a_s.size):
+        av = a_s[s] * vn
+        rhs = (decay[s] - 1.0) * h0 - av
+        val = b_s[s] * nom - rhs
+        if not val >= -1e-10:  # _HOLD_TOL, NaN included
+            acc[0] += 1.0
+        if val <= 1e-6:  # _ACTIVE_TOL
+            acc[1] += 1.0
+        if val < -1e-4:  # _SLACK_TOL
+            acc[2] += 1.0
+        gap = val + rhs + h0 + av
+        if gap < acc[3]:
+            acc[3] = gap
+
+
+@_jit
+def cbf_fast_kernel(p, v, u, idx, margin, speed_bound, min_sep, clearance, dist, near,
+                    fence, a_s, b_s, decay, acc):
+    """The candidate rows of ``cbf.cbf_filter`` for the lag model (pairs, obstacles, fence
+    faces; no fixed points) checked at the nominal command u, without building them.
+
+    p, v, u (N, 3); idx (A,) the active vehicles, ascending; margin (N,); speed_bound
+    ``cbf._SPEED_BOUND`` v_max; clearance radius + obstacle_margin; dist, near (A, K),
+    (A, K, 3) the obstacle distances of the active vehicles ((A, 0), (A, 0, 3) without
+    obstacles); fence (2, 3) lo, hi or (0, 3); a_s, b_s, decay (S,) the lag's
+    coefficients. acc (5,) receives [violated, active, infeasible, min gap, rows] (the
+    rows counted once, the others over every instant).
+
+    The reach (``cbf._Reach``) and the k-d tree radius of ``cbf._pair_rows`` are computed
+    here as there. Returns False when a row lies where the numpy path could decide
+    otherwise (a pair at the k-d tree's radius, to rounding, or a vehicle on an
+    obstacle's surface), or a speed is not finite: the caller then takes that path.
+    """
+    n_a = idx.size
+    # |u| and |v| of the active vehicles; v_reach = max(speed_bound, max |u|) as Python's
+    # max gives it, the reach's terms as _Reach builds them.
+    umax = 0.0
+    top = 0.0
+    speed = np.empty(n_a)
+    for x in range(n_a):
+        i = idx[x]
+        su = _nrm(u[i, 0], u[i, 1], u[i, 2])
+        speed[x] = _nrm(v[i, 0], v[i, 1], v[i, 2])
+        umax = su if x == 0 else _max(umax, su)
+        top = speed[x] if x == 0 else _max(top, speed[x])
+    if not (umax == umax and top == top):
+        return False
+    v_reach = umax if umax > speed_bound else speed_bound
+    n_s = a_s.size
+    push1 = np.empty(n_s)
+    push2 = np.empty(n_s)
+    den = np.empty(n_s)
+    for s in range(n_s):
+        push1[s] = 1.0 * b_s[s] * v_reach
+        push2[s] = 2.0 * b_s[s] * v_reach
+        den[s] = 1.0 - decay[s]
+    mtop = 0.0
+    for x in range(n_a):
+        mtop = margin[idx[x]] if x == 0 else _max(mtop, margin[idx[x]])
+    r_pair = min_sep + 2.0 * mtop + _reach(2.0 * top, a_s, push2, den)
+    acc[0] = 0.0
+    acc[1] = 0.0
+    acc[2] = 0.0
+    acc[3] = np.inf
+    acc[4] = 0.0
+    edge = 1e-9 * (1.0 + r_pair)
+    for x in range(n_a):
+        i = idx[x]
+        for y in range(x + 1, n_a):
+            j = idx[y]
+            dx = p[i, 0] - p[j, 0]
+            dy = p[i, 1] - p[j, 1]
+            dz = p[i, 2] - p[j, 2]
+            d0 = _nrm(dx, dy, dz)
+            if abs(d0 - r_pair) <= edge or not d0 == d0:
+                return False
+            if d0 > r_pair:
+                continue
+            wx = v[i, 0] - v[j, 0]
+            wy = v[i, 1] - v[j, 1]
+            wz = v[i, 2] - v[j, 2]
+            h0 = d0 - (min_sep + margin[i] + margin[j])
+            if not h0 <= _reach(_nrm(wx, wy, wz), a_s, push2, den):
+                continue
+            if d0 > _TINY:
+                nx = dx / d0
+                ny = dy / d0
+                nz = dz / d0
+            else:
+                nx = 1.0
+                ny = 0.0
+                nz = 0.0
+            vn = nx * wx + ny * wy + nz * wz
+            nom = (nx * (u[i, 0] - u[j, 0]) + ny * (u[i, 1] - u[j, 1])
+                   + nz * (u[i, 2] - u[j, 2]))
+            _row_values(h0, vn, nom, a_s, b_s, decay, acc)
+            acc[4] += 1.0
+    k_n = dist.shape[1]
+    for x in range(n_a):
+        i = idx[x]
+        limit = _reach(speed[x], a_s, push1, den)
+        clr = clearance + margin[i]
+        for k in range(k_n):
+            d0 = dist[x, k]
+            if not d0 - clr <= limit + 1e-6:  # cbf._PRUNE_SLACK
+                continue
+            ex = p[i, 0] - near[x, k, 0]
+            ey = p[i, 1] - near[x, k, 1]
+            ez = p[i, 2] - near[x, k, 2]
+            length = _nrm(ex, ey, ez)
+            if length <= 1e-9:
+                return False
+            sign = -1.0 if d0 < 0.0 else 1.0
+            mx = ex / length * sign
+            my = ey / length * sign
+            mz = ez / length * sign
+            h0 = (ex * mx + ey * my + ez * mz) - clr
+            if not h0 <= limit:
+                continue
+            vn = mx * v[i, 0] + my * v[i, 1] + mz * v[i, 2]
+            nom = mx * (u[i, 0] - 0.0) + my * (u[i, 1] - 0.0) + mz * (u[i, 2] - 0.0)
+            _row_values(h0, vn, nom, a_s, b_s, decay, acc)
+            acc[4] += 1.0
+        if fence.shape[0]:
+            for f in range(6):
+                c = f % 3
+                side = f // 3
+                sgn = 1.0 if side == 0 else -1.0
+                off = 0.0 if side == 0 else -0.0  # cbf._FENCE_NORMALS: -eye(3) for hi
+                h0 = 0.0
+                vn = 0.0
+                nom = 0.0
+                for e in range(3):
+                    ne = sgn if e == c else off
+                    if e == 0:
+                        h0 = (p[i, e] - fence[side, e]) * ne
+                        vn = ne * v[i, e]
+                        nom = ne * (u[i, e] - 0.0)
+                    else:
+                        h0 += (p[i, e] - fence[side, e]) * ne
+                        vn += ne * v[i, e]
+                        nom += ne * (u[i, e] - 0.0)
+                h0 = h0 - margin[i]
+                if not h0 <= limit:
+                    continue
+                _row_values(h0, vn, nom, a_s, b_s, decay, acc)
+                acc[4] += 1.0
+    return True
+
+
+@_jit
+def blend_kernel(p, vf, vo, v_prev, on, alpha, beta, smoothing, keep, v_max, fence,
+                 horizon, out, clamped):
+    """``Controller.step``'s blend, smoothing and geofence clamp into out (N, 3) and
+    clamped (N,): u = sat(alpha vf + beta vo, v_max) (beta = 1 - alpha), v = smoothing u
+    + keep v_prev (keep = 1 - smoothing), zero where not ``on``, then, with a fence (2, 3)
+    lo, hi ((0, 3): none), each component clipped to what reaches at most the fence in
+    ``horizon``; clamped: a component changed there, for the vehicles ``on``."""
+    n = p.shape[0]
+    has_fence = fence.shape[0] > 0
+    for i in range(n):
+        x0 = alpha * vf[i, 0] + beta * vo[i, 0]
+        x1 = alpha * vf[i, 1] + beta * vo[i, 1]
+        x2 = alpha * vf[i, 2] + beta * vo[i, 2]
+        f = _min(1.0, v_max / _max(_nrm(x0, x1, x2), _TINY))
+        for c in range(3):
+            x = x0 if c == 0 else x1 if c == 1 else x2
+            w = smoothing * (x * f) + keep * v_prev[i, c]
+            out[i, c] = w if on[i] else 0.0
+        clamped[i] = False
+        if has_fence:
+            hit = False
+            for c in range(3):
+                w = out[i, c]
+                up = _max(0.0, (fence[1, c] - p[i, c]) / horizon)
+                down = _min(0.0, (fence[0, c] - p[i, c]) / horizon)
+                cl = _min(_max(w, down), up)
+                hit = hit or cl != w
+                out[i, c] = cl
+            clamped[i] = hit and on[i]

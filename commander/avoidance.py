@@ -237,7 +237,7 @@ def movf(
     slot = np.asarray(slots, dtype=float).reshape(-1, 3)  # (N, 3)
     obs = as_obstacle_set(obstacles)
     n = q.shape[0]
-    if not neighbours and avoid_kernels.accel():
+    if not neighbours and avoid_kernels.ACCEL:
         out = _movf_compiled(q, slot, obs, params, slot_velocity)
         if out is not None:
             return out

@@ -155,6 +155,7 @@ import osqp
 import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
+from commander import avoid_kernels
 from commander.obstacles import ObstacleSet, Shape, as_obstacle_set, norm
 from commander.response import ResponseModel, lag_coefficients
 
@@ -628,14 +629,21 @@ def cbf_filter(
     if idx.size == 0:
         return u, report
 
+    has_obstacles = obstacles is not None and len(obstacles) > 0
+    has_fixed = fixed is not None and len(fixed[0]) > 0
+    if (prune and not coef.axes and not has_fixed and idx.size <= _KERNEL_VEHICLES
+            and avoid_kernels.ACCEL
+            and _fast_check(p, v, u, idx, mg, v_max, min_separation, coef,
+                            as_obstacle_set(obstacles) if has_obstacles else None,
+                            radius + obstacle_margin, geofence, report)):
+        return u, report
+
     speeds = norm(np.concatenate([u, v]) if off is None
                   else np.concatenate([u[idx], v[idx]]))  # (2A,) |u|, then |v|
     v_reach = max(_SPEED_BOUND * v_max, float(speeds[:idx.size].max()))
     reach = _reach_of(*instants, v_reach)
     speed = speeds[idx.size:]  # (A,)
     parts = [_pair_rows(p, v, idx, mg, min_separation, reach, prune, speed, integ)]
-    has_obstacles = obstacles is not None and len(obstacles) > 0
-    has_fixed = fixed is not None and len(fixed[0]) > 0
     limit = None  # (A,) = _vehicle_reach, for the half-space rows
     if prune and (has_obstacles or has_fixed or geofence is not None):
         limit = reach(speed, 1, None if integ is None else norm(integ[idx]))
@@ -719,6 +727,67 @@ def cbf_filter(
     report.changed = changed
     _finish(report, val, rows, av, rhs)
     return out, report
+
+
+_KERNEL_VEHICLES = 128
+"""Up to this many active vehicles the fast path is first checked by
+``avoid_kernels.cbf_fast_kernel`` (it visits every pair: cheaper than the k-d tree for a
+few dozen vehicles, dearer for hundreds)."""
+
+
+def _fast_check(p: np.ndarray, v: np.ndarray, u: np.ndarray, idx: np.ndarray,
+                mg: np.ndarray, v_max: float, min_separation: float, coef: _Model,
+                obstacles: ObstacleSet | None, clearance: float, geofence: Fence | None,
+                report: CbfReport) -> bool:
+    """The fast path of ``cbf_filter`` (lag model, pruned rows, no fixed points) by the
+    compiled kernel, which finds the reach and the candidate rows and checks them at u
+    without building them. True: no row needs a change (or there are none) and
+    ``report`` is filled as the numpy path fills it; False: a programme is needed, or the
+    kernel left the call to the numpy path (a pair at the k-d tree's radius, a vehicle on
+    a surface, a speed that is not finite, a zero minimum gap, whose sign would depend on
+    the order of the rows)."""
+    every = idx.size == p.shape[0]
+    if obstacles is not None:
+        dist, near = obstacles.distance(p if every else p[idx])
+    else:
+        dist, near = np.zeros((idx.size, 0)), np.zeros((idx.size, 0, 3))
+    acc = np.empty(5)
+    if not avoid_kernels.cbf_fast_kernel(
+            p, v, u, idx, mg, _SPEED_BOUND * v_max, float(min_separation), float(clearance),
+            np.ascontiguousarray(dist), np.ascontiguousarray(near), _fence_array(geofence),
+            coef.a, coef.b, coef.decay, acc):
+        return False
+    violated, active, infeasible, gap, rows = acc.tolist()
+    if violated or gap == 0.0:
+        return False
+    if rows:
+        report.status = "fast path"
+        report.constraints = int(rows) * coef.a.size
+        report.active_constraints = int(active)
+        report.infeasible = int(infeasible)
+        report.min_predicted_gap = gap
+    return True
+
+
+def _fence_array(geofence: Fence | None) -> np.ndarray:
+    """The fence as the kernel reads it: (2, 3) lo, hi, or (0, 3) without one."""
+    if geofence is None:
+        return _NO_FENCE
+    try:
+        return _fence_cached(geofence)
+    except TypeError:  # not hashable (arrays)
+        return np.array([np.asarray(geofence[0], dtype=float),
+                         np.asarray(geofence[1], dtype=float)])
+
+
+@functools.lru_cache(maxsize=16)
+def _fence_cached(geofence: Fence) -> np.ndarray:
+    out = np.array([np.asarray(geofence[0], dtype=float), np.asarray(geofence[1], dtype=float)])
+    _frozen(out)
+    return out
+
+
+_NO_FENCE = np.zeros((0, 3))
 
 
 @dataclass

@@ -34,6 +34,7 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
+from commander import avoid_kernels
 from commander.avoidance import sat
 from commander.cbf import CbfReport, cbf_filter
 from commander.dialect.px4 import VELOCITY_PID
@@ -307,6 +308,10 @@ class Controller:
         """Steps in which the cbf filter's time budget (``qp_time_budget``) stopped it."""
         self.model = params.response_model()
         """The vehicle model the cbf filter uses (``ControllerParams.vehicle_model``)."""
+        self._fence = (np.zeros((0, 3)) if params.geofence is None else
+                       np.array([np.asarray(params.geofence[0], dtype=float),
+                                 np.asarray(params.geofence[1], dtype=float)]))
+        """The fence as (lo, hi) rows, (2, 3), or (0, 3) without one."""
         self.reset(n)
 
     def reset(self, n: int) -> None:
@@ -349,16 +354,24 @@ class Controller:
         vo = np.asarray(v_obs, dtype=float).reshape(self.n, 3)
         on = np.ones(self.n, dtype=bool) if active is None else np.asarray(active, dtype=bool)
 
-        u = sat(prm.alpha * vf + (1.0 - prm.alpha) * vo, prm.v_max)  # (N, 3)
-        v = prm.smoothing * u + (1.0 - prm.smoothing) * self.v_prev
-        v[~on] = 0.0
-
-        clamped = np.zeros(self.n, dtype=bool)
-        if prm.geofence is not None:
-            lo = np.asarray(prm.geofence[0], dtype=float)
-            hi = np.asarray(prm.geofence[1], dtype=float)
-            v, clamped = geofence_clamp(p, v, lo, hi, prm.lookahead)
-            clamped &= on
+        if avoid_kernels.ACCEL:  # the same operations, compiled
+            v = np.empty((self.n, 3))
+            clamped = np.empty(self.n, dtype=bool)
+            avoid_kernels.blend_kernel(
+                np.ascontiguousarray(p), np.ascontiguousarray(vf), np.ascontiguousarray(vo),
+                np.ascontiguousarray(self.v_prev, dtype=float), np.ascontiguousarray(on),
+                prm.alpha, 1.0 - prm.alpha, prm.smoothing, 1.0 - prm.smoothing, prm.v_max,
+                self._fence, prm.lookahead, v, clamped)
+        else:
+            u = sat(prm.alpha * vf + (1.0 - prm.alpha) * vo, prm.v_max)  # (N, 3)
+            v = prm.smoothing * u + (1.0 - prm.smoothing) * self.v_prev
+            v[~on] = 0.0
+            clamped = np.zeros(self.n, dtype=bool)
+            if prm.geofence is not None:
+                lo = np.asarray(prm.geofence[0], dtype=float)
+                hi = np.asarray(prm.geofence[1], dtype=float)
+                v, clamped = geofence_clamp(p, v, lo, hi, prm.lookahead)
+                clamped &= on
         self.last_report = None
         if prm.safety_filter == "projection" or prm.min_separation <= 0.0:
             v, affected = separation_filter(

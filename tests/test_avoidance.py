@@ -317,7 +317,7 @@ def test_compiled_movf_has_the_bits_of_the_numpy_path(monkeypatch, params):
     same bits, for vehicles inside, outside, on an axis, at a slot and far from all."""
     from commander import avoid_kernels
 
-    if not avoid_kernels.accel():
+    if not avoid_kernels.ACCEL:
         pytest.skip("numba path switched off")
     rng = np.random.default_rng(3)
     for trial in range(60):
@@ -329,16 +329,16 @@ def test_compiled_movf_has_the_bits_of_the_numpy_path(monkeypatch, params):
         obs = [None, ObstacleSet(_KERNEL_OBSTACLES), _KERNEL_OBSTACLES[:2]][trial % 3]
         sv = rng.normal(scale=0.3, size=(n, 3)) if trial % 2 else None
         fast = movf(q, slots, obs, params, slot_velocity=sv)
-        monkeypatch.setenv("IVYSWARM_NO_NUMBA", "1")
+        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
         ref = movf(q, slots, obs, params, slot_velocity=sv)
-        monkeypatch.delenv("IVYSWARM_NO_NUMBA")
+        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
         assert fast.tobytes() == ref.tobytes()
 
 
 def test_compiled_movf_leaves_a_vehicle_on_a_surface_to_the_numpy_path():
     from commander import avoid_kernels
 
-    if not avoid_kernels.accel():
+    if not avoid_kernels.ACCEL:
         pytest.skip("numba path switched off")
     obs = ObstacleSet([Sphere((0.0, 0.0, -2.0), 0.5)])
     q = np.array([[0.5, 0.0, -2.0], [3.0, 0.0, -2.0]])  # the first on the surface

@@ -520,3 +520,70 @@ def test_controller_counts_ticks_stopped_by_the_time_budget():
              velocities=v)  # spread out: fast path, nothing to stop
     assert not ctl.last_report.budget_exhausted and ctl.qp_budget_ticks == 1
     assert Controller(1).params.qp_time_budget is None  # off by default
+
+
+# --- the compiled fast path ---------------------------------------------------------------
+
+
+def _report_items(rep):
+    d = dict(rep.__dict__)
+    d["changed"] = d["changed"].tobytes()
+    return sorted(d.items())
+
+
+def test_compiled_fast_path_gives_the_numpy_paths_bits(monkeypatch):
+    """avoid_kernels.cbf_fast_kernel finds the same candidate rows and values as the numpy
+    path: the same command and report, bit for bit, with pairs, obstacles, the fence,
+    margins and inactive vehicles, on ticks that take the fast path and ticks that solve."""
+    from commander import avoid_kernels
+
+    if not avoid_kernels.ACCEL:
+        pytest.skip("numba path switched off")
+    rng = np.random.default_rng(7)
+    obstacles = ObstacleSet([Cylinder((1.0, 1.0), 0.2, -5.0, 0.0), Sphere((2.0, 0.5, -2.0), 0.3),
+                             Box((3.0, -1.0, -3.0), (3.5, 0.0, 0.0))])
+    fast_paths = 0
+    for trial in range(120):
+        n = int(rng.integers(1, 30))
+        spacing = [0.55, 0.7, 1.0, 2.0][trial % 4]
+        side = int(np.ceil(np.sqrt(n)))
+        g = np.stack(np.meshgrid(np.arange(side), np.arange(side), [0.0]), -1).reshape(-1, 3)[:n]
+        p = spacing * g + rng.normal(scale=0.03, size=(n, 3)) + [0.0, 0.0, -2.0]
+        u = sat(rng.uniform(-1.0, 1.0, (n, 3)) * rng.uniform(0.0, 1.0), 1.0)
+        v = 0.5 * u + rng.normal(scale=0.05, size=(n, 3))
+        if trial % 9 == 0:
+            u[0] = -0.0  # signed zeros in the command
+        kw = {}
+        if trial % 2:
+            kw["obstacles"] = obstacles
+        if trial % 3 == 1:
+            kw["geofence"] = ((-0.3, -0.3, -3.0), (3.0, 3.0, 0.0))
+        if trial % 4 == 1:
+            kw["margin"] = rng.uniform(0.0, 0.05, n)
+        if trial % 5 == 2:
+            kw["active"] = rng.random(n) > 0.2
+        call = dict(tau=TAU, lookahead=LOOK, min_separation=D, v_max=1.0, **kw)
+        out, rep = cbf_filter(p, v, u, **call)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+        ref, ref_rep = cbf_filter(p, v, u, **call)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
+        assert out.tobytes() == ref.tobytes()
+        assert _report_items(rep) == _report_items(ref_rep)
+        fast_paths += rep.status == "fast path"
+    assert 10 < fast_paths < 110  # both paths taken
+
+
+def test_compiled_fast_path_leaves_a_vehicle_on_a_surface_to_the_numpy_path(monkeypatch):
+    from commander import avoid_kernels
+
+    if not avoid_kernels.ACCEL:
+        pytest.skip("numba path switched off")
+    obstacles = ObstacleSet([Sphere((0.0, 0.0, -2.0), 0.5)])
+    p = np.array([[0.5, 0.0, -2.0], [3.0, 0.0, -2.0]])  # the first on the surface
+    u = np.array([[0.5, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    call = dict(tau=TAU, lookahead=LOOK, min_separation=D, obstacles=obstacles)
+    out, rep = cbf_filter(p, u, u, **call)
+    monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+    ref, ref_rep = cbf_filter(p, u, u, **call)
+    assert out.tobytes() == ref.tobytes()
+    assert _report_items(rep) == _report_items(ref_rep)

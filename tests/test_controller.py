@@ -280,3 +280,42 @@ def test_controller_handles_a_large_swarm_in_one_call(safety):
     v = ctl.step(p, rng.uniform(-1, 1, (1000, 3)), np.zeros((1000, 3)))
     assert v.shape == (1000, 3) and np.all(np.isfinite(v))
     assert 0 < ctl.last_interventions <= 1000
+
+
+def test_compiled_blend_gives_the_numpy_paths_bits(monkeypatch):
+    """avoid_kernels.blend_kernel: the blend, smoothing, inactive vehicles and the geofence
+    clamp with the numpy path's operations (np.maximum's and np.clip's signed zeros and
+    NaN included): the same commands and counts."""
+    from commander import avoid_kernels
+    from commander.cbf import CbfReport
+
+    if not avoid_kernels.ACCEL:
+        pytest.skip("numba path switched off")
+    rng = np.random.default_rng(5)
+    fence = ((-1.0, -1.0, -4.0), (5.0, 5.0, 0.0))
+    for trial in range(40):
+        n = int(rng.integers(1, 12))
+        prm = ControllerParams(geofence=fence if trial % 3 else None,
+                               safety_filter="projection" if trial % 2 else "cbf",
+                               min_separation=0.5 if trial % 4 else 0.0)
+        fast, ref = Controller(n, prm), Controller(n, prm)
+        for _ in range(6):
+            p = rng.uniform(-1.5, 5.5, (n, 3))
+            p[rng.random((n, 3)) < 0.1] = 5.0  # on a face
+            vf = rng.uniform(-1.2, 1.2, (n, 3))
+            vo = rng.uniform(-1.2, 1.2, (n, 3))
+            vf[rng.random((n, 3)) < 0.2] = -0.0
+            vo[rng.random((n, 3)) < 0.2] = 0.0
+            active = rng.random(n) > 0.2
+            p[~active & (rng.random(n) < 0.5)] = np.nan  # no position of an inactive vehicle
+            a = fast.step(p, vf, vo, active)
+            monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+            b = ref.step(p, vf, vo, active)
+            monkeypatch.setattr(avoid_kernels, "ACCEL", True)
+            assert a.tobytes() == b.tobytes()
+            assert (fast.last_geofence_clamps, fast.last_interventions) == (
+                ref.last_geofence_clamps, ref.last_interventions)
+            ra, rb = fast.last_report, ref.last_report
+            assert (ra is None) == (rb is None)
+            if isinstance(ra, CbfReport):
+                assert ra.status == rb.status and ra.interventions == rb.interventions
