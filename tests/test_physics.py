@@ -443,3 +443,18 @@ def test_downwash_grid_sums_in_the_references_order():
             cell_order += p
         found_order_sensitive |= cell_order != ref[j]
     assert found_order_sensitive  # the test can tell the orders apart
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the reference on infinite setpoints
+@pytest.mark.parametrize("accel", [False, pytest.param(True, marks=needs_numba)])
+def test_step_without_yaw_changes_only_the_yaw(accel):
+    """step(yaw=False) leaves the heading where it was; everything else, and the random
+    numbers drawn, are those of the full step."""
+    for seed in range(6):
+        s, cmd, params, dt = random_case(77 + seed, 20)
+        ra, rb = np.random.default_rng(seed), np.random.default_rng(seed)
+        a = ph.step(s, cmd, dt, params, ra, accel=accel)
+        b = ph.step(s, cmd, dt, params, rb, accel=accel, yaw=False)
+        assert same_bits(b.yaw, s.yaw)
+        assert_same_states(replace(a, yaw=s.yaw), b)
+        assert ra.random() == rb.random()
