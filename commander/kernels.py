@@ -599,6 +599,50 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
 
 
 @jit
+def ivya_c_rounds(X, F, C, words, blocks, bptr, p_chaos, span, vmax, hb, g, ctx):
+    """Every round of a per-vehicle IVYA-C solve in one call (single thread), as the
+    driver runs them one block at a time (``PopulationSolver._advance``): round r runs its
+    blocks with ``ivya_c_range`` against context ctx[r], its best profile becomes
+    ctx[r + 1], and the next round first re-scores the population against it
+    (``response_costs_kernel``) and re-sorts it (``sort_columns``).
+
+    words: the uint32 view of all the blocks' raw words, drawn at once; block j of
+    ``blocks`` (J, 4) is [first generation, generations, offset of its chaos-test words
+    (T, M), offset of its growth words (T, N, M, 5)] in that view; round r owns blocks
+    bptr[r] .. bptr[r + 1] - 1. hb (T_total, N) gets each vehicle's best cost per
+    generation; ctx (R + 1, N, 3) holds the starting context in row 0 and receives the
+    others. -> the number of chaotic perturbations (``IvyaC._hits`` over every block).
+    """
+    m_n, n = F.shape
+    pdp, pdst, dt = g.pdp, g.pdst, g.sc[0]
+    pbase = np.empty(pdp.shape)
+    thr = p_chaos * 2.0**32 - 0.5
+    hits = 0
+    for r in range(bptr.shape[0] - 1):
+        for e in range(pdst.shape[0]):  # g.pair_base(ctx[r])
+            d = pdst[e]
+            pbase[e, 0] = pdp[e, 0] - dt * ctx[r, d, 0]
+            pbase[e, 1] = pdp[e, 1] - dt * ctx[r, d, 1]
+            pbase[e, 2] = pdp[e, 2] - dt * ctx[r, d, 2]
+        if r > 0:
+            response_costs_kernel(X, F, g, pbase)
+            sort_columns(X, F)
+        for j in range(bptr[r], bptr[r + 1]):
+            t, b, ho, wo = blocks[j, 0], blocks[j, 1], blocks[j, 2], blocks[j, 3]
+            hw = words[ho:ho + b * m_n].reshape((b, m_n))
+            w = words[wo:wo + b * n * m_n * 5].reshape((b, n, m_n, 5))
+            for tt in range(b):
+                for m in range(1, m_n):
+                    if hw[tt, m] < thr:
+                        hits += 1
+            ivya_c_range(0, n, X, F, C, hw, w, p_chaos, span, vmax, hb[t:t + b], g, pbase)
+        for i in range(n):
+            for d in range(3):
+                ctx[r + 1, i, d] = X[0, i, d]
+    return hits
+
+
+@jit
 def sort_columns(X, F):
     """Sort every vehicle's column of X (M, N, 3), F (M, N) by F, stably, in place."""
     m_n, n = F.shape

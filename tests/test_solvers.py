@@ -9,6 +9,8 @@ from commander.avoidance import AvoidanceParams, movf
 from commander.game import FormationGame, GameParams
 from commander.obstacles import Box, Cylinder, Sphere
 from commander.solvers import REGISTRY, SolverResult, available, make_solver, solve
+from commander.solvers import base as solver_base
+from commander.solvers import ivya as ivya_module
 from commander.solvers.base import raw_words
 from commander.solvers.ivya import inverse_normal, logistic_seed, word_uniform
 
@@ -380,6 +382,28 @@ def test_compiled_path_equals_numpy_path(monkeypatch, method, mode):
     np.testing.assert_allclose(fast.history, ref.history, rtol=1e-12)
     assert fast.nfev == ref.nfev and fast.nit == ref.nit
     assert fast.nash_gap == pytest.approx(ref.nash_gap, rel=1e-6, abs=1e-12)
+
+
+@pytest.mark.parametrize("block_words", [None, 6000])
+def test_ivya_c_rounds_in_one_call_equal_the_block_driver(monkeypatch, block_words):
+    # solve() runs per-vehicle IVYA-C's rounds in one compiled call on all their words;
+    # the driver, block by block (more words than ROUNDS_WORDS), gives the same bits, also
+    # where a round spans several draw blocks (6000 words: blocks of two generations).
+    if block_words is not None:
+        monkeypatch.setattr(solver_base, "BLOCK_WORDS", block_words)
+    g = coupled_game()
+    warm = g.free_response()
+    runs = []
+    for limit in (ivya_module.ROUNDS_WORDS, 0):
+        monkeypatch.setattr(ivya_module, "ROUNDS_WORDS", limit)
+        runs.append([solve(g, "ivya-nash", np.random.default_rng(8), iterations=30,
+                           warm_start=w) for w in (None, warm)])
+    for one, ref in zip(*runs, strict=True):
+        np.testing.assert_array_equal(one.x, ref.x)
+        np.testing.assert_array_equal(one.history, ref.history)
+        np.testing.assert_array_equal(one.round_potential, ref.round_potential)
+        assert (one.fun, one.nfev, one.nit, one.nash_gap) == (ref.fun, ref.nfev, ref.nit,
+                                                              ref.nash_gap)
 
 
 def test_ivya_c_threads_do_not_change_the_result():

@@ -70,6 +70,16 @@ def raw_words(bit_generator: np.random.BitGenerator, count: int,
     return out
 
 
+BLOCK_WORDS = 1 << 20
+"""Random numbers per draw block (about): a block holds as many generations as fit."""
+
+
+def block_length(remaining: int, per: int) -> int:
+    """Generations in the next draw block: ``remaining`` left in the round, ``per``
+    random numbers per generation (:meth:`PopulationSolver.draw_block`)."""
+    return max(1, min(remaining, BLOCK_WORDS // max(per, 1)))
+
+
 @dataclass(frozen=True)
 class Budget:
     """The search budget of one tick, the same for every method so that they compare on
@@ -388,7 +398,7 @@ class PopulationSolver(Solver):
             spec = self._draw_spec()
             per = sum(math.prod(shape) for _, shape in spec.values())
             stop = min(self.iterations, self._round_end)
-            b = max(1, min(stop - t, (1 << 20) // max(per, 1)))
+            b = block_length(stop - t, per)
             if all(kind == "w" for kind, _ in spec.values()):
                 self._draw_cache = self._draw_words({key: (b, *shape)
                                                      for key, (_, shape) in spec.items()})

@@ -60,7 +60,12 @@ from commander.kernels import (  # constants shared with the kernels
     _WORD,
     MU,
 )
-from commander.solvers.base import PopulationSolver, register
+from commander.solvers import base as _base
+from commander.solvers.base import PopulationSolver, raw_words, register
+
+ROUNDS_WORDS = 1 << 20
+"""Raw 64-bit words (8 MB) up to which a per-vehicle solve draws every round's words at once
+(``IvyaC._run_rounds``); a larger one runs block by block, reusing one buffer."""
 
 
 def word_uniform(w: np.ndarray) -> np.ndarray:
@@ -197,6 +202,62 @@ class IvyaC(PopulationSolver):
         history[t:end] = hb.sum(axis=1)
         self.nfev += self._hits(hw) + (end - t) * self.m
         return end
+
+    def _advance(self, stop: int) -> None:
+        if not self._run_rounds(stop):
+            super()._advance(stop)
+
+    def _run_rounds(self, stop: int) -> bool:
+        """Per-vehicle mode, the whole budget at once (``solve()`` with no callback, from
+        the start): every round in one compiled call (``kernels.ivya_c_rounds``) on the
+        words of all its blocks, drawn in one go. The blocks, their words and every
+        operation are the driver's, so the bits are those of running the rounds one block
+        at a time; only the Python around each block and round is gone, which is most of a
+        small game's tick. -> False (nothing done) where that path does not apply: numpy
+        path, stepping, threads that may split a block, or more words than fit one
+        buffer."""
+        if not (self.per_vehicle and _game.ACCEL and stop >= self.iterations
+                and self.nit == 0 and self._round == 0 and self._draw_end == 0
+                and not self._rescore_due and self.iterations > 0):
+            return False
+        m, n = self.m, self.n
+        if self.threads != 1 and max(self._gens) * n * m >= _PARALLEL_WORK:
+            return False
+        per = m + n * m * 5  # words per generation (_draw_spec)
+        blocks, bptr, raw_at = [], [0], 0
+        t = 0
+        for gens in self._gens:  # draw_block's layout: blocks never cross a round
+            end = t + gens
+            while t < end:
+                b = _base.block_length(end - t, per)
+                rh, rw = (b * m + 1) // 2, (b * n * m * 5 + 1) // 2
+                blocks.append((t, b, 2 * raw_at, 2 * (raw_at + rh)))
+                raw_at += rh + rw
+                t += b
+            bptr.append(len(blocks))
+        if raw_at > ROUNDS_WORDS:
+            return False
+        words = raw_words(self.rng.bit_generator, raw_at).view(np.uint32)
+        hb = np.empty((self.iterations, n))
+        ctx = np.empty((self.rounds + 1, n, 3))
+        ctx[0] = self.context
+        hits = kern.ivya_c_rounds(self.X, self.F, self.C, words,
+                                  np.array(blocks, dtype=np.int64),
+                                  np.array(bptr, dtype=np.int64), self.p_chaos, self.span,
+                                  self.vmax, hb, self.game.tables, ctx)
+        self.history[:] = hb.sum(axis=1)
+        self.nfev += int(hits) + self.iterations * m + (self.rounds - 1) * m + self.rounds
+        contexts = [x.copy() for x in ctx[1:]]
+        if self.game.params.spread > 0.0:
+            potentials = [float(self.game.fitness(x[None])[0]) for x in contexts]
+        else:  # Phi row by row, as one fitness call per context computes it
+            potentials = [float(f) for f in self.game.potential_batch(ctx[1:])]
+        self._profiles += contexts
+        self._potentials += potentials
+        self.context = contexts[-1]
+        self.nit = self.iterations
+        self._round = self.rounds
+        return True
 
     def _hits(self, hw: np.ndarray) -> int:
         """Chaotic perturbations in the chaos-test words hw (T, M): rows 1.. whose uniform
