@@ -63,11 +63,17 @@ remaining error into a per-vehicle margin that the safety filter adds to its dis
 from __future__ import annotations
 
 import math
+import os
 from collections import deque
 
 import numpy as np
 
 from commander.response import ResponseModel, lag, lag_step
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a full path
+    numba = None
 
 __all__ = ["INTEGRATOR_TIME", "Predictor", "accuracy_margin", "estimate_offset_sigma",
            "kalman_gain", "lag_step"]
@@ -85,6 +91,64 @@ measured acceleration implies (module doc, 3)."""
 
 ACCURACY_RTOL = 1e-6
 """Relative excess of a reported variance over the mission's noise taken as rounding."""
+
+
+ACCEL = numba is not None and not os.environ.get("IVYSWARM_NO_NUMBA")
+"""Fold the samples into the filter (:meth:`Predictor.update`) by the compiled
+:func:`_filter_kernel`, which gives the numpy path's bits (``ACCEL = False`` or
+``IVYSWARM_NO_NUMBA=1`` runs the numpy one)."""
+
+
+def _filter(t, age, z_p, z_v, active, p, v, t_prev, gain, gate):
+    """The filter step of :meth:`Predictor.update` for each vehicle, with the numpy path's
+    operations in its order (``np.linalg.norm`` of a row is ``sqrt((x x + y y) + z z)``).
+    ``active`` (N,) bool, or (0,) for all. -> (p, v, t) after it, the vehicles stepped
+    (fresh and not new) with their ``h`` [s], and the number of resets."""
+    n = p.shape[0]
+    out_p = p.copy()
+    out_v = v.copy()
+    out_t = t_prev.copy()
+    step = np.zeros(n, dtype=np.bool_)
+    h = np.zeros(n)
+    resets = 0
+    for i in range(n):
+        t_s = t - age[i]
+        fresh = t_s > t_prev[i] + 1e-9
+        if active.shape[0] > 0:
+            fresh = fresh and active[i]
+        new = fresh and not math.isfinite(p[i, 0])
+        hi = t_s - t_prev[i] if (fresh and not new) else 0.0
+        half = 0.5 * hi
+        p0 = p[i, 0] + half * (v[i, 0] + z_v[i, 0])
+        p1 = p[i, 1] + half * (v[i, 1] + z_v[i, 1])
+        p2 = p[i, 2] + half * (v[i, 2] + z_v[i, 2])
+        e0 = z_p[i, 0] - p0
+        e1 = z_p[i, 1] - p1
+        e2 = z_p[i, 2] - p2
+        jump = fresh and not new and math.sqrt((e0 * e0 + e1 * e1) + e2 * e2) > gate
+        if jump:
+            resets += 1
+        step[i] = fresh and not new
+        h[i] = hi
+        if fresh:
+            if new or jump:
+                out_p[i, 0], out_p[i, 1], out_p[i, 2] = z_p[i, 0], z_p[i, 1], z_p[i, 2]
+            else:
+                out_p[i, 0] = p0 + gain * e0
+                out_p[i, 1] = p1 + gain * e1
+                out_p[i, 2] = p2 + gain * e2
+            out_v[i, 0], out_v[i, 1], out_v[i, 2] = z_v[i, 0], z_v[i, 1], z_v[i, 2]
+            out_t[i] = t_s
+    return out_p, out_v, out_t, step, h, resets
+
+
+_filter_kernel = (numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(_filter)
+                  if numba is not None else _filter)
+_NO_ACTIVE = np.zeros(0, dtype=bool)
+
+
+def _f64(a: object, shape: tuple[int, ...]) -> bool:
+    return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
 
 
 def nan_to_num(x: np.ndarray) -> np.ndarray:
@@ -181,6 +245,24 @@ class Predictor:
         t_s = t - age  # (N,)
         z_p = np.asarray(positions, dtype=float)
         z_v = np.asarray(velocities, dtype=float)
+        if ACCEL and isinstance(t, float | int) and _f64(z_p, (self.n, 3)) \
+                and _f64(z_v, (self.n, 3)) and _f64(t_s, (self.n,)) and (
+                    active is None or (type(active) is np.ndarray
+                                       and active.dtype == np.bool_
+                                       and active.shape == (self.n,))):
+            c = np.ascontiguousarray
+            p, v, t_new, step, h, resets = _filter_kernel(
+                float(t), c(np.asarray(age, dtype=float)), c(z_p), c(z_v),
+                _NO_ACTIVE if active is None else c(active), self._p, self._v, self._t,
+                float(self.gain), float(RESET_GATE))
+            self.resets += int(resets)
+            if not self.model.is_lag:
+                if uplink is not None:
+                    self._uplink = np.broadcast_to(np.asarray(uplink, dtype=float),
+                                                   (self.n,)).copy()
+                self._integrate(step, h, t_s, z_v, active)
+            self._p, self._v, self._t = p, v, t_new
+            return self._p.copy()
         fresh = t_s > self._t + 1e-9
         if active is not None:
             fresh &= active

@@ -135,3 +135,39 @@ def test_uncertainty_grows_with_the_lead():
     m = pred.uncertainty(np.array([0.0, 0.3]))
     assert m[1] - m[0] == pytest.approx(2.0 * 0.05 * 0.3)
     assert kalman_gain(0.0, 0.05, 0.05) == (1.0, 0.0)
+
+
+@pytest.mark.parametrize("model", ["lag", "px4"])
+def test_compiled_filter_is_bit_identical_to_numpy(model, monkeypatch):
+    """Predictor.update by the compiled filter and by numpy: the same estimates, bit for
+    bit, through first samples, stale and missing samples, inactive vehicles and resets."""
+    import commander.prediction as prediction
+    from commander.response import lag, px4
+
+    n, dt = 9, 0.05
+    fast, ref = (Predictor(n, dt, 0.25, 0.05, 0.05,
+                           model=lag(0.25) if model == "lag" else px4()) for _ in range(2))
+    r = np.random.default_rng(5)
+    truth = r.normal(0.0, 2.0, (n, 3))
+    for k in range(60):
+        t = k * dt
+        truth = truth + r.normal(0.0, 0.05, (n, 3))
+        z_p = truth + r.normal(0.0, 0.05, (n, 3))
+        z_p[r.random(n) < 0.05] += 3.0  # a jump: the estimate restarts
+        z_v = r.normal(0.0, 0.5, (n, 3))
+        z_v[r.random((n, 3)) < 0.1] = -0.0
+        age = r.choice([0.02, 0.02, 0.07, 0.5], n)  # some samples older than the estimate
+        active = r.random(n) < 0.85 if k % 7 else None
+        uplink = np.full(n, 0.03)
+        cmd = r.normal(0.0, 0.5, (n, 3))
+        for pred, accel in ((fast, True), (ref, False)):
+            monkeypatch.setattr(prediction, "ACCEL", accel)
+            pred.update(t, z_p, z_v, age, active, uplink)
+            pred.predict_state(t, uplink)
+            pred.sent(t, cmd)
+        for name in ("_p", "_v", "_t", "_i"):
+            a, b = getattr(fast, name), getattr(ref, name)
+            assert np.array_equal(a, b, equal_nan=True), name
+            assert np.array_equal(np.signbit(a), np.signbit(b)), name
+        assert fast.resets == ref.resets
+    assert fast.resets > 0
