@@ -419,3 +419,82 @@ def blend_kernel(p, vf, vo, v_prev, on, alpha, beta, smoothing, keep, v_max, fen
                 hit = hit or cl != w
                 out[i, c] = cl
             clamped[i] = hit and on[i]
+
+
+@_jit
+def pair_rows_kernel(p, v, i, j, margin, min_sep, a_s, push2, den, n_out, h0_out, vn_out,
+                     keep):
+    """``cbf._pair_rows`` after the k-d tree, for the lag: of the pairs (i, j) (E,) in the
+    tree's order, those whose clearance h0 is within the reach of their relative speed,
+    in that order: keep (E,) their places, n_out (E, 3), h0_out, vn_out (E,) the unit
+    direction, the clearance and n.(v_i - v_j) of each in its first places. Returns
+    their count."""
+    m = 0
+    for e in range(i.size):
+        a = i[e]
+        b = j[e]
+        dx = p[a, 0] - p[b, 0]
+        dy = p[a, 1] - p[b, 1]
+        dz = p[a, 2] - p[b, 2]
+        wx = v[a, 0] - v[b, 0]
+        wy = v[a, 1] - v[b, 1]
+        wz = v[a, 2] - v[b, 2]
+        d0 = _nrm(dx, dy, dz)
+        h0 = d0 - (min_sep + margin[a] + margin[b])
+        if not h0 <= _reach(_nrm(wx, wy, wz), a_s, push2, den):
+            continue
+        if d0 > _TINY:
+            nx = dx / d0
+            ny = dy / d0
+            nz = dz / d0
+        else:
+            nx = 1.0
+            ny = 0.0
+            nz = 0.0
+        keep[m] = e
+        n_out[m, 0] = nx
+        n_out[m, 1] = ny
+        n_out[m, 2] = nz
+        h0_out[m] = h0
+        vn_out[m] = nx * wx + ny * wy + nz * wz
+        m += 1
+    return m
+
+
+@_jit
+def programme_kernel(slot, ri, rj, nrm, q_n, indptr, data, indices):
+    """The barrier entries of ``cbf._Programme``'s A in CSC order: each vehicle's three
+    columns hold +n of the rows it is i in and -n of those it is j in (rj >= 0), rows
+    ascending, then room for its limit entries (4, 4 and 1). indptr (3Q + 1,) int64 is
+    filled; data, indices (nnz,) receive the barrier entries (the limit entries are the
+    caller's). Returns nnz."""
+    c_n = ri.size
+    deg = np.zeros(q_n, dtype=np.int64)
+    for r in range(c_n):
+        deg[slot[ri[r]]] += 1
+        if rj[r] >= 0:
+            deg[slot[rj[r]]] += 1
+    indptr[0] = 0
+    for q in range(q_n):
+        base = 3 * q
+        indptr[base + 1] = indptr[base] + deg[q] + 4
+        indptr[base + 2] = indptr[base + 1] + deg[q] + 4
+        indptr[base + 3] = indptr[base + 2] + deg[q] + 1
+    cursor = np.zeros(q_n, dtype=np.int64)
+    for r in range(c_n):
+        q = slot[ri[r]]
+        e = cursor[q]
+        for c in range(3):
+            at = indptr[3 * q + c] + e
+            data[at] = nrm[r, c]
+            indices[at] = r
+        cursor[q] = e + 1
+        if rj[r] >= 0:
+            q = slot[rj[r]]
+            e = cursor[q]
+            for c in range(3):
+                at = indptr[3 * q + c] + e
+                data[at] = -nrm[r, c]
+                indices[at] = r
+            cursor[q] = e + 1
+    return indptr[3 * q_n]

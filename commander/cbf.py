@@ -382,6 +382,12 @@ class _Reach:
                                        self._den[:, 0].tolist(), strict=True))
                        for free in (1, 2)}
         self._gs = None if g is None else g.tolist()
+        self.lag = g is None
+        """No integrator term (the lag model)."""
+        self.flat = (np.ascontiguousarray(a), self._push[2][:, 0].copy(),
+                     self._den[:, 0].copy())
+        """a(s), the push of two free vehicles and the denominator, (S,) each (the
+        compiled pair rows')."""
 
     def __call__(self, speed: np.ndarray, free: int, integ: np.ndarray | None = None
                  ) -> np.ndarray:
@@ -433,6 +439,17 @@ def _pair_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarray
     else:  # every pair
         ij = idx[np.array(np.triu_indices(idx.size, 1))]
     i, j = ij
+    if prune and integ is None and reach.lag and avoid_kernels.ACCEL:
+        e = i.size  # the same rows, in the tree's order, compiled
+        nrm, h0, vn, keep = np.empty((e, 3)), np.empty(e), np.empty(e), np.empty(e, np.int64)
+        m = avoid_kernels.pair_rows_kernel(p, v, i, j, margin, float(min_separation),
+                                           *reach.flat, nrm, h0, vn, keep)
+        if m == 0:
+            return _Rows.concat([])
+        if m < e:
+            keep = keep[:m]
+            return _Rows(i[keep], j[keep], nrm[:m], h0[:m], vn[:m])
+        return _Rows(i, j, nrm, h0, vn)
     pv = np.concatenate([p, v], axis=1)  # (N, 6): one gather for both differences
     xv = pv[i] - pv[j]  # (E, 6) p_i - p_j, v_i - v_j
     dist = norm(xv.reshape(-1, 2, 3))  # (E, 2) |p_i - p_j|, |v_i - v_j|
@@ -877,22 +894,31 @@ class _Programme:
         self.q_n, self.C = q_n, C
         # Barrier entries: +n on du_i of every row, -n on du_j of the pair rows, sorted by
         # (vehicle, row) - the order of the rows within each of the vehicle's columns.
-        rp = pair.nonzero()[0]
-        key = np.concatenate([slot[ri] * C + np.arange(C), slot[rj[rp]] * C + rp])  # (E,)
-        order = key.argsort(kind="stable")
-        key = key[order]
-        veh = key // max(C, 1)
-        deg = np.bincount(veh, minlength=q_n)  # (Q,) barrier rows of each vehicle
-        nnz = np.zeros(3 * q_n + 1, dtype=np.int64)  # column pointers of du's columns
-        nnz[1:] = np.add.accumulate((deg[:, None] + _LIMIT_COUNT).reshape(-1))
-        # Place of a vehicle's e-th sorted entry in its column c: nnz[3q + c] + e - first_q.
-        start = nnz[:-1].reshape(q_n, 3) - (np.add.accumulate(deg) - deg)[:, None]  # (Q, 3)
-        pos = start[veh] + np.arange(key.size)[:, None]  # (E, 3)
-        self.indptr = nnz.astype(np.int32)
-        self.data = np.empty(int(nnz[-1]))
-        self.indices = np.empty(int(nnz[-1]), dtype=np.int32)
-        self.data[pos] = np.concatenate([nrm, -nrm[rp]])[order]
-        self.indices[pos] = (key - veh * C)[:, None]
+        if avoid_kernels.ACCEL:  # the same entries in the same places, compiled
+            nnz = np.empty(3 * q_n + 1, dtype=np.int64)
+            size = 9 * q_n + 3 * (C + int(np.count_nonzero(pair)))
+            self.data = np.empty(size)
+            self.indices = np.empty(size, dtype=np.int32)
+            avoid_kernels.programme_kernel(slot, ri, rj, np.ascontiguousarray(nrm), q_n, nnz,
+                                           self.data, self.indices)
+            self.indptr = nnz.astype(np.int32)
+        else:
+            rp = pair.nonzero()[0]
+            key = np.concatenate([slot[ri] * C + np.arange(C), slot[rj[rp]] * C + rp])
+            order = key.argsort(kind="stable")
+            key = key[order]
+            veh = key // max(C, 1)
+            deg = np.bincount(veh, minlength=q_n)  # (Q,) barrier rows of each vehicle
+            nnz = np.zeros(3 * q_n + 1, dtype=np.int64)  # column pointers of du's columns
+            nnz[1:] = np.add.accumulate((deg[:, None] + _LIMIT_COUNT).reshape(-1))
+            # Place of a vehicle's e-th sorted entry in column c: nnz[3q + c] + e - first_q.
+            start = nnz[:-1].reshape(q_n, 3) - (np.add.accumulate(deg) - deg)[:, None]
+            pos = start[veh] + np.arange(key.size)[:, None]  # (E, 3)
+            self.indptr = nnz.astype(np.int32)
+            self.data = np.empty(int(nnz[-1]))
+            self.indices = np.empty(int(nnz[-1]), dtype=np.int32)
+            self.data[pos] = np.concatenate([nrm, -nrm[rp]])[order]
+            self.indices[pos] = (key - veh * C)[:, None]
         end, back, self._limit_row, limit_value = _limit_entries(q_n)
         self._limit_at = nnz[end] - back  # (9Q,) places of the limit entries
         self.data[self._limit_at] = limit_value

@@ -587,3 +587,49 @@ def test_compiled_fast_path_leaves_a_vehicle_on_a_surface_to_the_numpy_path(monk
     ref, ref_rep = cbf_filter(p, u, u, **call)
     assert out.tobytes() == ref.tobytes()
     assert _report_items(rep) == _report_items(ref_rep)
+
+
+def test_compiled_pair_rows_and_programme_give_the_numpy_paths_arrays(monkeypatch):
+    """avoid_kernels.pair_rows_kernel and programme_kernel: the same rows in the same
+    order, and the same matrix A (entries, order, explicit zeros), as the numpy path."""
+    from commander import avoid_kernels
+
+    if not avoid_kernels.ACCEL:
+        pytest.skip("numba path switched off")
+    rng = np.random.default_rng(11)
+    for trial in range(30):
+        n = int(rng.integers(2, 40))
+        p = rng.uniform(0.0, 0.25 * np.sqrt(n) + 0.5, (n, 3))
+        v = rng.uniform(-1.0, 1.0, (n, 3))
+        mg = rng.uniform(0.0, 0.05, n)
+        idx = np.flatnonzero(rng.random(n) > 0.1) if trial % 2 else np.arange(n)
+        reach = cbf._reach_of(LOOK, TAU, 5.0, float(cbf._SPEED_BOUND))
+        got = cbf._pair_rows(p, v, idx, mg, D, reach, True)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+        ref = cbf._pair_rows(p, v, idx, mg, D, reach, True)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
+        for k in ("i", "j", "n", "h0", "vn"):
+            assert getattr(got, k).tobytes() == getattr(ref, k).tobytes()
+        if got.i.size == 0:
+            continue
+        # A programme over these rows, some of them against a fixed point (j = -1).
+        rj = np.where(rng.random(got.i.size) < 0.2, -1, got.j)
+        mark = np.zeros(n + 1, dtype=bool)
+        mark[got.i] = True
+        mark[rj] = True
+        veh = mark[:n].nonzero()[0]
+        slot = np.full(n + 1, -1)
+        slot[veh] = np.arange(veh.size)
+        c = got.i.size
+        args = (slot, got.i, rj, got.n, rj >= 0, rng.normal(size=c), np.zeros((veh.size, 3)),
+                rng.uniform(-1.0, 1.0, (veh.size, 3)), 1.0)
+        fast = cbf._Programme(*args)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+        slow = cbf._Programme(*args)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
+        for slack in (False, True):
+            a, b = fast.matrices(slack)[3], slow.matrices(slack)[3]
+            assert a.shape == b.shape
+            for k in ("data", "indices", "indptr"):
+                x, y = getattr(a, k), getattr(b, k)
+                assert x.dtype == y.dtype and x.tobytes() == y.tobytes()
