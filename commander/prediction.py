@@ -151,6 +151,13 @@ def _f64(a: object, shape: tuple[int, ...]) -> bool:
     return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
 
 
+def _per_vehicle(x: object, n: int) -> np.ndarray:
+    """``np.broadcast_to(np.asarray(x, dtype=float), (n,))``; an (n,) float array as it is."""
+    if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,):
+        return x
+    return np.broadcast_to(np.asarray(x, dtype=float), (n,))
+
+
 def nan_to_num(x: np.ndarray) -> np.ndarray:
     """``np.nan_to_num(x)`` (a copy, NaN -> 0, +-inf -> +-max), in one pass over ``x``
     when it is all finite (the common case)."""
@@ -258,8 +265,7 @@ class Predictor:
             self.resets += int(resets)
             if not self.model.is_lag:
                 if uplink is not None:
-                    self._uplink = np.broadcast_to(np.asarray(uplink, dtype=float),
-                                                   (self.n,)).copy()
+                    self._uplink = _per_vehicle(uplink, self.n).copy()
                 self._integrate(step, h, t_s, z_v, active)
             self._p, self._v, self._t = p, v, t_new
             return self._p.copy()
@@ -275,8 +281,7 @@ class Predictor:
         upd = np.where((new | jump)[:, None], z_p, prior + self.gain * innov)
         if not self.model.is_lag:
             if uplink is not None:
-                self._uplink = np.broadcast_to(np.asarray(uplink, dtype=float),
-                                               (self.n,)).copy()
+                self._uplink = _per_vehicle(uplink, self.n).copy()
             self._integrate(fresh & ~new, h[:, 0], t_s, z_v, active)
         self._p = np.where(fresh[:, None], upd, self._p)
         self._v = np.where(fresh[:, None], z_v, self._v)
@@ -343,7 +348,7 @@ class Predictor:
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(p, v, I), each (N, 3), at ``t + uplink`` (N,), as :meth:`predict`; I is the
         velocity loop's integrator (zeros for the lag, which has none)."""
-        uplink = np.broadcast_to(np.asarray(uplink, dtype=float), (self.n,))
+        uplink = _per_vehicle(uplink, self.n)
         self._uplink = uplink.copy()
         t_eff = t + uplink  # (N,)
         p = nan_to_num(self._p)
