@@ -627,12 +627,13 @@ def cbf_filter(
         off = None
         idx = np.arange(n_veh)
     else:
-        off = ~np.asarray(active, bool).reshape(n_veh)
-        u[off] = 0.0
-        idx = (~off).nonzero()[0]
+        on = np.asarray(active, bool).reshape(n_veh)
+        off = ~on
+        if np.count_nonzero(off):
+            u[off] = 0.0
+        idx = on.nonzero()[0]
     key = float(tau) if model is None else float(model.tau) if model.is_lag else model
-    instants = (tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist()), key,
-                float(rate))
+    instants = (_lookahead_key(lookahead), key, float(rate))
     coef = _model_instants(*instants)
     a, b, decay = coef.a, coef.b, coef.decay
     integ = None  # (N, 3) the integrators, for a model that has them
@@ -745,6 +746,26 @@ def cbf_filter(
     _finish(report, val, rows, av, rhs)
     return out, report
 
+
+_LOOKAHEAD: dict[tuple, tuple[float, ...]] = {}
+"""The look-ahead tuples given, as tuples of floats (the cache key of their instants)."""
+
+
+def _lookahead_key(lookahead: Sequence[float]) -> tuple[float, ...]:
+    """``lookahead`` as a tuple of floats (remembered for the tuples a controller gives
+    every tick)."""
+    hashable = type(lookahead) is tuple
+    if hashable:
+        try:
+            look = _LOOKAHEAD.get(lookahead)
+        except TypeError:  # holds an array
+            look, hashable = None, False
+        if look is not None:
+            return look
+    look = tuple(np.asarray(lookahead, dtype=float).reshape(-1).tolist())
+    if hashable and len(_LOOKAHEAD) < 64:
+        _LOOKAHEAD[lookahead] = look
+    return look
 
 _KERNEL_VEHICLES = 128
 """Up to this many active vehicles the fast path is first checked by
