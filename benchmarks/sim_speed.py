@@ -15,8 +15,10 @@ of each method before the timed ones loads the compiled kernels, so that one-off
 
 ``--breakdown`` flies one more run of the first method under ``cProfile`` and prints the
 time per tick of each part of the loop (solver, game set-up, Nash gap, avoider, safety
-filter, prediction, slots, physics, the rest). The profiler's own overhead inflates the
-Python-heavy parts, so those figures are shares, not the wall times of the table.
+filter, prediction, slots, physics, the simulated autopilots, the arrival judge, the own
+time of the tick's and of the simulation loop's bodies, the rest). The profiler's own
+overhead inflates the Python-heavy parts, so those figures are shares, not the wall times
+of the table.
 
 ``--batch K`` flies seeds 0..K-1 of the first method in one ``simulate_batch`` call
 (``--workers W`` processes) and prints the campaign's throughput: mission seconds flown
@@ -63,11 +65,18 @@ PARTS = {  # part of the loop -> (file, function) whose cumulative time it is
                    for name in ("update", "predict", "uncertainty", "lead", "sent")],
     "slots": [("commander/formation.py", "slots")],
     "physics": [("sitl/physics.py", "step"), ("sitl/physics.py", "measure")],
+    "autopilots": [("commander/sim.py", name)
+                   for name in ("advance", "command", "switch_times", "received", "land")],
+    "arrival": [("commander/arrival.py", "update")],
+}
+OWN = {  # part of the loop -> (file, function) whose own time (callees excluded) it is
+    "tick glue": ("commander/tick.py", "step"),
+    "sim loop": ("commander/sim.py", "simulate"),
 }
 
 
 def breakdown(mission, method: str, overrides: dict) -> dict[str, float]:
-    """ms per tick of each part of the loop (PARTS) in one profiled run, and the rest."""
+    """ms per tick of each part of the loop (PARTS, OWN) in one profiled run, and the rest."""
     prof = cProfile.Profile()
     prof.enable()
     run = simulate(mission, seed=0, solver=method, **overrides)
@@ -76,14 +85,17 @@ def breakdown(mission, method: str, overrides: dict) -> dict[str, float]:
     ticks = len(run.t)
     cum: dict[str, float] = {}
     total = 0.0
-    for (path, _, name), (_, _, _, ct, _) in stats.items():
+    for (path, _, name), (_, _, tt, ct, _) in stats.items():
         path = path.replace("\\", "/")
         if name == "simulate" and path.endswith("commander/sim.py"):
             total = ct
         for part, keys in PARTS.items():
             if any(path.endswith(f) and name == n for f, n in keys):
                 cum[part] = cum.get(part, 0.0) + ct
-    out = {part: 1e3 * cum.get(part, 0.0) / ticks for part in PARTS}
+        for part, (f, n) in OWN.items():
+            if path.endswith(f) and name == n:
+                cum[part] = cum.get(part, 0.0) + tt
+    out = {part: 1e3 * cum.get(part, 0.0) / ticks for part in [*PARTS, *OWN]}
     out["rest"] = 1e3 * total / ticks - sum(out.values())
     out["total"] = 1e3 * total / ticks
     return out
