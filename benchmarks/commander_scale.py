@@ -3,13 +3,21 @@
 For fleets of 20, 50 and 100 vehicles the emulator runs as a separate process
 (``python -m sitl``) and the commander flies a straight-line grid mission at a 50 Hz
 control rate (``--rate HZ``) against it over UDP, exactly as it would fly real vehicles.
-The commander asks every vehicle for LOCAL_POSITION_NED at max(rate, 20) Hz. Printed per
-fleet: setpoints per vehicle per second (min / median), control-tick lateness p50 / p99
-(the time between a tick's due time and its start), overruns, and the CPU share of the
-commander process and of the emulator process.
+The commander asks every vehicle for LOCAL_POSITION_NED at max(rate, 20) Hz (from 255
+vehicles on: at the rate, and no GLOBAL_POSITION_INT, ATTITUDE or BATTERY_STATUS,
+``commander.swarm.run.LEAN_FROM``). Printed per fleet: setpoints per vehicle per second
+(min / median), control-tick lateness p50 / p99 (the time between a tick's due time and
+its start), overruns, and the CPU share of the commander process and of the emulator
+processes.
+
+More than 254 vehicles fly as ceil(N/254) MAVLink networks (system ids 1..254 each), one
+``--connect`` per network; ``--emulators K`` runs the emulator as K processes, the
+networks dealt out to them whole (``python -m sitl -n COUNT --networks NETS`` each), and
+``--sim-rate HZ`` sets their physics rate (default 50).
 
     .venv/bin/python benchmarks/commander_scale.py [--sizes 20 50 100] [--solver apf]
         [--rate 50] [--seconds 20] [--display quiet|table] [--profile FILE]
+        [--emulators K] [--sim-rate HZ]
 
 The default solver is ``apf`` (no game) so that the figures measure the commander and
 its link; ``--solver ivya-nash`` measures the whole tick. Target: 100 vehicles at 50 Hz
@@ -42,7 +50,9 @@ from commander.link import transport
 from commander.link.protocol import Station, VehicleLink
 from commander.mission import parse_mission
 from commander.swarm import Display, RunOptions, SwarmRun, free_port_base
+from commander.swarm.run import LEAN_FROM
 from commander.tick import FormationControl
+from sitl.fleet import network_sizes
 
 
 def grid_mission(n: int, seconds: float, solver: str, rate: float = 50.0) -> dict:
@@ -137,20 +147,45 @@ class Accounting:
         self._saved = []
 
 
+def emulator_shares(n: int, emulators: int) -> list[tuple[int, int, int]]:
+    """(first vehicle, vehicles, networks) of each emulator process: the fleet's MAVLink
+    networks (``network_sizes``, 254 vehicles at most each) dealt out in order, whole
+    networks per process."""
+    sizes = network_sizes(n)
+    emulators = max(1, min(emulators, len(sizes)))
+    out, start = [], 0
+    for j in range(emulators):
+        mine = sizes[j * len(sizes) // emulators:(j + 1) * len(sizes) // emulators]
+        out.append((start, sum(mine), len(mine)))
+        start += sum(mine)
+    return out
+
+
 async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet",
-              rate: float = 50.0, profile: str | None = None) -> dict:
+              rate: float = 50.0, profile: str | None = None, emulators: int = 1,
+              sim_rate: float = 50.0) -> dict:
     mission = parse_mission(grid_mission(n, seconds, solver, rate), source=f"scale_{n}")
     base = free_port_base(n)
-    positions = out / f"positions_{n}.json"
-    positions.write_text(json.dumps(mission.initial_positions().tolist()))
-    stats_file = out / f"sitl_{n}.json"
-    proc = await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--bind-port",
-        "0", "--positions", str(positions), "--quiet", "--stats", str(stats_file),
-        "--param", "MIS_TAKEOFF_ALT=2.0",
-        env={**os.environ, "PX4_SIM_SPEED_FACTOR": "1"})
-    run = SwarmRun(mission, RunOptions(connect=[f"udpin://127.0.0.1:{base}+{n}"],
-                                       display="quiet", out_dir=out, plots=False),
+    layout = mission.initial_positions().tolist()
+    procs, stats_files, groups = [], [], []
+    for j, (start, count, nets) in enumerate(emulator_shares(n, emulators)):
+        positions = out / f"positions_{n}_{j}.json"
+        positions.write_text(json.dumps(layout[start:start + count]))
+        stats_files.append(out / f"sitl_{n}_{j}.json")
+        procs.append(await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "sitl", "-n", str(count), "--networks", str(nets),
+            "--base-port", str(base + start), "--bind-port", "0", "--positions",
+            str(positions), "--quiet", "--stats", str(stats_files[-1]),
+            "--param", "MIS_TAKEOFF_ALT=2.0", "--sim-rate", f"{sim_rate:g}",
+            env={**os.environ, "PX4_SIM_SPEED_FACTOR": "1"},
+            stderr=asyncio.subprocess.DEVNULL))
+        k0 = start
+        for size in network_sizes(count, nets):
+            groups.append([f"udpin://127.0.0.1:{base + k0}+{size}"])
+            k0 += size
+    connect = groups[0] if len(groups) == 1 else groups
+    run = SwarmRun(mission, RunOptions(connect=connect, display="quiet", out_dir=out,
+                                       plots=False, connect_timeout=30.0),
                    display=table_display() if display == "table" else None)
     prof = cProfile.Profile() if profile else None
     acct = Accounting()
@@ -164,9 +199,14 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     if prof is not None:
         prof.dump_stats(f"{profile}.{n}")
-    proc.send_signal(signal.SIGINT)
-    await proc.wait()
-    emu = json.loads(stats_file.read_text())
+    for proc in procs:
+        proc.send_signal(signal.SIGINT)
+    for proc in procs:
+        await proc.wait()
+    emus = [json.loads(f.read_text()) for f in stats_files]
+    emu = {"vehicles": [v for e in emus for v in e["vehicles"]],
+           "cpu_share": sum(e["cpu_share"] for e in emus),
+           "overruns": sum(e["overruns"] for e in emus)}
     timing = result.summary["timing"]
     sp_rate = timing.get("setpoint_rate_hz") or {"min": 0.0, "median": 0.0}
     received = sum(v["setpoints"] for v in emu["vehicles"])
@@ -177,6 +217,9 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
         "jitter_ms_p99": timing["tick_jitter_ms_p99"], "overruns": timing["overruns"],
         "ticks": timing["mission_ticks"],
         "commander_cpu": cpu / wall, "emulator_cpu": emu["cpu_share"],
+        "emulators": len(procs), "networks": len(groups),
+        "emulator_overruns": emu["overruns"], "sim_rate": sim_rate,
+        "rx_messages_per_s": result.summary["link"].get("rx_messages", 0) / wall,
         "setpoints_sent": result.summary["link"]["setpoints"], "setpoints_received": received,
         "display": display, "draws": run.display.draws, "rate": rate,
         "load_average": os.getloadavg(),
@@ -193,11 +236,14 @@ STREAMS = {"LOCAL_POSITION_NED": None, "GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 
            "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.2}
 """What each emulated vehicle sends per second (``sitl.autopilot.DEFAULT_RATES``), with
 LOCAL_POSITION_NED at the rate the commander asks for (None here)."""
+LEAN = ("GLOBAL_POSITION_INT", "ATTITUDE", "BATTERY_STATUS")
+"""The streams the commander turns off from ``LEAN_FROM`` vehicles on (LOCAL_POSITION_NED
+then comes at the control rate)."""
 
 
-def telemetry(sysid: int, rate: float, seconds: float) -> list[bytes]:
+def telemetry(sysid: int, rate: float, seconds: float, lean: bool = False) -> list[bytes]:
     """One vehicle's telemetry datagrams (one frame each, as the emulator sends them) for
-    ``seconds``, in time order."""
+    ``seconds``, in time order; ``lean``: what the commander asks a large fleet for."""
     c = Codec(sysid, 1)
     m = c.mav
     build = {
@@ -218,7 +264,9 @@ def telemetry(sysid: int, rate: float, seconds: float) -> list[bytes]:
     }
     events = []
     for name, hz in STREAMS.items():
-        hz = max(rate, 20.0) if hz is None else hz
+        if lean and name in LEAN:
+            continue
+        hz = (rate if lean else max(rate, 20.0)) if hz is None else hz
         k = 0
         while k / hz < seconds:
             events.append((k / hz, name))
@@ -244,7 +292,8 @@ async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict
     # 1 + i % 254 on network i // 254.
     sysid = [1 + i % MAX_SYSID for i in range(n)]
     shard = [i // MAX_SYSID for i in range(n)]
-    streams = [telemetry(sysid[i], rate, seconds) for i in range(n)]
+    lean = n >= LEAN_FROM
+    streams = [telemetry(sysid[i], rate, seconds, lean) for i in range(n)]
     sink = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sink.bind(("127.0.0.1", 0))
     sink.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 16)
@@ -380,6 +429,11 @@ async def main() -> None:
                     help="cProfile the commander, statistics to FILE.<vehicles>")
     ap.add_argument("--budget", action="store_true",
                     help="no emulator: the commander's CPU per second of flight, by part")
+    ap.add_argument("--emulators", type=int, default=1, metavar="K",
+                    help="emulator processes (default 1); a fleet of more than 254 is "
+                         "ceil(N/254) MAVLink networks, dealt out to them whole")
+    ap.add_argument("--sim-rate", type=float, default=50.0, metavar="HZ",
+                    help="the emulator's physics and autopilot rate (default 50)")
     ap.add_argument("--decode-limit", action="store_true",
                     help="frames per CPU second one core decodes, by message type")
     args = ap.parse_args()
@@ -426,7 +480,7 @@ async def main() -> None:
         out.mkdir(parents=True, exist_ok=True)
         for n in args.sizes:
             r = await one(n, args.seconds, args.solver, out, args.display, args.rate,
-                          args.profile)
+                          args.profile, args.emulators, args.sim_rate)
             rows.append(r)
             print(f"{n:>8} {r['solver']:>9} {r['setpoint_hz_min']:>9.1f} "
                   f"{r['setpoint_hz_median']:>9.1f} {r['jitter_ms_p50']:>10.2f} "
@@ -435,6 +489,11 @@ async def main() -> None:
                   f"{r['outcome']:>9}", flush=True)
             if r["outcome"] != "completed":
                 print(f"         ({r['reason']})", flush=True)
+            print(f"         {r['networks']} network(s), {r['emulators']} emulator "
+                  f"process(es) at {r['sim_rate']:g} Hz ({r['emulator_overruns']} emulator "
+                  f"overruns); commander received {r['rx_messages_per_s']:.0f} messages/s; "
+                  f"setpoints sent {r['setpoints_sent']}, received "
+                  f"{r['setpoints_received']}", flush=True)
             lp = r["mission_loop"]
             if lp:
                 parts = lp["parts"]

@@ -88,7 +88,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     if args.connect:
         try:
-            parse_all(args.connect)
+            for group in args.connect:
+                parse_all(group)
         except ConnectionStringError as e:
             print(f"swarm: --connect: {e}", file=sys.stderr)
             return 2
@@ -136,7 +137,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         return 2
     display = "json" if args.json else "quiet" if args.quiet else "live"
     opts = RunOptions(key=key, provision=args.provision,
-                      connect=args.connect or None, speed=speed, solver=args.solver,
+                      connect=(None if not args.connect else args.connect[0]
+                               if len(args.connect) == 1 else args.connect),
+                      speed=speed, solver=args.solver,
                       out_dir=Path(args.out or m.recording.output_dir), display=display,
                       abort_action=args.abort_action, kill_on_abort=args.kill_on_abort,
                       connect_timeout=args.connect_timeout, faults=faults, seed=args.seed,
@@ -268,9 +271,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("run", help="fly a mission (bundled emulator unless --connect)")
     r.add_argument("mission", help="mission YAML file")
-    r.add_argument("--connect", nargs="+", metavar="URL",
+    r.add_argument("--connect", nargs="+", metavar="URL", action="append",
                    help="vehicle connections, e.g. udpin://0.0.0.0:14540+20 (default: start "
-                        "the bundled emulator)")
+                        "the bundled emulator). All URLs of one --connect are one MAVLink "
+                        "network (system ids 1..254); give --connect once per network to "
+                        "fly more than 254 vehicles: the mission's vehicles split in order "
+                        "over the networks in sizes differing by at most one (1,000 on 4 "
+                        "networks: 250 each, system ids 1..250 on each), as `swarm sitl -n "
+                        "1000` serves them, e.g. --connect udpin://0.0.0.0:14540+250 "
+                        "--connect udpin://0.0.0.0:14790+250 ...")
     r.add_argument("--speed", type=float, default=None,
                    help="time scale (default $PX4_SIM_SPEED_FACTOR or 1)")
     r.add_argument("--solver", help="solver name, overriding the mission")

@@ -5,6 +5,14 @@ to max(14580, BASE_PORT + N): PX4's 14580 + i for up to 40 vehicles on the defau
 above the send range for more, so the two ranges never overlap; an explicit BIND_PORT that
 makes them overlap is refused (exit status 2, naming both ranges).
 
+More than 254 vehicles: MAVLink system ids are 8 bits, so the fleet is served as several
+MAVLink networks, as a real fleet that size flies on several radios (``--networks K``,
+default ceil(N/254)): the vehicles split in order into K networks of nearly equal size
+(1,000 = 4 x 250), each numbering its vehicles from system id 1. Vehicle i still sends to
+BASE_PORT + i, so each network is the port range of its vehicles; the fleet logs one
+connection string per network, and ``swarm run`` takes one ``--connect`` per network, e.g.
+``--connect udpin://127.0.0.1:14540+250 --connect udpin://127.0.0.1:14790+250 ...``.
+
 The vehicles behave like PX4 v1.15 SITL by default (not ready to arm for a few seconds,
 height estimate drift, home reset at arming, spool-up and takeoff ramp, a slow land
 detector, the armed flag only in the next heartbeat); ``--ideal`` switches all of that off,
@@ -32,7 +40,7 @@ from commander.dialect.signing import KeyFileError, load_key
 from .autopilot import DEFAULT_RATES, PARAMS
 from .estimator import POSITION_ERROR_TAU
 from .faults import PILOT_MODES, FaultSpecError, faults_from_flags, load_faults, parse_faults
-from .fleet import MAX_VEHICLES, Fleet, FleetConfig
+from .fleet import Fleet, FleetConfig, network_sizes
 from .physics import PhysicsParams
 
 _DEFAULTS = FleetConfig()
@@ -42,7 +50,13 @@ _PHYS = PhysicsParams()
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The fleet's options (shared by ``python -m sitl`` and ``swarm sitl``)."""
     g = p.add_argument_group("fleet")
-    g.add_argument("-n", "--count", type=int, default=1, help="number of vehicles (default 1)")
+    g.add_argument("-n", "--count", type=int, default=1,
+                   help="number of vehicles (default 1); more than 254 are served as several "
+                        "MAVLink networks (--networks)")
+    g.add_argument("--networks", type=int, default=None, metavar="K",
+                   help="split the vehicles in order into K MAVLink networks of nearly equal "
+                        "size, each with system ids from 1 (default ceil(N/254): one network "
+                        "up to 254 vehicles); the ground station connects once per network")
     g.add_argument("--host", default="127.0.0.1", help="address the vehicles send to")
     g.add_argument("--base-port", type=int, default=14540,
                    help="vehicle i sends to BASE_PORT+i (default 14540)")
@@ -52,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "the ranges never overlap; an overlapping BIND_PORT is an error; "
                         "0 = any free port)")
     g.add_argument("--shared-port", action="store_true",
-                   help="all vehicles on one socket, sending to BASE_PORT")
+                   help="all vehicles on one socket, sending to BASE_PORT (with several "
+                        "networks: network k on one socket sending to BASE_PORT+k)")
     g.add_argument("--spacing", type=float, default=2.0, help="grid spacing [m] (default 2)")
     g.add_argument("--columns", type=int, default=None, help="grid columns (default sqrt(N))")
     g.add_argument("--positions", metavar="FILE",
@@ -64,6 +79,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--speed", type=float, default=None,
                    help="simulation speed factor (default $PX4_SIM_SPEED_FACTOR or 1)")
     g.add_argument("--seed", type=int, default=0, help="random seed (noise, gusts, faults)")
+    g.add_argument("--sim-rate", type=float, default=_DEFAULTS.rate, metavar="HZ",
+                   help="physics and autopilot update rate [Hz of simulated time] (default "
+                        f"{_DEFAULTS.rate:g}); lower costs less CPU for large fleets")
     g.add_argument("--rate", action="append", default=[], metavar="MSG=HZ",
                    help="stream rate, e.g. LOCAL_POSITION_NED=30 (repeatable)")
     g.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -136,7 +154,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 PORTS_RULE = ("Ports: vehicle i sends to BASE_PORT+i and listens on BIND_PORT+i; "
               "BIND_PORT defaults to max(14580, BASE_PORT+N), so the two ranges never "
-              "overlap, and an explicit BIND_PORT that overlaps is refused.")
+              "overlap, and an explicit BIND_PORT that overlaps is refused. More than 254 "
+              "vehicles are several MAVLink networks (system ids restart at 1 on each), "
+              "network k being the ports of its vehicles; connect once per network: "
+              "swarm run M.yaml --connect udpin://127.0.0.1:14540+250 --connect "
+              "udpin://127.0.0.1:14790+250 ...")
 
 
 class UsageError(ValueError):
@@ -181,9 +203,12 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
             raise ValueError
     except ValueError:
         raise UsageError(f"--wind: expected N,E,D (got {args.wind!r})") from None
-    if not 1 <= args.count <= MAX_VEHICLES:
-        raise UsageError(f"--count: 1 to {MAX_VEHICLES} vehicles (MAVLink system ids are 8 "
-                         f"bits and 255 is the ground station's; got {args.count})")
+    networks = getattr(args, "networks", None)
+    try:
+        network_sizes(args.count, networks)
+    except ValueError as e:
+        raise UsageError(f"--networks: {e}" if networks is not None else
+                         f"--count: {e}") from None
     rates = dict(DEFAULT_RATES)
     for name, hz in _pairs(args.rate, "--rate").items():
         if name not in DEFAULT_RATES:
@@ -224,6 +249,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     if args.faults:
         from_file = load_faults(args.faults, args.count)
         faults = [a.merge(b) for a, b in zip(faults, from_file, strict=True)]
+    if not args.sim_rate > 0.0:
+        raise UsageError(f"--sim-rate: must be > 0 Hz (got {args.sim_rate})")
     if not args.drag >= 0.0:
         raise UsageError(f"--drag: must be >= 0 1/s (got {args.drag})")
     phys = PhysicsParams(pos_noise=args.pos_noise, vel_noise=args.vel_noise, wind_mean=wind,
@@ -235,7 +262,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                       home=GeoPoint(lat, lon, alt), shared_origin=args.shared_origin,
                       speed=speed, rates=rates, params=params, physics=phys, faults=faults,
                       seed=args.seed, px4_quirks=not args.ideal, ready_after=args.ready_after,
-                      baro_drift_max=args.baro_drift, land_detect_extra=land_delay)
+                      baro_drift_max=args.baro_drift, land_detect_extra=land_delay,
+                      networks=networks, rate=args.sim_rate)
     if getattr(args, "key", None):
         try:
             cfg.signing_key = load_key(args.key)
@@ -268,6 +296,12 @@ async def main(cfg: FleetConfig, duration: float | None = None, stats_file: str 
         return 1
     logging.getLogger("sitl").info("fleet of %d running at %.2gx real time; Ctrl-C stops",
                                    cfg.count, cfg.speed)
+    urls = cfg.connect_urls()
+    if len(urls) > 1:
+        # Said even with --quiet: the ground station needs it to connect at all.
+        logging.getLogger("sitl").warning(
+            "%d vehicles on %d MAVLink networks (system ids from 1 on each); connect with: "
+            "%s", cfg.count, len(urls), " ".join(f"--connect {u}" for u in urls))
     try:
         if duration is None:
             await stop.wait()

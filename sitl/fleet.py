@@ -7,6 +7,17 @@ to ``host:base_port + i`` (default ``127.0.0.1:14540 + i``) from its own UDP por
 ``shared_port`` all vehicles use one socket and one remote port, and clients tell them
 apart by system id.
 
+MAVLink system ids are 8 bits (255 is the ground station's), so one network holds at most
+``MAX_VEHICLES`` = 254 vehicles. A larger fleet is served as several networks, as a real
+one flies on several radios: ``networks`` (default ``ceil(count / 254)``) splits the
+vehicles in order into that many networks of sizes differing by at most one
+(``network_sizes``: 1,000 vehicles are 4 networks of 250), and each network numbers its
+vehicles from system id 1. Vehicle ``i`` still sends to ``base_port + i``, so network k is
+the port range of its vehicles (``connect_urls``: one ``udpin://HOST:PORT+COUNT`` per
+network, what ``swarm run --connect`` takes once per network); with ``shared_port`` network
+k is one socket sending to ``base_port + k``. With 254 vehicles or fewer there is one
+network and nothing changes.
+
 Ports never overlap: by default the vehicles listen from ``max(14580, base_port + N)``
 on, i.e. PX4's 14580 + i for up to 40 vehicles on the default base, and right above the
 ground station's ports 14540 .. 14540 + N - 1 for more (PX4's own layout would put vehicle
@@ -64,7 +75,35 @@ log = logging.getLogger("sitl")
 PX4_BIND_BASE = 14580
 """PX4 SITL's local port of the offboard link of instance 0 (instance i: 14580 + i)."""
 MAX_VEHICLES = 254
-"""Vehicle i is system id 1 + i: MAVLink's are 8 bits, and 255 is the ground station."""
+"""Vehicles on one MAVLink network: system ids are 8 bits, and 255 is the ground station.
+A larger fleet is several networks (``network_sizes``)."""
+
+
+def network_sizes(count: int, networks: int | None = None) -> list[int]:
+    """How ``count`` vehicles split into ``networks`` MAVLink networks (default: as few as
+    hold them, ``ceil(count / MAX_VEHICLES)``): in order, sizes differing by at most one,
+    the first networks the larger. The commander splits a mission's vehicles over the
+    networks it is given by the same rule (``swarm run``). Raises ValueError when a
+    network would hold more than ``MAX_VEHICLES``."""
+    if count < 1:
+        raise ValueError(f"count must be >= 1 (got {count})")
+    k = -(-count // MAX_VEHICLES) if networks is None else networks
+    if not 1 <= k <= count:
+        raise ValueError(f"{count} vehicles cannot make {k} networks")
+    q, r = divmod(count, k)
+    sizes = [q + (1 if j < r else 0) for j in range(k)]
+    if sizes[0] > MAX_VEHICLES:
+        raise ValueError(
+            f"{count} vehicles on {k} network(s): a MAVLink network holds at most "
+            f"{MAX_VEHICLES} vehicles (system ids are 8 bits, 255 is the ground station's); "
+            f"use at least {-(-count // MAX_VEHICLES)} networks")
+    return sizes
+
+
+def network_layout(count: int, networks: int | None = None) -> list[tuple[int, int]]:
+    """(network, system id) of each vehicle index, by ``network_sizes``."""
+    return [(k, 1 + j) for k, size in enumerate(network_sizes(count, networks))
+            for j in range(size)]
 IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0,
                                   "COM_HOME_EN": 0}
 """Parameters of the idealised vehicle (``px4_quirks=False``): no spool-up, no takeoff
@@ -86,7 +125,12 @@ class FleetConfig:
     """Vehicle i listens on ``bind_base_port + i``; 0 picks free ports; None (default):
     ``max(14580, base_port + N)``, PX4's ports where they do not meet the send range."""
     shared_port: bool = False
-    """All vehicles on one socket (``bind_base_port``) sending to ``base_port``."""
+    """All vehicles on one socket (``bind_base_port``) sending to ``base_port``; with
+    several networks, one socket per network (network k: ``bind_base_port + k`` sending to
+    ``base_port + k``)."""
+    networks: int | None = None
+    """MAVLink networks the vehicles are split into (``network_sizes``); None: as few as
+    hold them (one up to 254 vehicles)."""
     spacing: float = 2.0
     """Grid spacing of the initial layout [m]."""
     columns: int | None = None
@@ -133,7 +177,8 @@ class FleetConfig:
 
     def ports(self) -> tuple[range, range | None]:
         """(ports the vehicles send to, ports they listen on; None = any free ports)."""
-        span = 1 if self.shared_port else self.count
+        span = len(network_sizes(self.count, self.networks)) if self.shared_port \
+            else self.count
         send = range(self.base_port, self.base_port + span)
         bind = self.bind_base_port
         if bind is None:
@@ -151,6 +196,22 @@ class FleetConfig:
                 f"vehicles send to, {send.start}..{send.stop - 1}, where the ground station "
                 f"listens; leave the bind port out (default: max(14580, base port + "
                 f"{len(send)})) or choose one outside that range")
+
+    def layout(self) -> list[tuple[int, int]]:
+        """(network, system id) of each vehicle (``network_layout``)."""
+        return network_layout(self.count, self.networks)
+
+    def connect_urls(self) -> list[str]:
+        """Where a ground station listens for each network (one connection string per
+        network, ``swarm run --connect`` once per network)."""
+        sizes = network_sizes(self.count, self.networks)
+        if self.shared_port:
+            return [f"udpin://{self.host}:{self.base_port + k}" for k in range(len(sizes))]
+        out, start = [], 0
+        for size in sizes:
+            out.append(f"udpin://{self.host}:{self.base_port + start}+{size}")
+            start += size
+        return out
 
     def start_positions(self) -> np.ndarray:
         """Initial positions [m, NED relative to home], (N, 3)."""
@@ -208,9 +269,9 @@ class Fleet:
     def __init__(self, config: FleetConfig, *, clock: Callable[[], float] | None = None):
         self.config = config
         n = config.count
-        if not 1 <= n <= MAX_VEHICLES:
-            raise ValueError(f"count must be 1 to {MAX_VEHICLES} (system ids 1 + i are 8 bits, "
-                             f"255 is the ground station's), not {n}")
+        self.layout = config.layout()  # ValueError for a network of more than 254
+        """(network, system id) of each vehicle."""
+        self.network_count = self.layout[-1][0] + 1
         conflict = config.port_conflict()
         if conflict is not None:
             raise ValueError(f"bind_base_port: {conflict}")
@@ -253,7 +314,7 @@ class Fleet:
         ap_rngs = [np.random.default_rng(s) for s in seeds[3].spawn(n)]
         self.autopilots = [
             Autopilot(AutopilotConfig(
-                system_id=1 + i,
+                system_id=self.layout[i][1],
                 origin=config.home.offset(*self.origins[i]),
                 home_local=tuple(self.start_positions[i] - self.origins[i]),
                 rates=dict(config.rates),
@@ -300,7 +361,9 @@ class Fleet:
         n = cfg.count
         _, listen = cfg.ports()
         if cfg.shared_port:
-            groups = [(list(range(n)), listen.start if listen else 0, cfg.base_port)]
+            groups = [([i for i in range(n) if self.layout[i][0] == k],
+                       listen[k] if listen else 0, cfg.base_port + k)
+                      for k in range(self.network_count)]
         else:
             groups = [([i], listen[i] if listen else 0, cfg.base_port + i) for i in range(n)]
         try:
@@ -351,10 +414,16 @@ class Fleet:
         port = ep.local_port if ep is not None else 0
         remote = ep.peers[0] if ep is not None else (self.config.host, 0)
         o = ap.config.origin
-        return (f"vehicle {ap.sysid} (instance {i}): udp :{port} -> {remote[0]}:{remote[1]}  "
+        return (f"vehicle {self.name(i)} (instance {i}): udp :{port} -> {remote[0]}:{remote[1]}  "
                 f"home {ap.home_geo.lat:.7f},{ap.home_geo.lon:.7f},{ap.home_geo.alt:.1f}  "
                 f"local origin {o.lat:.7f},{o.lon:.7f}  mode {ap.mode.name} "
                 f"{'armed' if ap.armed else 'disarmed'}")
+
+    def name(self, i: int) -> str:
+        """Vehicle i as logs name it: its system id, ``NET:SYSID`` on networks after the
+        first (as the commander names it)."""
+        net, sysid = self.layout[i]
+        return str(sysid) if net == 0 else f"{net}:{sysid}"
 
     def local_port(self, i: int) -> int:
         """UDP port vehicle i listens on."""
@@ -474,7 +543,7 @@ class Fleet:
     def _log_events(self, i: int) -> None:
         ap = self.autopilots[i]
         for t, text in ap.events:
-            log.info("vehicle %d [t=%.2f]: %s", ap.sysid, t, text)
+            log.info("vehicle %s [t=%.2f]: %s", self.name(i), t, text)
         ap.events.clear()
 
     # --- datagrams --------------------------------------------------------------------
@@ -566,7 +635,8 @@ class Fleet:
         for i, ap in enumerate(self.autopilots):
             st = ap.codec.stats
             vehicles.append({
-                "sysid": ap.sysid, "mode": ap.mode.name, "armed": ap.armed,
+                "sysid": ap.sysid, "network": self.layout[i][0],
+                "mode": ap.mode.name, "armed": ap.armed,
                 "rx_messages": st.rx_messages, "rx_bad": st.rx_bad,
                 "rx_truncated": st.rx_truncated, "rx_unknown": st.rx_unknown,
                 "tx_messages": st.tx_messages, **ap.counters,

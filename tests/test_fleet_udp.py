@@ -33,7 +33,7 @@ from commander.dialect.px4 import (
 )
 from sitl import cli
 from sitl.faults import VehicleFaults
-from sitl.fleet import Fleet, FleetConfig
+from sitl.fleet import Fleet, FleetConfig, network_sizes
 
 mav = mavutil.mavlink
 HOLD = (PX4_MAIN_AUTO, PX4_AUTO_LOITER)
@@ -580,7 +580,8 @@ def test_cli_runs_for_a_duration_and_writes_stats(command, tmp_path):
 @pytest.mark.parametrize(("argv", "field"), [
     (["--loss", "2"], "loss"),
     (["--count", "0"], "--count"),
-    (["--count", "255"], "--count"),
+    (["--count", "255", "--networks", "1"], "--networks"),
+    (["--count", "3", "--networks", "4"], "--networks"),
     (["--rate", "FOO=3"], "FOO"),
     (["--rate", "LOCAL_POSITION_NED"], "--rate"),
     (["--speed", "0"], "--speed"),
@@ -840,7 +841,28 @@ async def test_false_landing_pilot_and_lost_link_over_udp(start_fleet):
     assert rig.fleet.state.height[2] > 2.0
 
 
-def test_a_fleet_has_at_most_254_vehicles():
-    # Vehicle i is system id 1 + i: MAVLink's are 8 bits and 255 is the ground station.
-    with pytest.raises(ValueError, match="1 to 254"):
-        Fleet(FleetConfig(count=255))
+def test_a_network_has_at_most_254_vehicles():
+    # System ids are 8 bits and 255 is the ground station: one network holds 254.
+    with pytest.raises(ValueError, match="at most 254"):
+        Fleet(FleetConfig(count=255, networks=1))
+
+
+def test_a_larger_fleet_is_several_networks_with_system_ids_from_1():
+    assert network_sizes(254) == [254]
+    assert network_sizes(255) == [128, 127]
+    assert network_sizes(1000) == [250] * 4
+    assert network_sizes(10, 3) == [4, 3, 3]
+    cfg = FleetConfig(count=300, base_port=20000)
+    assert cfg.layout()[0] == (0, 1) and cfg.layout()[149] == (0, 150)
+    assert cfg.layout()[150] == (1, 1) and cfg.layout()[-1] == (1, 150)
+    assert cfg.connect_urls() == ["udpin://127.0.0.1:20000+150", "udpin://127.0.0.1:20150+150"]
+    shared = FleetConfig(count=300, base_port=20000, shared_port=True, bind_base_port=21000)
+    assert shared.connect_urls() == ["udpin://127.0.0.1:20000", "udpin://127.0.0.1:20001"]
+    assert shared.ports() == (range(20000, 20002), range(21000, 21002))
+    fleet = Fleet(cfg)
+    assert [ap.sysid for ap in fleet.autopilots[148:152]] == [149, 150, 1, 2]
+    assert fleet.name(0) == "1" and fleet.name(150) == "1:1"
+    # One network: nothing changes.
+    small = FleetConfig(count=254)
+    assert small.connect_urls() == ["udpin://127.0.0.1:14540+254"]
+    assert [ap.sysid for ap in Fleet(small).autopilots] == list(range(1, 255))

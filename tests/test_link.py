@@ -47,11 +47,11 @@ class PrearmWatch:
         self.ok: dict[int, bool] = {}
         inner = station.receive
 
-        def receive(msg, now, source=None):
+        def receive(msg, now, source=None, network=0):
             if msg.get_type() == "SYS_STATUS":
                 self.ok[msg.get_srcSystem()] = bool(
                     msg.onboard_control_sensors_health & mavlink.MAV_SYS_STATUS_PREARM_CHECK)
-            return inner(msg, now, source)
+            return inner(msg, now, source, network)
 
         station.receive = receive
 

@@ -72,10 +72,11 @@ from .params import decode_param_value, encode_param_id
 from .timesync import TimeSync, ns
 
 __all__ = [
-    "VELOCITY_MASK", "VELOCITY_YAW_MASK", "CommandDenied", "CommandError", "CommandFailed",
-    "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported", "FleetView",
-    "LinkCounters", "PendingCommand", "Station", "Telemetry", "TimeSync", "VehicleClock",
-    "VehicleLink", "describe_source",
+    "NETWORK_STRIDE", "VELOCITY_MASK", "VELOCITY_YAW_MASK", "CommandDenied", "CommandError",
+    "CommandFailed", "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported",
+    "FleetView", "LinkCounters", "PendingCommand", "Station", "Telemetry", "TimeSync",
+    "VehicleClock", "VehicleLink", "describe_source", "split_vehicle_id", "vehicle_id",
+    "vehicle_name",
 ]
 """The link's own names, and the command errors it raises (defined in ``.errors``)."""
 
@@ -103,6 +104,30 @@ is still being learnt and ``MAX_LEAD`` is not applied."""
 REBOOT_BACK = 2.0
 """[s] a time_boot_ms this much older than the newest accepted is a restart candidate,
 not a reordered datagram."""
+
+NETWORK_STRIDE = 256
+"""A MAVLink system id is 8 bits, so one MAVLink network (one radio, one set of ports)
+holds at most 254 vehicles (255 is the ground station). A larger fleet flies as several
+networks, each with its own system ids from 1; the station tells their vehicles apart by
+the vehicle id ``network * NETWORK_STRIDE + sysid`` (on network 0: the system id itself,
+so a fleet on one network is named exactly as before)."""
+
+
+def vehicle_id(network: int, sysid: int) -> int:
+    """The station's key of system ``sysid`` on network ``network`` (0-based)."""
+    return network * NETWORK_STRIDE + sysid
+
+
+def split_vehicle_id(vid: int) -> tuple[int, int]:
+    """(network, system id) of a vehicle id."""
+    return divmod(vid, NETWORK_STRIDE)
+
+
+def vehicle_name(vid: int) -> str:
+    """How messages name a vehicle: its system id on network 0, ``NET:SYSID`` on others."""
+    net, sysid = divmod(vid, NETWORK_STRIDE)
+    return str(sysid) if net == 0 else f"{net}:{sysid}"
+
 
 _FINITE_FIELDS = {
     "LOCAL_POSITION_NED": ("x", "y", "z", "vx", "vy", "vz"),
@@ -407,6 +432,11 @@ class VehicleLink:
         ``timesync_interval`` [s]: ask the vehicle for its clock by TIMESYNC this often
         once it is heard (None: never; its own requests are answered either way)."""
         self.sysid = sysid
+        """The vehicle id (``vehicle_id``): its system id on network 0, plus
+        ``NETWORK_STRIDE`` times the network index on the others."""
+        self.target = sysid % NETWORK_STRIDE
+        """The system id on the wire (target_system of what is sent to it)."""
+        self.network = sysid // NETWORK_STRIDE
         self.compid = compid
         self._mav = mav
         self.events: deque[LinkEvent] = deque() if events is None else events
@@ -692,7 +722,7 @@ class VehicleLink:
                 return  # asked of another system
             reply = self._mav.timesync_encode(ns(now), msg.ts1)
             if hasattr(reply, "target_system"):
-                reply.target_system, reply.target_component = self.sysid, self.compid
+                reply.target_system, reply.target_component = self.target, self.compid
             self._out.append(reply)
             return
         if target not in (0, GCS_SYSTEM_ID):
@@ -712,7 +742,7 @@ class VehicleLink:
         ts1 = self.timesync.request(now)
         req = self._mav.timesync_encode(0, ts1)
         if hasattr(req, "target_system"):
-            req.target_system, req.target_component = self.sysid, self.compid
+            req.target_system, req.target_component = self.target, self.compid
         self._out.append(req)
         if self.timesync.silent and not self._ts_reported:
             self._ts_reported = True
@@ -742,7 +772,7 @@ class VehicleLink:
 
     def _send_command(self, pc: PendingCommand, now: float) -> None:
         self._out.append(self._mav.command_long_encode(
-            self.sysid, self.compid, pc.command, min(pc.attempts, 255), *pc.params))
+            self.target, self.compid, pc.command, min(pc.attempts, 255), *pc.params))
         pc.attempts += 1
         pc.deadline = now + pc.timeout
 
@@ -784,7 +814,7 @@ class VehicleLink:
         are not retried here: the caller asks again for what ``missing_params`` names."""
         for name in names:
             self._out.append(self._mav.param_request_read_encode(
-                self.sysid, self.compid, encode_param_id(name), -1))
+                self.target, self.compid, encode_param_id(name), -1))
             self.counters.param_requests += 1
             self.params_asked[name] = now
 
@@ -800,7 +830,7 @@ class VehicleLink:
         vx, vy, vz = (float(c) for c in v_ned)
         mask = VELOCITY_MASK if math.isnan(yaw) else VELOCITY_YAW_MASK
         self._sp_msg = self._mav.set_position_target_local_ned_encode(
-            int(now * 1000) & 0xFFFFFFFF, self.sysid, self.compid, mavlink.MAV_FRAME_LOCAL_NED,
+            int(now * 1000) & 0xFFFFFFFF, self.target, self.compid, mavlink.MAV_FRAME_LOCAL_NED,
             mask, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0.0 if math.isnan(yaw) else yaw, 0)
         self.streaming = True
         self._emit_setpoint(now)
@@ -920,13 +950,17 @@ class Station:
         return self.view
 
     def receive(self, msg: mavlink.MAVLink_message, now: float,
-                source: Hashable | None = None) -> VehicleLink | None:
+                source: Hashable | None = None, network: int = 0) -> VehicleLink | None:
         """Take one message; the vehicle link that took it, or None when it was not for us
         or not believed. ``source``: the route it came on (the sender's address); given,
-        each vehicle is pinned to its first route (``VehicleLink.admit``)."""
+        each vehicle is pinned to its first route (``VehicleLink.admit``). ``network``:
+        the MAVLink network it came from (its system id is that network's; the link is the
+        vehicle id's, ``vehicle_id``)."""
         sysid = msg.get_srcSystem()
         if sysid == GCS_SYSTEM_ID or msg.get_srcComponent() != AUTOPILOT_COMPONENT_ID:
             return None  # other ground stations, companions, cameras
+        if network:
+            sysid += network * NETWORK_STRIDE
         if self.expected is not None and sysid not in self.expected:
             self.unknown_systems[sysid] = self.unknown_systems.get(sysid, 0) + 1
             return None
@@ -973,7 +1007,7 @@ class Station:
         self._stale_check = nxt
 
     def messages_to_send(self, now: float) -> list[tuple[mavlink.MAVLink_message, int | None]]:
-        """Due messages, each with its target system id (None: every connection)."""
+        """Due messages, each with its target vehicle id (None: every connection)."""
         out: list[tuple[mavlink.MAVLink_message, int | None]] = []
         if now >= self._hb_next:
             out.append((self._mav.heartbeat_encode(

@@ -1,9 +1,13 @@
-"""The thin asyncio shell around ``Station``: sockets, timers, routing by system id.
+"""The thin asyncio shell around ``Station``: sockets, timers, routing by vehicle id.
 
 One ``Transport`` serves every connection of a run (UDP listen/connect, TCP, serial when
-pyserial is installed). Messages from any connection are demultiplexed by system id;
-each vehicle is pinned to the address it was discovered on (the station drops what claims
-its system id from elsewhere, ``VehicleLink.admit``) and answered there.
+pyserial is installed). Each connection belongs to a MAVLink network (``networks``; by
+default all to network 0): system ids are 8 bits, so a fleet of more than 254 vehicles
+flies as several networks, each with its own system ids from 1. Messages are
+demultiplexed by (network, system id), the station's vehicle id
+(``commander.link.protocol.vehicle_id``); each vehicle is pinned to the address it was
+discovered on (the station drops what claims its id from elsewhere,
+``VehicleLink.admit``) and answered there.
 Every frame in and out can be tapped (the run's ``flight.tlog``).
 
 As aioquic's ``QuicConnectionProtocol``: after every datagram, timer and flush the
@@ -47,7 +51,7 @@ from .events import (
     VehicleRebooted,
     VehicleReturned,
 )
-from .protocol import PendingCommand, Station
+from .protocol import NETWORK_STRIDE, PendingCommand, Station, vehicle_id
 from .urls import ConnectionStringError, Endpoint
 
 EARLIER_ONLY_EVENTS = frozenset({VehicleHeard, VehicleReturned, ModeChanged, ArmedChanged,
@@ -82,11 +86,13 @@ class ConnectionStats:
 class _Conn:
     """One open endpoint."""
 
-    def __init__(self, transport: Transport, endpoint: Endpoint):
+    def __init__(self, transport: Transport, endpoint: Endpoint, network: int = 0):
         self.t = transport
         self.endpoint = endpoint
+        self.network = network
+        """The MAVLink network this connection belongs to (0-based)."""
         self.codec = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, stream=endpoint.kind in
-                           ("tcpout", "serial"), signing=transport.signing)
+                           ("tcpout", "serial"), signing=transport.rx_signing(network))
         self.stats = ConnectionStats()
         self.peers: list = []
 
@@ -112,8 +118,8 @@ UDP_DRAIN = 64
 
 
 class _UdpConn(_Conn, asyncio.DatagramProtocol):
-    def __init__(self, transport: Transport, endpoint: Endpoint):
-        _Conn.__init__(self, transport, endpoint)
+    def __init__(self, transport: Transport, endpoint: Endpoint, network: int = 0):
+        _Conn.__init__(self, transport, endpoint, network)
         self.dt: asyncio.DatagramTransport | None = None
         self._drain: socket.socket | None = None
         if endpoint.kind == "udpout":
@@ -170,8 +176,9 @@ class _UdpConn(_Conn, asyncio.DatagramProtocol):
 
 
 class _StreamConn(_Conn):
-    def __init__(self, transport: Transport, endpoint: Endpoint, reader, writer):
-        super().__init__(transport, endpoint)
+    def __init__(self, transport: Transport, endpoint: Endpoint, reader, writer,
+                 network: int = 0):
+        super().__init__(transport, endpoint, network)
         self.reader, self.writer = reader, writer
         self.peers = [endpoint.host or endpoint.device]
         self.task = asyncio.create_task(self._read())
@@ -202,20 +209,27 @@ class Transport:
                  clock: Callable[[], float], speed: float = 1.0,
                  tap: Callable[[str, bytes], None] | None = None,
                  loop: TimerLoop | None = None, signing: Signing | None = None,
-                 provision: set[int] | None = None):
+                 provision: set[int] | None = None, networks: list[int] | None = None):
         """``clock()``: commander time [s] (scaled by ``speed`` from the wall clock);
         ``signing``: sign and check every frame (shared by all connections);
-        ``provision``: system ids to send the key to by SETUP_SIGNING if they send unsigned;
+        ``provision``: vehicle ids to send the key to by SETUP_SIGNING if they send unsigned;
+        ``networks``: the MAVLink network (0-based) of each endpoint (default: all 0);
         ``tap(direction, frame)``: sees every frame, direction ``"rx"`` or ``"tx"``;
         ``loop``: where the timer is armed (default: the running event loop)."""
         self.endpoints = endpoints
+        self.networks = list(networks) if networks is not None else [0] * len(endpoints)
+        if len(self.networks) != len(endpoints):
+            raise ValueError("networks: one network index per endpoint")
         self.station = station
         self.clock = clock
         self.speed = speed
         self.signing = signing
+        self._rx_signing: dict[int, Signing] = {}
+        """The receive check of each network after the first: a signing stream is named by
+        (system id, component, link id), which repeat from one network to the next."""
         self.provision = set(provision or ())
         self.provisioned: dict[int, int] = {}
-        """SETUP_SIGNING messages sent, by system id."""
+        """SETUP_SIGNING messages sent, by vehicle id."""
         self._provision_at: dict[int, float] = {}
         self.tap = tap
         self.mirror: Callable[[bytes], None] | None = None
@@ -228,7 +242,7 @@ class Transport:
         self._waiter_check: asyncio.Handle | None = None
         """The waiters' check due once the loop has read the datagrams ready now."""
         self._commands: dict[tuple[int, int], list[tuple[PendingCommand, asyncio.Future]]] = {}
-        """Awaited commands by (system id, MAV_CMD): completed by CommandFinished."""
+        """Awaited commands by (vehicle id, MAV_CMD): completed by CommandFinished."""
         self.events: deque[LinkEvent] = deque(maxlen=EVENT_BACKLOG)
         """The station's events, oldest first, for the orchestration to take."""
         self._loop = loop
@@ -238,21 +252,36 @@ class Transport:
         self._open = False
         self.lost_connections: list[str] = []
 
+    def rx_signing(self, network: int) -> Signing | None:
+        """The signing state that checks what arrives on ``network`` (network 0: the
+        transport's own, which also signs what is sent)."""
+        sg = self.signing
+        if network == 0 or sg is None:
+            return sg
+        if network not in self._rx_signing:
+            self._rx_signing[network] = Signing(sg.key, sg.clock, link_id=sg.link_id,
+                                                allow_unsigned=sg.allow_unsigned)
+        return self._rx_signing[network]
+
+    def _signings(self) -> list[tuple[int, Signing]]:
+        out = [(0, self.signing)] if self.signing is not None else []
+        return out + sorted(self._rx_signing.items())
+
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
         if self._loop is None:
             self._loop = loop
         try:
-            for ep in self.endpoints:
+            for ep, net in zip(self.endpoints, self.networks, strict=True):
                 if ep.kind in ("udpin", "udpout"):
                     local = (ep.host, ep.port) if ep.kind == "udpin" else ("0.0.0.0", 0)
                     _, conn = await loop.create_datagram_endpoint(
-                        lambda ep=ep: _UdpConn(self, ep), local_addr=local)
+                        lambda ep=ep, net=net: _UdpConn(self, ep, net), local_addr=local)
                 elif ep.kind == "tcpout":
                     reader, writer = await asyncio.open_connection(ep.host, ep.port)
-                    conn = _StreamConn(self, ep, reader, writer)
+                    conn = _StreamConn(self, ep, reader, writer, net)
                 else:
-                    conn = await self._open_serial(ep)
+                    conn = await self._open_serial(ep, net)
                 self.conns.append(conn)
         except OSError as e:
             self.close()
@@ -260,7 +289,7 @@ class Transport:
         self._open = True
         self._rearm()
 
-    async def _open_serial(self, ep: Endpoint) -> _Conn:
+    async def _open_serial(self, ep: Endpoint, network: int = 0) -> _Conn:
         try:
             import serial_asyncio  # type: ignore[import-not-found]
         except ImportError:
@@ -269,7 +298,7 @@ class Transport:
                 "(pip install pyserial-asyncio)") from None
         reader, writer = await serial_asyncio.open_serial_connection(url=ep.device,
                                                                      baudrate=ep.port)
-        return _StreamConn(self, ep, reader, writer)
+        return _StreamConn(self, ep, reader, writer, network)
 
     def close(self) -> None:
         self._open = False
@@ -299,10 +328,11 @@ class Transport:
         answer = False
         touched = []
         routes = self.routes
+        network = getattr(conn, "network", 0)  # duck-typed connections: network 0
         for msg in msgs:
             if self.tap is not None:
                 self.tap("rx", bytes(msg.get_msgbuf()))
-            link = self.station.receive(msg, now, source=addr)
+            link = self.station.receive(msg, now, source=addr, network=network)
             if link is not None:
                 route = routes.get(link.sysid)
                 if route is None or route[0] is not conn or route[1] != addr:
@@ -334,14 +364,15 @@ class Transport:
             return
         now = self.clock()
         for msg, why in refused:
-            sysid = msg.get_srcSystem()
-            if (why != "unsigned" or sysid not in self.provision
-                    or now - self._provision_at.get(sysid, -math.inf) < PROVISION_RETRY):
+            target = msg.get_srcSystem()
+            vid = vehicle_id(getattr(conn, "network", 0), target)
+            if (why != "unsigned" or vid not in self.provision
+                    or now - self._provision_at.get(vid, -math.inf) < PROVISION_RETRY):
                 continue
-            self._provision_at[sysid] = now
-            self.provisioned[sysid] = self.provisioned.get(sysid, 0) + 1
+            self._provision_at[vid] = now
+            self.provisioned[vid] = self.provisioned.get(vid, 0) + 1
             msg_out = self._encoder.mav.setup_signing_encode(
-                sysid, AUTOPILOT_COMPONENT_ID, list(self.signing.key), self.signing.timestamp)
+                target, AUTOPILOT_COMPONENT_ID, list(self.signing.key), self.signing.timestamp)
             data = self._encoder.encode(msg_out)
             if self.tap is not None:
                 self.tap("tx", data)
@@ -470,23 +501,26 @@ class Transport:
     def flush(self) -> None:
         """Send everything the station has due now, then take its events and re-arm."""
         now = self.clock()
-        for msg, sysid in self.station.messages_to_send(now):
+        for msg, vid in self.station.messages_to_send(now):
             data = self._encoder.encode(msg)
             if self.tap is not None:
                 self.tap("tx", data)
-            if sysid is None:
+            if vid is None:
                 for c in self.conns:
                     for peer in c.peers:
                         c.send(data, peer)
             else:
-                route = self.routes.get(sysid)
+                route = self.routes.get(vid)
                 if route is not None:
                     route[0].send(data, route[1])
                 else:
-                    # Not heard yet: try every peer we know (e.g. udpout to a vehicle).
+                    # Not heard yet: try every peer we know on its network (e.g. udpout to
+                    # a vehicle).
+                    network = vid // NETWORK_STRIDE
                     for c in self.conns:
-                        for peer in c.peers:
-                            c.send(data, peer)
+                        if getattr(c, "network", 0) == network:
+                            for peer in c.peers:
+                                c.send(data, peer)
         self._process_events()
         self._rearm()
 
@@ -525,7 +559,7 @@ class Transport:
             raise pc.error
 
     async def run_all(self, pcs: list[PendingCommand]) -> dict[int, CommandError | None]:
-        """Await several commands; result per system id (None = accepted)."""
+        """Await several commands; result per vehicle id (None = accepted)."""
         out: dict[int, CommandError | None] = {}
 
         async def one(pc: PendingCommand) -> None:
@@ -567,15 +601,36 @@ class Transport:
 
     def signing_stats(self) -> dict:
         """Whether frames are signed, and the frames refused by reason, in all and per
-        vehicle (system id as a string, JSON's keys)."""
+        vehicle (vehicle id as a string, JSON's keys)."""
         sg = self.signing
         if sg is None or sg.key is None:
             return {"active": False}
-        return {"active": True, "rejected": sg.rejected_total(),
-                "rejected_by_vehicle": {str(s): sg.rejected_by(s)
-                                        for s in sorted(sg.rejected)},
-                "unsigned_allowed": sum(sg.unsigned_allowed.values()),
+        rejected = dict.fromkeys(sg.rejected_total(), 0)
+        by_vehicle = {}
+        for net, s in self._signings():
+            for r, n in s.rejected_total().items():
+                rejected[r] += n
+            for sysid in sorted(s.rejected):
+                by_vehicle[str(vehicle_id(net, sysid))] = s.rejected_by(sysid)
+        return {"active": True, "rejected": rejected, "rejected_by_vehicle": by_vehicle,
+                "unsigned_allowed": sum(sum(s.unsigned_allowed.values())
+                                        for _, s in self._signings()),
                 "provisioned": {str(s): n for s, n in sorted(self.provisioned.items())}}
+
+    def rejected_by(self, vid: int) -> dict[str, int]:
+        """Frames of one vehicle the signing check refused, by reason."""
+        net, sysid = divmod(vid, NETWORK_STRIDE)
+        sg = self.signing if net == 0 else self._rx_signing.get(net)
+        return sg.rejected_by(sysid) if sg is not None else {}
+
+    def failing(self, vids: list[int]) -> dict[int, dict[str, int]]:
+        """Of ``vids``: the vehicles heard only through frames the signing check refused,
+        with their refusals by reason (``Signing.failing``, over every network)."""
+        out: dict[int, dict[str, int]] = {}
+        for net, s in self._signings():
+            mine = [v % NETWORK_STRIDE for v in vids if v // NETWORK_STRIDE == net]
+            out.update({vehicle_id(net, k): why for k, why in s.failing(mine).items()})
+        return out
 
 
 def mav_factory() -> mavlink.MAVLink:

@@ -8,11 +8,17 @@ Accepted (host may be empty for udpin, meaning 0.0.0.0):
 - ``tcpout://host:port`` / ``tcp:host:port`` connect over TCP.
 - ``serial:///dev/ttyUSB0:57600`` / ``/dev/ttyUSB0:57600`` / ``serial:/dev/ttyUSB0,57600``.
 - A range for fleets: ``udpin://0.0.0.0:14540+20`` is twenty listeners on 14540..14559.
+
+Every connection of a list shares one MAVLink network: one set of system ids (1..254),
+however many ports and links carry it. A fleet of more than 254 vehicles flies as several
+networks (several radios, or port ranges of simulators each numbering its vehicles from
+1): ``network_groups`` takes a list of lists, one inner list per network.
 """
 
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 
@@ -77,3 +83,12 @@ def parse_all(urls: list[str]) -> list[Endpoint]:
     for u in urls:
         out.extend(parse(u))
     return out
+
+
+def network_groups(connect: Sequence[str | Sequence[str]]) -> list[list[str]]:
+    """The connection strings of each MAVLink network. A list of strings is one network
+    (as ever: all its links share the system ids); a list whose items are lists is one
+    network per item (a bare string item is a network of its own)."""
+    if all(isinstance(c, str) for c in connect):
+        return [list(connect)] if connect else []  # type: ignore[arg-type]
+    return [[c] if isinstance(c, str) else list(c) for c in connect]

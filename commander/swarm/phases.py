@@ -46,6 +46,12 @@ HOME_ID = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 ORIGIN_ID = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 ESTIMATOR_ID = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 ESTIMATOR_RATE = 1.0
+LEAN_STREAMS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0,
+                mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.0,
+                mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.0}
+"""Streams a large fleet is asked to stop (``SwarmRun.lean``): nothing of the commander
+reads them (the battery comes from SYS_STATUS), and at 1,000 vehicles they were 22,000 of
+the 45,000 messages a second the ground station decoded."""
 """[Hz] ESTIMATOR_STATUS asked of every vehicle (PX4's onboard-link default)."""
 PID_PARAMS = tuple(VELOCITY_PID)
 """PX4's velocity-PID parameters, read from every vehicle before flight."""
@@ -111,6 +117,11 @@ async def connect(run: SwarmRun) -> None:
         if lk.telemetry.home_local is None:
             lk.request_message(HOME_ID, now)
         lk.set_message_interval(LPN_ID, run.position_rate(), now)
+        if run.lean:
+            # Each request supersedes the previous one's retries (one pending command per
+            # MAV_CMD and vehicle); their first tries all go out now.
+            for msg_id, hz in LEAN_STREAMS.items():
+                lk.set_message_interval(msg_id, hz, now)
         lk.set_message_interval(ESTIMATOR_ID, ESTIMATOR_RATE, now)
         lk.request_params(PID_PARAMS, now)  # answered while preflight waits for PX4
     run.transport.flush()

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from sitl.faults import VehicleFaults
-from sitl.fleet import MAX_VEHICLES, Fleet
+from sitl.fleet import MAX_VEHICLES, Fleet, network_sizes
 
 from ..arrival import ArrivalJudge
 from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
@@ -25,7 +25,14 @@ from ..game import FormationGame
 from ..link import urls
 from ..link.events import LINK_NOTICES, LandedStateChanged
 from ..link.mirror import Mirror
-from ..link.protocol import CommandError, FleetView, Station, VehicleLink
+from ..link.protocol import (
+    CommandError,
+    FleetView,
+    Station,
+    VehicleLink,
+    vehicle_id,
+    vehicle_name,
+)
 from ..link.timesync import TIMESYNC_INTERVAL
 from ..link.transport import Transport, mav_factory
 from ..mission import Mission
@@ -38,6 +45,12 @@ from .emulator import emulator_config, free_port_base
 from .phases import PhaseFailed
 from .summary import EXIT_CODES, write_summary
 
+LEAN_FROM = MAX_VEHICLES + 1
+"""From this many vehicles (more than one MAVLink network holds) the ground station asks
+only for what it reads: LOCAL_POSITION_NED at the control rate and no GLOBAL_POSITION_INT,
+ATTITUDE or BATTERY_STATUS (``phases.LEAN_STREAMS``), and it repeats a setpoint only
+when a control tick is half a period late (``lean_setpoint_rate``). At 1,000 vehicles
+the receive path was most of the commander's time."""
 STALL_EXCUSE = 0.25
 """A stall of the loop longer than this share of ``stale_timeout`` restarts the vehicles'
 silence clocks; shorter overruns do not (else a loop that is always a little late would
@@ -58,8 +71,11 @@ CLOCK_RATE_TOLERANCE = 0.02
 class RunOptions:
     """How ``swarm run`` flies a mission."""
 
-    connect: list[str] | None = None
-    """Connection strings; None starts the bundled emulator."""
+    connect: list[str] | list[list[str]] | None = None
+    """Connection strings; None starts the bundled emulator. A list of strings is one
+    MAVLink network (every link shares the system ids 1..254); a list of lists is one
+    network per inner list, for fleets larger than 254: the mission's vehicles split over
+    them in order as ``sitl.fleet.network_sizes`` does, system ids from 1 on each."""
     speed: float = 1.0
     """Time scale of emulator and commander (PX4_SIM_SPEED_FACTOR)."""
     solver: str | None = None
@@ -124,8 +140,21 @@ class SwarmRun:
         self.mission = mission
         self.opt = options
         self.n = mission.n
-        self.sysids = [1 + i for i in range(self.n)]
+        self.groups = urls.network_groups(options.connect) if options.connect else None
+        """Connection strings per MAVLink network (None: the bundled emulator's)."""
+        self.network_count = (len(self.groups) if self.groups
+                              else -(-self.n // MAX_VEHICLES))
+        try:
+            sizes = network_sizes(self.n, self.network_count)
+        except ValueError:
+            sizes = [self.n]  # refused by setup, naming the cause
+        self.sysids = [vehicle_id(k, 1 + j) for k, size in enumerate(sizes)
+                       for j in range(size)]
+        """Vehicle ids (``commander.link.protocol.vehicle_id``) in mission order: on one
+        network, system id 1 + i; on several, 256 * network + the system id there."""
         self.method = options.solver or mission.solver.name
+        self.lean = self.n >= LEAN_FROM
+        """Ask only for the telemetry the commander reads (``LEAN_FROM``)."""
         self.display = display or Display(options.display)
         self.fleet: Fleet | None = None
         self.transport: Transport | None = None
@@ -244,8 +273,17 @@ class SwarmRun:
 
     def position_rate(self) -> float:
         """LOCAL_POSITION_NED rate asked of every vehicle: one sample per control tick (a
-        faster stream costs the ground station decoding time and buys nothing)."""
+        faster stream costs the ground station decoding time and buys nothing), at least
+        20 Hz up to ``LEAN_FROM`` vehicles; from there exactly the control rate."""
+        if self.lean:
+            return self.mission.controller.rate
         return max(self.mission.controller.rate, 20.0)
+
+    def lean_setpoint_rate(self) -> float:
+        """[Hz] of the setpoint repeats of a large fleet: a repeat only when a tick is half
+        a period late (the control ticks send every vehicle's setpoint), and never below
+        PX4's offboard minimum of 2 Hz with room to spare."""
+        return max(self.mission.controller.rate / 1.5, 4.0)
 
     def altitude(self) -> float:
         """Formation altitude above the takeoff points [m]."""
@@ -300,7 +338,7 @@ class SwarmRun:
 
     # --- set-up ---------------------------------------------------------------------------
 
-    async def _start_emulator(self) -> list[str]:
+    async def _start_emulator(self) -> list[list[str]]:
         base = free_port_base(self.n)
         cfg = emulator_config(
             self.mission, base, self.reference(), speed=self.opt.speed,
@@ -312,11 +350,14 @@ class SwarmRun:
         for k, v in self.opt.emulator.items():
             # PX4 parameters add to those the mission sets (MIS_TAKEOFF_ALT, ...).
             setattr(cfg, k, {**cfg.params, **v} if k == "params" else v)
+        cfg.networks = self.network_count
         self.fleet = Fleet(cfg)
         await self.fleet.start()
-        self.event("emulator", f"bundled emulator: {self.n} vehicles on UDP "
+        nets = (f" on {self.network_count} MAVLink networks" if self.network_count > 1
+                else "")
+        self.event("emulator", f"bundled emulator: {self.n} vehicles{nets} on UDP "
                    f"127.0.0.1:{base}..{base + self.n - 1}", base_port=base)
-        return [f"udpin://127.0.0.1:{base}+{self.n}"]
+        return [[url] for url in cfg.connect_urls()]
 
     def _warm_up(self) -> None:
         """Solve one small game before any vehicle is connected: the first solve of a
@@ -337,18 +378,30 @@ class SwarmRun:
         out = Path(self.opt.out_dir) / run_dir_name(self.mission.name)
         self.recorder = Recorder(out, self.sysids, self.mission.to_yaml(),
                                  telemetry_rate=self.mission.recording.telemetry_rate)
-        self.event("start", f"mission {self.mission.name}: {self.n} vehicles (system ids "
-                   f"{self.sysids[0]}..{self.sysids[-1]}), solver {self.method}, run "
-                   f"directory {out}", run_dir=str(out))
-        if self.n > MAX_VEHICLES:
-            # Vehicle i is system id 1 + i, and the station tells vehicles apart by it.
-            raise PhaseFailed("setup", f"{self.n} vehicles: MAVLink system ids are 8 bits "
-                              f"(255 is the ground station's), so one run flies at most "
-                              f"{MAX_VEHICLES}")
+        if self.network_count == 1:
+            ids = f"system ids {self.sysids[0]}..{self.sysids[-1]}"
+        else:
+            ids = (f"{self.network_count} MAVLink networks, system ids from 1 on each; "
+                   f"vehicle ids NETWORK*256+SYSID, named NETWORK:SYSID after network 0: "
+                   f"{vehicle_name(self.sysids[0])}..{vehicle_name(self.sysids[-1])}")
+        self.event("start", f"mission {self.mission.name}: {self.n} vehicles ({ids}), solver "
+                   f"{self.method}, run directory {out}", run_dir=str(out),
+                   networks=self.network_count)
+        try:
+            network_sizes(self.n, self.network_count)
+        except ValueError as e:
+            # The station tells the vehicles of a network apart by their 8-bit system ids.
+            more = (" (one --connect per network)" if self.groups else "")
+            raise PhaseFailed("setup", f"{e}{more}") from None
         self._warm_up()
-        conns = self.opt.connect or await self._start_emulator()
-        endpoints = urls.parse_all(conns)
-        self.station = Station(mav_factory(), timesync_interval=TIMESYNC_INTERVAL)
+        groups = self.groups or await self._start_emulator()
+        endpoints, networks = [], []
+        for k, group in enumerate(groups):
+            eps = urls.parse_all(group)
+            endpoints.extend(eps)
+            networks.extend([k] * len(eps))
+        extra = {"setpoint_rate": self.lean_setpoint_rate()} if self.lean else {}
+        self.station = Station(mav_factory(), timesync_interval=TIMESYNC_INTERVAL, **extra)
         self.view = self.station.expect(self.sysids)
         if self.opt.key is not None:
             # Signing timestamps count real time (MAVLink: 10 us since 2015), whatever the
@@ -365,7 +418,8 @@ class SwarmRun:
         self.transport = Transport(endpoints, self.station, clock=self.now, speed=self.opt.speed,
                                    tap=self.recorder.tlog_tap if self.mission.recording.tlog
                                    else None, signing=self.signing,
-                                   provision=set(self.sysids) if self.opt.provision else None)
+                                   provision=set(self.sysids) if self.opt.provision else None,
+                                   networks=networks)
         await self.transport.open()
         if self.opt.mirror:
             await self._open_mirror(self.opt.mirror)
@@ -581,9 +635,9 @@ class SwarmRun:
     def _authentication_failed(self, failed: PhaseFailed) -> PhaseFailed:
         """The connect phase's failure, naming the vehicles whose every frame failed the
         signing check (nothing of theirs was believed, none of them is armed)."""
-        if self.signing is None:
+        if self.signing is None or self.transport is None:
             return failed
-        bad = self.signing.failing(self.sysids)
+        bad = self.transport.failing(self.sysids)
         if not bad:
             return failed
         for s, why in bad.items():

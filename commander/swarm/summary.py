@@ -62,6 +62,7 @@ import numpy as np
 
 from .. import plot
 from ..failsafe import Status
+from ..link.protocol import split_vehicle_id
 from ..mcap_export import write_run_mcap
 from ..metrics import POSITION_FILTER_TAU, RunRecord, compute_metrics, smooth_positions
 from ..tick import reported_accuracy_margin
@@ -84,10 +85,11 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
     rec = run.recorder
     if rec is None:
         return {}
-    dropped = [{"sysid": s, "t": round(d.t, 3), "why": d.why, "status": d.status.name.lower(),
-                "action": d.command} for s, d in sorted(run.departures.items())]
+    dropped = [{**vehicle_fields(run, s), "t": round(d.t, 3), "why": d.why,
+                "status": d.status.name.lower(), "action": d.command}
+               for s, d in sorted(run.departures.items())]
     run.event("end", f"{outcome}: {reason}", outcome=outcome,
-              dropped=[d["sysid"] for d in dropped])
+              dropped=[s for s in sorted(run.departures)])
     arrays = rec.arrays("mission")
     m = run.mission
     pos, source = metrics_positions(run, arrays)
@@ -132,6 +134,13 @@ def write_summary(run: SwarmRun, outcome: str, reason: str) -> dict:
                    "setpoint_rate_hz": sp_rate},
         "emulator": run.fleet.stats() if run.fleet is not None else None,
     }
+    if run.network_count > 1:
+        sizes = np.bincount([split_vehicle_id(s)[0] for s in run.sysids],
+                            minlength=run.network_count)
+        summary["networks"] = [
+            {"network": k, "vehicles": int(sizes[k]),
+             "connections": list(run.groups[k]) if run.groups else None}
+            for k in range(run.network_count)]
     rec.write_summary(summary)
     rec.close()
     if len(arrays["t"]):
@@ -216,6 +225,15 @@ def _fleet_latency(run: SwarmRun, arrays: dict[str, np.ndarray]) -> dict[str, An
             "age_ms": {"p50": _ms(age, 50), "p95": _ms(age, 95)}, "ticks": int(age.size)}
 
 
+def vehicle_fields(run: SwarmRun, vid: int) -> dict[str, Any]:
+    """How summary.json names a vehicle: ``sysid`` on one network; on several, its
+    ``vehicle`` id (unique), ``name`` (NETWORK:SYSID), ``network`` and ``sysid`` there."""
+    if run.network_count == 1:
+        return {"sysid": vid}
+    net, sysid = split_vehicle_id(vid)
+    return {"vehicle": vid, "name": f"{net}:{sysid}", "network": net, "sysid": sysid}
+
+
 def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, Any]]:
     out = []
     pos = run.positions() if run.view is not None else np.full((run.n, 3), np.nan)
@@ -224,7 +242,7 @@ def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, An
         t = lk.telemetry if lk is not None else None
         d = run.departures.get(s)
         out.append({
-            "sysid": s,
+            **vehicle_fields(run, s),
             "status": Status(run.status[i]).name.lower(),
             "left_formation": None if d is None else {"t": round(d.t, 3), "why": d.why,
                                                       "action": d.command},
@@ -235,7 +253,8 @@ def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, An
                          if t is not None and np.all(np.isfinite(pos[i])) else None),
             "battery": t.battery_remaining if t else None,
             "messages": lk.counters.rx_messages if lk else 0,
-            "rejected": run.signing.rejected_by(s) if run.signing is not None else None,
+            "rejected": (run.transport.rejected_by(s) if run.signing is not None
+                         and run.transport is not None else None),
             "latency": vehicle_latency(run, arrays, i),
             "estimate": vehicle_estimate(run, arrays, i),
             "velocity_pid": velocity_pid(lk),

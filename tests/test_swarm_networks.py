@@ -1,0 +1,169 @@
+"""Fleets on several MAVLink networks: system ids repeat from one network to the next, and
+the commander tells the vehicles apart by (network, system id) end to end over UDP."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+from conftest import free_udp_ports
+
+from commander.dialect.codec import Codec
+from commander.link import urls
+from commander.link.protocol import Station, vehicle_id, vehicle_name
+from commander.link.transport import Transport, mav_factory
+from commander.mission import parse_mission
+from commander.swarm import RunOptions, SwarmRun
+from commander.swarm.emulator import emulator_config
+from sitl.fleet import Fleet
+
+
+def grid(n: int, rows: int, seconds: float = 4.0, rate: float = 10.0) -> dict:
+    cols = n // rows
+    return {
+        "name": f"networks_{n}",
+        "vehicles": {"count": n, "radius": 0.15,
+                     "layout": {"type": "grid", "rows": rows, "columns": cols, "spacing": 2.0}},
+        "formations": [{"shape": "grid", "rows": rows, "columns": cols, "spacing": 2.0}],
+        "leader": {"waypoints": [[0.0, 0.0], [0.5 * seconds, 0.0]], "speed": 0.5,
+                   "altitude": 1.5},
+        "solver": {"name": "apf"},
+        "controller": {"rate": rate},
+        "safety": {"min_vehicles": 1},
+        "simulation": {"time_limit": seconds + 25.0},
+        "recording": {"tlog": False, "plots": False},
+    }
+
+
+def test_network_groups_keep_a_flat_list_one_network():
+    assert urls.network_groups(["udpin://:1+2", "udpin://:5"]) == [["udpin://:1+2",
+                                                                   "udpin://:5"]]
+    assert urls.network_groups([["udpin://:1+2"], ["udpin://:5", "udpin://:6"]]) == [
+        ["udpin://:1+2"], ["udpin://:5", "udpin://:6"]]
+    assert vehicle_id(0, 7) == 7 and vehicle_id(2, 7) == 2 * 256 + 7
+    assert vehicle_name(7) == "7" and vehicle_name(vehicle_id(3, 250)) == "3:250"
+
+
+def test_the_station_keys_vehicles_by_network_and_system_id():
+    station = Station(mav_factory())
+    view = station.expect([vehicle_id(0, 1), vehicle_id(1, 1)])
+    tx, rx = Codec(1, 1), Codec(255, 190)
+
+    def wire(msg):
+        (out,) = rx.decode(tx.encode(msg))
+        return out
+
+    msg = wire(tx.mav.local_position_ned_encode(1000, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0))
+    a = station.receive(msg, 1.0, source=("a", 1), network=0)
+    msg2 = wire(tx.mav.local_position_ned_encode(1000, 5.0, 6.0, -7.0, 0.0, 0.0, 0.0))
+    b = station.receive(msg2, 1.0, source=("b", 2), network=1)
+    assert a is not b and (a.sysid, b.sysid) == (1, 257)
+    assert view.position[:, 0].tolist() == [1.0, 5.0]
+    # What is sent goes to the system id of that network.
+    b.set_velocity((0.1, 0.0, 0.0), 1.0)
+    (sp,) = [m for m, vid in station.messages_to_send(1.0) if vid == 257]
+    assert sp.target_system == 1
+    # A third network nobody expects is counted, not believed.
+    assert station.receive(msg, 1.0, source=("c", 3), network=2) is None
+    assert station.unknown_systems == {vehicle_id(2, 1): 1}
+
+
+async def test_the_transport_routes_by_network():
+    station = Station(mav_factory())
+    station.expect([vehicle_id(0, 1), vehicle_id(1, 1)])
+    base = free_udp_ports(2)
+    t = [0.0]
+    tr = Transport(urls.parse(f"udpin://127.0.0.1:{base}+2"), station, clock=lambda: t[0],
+                   networks=[0, 1])
+    await tr.open()
+    try:
+        import socket
+
+        socks = []
+        for k in range(2):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            s.setblocking(False)
+            socks.append(s)
+            tx = Codec(1, 1)
+            s.sendto(tx.encode(tx.mav.heartbeat_encode(2, 12, 0, 0, 3)),
+                     ("127.0.0.1", base + k))
+        for _ in range(100):
+            await asyncio.sleep(0.01)
+            if len(tr.routes) == 2:
+                break
+        assert set(tr.routes) == {1, 257}
+        assert tr.routes[1][1] == socks[0].getsockname()
+        assert tr.routes[257][1] == socks[1].getsockname()
+        station.link(257).set_velocity((0.2, 0.0, 0.0), 0.0)
+        tr.flush()
+        await asyncio.sleep(0.05)
+        got = []
+        for s in socks:
+            try:
+                while True:
+                    got.append((s, s.recv(1000)))
+            except BlockingIOError:
+                pass
+        rx = Codec(1, 1)
+        sps = [(s, m) for s, data in got for m in rx.decode(data)
+               if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        assert [s for s, _ in sps] == [socks[1]] and sps[0][1].target_system == 1
+        for s in socks:
+            s.close()
+    finally:
+        tr.close()
+
+
+async def fly_on_networks(tmp_path, n: int, rows: int, networks: int | None, rate: float = 10.0):
+    mission = parse_mission(grid(n, rows, rate=rate), source="test")
+    base = free_udp_ports(n)
+    cfg = emulator_config(mission, base, mission_home(), speed=1.0, position_rate=10.0,
+                          takeoff_alt=1.5, faults=None, seed=3)
+    cfg.networks = networks
+    cfg.px4_quirks = False
+    fleet = Fleet(cfg)
+    await fleet.start()
+    try:
+        groups = [[u] for u in cfg.connect_urls()]
+        run = SwarmRun(mission, RunOptions(connect=groups, display="quiet", out_dir=tmp_path,
+                                           plots=False))
+        result = await run.run()
+    finally:
+        await fleet.stop()
+    return run, result, fleet
+
+
+def mission_home():
+    from commander.dialect import DEFAULT_HOME
+
+    return DEFAULT_HOME
+
+
+async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path):
+    _, res, fleet = await fly_on_networks(tmp_path, 6, 2, networks=2)
+    assert res.outcome == "completed", res.reason
+    assert [ap.sysid for ap in fleet.autopilots] == [1, 2, 3, 1, 2, 3]
+    summary = json.loads((res.run_dir / "summary.json").read_text())
+    names = [v["name"] for v in summary["vehicles"]]
+    assert names == ["0:1", "0:2", "0:3", "1:1", "1:2", "1:3"]
+    assert [(v["network"], v["sysid"]) for v in summary["vehicles"]] == [
+        (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3)]
+    assert [v["vehicle"] for v in summary["vehicles"]] == [1, 2, 3, 257, 258, 259]
+    assert [g["vehicles"] for g in summary["networks"]] == [3, 3]
+    assert all(v["landed"] and not v["armed"] for v in summary["vehicles"])
+    # Each vehicle flew its own setpoints: every emulated vehicle received a stream.
+    assert all(v["setpoints"] > 20 for v in fleet.stats()["vehicles"])
+    assert summary["link"]["unknown_systems"] == {}
+    csv = (res.run_dir / "telemetry.csv").read_text().splitlines()
+    ids = {int(line.split(",")[2]) for line in csv[1:]}
+    assert ids == {1, 2, 3, 257, 258, 259}
+
+
+async def test_too_few_networks_for_the_fleet_fail_the_setup_naming_why(tmp_path):
+    mission = parse_mission(grid(300, 10), source="test")
+    run = SwarmRun(mission, RunOptions(connect=["udpin://127.0.0.1:1+300"], display="quiet",
+                                       out_dir=tmp_path, plots=False))
+    res = await run.run()
+    assert res.outcome == "failed" and "at most 254" in res.reason
+    assert "at least 2 networks" in res.reason
