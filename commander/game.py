@@ -193,11 +193,20 @@ class FormationGame:
         self.slots = slot
         self.weights = w
         self.obstacles = as_obstacle_set(obstacles)
-        e1, e2 = params.eta1, params.eta2
+        self._build_own()
+        self._build_pairs()
+        self._build_obstacles()
+        self._full_view: _ResponseView | None = None
+
+    # -- construction ---------------------------------------------------------------------
+    def _build_own(self) -> None:
+        """own_i(v) = a_i |v - c_i|^2 + k_i (expanded once: two quadratics in v_i)."""
+        prm, dt, n = self.params, self.dt, self.n
+        vp = self.velocities
+        e1, e2 = prm.eta1, prm.eta2
         g = e1 + e2 * dt * dt
-        err = slot - p  # (N, 3)
-        scale = w / max(n, 1)
-        # own_i(v) = a_i |v - c_i|^2 + k_i (expanded once: two quadratics in v_i)
+        err = self.slots - self.positions  # (N, 3)
+        scale = self.weights / max(n, 1)
         self._own_a = scale * g  # (N,)
         self._own_c = (e1 * vp + (e2 * dt) * err) / g  # (N, 3)
         self._own_k = scale * (e1 * np.einsum("nk,nk->n", vp, vp)
@@ -205,11 +214,7 @@ class FormationGame:
             - self._own_a * np.einsum("nk,nk->n", self._own_c, self._own_c)  # (N,)
         self._own_a3 = np.repeat(self._own_a, 3)  # (3N,) for a flat matmul
         self._own_ksum = float(self._own_k.sum())
-        self._build_pairs()
-        self._build_obstacles()
-        self._full_view: _ResponseView | None = None
 
-    # -- construction ---------------------------------------------------------------------
     def _build_pairs(self) -> None:
         prm = self.params
         self.interaction_radius = prm.d_sep + 2.0 * prm.v_max * self.dt
@@ -219,7 +224,10 @@ class FormationGame:
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
         else:
             pairs = np.zeros((0, 2), dtype=int)
-        self.pairs = pairs.astype(int).reshape(-1, 2)  # (P, 2), i < j
+        self._set_pairs(pairs.astype(int).reshape(-1, 2))
+
+    def _set_pairs(self, pairs: np.ndarray) -> None:
+        self.pairs = pairs  # (P, 2), i < j, sorted
         self._pi = self.pairs[:, 0]
         self._pj = self.pairs[:, 1]
         self._dp = self.positions[self._pi] - self.positions[self._pj]  # (P, 3)
@@ -232,11 +240,17 @@ class FormationGame:
         self._obs_geom: ShapeTable | None = None
         self._obs_vehicle = np.zeros(0, dtype=int)
         self._obs_shapes: list[Obstacle] = []
+        self._near = (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
         if not (prm.eta4 > 0.0 and prm.d_obs > 0.0 and len(self.obstacles) and self.n):
             return
         dist, _ = self.obstacles.distance(self.positions)  # (N, K) columns in obstacles.order
         reach = prm.d_obs + prm.v_max * self.dt + 1e-9
-        veh, col = np.nonzero(dist <= reach)
+        self._set_obstacles(*np.nonzero(dist <= reach))
+
+    def _set_obstacles(self, veh: np.ndarray, col: np.ndarray) -> None:
+        """The near (vehicle, obstacle column) pairs, vehicle-major as ``np.nonzero``
+        lists them."""
+        self._near = (veh, col)
         if veh.size == 0:
             return
         columns = [self.obstacles.obstacles[i] for i in self.obstacles.order]
@@ -305,9 +319,30 @@ class FormationGame:
         ``idx``, as for ``coupled``): their costs depend on no vehicle outside it."""
         idx = np.asarray(idx, dtype=int)
         m = idx.size
-        return FormationGame(self.positions[idx], self.velocities[idx], self.slots[idx],
-                             self.obstacles, dt=self.dt, params=self.params,
-                             weights=self.weights[idx] * (m / max(self.n, 1)))
+        weights = self.weights[idx] * (m / max(self.n, 1))
+        if m > 1 and not np.all(idx[1:] > idx[:-1]):  # not strictly increasing: build anew
+            return FormationGame(self.positions[idx], self.velocities[idx], self.slots[idx],
+                                 self.obstacles, dt=self.dt, params=self.params,
+                                 weights=weights)
+        # The pairs and near obstacles of vehicles idx are this game's among them (the
+        # same positions, the same tests), renumbered: no k-d tree or distance again.
+        sub = FormationGame.__new__(FormationGame)
+        sub.n, sub.dt, sub.params = m, self.dt, self.params
+        sub.positions, sub.velocities = self.positions[idx], self.velocities[idx]
+        sub.slots, sub.weights = self.slots[idx], weights
+        sub.obstacles = self.obstacles
+        sub._build_own()
+        sub.interaction_radius = self.interaction_radius
+        local = np.full(self.n, -1, dtype=int)
+        local[idx] = np.arange(m)
+        pairs = local[self.pairs]
+        sub._set_pairs(pairs[(pairs >= 0).all(axis=1)].reshape(-1, 2))
+        sub._obs_geom, sub._obs_vehicle, sub._obs_shapes = None, np.zeros(0, dtype=int), []
+        veh, col = self._near
+        keep = local[veh] >= 0
+        sub._set_obstacles(local[veh[keep]], col[keep])
+        sub._full_view = None
+        return sub
 
     def project(self, v: np.ndarray) -> np.ndarray:
         """Radial projection onto |v_i| <= v_max, any (..., N, 3)."""

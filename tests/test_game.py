@@ -214,3 +214,25 @@ def test_coupled_vehicles_and_their_subgame_have_the_same_costs():
         y = v.copy()
         y[free] = best[free]
         assert np.all(g.costs(y)[free] <= g.costs(v)[free] + 1e-15)
+
+
+@pytest.mark.parametrize("rows", ["coupled", "some", "unsorted"])
+def test_subgame_equals_the_game_built_anew(rows):
+    # The subgame takes its pairs and near obstacles from the game's; a game built from the
+    # same rows finds the same ones, so everything it computes is the same, bit for bit.
+    rng = np.random.default_rng(5)
+    g = random_game(rng, n=40, spread=4.0, w=rng.uniform(0.5, 2.0, 40),
+                    params=GameParams(d_sep=0.8))
+    idx = {"coupled": np.flatnonzero(g.coupled), "some": np.arange(0, 40, 3),
+           "unsorted": np.array([7, 2, 30, 11])}[rows]
+    sub = g.subgame(idx)
+    new = FormationGame(g.positions[idx], g.velocities[idx], g.slots[idx], g.obstacles,
+                        dt=g.dt, params=g.params, weights=g.weights[idx] * (idx.size / g.n))
+    np.testing.assert_array_equal(sub.pairs, new.pairs)
+    np.testing.assert_array_equal(sub.coupled, new.coupled)
+    for a, b in zip(sub.tables, new.tables, strict=True):
+        np.testing.assert_array_equal(a, b)
+    v = g.project(rng.normal(0.0, 1.0, (4, idx.size, 3)))
+    np.testing.assert_array_equal(sub.costs_batch(v), new.costs_batch(v))
+    np.testing.assert_array_equal(sub.best_response(v[0]), new.best_response(v[0]))
+    assert sub.nash_gap(v[1]) == new.nash_gap(v[1])
