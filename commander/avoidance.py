@@ -25,7 +25,9 @@ Three additions make the field usable on real vehicles:
 
 Everything is vectorised over vehicles x obstacles; with ``neighbours=True`` the other
 vehicles count as spherical obstacles (the improved-APF baseline), with vehicle pairs found
-by a k-d tree so the cost grows with the number of close pairs, not N^2.
+by a k-d tree so the cost grows with the number of close pairs, not N^2. Without
+neighbours the same operations run as one compiled loop over the vehicles
+(``commander.avoid_kernels.movf_kernel``, the same bits; ``avoid_kernels.ACCEL``).
 """
 
 from __future__ import annotations

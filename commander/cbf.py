@@ -120,7 +120,12 @@ penalty at a lower weight), so that they do not make the ones that can be met gi
 
 Solving: candidates are found with a k-d tree over the active vehicles, so the work follows
 the number of close pairs. When every candidate constraint already holds at u_nom (most
-ticks) u_nom is returned unchanged and nothing is solved. Otherwise OSQP solves the
+ticks) u_nom is returned unchanged and nothing is solved. For the lag model without fixed
+vehicles and up to ``_KERNEL_VEHICLES`` active vehicles, that check is first made by a
+compiled kernel (``commander.avoid_kernels.cbf_fast_kernel``) that visits every pair and
+computes each candidate row's value as the code below does, without building the rows;
+only when some row fails (or the kernel meets a case it leaves to this code) are the rows
+built here. Otherwise OSQP solves the
 programme over the constraints violated at u_nom (and those a small correction could
 break), first without slack (smaller, and exact when feasible) and, only if that fails,
 with it; the solution is checked against every candidate, and any it violates are added
