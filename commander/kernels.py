@@ -598,6 +598,51 @@ def ivya_c_range(i_lo, i_hi, X, F, C, hw, w, p_chaos, span, vmax, hb, g, pbase):
             C[m, i, 0], C[m, i, 1], C[m, i, 2] = c0[m], c1[m], c2[m]
 
 
+@jit(inline=True)
+def _logistic_seed1(u: float) -> float:
+    """Scalar ``ivya.logistic_seed``, the same operations in the same order."""
+    x = 0.01 + 0.98 * u
+    for s in _DEGENERATE:
+        if abs(x - s) < 1e-6:
+            return x + 1e-3
+    return x
+
+
+@jit
+def ivya_c_box(u, span, vmax):
+    """Per-vehicle IVYA-C's chaotic initialisation, as ``IvyaC._init`` computes it from the
+    uniforms u (M, N): one logistic orbit over each vehicle's three coordinates, in the box
+    [-vmax, vmax]; -> (M, N, 3), not yet projected onto the ball (the caller projects with
+    ``project_ball``, whose norm numpy sums in its own order)."""
+    m_n, n = u.shape
+    lo = -vmax
+    out = np.empty((m_n, n, 3))
+    for m in range(m_n):
+        for i in range(n):
+            x = _logistic_seed1(u[m, i])
+            for d in range(3):
+                x = MU * x * (1.0 - x)
+                out[m, i, d] = lo + span * x
+    return out
+
+
+@jit
+def ivya_c_start(X, uc, warm, F, C, g, pbase):
+    """The rest of ``IvyaC._init`` per vehicle: warm (N, 3) into row 0 of the projected
+    population X (M, N, 3) if given (else (0, 3)), the chaotic states C (M, N, 3) from the
+    uniforms uc, then X scored into F (M, N) against the context (pbase =
+    ``g.pair_base(context)``) and each vehicle's column sorted, in place."""
+    m_n, n = F.shape
+    if warm.shape[0] > 0:
+        X[0] = warm
+    for m in range(m_n):
+        for i in range(n):
+            for d in range(3):
+                C[m, i, d] = _logistic_seed1(uc[m, i, d])
+    response_costs_kernel(X, F, g, pbase)
+    sort_columns(X, F)
+
+
 @jit
 def ivya_c_rounds(X, F, C, words, blocks, bptr, p_chaos, span, vmax, hb, g, ctx):
     """Every round of a per-vehicle IVYA-C solve in one call (single thread), as the

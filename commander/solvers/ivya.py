@@ -147,6 +147,17 @@ class IvyaC(PopulationSolver):
 
     def _init(self) -> None:
         m, n, g = self.m, self.n, self.g
+        self._slot = np.arange(m)[:, None]  # (M, 1)
+        if self.per_vehicle and _game.ACCEL:  # the same from the same uniforms, compiled
+            x = self.project(kern.ivya_c_box(self.rng.random((m, n)), self.span, self.vmax))
+            uc = self.rng.random((m, n, 3))
+            self.F, self.C = np.empty((m, n)), np.empty((m, n, 3))
+            warm = np.zeros((0, 3)) if self.warm is None else self.warm
+            kern.ivya_c_start(x, uc, warm, self.F, self.C, self.game.tables,
+                              self.context_pair_base())
+            self.X = x
+            self.nfev += m
+            return
         seeds = logistic_seed(self.rng.random((m, g)))
         d = 3 if self.per_vehicle else 3 * n
         x, _ = chaotic_population(seeds, d, -self.vmax, self.span)  # (M, G, d)
@@ -156,7 +167,6 @@ class IvyaC(PopulationSolver):
         # Chaotic state of each rank slot: one independent logistic map per coordinate.
         self.C = logistic_seed(self.rng.random((m, n, 3)))  # (M, N, 3)
         self.X, self.F = self.select(x, self.evaluate(x), m)
-        self._slot = np.arange(m)[:, None]  # (M, 1)
 
     def rank(self, f: np.ndarray, k: int) -> np.ndarray:
         # Stable per vehicle too, so the numpy path and the compiled merge agree on ties.
