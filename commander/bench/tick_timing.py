@@ -6,6 +6,8 @@ A realistic tick: a grid formation (rows 1.2 m apart, 1 m between neighbours) fo
 leader north at 0.3 m/s, every vehicle within ~5 cm of its slot (position noise), previous
 commands near the leader's velocity, and one pillar just ahead of the front row. A tick is
 building the FormationGame plus one solve (population 20, 100 iterations by default); the
+game's weights and obstacle set are built before the clock starts, as the control tick
+builds them once per mission (``FormationControl``); the
 Nash gap of the result is computed afterwards and timed separately (``gap_ms``), since the
 commander does not need it to fly.
 
@@ -64,6 +66,7 @@ def time_tick(method: str, mode: str, n: int, repeats: int, population: int, ite
     threads; 1 is serial, as the commander flies).
     """
     from commander.game import FormationGame, GameParams
+    from commander.obstacles import ObstacleSet
     from commander.solvers import solve
     from commander.tick import solve_decoupled
 
@@ -80,16 +83,17 @@ def time_tick(method: str, mode: str, n: int, repeats: int, population: int, ite
                     mode=mode, **extra, **options)
         return res.x, res.nfev
 
+    params = GameParams()
     p, v, slots, obs = tick_problem(n, np.random.default_rng([seed, n, repeats]))
     t0 = time.perf_counter()
-    one(FormationGame(p, v, slots, obs, dt=DT, params=GameParams()),
-        np.random.default_rng(seed))
+    one(FormationGame(p, v, slots, obs, dt=DT, params=params), np.random.default_rng(seed))
     first = (time.perf_counter() - t0) * 1e3
     for r in range(repeats):
         rng = np.random.default_rng([seed, n, r])
         p, v, slots, obs = tick_problem(n, rng)
+        obstacles = ObstacleSet(obs)
         t0 = time.perf_counter()
-        game = FormationGame(p, v, slots, obs, dt=DT, params=GameParams())
+        game = FormationGame(p, v, slots, obstacles, dt=DT, params=params)
         x, nfev = one(game, np.random.default_rng([seed, r]), compute_gap=False)
         t1 = time.perf_counter()
         gaps.append(game.nash_gap(x))
