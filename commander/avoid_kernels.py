@@ -498,3 +498,60 @@ def programme_kernel(slot, ri, rj, nrm, q_n, indptr, data, indices):
                 indices[at] = r
             cursor[q] = e + 1
     return indptr[3 * q_n]
+
+
+@_jit
+def working_set_kernel(work, rows_i, rows_j, rows_n, rhs, b_s, along, reach_floor, n_veh):
+    """The programme rows of ``cbf._solve`` for the lag: the rows (s, k) of ``work`` (S, K)
+    in np.nonzero's order, their vehicles i, j (C,), direction n (C, 3), lower bound
+    rhs / b(s) - n.(u_i - u_j) at u_nom (``along`` (K,)) (C,), the vehicles in them
+    ascending (Q,) and each vehicle's programme index (N + 1,), -1 where absent. Returns
+    (ok, ri, rj, nrm, lower_bar, veh, slot); ok False (the rest unfinished) when some row
+    may be hopeless (beyond b(s) reach_floor per free end), which ``cbf._solve`` decides."""
+    n_s, n_k = work.shape
+    c_n = 0
+    for s in range(n_s):
+        for k in range(n_k):
+            if work[s, k]:
+                c_n += 1
+    ri = np.empty(c_n, dtype=np.int64)
+    rj = np.empty(c_n, dtype=np.int64)
+    nrm = np.empty((c_n, 3))
+    lower_bar = np.empty(c_n)
+    mark = np.zeros(n_veh + 1, dtype=np.bool_)
+    c = 0
+    ok = True
+    for s in range(n_s):
+        for k in range(n_k):
+            if not work[s, k]:
+                continue
+            i = rows_i[k]
+            j = rows_j[k]
+            ri[c] = i
+            rj[c] = j
+            nrm[c, 0] = rows_n[k, 0]
+            nrm[c, 1] = rows_n[k, 1]
+            nrm[c, 2] = rows_n[k, 2]
+            bound = rhs[s, k]
+            bs = b_s[s]
+            both = 2.0 if j >= 0 else 1.0
+            if not bound <= bs * reach_floor * both + 1e-10:  # cbf._HOLD_TOL
+                ok = False
+            lower_bar[c] = bound / bs - along[k]
+            mark[i] = True
+            mark[j] = True  # j = -1: the extra last entry
+            c += 1
+    q_n = 0
+    for v in range(n_veh):
+        if mark[v]:
+            q_n += 1
+    veh = np.empty(q_n, dtype=np.int64)
+    slot = np.empty(n_veh + 1, dtype=np.int64)
+    slot[:] = -1
+    q = 0
+    for v in range(n_veh):
+        if mark[v]:
+            veh[q] = v
+            slot[v] = q
+            q += 1
+    return ok, ri, rj, nrm, lower_bar, veh, slot

@@ -1058,6 +1058,14 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
     rows that can be met allow (the exact penalty of its violation, at a lower weight).
     """
     n_veh = u_nom.shape[0]
+    if ratio is None and along is not None and along.ndim == 1 and avoid_kernels.ACCEL:
+        ok, ri, rj, nrm, lower_bar, veh, slot = avoid_kernels.working_set_kernel(
+            work, rows.i, rows.j, rows.n, rhs, b, along, v_max * _SUPPORT_FLOOR, n_veh)
+        if ok:  # no row can be hopeless: the programme as below, its rows compiled
+            q_n = veh.size
+            programme = _Programme(slot, ri, rj, nrm, rj >= 0, lower_bar,
+                                   np.zeros((q_n, 3)), u_nom[veh], v_max)
+            return _run(programme, u_nom, veh, v_max, report, settings, deadline)
     si, ki = work.nonzero()  # instant and base row of each programme row
     ri, rj = rows.i[ki], rows.j[ki]
     # One extra entry at the end takes the j = -1 of the rows against a fixed point.
@@ -1100,6 +1108,15 @@ def _solve(u_nom: np.ndarray, rows: _Rows, rhs: np.ndarray, b: np.ndarray, work:
 
     un = u_nom[veh]  # (Q, 3)
     programme = _Programme(slot, ri, rj, nrm, pair, lower_bar, push, un, v_max)
+    return _run(programme, u_nom, veh, v_max, report, settings, deadline)
+
+
+def _run(programme: _Programme, u_nom: np.ndarray, veh: np.ndarray, v_max: float,
+         report: CbfReport, settings: dict, deadline: float | None) -> np.ndarray:
+    """Solve ``programme`` (over the vehicles ``veh``) without slack and, if OSQP does not
+    solve that, with it; the command (N, 3) [m/s] (``_solve``)."""
+    q_n = veh.size
+    un = u_nom[veh]  # (Q, 3)
     x = None
     for slack in (False, True) if _HARD_FIRST else (True,):
         options = settings
