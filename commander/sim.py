@@ -235,6 +235,8 @@ def simulate(
     vehicles = _Autopilots(n, ground[:, 2], false_landing)
     everyone = np.ones(n, dtype=bool)  # read-only below: every vehicle's sample got through
     everyone.flags.writeable = False
+    fresh_age = np.full(n, delay)  # (N,) [s] the age of every sample that got through
+    fresh_age.flags.writeable = False
     stale_timeout = mission.safety.stale_timeout
     # What the ground station holds of each vehicle: its last sample, taken at sample_t.
     held_p, held_v = np.zeros((n, 3)), np.zeros((n, 3))
@@ -281,7 +283,7 @@ def simulate(
             held_v = meas_v
             held_down = seen.on_ground
             sample_t = np.full(n, t - delay)
-            age = np.full(n, delay)  # (N,) [s] of the data at t
+            age = fresh_age  # (N,) [s] of the data at t
         else:
             held_p = np.where(fresh[:, None], meas_p, held_p)
             if seen_bias is not None:
@@ -569,6 +571,7 @@ class _Autopilots:
         self._dl: np.ndarray | None = None
         self._dl_min = -math.inf
         self._cmd: tuple[Any, ...] | None = None
+        self._yaw_sp: tuple[float, np.ndarray] = (math.nan, np.zeros(0))
         self._nan3 = np.full((n, 3), np.nan)
         self._zeros = np.zeros(n)
         self._on = np.ones(n, dtype=bool)
@@ -648,9 +651,13 @@ class _Autopilots:
         if hit is not None and hit[0] is setpoint and hit[1] == heading and hit[2] is bias:
             return hit[3]
         if not np.any(self.mode):  # all in offboard: the same values, fewer passes
-            cmd = physics.Command(vel_sp=setpoint, pos_sp=self._nan3,
-                                  yaw_sp=np.full(self.n, heading), yaw_rate_sp=self._zeros,
-                                  motors_on=self._on)
+            last = self._yaw_sp[0]  # a new heading (NaN never matches), signed zeros apart
+            if last != heading or math.copysign(1.0, last) != math.copysign(1.0, heading):
+                yaw_sp = np.full(self.n, heading)
+                yaw_sp.flags.writeable = False
+                self._yaw_sp = (heading, yaw_sp)
+            cmd = physics.Command(vel_sp=setpoint, pos_sp=self._nan3, yaw_sp=self._yaw_sp[1],
+                                  yaw_rate_sp=self._zeros, motors_on=self._on)
         else:
             cmd = self._command(setpoint, heading, bias)
         self._cmd = (setpoint, heading, bias, cmd)
