@@ -124,8 +124,9 @@ sdf_one = _sdf_dispatch(_shapes.KINDS)
 # path (own quadratic, then + eta3 * pair sum, then + eta4 * obstacle sum), so both paths
 # agree to rounding.
 # Hot loops call only scalar-argument helpers (inlined): numba reference-counts every
-# array passed to a call, which costs more than the arithmetic. The coupling sum, which
-# needs the arrays, is called only for vehicles that have a pair or an obstacle in reach.
+# array passed to a call (inlined or not), which costs more than the arithmetic. The
+# coupling sums, which need the arrays, are added by ``add_coupling`` to a batch of one
+# vehicle's candidates at a time, and only for vehicles with a pair or an obstacle in reach.
 
 
 @jit(inline=True)
