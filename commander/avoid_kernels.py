@@ -555,3 +555,48 @@ def working_set_kernel(work, rows_i, rows_j, rows_n, rhs, b_s, along, reach_floo
             slot[v] = q
             q += 1
     return ok, ri, rj, nrm, lower_bar, veh, slot
+
+
+@_jit
+def along_kernel(n, i, j, u, out):
+    """n.(u_i - u_j) of every row (``cbf_filter``'s ``along`` for the lag) into out (K,),
+    u_j = 0 where j = -1 (a fixed point, an obstacle, a fence face)."""
+    for k in range(i.size):
+        a = i[k]
+        b = j[k]
+        if b >= 0:
+            d0 = u[a, 0] - u[b, 0]
+            d1 = u[a, 1] - u[b, 1]
+            d2 = u[a, 2] - u[b, 2]
+        else:
+            d0 = u[a, 0] - 0.0
+            d1 = u[a, 1] - 0.0
+            d2 = u[a, 2] - 0.0
+        out[k] = n[k, 0] * d0 + n[k, 1] * d1 + n[k, 2] * d2
+
+
+@_jit
+def fence_rows_kernel(p, v, idx, margin, fence, normals, limit, i_out, f_out, h0_out,
+                      vn_out):
+    """``cbf._fence_rows`` (pruned): the faces (rows of ``normals`` (6, 3), fence (2, 3)
+    lo, hi, a point of faces 0-2 and 3-5) within ``limit`` (A,) of each active vehicle
+    ``idx`` (A,), vehicle-major, face-minor: their vehicle, face, clearance h0 and
+    n.v_i into the first places of i_out, f_out, h0_out, vn_out (6A,). Returns the
+    count."""
+    m = 0
+    for x in range(idx.size):
+        i = idx[x]
+        for f in range(6):
+            side = f // 3
+            h0 = (p[i, 0] - fence[side, 0]) * normals[f, 0]
+            h0 += (p[i, 1] - fence[side, 1]) * normals[f, 1]
+            h0 += (p[i, 2] - fence[side, 2]) * normals[f, 2]
+            h0 = h0 - margin[i]
+            if not h0 <= limit[x]:
+                continue
+            i_out[m] = i
+            f_out[m] = f
+            h0_out[m] = h0
+            vn_out[m] = normals[f, 0] * v[i, 0] + normals[f, 1] * v[i, 1] + normals[f, 2] * v[i, 2]
+            m += 1
+    return m

@@ -563,6 +563,16 @@ def _fence_rows(p: np.ndarray, v: np.ndarray, idx: np.ndarray, margin: np.ndarra
                 limit: np.ndarray | None = None, integ: np.ndarray | None = None) -> _Rows:
     """Constraints keeping the active vehicles ``idx`` margin_i inside each fence face;
     limit (A,) ``_vehicle_reach`` (None: computed)."""
+    if prune and avoid_kernels.ACCEL:  # the same rows in the same order, compiled
+        limit = _vehicle_reach(v, idx, reach, integ) if limit is None else limit
+        a = idx.size
+        i, f = np.empty(6 * a, dtype=np.int64), np.empty(6 * a, dtype=np.int64)
+        h0, vn = np.empty(6 * a), np.empty(6 * a)
+        m = avoid_kernels.fence_rows_kernel(p, v, idx, margin, _fence_array(fence),
+                                            _FENCE_NORMALS, limit, i, f, h0, vn)
+        if m == 0:
+            return _Rows.concat([])
+        return _Rows(i[:m], np.full(m, -1), _FENCE_NORMALS[f[:m]], h0[:m], vn[:m])
     lo, hi = np.asarray(fence[0], dtype=float), np.asarray(fence[1], dtype=float)
     points = np.repeat(np.stack([lo, hi]), 3, axis=0)  # (6, 3) a point on each face
     h0 = (np.add.reduce((p[idx][:, None, :] - points) * _FENCE_NORMALS, axis=-1)
@@ -703,6 +713,10 @@ def cbf_filter(
     def along(uu: np.ndarray) -> np.ndarray:
         """n.(u_i - u_j) of every base row at the command uu (N, 3), (K,) [m/s]; with
         per-axis coefficients the ratio-weighted n_s(s).(u_i - u_j), (S, K)."""
+        if n_s is None and avoid_kernels.ACCEL:  # the same products and sums, compiled
+            out = np.empty(rows.i.size)
+            avoid_kernels.along_kernel(rows.n, rows.i, rows.j, uu, out)
+            return out
         ext = np.concatenate([uu, zero])  # u_j = 0 for the j = -1 of a fixed point
         if n_s is None:
             return _dot(rows.n, ext[rows.i] - ext[rows.j])

@@ -590,8 +590,9 @@ def test_compiled_fast_path_leaves_a_vehicle_on_a_surface_to_the_numpy_path(monk
 
 
 def test_compiled_pair_rows_and_programme_give_the_numpy_paths_arrays(monkeypatch):
-    """avoid_kernels.pair_rows_kernel and programme_kernel: the same rows in the same
-    order, and the same matrix A (entries, order, explicit zeros), as the numpy path."""
+    """avoid_kernels.pair_rows_kernel, fence_rows_kernel and programme_kernel: the same
+    rows in the same order, and the same matrix A (entries, order, explicit zeros), as
+    the numpy path."""
     from commander import avoid_kernels
 
     if not avoid_kernels.ACCEL:
@@ -610,6 +611,13 @@ def test_compiled_pair_rows_and_programme_give_the_numpy_paths_arrays(monkeypatc
         monkeypatch.setattr(avoid_kernels, "ACCEL", True)
         for k in ("i", "j", "n", "h0", "vn"):
             assert getattr(got, k).tobytes() == getattr(ref, k).tobytes()
+        fence = ((0.2, 0.1, 0.05), (1.5, 1.4, 1.3))
+        got_f = cbf._fence_rows(p, v, idx, mg, fence, reach, True)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+        ref_f = cbf._fence_rows(p, v, idx, mg, fence, reach, True)
+        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
+        for k in ("i", "j", "n", "h0", "vn"):
+            assert getattr(got_f, k).tobytes() == getattr(ref_f, k).tobytes()
         if got.i.size == 0:
             continue
         # A programme over these rows, some of them against a fixed point (j = -1).
