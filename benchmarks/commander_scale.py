@@ -168,6 +168,12 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
     base = free_port_base(n)
     layout = mission.initial_positions().tolist()
     procs, stats_files, groups = [], [], []
+    # A large fleet boots with the streams the commander asks it for (as PX4's MAVLink
+    # streams would be configured for one): at PX4's defaults 1,000 vehicles send 45,000
+    # messages a second, more than the ground station decodes, before it can ask for less.
+    boot_rates = [x for name, hz in [("LOCAL_POSITION_NED", rate)]
+                  + [(m, 0.0) for m in LEAN] for x in ("--rate", f"{name}={hz:g}")] \
+        if n >= LEAN_FROM else []
     for j, (start, count, nets) in enumerate(emulator_shares(n, emulators)):
         positions = out / f"positions_{n}_{j}.json"
         positions.write_text(json.dumps(layout[start:start + count]))
@@ -176,7 +182,7 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
             sys.executable, "-m", "sitl", "-n", str(count), "--networks", str(nets),
             "--base-port", str(base + start), "--bind-port", "0", "--positions",
             str(positions), "--quiet", "--stats", str(stats_files[-1]),
-            "--param", "MIS_TAKEOFF_ALT=2.0", "--sim-rate", f"{sim_rate:g}",
+            "--param", "MIS_TAKEOFF_ALT=2.0", "--sim-rate", f"{sim_rate:g}", *boot_rates,
             env={**os.environ, "PX4_SIM_SPEED_FACTOR": "1"},
             stderr=asyncio.subprocess.DEVNULL))
         k0 = start

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 
+import pytest
 from conftest import free_udp_ports
 
 from commander.dialect.codec import Codec
@@ -158,6 +159,25 @@ async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path):
     csv = (res.run_dir / "telemetry.csv").read_text().splitlines()
     ids = {int(line.split(",")[2]) for line in csv[1:]}
     assert ids == {1, 2, 3, 257, 258, 259}
+
+
+async def test_a_large_fleet_asks_only_for_the_streams_the_commander_reads(tmp_path,
+                                                                          monkeypatch):
+    # LEAN_FROM is 255 vehicles; lowered here so that six vehicles take the same path.
+    import commander.swarm.run as run_module
+    from commander.dialect.codec import mavlink
+
+    monkeypatch.setattr(run_module, "LEAN_FROM", 1)
+    run, res, fleet = await fly_on_networks(tmp_path, 6, 2, networks=2)
+    assert run.lean and res.outcome == "completed", res.reason
+    for ap in fleet.autopilots:
+        assert ap._intervals[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(0.1)
+        for off in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+                    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS):
+            assert off not in ap._intervals
+    # Setpoints at the control rate, repeated only when a tick runs half a period late.
+    rate = res.summary["timing"]["setpoint_rate_hz"]
+    assert 9.0 < rate["median"] < 13.0, rate
 
 
 async def test_too_few_networks_for_the_fleet_fail_the_setup_naming_why(tmp_path):

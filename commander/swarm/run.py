@@ -23,7 +23,7 @@ from ..dialect.signing import Signing
 from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
 from ..game import FormationGame
 from ..link import urls
-from ..link.events import LINK_NOTICES, LandedStateChanged
+from ..link.events import LINK_NOTICES, LandedStateChanged, VehicleHeard
 from ..link.mirror import Mirror
 from ..link.protocol import (
     CommandError,
@@ -211,6 +211,9 @@ class SwarmRun:
         }
         """What the run does with the link's events; the rest it leaves: commands complete
         through the transport, and the failsafe rules read the fleet's arrays."""
+        self._flush_after_events = False
+        if self.lean:
+            self._link_handlers[VehicleHeard] = self._ask_lean
 
     # --- clock and helpers --------------------------------------------------------------
 
@@ -232,10 +235,26 @@ class SwarmRun:
         """Take the events the link queued since the last call, oldest first."""
         if self.transport is None:
             return
+        self._flush_after_events = False
         for ev in self.transport.take_events():
             handler = self._link_handlers.get(type(ev))
             if handler is not None:
                 handler(ev)
+        if self._flush_after_events:  # one flush for what the handlers queued
+            self.transport.flush()
+
+    def _ask_lean(self, ev: VehicleHeard) -> None:
+        """A large fleet's vehicle, heard for the first time, is asked at once for only the
+        streams the commander reads (``LEAN_FROM``): at PX4's default rates a thousand
+        vehicles send more than the ground station can decode while it waits to hear the
+        last of them. ``phases.connect`` asks again once all are heard."""
+        if self.station is None or self.transport is None or ev.sysid not in self.touchdowns:
+            return
+        lk, now = self.station.link(ev.sysid), self.now()
+        lk.set_message_interval(phases.LPN_ID, self.position_rate(), now)
+        for msg_id, hz in phases.LEAN_STREAMS.items():
+            lk.set_message_interval(msg_id, hz, now)
+        self._flush_after_events = True
 
     def _landed_state_changed(self, ev: LandedStateChanged) -> None:
         if ev.new == mavlink.MAV_LANDED_STATE_ON_GROUND and ev.sysid in self.touchdowns:
