@@ -304,7 +304,10 @@ def movf(
 def _kernel_constants(params: AvoidanceParams) -> tuple[np.ndarray, np.ndarray]:
     """The scalars and the three cubic steps' coefficients ``movf_kernel`` reads, (14,)
     and (3, 4) (cached per parameter set)."""
-    got = _CONSTANTS.get(params)
+    got = _CONSTANTS.get(id(params))  # by identity: hashing the fields costs more
+    if got is not None and got[0] is params:
+        return got[1], got[2]
+    got = _CONSTANTS_BY_VALUE.get(params)
     if got is None:
         hard_hi = params.hard_radius + params.hard_ramp
         pull_hi = 2.0 * params.pull_ramp
@@ -317,11 +320,14 @@ def _kernel_constants(params: AvoidanceParams) -> tuple[np.ndarray, np.ndarray]:
             cub[1] = cubic_coefficients(params.hard_radius, hard_hi)
         if params.pull_ramp > 0.0:
             cub[2] = cubic_coefficients(params.pull_ramp, pull_hi)
-        got = _CONSTANTS[params] = (prm, cub)
+        got = _CONSTANTS_BY_VALUE[params] = (prm, cub)
+    if len(_CONSTANTS) < 64:
+        _CONSTANTS[id(params)] = (params, *got)  # holds params: its id stays its own
     return got
 
 
-_CONSTANTS: dict[AvoidanceParams, tuple[np.ndarray, np.ndarray]] = {}
+_CONSTANTS_BY_VALUE: dict[AvoidanceParams, tuple[np.ndarray, np.ndarray]] = {}
+_CONSTANTS: dict[int, tuple[AvoidanceParams, np.ndarray, np.ndarray]] = {}
 _NO_FEED = np.zeros((0, 3))
 
 

@@ -457,6 +457,10 @@ def _kind_groups(obstacles: Sequence[Shape]) -> list[tuple[type[Shape], list[int
     return [(cls, idx) for cls, idx in groups if idx]
 
 
+_RECENT = 4
+"""Answers of ``ObstacleSet.distance`` kept for the same points asked again."""
+
+
 class ObstacleSet:
     """A fixed collection of obstacles, evaluated together.
 
@@ -470,8 +474,9 @@ class ObstacleSet:
         groups = _kind_groups(obs)
         self.order = np.array([i for _, idx in groups for i in idx], dtype=int)
         self._groups = [(cls, cls.table([obs[i] for i in idx])) for cls, idx in groups]
-        self._last: tuple[tuple, np.ndarray, np.ndarray] | None = None
-        """The last call of ``distance``: ((shape, bytes) of its points, dist, nearest)."""
+        self._recent: list[tuple[tuple, np.ndarray, np.ndarray]] = []
+        """The last ``_RECENT`` calls of ``distance``, newest first: ((shape, bytes) of
+        its points, dist, nearest)."""
 
     def __len__(self) -> int:
         return len(self.obstacles)
@@ -483,15 +488,16 @@ class ObstacleSet:
         """Signed distance to each surface and the nearest surface point.
 
         points (..., 3) -> (dist (..., K), nearest (..., K, 3)), K = len(self);
-        dist < 0 inside an obstacle. The arrays are read-only: the last answer is kept
-        and given again for the same points (a tick asks three times, for the game, the
-        avoider and the safety filter, about the same positions).
+        dist < 0 inside an obstacle. The arrays are read-only: the last few answers are
+        kept and given again for the same points (a tick asks three times, for the game,
+        the avoider and the safety filter, about the same positions, and the game's
+        per-vehicle search asks about groups of them in between).
         """
         p = np.asarray(points, dtype=float)
         key = (p.shape, p.tobytes())
-        last = self._last
-        if last is not None and last[0] == key:
-            return last[1], last[2]
+        for hit in self._recent:
+            if hit[0] == key:
+                return hit[1], hit[2]
         if not self._groups:
             dist, near = np.zeros((*p.shape[:-1], 0)), np.zeros((*p.shape[:-1], 0, 3))
         elif len(self._groups) == 1:
@@ -503,7 +509,7 @@ class ObstacleSet:
             near = np.concatenate([q for _, q in parts], axis=-2)
         dist.flags.writeable = False
         near.flags.writeable = False
-        self._last = (key, dist, near)
+        self._recent = [(key, dist, near), *self._recent[:_RECENT - 1]]
         return dist, near
 
     def clearance(self, points: np.ndarray) -> np.ndarray:

@@ -256,3 +256,21 @@ def test_distance_repeats_its_last_answer_read_only():
     np.testing.assert_array_equal(oset.distance(q)[0], d)
     shaped, _ = oset.distance(q.reshape(4, 10, 3))  # same values, another shape
     assert shaped.shape == (4, 10, 3) and np.array_equal(shaped.reshape(40, 3), d)
+
+
+def test_distance_keeps_its_last_few_answers():
+    """A tick asks about all vehicles, the game's per-vehicle search about groups of them,
+    then the avoider and the filter about all again: the first answer is still kept."""
+    from commander.obstacles import _RECENT
+
+    oset = ObstacleSet(list(SHAPES_UNDER_TEST.values()))
+    q = np.random.default_rng(10).uniform(-2.0, 2.0, (20, 3))
+    d, near = oset.distance(q)
+    for k in range(_RECENT - 1):
+        oset.distance(q[k:k + 5])  # groups
+    again = oset.distance(q.copy())
+    assert again[0] is d and again[1] is near
+    for k in range(_RECENT):
+        oset.distance(q[k:k + 3] + 1.0)
+    fresh, _ = oset.distance(q)  # pushed out: computed afresh, the same values
+    assert fresh is not d and fresh.tobytes() == d.tobytes()
