@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
+import os
+import re
+import signal
+import sys
 
 import pytest
 from conftest import free_udp_ports
@@ -187,3 +192,53 @@ async def test_too_few_networks_for_the_fleet_fail_the_setup_naming_why(tmp_path
     res = await run.run()
     assert res.outcome == "failed" and "at most 254" in res.reason
     assert "at least 2 networks" in res.reason
+
+
+@pytest.mark.skipif(not os.environ.get("IVYSWARM_SCALE_TESTS"),
+                    reason="300 emulated vehicles and the commander need this machine's two "
+                           "cores to themselves; IVYSWARM_SCALE_TESTS=1 runs it")
+async def test_three_hundred_vehicles_fly_on_two_networks_of_the_emulator(tmp_path):
+    """``python -m sitl -n 300`` serves two networks of 150 (system ids 1..150 on each) and
+    says where to connect; the commander, given one --connect per network, flies all 300.
+    (On a shared machine the emulator falls behind real time, and PX4's timings with it:
+    it failed here at load 3 to 6 in preflight or offboard.)"""
+    n = 300
+    spec = grid(n, 10, seconds=3.0)
+    # Two processes of 300 vehicles on two shared cores: a second of silence is load here.
+    spec["safety"]["stale_timeout"] = 3.0
+    mission = parse_mission(spec, source="test")
+    base = free_udp_ports(n)
+    positions = tmp_path / "positions.json"
+    positions.write_text(json.dumps(mission.initial_positions().tolist()))
+    stats = tmp_path / "sitl.json"
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--bind-port",
+        "0", "--positions", str(positions), "--ideal", "--quiet", "--stats", str(stats),
+        "--param", "MIS_TAKEOFF_ALT=1.5", "--sim-rate", "25",
+        # The streams the commander would ask for anyway, from the start: this machine's
+        # two cores carry both processes.
+        *(x for m in ("LOCAL_POSITION_NED=10", "GLOBAL_POSITION_INT=0", "ATTITUDE=0",
+                      "BATTERY_STATUS=0") for x in ("--rate", m)),
+        stderr=asyncio.subprocess.PIPE)
+    try:
+        line = (await asyncio.wait_for(proc.stderr.readline(), 60)).decode()
+        assert "2 MAVLink networks" in line, line
+        groups = [[u] for u in re.findall(r"--connect (\S+)", line)]
+        assert groups == [[f"udpin://127.0.0.1:{base}+150"],
+                          [f"udpin://127.0.0.1:{base + 150}+150"]]
+        run = SwarmRun(mission, RunOptions(connect=groups, display="quiet", out_dir=tmp_path,
+                                           plots=False, connect_timeout=20.0))
+        res = await run.run()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        await proc.wait()
+    assert res.outcome == "completed", res.reason[:500]
+    summary = res.summary
+    assert run.network_count == 2
+    assert [g["vehicles"] for g in summary["networks"]] == [150, 150]
+    keys = [(v["network"], v["sysid"]) for v in summary["vehicles"]]
+    assert len(set(keys)) == n and len({v["name"] for v in summary["vehicles"]}) == n
+    emu = json.loads(stats.read_text())["vehicles"]
+    assert [(v["network"], v["sysid"]) for v in emu] == keys
+    assert min(v["setpoints"] for v in emu) > 5
+    assert math.isfinite(summary["timing"]["tick_jitter_ms_p99"])
