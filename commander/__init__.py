@@ -9,6 +9,8 @@ above it; ``sitl``, the emulator, imports only ``commander.dialect`` and
                     (the language the link and the emulator both speak)
     obstacles.py    one class per shape: distances, kernel row, mission keys, drawing
     kernels.py      compiled (numba) kernels of the game and IVYA-C, one argument bundle
+    avoid_kernels.py
+                    compiled kernels of the avoider, the safety filter's rows and the blend
     formation.py    shapes -> slot offsets, virtual structure, virtual leader
     game.py         the per-tick formation game: costs, potential, Nash gap
     avoidance.py    the improved orthogonal vector field
