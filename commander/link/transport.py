@@ -239,6 +239,8 @@ class Transport:
         self.routes: dict[int, tuple[_Conn, object]] = {}
         self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=signing)
         self._waiters: list[tuple[Callable[[], bool], asyncio.Future]] = []
+        self._rearm_check: asyncio.Handle | None = None
+        """The full re-arm due once the loop has read the datagrams ready now."""
         self._waiter_check: asyncio.Handle | None = None
         """The waiters' check due once the loop has read the datagrams ready now."""
         self._commands: dict[tuple[int, int], list[tuple[PendingCommand, asyncio.Future]]] = {}
@@ -308,6 +310,9 @@ class Transport:
         if self._waiter_check is not None:
             self._waiter_check.cancel()
             self._waiter_check = None
+        if self._rearm_check is not None:
+            self._rearm_check.cancel()
+            self._rearm_check = None
         for c in self.conns:
             c.close()
         self.conns = []
@@ -353,7 +358,10 @@ class Transport:
                 if kinds <= EARLIER_ONLY_EVENTS:
                     self._rearm_earlier(touched)
                 else:
-                    self._rearm()
+                    # Once the loop has read the datagrams ready now, not per answer: a
+                    # full re-arm visits every vehicle, and a thousand vehicles answering
+                    # a command were a million visits.
+                    self._rearm_soon()
         if msgs and self._waiters:
             self._check_waiters_soon()
 
@@ -467,6 +475,21 @@ class Transport:
         if at < math.inf:
             when = self._loop.time() + max(0.0, at - self.clock()) / self.speed
             self._timer = self._loop.call_at(when, self._on_timer)
+
+    def _rearm_soon(self) -> None:
+        """``_rearm`` once the loop has read what is ready now (at once outside a loop)."""
+        if self._rearm_check is not None:
+            return
+        try:
+            loop = asyncio.get_running_loop()
+        except RuntimeError:  # driven by hand, outside a loop
+            self._rearm()
+            return
+        self._rearm_check = loop.call_soon(self._run_rearm)
+
+    def _run_rearm(self) -> None:
+        self._rearm_check = None
+        self._rearm()
 
     def _rearm_earlier(self, links: list) -> None:
         """Re-arm after events that can only have moved deadlines earlier, and only those of
