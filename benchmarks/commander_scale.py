@@ -55,7 +55,8 @@ from commander.tick import FormationControl
 from sitl.fleet import network_sizes
 
 
-def grid_mission(n: int, seconds: float, solver: str, rate: float = 50.0) -> dict:
+def grid_mission(n: int, seconds: float, solver: str, rate: float = 50.0,
+                 stale_timeout: float | None = None) -> dict:
     # The grid must hold exactly n slots: the divisor of n nearest to its square root.
     cols = min((c for c in range(1, n + 1) if n % c == 0), key=lambda c: abs(c - math.sqrt(n)))
     rows = n // cols
@@ -70,7 +71,8 @@ def grid_mission(n: int, seconds: float, solver: str, rate: float = 50.0) -> dic
                    "altitude": 2.0},
         "solver": {"name": solver, "population": 20, "iterations": 100},
         "controller": {"rate": rate},
-        "safety": {"min_vehicles": 1},
+        "safety": {"min_vehicles": 1, **({} if stale_timeout is None
+                                         else {"stale_timeout": stale_timeout})},
         "simulation": {"time_limit": seconds + 30.0},
         "recording": {"tlog": False, "plots": False},
     }
@@ -163,8 +165,9 @@ def emulator_shares(n: int, emulators: int) -> list[tuple[int, int, int]]:
 
 async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet",
               rate: float = 50.0, profile: str | None = None, emulators: int = 1,
-              sim_rate: float = 50.0) -> dict:
-    mission = parse_mission(grid_mission(n, seconds, solver, rate), source=f"scale_{n}")
+              sim_rate: float = 50.0, stale_timeout: float | None = None) -> dict:
+    mission = parse_mission(grid_mission(n, seconds, solver, rate, stale_timeout),
+                            source=f"scale_{n}")
     base = free_port_base(n)
     layout = mission.initial_positions().tolist()
     procs, stats_files, groups = [], [], []
@@ -440,6 +443,8 @@ async def main() -> None:
                          "ceil(N/254) MAVLink networks, dealt out to them whole")
     ap.add_argument("--sim-rate", type=float, default=50.0, metavar="HZ",
                     help="the emulator's physics and autopilot rate (default 50)")
+    ap.add_argument("--stale-timeout", type=float, default=None, metavar="S",
+                    help="the mission's safety.stale_timeout (default: the mission default)")
     ap.add_argument("--decode-limit", action="store_true",
                     help="frames per CPU second one core decodes, by message type")
     args = ap.parse_args()
@@ -486,7 +491,7 @@ async def main() -> None:
         out.mkdir(parents=True, exist_ok=True)
         for n in args.sizes:
             r = await one(n, args.seconds, args.solver, out, args.display, args.rate,
-                          args.profile, args.emulators, args.sim_rate)
+                          args.profile, args.emulators, args.sim_rate, args.stale_timeout)
             rows.append(r)
             print(f"{n:>8} {r['solver']:>9} {r['setpoint_hz_min']:>9.1f} "
                   f"{r['setpoint_hz_median']:>9.1f} {r['jitter_ms_p50']:>10.2f} "
