@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import math
-import os
 import re
 import signal
 import sys
@@ -16,7 +14,9 @@ from conftest import free_udp_ports
 
 from commander.dialect.codec import Codec
 from commander.link import urls
-from commander.link.protocol import Station, vehicle_id, vehicle_name
+from commander.link.errors import CommandTimeout
+from commander.link.events import RouteChanged
+from commander.link.protocol import Station, vehicle_id, vehicle_list, vehicle_name
 from commander.link.transport import Transport, mav_factory
 from commander.mission import parse_mission
 from commander.swarm import RunOptions, SwarmRun
@@ -48,6 +48,17 @@ def test_network_groups_keep_a_flat_list_one_network():
         ["udpin://:1+2"], ["udpin://:5", "udpin://:6"]]
     assert vehicle_id(0, 7) == 7 and vehicle_id(2, 7) == 2 * 256 + 7
     assert vehicle_name(7) == "7" and vehicle_name(vehicle_id(3, 250)) == "3:250"
+
+
+def test_messages_name_a_vehicle_by_network_and_system_id():
+    # On network 0 the texts read as they always did; on another one the system id alone
+    # would be ambiguous (every network has a vehicle 1), and the vehicle id (257) is not
+    # what an operator sees on the radio.
+    assert vehicle_list([1, 2, 3]) == str([1, 2, 3]) and vehicle_list([]) == "[]"
+    assert vehicle_list([vehicle_id(0, 4), vehicle_id(1, 1)]) == "[4, 1:1]"
+    assert RouteChanged(vehicle_id(1, 1), "a", "b", 0.0).text.startswith("vehicle 1:1: ")
+    assert RouteChanged(5, "a", "b", 0.0).text.startswith("vehicle 5: ")
+    assert str(CommandTimeout(vehicle_id(2, 9), 400, "no answer")).startswith("vehicle 2:9: ")
 
 
 def test_the_station_keys_vehicles_by_network_and_system_id():
@@ -194,51 +205,48 @@ async def test_too_few_networks_for_the_fleet_fail_the_setup_naming_why(tmp_path
     assert "at least 2 networks" in res.reason
 
 
-@pytest.mark.skipif(not os.environ.get("IVYSWARM_SCALE_TESTS"),
-                    reason="300 emulated vehicles and the commander need this machine's two "
-                           "cores to themselves; IVYSWARM_SCALE_TESTS=1 runs it")
-async def test_three_hundred_vehicles_fly_on_two_networks_of_the_emulator(tmp_path):
+async def test_three_hundred_emulated_vehicles_are_heard_and_steered_on_two_networks(tmp_path):
     """``python -m sitl -n 300`` serves two networks of 150 (system ids 1..150 on each) and
-    says where to connect; the commander, given one --connect per network, flies all 300.
-    (On a shared machine the emulator falls behind real time, and PX4's timings with it:
-    it failed here at load 3 to 6 in preflight or offboard.)"""
+    says where to connect; a station given both networks hears 300 distinct vehicles and
+    its setpoints reach each one on its own network. (Flying all 300 needs this machine's
+    two cores to themselves: ``benchmarks/commander_scale.py --sizes 300 --emulators 2``.)"""
     n = 300
-    spec = grid(n, 10, seconds=3.0)
-    # Two processes of 300 vehicles on two shared cores: a second of silence is load here.
-    spec["safety"]["stale_timeout"] = 3.0
-    mission = parse_mission(spec, source="test")
     base = free_udp_ports(n)
-    positions = tmp_path / "positions.json"
-    positions.write_text(json.dumps(mission.initial_positions().tolist()))
     stats = tmp_path / "sitl.json"
     proc = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sitl", "-n", str(n), "--base-port", str(base), "--bind-port",
-        "0", "--positions", str(positions), "--ideal", "--quiet", "--stats", str(stats),
-        "--param", "MIS_TAKEOFF_ALT=1.5", "--sim-rate", "25",
-        # The streams the commander would ask for anyway, from the start: this machine's
-        # two cores carry both processes.
-        *(x for m in ("LOCAL_POSITION_NED=10", "GLOBAL_POSITION_INT=0", "ATTITUDE=0",
+        "0", "--ideal", "--quiet", "--stats", str(stats), "--sim-rate", "10",
+        *(x for m in ("LOCAL_POSITION_NED=2", "GLOBAL_POSITION_INT=0", "ATTITUDE=0",
                       "BATTERY_STATUS=0") for x in ("--rate", m)),
         stderr=asyncio.subprocess.PIPE)
     try:
         line = (await asyncio.wait_for(proc.stderr.readline(), 60)).decode()
         assert "2 MAVLink networks" in line, line
-        groups = [[u] for u in re.findall(r"--connect (\S+)", line)]
-        assert groups == [[f"udpin://127.0.0.1:{base}+150"],
-                          [f"udpin://127.0.0.1:{base + 150}+150"]]
-        run = SwarmRun(mission, RunOptions(connect=groups, display="quiet", out_dir=tmp_path,
-                                           plots=False, connect_timeout=20.0))
-        res = await run.run()
+        groups = re.findall(r"--connect (\S+)", line)
+        assert groups == [f"udpin://127.0.0.1:{base}+150", f"udpin://127.0.0.1:{base + 150}+150"]
+        ids = [vehicle_id(k, 1 + j) for k in range(2) for j in range(150)]
+        station = Station(mav_factory())
+        station.expect(ids)
+        endpoints = [e for g in groups for e in urls.parse(g)]
+        loop = asyncio.get_running_loop()
+        tr = Transport(endpoints, station, clock=loop.time,
+                       networks=[k for k, g in enumerate(groups) for _ in urls.parse(g)])
+        await tr.open()
+        try:
+            deadline = loop.time() + 60.0
+            while len(tr.routes) < n and loop.time() < deadline:
+                await asyncio.sleep(0.1)
+            assert sorted(tr.routes) == ids
+            for _ in range(5):
+                for vid in ids:
+                    station.link(vid).set_velocity((0.0, 0.0, 0.0), loop.time())
+                tr.flush()
+                await asyncio.sleep(0.2)
+        finally:
+            tr.close()
     finally:
         proc.send_signal(signal.SIGINT)
         await proc.wait()
-    assert res.outcome == "completed", res.reason[:500]
-    summary = res.summary
-    assert run.network_count == 2
-    assert [g["vehicles"] for g in summary["networks"]] == [150, 150]
-    keys = [(v["network"], v["sysid"]) for v in summary["vehicles"]]
-    assert len(set(keys)) == n and len({v["name"] for v in summary["vehicles"]}) == n
     emu = json.loads(stats.read_text())["vehicles"]
-    assert [(v["network"], v["sysid"]) for v in emu] == keys
-    assert min(v["setpoints"] for v in emu) > 5
-    assert math.isfinite(summary["timing"]["tick_jitter_ms_p99"])
+    assert [(v["network"], v["sysid"]) for v in emu] == [divmod(v, 256) for v in ids]
+    assert min(v["setpoints"] for v in emu) >= 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from ..dialect.codec import mavlink
+from .ids import vehicle_name
 
 
 class CommandError(Exception):
@@ -13,7 +14,7 @@ class CommandError(Exception):
         self.command = command
         name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] \
             else str(command)
-        super().__init__(f"vehicle {sysid}: {name.removeprefix('MAV_CMD_')} {text}")
+        super().__init__(f"vehicle {vehicle_name(sysid)}: {name.removeprefix('MAV_CMD_')} {text}")
 
 
 class CommandDenied(CommandError):

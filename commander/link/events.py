@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from .errors import CommandError
+from .ids import vehicle_name
 
 
 @dataclass(frozen=True)
@@ -107,7 +108,8 @@ class SecondSource:
 
     @property
     def text(self) -> str:
-        return f"vehicle {self.sysid}: frames from a second source {self.source} ignored"
+        return (f"vehicle {vehicle_name(self.sysid)}: frames from a second source "
+                f"{self.source} ignored")
 
 
 @dataclass(frozen=True)
@@ -122,7 +124,7 @@ class RouteChanged:
 
     @property
     def text(self) -> str:
-        return f"vehicle {self.sysid}: route changed from {self.old} to {self.new}"
+        return f"vehicle {vehicle_name(self.sysid)}: route changed from {self.old} to {self.new}"
 
 
 @dataclass(frozen=True)
@@ -138,7 +140,7 @@ class VehicleRebooted:
 
     @property
     def text(self) -> str:
-        return (f"vehicle {self.sysid}: rebooted (time_boot_ms {self.old_boot_ms} -> "
+        return (f"vehicle {vehicle_name(self.sysid)}: rebooted (time_boot_ms {self.old_boot_ms} -> "
                 f"{self.new_boot_ms})")
 
 
@@ -155,8 +157,8 @@ class TimesyncUnanswered:
 
     @property
     def text(self) -> str:
-        return (f"vehicle {self.sysid}: no answer to {self.requests} TIMESYNC requests; its "
-                "data age is taken from receive times and its uplink delay as 0")
+        return (f"vehicle {vehicle_name(self.sysid)}: no answer to {self.requests} TIMESYNC "
+                "requests; its data age is taken from receive times and its uplink delay as 0")
 
 
 LinkEvent = (VehicleHeard | CommandFinished | ModeChanged | ArmedChanged | LandedStateChanged

@@ -68,6 +68,7 @@ from .events import (
     VehicleReturned,
     VehicleStale,
 )
+from .ids import NETWORK_STRIDE, split_vehicle_id, vehicle_id, vehicle_list, vehicle_name
 from .params import decode_param_value, encode_param_id
 from .timesync import TimeSync, ns
 
@@ -76,7 +77,7 @@ __all__ = [
     "CommandFailed", "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported",
     "FleetView", "LinkCounters", "PendingCommand", "Station", "Telemetry", "TimeSync",
     "VehicleClock", "VehicleLink", "describe_source", "split_vehicle_id", "vehicle_id",
-    "vehicle_name",
+    "vehicle_list", "vehicle_name",
 ]
 """The link's own names, and the command errors it raises (defined in ``.errors``)."""
 
@@ -104,29 +105,6 @@ is still being learnt and ``MAX_LEAD`` is not applied."""
 REBOOT_BACK = 2.0
 """[s] a time_boot_ms this much older than the newest accepted is a restart candidate,
 not a reordered datagram."""
-
-NETWORK_STRIDE = 256
-"""A MAVLink system id is 8 bits, so one MAVLink network (one radio, one set of ports)
-holds at most 254 vehicles (255 is the ground station). A larger fleet flies as several
-networks, each with its own system ids from 1; the station tells their vehicles apart by
-the vehicle id ``network * NETWORK_STRIDE + sysid`` (on network 0: the system id itself,
-so a fleet on one network is named exactly as before)."""
-
-
-def vehicle_id(network: int, sysid: int) -> int:
-    """The station's key of system ``sysid`` on network ``network`` (0-based)."""
-    return network * NETWORK_STRIDE + sysid
-
-
-def split_vehicle_id(vid: int) -> tuple[int, int]:
-    """(network, system id) of a vehicle id."""
-    return divmod(vid, NETWORK_STRIDE)
-
-
-def vehicle_name(vid: int) -> str:
-    """How messages name a vehicle: its system id on network 0, ``NET:SYSID`` on others."""
-    net, sysid = divmod(vid, NETWORK_STRIDE)
-    return str(sysid) if net == 0 else f"{net}:{sysid}"
 
 
 _FINITE_FIELDS = {

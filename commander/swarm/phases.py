@@ -35,6 +35,8 @@ from ..link.protocol import (
     CommandTemporarilyRejected,
     PendingCommand,
     VehicleLink,
+    vehicle_list,
+    vehicle_name,
 )
 from ..tick import reported_accuracy_margin
 
@@ -131,8 +133,8 @@ async def connect(run: SwarmRun) -> None:
     if not ok:
         bad = [lk.sysid for lk in run.links() if lk.telemetry.frame_origin() is None
                or not math.isfinite(lk.telemetry.t_position)]
-        raise PhaseFailed("connect", f"vehicle(s) {bad} sent no home position or local "
-                          "position within 5 s")
+        raise PhaseFailed("connect", f"vehicle(s) {vehicle_list(bad)} sent no home position or "
+                          "local position within 5 s")
     # Provisional: before PX4's estimator has a global position its home is the raw GPS
     # fix with a local position of 0 (PX4 v1.15 SIH), so the frame is built again once
     # the vehicles are ready, and again from the home PX4 sets at arming.
@@ -185,14 +187,14 @@ def estimate_check(run: SwarmRun) -> None:
     sigma = m.simulation.pos_noise
     silent = [run.sysids[i] for i in np.flatnonzero(~np.isfinite(acc))]
     if silent:
-        run.event("warning", f"vehicle(s) {silent} report no estimator accuracy "
+        run.event("warning", f"vehicle(s) {vehicle_list(silent)} report no estimator accuracy "
                   f"(ESTIMATOR_STATUS): their safety margins assume the mission's "
                   f"simulation.pos_noise ({sigma:g} m per axis)", sysids=silent)
     extra = reported_accuracy_margin(m, acc)
     poor = np.flatnonzero(extra > 0.005)
     if poor.size == 0:
         return
-    names = ", ".join(f"{run.sysids[i]} (+-{acc[i]:.2f} m)" for i in poor)
+    names = ", ".join(f"{vehicle_name(run.sysids[i])} (+-{acc[i]:.2f} m)" for i in poor)
     worst = np.sort(extra)[-2:].sum() if run.n > 1 else 0.0
     keep = max(m.controller_params().min_separation, 2.0 * m.vehicles.radius + worst)
     closest = m.closest_slots()
@@ -250,7 +252,7 @@ def velocity_pid_check(run: SwarmRun) -> None:
             if (pid := velocity_pid(lk)) is not None and None not in pid.values()}
     silent = [s for s in run.sysids if s not in read]
     if silent:
-        run.event("preflight", f"vehicle(s) {silent} did not send their velocity PID "
+        run.event("preflight", f"vehicle(s) {vehicle_list(silent)} did not send their velocity PID "
                   f"parameters ({', '.join(PID_PARAMS)}) within {PARAM_TIMEOUT:g} s; flying "
                   "on without them", sysids=silent)
     if not read:
@@ -259,7 +261,7 @@ def velocity_pid_check(run: SwarmRun) -> None:
         groups: dict[str, list[int]] = {}
         for s, values in read.items():
             groups.setdefault(_gains(values), []).append(s)
-        said = "; ".join(f"vehicle(s) {ids}: {g}" for g, ids in groups.items())
+        said = "; ".join(f"vehicle(s) {vehicle_list(ids)}: {g}" for g, ids in groups.items())
         run.event("preflight", f"the vehicles report PX4's velocity PID ({said}); the mission "
                   "models a first-order lag (controller.vehicle_model: lag): "
                   "controller.vehicle_model: px4, with controller.xy_vel_p_acc ... "
@@ -273,8 +275,8 @@ def velocity_pid_check(run: SwarmRun) -> None:
             if abs(v - b) > PARAM_RTOL * max(abs(v), abs(b)):
                 off.setdefault(n, {})[s] = v
     if not off:
-        run.event("preflight", f"vehicle(s) {sorted(read)} fly the velocity PID gains the "
-                  f"mission models (controller.vehicle_model: px4; {_gains(belief)})")
+        run.event("preflight", f"vehicle(s) {vehicle_list(sorted(read))} fly the velocity "
+                  f"PID gains the mission models (controller.vehicle_model: px4; {_gains(belief)})")
         return
     parts = []
     for n, by in off.items():
@@ -285,9 +287,9 @@ def velocity_pid_check(run: SwarmRun) -> None:
         parts.append(f"{n} {flown}, the mission's controller.{param_field(n)} "
                      f"{belief[n]:g}")
     bad = sorted({s for by in off.values() for s in by})
-    run.event("warning", f"vehicle(s) {bad} fly other velocity PID gains than the mission "
-              f"models (controller.vehicle_model: px4): {'; '.join(parts)}; the prediction "
-              "and the safety filter assume the mission's: set "
+    run.event("warning", f"vehicle(s) {vehicle_list(bad)} fly other velocity PID gains "
+              f"than the mission models (controller.vehicle_model: px4): {'; '.join(parts)}; "
+              "the prediction and the safety filter assume the mission's: set "
               f"{', '.join(f'controller.{param_field(n)}' for n in off)} to what the "
               "vehicles fly", sysids=bad,
               params={n: {"mission": belief[n], "vehicles": {str(s): v for s, v in by.items()}}
@@ -304,13 +306,13 @@ async def preflight(run: SwarmRun) -> None:
     for lk in run.links():
         t = lk.telemetry
         if now - t.t_position > run.mission.safety.stale_timeout:
-            problems.append(f"vehicle {lk.sysid}: no recent position")
+            problems.append(f"vehicle {vehicle_name(lk.sysid)}: no recent position")
         if not t.landed:
-            problems.append(f"vehicle {lk.sysid}: not on the ground (landed state "
+            problems.append(f"vehicle {vehicle_name(lk.sysid)}: not on the ground (landed state "
                             f"{t.landed_state})")
         if math.isfinite(t.battery_remaining) and t.battery_remaining <= thr:
-            problems.append(f"vehicle {lk.sysid}: battery {t.battery_remaining:.0%} at or "
-                            f"below the {thr:.0%} threshold")
+            problems.append(f"vehicle {vehicle_name(lk.sysid)}: battery "
+                            f"{t.battery_remaining:.0%} at or below the {thr:.0%} threshold")
     if problems:
         raise PhaseFailed("preflight", "; ".join(problems))
     # PX4 refuses to arm while its pre-arm checks fail (estimator settling after boot; on
@@ -336,7 +338,7 @@ async def preflight(run: SwarmRun) -> None:
         await run.wait(lambda: all(lk.telemetry.messages_since(t_ask, WARNING)
                                    for lk in unready()), 1.0, "preflight")
         raise PhaseFailed("preflight", "; ".join(
-            f"vehicle {lk.sysid}: pre-arm checks failing after {timeout:g} s"
+            f"vehicle {vehicle_name(lk.sysid)}: pre-arm checks failing after {timeout:g} s"
             f"{px4_says(lk, t0 - 5.0)}" for lk in unready()))
     # The estimators are good now: place the vehicles in the mission frame and say if one
     # stands far from where the layout wants it (before anything is armed).
@@ -387,7 +389,8 @@ async def arm(run: SwarmRun) -> None:
     # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK).
     if not await run.wait(lambda: all(lk.telemetry.armed for lk in run.links()), 3.0, "arm"):
         bad = [lk.sysid for lk in run.links() if not lk.telemetry.armed]
-        raise PhaseFailed("arm", f"vehicle(s) {bad} acknowledged but never reported armed"
+        raise PhaseFailed("arm", f"vehicle(s) {vehicle_list(bad)} acknowledged but never "
+                          "reported armed"
                           + "".join(px4_says(lk, t0) for lk in run.links()
                                     if lk.sysid in bad))
     run.event("arm", "all vehicles armed")
@@ -404,11 +407,11 @@ async def refresh_home(run: SwarmRun, since: float) -> None:
     before = run.offsets[:, 2].copy()
     if not await fresh_origins(run, since, "arm"):
         stale = [lk.sysid for lk in run.links() if lk.telemetry.t_home <= since]
-        run.event("warning", f"vehicle(s) {stale} sent no home position after arming; their "
-                  "heights stay relative to the home heard before")
+        run.event("warning", f"vehicle(s) {vehicle_list(stale)} sent no home position after "
+                  "arming; their heights stay relative to the home heard before")
     build_frame(run, warn=False)
-    moved = [f"{run.sysids[i]} ({d:+.2f} m)" for i, d in enumerate(run.offsets[:, 2] - before)
-             if abs(d) > 0.05]
+    moved = [f"{vehicle_name(run.sysids[i])} ({d:+.2f} m)"
+             for i, d in enumerate(run.offsets[:, 2] - before) if abs(d) > 0.05]
     if moved:
         run.event("arm", "home moved at arming, heights re-anchored: " + ", ".join(moved))
 
@@ -432,7 +435,7 @@ async def takeoff(run: SwarmRun) -> None:
     if not await run.wait(lambda: bool(up().all()), timeout, "takeoff",
                           lambda: (int(up().sum()), run.n)):
         h = -run.positions()[:, 2]
-        low = [f"{run.sysids[i]} at {h[i]:.2f} m" for i in np.flatnonzero(~up())]
+        low = [f"{vehicle_name(run.sysids[i])} at {h[i]:.2f} m" for i in np.flatnonzero(~up())]
         raise PhaseFailed("takeoff", f"vehicle(s) {', '.join(low)} did not reach {alt:g} m "
                           f"(+-0.25 m) within {timeout:g} s")
     run.event("takeoff", f"all vehicles at {alt:g} m")
@@ -456,7 +459,7 @@ async def start_offboard(run: SwarmRun) -> None:
     if not await run.wait(lambda: all(lk.telemetry.mode == "OFFBOARD"
                                       for lk in run.links()), 3.0, "offboard"):
         bad_ids = [lk.sysid for lk in run.links() if lk.telemetry.mode != "OFFBOARD"]
-        raise PhaseFailed("offboard", f"vehicle(s) {bad_ids} not in OFFBOARD")
+        raise PhaseFailed("offboard", f"vehicle(s) {vehicle_list(bad_ids)} not in OFFBOARD")
     run.event("offboard", "all vehicles in OFFBOARD")
 
 
@@ -516,7 +519,8 @@ async def land(run: SwarmRun, links: list[VehicleLink], action: str = "land") ->
                 disarm_sent.add(lk.sysid)
                 lk.disarm(t)
                 run.transport.flush()
-                run.event("land", f"vehicle {lk.sysid}: landed but still armed, disarming",
+                run.event("land", f"vehicle {vehicle_name(lk.sysid)}: landed but still armed, "
+                          "disarming",
                           sysid=lk.sysid)
         return [lk.telemetry.landed and not lk.telemetry.armed for lk in links]
 
@@ -529,9 +533,9 @@ async def land(run: SwarmRun, links: list[VehicleLink], action: str = "land") ->
         armed = [lk.sysid for lk in still if lk.telemetry.landed]
         parts = []
         if air:
-            parts.append(f"vehicle(s) {air} not detected landed")
+            parts.append(f"vehicle(s) {vehicle_list(air)} not detected landed")
         if armed:
-            parts.append(f"vehicle(s) {armed} landed but still armed")
+            parts.append(f"vehicle(s) {vehicle_list(armed)} landed but still armed")
         run.event("warning", f"{' and '.join(parts)} after {timeout:.0f} s")
     else:
         run.event("landed", f"{len(links)} vehicle(s) landed and disarmed")

@@ -31,6 +31,7 @@ from ..link.protocol import (
     Station,
     VehicleLink,
     vehicle_id,
+    vehicle_list,
     vehicle_name,
 )
 from ..link.timesync import TIMESYNC_INTERVAL
@@ -334,10 +335,10 @@ class SwarmRun:
             ts = lk.timesync
             if lk.sysid not in self._rate_named and abs(ts.rate - 1.0) > CLOCK_RATE_TOLERANCE:
                 self._rate_named.add(lk.sysid)
-                self.event("warning", f"vehicle {lk.sysid}: its clock runs at {ts.rate:.2f}x "
-                           "the station's (a simulator that cannot keep real time, e.g. PX4 "
-                           "SITL short of CPU, or a wrong --speed): it flies slower than the "
-                           "mission's schedule", sysid=lk.sysid, clock_rate=ts.rate)
+                self.event("warning", f"vehicle {vehicle_name(lk.sysid)}: its clock runs at "
+                           f"{ts.rate:.2f}x the station's (a simulator that cannot keep real "
+                           "time, e.g. PX4 SITL short of CPU, or a wrong --speed): it flies "
+                           "slower than the mission's schedule", sysid=lk.sysid, clock_rate=ts.rate)
 
     def recent_age(self) -> np.ndarray:
         """Median data age [s] of each vehicle over its last ticks in the formation, (N,);
@@ -489,7 +490,7 @@ class SwarmRun:
                 "-> left to PX4" if a.status in (Status.RELEASED, Status.LOST) else "")
             kind = "lost" if a.status == Status.LOST else (
                 "down" if a.status == Status.DOWN else "failsafe")
-            text = f"vehicle {a.sysid}: {a.reason} {then}".rstrip()
+            text = f"vehicle {vehicle_name(a.sysid)}: {a.reason} {then}".rstrip()
             if was == Status.FORMATION:
                 text += ", dropped from the formation"
             self.event(kind, text, sysid=a.sysid, status=a.status.name.lower(),
@@ -660,26 +661,27 @@ class SwarmRun:
         if not bad:
             return failed
         for s, why in bad.items():
-            self.event("security", f"vehicle {s}: fails authentication, every frame refused ("
+            self.event("security", f"vehicle {vehicle_name(s)}: fails authentication, every "
+                       "frame refused ("
                        + ", ".join(f"{r} {n}" for r, n in why.items()) + ")", sysid=s,
                        rejected=why)
         hint = ("bad_signature: a different key" if any("bad_signature" in w
                                                          for w in bad.values())
                 else "unsigned: no key (--provision sends it)")
-        return PhaseFailed("connect", f"vehicle(s) {sorted(bad)} fail authentication "
+        return PhaseFailed("connect", f"vehicle(s) {vehicle_list(sorted(bad))} fail authentication "
                            f"({hint}); no vehicle armed; {failed.reason}")
 
     def _report_provisioning(self) -> None:
         if self.transport is None:
             return
         for s, n in sorted(self.transport.provisioned.items()):
-            self.event("security", f"vehicle {s}: signing key sent by SETUP_SIGNING "
+            self.event("security", f"vehicle {vehicle_name(s)}: signing key sent by SETUP_SIGNING "
                        f"({n} time(s)); its frames are signed now", sysid=s)
 
     def _arrived_outcome(self) -> tuple[str, str]:
         if not self.departures:
             return "completed", "all vehicles reached the final formation"
-        dropped = "; ".join(f"vehicle {s} {d.why} at t = {d.t:.1f} s"
+        dropped = "; ".join(f"vehicle {vehicle_name(s)} {d.why} at t = {d.t:.1f} s"
                             for s, d in sorted(self.departures.items()))
         kept = int((self.status == Status.FORMATION).sum())
         return "degraded", (f"{kept} of {self.n} vehicles reached the final formation; "
