@@ -48,13 +48,13 @@ HOME_ID = mavlink.MAVLINK_MSG_ID_HOME_POSITION
 ORIGIN_ID = mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 ESTIMATOR_ID = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 ESTIMATOR_RATE = 1.0
+"""[Hz] ESTIMATOR_STATUS asked of every vehicle (PX4's onboard-link default)."""
 LEAN_STREAMS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0,
                 mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.0,
                 mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.0}
 """Streams a large fleet is asked to stop (``SwarmRun.lean``): nothing of the commander
 reads them (the battery comes from SYS_STATUS), and at 1,000 vehicles they were 22,000 of
 the 45,000 messages a second the ground station decoded."""
-"""[Hz] ESTIMATOR_STATUS asked of every vehicle (PX4's onboard-link default)."""
 PID_PARAMS = tuple(VELOCITY_PID)
 """PX4's velocity-PID parameters, read from every vehicle before flight."""
 PARAM_TIMEOUT = 2.0
