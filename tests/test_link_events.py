@@ -123,6 +123,58 @@ def test_a_superseded_command_finishes_before_its_successor_is_sent():
     assert not new.done
 
 
+
+def test_requests_about_several_messages_take_turns_and_each_keeps_its_retries():
+    # A COMMAND_ACK names only the command: one SET_MESSAGE_INTERVAL in flight per vehicle.
+    # The next (another message's stream) waits for it instead of cancelling its retries,
+    # so on a lossy link every stream request is still retried.
+    interval = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+    lpn, est = (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS)
+    st = Station(mav_factory())
+    lk = st.link(1)
+    lk.command_timeout, lk.command_retries = 0.2, 2
+    first = lk.set_message_interval(lpn, 20.0, now=0.0)
+    second = lk.set_message_interval(est, 1.0, now=0.0)
+    sent = [m for m in lk.messages_to_send() if m.get_type() == "COMMAND_LONG"]
+    assert [(m.command, m.param1) for m in sent] == [(interval, lpn)]
+    assert not first.done and not second.done
+    # The first goes unanswered: retried, then it times out; only then the second goes.
+    for k, t in enumerate((0.25, 0.5)):
+        lk.handle_timer(t)
+        (m,) = lk.messages_to_send()
+        assert (m.param1, m.confirmation) == (lpn, k + 1)
+    lk.handle_timer(0.75)
+    assert isinstance(first.error, CommandTimeout)
+    (m,) = lk.messages_to_send()
+    assert (m.command, m.param1, m.confirmation) == (interval, est, 0)
+    # Its ACK finishes it; a third request then goes out at once.
+    third = lk.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0.0, now=0.8)
+    assert lk.messages_to_send() == []
+    for msg in vehicle_messages(lambda mav: mav.command_ack_encode(
+            interval, ACCEPTED, 0, 0, GCS_SYSTEM_ID, GCS_COMPONENT_ID)):
+        lk.receive(msg, 0.8)
+    assert second.done and second.error is None and not third.done
+    (m,) = [m for m in lk.messages_to_send() if m.get_type() == "COMMAND_LONG"]
+    assert (m.param1, m.param2) == (mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
+
+
+def test_a_new_request_about_the_same_message_still_supersedes_the_old():
+    st = Station(mav_factory())
+    lk = st.link(1)
+    lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    old = lk.set_message_interval(lpn, 20.0, now=0.0)
+    lk.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 5.0, now=0.0)  # waits
+    waiting = lk.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0.0, now=0.0)
+    new = lk.set_message_interval(lpn, 50.0, now=0.1)
+    events = [e for e in drain(st) if isinstance(e, CommandFinished)]
+    assert len(events) == 2 and all("superseded" in str(e.error) for e in events)
+    assert old.done and not new.done and not waiting.done
+    # fail_pending ends what waits as well as what is in flight.
+    lk.fail_pending("link closed", 0.2)
+    assert new.done and waiting.done and "link closed" in str(waiting.error)
+
+
 # --- staleness: exact deadlines ------------------------------------------------------------
 
 def test_a_silent_vehicle_turns_stale_at_its_deadline_and_returns_when_heard():

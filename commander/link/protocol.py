@@ -102,6 +102,12 @@ receive clock predicts it; samples further ahead are dropped."""
 CLOCK_WARMUP = 1.0
 """[s] of receive time after a vehicle's first timed sample during which its clock offset
 is still being learnt and ``MAX_LEAD`` is not applied."""
+QUEUED_COMMANDS = frozenset({mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                             mavlink.MAV_CMD_REQUEST_MESSAGE})
+"""Commands asked about several messages in a row (their first parameter). A COMMAND_ACK
+names only the command, so one of a kind is in flight per vehicle: a request about another
+message waits its turn (and gets its retries) instead of superseding the one in flight; a
+second request about the same message still supersedes the first."""
 REBOOT_BACK = 2.0
 """[s] a time_boot_ms this much older than the newest accepted is a restart candidate,
 not a reordered datagram."""
@@ -435,6 +441,8 @@ class VehicleLink:
         self.command_timeout = command_timeout
         self.command_retries = command_retries
         self._pending: dict[int, PendingCommand] = {}
+        self._queued: dict[int, deque[PendingCommand]] = {}
+        """Per command of ``QUEUED_COMMANDS``: the requests waiting for the one in flight."""
         self._out: list[mavlink.MAVLink_message] = []
         self._sp_msg: mavlink.MAVLink_message | None = None
         self._sp_interval = 1.0 / setpoint_rate
@@ -689,6 +697,7 @@ class VehicleLink:
             self._finish(pc, msg.result, err(self.sysid, pc.command,
                                              f"refused: {name.removeprefix('MAV_RESULT_')}"),
                          now)
+        self._next_queued(msg.command, now)
 
     def _on_timesync(self, msg, now: float) -> None:
         """A request of the vehicle's (``tc1 == 0``) is answered with the commander's clock
@@ -737,16 +746,34 @@ class VehicleLink:
                 timeout: float | None = None) -> PendingCommand:
         """Send COMMAND_LONG; retried with ``confirmation`` + 1 until ACKed or out of tries."""
         p = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
-        old = self._pending.pop(command, None)
-        if old is not None:
-            self._finish(old, None, CommandFailed(self.sysid, command,
-                                                  "superseded by a new request"), now)
         pc = PendingCommand(self.sysid, command, p, timeout or self.command_timeout,
                             self.command_retries)
-        self._pending[command] = pc
         self.counters.commands += 1
+        superseded = CommandFailed(self.sysid, command, "superseded by a new request")
+        old = self._pending.get(command)
+        if old is not None and command in QUEUED_COMMANDS and old.params[0] != p[0]:
+            queue = self._queued.setdefault(command, deque())
+            for k, waiting in enumerate(queue):
+                if waiting.params[0] == p[0]:
+                    del queue[k]
+                    self._finish(waiting, None, superseded, now)
+                    break
+            queue.append(pc)
+            return pc
+        if old is not None:
+            del self._pending[command]
+            self._finish(old, None, superseded, now)
+        self._pending[command] = pc
         self._send_command(pc, now)
         return pc
+
+    def _next_queued(self, command: int, now: float) -> None:
+        """The command's next waiting request goes out once the one in flight is over."""
+        queue = self._queued.get(command)
+        if queue:
+            pc = queue.popleft()
+            self._pending[command] = pc
+            self._send_command(pc, now)
 
     def _send_command(self, pc: PendingCommand, now: float) -> None:
         self._out.append(self._mav.command_long_encode(
@@ -847,6 +874,7 @@ class VehicleLink:
                     self.counters.command_timeouts += 1
                     self._finish(pc, None, CommandTimeout(
                         self.sysid, cmd, f"not acknowledged after {pc.attempts} tries"), now)
+                    self._next_queued(cmd, now)
                 else:
                     self.counters.command_retries += 1
                     self._send_command(pc, now)
@@ -874,6 +902,9 @@ class VehicleLink:
         for cmd, pc in list(self._pending.items()):
             del self._pending[cmd]
             self._finish(pc, None, CommandFailed(self.sysid, cmd, why), now)
+        for cmd, queue in self._queued.items():
+            while queue:
+                self._finish(queue.popleft(), None, CommandFailed(self.sysid, cmd, why), now)
 
 
 class Station:

@@ -120,8 +120,8 @@ async def connect(run: SwarmRun) -> None:
             lk.request_message(HOME_ID, now)
         lk.set_message_interval(LPN_ID, run.position_rate(), now)
         if run.lean:
-            # Each request supersedes the previous one's retries (one pending command per
-            # MAV_CMD and vehicle); their first tries all go out now.
+            # One SET_MESSAGE_INTERVAL in flight per vehicle: each waits for the one before
+            # (its ACK or its last retry), and each is retried on its own.
             for msg_id, hz in LEAN_STREAMS.items():
                 lk.set_message_interval(msg_id, hz, now)
         lk.set_message_interval(ESTIMATOR_ID, ESTIMATOR_RATE, now)
