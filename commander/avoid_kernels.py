@@ -225,6 +225,15 @@ def movf_kernel(q, slot, sv, dist, nearest, prm, cub, out):
 
 
 @_jit(inline=True)
+def _pair_normal(dx, dy, dz, d0):
+    """The unit vector from j to i of a pair ``d0`` apart; (1, 0, 0) for coincident ones
+    (``cbf._pair_rows``'s convention)."""
+    if d0 > _TINY:
+        return dx / d0, dy / d0, dz / d0
+    return 1.0, 0.0, 0.0
+
+
+@_jit(inline=True)
 def _reach(speed, a_s, push, den):
     """``cbf._Reach`` of one speed: max over s of (a(s) speed + push(s)) / den(s), the
     instants' maximum taken left to right."""
@@ -323,14 +332,7 @@ def cbf_fast_kernel(p, v, u, idx, margin, speed_bound, min_sep, clearance, dist,
             h0 = d0 - (min_sep + margin[i] + margin[j])
             if not h0 <= _reach(_nrm(wx, wy, wz), a_s, push2, den):
                 continue
-            if d0 > _TINY:
-                nx = dx / d0
-                ny = dy / d0
-                nz = dz / d0
-            else:
-                nx = 1.0
-                ny = 0.0
-                nz = 0.0
+            nx, ny, nz = _pair_normal(dx, dy, dz, d0)
             vn = nx * wx + ny * wy + nz * wz
             nom = (nx * (u[i, 0] - u[j, 0]) + ny * (u[i, 1] - u[j, 1])
                    + nz * (u[i, 2] - u[j, 2]))
@@ -443,14 +445,7 @@ def pair_rows_kernel(p, v, i, j, margin, min_sep, a_s, push2, den, n_out, h0_out
         h0 = d0 - (min_sep + margin[a] + margin[b])
         if not h0 <= _reach(_nrm(wx, wy, wz), a_s, push2, den):
             continue
-        if d0 > _TINY:
-            nx = dx / d0
-            ny = dy / d0
-            nz = dz / d0
-        else:
-            nx = 1.0
-            ny = 0.0
-            nz = 0.0
+        nx, ny, nz = _pair_normal(dx, dy, dz, d0)
         keep[m] = e
         n_out[m, 0] = nx
         n_out[m, 1] = ny

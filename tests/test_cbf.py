@@ -605,19 +605,18 @@ def test_compiled_pair_rows_and_programme_give_the_numpy_paths_arrays(monkeypatc
         mg = rng.uniform(0.0, 0.05, n)
         idx = np.flatnonzero(rng.random(n) > 0.1) if trial % 2 else np.arange(n)
         reach = cbf._reach_of(LOOK, TAU, 5.0, float(cbf._SPEED_BOUND))
-        got = cbf._pair_rows(p, v, idx, mg, D, reach, True)
-        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
-        ref = cbf._pair_rows(p, v, idx, mg, D, reach, True)
-        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
-        for k in ("i", "j", "n", "h0", "vn"):
-            assert getattr(got, k).tobytes() == getattr(ref, k).tobytes()
+        def same_rows(build, *args):
+            got = build(*args)
+            monkeypatch.setattr(avoid_kernels, "ACCEL", False)
+            ref = build(*args)
+            monkeypatch.setattr(avoid_kernels, "ACCEL", True)
+            for k in ("i", "j", "n", "h0", "vn"):
+                assert getattr(got, k).tobytes() == getattr(ref, k).tobytes()
+            return got
+
+        got = same_rows(cbf._pair_rows, p, v, idx, mg, D, reach, True)
         fence = ((0.2, 0.1, 0.05), (1.5, 1.4, 1.3))
-        got_f = cbf._fence_rows(p, v, idx, mg, fence, reach, True)
-        monkeypatch.setattr(avoid_kernels, "ACCEL", False)
-        ref_f = cbf._fence_rows(p, v, idx, mg, fence, reach, True)
-        monkeypatch.setattr(avoid_kernels, "ACCEL", True)
-        for k in ("i", "j", "n", "h0", "vn"):
-            assert getattr(got_f, k).tobytes() == getattr(ref_f, k).tobytes()
+        same_rows(cbf._fence_rows, p, v, idx, mg, fence, reach, True)
         if got.i.size == 0:
             continue
         # A programme over these rows, some of them against a fixed point (j = -1).
