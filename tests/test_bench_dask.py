@@ -146,3 +146,27 @@ def test_worker_keeps_compiled_kernels_on_one_thread():
         assert numba.get_num_threads() == 1
     finally:
         numba.set_num_threads(before)
+
+
+def test_local_cluster_compiles_kernels_on_a_fresh_install(tmp_path):
+    """``swarm bench`` on a local cluster whose workers compile every kernel afresh, as on
+    a fresh install or after a source file changed (numba's on-disk cache empty). The
+    workers import numba as they start (the command's main module is imported again in
+    each), so their thread count must be in the environment before they are spawned: set
+    later, the first compilation after the worker had started its pool failed ("Cannot
+    set NUMBA_NUM_THREADS ... once the threads have been launched"), and so did every run
+    of the campaign."""
+    cache = tmp_path / "numba-cache"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+    env.pop("NUMBA_NUM_THREADS", None)
+    out = subprocess.run(
+        [sys.executable, "-m", "commander.cli", "bench", "faults", "--mission", QUICK,
+         "--profiles", "defaults", "--seeds", "2", "--iterations", "3", "--time-limit", "1",
+         "--workers", "2", "--quiet", "--no-figures", "--out", str(tmp_path / "out")],
+        env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "Cannot set NUMBA_NUM_THREADS" not in out.stderr
+    rows = json.loads((tmp_path / "out" / "faults.json").read_text())["runs"]
+    assert sorted(r["seed"] for r in rows) == [1000, 1001]
+    assert all(r["mission_time_s"] > 0 for r in rows)
+    assert any(cache.rglob("*.nbi"))  # the workers did compile afresh

@@ -113,7 +113,25 @@ def _clock(s: float) -> str:
 
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1"}
 """Environment of the local Dask workers: one worker per core, so none of them starts a
-pool of numba threads that would fight the others for the cores (as :func:`_worker_init`)."""
+pool of numba threads that would fight the others for the cores (as :func:`_worker_init`).
+
+It is set before each worker process is spawned (Dask's
+``distributed.nanny.pre-spawn-environ``), not with ``LocalCluster(env=...)``: that one is
+applied after the worker has imported numba, whose configuration then still says one
+thread per core. Its first compilation re-reads the environment, finds the thread count
+changed after :func:`_worker_init` had started the pool, and fails ("Cannot set
+NUMBA_NUM_THREADS to a different value once the threads have been launched"), so every
+run that needed a kernel not yet in numba's on-disk cache (a fresh install, an edited
+source file) failed on a local cluster."""
+
+
+def _spawn_environ() -> dict[str, str]:
+    """Dask's pre-spawn environment of the workers with :data:`WORKER_ENV` added."""
+    import dask
+
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ", default={}) or {})
+    env.update(WORKER_ENV)
+    return {k: str(v) for k, v in env.items()}
 
 
 def _distributed():
@@ -175,9 +193,13 @@ def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str]
         return results
     with contextlib.ExitStack() as stack:
         if scheduler is None:
+            import dask
+
+            stack.enter_context(dask.config.set(
+                {"distributed.nanny.pre-spawn-environ": _spawn_environ()}))
             cluster = stack.enter_context(dd.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True,
-                dashboard_address=None, silence_logs=logging.ERROR, env=WORKER_ENV,
+                dashboard_address=None, silence_logs=logging.ERROR,
                 # no dashboard, and its HTTP endpoint on any free local port, not 8787
                 scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}))
             client = stack.enter_context(dd.Client(cluster))
