@@ -48,7 +48,8 @@ the game alone, must supply the damping.
 from __future__ import annotations
 
 import os
-from collections.abc import Sequence
+import weakref
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -57,7 +58,14 @@ from scipy.spatial import cKDTree
 
 from commander import kernels
 from commander.kernels import GameTables
-from commander.obstacles import Obstacle, ObstacleSet, ShapeTable, as_obstacle_set
+from commander.obstacles import (
+    KINDS,
+    PACKED_WIDTH,
+    Obstacle,
+    ObstacleSet,
+    ShapeTable,
+    as_obstacle_set,
+)
 from commander.params import check, param
 
 try:
@@ -106,10 +114,53 @@ class GameParams:
 
 
 def project_ball(v: np.ndarray, v_max: float) -> np.ndarray:
-    """Radial projection of every 3-vector onto the ball |v| <= v_max, (..., 3) -> (..., 3)."""
+    """Radial projection of every 3-vector onto the ball |v| <= v_max, (..., 3) -> (..., 3).
+
+    A C-contiguous float array is projected by the compiled ``kernels.project_rows``
+    (``ACCEL``), which sums the norm in the order numpy's einsum sums such rows; the numpy
+    code below is the reference (and handles every other array)."""
+    if (ACCEL and type(v) is np.ndarray and v.dtype == np.float64 and v.ndim >= 1
+            and v.shape[-1] == 3 and v.flags.c_contiguous):
+        out = np.empty(v.shape)
+        kernels.project_rows(v.reshape(-1, 3), float(v_max), out.reshape(-1, 3))
+        return out
     norm = np.sqrt(np.einsum("...k,...k->...", v, v))
     scale = v_max / np.maximum(norm, v_max)
     return v * scale[..., None]
+
+
+class _Lazy:
+    """An attribute computed on first use by ``build(obj)``, which sets it (and the
+    attributes built with it) in the instance's dict, where later lookups find it (a
+    non-data descriptor, like ``functools.cached_property``)."""
+
+    def __init__(self, build: Callable[[FormationGame], None]):
+        self.build = build
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        self.build(obj)
+        return obj.__dict__[self.name]
+
+
+_COLUMNS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+"""Per ObstacleSet: the kind code (K,) and packed row (K, 6) of each of its result
+columns, for the compiled tables (``FormationGame.tables``)."""
+
+
+def _columns(obstacles: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
+    """(codes, packed rows) of the columns of ``obstacles`` (its ``order``), kept."""
+    hit = _COLUMNS.get(obstacles)
+    if hit is None:
+        columns = [obstacles.obstacles[i] for i in obstacles.order]
+        hit = (np.array([o.code for o in columns], dtype=np.int64),
+               np.array([o.packed() for o in columns], dtype=float).reshape(len(columns), 6))
+        _COLUMNS[obstacles] = hit
+    return hit
 
 
 class _ResponseView:
@@ -199,11 +250,21 @@ class FormationGame:
         self._full_view: _ResponseView | None = None
 
     # -- construction ---------------------------------------------------------------------
+    # What the per-vehicle tick needs of the game of the whole swarm (the closed-form
+    # responses, which vehicles are coupled, the game of those) is built here; the arrays
+    # that only evaluating it needs (the pair differences, the near obstacles' shape table,
+    # the own constants) are built on first use (``_Lazy``), with the same values.
     def _build_own(self) -> None:
         """own_i(v) = a_i |v - c_i|^2 + k_i (expanded once: two quadratics in v_i)."""
         prm, dt, n = self.params, self.dt, self.n
         vp = self.velocities
         e1, e2 = prm.eta1, prm.eta2
+        if ACCEL and vp.flags.c_contiguous:  # the same operations compiled
+            self._own_a, self._own_c = np.empty(n), np.empty((n, 3))
+            self._own_k = np.empty(n)
+            kernels.own_terms(self.positions, vp, self.slots, self.weights, float(max(n, 1)),
+                              e1, e2, dt, self._own_a, self._own_c, self._own_k)
+            return
         g = e1 + e2 * dt * dt
         err = self.slots - self.positions  # (N, 3)
         scale = self.weights / max(n, 1)
@@ -212,8 +273,13 @@ class FormationGame:
         self._own_k = scale * (e1 * np.einsum("nk,nk->n", vp, vp)
                                + e2 * np.einsum("nk,nk->n", err, err)) \
             - self._own_a * np.einsum("nk,nk->n", self._own_c, self._own_c)  # (N,)
+
+    def _own_sums(self) -> None:
         self._own_a3 = np.repeat(self._own_a, 3)  # (3N,) for a flat matmul
         self._own_ksum = float(self._own_k.sum())
+
+    _own_a3 = _Lazy(_own_sums)
+    _own_ksum = _Lazy(_own_sums)
 
     def _build_pairs(self) -> None:
         prm = self.params
@@ -224,10 +290,9 @@ class FormationGame:
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
         else:
             pairs = np.zeros((0, 2), dtype=int)
-        self._set_pairs(pairs.astype(int).reshape(-1, 2))
+        self.pairs = pairs.astype(int).reshape(-1, 2)  # (P, 2), i < j, sorted
 
-    def _set_pairs(self, pairs: np.ndarray) -> None:
-        self.pairs = pairs  # (P, 2), i < j, sorted
+    def _pair_arrays(self) -> None:
         self._pi = self.pairs[:, 0]
         self._pj = self.pairs[:, 1]
         self._dp = self.positions[self._pi] - self.positions[self._pj]  # (P, 3)
@@ -235,22 +300,30 @@ class FormationGame:
         self._dir_dst = np.concatenate([self._pj, self._pi])
         self._dir_dp = np.concatenate([self._dp, -self._dp])  # p_src - p_dst
 
+    _pi = _Lazy(_pair_arrays)
+    _pj = _Lazy(_pair_arrays)
+    _dp = _Lazy(_pair_arrays)
+    _dir_src = _Lazy(_pair_arrays)
+    _dir_dst = _Lazy(_pair_arrays)
+    _dir_dp = _Lazy(_pair_arrays)
+
     def _build_obstacles(self) -> None:
         prm = self.params
-        self._obs_geom: ShapeTable | None = None
-        self._obs_vehicle = np.zeros(0, dtype=int)
-        self._obs_shapes: list[Obstacle] = []
+        # The near (vehicle, obstacle column) pairs, vehicle-major as ``np.nonzero``
+        # lists them.
         self._near = (np.zeros(0, dtype=int), np.zeros(0, dtype=int))
         if not (prm.eta4 > 0.0 and prm.d_obs > 0.0 and len(self.obstacles) and self.n):
             return
         dist, _ = self.obstacles.distance(self.positions)  # (N, K) columns in obstacles.order
         reach = prm.d_obs + prm.v_max * self.dt + 1e-9
-        self._set_obstacles(*np.nonzero(dist <= reach))
+        self._near = np.nonzero(dist <= reach)
 
-    def _set_obstacles(self, veh: np.ndarray, col: np.ndarray) -> None:
-        """The near (vehicle, obstacle column) pairs, vehicle-major as ``np.nonzero``
-        lists them."""
-        self._near = (veh, col)
+    def _obstacle_arrays(self) -> None:
+        """The near pairs' shapes as a ShapeTable (None if none), which regroups them by
+        kind, and the vehicle (Ko,) and position (Ko, 3) of each pair in that order."""
+        veh, col = self._near
+        self._obs_geom, self._obs_shapes = None, []
+        self._obs_vehicle, self._obs_p = np.zeros(0, dtype=int), np.zeros((0, 3))
         if veh.size == 0:
             return
         columns = [self.obstacles.obstacles[i] for i in self.obstacles.order]
@@ -261,34 +334,53 @@ class FormationGame:
         self._obs_vehicle = veh[geom.order]  # (Ko,) vehicle of each near pair, grouped
         self._obs_p = self.positions[self._obs_vehicle]  # (Ko, 3)
 
+    _obs_geom = _Lazy(_obstacle_arrays)
+    _obs_shapes = _Lazy(_obstacle_arrays)
+    _obs_vehicle = _Lazy(_obstacle_arrays)
+    _obs_p = _Lazy(_obstacle_arrays)
+
     @cached_property
     def tables(self) -> GameTables:
         """The game flattened for the compiled kernels (``commander.kernels``), built on
-        first use and kept: the one argument bundle of every kernel entry point."""
+        first use and kept: the one argument bundle of every kernel entry point. The
+        pair and obstacle tables come from ``kernels.game_csr`` (``ACCEL``) or from the
+        numpy code below, the reference, with the same values."""
         n = self.n
+        prm = self.params
+        own = dict(a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
+                   ksum=self._own_ksum, pos=np.ascontiguousarray(self.positions),
+                   sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
+        pi = np.ascontiguousarray(self.pairs[:, 0], dtype=np.int64)
+        pj = np.ascontiguousarray(self.pairs[:, 1], dtype=np.int64)
+        if ACCEL:
+            veh, col = self._near
+            if veh.size:
+                codes, packed = _columns(self.obstacles)
+                code, prm_o = codes[col], packed[col]
+            else:
+                code, prm_o = np.zeros(0, dtype=np.int64), np.zeros((0, PACKED_WIDTH))
+            pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g = kernels.game_csr(
+                n, pi, pj, own["pos"], np.ascontiguousarray(veh, dtype=np.int64), code,
+                prm_o, len(KINDS))
+            return GameTables(pptr=pptr, pdst=pdst, pdp=pdp, pi=pi, pj=pj, dp=dp, optr=optr,
+                              okind=okind, oprm=oprm, ov=ov, okind_g=okind_g, oprm_g=oprm_g,
+                              **own)
         order = np.argsort(self._dir_src, kind="stable")  # keeps each vehicle's pair order
         pptr = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(np.bincount(self._dir_src, minlength=n), out=pptr[1:])
         geom = self._obs_geom
         kind_g = geom.code if geom is not None else np.zeros(0, dtype=np.int64)
-        prm_g = geom.packed if geom is not None else np.zeros((0, 6))
+        prm_g = geom.packed if geom is not None else np.zeros((0, PACKED_WIDTH))
         ov = np.ascontiguousarray(self._obs_vehicle, dtype=np.int64)
         oorder = np.argsort(ov, kind="stable")
         optr = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(np.bincount(ov, minlength=n), out=optr[1:])
-        prm = self.params
         return GameTables(
-            a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
-            ksum=self._own_ksum,
             pptr=pptr, pdst=np.ascontiguousarray(self._dir_dst[order], dtype=np.int64),
-            pdp=np.ascontiguousarray(self._dir_dp[order]).reshape(-1, 3),
-            pi=np.ascontiguousarray(self._pi, dtype=np.int64),
-            pj=np.ascontiguousarray(self._pj, dtype=np.int64),
+            pdp=np.ascontiguousarray(self._dir_dp[order]).reshape(-1, 3), pi=pi, pj=pj,
             dp=np.ascontiguousarray(self._dp).reshape(-1, 3),
             optr=optr, okind=kind_g[oorder], oprm=np.ascontiguousarray(prm_g[oorder]),
-            ov=ov, okind_g=kind_g, oprm_g=prm_g,
-            pos=np.ascontiguousarray(self.positions),
-            sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
+            ov=ov, okind_g=kind_g, oprm_g=prm_g, **own)
 
     # -- basic API --------------------------------------------------------------------------
     @property
@@ -299,7 +391,7 @@ class FormationGame:
     def near_obstacle(self) -> np.ndarray:
         """Vehicles that can reach an obstacle's clearance margin within the tick, (N,) bool."""
         out = np.zeros(self.n, dtype=bool)
-        out[self._obs_vehicle] = True
+        out[self._near[0]] = True
         return out
 
     @property
@@ -336,11 +428,10 @@ class FormationGame:
         local = np.full(self.n, -1, dtype=int)
         local[idx] = np.arange(m)
         pairs = local[self.pairs]
-        sub._set_pairs(pairs[(pairs >= 0).all(axis=1)].reshape(-1, 2))
-        sub._obs_geom, sub._obs_vehicle, sub._obs_shapes = None, np.zeros(0, dtype=int), []
+        sub.pairs = pairs[(pairs >= 0).all(axis=1)].reshape(-1, 2)
         veh, col = self._near
         keep = local[veh] >= 0
-        sub._set_obstacles(local[veh[keep]], col[keep])
+        sub._near = (local[veh[keep]], col[keep])
         sub._full_view = None
         return sub
 

@@ -813,6 +813,121 @@ def ivya_c_joint(X, F, C, hw, wu, wz, p_chaos, span, vmax, hist, g):
     F[:] = f[:m_n]
 
 
+# -- the game's set-up -------------------------------------------------------------------
+# Compiled copies of the numpy set-up in ``commander.game`` (``FormationGame._build_own``,
+# ``tables``, ``project_ball``), which a small game's tick spends most of its fixed cost
+# on. numpy's ``einsum`` sums the three squares of a C-contiguous row as (x0^2 + x2^2) +
+# x1^2 (its contiguous reduction pairs lanes); these kernels add in that order and are
+# called only on C-contiguous rows (a strided row einsum sums in index order).
+
+
+@jit(inline=True)
+def _sq3(x0: float, x1: float, x2: float) -> float:
+    """x0^2 + x1^2 + x2^2 in the order numpy's einsum sums a C-contiguous row."""
+    return (x0 * x0 + x2 * x2) + x1 * x1
+
+
+@jit
+def project_rows(v, vmax, out):
+    """``project_ball`` of the rows of v (K, 3), C-contiguous, into out (K, 3):
+    v * (vmax / max(|v|, vmax)), with the norm summed as einsum sums it and NaN
+    propagated as ``np.maximum`` propagates it."""
+    for r in range(v.shape[0]):
+        y0, y1, y2 = v[r, 0], v[r, 1], v[r, 2]
+        norm = math.sqrt(_sq3(y0, y1, y2))
+        s = vmax / (norm if (norm > vmax or norm != norm) else vmax)
+        out[r, 0] = y0 * s
+        out[r, 1] = y1 * s
+        out[r, 2] = y2 * s
+
+
+@jit
+def own_terms(pos, vel, slots, w, n, e1, e2, dt, a, c, k):
+    """``FormationGame._build_own``: the own quadratic a_i |v - c_i|^2 + k_i of every
+    vehicle into a (N,), c (N, 3), k (N,), from positions, previous commands and slots
+    (N, 3, vel C-contiguous), weights w (N,), n = max(N, 1) as a float; the numpy path's
+    operations in its order."""
+    g = e1 + e2 * dt * dt
+    e2dt = e2 * dt
+    for i in range(pos.shape[0]):
+        scale = w[i] / n
+        ai = scale * g
+        v0, v1, v2 = vel[i, 0], vel[i, 1], vel[i, 2]
+        r0, r1, r2 = slots[i, 0] - pos[i, 0], slots[i, 1] - pos[i, 1], slots[i, 2] - pos[i, 2]
+        c0 = (e1 * v0 + e2dt * r0) / g
+        c1 = (e1 * v1 + e2dt * r1) / g
+        c2 = (e1 * v2 + e2dt * r2) / g
+        a[i] = ai
+        c[i, 0], c[i, 1], c[i, 2] = c0, c1, c2
+        k[i] = scale * (e1 * _sq3(v0, v1, v2) + e2 * _sq3(r0, r1, r2)) - ai * _sq3(c0, c1, c2)
+
+
+@jit
+def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
+    """The pair and obstacle tables of ``GameTables`` (``FormationGame.tables``) from the
+    pairs pi < pj (P,), the positions (N, 3) and the near (vehicle, obstacle) entries,
+    vehicle-major: veh (Ko,), each obstacle's kind code (Ko,) and packed row (Ko, 6);
+    ``kinds`` kind codes exist. The orders are the stable sorts of the numpy path
+    (counting sorts here): directed pairs by source (the i-end of every pair, then the
+    j-end), obstacle entries grouped by kind, and those again by vehicle.
+    -> (pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g)."""
+    p = pi.shape[0]
+    dp = np.empty((p, 3))
+    for e in range(p):
+        u, w = pi[e], pj[e]
+        dp[e, 0] = pos[u, 0] - pos[w, 0]
+        dp[e, 1] = pos[u, 1] - pos[w, 1]
+        dp[e, 2] = pos[u, 2] - pos[w, 2]
+    pptr = np.zeros(n + 1, dtype=np.int64)
+    for e in range(p):
+        pptr[pi[e] + 1] += 1
+        pptr[pj[e] + 1] += 1
+    for i in range(n):
+        pptr[i + 1] += pptr[i]
+    fill = pptr[:n].copy()
+    pdst = np.empty(2 * p, dtype=np.int64)
+    pdp = np.empty((2 * p, 3))
+    for e in range(p):
+        s = fill[pi[e]]
+        fill[pi[e]] = s + 1
+        pdst[s] = pj[e]
+        pdp[s, 0], pdp[s, 1], pdp[s, 2] = dp[e, 0], dp[e, 1], dp[e, 2]
+    for e in range(p):
+        s = fill[pj[e]]
+        fill[pj[e]] = s + 1
+        pdst[s] = pi[e]
+        pdp[s, 0], pdp[s, 1], pdp[s, 2] = -dp[e, 0], -dp[e, 1], -dp[e, 2]
+    ko = veh.shape[0]
+    kptr = np.zeros(kinds + 1, dtype=np.int64)
+    for o in range(ko):
+        kptr[code[o] + 1] += 1
+    for q in range(kinds):
+        kptr[q + 1] += kptr[q]
+    ov = np.empty(ko, dtype=np.int64)
+    okind_g = np.empty(ko, dtype=np.int64)
+    oprm_g = np.empty((ko, prm.shape[1]))
+    for o in range(ko):
+        s = kptr[code[o]]
+        kptr[code[o]] = s + 1
+        ov[s] = veh[o]
+        okind_g[s] = code[o]
+        oprm_g[s] = prm[o]
+    optr = np.zeros(n + 1, dtype=np.int64)
+    for o in range(ko):
+        optr[ov[o] + 1] += 1
+    for i in range(n):
+        optr[i + 1] += optr[i]
+    fill = optr[:n].copy()
+    okind = np.empty(ko, dtype=np.int64)
+    oprm = np.empty((ko, prm.shape[1]))
+    for o in range(ko):
+        s = fill[ov[o]]
+        fill[ov[o]] = s + 1
+        okind[s] = okind_g[o]
+        oprm[s] = oprm_g[o]
+    return pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g
+
+
 def _key_cache_on_shapes() -> None:
     """Make numba's disk cache of every kernel here stale when ``commander.obstacles``
     changes, not only this file.

@@ -1,0 +1,102 @@
+"""The game's compiled set-up (kernels.own_terms, game_csr, project_rows) against the
+numpy reference path of commander.game, byte for byte."""
+
+import numpy as np
+import pytest
+
+from commander import game as game_module
+from commander.game import FormationGame, GameParams, project_ball
+from commander.obstacles import Box, Cylinder, ObstacleSet, Sphere
+
+pytestmark = pytest.mark.skipif(game_module.numba is None, reason="numba not installed")
+
+PARAMS = [GameParams(), GameParams(eta3=5.0, d_sep=1.0), GameParams(eta1=0.0, v_max=2.0),
+          GameParams(eta3=0.0), GameParams(eta4=0.0)]
+
+
+def shapes(rng, kinds: str, side: float) -> list:
+    out = []
+    for k in kinds:
+        x, y = (float(t) for t in rng.uniform(-side, side, 2))
+        if k == "s":
+            out.append(Sphere((x, y, -2.0), float(rng.uniform(0.2, 0.8))))
+        elif k == "c":
+            out.append(Cylinder((x, y), float(rng.uniform(0.2, 0.8)), -6.0, 0.0))
+        else:
+            size = rng.uniform(0.3, 1.5, 3)
+            out.append(Box((x, y, -3.0), (x + size[0], y + size[1], -3.0 + size[2])))
+    return out
+
+
+def games(seed: int):
+    """Random games: sizes 0..60, dense and sparse, every mix of shapes, with weights."""
+    rng = np.random.default_rng(seed)
+    for n in (0, 1, 2, 3, 7, 20, 60):
+        for kinds in ("", "c", "scb", "bbs", "ccssbb"):
+            side = max(1.0, float(rng.choice([0.3, 1.0, 3.0])) * np.sqrt(max(n, 1)))
+            p = np.column_stack([rng.uniform(-side, side, (n, 2)), rng.uniform(-2.5, -1.5, n)])
+            v = rng.normal(0.0, 0.6, (n, 3))
+            s = p + rng.normal(0.0, 0.5, (n, 3))
+            w = rng.uniform(0.5, 2.0, n) if rng.random() < 0.5 else None
+            prm = PARAMS[int(rng.integers(len(PARAMS)))]
+            yield p, v, s, ObstacleSet(shapes(rng, kinds, side)), prm, w
+
+
+def same(a, b) -> bool:
+    a, b = np.asarray(a), np.asarray(b)
+    return a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+def build(monkeypatch, accel: bool, p, v, s, obs, prm, w, idx=None):
+    monkeypatch.setattr(game_module, "ACCEL", accel)
+    g = FormationGame(p, v, s, obs, dt=0.05, params=prm, weights=w)
+    if idx is not None:
+        g = g.subgame(idx)
+    own = (g._own_a, g._own_c, g._own_k)
+    return g, own, g.tables
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_set_up_and_tables_equal_numpy_path(monkeypatch, seed):
+    for p, v, s, obs, prm, w in games(seed):
+        for idx in (None, "coupled"):
+            if idx == "coupled":
+                monkeypatch.setattr(game_module, "ACCEL", False)
+                idx = np.flatnonzero(FormationGame(p, v, s, obs, dt=0.05, params=prm,
+                                                   weights=w).coupled)
+            _, own_c, tab_c = build(monkeypatch, True, p, v, s, obs, prm, w, idx)
+            _, own_n, tab_n = build(monkeypatch, False, p, v, s, obs, prm, w, idx)
+            for x, y in zip(own_c, own_n, strict=True):
+                assert same(x, y)
+            for name in tab_n._fields:
+                assert same(getattr(tab_c, name), getattr(tab_n, name)), name
+
+
+def test_strided_velocities_take_the_numpy_path(monkeypatch):
+    """A strided v_prev is summed by einsum in index order: the compiled own terms are
+    not used for it, and the result is the numpy path's."""
+    rng = np.random.default_rng(5)
+    p = rng.normal(0.0, 2.0, (40, 3))
+    v = np.asfortranarray(rng.normal(0.0, 1.0, (40, 3)) * np.exp(rng.normal(0, 3, (40, 3))))
+    s = p + rng.normal(0.0, 0.5, (40, 3))
+    _, own_c, _ = build(monkeypatch, True, p, v, s, (), GameParams(), None)
+    _, own_n, _ = build(monkeypatch, False, p, v, s, (), GameParams(), None)
+    for x, y in zip(own_c, own_n, strict=True):
+        assert same(x, y)
+
+
+def test_projection_equals_numpy_path(monkeypatch):
+    rng = np.random.default_rng(3)
+    v = rng.normal(size=(2000, 3)) * np.exp(rng.normal(size=(2000, 3)) * 2)
+    v[:5] = [[0.6, 0.0, 0.8], [-0.0, 0.0, -0.0], [np.nan, 0.0, 0.0], [np.inf, 1.0, 0.0],
+             [1e-300, -1e-300, 0.0]]
+    cases = [v, v.reshape(40, 50, 3), v[:0], v[:1], v.reshape(2, 1000, 3)[:, ::3],
+             np.asfortranarray(v)]
+    for x in cases:
+        for vmax in (1.0, 0.7, 3.0):
+            monkeypatch.setattr(game_module, "ACCEL", True)
+            a = project_ball(x, vmax)
+            monkeypatch.setattr(game_module, "ACCEL", False)
+            with np.errstate(invalid="ignore"):  # inf * 0 in the numpy path
+                b = project_ball(x, vmax)
+            assert same(a, b)
