@@ -294,7 +294,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
     r.add_argument("--mirror", metavar="URL",
                    help="show every vehicle's MAVLink to a ground station (QGroundControl: "
-                        "udpout://127.0.0.1:14550); its own messages are dropped")
+                        "udpout://127.0.0.1:14550); its own messages are dropped. With "
+                        "several --connect networks it sees one network: up to 254 vehicles "
+                        "renumbered in fleet order (network 0's ids kept; the mapping is in "
+                        "the events), a larger fleet's network 0 alone")
     r.add_argument("--mirror-rw", action="store_true",
                    help="pass the --mirror ground station's messages to the vehicles they "
                         "address (each command is logged in the events)")

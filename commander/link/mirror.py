@@ -188,9 +188,17 @@ def _crc_extra(msgid: int) -> int | None:
     return None if cls is None else cls.crc_extra
 
 
-def _crc(head: bytes | bytearray, extra: int) -> int:
+_EXTRA = [bytes((k,)) for k in range(256)]
+_crc16 = getattr(mavlink, "mcrf4xx", None)
+"""fastcrc's CRC-16/MCRF4XX in C, as the codec uses it; None without fastcrc."""
+
+
+def _crc(head: bytes | bytearray | memoryview, extra: int) -> int:
+    """The MAVLink CRC of a frame's header and payload (``head``, magic included)."""
+    if _crc16 is not None:
+        return _crc16(_EXTRA[extra], _crc16(head[1:]))
     crc = mavlink.x25crc(bytes(head[1:]))
-    crc.accumulate(bytes((extra,)))
+    crc.accumulate(_EXTRA[extra])
     return crc.crc
 
 
@@ -202,6 +210,7 @@ def frames_in(buf: bytes) -> tuple[list[tuple[bytes, int]], int, int]:
     out: list[tuple[bytes, int]] = []
     dropped = 0
     i, n = 0, len(buf)
+    view = memoryview(buf)
     junk = False
     while i < n:
         b = buf[i]
@@ -231,7 +240,7 @@ def frames_in(buf: bytes) -> tuple[list[tuple[bytes, int]], int, int]:
             junk = False
             i += size
             continue
-        if _CRC.unpack_from(buf, i + head)[0] != _crc(buf[i:i + head], extra):
+        if _CRC.unpack_from(buf, i + head)[0] != _crc(view[i:i + head], extra):
             if not junk:
                 dropped += 1
             junk = True
@@ -350,6 +359,7 @@ class Mirror:
         self._send: Callable[[bytes, Any], None] | None = None
         self._close: Callable[[], None] | None = None
         self._told_dropped = False
+        self._told_refused = False
         self._tapped: list[tuple[Any, Callable[[bytes, Any], None]]] = []
         self._rest: dict[int, bytes] = {}
         """A byte stream's unfinished frame, by connection (renumbered networks)."""
@@ -541,8 +551,8 @@ class Mirror:
                 self.stats.dropped_by_type[name] += 1
                 if refusal is not None:
                     self.stats.refused += 1
-                    if self.log and (name in COMMAND_MESSAGES or not self._told_dropped):
-                        self._told_dropped = True
+                    if self.log and (name in COMMAND_MESSAGES or not self._told_refused):
+                        self._told_refused = True
                         self.log(f"mirror: {desc} from the ground station to system {target} "
                                  f"refused: {refusal}", message=name, target=target)
                 elif name in COMMAND_MESSAGES and not self._told_dropped and self.log:
