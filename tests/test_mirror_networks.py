@@ -365,3 +365,65 @@ def test_swarm_run_mirrors_a_two_network_fleet_as_six_vehicles(peer, tmp_path):
     assert summary["numbering"] == "fleet order" and summary["renumbered"] > 100
     events = (res.run_dir / "events.jsonl").read_text()
     assert "network 1: system 1..3 as 4..6" in events
+
+
+# --- without sockets: streams, a chosen network ---------------------------------------------
+
+class FakeConn:
+    def __init__(self, kind: str = "udpin", network: int = 0):
+        self.endpoint = type("E", (), {"kind": kind})()
+        self.network = network
+        self.sent: list[tuple[bytes, object]] = []
+
+    def send(self, data: bytes, addr) -> None:
+        self.sent.append((data, addr))
+
+
+def attached(plan: MirrorPlan, tr: FakeTransport | None = None, **kw) -> tuple[Mirror, list]:
+    m = Mirror(parse("udpout://127.0.0.1:9")[0], **kw)
+    m.plan, m.transport = plan, tr
+    sent: list[bytes] = []
+    m._send = lambda data, _peer: sent.append(data)
+    return m, sent
+
+
+def test_a_byte_stream_of_a_renumbered_network_is_reassembled():
+    m, sent = attached(mirror_plan([0, 1], FLEET))
+    conn = FakeConn("tcpout", 1)
+    vehicle = Codec(2, 1)
+    data = position(vehicle, 1.0) + position(vehicle, 2.0)
+    for i in range(0, len(data), 7):  # reads that cut frames anywhere
+        m.forward(data[i:i + 7], 1, conn)
+    msgs = Codec(255, 190, stream=True).decode(b"".join(sent))
+    assert [(x.get_srcSystem(), x.x) for x in msgs] == [(5, 1.0), (5, 2.0)]
+    assert m.stats.bad_frames == 0 and m.stats.renumbered == 2
+    # A datagram that ends inside a frame is a truncated one: not kept for the next.
+    m.forward(data[:20], 1, FakeConn("udpin", 1))
+    assert m.stats.bad_frames == 1
+    # Network 0's vehicles keep their ids, and their frames go as they are; a system
+    # outside the fleet is not shown.
+    sent.clear()
+    own = position(Codec(3, 1), 4.0)
+    m.forward(own + position(Codec(9, 1), 5.0), 0, FakeConn("udpin", 0))
+    assert sent == [own] and m.stats.not_shown == 1
+
+
+def test_a_chosen_network_is_shown_as_it_is_and_commands_reach_its_vehicles():
+    tr = FakeTransport([0, 1], FLEET)
+    conns = {v: FakeConn("udpin", v // 256) for v in FLEET}
+    tr.routes = {v: (c, ("127.0.0.1", 14000 + v)) for v, c in conns.items()}
+    m, sent = attached(mirror_plan([0, 1], FLEET, networks=[1]), tr, read_write=True)
+    frame = position(Codec(1, 1), 1.0)
+    m.forward(frame, 1)
+    m.forward(frame, 0)
+    assert sent == [frame] and m.stats.not_mirrored == 1
+    gcs = Codec(PEER_SYSID, 190)
+    land = gcs.encode(gcs.mav.command_long_encode(2, 1, mav.MAV_CMD_NAV_LAND, 0, 0, 0, 0, 0,
+                                                  0, 0, 0))
+    everyone = gcs.encode(gcs.mav.param_request_list_encode(0, 0))
+    m.from_peer(land + everyone, ("127.0.0.1", 14550))
+    assert conns[258].sent == [(land, ("127.0.0.1", 14258)),
+                               (everyone, ("127.0.0.1", 14258))]
+    assert not conns[2].sent and not conns[1].sent
+    assert all(len(conns[v].sent) == 1 for v in (257, 259))
+    assert m.stats.readdressed == 0 and m.stats.passed == 2

@@ -31,7 +31,8 @@ vehicle heard twice. So the peer is given one network of its own (``mirror_plan`
   system 1 of network 1 (``target_system`` and CRC, re-encoded unsigned): on signed links
   that would be refused by the vehicle, so it is refused here instead, with a reason in the
   log. Frames from systems outside the fleet are not shown. The mapping is logged when the
-  mirror opens and kept in its summary (``shown_as``).
+  mirror opens and kept in its summary (``shown_as``). What a vehicle says of its own id
+  inside a message (its ``MAV_SYS_ID`` parameter) stays its id on its own network.
 - **a larger fleet shows only network 0** (with a warning naming the networks left out),
   its frames as they are; no single ground station can tell more than 254 vehicles apart.
   ``networks=[k]`` shows network ``k`` instead (as on its own link), ``networks=[...]``
@@ -95,6 +96,7 @@ class MirrorPlan:
     renumbered, its own system id)."""
     left_out: tuple[int, ...] = ()
     """Networks of the links the peer is not shown."""
+    _vehicle_of: dict[int, int] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "_vehicle_of", {s: v for v, s in self.shown.items()})
@@ -108,7 +110,7 @@ class MirrorPlan:
     def vehicle(self, sysid: int) -> int | None:
         """The vehicle id behind the peer's system id ``sysid`` (None: none)."""
         if self.renumbered:
-            return self._vehicle_of.get(sysid)  # type: ignore[attr-defined]
+            return self._vehicle_of.get(sysid)
         return vehicle_id(self.networks[0], sysid) if 1 <= sysid <= MAX_SHOWN else None
 
     def runs(self) -> list[dict[str, Any]]:
