@@ -362,6 +362,7 @@ class Mirror:
         self._close: Callable[[], None] | None = None
         self._told_dropped = False
         self._told_refused = False
+        self._shown_runs: list[dict[str, Any]] = []
         self._tapped: list[tuple[Any, Callable[[bytes, Any], None]]] = []
         self._rest: dict[int, bytes] = {}
         """A byte stream's unfinished frame, by connection (renumbered networks)."""
@@ -414,6 +415,7 @@ class Mirror:
         except OSError as e:
             raise ConnectionStringError(f"mirror: cannot open {ep}: {e.strerror or e}") from e
         self.plan = plan
+        self._shown_runs = plan.runs() if plan.renumbered else []
         self.transport = transport
         links = set(getattr(transport, "networks", None) or [0])
         if len(links) == 1:
@@ -613,7 +615,7 @@ class Mirror:
         return {"endpoint": str(self.endpoint), "read_write": self.read_write,
                 "networks": list(plan.networks), "left_out": list(plan.left_out),
                 "numbering": "fleet order" if plan.renumbered else "as on the link",
-                "shown_as": plan.runs() if plan.renumbered else [],
+                "shown_as": self._shown_runs,
                 "forwarded": st.forwarded, "forwarded_bytes": st.forwarded_bytes,
                 "unsent": st.unsent, "send_errors": st.send_errors,
                 "from_peer": st.from_peer, "dropped": st.dropped, "passed": st.passed,
