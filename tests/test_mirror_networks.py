@@ -359,8 +359,12 @@ def test_swarm_run_mirrors_a_two_network_fleet_as_six_vehicles(peer, tmp_path):
 
     res = asyncio.run(fly())
     assert res.outcome == "completed", res.reason
-    time.sleep(0.2)  # the last datagrams reach the peer's thread
-    assert peer.heard("HEARTBEAT") == peer.heard("LOCAL_POSITION_NED") == set(range(1, 7))
+    six = set(range(1, 7))
+    deadline = time.monotonic() + 5.0  # the peer's thread may still be reading
+    while time.monotonic() < deadline and not (
+            peer.heard("HEARTBEAT") == peer.heard("LOCAL_POSITION_NED") == six):
+        time.sleep(0.02)
+    assert peer.heard("HEARTBEAT") == peer.heard("LOCAL_POSITION_NED") == six
     summary = json.loads((res.run_dir / "summary.json").read_text())["mirror"]
     assert summary["numbering"] == "fleet order" and summary["renumbered"] > 100
     events = (res.run_dir / "events.jsonl").read_text()
