@@ -689,6 +689,46 @@ def ivya_c_rounds(X, F, C, words, blocks, bptr, p_chaos, span, vmax, hb, g, ctx)
 
 
 @jit
+def ivya_c_solve(raw, words, warm, X, F, C, blocks, bptr, p_chaos, span, vmax, hb, g, ctx,
+                 pot):
+    """A whole per-vehicle IVYA-C solve in one call, as ``IvyaC._init`` (compiled path),
+    the driver's start and ``ivya_c_rounds`` compute it: raw (4 M N,) the generator's
+    first 64-bit outputs, the uniforms ``Generator.random`` makes of them ((w >> 11)
+    2^-53: M N for the chaotic box, then 3 M N for the chaotic states); words the uint32
+    view of the rounds' words that follow them (``ivya_c_rounds``). X, F, C (M, N, 3),
+    (M, N), (M, N, 3) receive the population; ctx (R + 1, N, 3) holds the starting context
+    in row 0 and receives the others; pot (R + 1,) gets Phi of each context (the
+    potential, as ``potential_kernel``). -> ``ivya_c_rounds``' count of perturbations."""
+    m_n, n = F.shape
+    unit = 1.0 / 9007199254740992.0
+    u = np.empty((m_n, n))
+    for m in range(m_n):
+        for i in range(n):
+            u[m, i] = (raw[m * n + i] >> np.uint64(11)) * unit
+    x = ivya_c_box(u, span, vmax)
+    project_rows(x.reshape((m_n * n, 3)), vmax, X.reshape((m_n * n, 3)))
+    uc = np.empty((m_n, n, 3))
+    base = m_n * n
+    for m in range(m_n):
+        for i in range(n):
+            for d in range(3):
+                uc[m, i, d] = (raw[base + (m * n + i) * 3 + d] >> np.uint64(11)) * unit
+    pdp, pdst, dt = g.pdp, g.pdst, g.sc[0]
+    pbase = np.empty(pdp.shape)
+    for e in range(pdst.shape[0]):  # g.pair_base(ctx[0])
+        j = pdst[e]
+        pbase[e, 0] = pdp[e, 0] - dt * ctx[0, j, 0]
+        pbase[e, 1] = pdp[e, 1] - dt * ctx[0, j, 1]
+        pbase[e, 2] = pdp[e, 2] - dt * ctx[0, j, 2]
+    ivya_c_start(X, uc, warm, F, C, g, pbase)
+    hits = ivya_c_rounds(X, F, C, words, blocks, bptr, p_chaos, span, vmax, hb, g, ctx)
+    for r in range(ctx.shape[0]):
+        pot[r] = potential_row(ctx, r, g.a, g.c, g.ksum, g.pi, g.pj, g.dp, g.ov, g.okind_g,
+                               g.oprm_g, g.pos, g.sc)
+    return hits
+
+
+@jit
 def sort_columns(X, F):
     """Sort every vehicle's column of X (M, N, 3), F (M, N) by F, stably, in place."""
     m_n, n = F.shape

@@ -94,9 +94,9 @@ def test_projection_equals_numpy_path(monkeypatch):
              np.asfortranarray(v)]
     for x in cases:
         for vmax in (1.0, 0.7, 3.0):
-            monkeypatch.setattr(game_module, "ACCEL", True)
-            a = project_ball(x, vmax)
-            monkeypatch.setattr(game_module, "ACCEL", False)
-            with np.errstate(invalid="ignore"):  # inf * 0 in the numpy path
+            with np.errstate(invalid="ignore"):  # inf * 0 on the numpy path
+                monkeypatch.setattr(game_module, "ACCEL", True)
+                a = project_ball(x, vmax)
+                monkeypatch.setattr(game_module, "ACCEL", False)
                 b = project_ball(x, vmax)
             assert same(a, b)

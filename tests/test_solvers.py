@@ -406,6 +406,46 @@ def test_ivya_c_rounds_in_one_call_equal_the_block_driver(monkeypatch, block_wor
                                                               ref.nash_gap)
 
 
+@pytest.mark.parametrize("n,warm,rounds", [(24, False, None), (24, True, 3), (1, False, 1),
+                                          (5, True, 7)])
+def test_ivya_c_whole_solve_in_one_call_equals_the_driver(n, warm, rounds):
+    # solve() from the start runs the first population, the start's Phi, every round and
+    # the rounds' Phi in one compiled call (kernels.ivya_c_solve); started by hand first,
+    # the driver builds the population (_init) and runs the rounds (ivya_c_rounds): the
+    # same bits, and the generator left in the same state.
+    g = coupled_game(n=24, seed=4) if n == 24 else tick_game(n, np.random.default_rng(n))
+    kw = dict(iterations=30, rounds=rounds,
+              warm_start=g.free_response() if warm else None)
+    ra, rb = np.random.default_rng(8), np.random.default_rng(8)
+    one = make_solver(g, "ivya-nash", ra, **kw).solve()
+    s = make_solver(g, "ivya-nash", rb, **kw)
+    s._start()
+    ref = s.solve()
+    np.testing.assert_array_equal(one.x, ref.x)
+    np.testing.assert_array_equal(one.history, ref.history)
+    np.testing.assert_array_equal(one.round_potential, ref.round_potential)
+    assert (one.fun, one.nfev, one.nit, one.nash_gap, one.rounds) == (
+        ref.fun, ref.nfev, ref.nit, ref.nash_gap, ref.rounds)
+    assert ra.bit_generator.state == rb.bit_generator.state
+
+
+def test_ivya_c_whole_solve_needs_pcg64_and_no_spread():
+    # Another bit generator or the spread term: the driver runs it (same bits as stepping).
+    g = tick_game(6, np.random.default_rng(1), params=GameParams(spread=0.3))
+    for params_game, rng in ((g, np.random.default_rng(3)),
+                             (tick_game(6, np.random.default_rng(1)),
+                              np.random.Generator(np.random.MT19937(3)))):
+        a = solve(params_game, "ivya-nash", rng, iterations=9)
+        rng2 = (np.random.default_rng(3) if type(rng.bit_generator) is np.random.PCG64
+                else np.random.Generator(np.random.MT19937(3)))
+        s = make_solver(params_game, "ivya-nash", rng2, iterations=9)
+        for _ in range(9):
+            s.step()
+        b = s.result()
+        np.testing.assert_array_equal(a.x, b.x)
+        np.testing.assert_array_equal(a.history, b.history)
+
+
 def test_ivya_c_threads_do_not_change_the_result():
     # 300 vehicles x 20 x 10 generations per round: enough work to take the parallel loop.
     g = tick_game(300, np.random.default_rng(2))

@@ -217,6 +217,31 @@ class IvyaC(PopulationSolver):
         if not self._run_rounds(stop):
             super()._advance(stop)
 
+    def _round_plan(self) -> tuple[list, list, int] | None:
+        """The draw blocks of every round as ``kernels.ivya_c_rounds`` takes them
+        (``draw_block``'s layout: blocks never cross a round), their offsets into the
+        rounds' words, and the raw 64-bit words they take; None where the rounds cannot
+        run in one compiled call (threads that may split a block, or more words than fit
+        one buffer)."""
+        m, n = self.m, self.n
+        if self.threads != 1 and max(self._gens) * n * m >= _PARALLEL_WORK:
+            return None
+        per = m + n * m * 5  # words per generation (_draw_spec)
+        blocks, bptr, raw_at = [], [0], 0
+        t = 0
+        for gens in self._gens:
+            end = t + gens
+            while t < end:
+                b = _base.block_length(end - t, per)
+                rh, rw = (b * m + 1) // 2, (b * n * m * 5 + 1) // 2
+                blocks.append((t, b, 2 * raw_at, 2 * (raw_at + rh)))
+                raw_at += rh + rw
+                t += b
+            bptr.append(len(blocks))
+        if raw_at > ROUNDS_WORDS:
+            return None
+        return blocks, bptr, raw_at
+
     def _run_rounds(self, stop: int) -> bool:
         """Per-vehicle mode, the whole budget at once (``solve()`` with no callback, from
         the start): every round in one compiled call (``kernels.ivya_c_rounds``) on the
@@ -230,23 +255,11 @@ class IvyaC(PopulationSolver):
                 and self.nit == 0 and self._round == 0 and self._draw_end == 0
                 and not self._rescore_due and self.iterations > 0):
             return False
-        m, n = self.m, self.n
-        if self.threads != 1 and max(self._gens) * n * m >= _PARALLEL_WORK:
+        plan = self._round_plan()
+        if plan is None:
             return False
-        per = m + n * m * 5  # words per generation (_draw_spec)
-        blocks, bptr, raw_at = [], [0], 0
-        t = 0
-        for gens in self._gens:  # draw_block's layout: blocks never cross a round
-            end = t + gens
-            while t < end:
-                b = _base.block_length(end - t, per)
-                rh, rw = (b * m + 1) // 2, (b * n * m * 5 + 1) // 2
-                blocks.append((t, b, 2 * raw_at, 2 * (raw_at + rh)))
-                raw_at += rh + rw
-                t += b
-            bptr.append(len(blocks))
-        if raw_at > ROUNDS_WORDS:
-            return False
+        blocks, bptr, raw_at = plan
+        n = self.n
         words = raw_words(self.rng.bit_generator, raw_at).view(np.uint32)
         hb = np.empty((self.iterations, n))
         ctx = np.empty((self.rounds + 1, n, 3))
@@ -255,19 +268,64 @@ class IvyaC(PopulationSolver):
                                   np.array(blocks, dtype=np.int64),
                                   np.array(bptr, dtype=np.int64), self.p_chaos, self.span,
                                   self.vmax, hb, self.game.tables, ctx)
-        self.history[:] = hb.sum(axis=1)
-        self.nfev += int(hits) + self.iterations * m + (self.rounds - 1) * m + self.rounds
-        contexts = [x.copy() for x in ctx[1:]]
         if self.game.params.spread > 0.0:
-            potentials = [float(self.game.fitness(x[None])[0]) for x in contexts]
+            potentials = [float(self.game.fitness(x[None])[0]) for x in ctx[1:]]
         else:  # Phi row by row, as one fitness call per context computes it
             potentials = [float(f) for f in self.game.potential_batch(ctx[1:])]
+        self._finish_rounds(hb, ctx, potentials, int(hits))
+        return True
+
+    def _finish_rounds(self, hb: np.ndarray, ctx: np.ndarray, potentials: list[float],
+                       hits: int) -> None:
+        """The driver's state after every round has run: history, evaluations, the
+        contexts ctx[1:] and their Phi."""
+        m = self.m
+        self.history[:] = hb.sum(axis=1)
+        self.nfev += hits + self.iterations * m + (self.rounds - 1) * m + self.rounds
+        contexts = [x.copy() for x in ctx[1:]]
         self._profiles += contexts
         self._potentials += potentials
         self.context = contexts[-1]
         self.nit = self.iterations
         self._round = self.rounds
-        return True
+
+    def solve(self) -> _base.SolverResult:
+        """As ``PopulationSolver.solve``; per-vehicle mode on the compiled path, with no
+        callback and numpy's PCG64 generator, the whole solve (first population, the
+        start's Phi, every round, the rounds' Phi) is one compiled call
+        (``kernels.ivya_c_solve``) on the generator's words drawn at once: the same draws
+        in the same order (``_init``'s two ``random`` calls, then the rounds' words) and
+        the same operations as the step-by-step driver, so the same bits."""
+        if not (self.per_vehicle and _game.ACCEL and self.callback is None
+                and not self._started and self.iterations > 0
+                and self.game.params.spread == 0.0
+                and type(self.rng.bit_generator) is np.random.PCG64):
+            return super().solve()
+        self._gens = self._schedule()
+        plan = self._round_plan()
+        if plan is None:
+            return super().solve()
+        blocks, bptr, raw_at = plan
+        m, n = self.m, self.n
+        self._started = True
+        self._round_end = self._gens[0]
+        lead = 4 * m * n  # _init: random((m, n)), then random((m, n, 3))
+        raw = raw_words(self.rng.bit_generator, lead + raw_at)
+        self.X, self.F, self.C = np.empty((m, n, 3)), np.empty((m, n)), np.empty((m, n, 3))
+        hb = np.empty((self.iterations, n))
+        ctx = np.empty((self.rounds + 1, n, 3))
+        ctx[0] = self.context
+        pot = np.empty(self.rounds + 1)
+        warm = np.zeros((0, 3)) if self.warm is None else self.warm
+        hits = kern.ivya_c_solve(raw, raw[lead:].view(np.uint32), warm, self.X, self.F,
+                                 self.C, np.array(blocks, dtype=np.int64),
+                                 np.array(bptr, dtype=np.int64), self.p_chaos, self.span,
+                                 self.vmax, hb, self.game.tables, ctx, pot)
+        self.nfev += m + 1  # the first population, the start's Phi
+        self._profiles.append(self.context)
+        self._potentials.append(float(pot[0]))
+        self._finish_rounds(hb, ctx, [float(f) for f in pot[1:]], int(hits))
+        return self.result()
 
     def _hits(self, hw: np.ndarray) -> int:
         """Chaotic perturbations in the chaos-test words hw (T, M): rows 1.. whose uniform
