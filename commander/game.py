@@ -274,12 +274,14 @@ class FormationGame:
                                + e2 * np.einsum("nk,nk->n", err, err)) \
             - self._own_a * np.einsum("nk,nk->n", self._own_c, self._own_c)  # (N,)
 
-    def _own_sums(self) -> None:
+    def _own_repeat(self) -> None:
         self._own_a3 = np.repeat(self._own_a, 3)  # (3N,) for a flat matmul
+
+    def _own_sum(self) -> None:
         self._own_ksum = float(self._own_k.sum())
 
-    _own_a3 = _Lazy(_own_sums)
-    _own_ksum = _Lazy(_own_sums)
+    _own_a3 = _Lazy(_own_repeat)
+    _own_ksum = _Lazy(_own_sum)
 
     def _build_pairs(self) -> None:
         prm = self.params
@@ -365,6 +367,11 @@ class FormationGame:
             return GameTables(pptr=pptr, pdst=pdst, pdp=pdp, pi=pi, pj=pj, dp=dp, optr=optr,
                               okind=okind, oprm=oprm, ov=ov, okind_g=okind_g, oprm_g=oprm_g,
                               **own)
+        return self._numpy_tables(own, pi, pj)
+
+    def _numpy_tables(self, own: dict, pi: np.ndarray, pj: np.ndarray) -> GameTables:
+        """The reference of the compiled tables (``kernels.game_csr``)."""
+        n = self.n
         order = np.argsort(self._dir_src, kind="stable")  # keeps each vehicle's pair order
         pptr = np.zeros(n + 1, dtype=np.int64)
         np.cumsum(np.bincount(self._dir_src, minlength=n), out=pptr[1:])
@@ -411,28 +418,46 @@ class FormationGame:
         ``idx``, as for ``coupled``): their costs depend on no vehicle outside it."""
         idx = np.asarray(idx, dtype=int)
         m = idx.size
-        weights = self.weights[idx] * (m / max(self.n, 1))
+        wscale = m / max(self.n, 1)
         if m > 1 and not np.all(idx[1:] > idx[:-1]):  # not strictly increasing: build anew
             return FormationGame(self.positions[idx], self.velocities[idx], self.slots[idx],
                                  self.obstacles, dt=self.dt, params=self.params,
-                                 weights=weights)
+                                 weights=self.weights[idx] * wscale)
         # The pairs and near obstacles of vehicles idx are this game's among them (the
         # same positions, the same tests), renumbered: no k-d tree or distance again.
         sub = FormationGame.__new__(FormationGame)
         sub.n, sub.dt, sub.params = m, self.dt, self.params
-        sub.positions, sub.velocities = self.positions[idx], self.velocities[idx]
-        sub.slots, sub.weights = self.slots[idx], weights
         sub.obstacles = self.obstacles
-        sub._build_own()
         sub.interaction_radius = self.interaction_radius
+        sub._full_view = None
+        veh, col = self._near
+        if ACCEL:  # the same arrays, and the subgame's tables, from one compiled pass
+            prm = self.params
+            if veh.size:
+                codes, packed = _columns(self.obstacles)
+            else:
+                codes, packed = np.zeros(0, dtype=np.int64), np.zeros((0, PACKED_WIDTH))
+            (sub.positions, sub.velocities, sub.slots, sub.weights, sub._own_a, sub._own_c,
+             sub._own_k, sub.pairs, sveh, scol, pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm,
+             ov, okind_g, oprm_g) = kernels.subgame_tables(
+                idx, self.positions, self.velocities, self.slots, self.weights, wscale,
+                self.pairs, veh, col, codes, packed, prm.eta1, prm.eta2, self.dt, len(KINDS))
+            sub._near = (sveh, scol)
+            sub.tables = GameTables(
+                a=sub._own_a, c=sub._own_c, k=sub._own_k, ksum=sub._own_ksum, pptr=pptr,
+                pdst=pdst, pdp=pdp, pi=pi, pj=pj, dp=dp, optr=optr, okind=okind, oprm=oprm,
+                ov=ov, okind_g=okind_g, oprm_g=oprm_g, pos=sub.positions,
+                sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
+            return sub
+        sub.positions, sub.velocities = self.positions[idx], self.velocities[idx]
+        sub.slots, sub.weights = self.slots[idx], self.weights[idx] * wscale
+        sub._build_own()
         local = np.full(self.n, -1, dtype=int)
         local[idx] = np.arange(m)
         pairs = local[self.pairs]
         sub.pairs = pairs[(pairs >= 0).all(axis=1)].reshape(-1, 2)
-        veh, col = self._near
         keep = local[veh] >= 0
         sub._near = (local[veh[keep]], col[keep])
-        sub._full_view = None
         return sub
 
     def project(self, v: np.ndarray) -> np.ndarray:

@@ -52,7 +52,8 @@ def build(monkeypatch, accel: bool, p, v, s, obs, prm, w, idx=None):
     g = FormationGame(p, v, s, obs, dt=0.05, params=prm, weights=w)
     if idx is not None:
         g = g.subgame(idx)
-    own = (g._own_a, g._own_c, g._own_k)
+    own = (g._own_a, g._own_c, g._own_k, g.positions, g.velocities, g.slots, g.weights,
+           g.pairs, *g._near)
     return g, own, g.tables
 
 
