@@ -262,8 +262,10 @@ class FormationGame:
         if ACCEL and vp.flags.c_contiguous:  # the same operations compiled
             self._own_a, self._own_c = np.empty(n), np.empty((n, 3))
             self._own_k = np.empty(n)
-            kernels.own_terms(self.positions, vp, self.slots, self.weights, float(max(n, 1)),
-                              e1, e2, dt, self._own_a, self._own_c, self._own_k)
+            c_ = np.ascontiguousarray  # (one compiled signature: C-contiguous arrays)
+            kernels.own_terms(c_(self.positions), vp, c_(self.slots), c_(self.weights),
+                              float(max(n, 1)), e1, e2, dt, self._own_a, self._own_c,
+                              self._own_k)
             return
         g = e1 + e2 * dt * dt
         err = self.slots - self.positions  # (N, 3)
@@ -433,6 +435,7 @@ class FormationGame:
         veh, col = self._near
         if ACCEL:  # the same arrays, and the subgame's tables, from one compiled pass
             prm = self.params
+            c_ = np.ascontiguousarray  # (one compiled signature: np.nonzero's are strided)
             if veh.size:
                 codes, packed = _columns(self.obstacles)
             else:
@@ -440,8 +443,9 @@ class FormationGame:
             (sub.positions, sub.velocities, sub.slots, sub.weights, sub._own_a, sub._own_c,
              sub._own_k, sub.pairs, sveh, scol, pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm,
              ov, okind_g, oprm_g) = kernels.subgame_tables(
-                idx, self.positions, self.velocities, self.slots, self.weights, wscale,
-                self.pairs, veh, col, codes, packed, prm.eta1, prm.eta2, self.dt, len(KINDS))
+                idx, c_(self.positions), c_(self.velocities), c_(self.slots), c_(self.weights),
+                wscale, c_(self.pairs), c_(veh), c_(col), codes, packed, prm.eta1, prm.eta2,
+                self.dt, len(KINDS))
             sub._near = (sveh, scol)
             sub.tables = GameTables(
                 a=sub._own_a, c=sub._own_c, k=sub._own_k, ksum=sub._own_ksum, pptr=pptr,

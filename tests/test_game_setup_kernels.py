@@ -101,3 +101,18 @@ def test_projection_equals_numpy_path(monkeypatch):
                 monkeypatch.setattr(game_module, "ACCEL", False)
                 b = project_ball(x, vmax)
             assert same(a, b)
+
+
+def test_set_up_kernels_see_c_contiguous_arrays_only(monkeypatch):
+    """np.nonzero's results are strided views: passed as they are, a kernel would load (or
+    compile) a second specialisation at the first tick with an obstacle near, mid-flight."""
+    from commander import kernels
+
+    for p, v, s, obs, prm, w in games(4):
+        monkeypatch.setattr(game_module, "ACCEL", True)
+        g = FormationGame(p, v, s, obs, dt=0.05, params=prm, weights=w)
+        g.subgame(np.flatnonzero(g.coupled)).tables  # noqa: B018 - built for its kernels
+        g.tables  # noqa: B018
+    for kernel in (kernels.own_terms, kernels.game_csr, kernels.subgame_tables):
+        for sig in kernel.signatures:
+            assert all(t.layout == "C" for t in sig if hasattr(t, "layout")), sig
