@@ -44,6 +44,8 @@ and ``solve()`` (a block at a time) give the same bits.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from commander import game as _game
@@ -116,6 +118,32 @@ def logistic_step(c: np.ndarray) -> np.ndarray:
     """One logistic step; a state that fell onto 0 or 1 in floating point is re-seeded."""
     c = MU * c * (1.0 - c)
     return np.where((c > 1e-12) & (c < 1.0 - 1e-12), c, _RESEED)
+
+
+@functools.lru_cache(maxsize=64)
+def round_blocks(m: int, n: int, gens: tuple[int, ...], block_words: int
+                 ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The draw blocks of every round of a per-vehicle solve (population m, n vehicles,
+    ``gens`` generations per round) as ``kernels.ivya_c_rounds`` takes them:
+    ``draw_block``'s layout (blocks never cross a round; ``block_words`` is
+    ``base.BLOCK_WORDS``, a key so that a changed value is not served an old plan), each
+    block [first generation, generations, offset of its chaos-test words, offset of its
+    growth words] (J, 4), the blocks of each round bptr (R + 1,), and the raw 64-bit words
+    they take. Kept per budget: the kernels only read them."""
+    per = m + n * m * 5  # words per generation (_draw_spec)
+    blocks, bptr, raw_at = [], [0], 0
+    t = 0
+    for g in gens:
+        end = t + g
+        while t < end:
+            b = _base.block_length(end - t, per)
+            rh, rw = (b * m + 1) // 2, (b * n * m * 5 + 1) // 2
+            blocks.append((t, b, 2 * raw_at, 2 * (raw_at + rh)))
+            raw_at += rh + rw
+            t += b
+        bptr.append(len(blocks))
+    return (np.array(blocks, dtype=np.int64).reshape(-1, 4), np.array(bptr, dtype=np.int64),
+            raw_at)
 
 
 @register("ivya-nash", default_mode="per-vehicle",
@@ -217,30 +245,15 @@ class IvyaC(PopulationSolver):
         if not self._run_rounds(stop):
             super()._advance(stop)
 
-    def _round_plan(self) -> tuple[list, list, int] | None:
-        """The draw blocks of every round as ``kernels.ivya_c_rounds`` takes them
-        (``draw_block``'s layout: blocks never cross a round), their offsets into the
-        rounds' words, and the raw 64-bit words they take; None where the rounds cannot
-        run in one compiled call (threads that may split a block, or more words than fit
-        one buffer)."""
+    def _round_plan(self) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """``round_blocks`` of this solve; None where the rounds cannot run in one
+        compiled call (threads that may split a block, or more words than fit one
+        buffer)."""
         m, n = self.m, self.n
         if self.threads != 1 and max(self._gens) * n * m >= _PARALLEL_WORK:
             return None
-        per = m + n * m * 5  # words per generation (_draw_spec)
-        blocks, bptr, raw_at = [], [0], 0
-        t = 0
-        for gens in self._gens:
-            end = t + gens
-            while t < end:
-                b = _base.block_length(end - t, per)
-                rh, rw = (b * m + 1) // 2, (b * n * m * 5 + 1) // 2
-                blocks.append((t, b, 2 * raw_at, 2 * (raw_at + rh)))
-                raw_at += rh + rw
-                t += b
-            bptr.append(len(blocks))
-        if raw_at > ROUNDS_WORDS:
-            return None
-        return blocks, bptr, raw_at
+        plan = round_blocks(m, n, tuple(self._gens), _base.BLOCK_WORDS)
+        return None if plan[2] > ROUNDS_WORDS else plan
 
     def _run_rounds(self, stop: int) -> bool:
         """Per-vehicle mode, the whole budget at once (``solve()`` with no callback, from
@@ -264,10 +277,8 @@ class IvyaC(PopulationSolver):
         hb = np.empty((self.iterations, n))
         ctx = np.empty((self.rounds + 1, n, 3))
         ctx[0] = self.context
-        hits = kern.ivya_c_rounds(self.X, self.F, self.C, words,
-                                  np.array(blocks, dtype=np.int64),
-                                  np.array(bptr, dtype=np.int64), self.p_chaos, self.span,
-                                  self.vmax, hb, self.game.tables, ctx)
+        hits = kern.ivya_c_rounds(self.X, self.F, self.C, words, blocks, bptr, self.p_chaos,
+                                  self.span, self.vmax, hb, self.game.tables, ctx)
         if self.game.params.spread > 0.0:
             potentials = [float(self.game.fitness(x[None])[0]) for x in ctx[1:]]
         else:  # Phi row by row, as one fitness call per context computes it
@@ -318,9 +329,8 @@ class IvyaC(PopulationSolver):
         pot = np.empty(self.rounds + 1)
         warm = np.zeros((0, 3)) if self.warm is None else self.warm
         hits = kern.ivya_c_solve(raw, raw[lead:].view(np.uint32), warm, self.X, self.F,
-                                 self.C, np.array(blocks, dtype=np.int64),
-                                 np.array(bptr, dtype=np.int64), self.p_chaos, self.span,
-                                 self.vmax, hb, self.game.tables, ctx, pot)
+                                 self.C, blocks, bptr, self.p_chaos, self.span, self.vmax, hb,
+                                 self.game.tables, ctx, pot)
         self.nfev += m + 1  # the first population, the start's Phi
         self._profiles.append(self.context)
         self._potentials.append(float(pot[0]))
