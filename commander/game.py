@@ -295,6 +295,12 @@ class FormationGame:
         prm = self.params
         self.interaction_radius = prm.d_sep + 2.0 * prm.v_max * self.dt
         if prm.eta3 > 0.0 and prm.d_sep > 0.0 and self.n > 1:
+            if ACCEL and kernels.no_pair_within(np.ascontiguousarray(self.positions),
+                                                self.interaction_radius):
+                # No two vehicles within reach (the usual case in formation): what the
+                # tree would find, without building it (kernels.no_pair_within).
+                self.pairs = np.zeros((0, 2), dtype=int)
+                return
             pairs = cKDTree(self.positions).query_pairs(self.interaction_radius,
                                                         output_type="ndarray")
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs

@@ -903,6 +903,49 @@ def own_terms(pos, vel, slots, w, n, e1, e2, dt, a, c, k):
 
 
 @jit
+def no_pair_within(pos, r):
+    """True if no two rows of pos (N, 3) are within ``r`` of each other, with room to
+    spare: every pair is farther apart than sqrt((r + 1e-3)^2 + 1e-9 D^2), D the diagonal
+    of their bounding box. Then ``cKDTree.query_pairs(r)`` finds no pair either (its
+    distances are off by rounding, relative 1e-15 of r^2 and D^2), so the caller may skip
+    building the tree. False (ask the tree) otherwise, and for a coordinate that is not
+    finite (the tree raises on it) or a box wider than 10 km."""
+    n = pos.shape[0]
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(n):
+        for d in range(3):
+            x = pos[i, d]
+            if not math.isfinite(x):
+                return False
+            lo[d] = min(lo[d], x)
+            hi[d] = max(hi[d], x)
+    if n < 2:
+        return True
+    diag2 = (hi[0] - lo[0]) ** 2 + (hi[1] - lo[1]) ** 2 + (hi[2] - lo[2]) ** 2
+    if diag2 > 1e8:
+        return False
+    r2 = (r + 1e-3) ** 2 + 1e-9 * diag2
+    ax = 0  # sweep along the widest axis
+    for d in range(1, 3):
+        if hi[d] - lo[d] > hi[ax] - lo[ax]:
+            ax = d
+    key = pos[:, ax].copy()
+    order = np.argsort(key)
+    gap = math.sqrt(r2) * (1.0 + 1e-9)
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            if key[j] - key[i] > gap:
+                break
+            d0, d1, d2 = pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1], pos[j, 2] - pos[i, 2]
+            if d0 * d0 + d1 * d1 + d2 * d2 <= r2:
+                return False
+    return True
+
+
+@jit
 def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
     """The pair and obstacle tables of ``GameTables`` (``FormationGame.tables``) from the
     pairs pi < pj (P,), the positions (N, 3) and the near (vehicle, obstacle) entries,

@@ -116,3 +116,34 @@ def test_set_up_kernels_see_c_contiguous_arrays_only(monkeypatch):
     for kernel in (kernels.own_terms, kernels.game_csr, kernels.subgame_tables):
         for sig in kernel.signatures:
             assert all(t.layout == "C" for t in sig if hasattr(t, "layout")), sig
+
+
+def test_no_pair_within_never_hides_a_pair_the_tree_finds():
+    """kernels.no_pair_within lets the game skip the k-d tree only where the tree finds
+    no pair: random sets from sparse to dense, pairs at the radius and just beyond it,
+    duplicates, non-finite coordinates, huge boxes."""
+    from scipy.spatial import cKDTree
+
+    from commander import kernels
+
+    rng = np.random.default_rng(9)
+    skipped = 0
+    r = 0.7
+    for n in (2, 3, 5, 20, 100, 300):
+        for spacing in (0.3, 0.69, 0.7, 0.701, 0.72, 1.0, 3.0):
+            side = int(np.ceil(np.sqrt(n)))
+            grid = np.stack([np.arange(n) // side, np.arange(n) % side, np.zeros(n)], 1)
+            for noise in (0.0, 1e-12, 0.01):
+                p = grid * spacing + rng.normal(0.0, noise, (n, 3)) + rng.uniform(-50, 50, 3)
+                found = len(cKDTree(p).query_pairs(r, output_type="ndarray"))
+                if kernels.no_pair_within(p, r):
+                    assert found == 0, (n, spacing, noise)
+                    skipped += 1
+    assert skipped > 20  # the sparse sets do skip the tree
+    on = np.array([[0.0, 0.0, 0.0], [r, 0.0, 0.0]])
+    assert not kernels.no_pair_within(on, r)
+    assert not kernels.no_pair_within(np.array([[1.0, 2.0, 3.0], [1.0, 2.0, 3.0]]), r)
+    assert not kernels.no_pair_within(np.array([[np.nan, 0.0, 0.0], [5.0, 5.0, 5.0]]), r)
+    assert not kernels.no_pair_within(np.array([[0.0, 0.0, 0.0], [2e4, 0.0, 0.0]]), r)
+    assert kernels.no_pair_within(np.zeros((1, 3)), r)
+    assert kernels.no_pair_within(np.array([[0.0, 0.0, 0.0], [r + 2e-3, 0.0, 0.0]]), r)
