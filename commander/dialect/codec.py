@@ -32,11 +32,12 @@ import struct
 from dataclasses import dataclass
 from operator import attrgetter, itemgetter
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from .signing import Signing
 
-__all__ = ["FAST_TYPES", "Codec", "CodecStats", "mavlink"]
+__all__ = ["FAST_TYPES", "SETPOINT_FRAME", "Codec", "CodecStats", "mavlink"]
 
 _crc16 = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (C), or None without fastcrc: then there is no fast path."""
@@ -83,6 +84,55 @@ def _fast_types() -> dict[int, _Fast]:
 
 FAST_TYPES: dict[int, _Fast] = _fast_types() if _crc16 is not None else {}
 """Message id -> its fast codec: every common message without arrays or strings."""
+_LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_LPN = FAST_TYPES.get(_LPN_ID)
+assert _LPN is None or mavlink.MAVLink_local_position_ned_message.ordered_fieldnames == [
+    "time_boot_ms", "x", "y", "z", "vx", "vy", "vz"]  # the wire order position_frame gives
+
+
+SETPOINT_FRAME = np.dtype([
+    ("magic", "u1"), ("len", "u1"), ("incompat", "u1"), ("compat", "u1"), ("seq", "u1"),
+    ("sysid", "u1"), ("compid", "u1"), ("msgid", "u1", (3,)),
+    ("time_boot_ms", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("vx", "<f4"),
+    ("vy", "<f4"), ("vz", "<f4"), ("afx", "<f4"), ("afy", "<f4"), ("afz", "<f4"),
+    ("yaw", "<f4"), ("yaw_rate", "<f4"), ("type_mask", "<u2"), ("target_system", "u1"),
+    ("target_component", "u1"), ("coordinate_frame", "u1"), ("crc", "<u2")])
+"""One unsigned MAVLink 2 SET_POSITION_TARGET_LOCAL_NED frame as a numpy record: header,
+the payload in wire order (``MAVLink_set_position_target_local_ned_message``), CRC. Its
+last payload byte, the frame, is never 0 here (MAV_FRAME_LOCAL_NED), so MAVLink 2 trims
+nothing and every frame is 65 bytes."""
+_SPT = mavlink.MAVLink_set_position_target_local_ned_message
+assert SETPOINT_FRAME.itemsize == 12 + _SPT.unpacker.size
+assert [n for n in SETPOINT_FRAME.names[8:-1]] == _SPT.ordered_fieldnames
+
+
+def _crc_tables(length: int) -> tuple[np.ndarray, int]:
+    """CRC-16/MCRF4XX over ``length`` bytes as a sum over GF(2) (it is affine in the
+    bytes): ``crc(b) = c0 ^ xor_k T[k, b[k]]``, with ``T[k, v]`` the CRC from 0 of byte v
+    followed by ``length - 1 - k`` zero bytes, and ``c0`` the CRC of ``length`` zero bytes
+    from the usual 0xFFFF. Checked against the C CRC in the tests."""
+    table = np.empty((length, 256), np.uint16)
+    for k in range(length):
+        tail = bytes(length - 1 - k)
+        table[k] = [_crc16(bytes((v,)) + tail, 0) for v in range(256)]
+    return table, _crc16(bytes(length))
+
+
+_SPT_CRC: tuple[np.ndarray, int] | None = None
+"""The CRC tables of a setpoint frame's bytes 1..62 and its CRC extra (built at first use)."""
+
+
+def setpoint_crcs(frames: np.ndarray) -> np.ndarray:
+    """The CRC of every frame of ``frames`` (SETPOINT_FRAME records), vectorised."""
+    global _SPT_CRC
+    if _SPT_CRC is None:
+        _SPT_CRC = _crc_tables(SETPOINT_FRAME.itemsize - 2)
+    table, c0 = _SPT_CRC
+    raw = frames.view(np.uint8).reshape(len(frames), SETPOINT_FRAME.itemsize)
+    body = raw[:, 1:SETPOINT_FRAME.itemsize - 1].copy()
+    body[:, -1] = _SPT.crc_extra  # the CRC runs over bytes 1..62 and then the CRC extra
+    k = np.arange(body.shape[1])
+    return np.bitwise_xor.reduce(table[k, body], axis=1) ^ np.uint16(c0)
 
 
 @dataclass
@@ -157,6 +207,36 @@ class Codec:
         self.stats.tx_messages += 1
         self.stats.tx_bytes += len(buf)
         return bytes(buf)
+
+    def encode_setpoints(self, time_ms: np.ndarray, target: np.ndarray, compid: np.ndarray,
+                         mask: np.ndarray, v: np.ndarray, yaw: np.ndarray) -> bytes:
+        """Unsigned SET_POSITION_TARGET_LOCAL_NED frames, one per row, with the next sequence
+        numbers, in one buffer of ``SETPOINT_FRAME.itemsize`` bytes per frame: exactly the
+        bytes ``encode`` makes of each setpoint (``VehicleLink.set_velocity``'s message),
+        in one vectorised pass instead of a message object and a pack per vehicle. The
+        caller checks that nothing is to be signed."""
+        n = len(time_ms)
+        mav = self._mav
+        f = np.zeros(n, SETPOINT_FRAME)
+        f["magic"] = 253
+        f["len"] = _SPT.unpacker.size
+        f["seq"] = (mav.seq + np.arange(n)) & 0xFF
+        f["sysid"] = mav.srcSystem
+        f["compid"] = mav.srcComponent
+        f["msgid"] = (_SPT.id & 0xFF, (_SPT.id >> 8) & 0xFF, _SPT.id >> 16)
+        f["time_boot_ms"] = time_ms
+        f["vx"], f["vy"], f["vz"] = v[:, 0], v[:, 1], v[:, 2]
+        f["yaw"] = yaw
+        f["type_mask"] = mask
+        f["target_system"] = target
+        f["target_component"] = compid
+        f["coordinate_frame"] = mavlink.MAV_FRAME_LOCAL_NED
+        f["crc"] = setpoint_crcs(f)
+        mav.seq = (mav.seq + n) & 0xFF
+        st = self.stats
+        st.tx_messages += n
+        st.tx_bytes += n * SETPOINT_FRAME.itemsize
+        return f.tobytes()
 
     def _encode_fast(self, msg: mavlink.MAVLink_message, fast: _Fast) -> bytes | None:
         """What pymavlink's ``pack`` makes of an unsigned frame (and leaves on ``msg``:
@@ -255,6 +335,36 @@ class Codec:
                 out.append(m)
         st.rx_messages += len(out)
         return out
+
+    def position_frame(self, data: bytes) -> tuple | None:
+        """The lean lane of the commonest datagram, one unsigned LOCAL_POSITION_NED frame:
+        ``(sysid, compid, seq, (time_boot_ms, x, y, z, vx, vy, vz))`` without building a
+        message object; None for any other datagram, for a bad CRC, or where ``decode``
+        would check a signature. Nothing is counted: a caller that takes the frame this way
+        calls ``count_position``, one that does not gives the datagram to ``decode``."""
+        n = len(data)
+        if (self._stream or _LPN is None or n < 12 or n - 12 != data[1] or data[0] != 253
+                or data[2] or data[7] != _LPN_ID or data[8] or data[9]):
+            return None
+        sg = self.signing
+        if sg is not None and sg.key is not None:
+            return None
+        mlen = n - 12
+        if _crc16(_LPN.extra, _crc16(data[1:10 + mlen])) != data[n - 2] | data[n - 1] << 8:
+            return None
+        payload = data[10:10 + mlen]
+        if mlen < _LPN.size:
+            payload += bytes(_LPN.size - mlen)
+        elif mlen > _LPN.size:
+            payload = payload[:_LPN.size]
+        return data[5], data[6], data[4], _LPN.unpack(payload)
+
+    def count_position(self, data: bytes) -> None:
+        """Count a datagram taken by ``position_frame`` as ``decode`` would have."""
+        st = self.stats
+        st.rx_datagrams += 1
+        st.rx_bytes += len(data)
+        st.rx_messages += 1
 
     def _parse(self, data: bytes) -> list[mavlink.MAVLink_message]:
         """pymavlink's parser on one datagram (or stream read); a datagram that ends inside

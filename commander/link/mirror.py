@@ -363,7 +363,6 @@ class Mirror:
         self._told_dropped = False
         self._told_refused = False
         self._shown_runs: list[dict[str, Any]] = []
-        self._tapped: list[tuple[Any, Callable[[bytes, Any], None]]] = []
         self._rest: dict[int, bytes] = {}
         """A byte stream's unfinished frame, by connection (renumbered networks)."""
 
@@ -418,25 +417,8 @@ class Mirror:
         self._shown_runs = plan.runs() if plan.renumbered else []
         self.transport = transport
         links = set(getattr(transport, "networks", None) or [0])
-        if len(links) == 1:
-            transport.mirror = self.forward
-        else:
-            self._tap_connections(transport)
+        transport.mirror = self.forward
         self._tell_plan(links)
-
-    def _tap_connections(self, transport: Transport) -> None:
-        """Forward what each connection receives with its network (``Transport.mirror``
-        is called with the datagram alone)."""
-        for conn in transport.conns:
-            original = conn.received
-
-            def received(data: bytes, addr: Any, conn: Any = conn,
-                         original: Callable[[bytes, Any], None] = original) -> None:
-                self.forward(data, conn.network, conn)
-                original(data, addr)
-
-            conn.received = received  # type: ignore[method-assign]
-            self._tapped.append((conn, received))
 
     def _tell_plan(self, links: set[int]) -> None:
         plan = self.plan
@@ -465,10 +447,6 @@ class Mirror:
     def close(self) -> None:
         if self.transport is not None and self.transport.mirror == self.forward:
             self.transport.mirror = None
-        for conn, hook in self._tapped:
-            if conn.__dict__.get("received") is hook:
-                del conn.received
-        self._tapped = []
         if self._close is not None:
             self._close()
             self._close = self._send = None

@@ -26,6 +26,7 @@ from collections import deque
 from collections.abc import Callable, Hashable, Iterable
 from dataclasses import dataclass, field
 from operator import attrgetter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -75,9 +76,9 @@ from .timesync import TimeSync, ns
 __all__ = [
     "NETWORK_STRIDE", "VELOCITY_MASK", "VELOCITY_YAW_MASK", "CommandDenied", "CommandError",
     "CommandFailed", "CommandTemporarilyRejected", "CommandTimeout", "CommandUnsupported",
-    "FleetView", "LinkCounters", "PendingCommand", "Station", "Telemetry", "TimeSync",
-    "VehicleClock", "VehicleLink", "describe_source", "split_vehicle_id", "vehicle_id",
-    "vehicle_list", "vehicle_name",
+    "FleetView", "LinkCounters", "PendingCommand", "Setpoint", "Station", "Telemetry",
+    "TimeSync", "VehicleClock", "VehicleLink", "describe_source", "split_vehicle_id",
+    "vehicle_id", "vehicle_list", "vehicle_name",
 ]
 """The link's own names, and the command errors it raises (defined in ``.errors``)."""
 
@@ -138,9 +139,11 @@ def describe_source(source: Hashable) -> str:
 class Telemetry:
     """What the ground knows of one vehicle; every group carries its receive time [s]."""
 
-    position: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    """Local NED position [m] (the vehicle's own frame)."""
-    velocity: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    position_ned: tuple[float, float, float] = (math.nan,) * 3
+    """Local NED position [m] (the vehicle's own frame) of the last LOCAL_POSITION_NED
+    (``position`` as an array)."""
+    velocity_ned: tuple[float, float, float] = (math.nan,) * 3
+    """[m/s] NED (``velocity`` as an array)."""
     t_position: float = -math.inf
     boot_position: float = math.nan
     """time_boot_ms of that LOCAL_POSITION_NED [s, vehicle clock]: when it was measured."""
@@ -186,6 +189,16 @@ class Telemetry:
     asked for or not (PX4 also sends one when a parameter changes)."""
     t_params: dict[str, float] = field(default_factory=dict)
     """Receive time [s] of each of ``params``."""
+
+    @property
+    def position(self) -> np.ndarray:
+        """Local NED position [m], (3,) (a new array: the last sample's values)."""
+        return np.array(self.position_ned)
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """NED velocity [m/s], (3,)."""
+        return np.array(self.velocity_ned)
 
     @property
     def prearm_ok(self) -> bool | None:
@@ -379,6 +392,25 @@ class FleetView:
         self.horizontal_accuracy = np.full(n, np.nan)
         """[m] each autopilot's own 1-STD horizontal accuracy of its position (the last
         ESTIMATOR_STATUS ``pos_horiz_accuracy``), (N,); NaN while none was heard."""
+        # Flat views of the position arrays: a link writes its row element by element, in
+        # a fraction of what a numpy row assignment costs per message.
+        self._flat = (memoryview(self.position).cast("B").cast("d"),
+                      memoryview(self.velocity).cast("B").cast("d"),
+                      memoryview(self.t_position), memoryview(self.boot_position))
+
+    def put_position(self, i: int, x: float, y: float, z: float, vx: float, vy: float,
+                     vz: float, t: float, boot: float) -> None:
+        """Row ``i``'s LOCAL_POSITION_NED: position, velocity, receive time, time_boot [s]."""
+        p, v, tp, bp = self._flat
+        j = 3 * i
+        p[j] = x
+        p[j + 1] = y
+        p[j + 2] = z
+        v[j] = vx
+        v[j + 1] = vy
+        v[j + 2] = vz
+        tp[i] = t
+        bp[i] = boot
 
     def latency(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """(age, uplink) [s], (N,) each, at commander time ``now``.
@@ -399,6 +431,20 @@ class FleetView:
             age = np.maximum(age, received)
         uplink = np.where(np.isfinite(self.rtt), 0.5 * self.rtt, 0.0)
         return age, uplink
+
+
+class Setpoint(NamedTuple):
+    """A velocity setpoint as SET_POSITION_TARGET_LOCAL_NED carries it (MAV_FRAME_LOCAL_NED,
+    no position, acceleration or yaw rate)."""
+
+    time_ms: int
+    target: int
+    compid: int
+    mask: int
+    vx: float
+    vy: float
+    vz: float
+    yaw: float
 
 
 class VehicleLink:
@@ -443,8 +489,11 @@ class VehicleLink:
         self._pending: dict[int, PendingCommand] = {}
         self._queued: dict[int, deque[PendingCommand]] = {}
         """Per command of ``QUEUED_COMMANDS``: the requests waiting for the one in flight."""
-        self._out: list[mavlink.MAVLink_message] = []
-        self._sp_msg: mavlink.MAVLink_message | None = None
+        self._out: list[mavlink.MAVLink_message | Setpoint] = []
+        """What waits to go out: messages, and the setpoint as its fields (``Setpoint``)."""
+        self._sp: Setpoint | None = None
+        self._sp_msg: tuple[Setpoint, mavlink.MAVLink_message] | None = None
+        """The message of a setpoint, once one was wanted (``messages_to_send``)."""
         self._sp_interval = 1.0 / setpoint_rate
         self._sp_next = math.inf
         self.streaming = False
@@ -534,6 +583,37 @@ class VehicleLink:
         if handler is not None:
             handler(msg, now)
 
+    def take_position(self, seq: int, fields: tuple, now: float) -> None:
+        """One LOCAL_POSITION_NED as ``receive`` takes it, from its fields in wire order
+        (time_boot_ms, x, y, z, vx, vy, vz) instead of a message object: the lean lane of
+        the commonest message (``Station.take_position``), for a vehicle heard before and
+        not stale, so that no event is due."""
+        c = self.counters
+        c.rx_messages += 1
+        if self._rx_seq >= 0:
+            c.rx_lost += (seq - self._rx_seq - 1) & 0xFF
+        self._rx_seq = seq
+        self.t_heard = now
+        boot, x, y, z, vx, vy, vz = fields
+        isfinite = math.isfinite
+        if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(vx)
+                and isfinite(vy) and isfinite(vz)):
+            c.rx_non_finite += 1
+            return
+        if self._in_time("LOCAL_POSITION_NED", boot, now):
+            self._store_position(boot, x, y, z, vx, vy, vz, now)
+
+    def _store_position(self, boot: int, x: float, y: float, z: float, vx: float, vy: float,
+                        vz: float, now: float) -> None:
+        t = self.telemetry
+        t.position_ned = (x, y, z)
+        t.velocity_ned = (vx, vy, vz)
+        t.t_position = now
+        t.boot_position = boot / 1000.0
+        if self.view is not None:
+            v, i = self.view
+            v.put_position(i, x, y, z, vx, vy, vz, now, t.boot_position)
+
     def _believable(self, name: str, msg: mavlink.MAVLink_message, now: float) -> bool:
         """Finite values, and in time order on the vehicle's clock (``VehicleClock``)."""
         fields = _FINITE_GETTERS.get(name)
@@ -546,8 +626,15 @@ class VehicleLink:
         boot = getattr(msg, "time_boot_ms", None)
         if boot is None:
             return True
+        return self._in_time(name, boot, now)
+
+    def _in_time(self, name: str, boot: int, now: float) -> bool:
+        """Whether a sample of type ``name`` stamped ``boot`` [ms] is in time order on the
+        vehicle's clock (``VehicleClock.admit``), with what its verdict implies."""
         before = self.clock.newest  # a restart replaces this dict, it does not change it
         verdict = self.clock.admit(name, boot, now)
+        if verdict == VehicleClock.ACCEPTED:
+            return True
         if verdict == VehicleClock.REBOOTED:
             newest = max(before.values(), default=0)
             self.events.append(VehicleRebooted(self.sysid, newest, boot, now))
@@ -558,7 +645,7 @@ class VehicleLink:
         elif verdict == VehicleClock.AHEAD:
             self.counters.rx_ahead += 1
             return False
-        elif verdict != VehicleClock.ACCEPTED:
+        else:
             self.counters.rx_out_of_order += 1
             return False
         return True
@@ -585,17 +672,8 @@ class VehicleLink:
             v.custom_mode[i] = msg.custom_mode
 
     def _on_local_position(self, msg, now: float) -> None:
-        t = self.telemetry
-        t.position = np.array([msg.x, msg.y, msg.z])
-        t.velocity = np.array([msg.vx, msg.vy, msg.vz])
-        t.t_position = now
-        t.boot_position = msg.time_boot_ms / 1000.0
-        if self.view is not None:
-            v, i = self.view
-            v.position[i] = t.position
-            v.velocity[i] = t.velocity
-            v.t_position[i] = now
-            v.boot_position[i] = t.boot_position
+        self._store_position(msg.time_boot_ms, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz,
+                             now)
 
     def _on_attitude(self, msg, now: float) -> None:
         self.telemetry.attitude = (msg.roll, msg.pitch, msg.yaw)
@@ -833,10 +911,16 @@ class VehicleLink:
     def set_velocity(self, v_ned: Iterable[float], now: float, yaw: float = math.nan) -> None:
         """Queue a velocity setpoint now and keep repeating it until replaced or stopped."""
         vx, vy, vz = (float(c) for c in v_ned)
-        mask = VELOCITY_MASK if math.isnan(yaw) else VELOCITY_YAW_MASK
-        self._sp_msg = self._mav.set_position_target_local_ned_encode(
-            int(now * 1000) & 0xFFFFFFFF, self.target, self.compid, mavlink.MAV_FRAME_LOCAL_NED,
-            mask, 0, 0, 0, vx, vy, vz, 0, 0, 0, 0.0 if math.isnan(yaw) else yaw, 0)
+        nan = math.isnan(yaw)
+        self._sp = Setpoint(int(now * 1000) & 0xFFFFFFFF, self.target, self.compid,
+                            VELOCITY_MASK if nan else VELOCITY_YAW_MASK, vx, vy, vz,
+                            0.0 if nan else float(yaw))
+        self.streaming = True
+        self._emit_setpoint(now)
+
+    def _set_velocity(self, time_ms: int, vx: float, vy: float, vz: float, now: float) -> None:
+        """``set_velocity`` without a yaw, from Python floats (``Station.set_velocities``)."""
+        self._sp = Setpoint(time_ms, self.target, self.compid, VELOCITY_MASK, vx, vy, vz, 0.0)
         self.streaming = True
         self._emit_setpoint(now)
 
@@ -845,8 +929,8 @@ class VehicleLink:
         self._sp_next = math.inf
 
     def _emit_setpoint(self, now: float) -> None:
-        if self._sp_msg is not None:
-            self._out.append(self._sp_msg)
+        if self._sp is not None:
+            self._out.append(self._sp)
             self.counters.setpoints += 1
             self._sp_next = now + self._sp_interval
 
@@ -894,9 +978,26 @@ class VehicleLink:
                 self._sp_next = due + self._sp_interval
 
     def messages_to_send(self) -> list[mavlink.MAVLink_message]:
+        out = self.output()
+        for k, m in enumerate(out):
+            if isinstance(m, Setpoint):
+                out[k] = self._setpoint_message(m)
+        return out
+
+    def output(self) -> list[mavlink.MAVLink_message | Setpoint]:
+        """``messages_to_send``, with the setpoints as their fields (``Setpoint``) for a
+        caller that encodes a fleet's setpoints at once (``Codec.encode_setpoints``)."""
         out, self._out = self._out, []
         self.counters.tx_messages += len(out)
         return out
+
+    def _setpoint_message(self, sp: Setpoint) -> mavlink.MAVLink_message:
+        """The SET_POSITION_TARGET_LOCAL_NED of ``sp`` (built once per setpoint)."""
+        if self._sp_msg is None or self._sp_msg[0] is not sp:
+            self._sp_msg = (sp, self._mav.set_position_target_local_ned_encode(
+                sp.time_ms, sp.target, sp.compid, mavlink.MAV_FRAME_LOCAL_NED, sp.mask, 0, 0,
+                0, sp.vx, sp.vy, sp.vz, 0, 0, 0, sp.yaw, 0))
+        return self._sp_msg[1]
 
     def fail_pending(self, why: str, now: float) -> None:
         for cmd, pc in list(self._pending.items()):
@@ -981,6 +1082,31 @@ class Station:
         lk.receive(msg, now)
         return lk
 
+    def take_position(self, sysid: int, compid: int, seq: int, fields: tuple, now: float,
+                      source: Hashable, network: int = 0) -> VehicleLink | None:
+        """The lean lane of ``receive`` for one LOCAL_POSITION_NED (``Codec.position_frame``
+        gives its header and fields): the link that took it, exactly as ``receive`` would
+        have, or None when it needs ``receive`` (a vehicle not heard yet, stale, not
+        expected, from another route or component): then decode it and call ``receive``.
+        Nothing is changed when None is returned."""
+        if compid != AUTOPILOT_COMPONENT_ID or sysid == GCS_SYSTEM_ID:
+            return None
+        lk = self.links.get(sysid + network * NETWORK_STRIDE if network else sysid)
+        if (lk is None or lk.stale or source is None or lk.source != source
+                or lk.t_heard == -math.inf
+                or (self.expected is not None and lk.sysid not in self.expected)):
+            return None
+        lk.take_position(seq, fields, now)
+        return lk
+
+    def set_velocities(self, vids: Iterable[int], v: np.ndarray, now: float) -> None:
+        """``link(vid).set_velocity(v[k], now)`` for the k-th of ``vids``, each vehicle
+        keeping its heading: the whole fleet's setpoints of a tick in one call."""
+        time_ms = int(now * 1000) & 0xFFFFFFFF
+        links = self.links
+        for vid, (vx, vy, vz) in zip(vids, np.asarray(v, dtype=float).tolist(), strict=True):
+            links[vid]._set_velocity(time_ms, vx, vy, vz, now)
+
     def next_event(self) -> LinkEvent | None:
         """The oldest event not taken yet, or None."""
         return self._events.popleft() if self._events else None
@@ -1017,12 +1143,30 @@ class Station:
 
     def messages_to_send(self, now: float) -> list[tuple[mavlink.MAVLink_message, int | None]]:
         """Due messages, each with its target vehicle id (None: every connection)."""
-        out: list[tuple[mavlink.MAVLink_message, int | None]] = []
-        if now >= self._hb_next:
-            out.append((self._mav.heartbeat_encode(
-                mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
-                mavlink.MAV_STATE_ACTIVE), None))
-            self._hb_next = now + self._hb_interval
+        out = self._heartbeat(now)
         for sysid, lk in self.links.items():
             out.extend((m, sysid) for m in lk.messages_to_send())
         return out
+
+    def output(self, now: float) -> tuple[list[tuple[mavlink.MAVLink_message, int | None]],
+                                          list[tuple[Setpoint, int]]]:
+        """``messages_to_send`` with the setpoints apart: (messages with their target
+        vehicle ids, (setpoint, vehicle id) pairs), each list in the order due, for a
+        caller that encodes the fleet's setpoints at once (``Codec.encode_setpoints``)."""
+        out = self._heartbeat(now)
+        sps: list[tuple[Setpoint, int]] = []
+        for sysid, lk in self.links.items():
+            if lk._out:
+                for m in lk.output():
+                    if isinstance(m, Setpoint):
+                        sps.append((m, sysid))
+                    else:
+                        out.append((m, sysid))
+        return out, sps
+
+    def _heartbeat(self, now: float) -> list[tuple[mavlink.MAVLink_message, int | None]]:
+        if now < self._hb_next:
+            return []
+        self._hb_next = now + self._hb_interval
+        return [(self._mav.heartbeat_encode(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID,
+                                            0, 0, mavlink.MAV_STATE_ACTIVE), None)]

@@ -34,7 +34,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from ..dialect.codec import Codec, mavlink
+import numpy as np
+
+from ..dialect.codec import SETPOINT_FRAME, Codec, mavlink
 from ..dialect.constants import AUTOPILOT_COMPONENT_ID, GCS_COMPONENT_ID, GCS_SYSTEM_ID
 from ..dialect.signing import Signing
 from .errors import CommandError
@@ -99,8 +101,13 @@ class _Conn:
     def received(self, data: bytes, addr) -> None:
         self.stats.rx_bytes += len(data)
         self.stats.rx_datagrams += 1
-        if self.t.mirror is not None:
-            self.t.mirror(data)
+        t = self.t
+        if t.mirror is not None:
+            t.mirror(data, self.network, self)
+        if t.lean_rx:
+            frame = self.codec.position_frame(data)
+            if frame is not None and t._take_position(self, frame, data, addr):
+                return
         msgs = self.codec.decode(data)
         if self.codec.rejected:
             self.t._refused(self, self.codec.rejected, addr)
@@ -112,6 +119,19 @@ class _Conn:
     def close(self) -> None:
         raise NotImplementedError
 
+
+LEAN_RX = True
+"""Whether a datagram holding one unsigned LOCAL_POSITION_NED frame of a vehicle already
+heard on that route skips the message object (``Codec.position_frame``,
+``Station.take_position``): at a thousand vehicles that is two thirds of what arrives,
+and the state it leaves is the same as ``receive``'s (tests/test_lean_rx.py). False: every
+datagram is decoded into messages."""
+
+LEAN_TX = True
+"""Whether a flush encodes its setpoints in one vectorised pass (``Codec.encode_setpoints``:
+the same bytes as one ``encode`` per setpoint, tests/test_lean_rx.py) after its other
+messages; False: one message object and one encode per setpoint, in the links' order.
+Signed traffic always takes the per-message path."""
 
 UDP_DRAIN = 64
 """Datagrams read from a socket per wake-up, beyond the one asyncio hands over."""
@@ -232,9 +252,10 @@ class Transport:
         """SETUP_SIGNING messages sent, by vehicle id."""
         self._provision_at: dict[int, float] = {}
         self.tap = tap
-        self.mirror: Callable[[bytes], None] | None = None
-        """Called with every datagram (or stream read) as received, before decoding: the
-        ground-station mirror (``commander.link.mirror``)."""
+        self.mirror: Callable[[bytes, int, _Conn], None] | None = None
+        """Called with every datagram (or stream read) as received, before decoding, with
+        the network and the connection it came on: the ground-station mirror
+        (``commander.link.mirror``)."""
         self.conns: list[_Conn] = []
         self.routes: dict[int, tuple[_Conn, object]] = {}
         self._encoder = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID, signing=signing)
@@ -253,6 +274,10 @@ class Transport:
         """Commander time [s] the armed timer stands for (inf: none armed)."""
         self._open = False
         self.lost_connections: list[str] = []
+        self.lean_rx = LEAN_RX
+        """Take datagrams of one LOCAL_POSITION_NED through the lean lane (``LEAN_RX``)."""
+        self.lean_tx = LEAN_TX
+        """Encode the setpoints of a flush together (``LEAN_TX``)."""
 
     def rx_signing(self, network: int) -> Signing | None:
         """The signing state that checks what arrives on ``network`` (network 0: the
@@ -328,6 +353,26 @@ class Transport:
 
     # --- rx ---------------------------------------------------------------------------
 
+    def _take_position(self, conn: _Conn, frame: tuple, data: bytes, addr) -> bool:
+        """One datagram of a single LOCAL_POSITION_NED (``Codec.position_frame``) through
+        the station's lean lane (``Station.take_position``): what ``_received`` does with
+        it, without a message object. False (nothing done) when the station needs the
+        message: then the datagram is decoded and received as any other."""
+        sysid, compid, seq, fields = frame
+        now = self.clock()
+        link = self.station.take_position(sysid, compid, seq, fields, now, addr,
+                                          getattr(conn, "network", 0))
+        if link is None:
+            return False
+        conn.codec.count_position(data)
+        if self.tap is not None:
+            self.tap("rx", data)
+        route = self.routes.get(link.sysid)
+        if route is None or route[0] is not conn or route[1] != addr:
+            self.routes[link.sysid] = (conn, addr)
+        self._settle([link], link.has_output, True)
+        return True
+
     def _received(self, conn: _Conn, msgs: list, addr) -> None:
         now = self.clock()
         answer = False
@@ -344,6 +389,11 @@ class Transport:
                     routes[link.sysid] = (conn, addr)
                 touched.append(link)
                 answer = answer or link.has_output
+        self._settle(touched, answer, bool(msgs))
+
+    def _settle(self, touched: list, answer: bool, msgs: bool) -> None:
+        """After the messages of a datagram (``msgs``: there were any): answer at once what
+        wants it, take the events, move the timer, check the waiters."""
         if answer:
             # A message that wants an answer at once (the vehicle's TIMESYNC request: a
             # late answer would be read as link delay).
@@ -522,30 +572,54 @@ class Transport:
     # --- tx ---------------------------------------------------------------------------
 
     def flush(self) -> None:
-        """Send everything the station has due now, then take its events and re-arm."""
+        """Send everything the station has due now, then take its events and re-arm.
+
+        The setpoints are encoded together, in one vectorised pass
+        (``Codec.encode_setpoints``), after the other messages, unless what is sent is
+        signed (``lean_tx``)."""
         now = self.clock()
-        for msg, vid in self.station.messages_to_send(now):
-            data = self._encoder.encode(msg)
-            if self.tap is not None:
-                self.tap("tx", data)
-            if vid is None:
-                for c in self.conns:
-                    for peer in c.peers:
-                        c.send(data, peer)
-            else:
-                route = self.routes.get(vid)
-                if route is not None:
-                    route[0].send(data, route[1])
-                else:
-                    # Not heard yet: try every peer we know on its network (e.g. udpout to
-                    # a vehicle).
-                    network = vid // NETWORK_STRIDE
-                    for c in self.conns:
-                        if getattr(c, "network", 0) == network:
-                            for peer in c.peers:
-                                c.send(data, peer)
+        sg = self.signing
+        if self.lean_tx and (sg is None or not sg.active):
+            msgs, setpoints = self.station.output(now)
+        else:
+            msgs, setpoints = self.station.messages_to_send(now), []
+        for msg, vid in msgs:
+            self._send(self._encoder.encode(msg), vid)
+        if setpoints:
+            self._send_setpoints(setpoints)
         self._process_events()
         self._rearm()
+
+    def _send_setpoints(self, setpoints: list) -> None:
+        rows = np.array([sp for sp, _ in setpoints], dtype=np.float64)
+        buf = self._encoder.encode_setpoints(
+            rows[:, 0].astype(np.uint32), rows[:, 1].astype(np.uint8),
+            rows[:, 2].astype(np.uint8), rows[:, 3].astype(np.uint16), rows[:, 4:7],
+            rows[:, 7])
+        size = SETPOINT_FRAME.itemsize
+        for k, (_, vid) in enumerate(setpoints):
+            self._send(buf[k * size:(k + 1) * size], vid)
+
+    def _send(self, data: bytes, vid: int | None) -> None:
+        """One frame to vehicle ``vid`` on its route (None: to every peer)."""
+        if self.tap is not None:
+            self.tap("tx", data)
+        if vid is None:
+            for c in self.conns:
+                for peer in c.peers:
+                    c.send(data, peer)
+            return
+        route = self.routes.get(vid)
+        if route is not None:
+            route[0].send(data, route[1])
+        else:
+            # Not heard yet: try every peer we know on its network (e.g. udpout to a
+            # vehicle).
+            network = vid // NETWORK_STRIDE
+            for c in self.conns:
+                if getattr(c, "network", 0) == network:
+                    for peer in c.peers:
+                        c.send(data, peer)
 
     # --- awaiting ---------------------------------------------------------------------
 

@@ -453,7 +453,9 @@ class SwarmRun:
         self.mirror = Mirror(eps[0], read_write=rw,
                              log=lambda text, **f: self.event("mirror", text, **f))
         await self.mirror.open(self.transport)
-        self.event("mirror", f"mirror: every vehicle's MAVLink goes to {eps[0]} ("
+        whose = ("network 0's vehicles'" if getattr(self.mirror.plan, "left_out", None)
+                 else "every vehicle's")
+        self.event("mirror", f"mirror: {whose} MAVLink goes to {eps[0]} ("
                    + ("read-write: its messages reach the vehicles they address)" if rw else
                       "read-only: its messages are dropped and counted)"),
                    endpoint=str(eps[0]), read_write=rw)
@@ -526,7 +528,6 @@ class SwarmRun:
         # after the samples it was computed from, as the link's uplink does: the tick is
         # told both (commander.tick.StationLag, measured on this clock).
         lag = StationLag()
-        links = self.links()
         k = 0
         self.event("mission", f"mission loop at {m.controller.rate:g} Hz, arrival due at "
                    f"t = {m.arrival_time:.1f} s")
@@ -568,8 +569,8 @@ class SwarmRun:
             self.age_recent[k % AGE_WINDOW] = np.where(active, age, np.nan)
             for text in out.events:
                 self.event("formation", text)
-            for i in np.flatnonzero(active):
-                links[i].set_velocity(out.v_cmd[i], now)
+            ids = np.flatnonzero(active)
+            self.station.set_velocities([self.sysids[i] for i in ids], out.v_cmd[ids], now)
             self.transport.flush()
             sent_after = self.now() - now  # mission seconds, as age and uplink
             lag.add(sent_after)
