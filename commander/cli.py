@@ -242,7 +242,11 @@ def cmd_placement(args: argparse.Namespace) -> int:
     m = _load(args.mission)
     if m is None:
         return 2
-    print(render(m, args.format))
+    try:
+        print(render(m, args.format, networks=args.networks))
+    except ValueError as e:
+        print(f"swarm placement: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
@@ -339,13 +343,18 @@ def build_parser() -> argparse.ArgumentParser:
     pz = sub.add_parser(
         "placement", help="where each PX4 SITL instance must stand for a mission",
         description="Print, for each vehicle of MISSION, where its PX4 SITL instance must "
-                    "start (instance i = system id i+1): SIH parameters / environment "
+                    "start (instance i = system id i+1 on one network; more than 254 "
+                    "vehicles are split over MAVLink networks as swarm sitl and swarm run "
+                    "split them): SIH parameters / environment "
                     "(degrees x 1e7, as PX4 v1.15's SIH wants them), Gazebo's PX4_HOME_* "
                     "variables, JSON, or the bundled emulator's --positions file.")
     pz.add_argument("mission")
     pz.add_argument("--format", choices=["sih", "gazebo", "json", "sitl"], default="sih",
                     help="sih (default), gazebo, json, or sitl: a --positions file for "
                          "swarm sitl")
+    pz.add_argument("--networks", type=int, metavar="K",
+                    help="MAVLink networks the fleet flies on (default: as few as hold it, "
+                         "254 vehicles each)")
     pz.set_defaults(func=cmd_placement)
 
     pl = sub.add_parser("plot", help="draw the figures of a run directory")
