@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import cProfile
 import json
 import math
@@ -90,14 +91,15 @@ class Accounting:
     """Wall time spent inside the commander's hot paths, by wrapping them (in this process
     only: the emulator runs in its own). Costs about a microsecond per call."""
 
-    PARTS: ClassVar[dict[str, tuple[type, str]]] = {
-        "decode": (Codec, "decode"),
-        "link_rx": (Station, "receive"),
-        "solver": (FormationControl, "step"),
-        "setpoints": (VehicleLink, "set_velocity"),
-        "link_tx": (Station, "messages_to_send"),
-        "encode": (Codec, "encode"),
-        "send": (transport._UdpConn, "send"),
+    PARTS: ClassVar[dict[str, tuple[tuple[type, str], ...]]] = {
+        # each with its lean lane (a datagram of one LOCAL_POSITION_NED, a flush's setpoints)
+        "decode": ((Codec, "decode"), (Codec, "position_frame")),
+        "link_rx": ((Station, "receive"), (Station, "take_position")),
+        "solver": ((FormationControl, "step"),),
+        "setpoints": ((VehicleLink, "set_velocity"), (Station, "set_velocities")),
+        "link_tx": ((Station, "messages_to_send"), (Station, "output")),
+        "encode": ((Codec, "encode"), (Codec, "encode_setpoints")),
+        "send": ((transport._UdpConn, "send"),),
     }
 
     def __init__(self, clock=time.perf_counter) -> None:
@@ -109,10 +111,11 @@ class Accounting:
         """The same over the mission loop alone: cpu and wall [s], and seconds by part."""
 
     def __enter__(self) -> Accounting:
-        for part, (cls, name) in self.PARTS.items():
-            orig = cls.__dict__[name]
-            self._saved.append((cls, name, orig))
-            setattr(cls, name, self._wrap(part, orig))
+        for part, where in self.PARTS.items():
+            for cls, name in where:
+                orig = cls.__dict__[name]
+                self._saved.append((cls, name, orig))
+                setattr(cls, name, self._wrap(part, orig))
         fly = SwarmRun.__dict__["fly_mission"]
         self._saved.append((SwarmRun, "fly_mission", fly))
         acct = self
@@ -289,7 +292,21 @@ async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict
     the vehicles' telemetry (pre-encoded) goes through the transport's receive path as
     datagrams would, every tick runs the formation control and sends every vehicle's
     setpoint through the transport to a UDP sink. What it measures is the commander's
-    cost, not whether an emulator keeps up."""
+    cost, not whether an emulator keeps up.
+
+    Flown twice from the same start: once as it is, for the totals, and once with every
+    part wrapped by ``Accounting`` for the split. The wrappers read the CPU clock twice a
+    call, about as much as the lean receive lane's own work per datagram, so the parts
+    are shares of a slower pass and the totals come from the bare one."""
+    bare = await _budget_pass(n, rate, solver, seconds, None)
+    acct = Accounting(clock=time.process_time)
+    await _budget_pass(n, rate, solver, seconds, acct)
+    parts = {k: v / seconds for k, v in acct.seconds.items()}
+    return {**bare, "parts_per_s": parts}
+
+
+async def _budget_pass(n: int, rate: float, solver: str, seconds: float,
+                       acct: Accounting | None) -> dict:
     import socket
 
     from commander.link.transport import Transport, mav_factory
@@ -316,21 +333,20 @@ async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict
         await tr.open()
         transports.append(tr)
     conns = [transports[shard[i]].conns[0] for i in range(n)]
+    # Every vehicle "sends" from the sink's address: the setpoints go to the sink.
     addrs = [("127.0.0.1", sink.getsockname()[1])] * n
     rng = np.random.default_rng(0)
     control = FormationControl(mission, solver, rng)
     pos0 = mission.initial_positions()
-    links = [transports[shard[i]].station.link(sysid[i]) for i in range(n)]
     # Warm up: the first solve of a process loads the compiled solver (SwarmRun does this
     # before connecting, too).
     control.step(0.0, pos0, np.ones(n, dtype=bool), None, velocities=np.zeros((n, 3)),
                  age=np.zeros(n), uplink=np.zeros(n))
-    acct = Accounting(clock=time.process_time)
     rx_cpu = tick_cpu = 0.0
     per = [len(st) / seconds for st in streams]
     idx = [0] * n
     dt = 1.0 / rate
-    with acct:
+    with acct if acct is not None else contextlib.nullcontext():
         cpu0 = time.process_time()
         for k in range(int(seconds * rate)):
             t_now[0] = t = k * dt
@@ -348,8 +364,9 @@ async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict
             pos = pos0.copy()  # the layout: the telemetry above is stationary
             out = control.step(t, pos, active, None, velocities=np.zeros((n, 3)),
                                age=np.zeros(n), uplink=np.zeros(n))
-            for i in range(n):
-                links[i].set_velocity(out.v_cmd[i], t)
+            for k_tr, tr in enumerate(transports):  # as SwarmRun's tick, per network
+                rows = [i for i in range(n) if shard[i] == k_tr]
+                tr.station.set_velocities([sysid[i] for i in rows], out.v_cmd[rows], t)
             for tr in transports:
                 tr.flush()
             tick_cpu += time.process_time() - c1
@@ -357,12 +374,11 @@ async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict
     for tr in transports:
         tr.close()
     sink.close()
-    parts = {k: v / seconds for k, v in acct.seconds.items()}
     return {"vehicles": n, "rate": rate, "solver": solver, "cpu_per_s": cpu / seconds,
             "rx_per_s": rx_cpu / seconds, "tick_per_s": tick_cpu / seconds,
             "messages_per_s": sum(len(st) for st in streams) / seconds,
-            "parts_per_s": parts, "tick_ms": 1e3 * tick_cpu / (seconds * rate),
-            "networks": len(transports),
+            "tick_ms": 1e3 * tick_cpu / (seconds * rate), "networks": len(transports),
+            "lean_lanes": transport.LEAN_RX and transport.LEAN_TX,
             "load_average": os.getloadavg()}
 
 
@@ -447,7 +463,12 @@ async def main() -> None:
                     help="the mission's safety.stale_timeout (default: the mission default)")
     ap.add_argument("--decode-limit", action="store_true",
                     help="frames per CPU second one core decodes, by message type")
+    ap.add_argument("--no-lean", action="store_true",
+                    help="the link without its lean lanes (every datagram decoded into "
+                         "messages, one message object and encode per setpoint), to compare")
     args = ap.parse_args()
+    if args.no_lean:
+        transport.LEAN_RX = transport.LEAN_TX = False
     if args.decode_limit:
         rows = decode_limit(args.rate)
         print(f"{'message':>20} {'signed':>6} {'bytes':>5} {'Hz':>5} {'pymavlink/s':>11} "
