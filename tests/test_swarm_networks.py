@@ -16,6 +16,7 @@ from commander.dialect.codec import Codec
 from commander.link import urls
 from commander.link.errors import CommandTimeout
 from commander.link.events import RouteChanged
+from commander.link.ids import vehicle_ranges
 from commander.link.protocol import Station, vehicle_id, vehicle_list, vehicle_name
 from commander.link.transport import Transport, mav_factory
 from commander.mission import parse_mission
@@ -59,6 +60,43 @@ def test_messages_name_a_vehicle_by_network_and_system_id():
     assert RouteChanged(vehicle_id(1, 1), "a", "b", 0.0).text.startswith("vehicle 1:1: ")
     assert RouteChanged(5, "a", "b", 0.0).text.startswith("vehicle 5: ")
     assert str(CommandTimeout(vehicle_id(2, 9), 400, "no answer")).startswith("vehicle 2:9: ")
+
+
+def test_vehicle_ranges_join_runs_of_system_ids_on_one_network():
+    assert vehicle_ranges([]) == "[]" and vehicle_ranges([5]) == "[5]"
+    assert vehicle_ranges([2, 1]) == "[1, 2]"
+    ids = [*range(1, 251), *(vehicle_id(1, s) for s in (*range(1, 250), 252))]
+    assert vehicle_ranges(ids) == "[1..250, 1:1..1:249, 1:252]"
+
+
+async def test_preflight_names_a_large_fleets_problems_once_per_kind():
+    """A thousand vehicles without a position make one reason, their ids as ranges (the
+    message listed every vehicle with its reason: some 30,000 characters)."""
+    from types import SimpleNamespace
+
+    from commander.swarm import phases
+
+    station = Station(mav_factory())
+    sysids = [vehicle_id(k // 250, 1 + k % 250) for k in range(1000)]
+    station.expect(sysids)
+    links = [station.link(s) for s in sysids]
+    for lk in links[:600]:
+        lk.telemetry.t_position = 99.0
+        lk.telemetry.landed_state = 1  # on the ground
+    for lk in links[600:]:
+        lk.telemetry.landed_state = 1
+    links[3].telemetry.landed_state = 2  # in the air
+    links[4].telemetry.battery_remaining = 0.1
+    mission = parse_mission(grid(6, 2), source="t")
+    run = SimpleNamespace(phase="", now=lambda: 100.0, links=lambda: links, n=1000,
+                          mission=mission)
+    with pytest.raises(phases.PhaseFailed) as e:
+        await phases.preflight(run)
+    text = str(e.value)
+    assert "no recent position from 400 of 1000 vehicle(s) [2:101..2:250, 3:1..3:250]" in text
+    assert "not on the ground (landed state 2): vehicle(s) [4]" in text
+    assert "vehicle 5: battery 10% at or below" in text
+    assert len(text) < 400
 
 
 def test_the_station_keys_vehicles_by_network_and_system_id():

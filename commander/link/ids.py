@@ -31,3 +31,25 @@ def vehicle_name(vid: int) -> str:
 def vehicle_list(vids: Iterable[int]) -> str:
     """Vehicles as messages list them: ``[1, 2, 3]`` on network 0, ``[1:1, 1:2]`` on others."""
     return "[" + ", ".join(vehicle_name(v) for v in vids) + "]"
+
+
+def vehicle_ranges(vids: Iterable[int]) -> str:
+    """Vehicles as a long list is best read: runs of consecutive system ids on one network
+    joined, ``[1..250, 1:1..1:250, 2:7]`` (a run of two stays two names)."""
+    parts: list[str] = []
+    run: list[int] = []
+
+    def close() -> None:
+        if len(run) > 2:
+            parts.append(f"{vehicle_name(run[0])}..{vehicle_name(run[-1])}")
+        else:
+            parts.extend(vehicle_name(v) for v in run)
+
+    for v in sorted(set(vids)):
+        if run and v != run[-1] + 1:
+            close()
+            run = []
+        run.append(v)
+    if run:
+        close()
+    return "[" + ", ".join(parts) + "]"

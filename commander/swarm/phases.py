@@ -30,6 +30,7 @@ import numpy as np
 from ..dialect import GeoPoint, mavlink, ned_to_geo
 from ..dialect.px4 import VELOCITY_PID, param_field
 from ..link.frames import origin_offset
+from ..link.ids import vehicle_ranges
 from ..link.protocol import (
     CommandError,
     CommandTemporarilyRejected,
@@ -301,18 +302,29 @@ def velocity_pid_check(run: SwarmRun) -> None:
 async def preflight(run: SwarmRun) -> None:
     run.phase = "preflight"
     now = run.now()
-    problems = []
     thr = run.mission.safety.low_battery.threshold
+    silent: list[int] = []
+    airborne: dict[int, list[int]] = {}
+    battery: list[str] = []
     for lk in run.links():
         t = lk.telemetry
         if now - t.t_position > run.mission.safety.stale_timeout:
-            problems.append(f"vehicle {vehicle_name(lk.sysid)}: no recent position")
+            silent.append(lk.sysid)
         if not t.landed:
-            problems.append(f"vehicle {vehicle_name(lk.sysid)}: not on the ground (landed state "
-                            f"{t.landed_state})")
+            airborne.setdefault(t.landed_state, []).append(lk.sysid)
         if math.isfinite(t.battery_remaining) and t.battery_remaining <= thr:
-            problems.append(f"vehicle {vehicle_name(lk.sysid)}: battery "
-                            f"{t.battery_remaining:.0%} at or below the {thr:.0%} threshold")
+            battery.append(f"vehicle {vehicle_name(lk.sysid)}: battery "
+                           f"{t.battery_remaining:.0%} at or below the {thr:.0%} threshold")
+    # One line per kind of problem, the vehicles as ranges: a thousand vehicles that all
+    # miss their position make one readable reason, not a thousand.
+    problems = []
+    if silent:
+        problems.append(f"no recent position from {len(silent)} of {run.n} vehicle(s) "
+                        f"{vehicle_ranges(silent)}")
+    for state, vids in sorted(airborne.items()):
+        problems.append(f"not on the ground (landed state {state}): vehicle(s) "
+                        f"{vehicle_ranges(vids)}")
+    problems += battery
     if problems:
         raise PhaseFailed("preflight", "; ".join(problems))
     # PX4 refuses to arm while its pre-arm checks fail (estimator settling after boot; on
