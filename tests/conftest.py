@@ -317,3 +317,24 @@ CLOSE_PAIR_EDITS = (("count: 3", "count: 2"),
                     ("[5.0, 0.0]]", "[2.0, 0.0]]"), ("time_limit: 40.0", "time_limit: 14.0"))
 """tests/missions/quick_3.yaml as two vehicles 0.6 m apart in a line on a 2 m leg: a pair
 held closer than two estimates 0.5 m off the truth can tell apart."""
+
+
+def grid_mission(n: int, rows: int, name: str, seconds: float = 4.0,
+                 rate: float = 10.0) -> dict:
+    """A mission dict: ``n`` vehicles in a grid of ``rows`` rows, 2 m apart, flying half a
+    metre per second of ``seconds`` north with the apf solver (no game), no tlog or plots:
+    the link and fleet tests' flight, whose subject is not the formation."""
+    cols = n // rows
+    return {
+        "name": name,
+        "vehicles": {"count": n, "radius": 0.15,
+                     "layout": {"type": "grid", "rows": rows, "columns": cols, "spacing": 2.0}},
+        "formations": [{"shape": "grid", "rows": rows, "columns": cols, "spacing": 2.0}],
+        "leader": {"waypoints": [[0.0, 0.0], [0.5 * seconds, 0.0]], "speed": 0.5,
+                   "altitude": 1.5},
+        "solver": {"name": "apf"},
+        "controller": {"rate": rate},
+        "safety": {"min_vehicles": 1},
+        "simulation": {"time_limit": seconds + 25.0},
+        "recording": {"tlog": False, "plots": False},
+    }

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import free_udp_ports
+from conftest import free_udp_ports, grid_mission
 from pymavlink import mavutil
 from test_mirror import PEER_SYSID, Peer, peer_port
 
@@ -55,20 +55,7 @@ def peer():
 
 
 def grid(n: int, rows: int, seconds: float = 4.0) -> dict:
-    cols = n // rows
-    return {
-        "name": f"mirror_networks_{n}",
-        "vehicles": {"count": n, "radius": 0.15,
-                     "layout": {"type": "grid", "rows": rows, "columns": cols, "spacing": 2.0}},
-        "formations": [{"shape": "grid", "rows": rows, "columns": cols, "spacing": 2.0}],
-        "leader": {"waypoints": [[0.0, 0.0], [0.5 * seconds, 0.0]], "speed": 0.5,
-                   "altitude": 1.5},
-        "solver": {"name": "apf"},
-        "controller": {"rate": 10.0},
-        "safety": {"min_vehicles": 1},
-        "simulation": {"time_limit": seconds + 25.0},
-        "recording": {"tlog": False, "plots": False},
-    }
+    return grid_mission(n, rows, f"mirror_networks_{n}", seconds)
 
 
 # --- the mapping ------------------------------------------------------------------------

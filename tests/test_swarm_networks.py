@@ -10,7 +10,7 @@ import signal
 import sys
 
 import pytest
-from conftest import free_udp_ports
+from conftest import free_udp_ports, grid_mission
 
 from commander.dialect.codec import Codec
 from commander.link import urls
@@ -26,20 +26,7 @@ from sitl.fleet import Fleet
 
 
 def grid(n: int, rows: int, seconds: float = 4.0, rate: float = 10.0) -> dict:
-    cols = n // rows
-    return {
-        "name": f"networks_{n}",
-        "vehicles": {"count": n, "radius": 0.15,
-                     "layout": {"type": "grid", "rows": rows, "columns": cols, "spacing": 2.0}},
-        "formations": [{"shape": "grid", "rows": rows, "columns": cols, "spacing": 2.0}],
-        "leader": {"waypoints": [[0.0, 0.0], [0.5 * seconds, 0.0]], "speed": 0.5,
-                   "altitude": 1.5},
-        "solver": {"name": "apf"},
-        "controller": {"rate": rate},
-        "safety": {"min_vehicles": 1},
-        "simulation": {"time_limit": seconds + 25.0},
-        "recording": {"tlog": False, "plots": False},
-    }
+    return grid_mission(n, rows, f"networks_{n}", seconds, rate)
 
 
 def test_network_groups_keep_a_flat_list_one_network():
