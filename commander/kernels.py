@@ -706,7 +706,10 @@ def ivya_c_solve(raw, words, warm, X, F, C, blocks, bptr, p_chaos, span, vmax, h
         for i in range(n):
             u[m, i] = (raw[m * n + i] >> np.uint64(11)) * unit
     x = ivya_c_box(u, span, vmax)
-    project_rows(x.reshape((m_n * n, 3)), vmax, X.reshape((m_n * n, 3)))
+    for m in range(m_n):  # project_ball of the box (project_rows)
+        for i in range(n):
+            X[m, i, 0], X[m, i, 1], X[m, i, 2] = _ball(x[m, i, 0], x[m, i, 1], x[m, i, 2],
+                                                       vmax)
     uc = np.empty((m_n, n, 3))
     base = m_n * n
     for m in range(m_n):
@@ -867,18 +870,20 @@ def _sq3(x0: float, x1: float, x2: float) -> float:
     return (x0 * x0 + x2 * x2) + x1 * x1
 
 
+@jit(inline=True)
+def _ball(y0: float, y1: float, y2: float, vmax: float):
+    """``project_ball`` of one row: y * (vmax / max(|y|, vmax)), the norm summed as einsum
+    sums it and NaN propagated as ``np.maximum`` propagates it."""
+    norm = math.sqrt(_sq3(y0, y1, y2))
+    s = vmax / (norm if (norm > vmax or norm != norm) else vmax)
+    return y0 * s, y1 * s, y2 * s
+
+
 @jit
 def project_rows(v, vmax, out):
-    """``project_ball`` of the rows of v (K, 3), C-contiguous, into out (K, 3):
-    v * (vmax / max(|v|, vmax)), with the norm summed as einsum sums it and NaN
-    propagated as ``np.maximum`` propagates it."""
+    """``project_ball`` of the rows of v (K, 3), C-contiguous, into out (K, 3)."""
     for r in range(v.shape[0]):
-        y0, y1, y2 = v[r, 0], v[r, 1], v[r, 2]
-        norm = math.sqrt(_sq3(y0, y1, y2))
-        s = vmax / (norm if (norm > vmax or norm != norm) else vmax)
-        out[r, 0] = y0 * s
-        out[r, 1] = y1 * s
-        out[r, 2] = y2 * s
+        out[r, 0], out[r, 1], out[r, 2] = _ball(v[r, 0], v[r, 1], v[r, 2], vmax)
 
 
 @jit
@@ -900,6 +905,36 @@ def own_terms(pos, vel, slots, w, n, e1, e2, dt, a, c, k):
         a[i] = ai
         c[i, 0], c[i, 1], c[i, 2] = c0, c1, c2
         k[i] = scale * (e1 * _sq3(v0, v1, v2) + e2 * _sq3(r0, r1, r2)) - ai * _sq3(c0, c1, c2)
+
+
+@jit(inline=True)
+def _heap_order(key):
+    """Indices ordering key (N,) ascending (heap sort: plain loops, quick to compile,
+    unlike numba's np.argsort; ties in any order)."""
+    n = key.shape[0]
+    order = np.arange(n)
+    for start in range(n // 2 - 1, -1, -1):
+        root = start
+        while 2 * root + 1 < n:
+            child = 2 * root + 1
+            if child + 1 < n and key[order[child + 1]] > key[order[child]]:
+                child += 1
+            if key[order[child]] <= key[order[root]]:
+                break
+            order[root], order[child] = order[child], order[root]
+            root = child
+    for end in range(n - 1, 0, -1):
+        order[0], order[end] = order[end], order[0]
+        root = 0
+        while 2 * root + 1 < end:
+            child = 2 * root + 1
+            if child + 1 < end and key[order[child + 1]] > key[order[child]]:
+                child += 1
+            if key[order[child]] <= key[order[root]]:
+                break
+            order[root], order[child] = order[child], order[root]
+            root = child
+    return order
 
 
 @jit
@@ -930,8 +965,10 @@ def no_pair_within(pos, r):
     for d in range(1, 3):
         if hi[d] - lo[d] > hi[ax] - lo[ax]:
             ax = d
-    key = pos[:, ax].copy()
-    order = np.argsort(key)
+    key = np.empty(n)
+    for i in range(n):
+        key[i] = pos[i, ax]
+    order = _heap_order(key)
     gap = math.sqrt(r2) * (1.0 + 1e-9)
     for a in range(n):
         i = order[a]
@@ -967,7 +1004,9 @@ def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
         pptr[pj[e] + 1] += 1
     for i in range(n):
         pptr[i + 1] += pptr[i]
-    fill = pptr[:n].copy()
+    fill = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        fill[i] = pptr[i]
     pdst = np.empty(2 * p, dtype=np.int64)
     pdp = np.empty((2 * p, 3))
     for e in range(p):
@@ -994,20 +1033,23 @@ def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
         kptr[code[o]] = s + 1
         ov[s] = veh[o]
         okind_g[s] = code[o]
-        oprm_g[s] = prm[o]
+        for q in range(prm.shape[1]):
+            oprm_g[s, q] = prm[o, q]
     optr = np.zeros(n + 1, dtype=np.int64)
     for o in range(ko):
         optr[ov[o] + 1] += 1
     for i in range(n):
         optr[i + 1] += optr[i]
-    fill = optr[:n].copy()
+    for i in range(n):
+        fill[i] = optr[i]
     okind = np.empty(ko, dtype=np.int64)
     oprm = np.empty((ko, prm.shape[1]))
     for o in range(ko):
         s = fill[ov[o]]
         fill[ov[o]] = s + 1
         okind[s] = okind_g[o]
-        oprm[s] = oprm_g[o]
+        for q in range(prm.shape[1]):
+            oprm[s, q] = oprm_g[o, q]
     return pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g
 
 
@@ -1057,7 +1099,8 @@ def subgame_tables(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, pack
         if local[veh[o]] >= 0:
             sveh[count], scol[count] = local[veh[o]], col[o]
             code[count] = codes[col[o]]
-            prm[count] = packed[col[o]]
+            for q in range(packed.shape[1]):
+                prm[count, q] = packed[col[o], q]
             count += 1
     pi, pj = sub[:, 0].copy(), sub[:, 1].copy()
     pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g = game_csr(

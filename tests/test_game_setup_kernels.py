@@ -147,3 +147,14 @@ def test_no_pair_within_never_hides_a_pair_the_tree_finds():
     assert not kernels.no_pair_within(np.array([[0.0, 0.0, 0.0], [2e4, 0.0, 0.0]]), r)
     assert kernels.no_pair_within(np.zeros((1, 3)), r)
     assert kernels.no_pair_within(np.array([[0.0, 0.0, 0.0], [r + 2e-3, 0.0, 0.0]]), r)
+
+
+def test_heap_order_sorts():
+    from commander import kernels
+
+    rng = np.random.default_rng(2)
+    for n in (0, 1, 2, 3, 8, 33, 200):
+        key = rng.integers(0, 5, n).astype(float) if n % 2 else rng.normal(size=n)
+        order = kernels._heap_order(key)
+        assert sorted(order.tolist()) == list(range(n))
+        assert np.all(np.diff(key[order]) >= 0)
