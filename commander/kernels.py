@@ -908,32 +908,29 @@ def own_terms(pos, vel, slots, w, n, e1, e2, dt, a, c, k):
 
 
 @jit(inline=True)
+def _sift_down(key, order, root, end):
+    """Heap sort's step: move order[root] down the max-heap order[:end] (keyed by key)."""
+    while 2 * root + 1 < end:
+        child = 2 * root + 1
+        if child + 1 < end and key[order[child + 1]] > key[order[child]]:
+            child += 1
+        if key[order[child]] <= key[order[root]]:
+            break
+        order[root], order[child] = order[child], order[root]
+        root = child
+
+
+@jit(inline=True)
 def _heap_order(key):
     """Indices ordering key (N,) ascending (heap sort: plain loops, quick to compile,
     unlike numba's np.argsort; ties in any order)."""
     n = key.shape[0]
     order = np.arange(n)
     for start in range(n // 2 - 1, -1, -1):
-        root = start
-        while 2 * root + 1 < n:
-            child = 2 * root + 1
-            if child + 1 < n and key[order[child + 1]] > key[order[child]]:
-                child += 1
-            if key[order[child]] <= key[order[root]]:
-                break
-            order[root], order[child] = order[child], order[root]
-            root = child
+        _sift_down(key, order, start, n)
     for end in range(n - 1, 0, -1):
         order[0], order[end] = order[end], order[0]
-        root = 0
-        while 2 * root + 1 < end:
-            child = 2 * root + 1
-            if child + 1 < end and key[order[child + 1]] > key[order[child]]:
-                child += 1
-            if key[order[child]] <= key[order[root]]:
-                break
-            order[root], order[child] = order[child], order[root]
-            root = child
+        _sift_down(key, order, 0, end)
     return order
 
 
