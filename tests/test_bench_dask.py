@@ -125,8 +125,23 @@ def test_convergence_through_a_dask_scheduler_equals_the_serial_one(cluster, tmp
 
 def test_local_cluster_keeps_the_order_of_the_items():
     items = list(range(7))
+    before = dict(os.environ)
     got = runner.run_map(operator.neg, items, [str(i) for i in items], workers=2, quiet=True)
     assert got == [-i for i in items]
+    # The workers' environment stays theirs: Dask's nanny sets it in this process before
+    # spawning them, and NUMBA_NUM_THREADS=1 left here made every later compilation in
+    # this process fail (this process's numba pool had started with one thread per core).
+    assert dict(os.environ) == before
+
+
+def test_this_process_compiles_after_a_local_cluster_ran():
+    """A kernel compiled in this process after a local cluster ran (first use, empty
+    cache): it failed with "Cannot set NUMBA_NUM_THREADS ..." while the cluster's worker
+    environment was left in this process."""
+    numba.set_num_threads(numba.get_num_threads())  # this process's pool is started
+    runner.run_map(operator.neg, [1, 2], ["a", "b"], workers=2, quiet=True)
+    fresh = numba.njit(cache=False)(lambda x: x * 2 + 1)
+    assert fresh(20) == 41
 
 
 def test_process_pool_stands_in_without_dask(monkeypatch):

@@ -125,6 +125,29 @@ run that needed a kernel not yet in numba's on-disk cache (a fresh install, an e
 source file) failed on a local cluster."""
 
 
+@contextlib.contextmanager
+def _environ_kept():
+    """Keep this process's environment as it is: Dask's nanny puts its pre-spawn
+    environment into ``os.environ`` here before it spawns a worker, and leaves it. Here
+    that would be NUMBA_NUM_THREADS=1 in the process that started the cluster, whose
+    next compilation (its numba pool started with another count) would then fail as the
+    workers' did. Yields a function that puts it back at once (called once the workers are
+    up); it is put back on exit too."""
+    before = dict(os.environ)
+
+    def restore() -> None:
+        for k in [k for k in os.environ if k not in before]:
+            del os.environ[k]
+        for k, v in before.items():
+            if os.environ.get(k) != v:
+                os.environ[k] = v
+
+    try:
+        yield restore
+    finally:
+        restore()
+
+
 def _spawn_environ() -> dict[str, str]:
     """Dask's pre-spawn environment of the workers with :data:`WORKER_ENV` added."""
     import dask
@@ -195,6 +218,7 @@ def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str]
         if scheduler is None:
             import dask
 
+            restore = stack.enter_context(_environ_kept())
             stack.enter_context(dask.config.set(
                 {"distributed.nanny.pre-spawn-environ": _spawn_environ()}))
             cluster = stack.enter_context(dd.LocalCluster(
@@ -202,6 +226,7 @@ def run_map(fn: Callable[[Any], Any], items: Sequence[Any], notes: Sequence[str]
                 dashboard_address=None, silence_logs=logging.ERROR,
                 # no dashboard, and its HTTP endpoint on any free local port, not 8787
                 scheduler_kwargs={"dashboard_address": "127.0.0.1:0"}))
+            restore()
             client = stack.enter_context(dd.Client(cluster))
         else:
             client = stack.enter_context(dd.Client(scheduler))
