@@ -188,7 +188,8 @@ async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path):
     assert [ap.sysid for ap in fleet.autopilots] == [1, 2, 3, 1, 2, 3]
     summary = json.loads((res.run_dir / "summary.json").read_text())
     names = [v["name"] for v in summary["vehicles"]]
-    assert names == ["0:1", "0:2", "0:3", "1:1", "1:2", "1:3"]
+    # Named as the run's messages name them (and swarm placement): network 0 by system id.
+    assert names == ["1", "2", "3", "1:1", "1:2", "1:3"]
     assert [(v["network"], v["sysid"]) for v in summary["vehicles"]] == [
         (0, 1), (0, 2), (0, 3), (1, 1), (1, 2), (1, 3)]
     assert [v["vehicle"] for v in summary["vehicles"]] == [1, 2, 3, 257, 258, 259]

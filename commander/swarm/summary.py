@@ -62,7 +62,7 @@ import numpy as np
 
 from .. import plot
 from ..failsafe import Status
-from ..link.protocol import split_vehicle_id
+from ..link.ids import split_vehicle_id, vehicle_name
 from ..mcap_export import write_run_mcap
 from ..metrics import POSITION_FILTER_TAU, RunRecord, compute_metrics, smooth_positions
 from ..tick import reported_accuracy_margin
@@ -227,11 +227,13 @@ def _fleet_latency(run: SwarmRun, arrays: dict[str, np.ndarray]) -> dict[str, An
 
 def vehicle_fields(run: SwarmRun, vid: int) -> dict[str, Any]:
     """How summary.json names a vehicle: ``sysid`` on one network; on several, its
-    ``vehicle`` id (unique), ``name`` (NETWORK:SYSID), ``network`` and ``sysid`` there."""
+    ``vehicle`` id (unique), ``name`` (as the run's messages and ``swarm placement`` name
+    it: the system id on network 0, NETWORK:SYSID on the others), ``network`` and
+    ``sysid`` there."""
     if run.network_count == 1:
         return {"sysid": vid}
     net, sysid = split_vehicle_id(vid)
-    return {"vehicle": vid, "name": f"{net}:{sysid}", "network": net, "sysid": sysid}
+    return {"vehicle": vid, "name": vehicle_name(vid), "network": net, "sysid": sysid}
 
 
 def _vehicles(run: SwarmRun, arrays: dict[str, np.ndarray]) -> list[dict[str, Any]]:
