@@ -25,9 +25,16 @@ of that split, and every instance whose system id is not ``i + 1`` must boot wit
 reads ``MAV_SYS_ID`` once, when MAVLink starts, right after ``rcS`` has set it, so a
 ``param set`` in the instance's shell comes too late: change that line of the build's
 ``etc/init.d-posix/rcS`` to ``param set MAV_SYS_ID ${PX4_MAV_SYS_ID:-$((px4_instance+1))}``
-and start each instance with the ``PX4_MAV_SYS_ID`` printed for it. Instance ``i`` still
-sends to ``14540 + i``, so network ``k`` is the port range of its instances and the
-station connects once per network (the ``--connect`` lines printed).
+and start each instance with the ``PX4_MAV_SYS_ID`` printed for it. The station tells the
+networks apart by port: network ``k`` is the port range of its instances and the station
+connects once per network (the ``--connect`` lines printed). Stock PX4 v1.15 sends
+instance ``i``'s offboard link to ``14540 + i`` only up to instance 9 and every later one
+to 14549 (``etc/init.d-posix/px4-rc.mavlink``), which would merge the networks on one port
+and their equal system ids; so that file needs edits too, printed with the placements:
+delete the 14549 line; move PX4's own offboard port (``14580 + i``), which from the 41st
+instance on lies in the station's range ``14540 .. 14540 + N - 1``, above that range; and,
+from the 261st instance, delete the camera link, whose ports ``14280 + i`` reach the
+station's range as well.
 
 The reference point is the mission's ``origin`` or, without one, PX4 SITL's default home
 (the point the bundled emulator uses); the commander's frame needs only the relative
@@ -49,6 +56,32 @@ PX4_OFFBOARD_PORT = 14540
 SYSID_VARIABLE = "PX4_MAV_SYS_ID"
 """The environment variable the edited ``rcS`` line reads (see the module's notes)."""
 RCS_LINE = f"param set MAV_SYS_ID ${{{SYSID_VARIABLE}:-$((px4_instance+1))}}"
+PX4_OFFBOARD_LOCAL = 14580
+"""Where PX4 SITL instance i listens for its offboard link (14580 + i)."""
+PX4_PAYLOAD_LOCAL = 14280
+"""Where PX4 SITL instance i listens for its camera (payload) link (14280 + i)."""
+STOCK_CLAMP_LINE = '[ "$px4_instance" -gt 9 ] && udp_offboard_port_remote=14549'
+"""The line of PX4 v1.15's ``px4-rc.mavlink`` that sends instances from 10 on to 14549."""
+
+
+def mavlink_edits(n: int, base_port: int = PX4_OFFBOARD_PORT) -> list[str]:
+    """The edits of the build's ``etc/init.d-posix/px4-rc.mavlink`` that give each of ``n``
+    instances its own offboard port ``base_port + i`` with no port of an instance inside
+    the station's range ``base_port .. base_port + n - 1`` (see the module's notes)."""
+    edits = [f"delete the line '{STOCK_CLAMP_LINE}' (it sends every instance from 10 on "
+             f"to 14549)"]
+    top = base_port + n  # the first port above the station's range
+    if PX4_OFFBOARD_LOCAL < top:
+        local = -(-top // 10) * 10
+        edits.append(f"replace 'udp_offboard_port_local=$(({PX4_OFFBOARD_LOCAL}+px4_instance))' "
+                     f"with 'udp_offboard_port_local=$(({local}+px4_instance))' (PX4's own "
+                     f"port {PX4_OFFBOARD_LOCAL}+i would lie in the station's {base_port}.."
+                     f"{top - 1})")
+    if PX4_PAYLOAD_LOCAL + n > base_port:
+        edits.append(f"delete the camera link's 'mavlink start -x -u "
+                     f"$udp_onboard_payload_port_local ...' line (its port "
+                     f"{PX4_PAYLOAD_LOCAL}+i would reach the station's {base_port}..)")
+    return edits
 
 
 def layout(n: int, networks: int | None = None) -> list[tuple[int, int]]:
@@ -119,10 +152,12 @@ def render(mission: Mission, fmt: str = "sih", networks: int | None = None) -> s
         urls = connect_urls(len(rows), networks)
         lines = [f"# {mission.name}: {len(rows)} PX4 SITL instances ({fmt}) on {nets} MAVLink "
                  "networks, system ids from 1 on each; instance i is started with px4 -i i "
-                 "and sends to 14540+i",
+                 "and must send to 14540+i",
                  f"# each instance needs its MAV_SYS_ID at boot: in the build's "
                  f"etc/init.d-posix/rcS, replace 'param set MAV_SYS_ID $((px4_instance+1))' "
                  f"with '{RCS_LINE}' and start it with the {SYSID_VARIABLE} given below",
+                 "# and its own offboard port: in the build's etc/init.d-posix/px4-rc.mavlink,",
+                 *(f"#   {e}" for e in mavlink_edits(len(rows))),
                  "# connect with: swarm run MISSION " + " ".join(f"--connect {u}"
                                                                 for u in urls)]
     for r in rows:

@@ -93,3 +93,76 @@ def test_a_split_that_cannot_be_flown_is_refused_naming_networks(networks, words
 def test_an_unknown_format_is_refused_naming_it():
     with pytest.raises(ValueError, match="format: 'qgc' is not one of sih, gazebo, json, sitl"):
         render(load_mission("missions/demo_5.yaml"), "qgc")
+
+
+# The port lines of PX4 v1.15.4's etc/init.d-posix/px4-rc.mavlink (SIH: the display link).
+STOCK_RC_MAVLINK = """\
+udp_offboard_port_local=$((14580+px4_instance))
+udp_offboard_port_remote=$((14540+px4_instance))
+[ "$px4_instance" -gt 9 ] && udp_offboard_port_remote=14549 # (comment cut here)
+udp_onboard_payload_port_local=$((14280+px4_instance))
+udp_onboard_payload_port_remote=$((14030+px4_instance))
+udp_onboard_gimbal_port_local=$((13030+px4_instance))
+udp_onboard_gimbal_port_remote=$((13280+px4_instance))
+udp_gcs_port_local=$((18570+px4_instance))
+mavlink start -x -u $udp_gcs_port_local -r 4000000 -f
+mavlink start -x -u $udp_offboard_port_local -r 4000000 -f -m onboard \
+-o $udp_offboard_port_remote
+mavlink start -x -u $udp_onboard_payload_port_local -r 4000 -f -m onboard \
+-o $udp_onboard_payload_port_remote
+mavlink start -x -u $udp_onboard_gimbal_port_local -r 400000 -m gimbal \
+-o $udp_onboard_gimbal_port_remote
+"""
+
+
+def apply_edits(text: str, edits: list[str]) -> str:
+    """Carry out placement's printed edits ("delete the line 'X'", "replace 'X' with 'Y'",
+    "delete the camera link's 'mavlink start -x -u $V ...' line") on ``text``."""
+    lines = text.splitlines()
+    for e in edits:
+        if m := re.match(r"replace '([^']*)' with '([^']*)'", e):
+            assert sum(ln == m[1] for ln in lines) == 1, e
+            lines = [m[2] if ln == m[1] else ln for ln in lines]
+        elif m := re.match(r"delete the (?:camera link's )?(?:line )?'([^']*?)(?: \.\.\.)?'", e):
+            hit = [ln for ln in lines if ln.startswith(m[1])]
+            assert len(hit) == 1, e
+            lines.remove(hit[0])
+        else:
+            raise AssertionError(f"edit not understood: {e}")
+    return "\n".join(lines)
+
+
+def bound_ports(text: str, instance: int) -> tuple[set[int], int]:
+    """The UDP ports instance ``instance`` binds, and where it sends its offboard link,
+    by evaluating the file's assignments and `mavlink start` lines."""
+    env: dict[str, int] = {}
+    binds: set[int] = set()
+    for ln in text.splitlines():
+        if m := re.fullmatch(r"(\w+)=\$\(\((\d+)\+px4_instance\)\)", ln):
+            env[m[1]] = int(m[2]) + instance
+        elif m := re.match(r'\[ "\$px4_instance" -gt (\d+) \] && (\w+)=(\d+)', ln):
+            if instance > int(m[1]):
+                env[m[2]] = int(m[3])
+        elif m := re.match(r"mavlink start -x -u \$(\w+)", ln):
+            binds.add(env[m[1]])
+    return binds, env["udp_offboard_port_remote"]
+
+
+@pytest.mark.parametrize(("n", "rows"), [(255, 5), (300, 10), (600, 10)])
+def test_the_printed_mavlink_edits_give_every_instance_its_own_port_outside_the_stations(n, rows):
+    from commander.placement import PX4_OFFBOARD_PORT, mavlink_edits
+
+    station = set(range(PX4_OFFBOARD_PORT, PX4_OFFBOARD_PORT + n))
+    # Stock PX4 merges instances from 10 on at 14549 and binds inside the station's range.
+    stock = [bound_ports(STOCK_RC_MAVLINK, i) for i in range(n)]
+    assert {r for _, r in stock[10:]} == {14549}
+    assert any(b & station for b, _ in stock)
+    edited = apply_edits(STOCK_RC_MAVLINK, mavlink_edits(n))
+    ports = [bound_ports(edited, i) for i in range(n)]
+    assert [r for _, r in ports] == [PX4_OFFBOARD_PORT + i for i in range(n)]
+    every = [p for b, _ in ports for p in b]
+    assert not set(every) & station
+    assert len(every) == len(set(every))  # no two instances (or links) share a port
+    text = render(grid_mission(n, rows), "sih")
+    for e in mavlink_edits(n):
+        assert f"#   {e}" in text
