@@ -595,3 +595,39 @@ def fence_rows_kernel(p, v, idx, margin, fence, normals, limit, i_out, f_out, h0
             vn_out[m] = normals[f, 0] * v[i, 0] + normals[f, 1] * v[i, 1] + normals[f, 2] * v[i, 2]
             m += 1
     return m
+
+
+@_jit
+def cylinder_surface_kernel(p, rows, dist, near):
+    """``commander.obstacles.Cylinder.surface`` of points ``p`` (M, 3) to the cylinders
+    ``rows`` (C, >= 5: centre north, east, radius, z_min, z_max) into ``dist`` (M, C)
+    and ``near`` (M, C, 3), with the numpy path's operations in its order (the norms as
+    ``sqrt((x x + y y) + z z)``, ``np.minimum`` and ``np.clip`` as _min/_max). Only the
+    usual case: False (outputs undefined) when a point is on or within 1e-12 of an axis
+    (or not finite there) or inside a cylinder; the caller then takes the numpy path."""
+    m, c = p.shape[0], rows.shape[0]
+    for a in range(m):
+        px, py, pz = p[a, 0], p[a, 1], p[a, 2]
+        for k in range(c):
+            cx, cy, cr, zmin, zmax = rows[k, 0], rows[k, 1], rows[k, 2], rows[k, 3], rows[k, 4]
+            hx = px - cx
+            hy = py - cy
+            rho = math.sqrt(hx * hx + hy * hy)
+            if not rho > _TINY:
+                return False
+            if rho < cr and pz > zmin and pz < zmax:
+                return False
+            ux = hx / rho
+            uy = hy / rho
+            r = _min(rho, cr)
+            q0 = cx + ux * r
+            q1 = cy + uy * r
+            q2 = _min(_max(pz, zmin), zmax)
+            dx = px - q0
+            dy = py - q1
+            dz = pz - q2
+            dist[a, k] = math.sqrt((dx * dx + dy * dy) + dz * dz)
+            near[a, k, 0] = q0
+            near[a, k, 1] = q1
+            near[a, k, 2] = q2
+    return True

@@ -191,6 +191,36 @@ def _hypot(x: np.ndarray, y: np.ndarray, z: np.ndarray | None = None) -> np.ndar
     return np.sqrt(s)
 
 
+def _cylinder_surface_compiled(p: np.ndarray, rows: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """``Cylinder.surface`` by ``commander.avoid_kernels.cylinder_surface_kernel`` (the
+    same bits), or None where it leaves the call to the numpy path: no compiled kernels
+    (``avoid_kernels.ACCEL``, imported here on first use so that this module loads no
+    numba), arguments other than float64 arrays, a point on an axis or inside."""
+    global _AVOID_KERNELS
+    if _AVOID_KERNELS is None:
+        from commander import avoid_kernels
+
+        _AVOID_KERNELS = avoid_kernels if avoid_kernels.ACCEL else False
+    if (_AVOID_KERNELS is False or type(p) is not np.ndarray or p.dtype != np.float64
+            or p.ndim < 1 or p.shape[-1] != 3 or type(rows) is not np.ndarray
+            or rows.dtype != np.float64 or rows.ndim != 2 or rows.shape[1] < 5):
+        return None
+    lead = p.shape[:-1]
+    c = rows.shape[0]
+    dist = np.empty((*lead, c))
+    near = np.empty((*lead, c, 3))
+    if not _AVOID_KERNELS.cylinder_surface_kernel(
+            np.ascontiguousarray(p).reshape(-1, 3), np.ascontiguousarray(rows),
+            dist.reshape(-1, c), near.reshape(-1, c, 3)):
+        return None
+    return dist, near
+
+
+_AVOID_KERNELS: Any = None
+"""``commander.avoid_kernels`` once imported, False without its compiled kernels."""
+
+
 def _face_pick(depths: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For points inside a solid: the face of smallest depth (the first on a tie), its
     depth negated and its nearest point. depths (M, F), faces (M, F, 3) -> ((M,), (M, 3))."""
@@ -294,6 +324,14 @@ class Cylinder(Shape):
 
     @staticmethod
     def surface(p, rows):
+        fast = _cylinder_surface_compiled(p, rows)
+        if fast is not None:
+            return fast
+        return Cylinder._surface_numpy(p, rows)
+
+    @staticmethod
+    def _surface_numpy(p, rows):
+        """The reference of ``surface`` (``avoid_kernels.cylinder_surface_kernel``)."""
         cx, cy, cr, zmin, zmax = rows[:, 0], rows[:, 1], rows[:, 2], rows[:, 3], rows[:, 4]
         px, py, pz = p[..., 0, None], p[..., 1, None], p[..., 2, None]  # (..., 1)
         hx, hy = px - cx, py - cy  # (..., C) from the axis

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from matplotlib import patches
 
-from commander import kernels, mission, plot
+from commander import avoid_kernels, kernels, mission, plot
 from commander.obstacles import (
     KINDS,
     PACKED_WIDTH,
@@ -234,6 +234,38 @@ def test_surface_has_the_bits_of_the_plain_formulation(cls):
             assert g.shape == w.shape and g.tobytes() == w.tobytes()
     d, _ = cls.surface(q[:3000], rows)
     assert (d < 0).sum() > 10  # the inside branch was taken
+
+
+@pytest.mark.skipif(not avoid_kernels.ACCEL, reason="needs numba")
+def test_compiled_cylinder_surface_has_the_numpy_paths_bits():
+    # Points outside every cylinder (the usual case) go through the compiled kernel; it
+    # gives the numpy reference's bits, for points of several leading shapes, above,
+    # below and beside the pillars, at -0.0 and on the clamp of the caps.
+    from commander.obstacles import _cylinder_surface_compiled
+
+    shapes = [Cylinder((1.0, 1.0), 0.3, -3.0, 0.0), Cylinder((0.0, 0.0), 0.5, -2.0, -0.0),
+              Cylinder((-1.0, 0.5), 0.25, -1.0, -0.5)]
+    rows = Cylinder.table(shapes)
+    rng = np.random.default_rng(11)
+    q = rng.uniform([-2.0, -2.0, -3.2], [2.0, 2.0, 0.3], (6000, 3))
+    d_ref, _ = Cylinder._surface_numpy(q, rows)
+    q = q[(d_ref > 0).all(axis=1)]
+    special = np.array([[0.0, 0.8, -0.0], [-0.0, -0.9, 0.0], [1.0, 1.5, -3.0],
+                        [-1.0, 0.9, -0.5], [-1.0, 0.1, -1.0], [0.6, 0.0, -2.5]])
+    q = np.concatenate([q, special])
+    assert len(q) > 3000
+    for pts in (q, q.reshape(-1, 1, 3), q[: 3 * (len(q) // 3)].reshape(-1, 3, 3)):
+        got = _cylinder_surface_compiled(pts, rows)
+        assert got is not None
+        want = Cylinder._surface_numpy(pts, rows)
+        for g, w in zip(got, want, strict=True):
+            assert g.shape == w.shape and g.tobytes() == w.tobytes()
+        for g, w in zip(Cylinder.surface(pts, rows), want, strict=True):
+            assert g.tobytes() == w.tobytes()
+    # Inside a pillar, on its axis or not finite there: the numpy path's call.
+    for bad in ([1.0, 1.1, -1.0], [0.0, 0.0, -5.0], [np.nan, 0.0, 0.0]):
+        assert _cylinder_surface_compiled(np.array([[3.0, 3.0, -1.0], bad]), rows) is None
+    assert _cylinder_surface_compiled(q.astype(np.float32), rows) is None
 
 
 def test_norm_has_the_bits_of_numpys():
