@@ -9,9 +9,12 @@
 
 The target is a real-time factor of at least 30 (a mission simulated 30x faster than it
 would fly). Each figure is the wall time of one whole ``simulate`` call, measured around
-it with ``time.perf_counter``; the simulation itself never reads a clock. A one-tick run
-of each method before the timed ones loads the compiled kernels, so that one-off cost
-(numba's disk cache, seconds on a fresh install) is not in the figures.
+it with ``time.perf_counter``; the simulation itself never reads a clock. One whole
+untimed run of each method before the timed ones loads the compiled kernels, so that
+one-off cost (numba's disk cache, seconds on a fresh install) is not in the figures: a
+one-tick run would load only the kernels of the first tick, and the kernels of the first
+coupled solve and of the first safety-filter programme (about 0.3 s from the cache) would
+load inside the timed run.
 
 ``--breakdown`` flies one more run of the first method under ``cProfile`` and prints the
 time per tick of each part of the loop (solver, game set-up, Nash gap, avoider, safety
@@ -165,7 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     print("-" * len(head))
     rows = []
     for method in methods:  # load the compiled kernels (numba's disk cache) before timing
-        simulate(mission, seed=0, solver=method, **{**overrides, "time_limit": mission.dt})
+        simulate(mission, seed=0, solver=method, **overrides)
     for method in methods:
         for seed in range(args.seeds):
             t0 = time.perf_counter()
