@@ -136,6 +136,17 @@ Signed traffic always takes the per-message path."""
 UDP_DRAIN = 64
 """Datagrams read from a socket per wake-up, beyond the one asyncio hands over."""
 
+UDP_TURN_BUDGET = 512
+"""Datagrams the drains of all UDP sockets together read per turn of the loop, beyond the
+one per socket asyncio hands over: each socket drains at most its share,
+``min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` (``Transport.drain_share``). One socket
+flooded is still read dry (its share is UDP_DRAIN); a thousand sockets each with a backlog
+are read one datagram each per turn, so a turn stays short and the timers (control
+ticks, command retries, the phases' waits) run between turns. With every socket drained
+up to UDP_DRAIN, a commander that fell behind at 1,000 vehicles read its sockets in turns
+of 15-35 s, one network after another, and vehicles whose sockets came late in a turn
+looked silent for seconds (preflight failed on "no recent position")."""
+
 
 class _UdpConn(_Conn, asyncio.DatagramProtocol):
     def __init__(self, transport: Transport, endpoint: Endpoint, network: int = 0):
@@ -158,7 +169,7 @@ class _UdpConn(_Conn, asyncio.DatagramProtocol):
         # port (forged frames that are dropped anyway) would queue the vehicle's own
         # telemetry behind it for seconds while the control ticks hold the loop. So the
         # socket is read dry, up to UDP_DRAIN datagrams, at each wake-up.
-        for _ in range(UDP_DRAIN if self._drain is not None else 0):
+        for _ in range(self.t.drain_share if self._drain is not None else 0):
             try:
                 data, addr = self._drain.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
@@ -278,6 +289,9 @@ class Transport:
         """Take datagrams of one LOCAL_POSITION_NED through the lean lane (``LEAN_RX``)."""
         self.lean_tx = LEAN_TX
         """Encode the setpoints of a flush together (``LEAN_TX``)."""
+        self.drain_share = UDP_DRAIN
+        """Datagrams each UDP socket reads per wake-up beyond asyncio's one: its share of
+        ``UDP_TURN_BUDGET`` (set when the connections open)."""
 
     def rx_signing(self, network: int) -> Signing | None:
         """The signing state that checks what arrives on ``network`` (network 0: the
@@ -314,7 +328,10 @@ class Transport:
             self.close()
             raise ConnectionStringError(f"cannot open {ep}: {e.strerror or e}") from e
         self._open = True
+        udp = sum(isinstance(c, _UdpConn) for c in self.conns)
+        self.drain_share = min(UDP_DRAIN, UDP_TURN_BUDGET // max(udp, 1))
         self._rearm()
+
 
     async def _open_serial(self, ep: Endpoint, network: int = 0) -> _Conn:
         try:

@@ -1,0 +1,91 @@
+"""A commander behind on its sockets reads every socket in short turns of the loop.
+
+Traced at 1,000 vehicles (4 networks, 1,000 UDP sockets) on a busy 2-core machine: the
+commander fell behind the telemetry, and with every ready socket drained up to
+``UDP_DRAIN`` datagrams per wake-up one turn of the loop grew to 15-35 s. The turn read
+the sockets one network after another, so vehicles whose sockets came late looked silent
+for seconds (preflight: "no recent position from 746 of 1000 vehicle(s)"), and no timer
+ran meanwhile (command retries, the phases' waits). The drains now share a budget per
+turn (``UDP_TURN_BUDGET``). These tests count datagrams per turn, not seconds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import socket
+
+from commander.dialect import Codec
+from commander.link import transport as transport_module
+from commander.link import urls
+from commander.link.protocol import Station
+from commander.link.transport import Transport, mav_factory
+
+SOCKETS = 8
+BACKLOG = 60
+"""Datagrams queued in each socket before the loop reads any (fits the default buffer)."""
+
+
+async def _first_turn(udp_ports, monkeypatch, budget: int) -> tuple[list[int], list[int]]:
+    """Queue BACKLOG datagrams in each of SOCKETS sockets, let the loop read; return the
+    datagrams each socket had read when the first turn ended, and in the end."""
+    monkeypatch.setattr(transport_module, "UDP_TURN_BUDGET", budget, raising=False)
+    base = udp_ports(SOCKETS)
+    station = Station(mav_factory())
+    loop = asyncio.get_running_loop()
+    tr = Transport(urls.parse_all([f"udpin://127.0.0.1:{base}+{SOCKETS}"]), station,
+                   clock=loop.time)
+    await tr.open()
+    assert len(tr.conns) == SOCKETS
+    at_turn_end: list[int] = []
+    seen = [False]
+    for conn in tr.conns:
+        inner = conn.received
+
+        def counted(data, addr, inner=inner):
+            if not seen[0]:
+                # Runs in the next turn: what was read by then is this turn's work.
+                seen[0] = True
+                loop.call_soon(lambda: at_turn_end.extend(
+                    c.stats.rx_datagrams for c in tr.conns))
+            inner(data, addr)
+
+        conn.received = counted
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for j in range(SOCKETS):
+            tx = Codec(1 + j, 1)
+            for k in range(BACKLOG):
+                sock.sendto(tx.encode(tx.mav.local_position_ned_encode(
+                    k, float(k), 0, 0, 0, 0, 0)), ("127.0.0.1", base + j))
+        for _ in range(4 * BACKLOG):
+            if sum(c.stats.rx_datagrams for c in tr.conns) == SOCKETS * BACKLOG:
+                break
+            await asyncio.sleep(0)
+        while not at_turn_end:
+            await asyncio.sleep(0)
+        final = [c.stats.rx_datagrams for c in tr.conns]
+    finally:
+        sock.close()
+        tr.close()
+    return at_turn_end, final
+
+
+async def test_a_turn_reads_every_socket_within_the_budget(udp_ports, monkeypatch):
+    """Every socket with a backlog is read in the first turn, and the turn reads at most
+    the budget beyond asyncio's one datagram per socket; the backlog is still all read,
+    over the following turns."""
+    budget = 16
+    first, final = await _first_turn(udp_ports, monkeypatch, budget)
+    assert len(first) == SOCKETS
+    assert all(n >= 1 for n in first)
+    assert sum(first) <= SOCKETS + budget
+    assert final == [BACKLOG] * SOCKETS
+
+
+async def test_one_socket_alone_is_still_read_dry(udp_ports, monkeypatch):
+    """With the budget large enough for every socket's full drain, a turn reads each
+    socket's backlog up to UDP_DRAIN (the flood case of test_security.py)."""
+    first, final = await _first_turn(udp_ports, monkeypatch,
+                                     SOCKETS * transport_module.UDP_DRAIN)
+    assert first == [BACKLOG] * SOCKETS
+    assert final == [BACKLOG] * SOCKETS
