@@ -20,6 +20,7 @@ here is their reference, which they match bit for bit (:data:`ACCEL`).
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -386,7 +387,7 @@ def step(
     else depends on the heading; the rest of the state is the same)."""
     if dt <= 0.0:
         return state
-    k = max(1, int(np.ceil(dt / params.max_substep)))
+    k = max(1, math.ceil(dt / params.max_substep))  # np.ceil's, for a finite dt > 0
     h = dt / k
     if (ACCEL if accel is None else accel) and _kernel.AVAILABLE:
         fast = _step_compiled(state, cmd, k, h, params, rng, yaw)
@@ -446,7 +447,7 @@ def _step_compiled(
     from ``rng``) when an argument is not what they take: float64 ndarrays of the
     documented shapes. The gusts' normal draws are made here, all ``k`` at once, which is
     the same stream as ``k`` draws of (N, 3)."""
-    n = state.n
+    n = state.pos.shape[0]
     on = np.ascontiguousarray(cmd.motors_on, dtype=bool)
     v3, v1 = (n, 3), (n,)
     limits = _NO_LIMITS if cmd.vel_limits is None else cmd.vel_limits
@@ -455,14 +456,25 @@ def _step_compiled(
     px4 = params.velocity_loop == "px4"
     vel_int = state.vel_int
     fresh_int = px4 and vel_int.shape != v3
-    if not (
-        _all_f64((state.pos, state.vel, cmd.vel_sp, cmd.pos_sp), v3)
-        and _all_f64((state.yaw, state.ground_z, cmd.yaw_sp, cmd.yaw_rate_sp), v1)
-        and on.shape == v1
-        and (limits is _NO_LIMITS or _is_f64(limits, v3))
+    # The checks below hold for a state this function returned and for a command it took
+    # before with the same n and loop (dtype and shape of an array do not change in
+    # place; its values may): those are not checked again.
+    last_state, last_cmd = _CHECKED
+    if not (cmd is last_cmd[0] and last_cmd[1] == (n, px4)):
+        if not (
+            _all_f64((cmd.vel_sp, cmd.pos_sp), v3)
+            and _all_f64((cmd.yaw_sp, cmd.yaw_rate_sp), v1)
+            and on.shape == v1
+            and (limits is _NO_LIMITS or _is_f64(limits, v3))
+            and (not px4 or cmd.loop_gains is None or _is_f64(cmd.loop_gains, (n, 6)))
+        ):
+            return None
+        _CHECKED[1] = (cmd, (n, px4))
+    if not (state is last_state[0] and last_state[1] == px4) and not (
+        _all_f64((state.pos, state.vel), v3)
+        and _all_f64((state.yaw, state.ground_z), v1)
         and (fresh_gust or _is_f64(gust, v3))
         and (not px4 or ((fresh_int or _is_f64(vel_int, v3)) and _is_f64(state.acc, v3)))
-        and (not px4 or cmd.loop_gains is None or _is_f64(cmd.loop_gains, (n, 6)))
     ):
         return None
     if fresh_gust:
@@ -498,9 +510,26 @@ def _step_compiled(
         sc = _kernel.yaw_next_arg(err, yaw_sp, yaw_rate_sp, on, yaw, float(h), coef)
         yaw = np.arctan2(sc[0], sc[1])
     if type(state) is State:
-        return State(pos=pos, vel=vel, yaw=yaw, acc=acc, ground_z=state.ground_z, gust=gust,
-                     vel_int=vel_int)
-    return replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust, vel_int=vel_int)
+        out = _new_state(pos, vel, yaw, acc, state.ground_z, gust, vel_int)
+    else:
+        out = replace(state, pos=pos, vel=vel, yaw=yaw, acc=acc, gust=gust, vel_int=vel_int)
+    _CHECKED[0] = (out, px4)
+    return out
+
+
+_CHECKED: list = [(None, None), (None, None)]
+"""What ``_step_compiled`` has checked: the last state it returned with its 'px4' loop
+flag, and the last command it took with its (n, 'px4' loop flag)."""
+
+
+def _new_state(pos, vel, yaw, acc, ground_z, gust, vel_int) -> State:
+    """``State(pos=pos, ...)`` with every field given, without the frozen dataclass's
+    generated ``__init__`` (one guarded ``object.__setattr__`` per field): the same
+    object, a few microseconds sooner (``_step_compiled`` makes one per physics step)."""
+    out = object.__new__(State)
+    out.__dict__.update(pos=pos, vel=vel, yaw=yaw, acc=acc, ground_z=ground_z, gust=gust,
+                        vel_int=vel_int)
+    return out
 
 
 def measure(

@@ -313,6 +313,30 @@ def test_compiled_step_takes_strided_inputs_and_falls_back_on_other_dtypes():
 
 
 @needs_numba
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_compiled_step_checks_again_what_it_has_not_checked():
+    # A state it returned and a command it took are not checked again; any other state or
+    # command is, even right after a checked one, and the chain of steps keeps the
+    # reference's bits.
+    s, cmd, params, dt = random_case(7, 12)
+    ref = got = s
+    for _ in range(4):
+        ref = ph.step(ref, cmd, dt, params, np.random.default_rng(1), accel=False)
+        got = ph.step(got, cmd, dt, params, np.random.default_rng(1), accel=True)
+        assert_same_states(ref, got)
+    assert isinstance(got, ph.State) and ph._CHECKED[0][0] is got
+    assert ph._CHECKED[1][0] is cmd
+    f32_state = replace(got, vel=got.vel.astype(np.float32))
+    assert ph._step_compiled(f32_state, cmd, 1, dt, params, np.random.default_rng(0)) is None
+    f32_cmd = replace(cmd, pos_sp=cmd.pos_sp.astype(np.float32))
+    assert ph._step_compiled(got, f32_cmd, 1, dt, params, np.random.default_rng(0)) is None
+    short = ph.Command(vel_sp=cmd.vel_sp[:5], pos_sp=cmd.pos_sp[:5], yaw_sp=cmd.yaw_sp[:5],
+                       yaw_rate_sp=cmd.yaw_rate_sp[:5], motors_on=cmd.motors_on[:5])
+    assert ph._step_compiled(got, short, 1, dt, params, np.random.default_rng(0)) is None
+    assert ph._step_compiled(got, cmd, 1, dt, params, np.random.default_rng(0)) is not None
+
+
+@needs_numba
 def test_compiled_step_keeps_the_gust_array_without_gusts():
     s, cmd, params, dt = random_case(1, 10)  # gusts off, a (10, 3) gust state
     assert params.gust_sigma == 0.0 and s.gust.shape == (10, 3)
