@@ -227,6 +227,7 @@ class Predictor:
         self.gain, self.filtered_sigma = kalman_gain(sigma_p, sigma_v, dt)
         self._keep = max(2, math.ceil(max_lead / dt) + 2)
         self._sent: deque[tuple[float, np.ndarray]] = deque()
+        self._sched: tuple[np.ndarray, np.ndarray] | None = None  # _schedule() until sent()
         self._p = np.full((n, 3), np.nan)  # (N, 3) estimate at the sample instant
         self._v = np.zeros((n, 3))  # (N, 3) last measured velocity
         self._t = np.full(n, -np.inf)  # (N,) sample instant of the estimate
@@ -240,6 +241,7 @@ class Predictor:
         self._sent.append((float(t), np.array(v_cmd, dtype=float)))
         while len(self._sent) > self._keep:
             self._sent.popleft()
+        self._sched = None
 
     def update(self, t: float, positions: np.ndarray, velocities: np.ndarray,
                age: np.ndarray, active: np.ndarray | None = None,
@@ -328,8 +330,15 @@ class Predictor:
         """When each remembered setpoint was sent and when the next one was, (K,) each,
         ascending (the last: inf): setpoint k acts on [times[k] + uplink, ends[k] +
         uplink)."""
-        times = np.array([s for s, _ in self._sent])
-        return times, np.append(times[1:], np.inf)
+        if self._sched is None:  # built once per setpoint sent (read-only)
+            times = np.array([s for s, _ in self._sent])
+            ends = np.empty_like(times)  # np.append(times[1:], np.inf)
+            ends[:-1] = times[1:]
+            ends[-1:] = np.inf
+            times.flags.writeable = False
+            ends.flags.writeable = False
+            self._sched = (times, ends)
+        return self._sched
 
     @property
     def integrator(self) -> np.ndarray:
