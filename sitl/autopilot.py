@@ -130,6 +130,8 @@ from commander.dialect.signing import (
     setup_signing_verdict,
 )
 
+_LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+
 
 class Mode(enum.Enum):
     """Flight modes the emulator flies, with their PX4 (main, sub) mode."""
@@ -506,6 +508,14 @@ class Autopilot:
         self.counters = {"commands": 0, "setpoints": 0, "foreign": 0, "refused_arming": 0,
                          "refused_signing": 0}
         self._out: list[tuple[bytes, Hashable | None]] = []
+        self.defer_position = False
+        """The owner encodes the LOCAL_POSITION_NED stream of all its vehicles at once
+        (``sitl.fleet``): ``update`` then takes the frame's place and sequence number
+        (``deferred_position``) and the owner fills it in (``put_position``) before it
+        takes the datagrams. Signed frames are always encoded here."""
+        self.deferred_position: tuple[int, int, int] | None = None
+        """(place in the queue, sequence number, time_boot_ms) of the position frame the
+        owner is to fill in, or None."""
         self.events: list[tuple[float, str]] = []
         """(time, text) of state changes, also sent as STATUSTEXT."""
 
@@ -577,6 +587,8 @@ class Autopilot:
         self._emit_streams(now)
 
     def datagrams_to_send(self) -> list[tuple[bytes, Hashable | None]]:
+        if self.deferred_position is not None:  # the owner did not fill it in
+            self.put_position(None)
         out, self._out = self._out, []
         return out
 
@@ -684,7 +696,35 @@ class Autopilot:
                 interval = self._intervals[msg_id]
                 nxt = due + interval
                 self._next_due[msg_id] = nxt if nxt > now else now + interval
-                self._send(self._builders[msg_id]())
+                if msg_id == _LPN_ID and self.defer_position and not self.signing.active:
+                    self._defer_position()
+                else:
+                    self._send(self._builders[msg_id]())
+
+    def _defer_position(self) -> None:
+        """Leave this update's LOCAL_POSITION_NED to the owner (``defer_position``): its
+        place in the queue and its sequence number are taken now, as ``_send`` would."""
+        mav = self._mav
+        self.deferred_position = (len(self._out), mav.seq, self.time_boot_ms())
+        self._out.append((b"", None))
+        mav.seq = (mav.seq + 1) & 0xFF
+
+    def put_position(self, frame: bytes | None) -> None:
+        """Fill the place ``_defer_position`` took: ``frame`` is the LOCAL_POSITION_NED the
+        owner encoded (with the sequence number taken, of ``_sense``), or None to encode it
+        here, one message."""
+        slot, seq, _ = self.deferred_position
+        self.deferred_position = None
+        if frame is None:
+            mav = self._mav
+            after, mav.seq = mav.seq, seq
+            frame = self.codec.encode(self._local_position_ned())
+            mav.seq = after
+        else:
+            st = self.codec.stats
+            st.tx_messages += 1
+            st.tx_bytes += len(frame)
+        self._out[slot] = (frame, None)
 
     def _heartbeat(self) -> mavlink.MAVLink_message:
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED

@@ -53,6 +53,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from commander.dialect.codec import POSITION_FRAME, encode_positions
 from commander.dialect.geodesy import GeoPoint
 from commander.dialect.px4 import DEFAULT_HOME, param_field
 from commander.dialect.signing import PX4_UNSIGNED_ALLOWED, Signing
@@ -329,6 +330,10 @@ class Fleet:
                                 allow_unsigned=PX4_UNSIGNED_ALLOWED))
             for i in range(n)
         ]
+        for ap in self.autopilots:
+            ap.defer_position = True  # the fleet encodes the position stream (tick)
+        self._sysids = np.array([ap.sysid for ap in self.autopilots])
+        self._compids = np.array([ap.compid for ap in self.autopilots])
         self._pilot_done = [False] * n
         self._false_landing_done = [False] * n
         self.endpoints: list[_Endpoint] = []
@@ -494,7 +499,28 @@ class Fleet:
                                  pos_horiz_accuracy=float(acc_h[i]),
                                  pos_vert_accuracy=float(acc_v[i])))
             self._log_events(i)
+        self._put_positions(pos, vel)
+        for i in range(len(aps)):
             self._flush(i, now)
+
+    def _put_positions(self, pos: np.ndarray, vel: np.ndarray) -> None:
+        """Encode the LOCAL_POSITION_NED frames the autopilots left to the fleet this tick
+        (``Autopilot.defer_position``) in one vectorised pass (``encode_positions``): the
+        same bytes each would have made of its ``Sense``, which holds these rows."""
+        aps = self.autopilots
+        due = [i for i, ap in enumerate(aps) if ap.deferred_position is not None]
+        if not due:
+            return
+        slots = [aps[i].deferred_position for i in due]
+        rows = np.array(due)
+        frames, ok = encode_positions(
+            np.array([s[1] for s in slots]), self._sysids[rows], self._compids[rows],
+            np.array([s[2] for s in slots], dtype=np.int64), pos[rows], vel[rows])
+        buf = frames.tobytes()
+        size = POSITION_FRAME.itemsize
+        good = ok.tolist()
+        for k, i in enumerate(due):
+            aps[i].put_position(buf[k * size:(k + 1) * size] if good[k] else None)
 
     def _command(self) -> physics.Command:
         """The autopilots' setpoints as the physics' command."""

@@ -37,7 +37,8 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from .signing import Signing
 
-__all__ = ["FAST_TYPES", "SETPOINT_FRAME", "Codec", "CodecStats", "mavlink"]
+__all__ = ["FAST_TYPES", "POSITION_FRAME", "SETPOINT_FRAME", "Codec", "CodecStats",
+           "encode_positions", "frame_crcs", "mavlink"]
 
 _crc16 = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (C), or None without fastcrc: then there is no fast path."""
@@ -118,21 +119,75 @@ def _crc_tables(length: int) -> tuple[np.ndarray, int]:
     return table, _crc16(bytes(length))
 
 
-_SPT_CRC: tuple[np.ndarray, int] | None = None
-"""The CRC tables of a setpoint frame's bytes 1..62 and its CRC extra (built at first use)."""
+_CRC_TABLES: dict[int, tuple[np.ndarray, int]] = {}
+"""``_crc_tables(length)`` by length (built at first use)."""
+
+
+def frame_crcs(frames: np.ndarray, crc_extra: int) -> np.ndarray:
+    """The MAVLink CRC of every row of ``frames`` (records of one unsigned MAVLink 2 frame
+    each, whole: magic, header, payload, CRC field), vectorised: over bytes 1 .. the
+    payload's end, then the message's ``crc_extra``. Every row must hold the same
+    (untrimmed) payload length."""
+    size = frames.dtype.itemsize
+    tables = _CRC_TABLES.get(size - 2)
+    if tables is None:
+        tables = _CRC_TABLES[size - 2] = _crc_tables(size - 2)
+    table, c0 = tables
+    raw = frames.view(np.uint8).reshape(len(frames), size)
+    body = raw[:, 1:size - 1].copy()
+    body[:, -1] = crc_extra  # the CRC runs over bytes 1 .. size-3 and then the CRC extra
+    k = np.arange(body.shape[1])
+    return np.bitwise_xor.reduce(table[k, body], axis=1) ^ np.uint16(c0)
 
 
 def setpoint_crcs(frames: np.ndarray) -> np.ndarray:
     """The CRC of every frame of ``frames`` (SETPOINT_FRAME records), vectorised."""
-    global _SPT_CRC
-    if _SPT_CRC is None:
-        _SPT_CRC = _crc_tables(SETPOINT_FRAME.itemsize - 2)
-    table, c0 = _SPT_CRC
-    raw = frames.view(np.uint8).reshape(len(frames), SETPOINT_FRAME.itemsize)
-    body = raw[:, 1:SETPOINT_FRAME.itemsize - 1].copy()
-    body[:, -1] = _SPT.crc_extra  # the CRC runs over bytes 1..62 and then the CRC extra
-    k = np.arange(body.shape[1])
-    return np.bitwise_xor.reduce(table[k, body], axis=1) ^ np.uint16(c0)
+    return frame_crcs(frames, _SPT.crc_extra)
+
+
+POSITION_FRAME = np.dtype([
+    ("magic", "u1"), ("len", "u1"), ("incompat", "u1"), ("compat", "u1"), ("seq", "u1"),
+    ("sysid", "u1"), ("compid", "u1"), ("msgid", "u1", (3,)),
+    ("time_boot_ms", "<u4"), ("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("vx", "<f4"),
+    ("vy", "<f4"), ("vz", "<f4"), ("crc", "<u2")])
+"""One unsigned MAVLink 2 LOCAL_POSITION_NED frame with its whole payload (28 bytes,
+``MAVLink_local_position_ned_message``'s wire order): 40 bytes."""
+_LPN_CLS = mavlink.MAVLink_local_position_ned_message
+assert POSITION_FRAME.itemsize == 12 + _LPN_CLS.unpacker.size
+assert list(POSITION_FRAME.names[8:-1]) == _LPN_CLS.ordered_fieldnames
+
+
+def encode_positions(seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray,
+                     time_ms: np.ndarray, pos: np.ndarray, vel: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Unsigned LOCAL_POSITION_NED frames of many senders in one vectorised pass, row k
+    with sequence number ``seq[k]`` from ``sysid[k]``/``compid[k]``: the bytes
+    ``Codec.encode`` makes of ``local_position_ned_encode(time_ms[k], *pos[k], *vel[k])``.
+    Returns (the POSITION_FRAME records, whether each row is such a frame). A row is not
+    when MAVLink 2 would trim its payload (a last field that packs to zero bytes, vz ==
+    0.0) or a value does not fit float32 as ``struct`` packs it: encode those one by
+    one. The caller checks that nothing is to be signed and advances the sequence
+    numbers (one frame per row)."""
+    n = len(seq)
+    f = np.zeros(n, POSITION_FRAME)
+    f["magic"] = 253
+    f["len"] = _LPN_CLS.unpacker.size
+    f["seq"] = seq
+    f["sysid"] = sysid
+    f["compid"] = compid
+    f["msgid"] = (_LPN_CLS.id & 0xFF, (_LPN_CLS.id >> 8) & 0xFF, _LPN_CLS.id >> 16)
+    f["time_boot_ms"] = time_ms
+    with np.errstate(over="ignore", invalid="ignore"):
+        f["x"], f["y"], f["z"] = pos[:, 0], pos[:, 1], pos[:, 2]
+        f["vx"], f["vy"], f["vz"] = vel[:, 0], vel[:, 1], vel[:, 2]
+    # struct packs NaN and inf as float32 too, but raises on a finite value beyond its
+    # range; MAVLink 2 trims a payload whose last bytes are zero (vz packing to +0.0).
+    raw = f.view(np.uint8).reshape(n, POSITION_FRAME.itemsize)
+    values = np.concatenate([pos, vel], axis=1)
+    fits = ~(np.isfinite(values) & (np.abs(values) > np.finfo(np.float32).max)).any(axis=1)
+    ok = fits & (raw[:, 34:38] != 0).any(axis=1)
+    f["crc"] = frame_crcs(f, _LPN_CLS.crc_extra)
+    return f, ok
 
 
 @dataclass
