@@ -161,6 +161,7 @@ def simulate(
     from commander.arrival import ArrivalJudge
     from commander.failsafe import dropped_obstacles
     from commander.metrics import RunRecord, compute_metrics
+    from commander.obstacles import norm
     from commander.tick import FormationControl, StationLag
 
     if isinstance(mission, str):
@@ -378,7 +379,7 @@ def simulate(
             stats[key].append(val)
 
         # -- end of mission ----------------------------------------------------------------
-        err_seen = np.linalg.norm(meas_p - slots_now, axis=-1)
+        err_seen = norm(meas_p - slots_now)  # np.linalg.norm(..., axis=-1)'s bits
         if judge.update(t, err_seen, active):
             completed, end_time = True, judge.end_time
             events.append((end_time, "all vehicles on their final slots"))
@@ -398,7 +399,8 @@ def simulate(
         for cut in cuts:
             while in_flight and in_flight[0][0] <= now + _EPS_T:
                 at, v_new, got = in_flight.popleft()
-                setpoint = np.where(got[:, None], v_new, setpoint)
+                # Delivered to all: v_new's values (a copy owned here), as np.where gives.
+                setpoint = v_new if got.all() else np.where(got[:, None], v_new, setpoint)
                 vehicles.received(got, at)
             events.extend(vehicles.advance(now, state.pos, bias))
             if delay > _EPS_T and abs(now - (t + meas_frac)) < _EPS_T:
