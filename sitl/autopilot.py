@@ -131,6 +131,12 @@ from commander.dialect.signing import (
 )
 
 _LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_ZERO3 = np.zeros(3)
+_ZERO3.flags.writeable = False
+_NAN3 = np.full(3, np.nan)
+_NAN3.flags.writeable = False
+"""Shared setpoint vectors (no velocity, no position target), read-only: a setpoint's
+vectors are replaced, never written into, once made (``Autopilot._mode_setpoint``)."""
 
 
 class Mode(enum.Enum):
@@ -1460,20 +1466,24 @@ class Autopilot:
                 self._hold_pos[:2] += delta / dist * stepd
 
     def _mode_setpoint(self) -> Setpoint:
-        """What the current mode asks for, before arming and the takeoff ramp are applied."""
+        """What the current mode asks for, before arming and the takeoff ramp are applied.
+
+        Its vectors are new arrays where they differ from the shared read-only zero and
+        NaN vectors (``_ZERO3``, ``_NAN3``): called on every update, and allocation was a
+        good part of a 1,000-vehicle fleet's time."""
         p = self.params
-        sp = Setpoint(vel_limits=np.array([p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"],
-                                           p["MPC_Z_VEL_MAX_DN"]]))
+        limits = np.array([p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"], p["MPC_Z_VEL_MAX_DN"]])
         mode = self.mode
         if mode is Mode.OFFBOARD and self._offboard_sp is not None:
+            sp = Setpoint(vel=_ZERO3, pos=_NAN3, vel_limits=limits)
             self._offboard_setpoint(sp, self._offboard_sp)
             return sp
-        sp.pos = self._hold_pos.copy()
-        sp.yaw = self._hold_yaw
+        pos = self._hold_pos.copy()
         if mode is Mode.LAND or (mode is Mode.RTL and self._rtl_phase == "land"):
-            sp.pos[2] = np.nan
-            sp.vel[2] = p["MPC_LAND_SPEED"]
-        return sp
+            pos[2] = np.nan
+            return Setpoint(vel=np.array([0.0, 0.0, p["MPC_LAND_SPEED"]]), pos=pos,
+                            yaw=self._hold_yaw, vel_limits=limits)
+        return Setpoint(vel=_ZERO3, pos=pos, yaw=self._hold_yaw, vel_limits=limits)
 
     def _update_setpoint(self) -> None:
         sp = self._mode_setpoint()
@@ -1482,8 +1492,8 @@ class Autopilot:
         if self.takeoff_state is TakeoffState.RAMPUP:
             sp.vel_limits[1] *= self._ramp(self.now)
         if not sp.motors_on:
-            sp.pos = np.full(3, np.nan)
-            sp.vel = np.zeros(3)
+            sp.pos = _NAN3
+            sp.vel = _ZERO3
         self._sp = sp
 
     def _offboard_setpoint(self, sp: Setpoint, msg) -> None:
@@ -1496,14 +1506,14 @@ class Autopilot:
         def rot(x: float, y: float) -> tuple[float, float]:
             return (c * x - s * y, s * x + c * y) if body else (x, y)
 
-        vel = np.zeros(3)
+        vel = _ZERO3
         if not tm & TM_VEL:
             vx, vy = rot(msg.vx, msg.vy)
-            vel[:] = (vx, vy, msg.vz)
-        pos = np.full(3, np.nan)
+            vel = np.array([vx, vy, msg.vz], dtype=float)
+        pos = _NAN3
         if not tm & TM_POS:
             px, py = rot(msg.x, msg.y)
-            pos[:] = (px, py, msg.z)
+            pos = np.array([px, py, msg.z], dtype=float)
             if frame in (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
                 pos += self._sense.pos
         sp.vel, sp.pos = vel, pos
