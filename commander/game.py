@@ -301,6 +301,15 @@ class FormationGame:
                 # tree would find, without building it (kernels.no_pair_within).
                 self.pairs = np.zeros((0, 2), dtype=int)
                 return
+            if ACCEL and self.n <= kernels.PAIRS_BRUTE_MAX:
+                # A few vehicles, none near the radius: every pair checked, the tree's
+                # pairs in its order (kernels.pairs_within); else the tree itself.
+                buf = np.empty((self.n * (self.n - 1) // 2, 2), dtype=np.int64)
+                count = kernels.pairs_within(np.ascontiguousarray(self.positions),
+                                             self.interaction_radius, buf)
+                if count >= 0:
+                    self.pairs = buf[:count]
+                    return
             pairs = cKDTree(self.positions).query_pairs(self.interaction_radius,
                                                         output_type="ndarray")
             pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs

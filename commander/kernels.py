@@ -934,6 +934,52 @@ def _heap_order(key):
     return order
 
 
+PAIRS_BRUTE_MAX = 64
+"""Most vehicles whose pairs ``pairs_within`` lists by checking every pair (the game asks
+the k-d tree beyond)."""
+
+
+@jit
+def pairs_within(pos, r, out):
+    """The pairs (i < j, in lexicographic order) of rows of pos (N, 3) within ``r`` of
+    each other into out (>= N (N - 1) / 2, 2); returns how many, or -1 where the caller
+    must ask the tree instead: a pair's distance within the rounding band of
+    ``no_pair_within`` around r (1 mm, plus 1e-9 of the box's diagonal squared), a
+    coordinate that is not finite (the tree raises on it) or a box wider than 10 km.
+    Outside that band ``cKDTree.query_pairs(r)`` finds exactly these pairs."""
+    n = pos.shape[0]
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    for i in range(n):
+        for d in range(3):
+            x = pos[i, d]
+            if not math.isfinite(x):
+                return -1
+            lo[d] = min(lo[d], x)
+            hi[d] = max(hi[d], x)
+    if n < 2:
+        return 0
+    diag2 = (hi[0] - lo[0]) ** 2 + (hi[1] - lo[1]) ** 2 + (hi[2] - lo[2]) ** 2
+    if diag2 > 1e8:
+        return -1
+    far2 = (r + 1e-3) ** 2 + 1e-9 * diag2
+    rn = r - 1e-3
+    near2 = rn * rn - 1e-9 * diag2 if rn > 0.0 else -1.0
+    count = 0
+    for i in range(n):
+        for j in range(i + 1, n):
+            d0, d1, d2 = pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1], pos[j, 2] - pos[i, 2]
+            dd = d0 * d0 + d1 * d1 + d2 * d2
+            if dd > far2:
+                continue
+            if not dd < near2:
+                return -1
+            out[count, 0] = i
+            out[count, 1] = j
+            count += 1
+    return count
+
+
 @jit
 def no_pair_within(pos, r):
     """True if no two rows of pos (N, 3) are within ``r`` of each other, with room to

@@ -118,6 +118,55 @@ def test_set_up_kernels_see_c_contiguous_arrays_only(monkeypatch):
             assert all(t.layout == "C" for t in sig if hasattr(t, "layout")), sig
 
 
+def test_pairs_within_lists_the_trees_pairs_or_defers_to_it():
+    """kernels.pairs_within gives the k-d tree's pairs in their sorted order wherever it
+    answers, and defers (-1) near the radius, on non-finite coordinates and huge boxes;
+    the game's pairs are the same either way."""
+    from scipy.spatial import cKDTree
+
+    from commander import kernels
+
+    rng = np.random.default_rng(10)
+    answered = deferred = with_pairs = 0
+    r = 0.7
+    for n in (2, 3, 5, 20, 40):
+        for spacing in (0.3, 0.69, 0.7, 0.701, 0.72, 1.0):
+            side = int(np.ceil(np.sqrt(n)))
+            grid = np.stack([np.arange(n) // side, np.arange(n) % side, np.zeros(n)], 1)
+            for noise in (0.0, 1e-12, 0.01, 0.2):
+                p = grid * spacing + rng.normal(0.0, noise, (n, 3)) + rng.uniform(-50, 50, 3)
+                tree = cKDTree(p).query_pairs(r, output_type="ndarray")
+                tree = tree[np.lexsort((tree[:, 1], tree[:, 0]))] if len(tree) else tree
+                buf = np.full((n * (n - 1) // 2, 2), -7, dtype=np.int64)
+                count = kernels.pairs_within(p, r, buf)
+                if count < 0:
+                    deferred += 1
+                    continue
+                answered += 1
+                with_pairs += count > 0
+                assert np.array_equal(buf[:count], tree.reshape(-1, 2)), (n, spacing, noise)
+    assert answered > 40 and deferred > 5 and with_pairs > 20
+    on = np.array([[0.0, 0.0, 0.0], [r, 0.0, 0.0]])
+    buf = np.empty((1, 2), dtype=np.int64)
+    assert kernels.pairs_within(on, r, buf) == -1
+    assert kernels.pairs_within(np.array([[np.nan, 0.0, 0.0], [5.0, 5.0, 5.0]]), r, buf) == -1
+    assert kernels.pairs_within(np.array([[0.0, 0.0, 0.0], [2e4, 0.0, 0.0]]), r, buf) == -1
+    assert kernels.pairs_within(np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0]]), r, buf) == 1
+    assert buf.tolist() == [[0, 1]]
+    # The game's pairs: the kernel's and the tree's agree, dtype and order included.
+    p = rng.normal(0.0, 0.6, (20, 3))
+    params = GameParams()
+    game = FormationGame(p, np.zeros((20, 3)), p, [], params=params)
+    old = kernels.PAIRS_BRUTE_MAX
+    kernels.PAIRS_BRUTE_MAX = 0  # the tree
+    try:
+        ref = FormationGame(p, np.zeros((20, 3)), p, [], params=params)
+    finally:
+        kernels.PAIRS_BRUTE_MAX = old
+    assert len(ref.pairs) > 3
+    assert game.pairs.dtype == ref.pairs.dtype and np.array_equal(game.pairs, ref.pairs)
+
+
 def test_no_pair_within_never_hides_a_pair_the_tree_finds():
     """kernels.no_pair_within lets the game skip the k-d tree only where the tree finds
     no pair: random sets from sparse to dense, pairs at the radius and just beyond it,
