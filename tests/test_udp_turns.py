@@ -6,7 +6,9 @@ commander fell behind the telemetry, and with every ready socket drained up to
 the sockets one network after another, so vehicles whose sockets came late looked silent
 for seconds (preflight: "no recent position from 746 of 1000 vehicle(s)"), and no timer
 ran meanwhile (command retries, the phases' waits). The drains now share a budget per
-turn (``UDP_TURN_BUDGET``). These tests count datagrams per turn, not seconds.
+turn (``UDP_TURN_BUDGET``); and what a command's ACK makes a link send, or a batch of
+commands awaited together, no longer costs a flush of every link each. These tests count
+datagrams per turn and visits, not seconds.
 """
 
 from __future__ import annotations
@@ -89,3 +91,73 @@ async def test_one_socket_alone_is_still_read_dry(udp_ports, monkeypatch):
                                      SOCKETS * transport_module.UDP_DRAIN)
     assert first == [BACKLOG] * SOCKETS
     assert final == [BACKLOG] * SOCKETS
+
+
+class _Conn:
+    """A connection that keeps what is sent to it."""
+
+    network = 0
+
+    def __init__(self) -> None:
+        self.sent: list[bytes] = []
+
+    def send(self, data: bytes, addr) -> None:
+        self.sent.append(data)
+
+
+def _heard_fleet(n: int) -> tuple[Transport, Station, _Conn]:
+    """A transport (no sockets) whose station has heard vehicles 1..n on one route."""
+    station = Station(mav_factory())
+    station.expect(list(range(1, n + 1)))
+    tr = Transport([], station, clock=lambda: 0.0)
+    conn = _Conn()
+    gcs = Codec(255, 190)
+    for sysid in range(1, n + 1):
+        tx = Codec(sysid, 1)
+        hb = tx.mav.heartbeat_encode(2, 12, 0, 0, 3)
+        tr._received(conn, gcs.decode(tx.encode(hb)), ("127.0.0.1", 14540 + sysid))
+    tr.flush()
+    conn.sent.clear()
+    return tr, station, conn
+
+
+def test_an_ack_sends_the_next_command_without_visiting_the_fleet(monkeypatch):
+    """A vehicle's next queued command goes out as its ACK is read, without a flush of
+    every link (connect: 22 commands per vehicle, one in flight at a time)."""
+    from commander.dialect import mavlink
+
+    tr, station, conn = _heard_fleet(50)
+    lk = station.link(7)
+    lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    att = mavlink.MAVLINK_MSG_ID_ATTITUDE
+    first = lk.set_message_interval(lpn, 10.0, 0.0)
+    second = lk.set_message_interval(att, 0.0, 0.0)
+    tr.flush()
+    assert len(conn.sent) == 1 and not first.done and not second.done
+    visits = []
+    for name in ("output", "messages_to_send"):
+        inner = getattr(station, name)
+        monkeypatch.setattr(station, name, lambda *a, inner=inner, name=name: (
+            visits.append(name), inner(*a))[1])
+    tx = Codec(7, 1)
+    ack = tx.mav.command_ack_encode(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 0, 0, 255, 190)
+    tr._received(conn, Codec(255, 190).decode(tx.encode(ack)), ("127.0.0.1", 14547))
+    assert first.done and first.error is None
+    assert visits == []
+    assert len(conn.sent) == 2
+    (cmd,) = Codec(1, 1).decode(conn.sent[1])
+    assert cmd.get_type() == "COMMAND_LONG" and cmd.target_system == 7
+    assert int(cmd.param1) == att
+
+
+async def test_commands_awaited_together_are_flushed_once(monkeypatch):
+    tr, station, _ = _heard_fleet(40)
+    pcs = [station.link(s).arm(0.0) for s in range(1, 41)]
+    for pc in pcs:  # answered already: run_all returns at once
+        pc.done = True
+    flushes = []
+    inner = tr.flush
+    monkeypatch.setattr(tr, "flush", lambda: (flushes.append(1), inner())[1])
+    res = await tr.run_all(pcs)
+    assert res == dict.fromkeys(range(1, 41))
+    assert len(flushes) == 1

@@ -413,9 +413,13 @@ class Transport:
         wants it, take the events, move the timer, check the waiters."""
         if answer:
             # A message that wants an answer at once (the vehicle's TIMESYNC request: a
-            # late answer would be read as link delay).
-            self.flush()
-        elif msgs:
+            # late answer would be read as link delay; a command's ACK, after which the
+            # link sends the next command it queued): what these links queued goes out
+            # now. Not a whole flush: that visits every vehicle and re-arms in full, and
+            # a thousand vehicles acknowledging 22 commands each during connect were 22,000
+            # flushes of 1,000 links, seconds of a loop that then read its sockets late.
+            self._send_output(touched)
+        if answer or msgs:
             # Telemetry moves no deadline; what does (a vehicle heard first or again, a
             # command answered) comes with an event, so only then is the timer looked at.
             # An IN_PROGRESS answer only postpones a retry: the timer then fires once
@@ -429,6 +433,8 @@ class Transport:
                     # full re-arm visits every vehicle, and a thousand vehicles answering
                     # a command were a million visits.
                     self._rearm_soon()
+            elif answer:
+                self._rearm_earlier(touched)  # the deadlines of what was just sent
         if msgs and self._waiters:
             self._check_waiters_soon()
 
@@ -607,6 +613,16 @@ class Transport:
         self._process_events()
         self._rearm()
 
+    def _send_output(self, links: list) -> None:
+        """Send what ``links`` queued (each message encoded on its own), without visiting
+        the others; the station's own heartbeat and the setpoint batch are left to
+        ``flush``."""
+        for lk in links:
+            if lk.has_output:
+                vid = lk.sysid
+                for msg in lk.messages_to_send():
+                    self._send(self._encoder.encode(msg), vid)
+
     def _send_setpoints(self, setpoints: list) -> None:
         rows = np.array([sp for sp, _ in setpoints], dtype=np.float64)
         buf = self._encoder.encode_setpoints(
@@ -654,9 +670,11 @@ class Transport:
         except TimeoutError:
             return False
 
-    async def run(self, pc: PendingCommand) -> None:
-        """Await a command; raises its CommandError when refused or not acknowledged."""
-        self.flush()
+    async def run(self, pc: PendingCommand, *, flush: bool = True) -> None:
+        """Await a command; raises its CommandError when refused or not acknowledged.
+        ``flush``: send what is queued first (``run_all`` does so once for all)."""
+        if flush:
+            self.flush()
         if not pc.done:
             fut = asyncio.get_running_loop().create_future()
             key = (pc.sysid, pc.command)
@@ -678,11 +696,14 @@ class Transport:
 
         async def one(pc: PendingCommand) -> None:
             try:
-                await self.run(pc)
+                await self.run(pc, flush=False)
                 out[pc.sysid] = None
             except CommandError as e:
                 out[pc.sysid] = e
 
+        # One flush for all: a flush visits every vehicle, and one per command made
+        # arming 1,000 vehicles a million visits (a 5 s stall of the loop).
+        self.flush()
         await asyncio.gather(*(one(pc) for pc in pcs))
         return out
 
