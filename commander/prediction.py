@@ -142,6 +142,79 @@ def _filter(t, age, z_p, z_v, active, p, v, t_prev, gain, gate):
     return out_p, out_v, out_t, step, h, resets
 
 
+_F64_MAX = float(np.finfo(np.float64).max)
+
+
+def _bridge(t, uplink, p_est, v_est, t_est, times, ends):
+    """The first part of :meth:`Predictor.predict_state` for the lag, with the numpy
+    path's operations (``np.minimum``/``np.maximum`` as ``a if a < b or a != a else b``):
+    the estimate with NaN -> 0 and +-inf -> +-max (``nan_to_num``), carried over the gap
+    before the first remembered setpoint when that one still acts; and the flight time
+    ``hs`` (K', N) under each setpoint from the first still acting on. Needs a finite ``t``
+    and ``uplink`` (N,) and at least one setpoint. -> (p (N, 3), v (N, 3), hs, first)."""
+    n = uplink.shape[0]
+    t_eff = np.empty(n)
+    start = np.empty(n)
+    umax = -math.inf
+    smin = math.inf
+    for i in range(n):
+        te = t + uplink[i]
+        t_eff[i] = te
+        st = t_est[i] if math.isfinite(t_est[i]) else te
+        start[i] = st
+        umax = uplink[i] if uplink[i] > umax else umax
+        smin = st if st < smin else smin
+    k_all = times.shape[0]
+    first = 0  # np.searchsorted(ends + umax, smin, "right") of the ascending ends
+    while first < k_all and not smin < ends[first] + umax:
+        first += 1
+    p = np.empty((n, 3))
+    v = v_est.copy()
+    for i in range(n):
+        for d in range(3):
+            x = p_est[i, d]
+            p[i, d] = (0.0 if x != x else _F64_MAX if x == math.inf
+                       else -_F64_MAX if x == -math.inf else x)
+    if first == 0:  # before the first remembered setpoint the measured velocity holds
+        for i in range(n):
+            a, b = times[0] + uplink[i], t_eff[i]
+            g = (a if a < b or a != a else b) - start[i]
+            g = g if g > 0.0 or g != g else 0.0
+            for d in range(3):
+                p[i, d] = p[i, d] + v[i, d] * g
+    hs = np.empty((k_all - first, n))
+    for r in range(k_all - first):
+        k = first + r
+        for i in range(n):
+            a, b = start[i], times[k] + uplink[i]
+            lo = a if a > b or a != a else b
+            a, b = t_eff[i], ends[k] + uplink[i]
+            hi = a if a < b or a != a else b
+            g = hi - lo
+            hs[r, i] = g if g > 0.0 or g != g else 0.0
+    return p, v, hs, first
+
+
+def _lag_apply(p, v, u, h, decay, tau):
+    """``response.lag_step`` in place, p, v, u (N, 3), h and decay = np.exp(-h / tau)
+    (N,), with its operations in its order."""
+    for i in range(p.shape[0]):
+        e, hi = decay[i], h[i]
+        for d in range(3):
+            dv = v[i, d] - u[i, d]
+            p[i, d] = (p[i, d] + u[i, d] * hi) + dv * (tau * (1.0 - e))
+            v[i, d] = u[i, d] + dv * e
+
+
+def _jit(fn):
+    """numba.njit with the project's settings, or ``fn`` itself without numba."""
+    if numba is None:  # pragma: no cover
+        return fn
+    return numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(fn)
+
+
+_bridge_kernel = _jit(_bridge)
+_lag_apply_kernel = _jit(_lag_apply)
 _filter_kernel = (numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(_filter)
                   if numba is not None else _filter)
 _NO_ACTIVE = np.zeros(0, dtype=bool)
@@ -359,6 +432,10 @@ class Predictor:
         velocity loop's integrator (zeros for the lag, which has none)."""
         uplink = _per_vehicle(uplink, self.n)
         self._uplink = uplink.copy()
+        if (ACCEL and self._sent and self.n and self.model.is_lag and isinstance(t, float | int)
+                and math.isfinite(t) and uplink.flags.c_contiguous
+                and bool(np.isfinite(uplink).all())):
+            return self._predict_lag_compiled(float(t), uplink)
         t_eff = t + uplink  # (N,)
         p = nan_to_num(self._p)
         v = self._v.copy()
@@ -378,6 +455,18 @@ class Predictor:
             h = np.maximum(hi - lo, 0.0)
             p, v, i = self.model.step(p, v, i, self._sent[k][1], h)
         return p, v, i
+
+    def _predict_lag_compiled(self, t: float, uplink: np.ndarray
+                              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`predict_state` of the lag by :func:`_bridge_kernel` and
+        :func:`_lag_apply_kernel`, with numpy's exp in between: the same bits."""
+        times, ends = self._schedule()
+        p, v, hs, first = _bridge_kernel(t, uplink, self._p, self._v, self._t, times, ends)
+        tau = float(self.model.tau)
+        decay = np.exp(-hs / tau)  # (K', N), elementwise as lag_step's
+        for r in range(hs.shape[0]):
+            _lag_apply_kernel(p, v, self._sent[first + r][1], hs[r], decay[r], tau)
+        return p, v, self._i.copy()
 
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
         """How far ahead of the newest sample the prediction reaches [s], (N,)."""

@@ -171,3 +171,46 @@ def test_compiled_filter_is_bit_identical_to_numpy(model, monkeypatch):
             assert np.array_equal(np.signbit(a), np.signbit(b)), name
         assert fast.resets == ref.resets
     assert fast.resets > 0
+
+
+def test_compiled_lag_prediction_is_bit_identical_to_numpy(monkeypatch):
+    """Predictor.predict_state of the lag by the compiled bridge and steps and by numpy:
+    the same (p, v, I) bits, for vehicles never sampled (NaN estimate), an infinite
+    estimate, samples older than every remembered setpoint (the bridge before the first)
+    and newer ones, per-vehicle uplinks and several setpoints still acting."""
+    import commander.prediction as prediction
+
+    n, dt = 8, 0.05
+    r = np.random.default_rng(12)
+    cases = 0
+    for trial in range(30):
+        pred = Predictor(n, dt, 0.25, 0.05, 0.05, max_lead=0.3 if trial % 3 else 2.0)
+        truth = r.normal(0.0, 2.0, (n, 3))
+        ticks = int(r.integers(1, 30))
+        for k in range(ticks):
+            t = k * dt
+            z_v = r.normal(0.0, 0.5, (n, 3))
+            z_v[r.random((n, 3)) < 0.1] = -0.0
+            age = r.choice([0.02, 0.07, 0.3, 1.5], n)
+            active = r.random(n) < 0.8
+            pred.update(t, truth + r.normal(0.0, 0.05, (n, 3)), z_v, age, active)
+            pred.sent(t, r.normal(0.0, 0.5, (n, 3)))
+        if trial % 5 == 0:
+            pred._p[0] = np.inf  # a non-finite estimate: nan_to_num's bounds
+        t = ticks * dt
+        for uplink in (np.full(n, 0.03), r.uniform(0.0, 0.4, n), np.zeros(n)):
+            out = {}
+            for accel in (True, False):
+                monkeypatch.setattr(prediction, "ACCEL", accel)
+                out[accel] = pred.predict_state(t, uplink)
+            for a, b in zip(out[True], out[False], strict=True):
+                assert a.shape == b.shape and a.tobytes() == b.tobytes()
+            cases += 1
+    assert cases == 90
+    # The path is taken: a Predictor with setpoints predicts through the kernels.
+    monkeypatch.setattr(prediction, "ACCEL", True)
+    calls = []
+    real = prediction._bridge_kernel
+    monkeypatch.setattr(prediction, "_bridge_kernel", lambda *a: calls.append(1) or real(*a))
+    pred.predict_state(t, np.full(n, 0.03))
+    assert calls
