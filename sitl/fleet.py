@@ -357,6 +357,17 @@ class Fleet:
             return self.sim_time
         return max(self.sim_time, (self._clock_now() - self._t0) * self.config.speed)
 
+    def vehicle_now(self) -> float:
+        """The time a datagram reaches the vehicles [s, simulated]: ``now``, but never
+        past the next physics step. A fleet that runs late (its loop busy, the machine
+        loaded) has its clock ahead of the simulation by up to ``_run``'s re-anchoring
+        slack and more while a burst of datagrams holds the loop; the autopilots must not
+        live in that future: a SET_MESSAGE_INTERVAL taken there scheduled its stream
+        that far ahead of the next update (at 1,000 vehicles during connect, positions
+        paused for up to a second), and a setpoint's stamp would lie ahead of the
+        updates that follow it."""
+        return min(self.now(), self.sim_time + 1.0 / self.config.rate)
+
     def _clock_now(self) -> float:
         return self._clock() if self._clock is not None else asyncio.get_running_loop().time()
 
@@ -646,7 +657,7 @@ class Fleet:
     def _deliver(self, i: int, ep: _Endpoint | None, data: bytes, addr) -> None:
         ap = self.autopilots[i]
         good_before = ap.codec.stats.rx_messages
-        now = self.now()
+        now = self.vehicle_now()
         ap.receive_datagram(data, addr, now)
         if ep is not None and ap.codec.stats.rx_messages > good_before:
             ep.learn(addr)

@@ -54,8 +54,8 @@ def test_encode_positions_leaves_trimmed_and_unpackable_rows_to_the_caller():
     vel[1, 2] = 0.0  # MAVLink 2 trims the payload's trailing zeros: a shorter frame
     vel[2, :] = 0.0
     pos[3, 0] = 1e39  # finite, but struct will not pack it as float32
-    frames, ok = encode_positions(np.zeros(n, int), np.ones(n, int), np.ones(n, int),
-                                  np.zeros(n, int), pos, vel)
+    _, ok = encode_positions(np.zeros(n, int), np.ones(n, int), np.ones(n, int),
+                             np.zeros(n, int), pos, vel)
     assert ok.tolist() == [True, False, False, False]
     assert len(_per_message(1, 0, 0, pos[1], vel[1])) < POSITION_FRAME.itemsize
 
@@ -131,3 +131,27 @@ def test_an_update_without_the_fleet_still_sends_its_position():
     out = ap.datagrams_to_send()
     assert any(d[7] == LPN and len(d) > 12 for d, _ in out)
     assert all(len(d) > 0 for d, _ in out)
+
+
+async def test_a_late_fleet_does_not_schedule_streams_in_its_future():
+    """The fleet's loop stalled for 2 s (no tick ran) when a SET_MESSAGE_INTERVAL for
+    LOCAL_POSITION_NED arrives: the stream is due at the next update, not 2 s of
+    simulated time later (the vehicles live at the simulation's time, not the clock's)."""
+    wall = [100.0]
+    fleet = Fleet(FleetConfig(count=2, rate=10.0, bind_base_port=0, base_port=9),
+                  clock=lambda: wall[0])
+    await fleet.start()
+    try:
+        wall[0] += 2.0  # no await since start: the fleet's task has not ticked
+        assert fleet.sim_time == 0.0 and fleet.now() == pytest.approx(2.0)
+        gcs = Codec(255, 190)
+        cmd = gcs.encode(gcs.mav.command_long_encode(
+            1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, LPN, 1e5, 0, 0, 0, 0, 0))
+        fleet._deliver(0, None, cmd, ("127.0.0.1", 9))
+        ap = fleet.autopilots[0]
+        assert ap.counters["commands"] == 1
+        assert ap._next_due[LPN] <= fleet.sim_time + 0.1 + 1e-9
+        fleet.tick(0.1)  # the update at 0.1 s sends it, and schedules the next
+        assert ap._next_due[LPN] == pytest.approx(0.2)
+    finally:
+        await fleet.stop()
