@@ -213,6 +213,20 @@ def _jit(fn):
     return numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(fn)
 
 
+def _margins(t, uplink, t_est, fs, sv, k, radius, half, active, out):
+    """``Predictor.safety_margin`` into out (N,), with the numpy path's operations in its
+    order (``np.maximum(x, y)`` as ``x if x > y or x != x else y``); ``active`` (N,) bool,
+    or (0,) for all."""
+    every = active.shape[0] == 0
+    for i in range(out.shape[0]):
+        x = (t + uplink[i]) - (t_est[i] if math.isfinite(t_est[i]) else t)
+        lead = x if x > 0.0 or x != x else 0.0
+        y = (radius + k * (fs + sv * lead)) - half
+        y = 0.0 if 0.0 > y else y
+        out[i] = y if every or active[i] else 0.0
+
+
+_margins_kernel = _jit(_margins)
 _bridge_kernel = _jit(_bridge)
 _lag_apply_kernel = _jit(_lag_apply)
 _filter_kernel = (numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(_filter)
@@ -471,6 +485,25 @@ class Predictor:
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
         """How far ahead of the newest sample the prediction reaches [s], (N,)."""
         return np.maximum(t + uplink - np.where(np.isfinite(self._t), self._t, t), 0.0)
+
+    def safety_margin(self, t: float, uplink: np.ndarray, radius: float, half: float,
+                      active: np.ndarray | None = None) -> np.ndarray:
+        """``np.maximum(0, radius + uncertainty(lead(t, uplink)) - half)``, (N,) [m], 0
+        where not ``active`` (None: all): what the safety filter adds to each vehicle's
+        distances (``commander.tick``). Compiled (:func:`_margins_kernel`, the same bits)
+        for float64 arrays; the numpy expression is the reference."""
+        if (ACCEL and isinstance(t, float | int) and _f64(uplink, (self.n,))
+                and uplink.flags.c_contiguous and (active is None or (
+                    type(active) is np.ndarray and active.dtype == np.bool_
+                    and active.shape == (self.n,)))):
+            out = np.empty(self.n)
+            _margins_kernel(float(t), uplink, self._t, float(self.filtered_sigma),
+                            float(self.sigma_v), SIGMA_K, float(radius), float(half),
+                            _NO_ACTIVE if active is None else np.ascontiguousarray(active),
+                            out)
+            return out
+        margin = np.maximum(0.0, radius + self.uncertainty(self.lead(t, uplink)) - half)
+        return margin if active is None else np.where(active, margin, 0.0)
 
     def uncertainty(self, lead: np.ndarray) -> np.ndarray:
         """Per-vehicle error margin [m], (N,): ``SIGMA_K`` standard deviations of the

@@ -214,3 +214,33 @@ def test_compiled_lag_prediction_is_bit_identical_to_numpy(monkeypatch):
     monkeypatch.setattr(prediction, "_bridge_kernel", lambda *a: calls.append(1) or real(*a))
     pred.predict_state(t, np.full(n, 0.03))
     assert calls
+
+
+def test_compiled_safety_margin_is_bit_identical_to_numpy(monkeypatch):
+    """Predictor.safety_margin compiled and by its numpy expression: the same bits, for
+    vehicles never sampled, samples newer than the uplinked instant (lead 0), margins
+    clipped at 0, NaN uplinks and inactive vehicles."""
+    import commander.prediction as prediction
+
+    n = 10
+    r = np.random.default_rng(13)
+    pred = Predictor(n, 0.05, 0.25, 0.05, 0.05)
+    pred.update(1.0, r.normal(0.0, 1.0, (n, 3)), r.normal(0.0, 0.5, (n, 3)),
+                r.choice([0.0, 0.02, 0.5, 2.0], n), r.random(n) < 0.8)
+    assert np.isinf(pred._t).any() and np.isfinite(pred._t).any()
+    seen = set()
+    for _ in range(40):
+        t = 1.0 + float(r.uniform(-0.5, 0.5))
+        uplink = r.uniform(-0.3, 0.3, n)
+        uplink[r.random(n) < 0.05] = np.nan
+        radius, half = float(r.uniform(0.0, 0.3)), float(r.uniform(0.0, 0.5))
+        for active in (None, r.random(n) < 0.7):
+            out = {}
+            for accel in (True, False):
+                monkeypatch.setattr(prediction, "ACCEL", accel)
+                out[accel] = pred.safety_margin(t, uplink, radius, half, active)
+            assert out[True].tobytes() == out[False].tobytes()
+            seen |= {"zero" if (out[False] == 0).any() else "", "positive"
+                     if (out[False] > 0).any() else "", "nan" if np.isnan(out[False]).any()
+                     else ""}
+    assert {"zero", "positive", "nan"} <= seen
