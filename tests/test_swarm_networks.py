@@ -208,15 +208,32 @@ async def test_a_large_fleet_asks_only_for_the_streams_the_commander_reads(tmp_p
     # LEAN_FROM is 255 vehicles; lowered here so that six vehicles take the same path.
     import commander.swarm.run as run_module
     from commander.dialect.codec import mavlink
+    from commander.link.protocol import VehicleLink
 
     monkeypatch.setattr(run_module, "LEAN_FROM", 1)
+    asked: list[tuple[int, int]] = []
+    ask = VehicleLink.set_message_interval
+
+    def counted(self, msg_id, hz, now):
+        asked.append((self.sysid, msg_id))
+        return ask(self, msg_id, hz, now)
+
+    monkeypatch.setattr(VehicleLink, "set_message_interval", counted)
     run, res, fleet = await fly_on_networks(tmp_path, 6, 2, networks=2)
     assert run.lean and res.outcome == "completed", res.reason
+    off = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
+           mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
+           mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
     for ap in fleet.autopilots:
         assert ap._intervals[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(0.1)
-        for off in (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
-                    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS):
-            assert off not in ap._intervals
+        for msg_id in off:
+            assert msg_id not in ap._intervals
+    # Each stream asked once per vehicle (when first heard): the link lost nothing, so
+    # connect asks none of them again, accepted or still in flight. The frame was still
+    # built, from the home positions and origins requested (the flight completed).
+    lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+    est = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+    assert sorted(asked) == sorted((s, m) for s in run.sysids for m in (lpn, *off, est))
     # Setpoints at the control rate, repeated only when a tick runs half a period late.
     rate = res.summary["timing"]["setpoint_rate_hz"]
     assert 9.0 < rate["median"] < 13.0, rate

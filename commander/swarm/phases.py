@@ -52,10 +52,13 @@ ESTIMATOR_RATE = 1.0
 """[Hz] ESTIMATOR_STATUS asked of every vehicle (PX4's onboard-link default)."""
 LEAN_STREAMS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0,
                 mavlink.MAVLINK_MSG_ID_ATTITUDE: 0.0,
-                mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.0}
+                mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.0,
+                HOME_ID: 0.0, ORIGIN_ID: 0.0}
 """Streams a large fleet is asked to stop (``SwarmRun.lean``): nothing of the commander
-reads them (the battery comes from SYS_STATUS), and at 1,000 vehicles they were 22,000 of
-the 45,000 messages a second the ground station decoded."""
+reads the first three (the battery comes from SYS_STATUS), and at 1,000 vehicles they were
+22,000 of the 45,000 messages a second the ground station decoded; the home position and
+the frame origin it asks for when it builds the frame (``connect``, ``fresh_origins``),
+so their streams (0.5 and 0.2 Hz) are another 700 messages a second for nothing."""
 PID_PARAMS = tuple(VELOCITY_PID)
 """PX4's velocity-PID parameters, read from every vehicle before flight."""
 PARAM_TIMEOUT = 2.0
@@ -119,12 +122,17 @@ async def connect(run: SwarmRun) -> None:
     for lk in run.links():
         if lk.telemetry.home_local is None:
             lk.request_message(HOME_ID, now)
-        lk.set_message_interval(LPN_ID, run.position_rate(), now)
         if run.lean:
             # One SET_MESSAGE_INTERVAL in flight per vehicle: each waits for the one before
-            # (its ACK or its last retry), and each is retried on its own.
-            for msg_id, hz in LEAN_STREAMS.items():
-                lk.set_message_interval(msg_id, hz, now)
+            # (its ACK or its last retry), and each is retried on its own. What was asked
+            # when the vehicle was first heard (SwarmRun._ask_lean) is asked again only if
+            # refused or unanswered: at 1,000 vehicles each command is a datagram each way.
+            asked = run.lean_asked(lk.sysid)
+            for msg_id, hz in {LPN_ID: run.position_rate(), **LEAN_STREAMS}.items():
+                if msg_id not in asked:
+                    lk.set_message_interval(msg_id, hz, now)
+        else:
+            lk.set_message_interval(LPN_ID, run.position_rate(), now)
         lk.set_message_interval(ESTIMATOR_ID, ESTIMATOR_RATE, now)
         lk.request_params(PID_PARAMS, now)  # answered while preflight waits for PX4
     run.transport.flush()

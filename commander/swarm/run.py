@@ -28,6 +28,7 @@ from ..link.mirror import Mirror
 from ..link.protocol import (
     CommandError,
     FleetView,
+    PendingCommand,
     Station,
     VehicleLink,
     vehicle_id,
@@ -49,9 +50,12 @@ from .summary import EXIT_CODES, write_summary
 LEAN_FROM = MAX_VEHICLES + 1
 """From this many vehicles (more than one MAVLink network holds) the ground station asks
 only for what it reads: LOCAL_POSITION_NED at the control rate and no GLOBAL_POSITION_INT,
-ATTITUDE or BATTERY_STATUS (``phases.LEAN_STREAMS``), and it repeats a setpoint only
-when a control tick is half a period late (``lean_setpoint_rate``). At 1,000 vehicles
-the receive path was most of the commander's time."""
+ATTITUDE, BATTERY_STATUS, HOME_POSITION or GPS_GLOBAL_ORIGIN streams
+(``phases.LEAN_STREAMS``; the last two it requests when it builds the frame), asked once
+a vehicle is heard and again at connect only where refused or unanswered, and it
+repeats a setpoint only when a control tick is half a period late
+(``lean_setpoint_rate``). At 1,000 vehicles the receive path was most of the commander's
+time."""
 STALL_EXCUSE = 0.25
 """A stall of the loop longer than this share of ``stale_timeout`` restarts the vehicles'
 silence clocks; shorter overruns do not (else a loop that is always a little late would
@@ -213,6 +217,8 @@ class SwarmRun:
         """What the run does with the link's events; the rest it leaves: commands complete
         through the transport, and the failsafe rules read the fleet's arrays."""
         self._flush_after_events = False
+        self._lean_asks: dict[int, dict[int, PendingCommand]] = {}
+        """By vehicle id: the SET_MESSAGE_INTERVAL commands ``_ask_lean`` sent, by msg id."""
         if self.lean:
             self._link_handlers[VehicleHeard] = self._ask_lean
 
@@ -252,10 +258,17 @@ class SwarmRun:
         if self.station is None or self.transport is None or ev.sysid not in self.touchdowns:
             return
         lk, now = self.station.link(ev.sysid), self.now()
-        lk.set_message_interval(phases.LPN_ID, self.position_rate(), now)
-        for msg_id, hz in phases.LEAN_STREAMS.items():
-            lk.set_message_interval(msg_id, hz, now)
+        streams = {phases.LPN_ID: self.position_rate(), **phases.LEAN_STREAMS}
+        self._lean_asks[ev.sysid] = {msg_id: lk.set_message_interval(msg_id, hz, now)
+                                     for msg_id, hz in streams.items()}
         self._flush_after_events = True
+
+    def lean_asked(self, sysid: int) -> set[int]:
+        """The msg ids whose SET_MESSAGE_INTERVAL of ``_ask_lean`` vehicle ``sysid``
+        accepted (ACK ``MAV_RESULT_ACCEPTED``) or that is still in flight (the link
+        retries it on its own); not those refused or unanswered after the retries."""
+        return {m for m, p in self._lean_asks.get(sysid, {}).items()
+                if not p.done or p.result == mavlink.MAV_RESULT_ACCEPTED}
 
     def _landed_state_changed(self, ev: LandedStateChanged) -> None:
         if ev.new == mavlink.MAV_LANDED_STATE_ON_GROUND and ev.sysid in self.touchdowns:
