@@ -14,7 +14,9 @@ class CommandError(Exception):
         self.command = command
         name = mavlink.enums["MAV_CMD"][command].name if command in mavlink.enums["MAV_CMD"] \
             else str(command)
-        super().__init__(f"vehicle {vehicle_name(sysid)}: {name.removeprefix('MAV_CMD_')} {text}")
+        self.detail = f"{name.removeprefix('MAV_CMD_')} {text}"
+        """What happened, without the vehicle: e.g. 'COMPONENT_ARM_DISARM refused: DENIED'."""
+        super().__init__(f"vehicle {vehicle_name(sysid)}: {self.detail}")
 
 
 class CommandDenied(CommandError):

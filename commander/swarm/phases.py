@@ -23,6 +23,7 @@ What real PX4 does that these phases allow for (and the bundled emulator reprodu
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -95,6 +96,26 @@ def refusal(lk: VehicleLink, err: CommandError, t0: float) -> str:
     """The refusal with PX4's reason, e.g. 'vehicle 2: COMPONENT_ARM_DISARM refused:
     TEMPORARILY_REJECTED (PX4: "Arming denied: ...")'."""
     return f"{err}{px4_says(lk, t0)}"
+
+
+def refusals(pairs: Iterable[tuple[VehicleLink, CommandError]], t0: float,
+             suffix: str = "") -> str:
+    """The refusals of several vehicles, one line per distinct reason (PX4's text
+    included), the vehicles as ranges: 'vehicle(s) [1..250, 1:1..1:250]:
+    COMPONENT_ARM_DISARM not acknowledged after 5 tries'; a reason only one vehicle gave
+    reads as ``refusal`` does. A thousand vehicles refusing alike make one readable
+    reason, not a thousand."""
+    groups: dict[str, list[tuple[VehicleLink, CommandError]]] = {}
+    for lk, err in pairs:
+        groups.setdefault(f"{err.detail}{px4_says(lk, t0)}{suffix}", []).append((lk, err))
+    out = []
+    for text, members in groups.items():
+        if len(members) == 1:
+            lk, err = members[0]
+            out.append(f"{refusal(lk, err, t0)}{suffix}")
+        else:
+            out.append(f"vehicle(s) {vehicle_ranges(lk.sysid for lk, _ in members)}: {text}")
+    return "; ".join(out)
 
 
 # --- connect ---------------------------------------------------------------------------
@@ -394,16 +415,15 @@ async def arm(run: SwarmRun) -> None:
                 continue
             (again if isinstance(err, CommandTemporarilyRejected) else hard).append((lk, err))
         if hard:
-            raise PhaseFailed("arm", "; ".join(refusal(lk, e, t0) for lk, e in hard))
+            raise PhaseFailed("arm", refusals(hard, t0))
         for lk, e in again:
             if lk.sysid not in said:
                 said.add(lk.sysid)
                 run.event("arm", f"{refusal(lk, e, t0)}; retrying", sysid=lk.sysid)
         todo = [lk for lk, _ in again]
         if todo and run.now() >= deadline:
-            raise PhaseFailed("arm", "; ".join(
-                f"{refusal(lk, e, t0)} for {run.mission.safety.arm_timeout:g} s"
-                for lk, e in again))
+            raise PhaseFailed("arm", refusals(
+                again, t0, f" for {run.mission.safety.arm_timeout:g} s"))
         if todo:
             await run.wait(lambda: False, 0.5, "arm")
     # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK).
@@ -443,9 +463,9 @@ async def takeoff(run: SwarmRun) -> None:
     t0 = run.now()
     pcs = [lk.takeoff(t0, lk.telemetry.home_geo.alt + alt) for lk in run.links()]
     res = await run.transport.run_all(pcs)
-    bad = [refusal(run.station.link(s), e, t0) for s, e in res.items() if e is not None]
+    bad = [(run.station.link(s), e) for s, e in res.items() if e is not None]
     if bad:
-        raise PhaseFailed("takeoff", "; ".join(bad))
+        raise PhaseFailed("takeoff", refusals(bad, t0))
 
     def up() -> np.ndarray:
         return np.abs(-run.positions()[:, 2] - alt) < 0.25
@@ -473,9 +493,9 @@ async def start_offboard(run: SwarmRun) -> None:
     await run.wait(lambda: run.now() - t_start >= 0.5, 1.0, "offboard")
     now = run.now()
     res = await run.transport.run_all([lk.set_mode("OFFBOARD", now) for lk in run.links()])
-    bad = [refusal(run.station.link(s), e, now) for s, e in res.items() if e is not None]
+    bad = [(run.station.link(s), e) for s, e in res.items() if e is not None]
     if bad:
-        raise PhaseFailed("offboard", "; ".join(bad))
+        raise PhaseFailed("offboard", refusals(bad, now))
     if not await run.wait(lambda: all(lk.telemetry.mode == "OFFBOARD"
                                       for lk in run.links()), 3.0, "offboard"):
         bad_ids = [lk.sysid for lk in run.links() if lk.telemetry.mode != "OFFBOARD"]
