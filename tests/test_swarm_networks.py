@@ -224,16 +224,20 @@ async def test_a_large_fleet_asks_only_for_the_streams_the_commander_reads(tmp_p
     off = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
            mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+    slow = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_SYS_STATUS)
     for ap in fleet.autopilots:
         assert ap._intervals[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(0.1)
         for msg_id in off:
             assert msg_id not in ap._intervals
+        for msg_id in slow:  # 1 Hz
+            assert ap._intervals[msg_id] == pytest.approx(1.0)
     # Each stream asked once per vehicle (when first heard): the link lost nothing, so
     # connect asks none of them again, accepted or still in flight. The frame was still
     # built, from the home positions and origins requested (the flight completed).
     lpn = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
     est = mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS
-    assert sorted(asked) == sorted((s, m) for s in run.sysids for m in (lpn, *off, est))
+    assert sorted(asked) == sorted((s, m) for s in run.sysids
+                                   for m in (lpn, *off, *slow, est))
     # Setpoints at the control rate, repeated only when a tick runs half a period late.
     rate = res.summary["timing"]["setpoint_rate_hz"]
     assert 9.0 < rate["median"] < 13.0, rate

@@ -50,8 +50,9 @@ from .summary import EXIT_CODES, write_summary
 LEAN_FROM = MAX_VEHICLES + 1
 """From this many vehicles (more than one MAVLink network holds) the ground station asks
 only for what it reads: LOCAL_POSITION_NED at the control rate and no GLOBAL_POSITION_INT,
-ATTITUDE, BATTERY_STATUS, HOME_POSITION or GPS_GLOBAL_ORIGIN streams
-(``phases.LEAN_STREAMS``; the last two it requests when it builds the frame), asked once
+ATTITUDE, BATTERY_STATUS, HOME_POSITION or GPS_GLOBAL_ORIGIN streams (the last two it
+requests when it builds the frame), EXTENDED_SYS_STATE and SYS_STATUS at 1 Hz
+(``phases.LEAN_STREAMS``), asked once
 a vehicle is heard and again at connect only where refused or unanswered, and it
 repeats a setpoint only when a control tick is half a period late
 (``lean_setpoint_rate``). At 1,000 vehicles the receive path was most of the commander's
