@@ -940,6 +940,20 @@ the k-d tree beyond)."""
 
 
 @jit
+def _bounds(pos, lo, hi):
+    """The bounding box of the rows of pos (N, 3) into lo, hi (3,) (from +inf / -inf);
+    False at the first coordinate that is not finite."""
+    for i in range(pos.shape[0]):
+        for d in range(3):
+            x = pos[i, d]
+            if not math.isfinite(x):
+                return False
+            lo[d] = min(lo[d], x)
+            hi[d] = max(hi[d], x)
+    return True
+
+
+@jit
 def pairs_within(pos, r, out):
     """The pairs (i < j, in lexicographic order) of rows of pos (N, 3) within ``r`` of
     each other into out (>= N (N - 1) / 2, 2); returns how many, or -1 where the caller
@@ -950,13 +964,8 @@ def pairs_within(pos, r, out):
     n = pos.shape[0]
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    for i in range(n):
-        for d in range(3):
-            x = pos[i, d]
-            if not math.isfinite(x):
-                return -1
-            lo[d] = min(lo[d], x)
-            hi[d] = max(hi[d], x)
+    if not _bounds(pos, lo, hi):
+        return -1
     if n < 2:
         return 0
     diag2 = (hi[0] - lo[0]) ** 2 + (hi[1] - lo[1]) ** 2 + (hi[2] - lo[2]) ** 2
@@ -991,13 +1000,8 @@ def no_pair_within(pos, r):
     n = pos.shape[0]
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
-    for i in range(n):
-        for d in range(3):
-            x = pos[i, d]
-            if not math.isfinite(x):
-                return False
-            lo[d] = min(lo[d], x)
-            hi[d] = max(hi[d], x)
+    if not _bounds(pos, lo, hi):
+        return False
     if n < 2:
         return True
     diag2 = (hi[0] - lo[0]) ** 2 + (hi[1] - lo[1]) ** 2 + (hi[2] - lo[2]) ** 2
