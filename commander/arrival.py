@@ -23,12 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from commander.kernels import jit, numba
 from commander.params import check, param
-
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a full path
-    numba = None
 
 ACCEL = numba is not None and not os.environ.get("IVYSWARM_NO_NUMBA")
 """Run :meth:`ArrivalJudge.update` by the compiled :func:`_update_kernel`, which gives the
@@ -72,8 +68,7 @@ def _update(err, active, err_f, ok, row, seen, window, gain, tolerance, out_f, o
     return any_active, full, fewest
 
 
-_update_kernel = (numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(_update)
-                  if numba is not None else _update)
+_update_kernel = jit(_update)
 
 
 @dataclass(frozen=True)

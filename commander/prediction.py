@@ -68,12 +68,8 @@ from collections import deque
 
 import numpy as np
 
+from commander.kernels import jit, numba
 from commander.response import ResponseModel, lag, lag_step
-
-try:
-    import numba
-except ImportError:  # pragma: no cover - numba is a dependency; numpy remains a full path
-    numba = None
 
 __all__ = ["INTEGRATOR_TIME", "Predictor", "accuracy_margin", "estimate_offset_sigma",
            "kalman_gain", "lag_step"]
@@ -206,13 +202,6 @@ def _lag_apply(p, v, u, h, decay, tau):
             v[i, d] = u[i, d] + dv * e
 
 
-def _jit(fn):
-    """numba.njit with the project's settings, or ``fn`` itself without numba."""
-    if numba is None:  # pragma: no cover
-        return fn
-    return numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(fn)
-
-
 def _margins(t, uplink, t_est, fs, sv, k, radius, half, active, out):
     """``Predictor.safety_margin`` into out (N,), with the numpy path's operations in its
     order (``np.maximum(x, y)`` as ``x if x > y or x != x else y``); ``active`` (N,) bool,
@@ -226,11 +215,10 @@ def _margins(t, uplink, t_est, fs, sv, k, radius, half, active, out):
         out[i] = y if every or active[i] else 0.0
 
 
-_margins_kernel = _jit(_margins)
-_bridge_kernel = _jit(_bridge)
-_lag_apply_kernel = _jit(_lag_apply)
-_filter_kernel = (numba.njit(cache=True, fastmath=False, nogil=True, error_model="numpy")(_filter)
-                  if numba is not None else _filter)
+_margins_kernel = jit(_margins)
+_bridge_kernel = jit(_bridge)
+_lag_apply_kernel = jit(_lag_apply)
+_filter_kernel = jit(_filter)
 _NO_ACTIVE = np.zeros(0, dtype=bool)
 
 

@@ -332,7 +332,6 @@ class Transport:
         self.drain_share = min(UDP_DRAIN, UDP_TURN_BUDGET // max(udp, 1))
         self._rearm()
 
-
     async def _open_serial(self, ep: Endpoint, network: int = 0) -> _Conn:
         try:
             import serial_asyncio  # type: ignore[import-not-found]
