@@ -202,15 +202,19 @@ def _lag_apply(p, v, u, h, decay, tau):
             v[i, d] = u[i, d] + dv * e
 
 
-def _margins(t, uplink, t_est, fs, sv, k, radius, half, active, out):
+def _margins(t, uplink, t_est, fs, sv, k, radius, half, active, extra, out):
     """``Predictor.safety_margin`` into out (N,), with the numpy path's operations in its
     order (``np.maximum(x, y)`` as ``x if x > y or x != x else y``); ``active`` (N,) bool,
-    or (0,) for all."""
+    or (0,) for all; ``extra`` (N,) added to the uncertainty, or (0,) for none."""
     every = active.shape[0] == 0
+    plus = extra.shape[0] != 0
     for i in range(out.shape[0]):
         x = (t + uplink[i]) - (t_est[i] if math.isfinite(t_est[i]) else t)
         lead = x if x > 0.0 or x != x else 0.0
-        y = (radius + k * (fs + sv * lead)) - half
+        u = k * (fs + sv * lead)
+        if plus:
+            u = u + extra[i]
+        y = (radius + u) - half
         y = 0.0 if 0.0 > y else y
         out[i] = y if every or active[i] else 0.0
 
@@ -220,6 +224,7 @@ _bridge_kernel = jit(_bridge)
 _lag_apply_kernel = jit(_lag_apply)
 _filter_kernel = jit(_filter)
 _NO_ACTIVE = np.zeros(0, dtype=bool)
+_NO_EXTRA = np.zeros(0)
 
 
 def _f64(a: object, shape: tuple[int, ...]) -> bool:
@@ -475,22 +480,28 @@ class Predictor:
         return np.maximum(t + uplink - np.where(np.isfinite(self._t), self._t, t), 0.0)
 
     def safety_margin(self, t: float, uplink: np.ndarray, radius: float, half: float,
-                      active: np.ndarray | None = None) -> np.ndarray:
-        """``np.maximum(0, radius + uncertainty(lead(t, uplink)) - half)``, (N,) [m], 0
-        where not ``active`` (None: all): what the safety filter adds to each vehicle's
-        distances (``commander.tick``). Compiled (:func:`_margins_kernel`, the same bits)
-        for float64 arrays; the numpy expression is the reference."""
+                      active: np.ndarray | None = None,
+                      extra: np.ndarray | None = None) -> np.ndarray:
+        """``np.maximum(0, radius + (uncertainty(lead(t, uplink)) + extra) - half)``, (N,)
+        [m], 0 where not ``active`` (None: all; ``extra`` None: nothing added, e.g. the
+        reported accuracy's ``accuracy_margin``): what the safety filter adds to each
+        vehicle's distances (``commander.tick``). Compiled (:func:`_margins_kernel`, the
+        same bits) for float64 arrays; the numpy expression is the reference."""
         if (ACCEL and isinstance(t, float | int) and _f64(uplink, (self.n,))
                 and uplink.flags.c_contiguous and (active is None or (
                     type(active) is np.ndarray and active.dtype == np.bool_
-                    and active.shape == (self.n,)))):
+                    and active.shape == (self.n,)))
+                and (extra is None or _f64(extra, (self.n,)))):
             out = np.empty(self.n)
             _margins_kernel(float(t), uplink, self._t, float(self.filtered_sigma),
                             float(self.sigma_v), SIGMA_K, float(radius), float(half),
                             _NO_ACTIVE if active is None else np.ascontiguousarray(active),
-                            out)
+                            _NO_EXTRA if extra is None else np.ascontiguousarray(extra), out)
             return out
-        margin = np.maximum(0.0, radius + self.uncertainty(self.lead(t, uplink)) - half)
+        u = self.uncertainty(self.lead(t, uplink))
+        if extra is not None:
+            u = u + extra
+        margin = np.maximum(0.0, radius + u - half)
         return margin if active is None else np.where(active, margin, 0.0)
 
     def uncertainty(self, lead: np.ndarray) -> np.ndarray:

@@ -235,15 +235,10 @@ class FormationControl:
                 p_hat = np.where(active[:, None], p_hat, positions)
             # The safety filter keeps min_separation, or contact plus both margins if larger.
             min_sep = self.controller.params.min_separation
-            if accuracy is not None and self.use_accuracy:
-                margin = self.predictor.uncertainty(self.predictor.lead(t, uplink))
-                margin = margin + accuracy_margin(accuracy, self.pos_noise)
-                margin = np.maximum(0.0, self.radius + margin - 0.5 * min_sep)
-                if not everyone:
-                    margin = np.where(active, margin, 0.0)
-            else:  # the same expression, fused (Predictor.safety_margin)
-                margin = self.predictor.safety_margin(t, uplink, self.radius, 0.5 * min_sep,
-                                                      None if everyone else active)
+            extra = (accuracy_margin(accuracy, self.pos_noise)
+                     if accuracy is not None and self.use_accuracy else None)
+            margin = self.predictor.safety_margin(t, uplink, self.radius, 0.5 * min_sep,
+                                                  None if everyone else active, extra)
         else:  # the newest sample taken as the present, flying the last command
             p_hat, v_hat, margin = np.asarray(positions, dtype=float), None, None
             i_hat = None

@@ -219,7 +219,7 @@ def test_compiled_lag_prediction_is_bit_identical_to_numpy(monkeypatch):
 def test_compiled_safety_margin_is_bit_identical_to_numpy(monkeypatch):
     """Predictor.safety_margin compiled and by its numpy expression: the same bits, for
     vehicles never sampled, samples newer than the uplinked instant (lead 0), margins
-    clipped at 0, NaN uplinks and inactive vehicles."""
+    clipped at 0, NaN uplinks, inactive vehicles and an accuracy term added."""
     import commander.prediction as prediction
 
     n = 10
@@ -234,11 +234,12 @@ def test_compiled_safety_margin_is_bit_identical_to_numpy(monkeypatch):
         uplink = r.uniform(-0.3, 0.3, n)
         uplink[r.random(n) < 0.05] = np.nan
         radius, half = float(r.uniform(0.0, 0.3)), float(r.uniform(0.0, 0.5))
-        for active in (None, r.random(n) < 0.7):
+        extras = (None, r.uniform(0.0, 0.4, n) * (r.random(n) < 0.8))
+        for active, extra in ((a, e) for a in (None, r.random(n) < 0.7) for e in extras):
             out = {}
             for accel in (True, False):
                 monkeypatch.setattr(prediction, "ACCEL", accel)
-                out[accel] = pred.safety_margin(t, uplink, radius, half, active)
+                out[accel] = pred.safety_margin(t, uplink, radius, half, active, extra)
             assert out[True].tobytes() == out[False].tobytes()
             seen |= {"zero" if (out[False] == 0).any() else "", "positive"
                      if (out[False] > 0).any() else "", "nan" if np.isnan(out[False]).any()
