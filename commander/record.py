@@ -27,6 +27,7 @@ outside its control tick; every file is flushed on close, including after an abo
 from __future__ import annotations
 
 import csv
+import functools
 import io
 import json
 import math
@@ -107,6 +108,9 @@ class Recorder:
         self._csv_file = open(self.dir / "telemetry.csv", "w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._csv_file)
         self._csv.writerow(TELEMETRY_COLUMNS)
+        self._sysid_cells = np.array([_csv_field(s) + "," for s in self.sysids], dtype=object)
+        self._mode_cells: dict[Any, str] = {}
+        """custom_mode -> its mode name as a cell of telemetry.csv (and the comma)."""
         self._events = open(self.dir / "events.jsonl", "w", encoding="utf-8")
         self._tlog = open(self.dir / "flight.tlog", "wb")
         self._tlog_buf = io.BytesIO()
@@ -150,8 +154,7 @@ class Recorder:
         if self.closed:
             return
         if self._pending:
-            for rec in self._pending:
-                self._write_tick(rec)
+            self._csv_file.write("".join(self._tick_text(rec) for rec in self._pending))
             self._pending = []
             self._csv_file.flush()
         data = self._tlog_buf.getvalue()
@@ -160,22 +163,46 @@ class Recorder:
             self._tlog.flush()
             self._tlog_buf = io.BytesIO()
 
-    def _write_tick(self, r: TickRecord) -> None:
+    def _tick_text(self, r: TickRecord) -> str:
+        """The tick's rows of telemetry.csv, as ``csv.writer`` would write them from the
+        cells ``f"{v:g}"`` ("" for None and NaN) of the rounded values, built a column at
+        a time: a fleet's rows are written within the control loop."""
         n = len(self.sysids)
-        true = r.true_pos if r.true_pos is not None else np.full((n, 3), np.nan)
-        num = np.concatenate([r.pos, r.vel, r.cmd, r.slots, true], axis=1)  # (N, 15)
-        num = np.round(num, 4).tolist()
-        armed = r.armed if r.armed is not None else np.zeros(n, bool)
-        modes = ([mode_name(int(c)) for c in r.custom_mode] if r.custom_mode is not None
-                 else [""] * n)
-        for i, sysid in enumerate(self.sysids):
-            self._csv.writerow([
-                f"{r.t:.3f}", r.phase, sysid, int(r.active[i]), modes[i], int(armed[i]),
-                *(_cell(v) for v in num[i]),
-                _cell(r.solver_ms), _cell(r.nash_gap), _cell(r.fitness), r.interventions,
-                _cell(None if r.age is None else round(float(r.age[i]) * 1e3, 2)),
-                _cell(None if r.uplink is None else round(float(r.uplink[i]) * 1e3, 2)),
-            ])
+        out = np.empty((n, _ROW_PARTS), dtype=object)  # the row's pieces, joined at the end
+        out[:, 0] = _csv_field(f"{r.t:.3f}") + "," + _csv_field(r.phase) + ","
+        out[:, 1] = self._sysid_cells
+        out[:, 2] = _int_cells(r.active)
+        out[:, 3] = self._mode_cells_of(r.custom_mode) if r.custom_mode is not None else ","
+        out[:, 4] = _int_cells(r.armed) if r.armed is not None else "0,"
+        if r.true_pos is not None:
+            num = np.concatenate([r.pos, r.vel, r.cmd, r.slots, r.true_pos], axis=1)  # (N, 15)
+        else:  # the true position's cells are empty; the rest rounded as if NaN were there
+            parts = [r.pos, r.vel, r.cmd, r.slots]
+            num = np.concatenate(parts, axis=1, dtype=np.result_type(*parts, np.float64))
+            out[:, 29:35] = ["", ","] * 3
+        cols = 2 * num.shape[1]
+        _g_cells(np.round(num, 4), 4, ",", out[:, 5:5 + cols:2], out[:, 6:5 + cols:2])
+        out[:, 35] = "".join(_csv_field(c) + "," for c in (
+            _cell(r.solver_ms), _cell(r.nash_gap), _cell(r.fitness), r.interventions))
+        for col, x, tail in ((36, r.age, ","), (38, r.uplink, "\r\n")):
+            if x is None:
+                out[:, col], out[:, col + 1] = "", tail
+            else:  # round(float(x) * 1e3, 2), each
+                ms = _round2(np.asarray(x, dtype=np.float64) * 1e3)
+                _g_cells(ms, 2, tail, out[:, col], out[:, col + 1])
+        return "".join(out.ravel().tolist())
+
+    def _mode_cells_of(self, custom_mode: np.ndarray) -> np.ndarray:
+        """The mode name of every vehicle as a cell (with its comma); a fleet holds few
+        distinct modes, each named once."""
+        modes, where = np.unique(np.asarray(custom_mode), return_inverse=True)
+        cells = np.empty(len(modes), dtype=object)
+        for k, c in enumerate(modes.tolist()):
+            cell = self._mode_cells.get(c)
+            if cell is None:
+                cell = self._mode_cells[c] = _csv_field(mode_name(int(c))) + ","
+            cells[k] = cell
+        return cells[where.reshape(-1)]
 
     def write_summary(self, summary: dict) -> None:
         with open(self.dir / "summary.json", "w", encoding="utf-8") as f:
@@ -249,6 +276,84 @@ class Recorder:
 
 def _cell(v: float) -> str:
     return "" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:g}"
+
+
+_ROW_PARTS = 40
+"""Pieces of a row of telemetry.csv as ``_tick_text`` builds it: the time and phase,
+sysid, active, mode and armed; an integer part and a fraction (with the comma) for each of
+the 15 rounded values; the solver's four cells; age and uplink as two pieces each."""
+
+
+def _csv_field(value: Any) -> str:
+    """One field as ``csv.writer`` (the default dialect) writes it: ``str`` (``repr`` for
+    a float, "" for None), quoted when it holds a comma, a quote or a line break."""
+    buf = io.StringIO()
+    csv.writer(buf).writerow([value, ""])
+    return buf.getvalue()[:-3]  # without the empty second field's ",\r\n"
+
+
+def _int_cells(x: Any) -> np.ndarray | list[str]:
+    """``int(v)`` of every value, each with its comma."""
+    a = np.asarray(x)
+    if a.dtype == bool:
+        return _BOOL_CELLS[a.astype(np.intp)]
+    return [f"{int(v)}," for v in a.tolist()]
+
+
+_BOOL_CELLS = np.array(["0,", "1,"], dtype=object)
+
+
+@functools.cache
+def _digit_tables(decimals: int, tail: str) -> tuple[np.ndarray, np.ndarray]:
+    """The integer parts of |v| < 10**(6 - decimals), each sign ("-0" included), and the
+    fractions k / 10**decimals (0 <= k < 10**decimals) without their trailing zeros and
+    followed by ``tail``: the pieces ``f"{v:g}"`` writes for such v (six digits at most).
+    The last integer part is "" (NaN: an empty cell)."""
+    m = 10 ** (6 - decimals)
+    ints = np.array([str(i) for i in range(m)] + [f"-{i}" for i in range(m)] + [""],
+                    dtype=object)
+    fracs = np.array([tail] + [("." + f"{k:0{decimals}d}").rstrip("0") + tail
+                               for k in range(1, 10 ** decimals)], dtype=object)
+    return ints, fracs
+
+
+def _g_cells(v: np.ndarray, decimals: int, tail: str, ints: np.ndarray,
+             fracs: np.ndarray) -> None:
+    """``f"{x:g}"`` ("" for NaN) of every value of ``v`` as two pieces, its integer part
+    into ``ints`` and the rest and ``tail`` into ``fracs`` (views of the same shape).
+
+    A value that is a whole number of 10**-decimals (the nearest double to k /
+    10**decimals, as the rounding leaves it) with six digits at most is written from
+    tables; any other (larger, finer, infinite) is formatted on its own."""
+    v = np.asarray(v, dtype=np.float64)
+    scale = 10.0 ** decimals
+    with np.errstate(invalid="ignore", over="ignore"):
+        k = np.rint(v * scale)
+        table = (np.abs(k) < 1e6) & (k / scale == v)  # False for NaN and inf
+    whole, frac = np.divmod(np.where(table, np.abs(k), 0.0).astype(np.int64), 10 ** decimals)
+    int_t, frac_t = _digit_tables(decimals, tail)
+    m = 10 ** (6 - decimals)
+    ints[...] = int_t[np.where(table, whole + np.signbit(v) * m, 2 * m)]  # 2m: ""
+    fracs[...] = frac_t[frac]
+    other = ~table & (v == v)  # neither in the tables nor NaN
+    if other.any():
+        ints[other] = [f"{x:g}" for x in v[other].tolist()]
+
+
+def _round2(z: np.ndarray) -> np.ndarray:
+    """``round(x, 2)`` of every value (Python's: the decimal rounding of the double,
+    half to even). ``rint(100 x) / 100`` is the same where 100 x is far enough from a
+    half; the others are rounded one by one."""
+    z = np.asarray(z, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        y = z * 100.0
+        out = np.rint(y) / 100.0
+        # |y| < 1e9: 100 x is off by less than 1e-7, so away from a half it rounds alike.
+        sure = (np.abs(y) < 1e9) & (np.abs(np.abs(y - np.trunc(y)) - 0.5) > 1e-6)
+    if not sure.all():
+        doubt = ~sure
+        out[doubt] = [round(x, 2) for x in z[doubt].tolist()]
+    return out
 
 
 def _jsonable(o: Any) -> Any:
