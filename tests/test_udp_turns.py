@@ -161,3 +161,62 @@ async def test_commands_awaited_together_are_flushed_once(monkeypatch):
     res = await tr.run_all(pcs)
     assert res == dict.fromkeys(range(1, 41))
     assert len(flushes) == 1
+
+
+async def test_the_loop_watches_one_descriptor_for_every_socket(udp_ports):
+    """The sockets are read through one selector the loop watches, not one callback per
+    socket per turn; what arrives on each still reaches its own connection."""
+    base = udp_ports(SOCKETS)
+    loop = asyncio.get_running_loop()
+    watched = len(loop._selector.get_map())
+    tr = Transport(urls.parse_all([f"udpin://127.0.0.1:{base}+{SOCKETS}"]),
+                   Station(mav_factory()), clock=loop.time)
+    await tr.open()
+    try:
+        assert len(loop._selector.get_map()) == watched + 1
+        await _send_and_read(tr, base)
+    finally:
+        tr.close()
+    assert len(loop._selector.get_map()) == watched
+
+
+async def test_sockets_are_watched_one_by_one_without_a_nestable_selector(udp_ports,
+                                                                         monkeypatch):
+    """A platform whose selector has no descriptor of its own: each socket is watched
+    by the loop, with the same reads."""
+    import selectors
+
+    monkeypatch.setattr(transport_module.selectors, "DefaultSelector",
+                        selectors.SelectSelector)
+    base = udp_ports(SOCKETS)
+    loop = asyncio.get_running_loop()
+    watched = len(loop._selector.get_map())
+    tr = Transport(urls.parse_all([f"udpin://127.0.0.1:{base}+{SOCKETS}"]),
+                   Station(mav_factory()), clock=loop.time)
+    await tr.open()
+    try:
+        assert len(loop._selector.get_map()) == watched + SOCKETS
+        await _send_and_read(tr, base)
+    finally:
+        tr.close()
+    assert len(loop._selector.get_map()) == watched
+
+
+async def _send_and_read(tr: Transport, base: int) -> None:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    try:
+        for j in range(SOCKETS):
+            tx = Codec(1 + j, 1)
+            for k in range(j + 1):
+                sock.sendto(tx.encode(tx.mav.heartbeat_encode(2, 12, 0, k, 3)),
+                            ("127.0.0.1", base + j))
+        for _ in range(200):
+            if sum(c.stats.rx_datagrams for c in tr.conns) == SOCKETS * (SOCKETS + 1) // 2:
+                break
+            await asyncio.sleep(0.005)
+        assert [c.stats.rx_datagrams for c in tr.conns] == list(range(1, SOCKETS + 1))
+        assert all(c.peers == [sock.getsockname()] for c in tr.conns)
+    finally:
+        sock.close()
+

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import selectors
 import socket
 from collections import deque
 from collections.abc import Callable
@@ -134,76 +135,140 @@ messages; False: one message object and one encode per setpoint, in the links' o
 Signed traffic always takes the per-message path."""
 
 UDP_DRAIN = 64
-"""Datagrams read from a socket per wake-up, beyond the one asyncio hands over."""
+"""Datagrams read from one socket per turn of the loop beyond the first, at most."""
 
 UDP_TURN_BUDGET = 512
-"""Datagrams the drains of all UDP sockets together read per turn of the loop, beyond the
-one per socket asyncio hands over: each socket drains at most its share,
-``min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` (``Transport.drain_share``). One socket
-flooded is still read dry (its share is UDP_DRAIN); a thousand sockets each with a backlog
-are read one datagram each per turn, so a turn stays short and the timers (control
-ticks, command retries, the phases' waits) run between turns. With every socket drained
-up to UDP_DRAIN, a commander that fell behind at 1,000 vehicles read its sockets in turns
-of 15-35 s, one network after another, and vehicles whose sockets came late in a turn
-looked silent for seconds (preflight failed on "no recent position")."""
+"""Datagrams the UDP sockets together read per turn of the loop beyond one each: each
+ready socket is read up to ``1 + min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` times
+(``Transport.drain_share``), round by round (``_UdpReader``). One socket flooded is still
+read dry (its share is UDP_DRAIN); a thousand sockets each with a backlog are read one
+datagram each per turn, so a turn stays short and the timers (control ticks, command
+retries, the phases' waits) run between turns. With every socket drained up to UDP_DRAIN,
+a commander that fell behind at 1,000 vehicles read its sockets in turns of 15-35 s, one
+network after another, and vehicles whose sockets came late in a turn looked silent for
+seconds (preflight failed on "no recent position")."""
 
 
-class _UdpConn(_Conn, asyncio.DatagramProtocol):
-    def __init__(self, transport: Transport, endpoint: Endpoint, network: int = 0):
+class _UdpConn(_Conn):
+    """One UDP socket, read by the transport's ``_UdpReader`` with every other."""
+
+    def __init__(self, transport: Transport, endpoint: Endpoint, network: int = 0,
+                 sock: socket.socket | None = None):
         _Conn.__init__(self, transport, endpoint, network)
-        self.dt: asyncio.DatagramTransport | None = None
-        self._drain: socket.socket | None = None
+        self.sock = sock
         if endpoint.kind == "udpout":
             self.peers = [(endpoint.host, endpoint.port)]
 
-    def connection_made(self, transport) -> None:
-        self.dt = transport
-        sock = transport.get_extra_info("socket")
-        if sock is not None:
-            self._drain = socket.fromfd(sock.fileno(), sock.family, sock.type)
-            self._drain.setblocking(False)
-
-    def datagram_received(self, data: bytes, addr) -> None:
-        self._datagram(data, addr)
-        # asyncio reads one datagram per socket per turn of the loop: a flood into this
-        # port (forged frames that are dropped anyway) would queue the vehicle's own
-        # telemetry behind it for seconds while the control ticks hold the loop. So the
-        # socket is read dry, up to UDP_DRAIN datagrams, at each wake-up.
-        for _ in range(self.t.drain_share if self._drain is not None else 0):
-            try:
-                data, addr = self._drain.recvfrom(65536)
-            except (BlockingIOError, InterruptedError):
-                break
-            except OSError:
-                self.stats.send_errors += 1
-                break
-            self._datagram(data, addr)
-
-    def _datagram(self, data: bytes, addr) -> None:
+    def read(self) -> bool:
+        """Take one datagram if one is there; False when the socket had none."""
+        sock = self.sock
+        if sock is None:
+            return False
+        try:
+            data, addr = sock.recvfrom(65536)
+        except (BlockingIOError, InterruptedError):
+            return False
+        except OSError:
+            # An error queued on the socket (ICMP of an earlier send, where reported).
+            self.stats.send_errors += 1
+            return True
         if addr not in self.peers and self.endpoint.kind == "udpin":
             self.peers.append(addr)
         self.received(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        self.stats.send_errors += 1
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        if self._drain is not None:  # the duplicate would keep the port bound
-            self._drain.close()
-            self._drain = None
+        return True
 
     def send(self, data: bytes, addr) -> None:
-        if self.dt is not None and not self.dt.is_closing():
-            self.dt.sendto(data, addr)
-            self.stats.tx_bytes += len(data)
-            self.stats.tx_datagrams += 1
+        sock = self.sock
+        if sock is None:
+            return
+        try:
+            sock.sendto(data, addr)
+        except OSError:
+            # A full send buffer, no route: a datagram lost, as on the wire.
+            self.stats.send_errors += 1
+            return
+        self.stats.tx_bytes += len(data)
+        self.stats.tx_datagrams += 1
 
     def close(self) -> None:
-        if self._drain is not None:
-            self._drain.close()
-            self._drain = None
-        if self.dt is not None:
-            self.dt.close()
+        if self.sock is not None:
+            if self.t._udp is not None:
+                self.t._udp.remove(self)
+            self.sock.close()
+            self.sock = None
+
+
+class _UdpReader:
+    """Every UDP socket of a transport behind one readiness source of the event loop.
+
+    asyncio reads a UDP socket with one callback per ready socket per turn of the loop
+    (a handle scheduled, run, and one datagram read): with a socket per vehicle, about
+    5 of the 25 us a position datagram cost the commander (254 sockets, 8,800 datagrams
+    a second, measured on a 2-core machine). Here the sockets are
+    registered in one selector (epoll, kqueue) whose own descriptor the loop watches:
+    when any socket is ready the loop calls ``ready`` once, which reads the ready sockets
+    in rounds, one datagram from each per round, ``1 + drain_share`` rounds at most: the
+    turn stays short (``UDP_TURN_BUDGET``), one flooded socket is read up to UDP_DRAIN
+    deep, and a thousand backed-up sockets are each read once, in the order the kernel
+    found them ready (a socket read last in one turn comes first in the next). Where the
+    selector cannot be nested (no descriptor of its own), each socket is watched by the
+    loop itself."""
+
+    def __init__(self, transport: Transport, loop: asyncio.AbstractEventLoop):
+        self.t = transport
+        self.loop = loop
+        self.sel: selectors.BaseSelector | None = selectors.DefaultSelector()
+        try:
+            fd = self.sel.fileno()
+        except (AttributeError, NotImplementedError):
+            fd = -1
+        if fd < 0:
+            self.sel.close()
+            self.sel = None
+        else:
+            loop.add_reader(fd, self.ready)
+        self.count = 0
+
+    def add(self, conn: _UdpConn) -> None:
+        assert conn.sock is not None
+        if self.sel is not None:
+            self.sel.register(conn.sock, selectors.EVENT_READ, conn)
+        else:
+            self.loop.add_reader(conn.sock.fileno(), self._read_one, conn)
+        self.count += 1
+
+    def remove(self, conn: _UdpConn) -> None:
+        if conn.sock is None:
+            return
+        if self.sel is not None:
+            self.sel.unregister(conn.sock)
+        else:
+            self.loop.remove_reader(conn.sock.fileno())
+        self.count -= 1
+
+    def _read_one(self, conn: _UdpConn) -> None:
+        for _ in range(1 + self.t.drain_share):
+            if not conn.read():
+                return
+
+    def ready(self) -> None:
+        sel = self.sel
+        if sel is None:
+            return
+        for _ in range(1 + self.t.drain_share):
+            events = sel.select(0)
+            if not events:
+                return
+            for key, _ in events:
+                key.data.read()
+            if self.sel is None:  # a datagram closed the transport
+                return
+
+    def close(self) -> None:
+        if self.sel is not None:
+            self.loop.remove_reader(self.sel.fileno())
+            self.sel.close()
+            self.sel = None
 
 
 class _StreamConn(_Conn):
@@ -289,8 +354,10 @@ class Transport:
         """Take datagrams of one LOCAL_POSITION_NED through the lean lane (``LEAN_RX``)."""
         self.lean_tx = LEAN_TX
         """Encode the setpoints of a flush together (``LEAN_TX``)."""
+        self._udp: _UdpReader | None = None
+        """The reader of every UDP socket (made when the connections open)."""
         self.drain_share = UDP_DRAIN
-        """Datagrams each UDP socket reads per wake-up beyond asyncio's one: its share of
+        """Datagrams each UDP socket reads per turn beyond the first: its share of
         ``UDP_TURN_BUDGET`` (set when the connections open)."""
 
     def rx_signing(self, network: int) -> Signing | None:
@@ -312,12 +379,13 @@ class Transport:
         loop = asyncio.get_running_loop()
         if self._loop is None:
             self._loop = loop
+        if self._udp is None:
+            self._udp = _UdpReader(self, loop)
         try:
             for ep, net in zip(self.endpoints, self.networks, strict=True):
                 if ep.kind in ("udpin", "udpout"):
-                    local = (ep.host, ep.port) if ep.kind == "udpin" else ("0.0.0.0", 0)
-                    _, conn = await loop.create_datagram_endpoint(
-                        lambda ep=ep, net=net: _UdpConn(self, ep, net), local_addr=local)
+                    conn = _UdpConn(self, ep, net, await self._udp_socket(loop, ep))
+                    self._udp.add(conn)
                 elif ep.kind == "tcpout":
                     reader, writer = await asyncio.open_connection(ep.host, ep.port)
                     conn = _StreamConn(self, ep, reader, writer, net)
@@ -328,9 +396,30 @@ class Transport:
             self.close()
             raise ConnectionStringError(f"cannot open {ep}: {e.strerror or e}") from e
         self._open = True
-        udp = sum(isinstance(c, _UdpConn) for c in self.conns)
+        udp = self._udp.count
         self.drain_share = min(UDP_DRAIN, UDP_TURN_BUDGET // max(udp, 1))
         self._rearm()
+
+    @staticmethod
+    async def _udp_socket(loop: asyncio.AbstractEventLoop, ep: Endpoint) -> socket.socket:
+        """A non-blocking UDP socket: bound to the endpoint's address (udpin), or to any
+        port of the family of its peer's (udpout)."""
+        host = ep.host or ("0.0.0.0" if ep.kind == "udpin" else "127.0.0.1")
+        infos = await loop.getaddrinfo(host, ep.port, type=socket.SOCK_DGRAM)
+        if not infos:
+            raise OSError(f"no address for {host}")
+        family, _, _, _, addr = infos[0]
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            if ep.kind == "udpin":
+                sock.bind(addr)
+            else:
+                sock.bind(("::" if family == socket.AF_INET6 else "0.0.0.0", 0))
+        except OSError:
+            sock.close()
+            raise
+        return sock
 
     async def _open_serial(self, ep: Endpoint, network: int = 0) -> _Conn:
         try:
@@ -357,6 +446,9 @@ class Transport:
         for c in self.conns:
             c.close()
         self.conns = []
+        if self._udp is not None:
+            self._udp.close()
+            self._udp = None
         for _, fut in self._waiters:
             if not fut.done():
                 fut.cancel()
