@@ -90,10 +90,11 @@ import math
 import struct
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
-from commander.dialect.codec import Codec, mavlink
+from commander.dialect.codec import Codec, mavlink, setpoint_frame
 from commander.dialect.constants import (
     ACCEPTED,
     AUTOPILOT_COMPONENT_ID,
@@ -137,6 +138,36 @@ _NAN3 = np.full(3, np.nan)
 _NAN3.flags.writeable = False
 """Shared setpoint vectors (no velocity, no position target), read-only: a setpoint's
 vectors are replaced, never written into, once made (``Autopilot._mode_setpoint``)."""
+
+
+class OffboardTarget(NamedTuple):
+    """The fields of the last SET_POSITION_TARGET_LOCAL_NED the offboard setpoint is made of
+    (the message's, by the same names), however it arrived (``Autopilot.take_setpoint``)."""
+
+    type_mask: int
+    coordinate_frame: int
+    x: float
+    y: float
+    z: float
+    vx: float
+    vy: float
+    vz: float
+    yaw: float
+    yaw_rate: float
+
+    @classmethod
+    def of(cls, msg) -> OffboardTarget:
+        return cls(msg.type_mask, msg.coordinate_frame, msg.x, msg.y, msg.z, msg.vx, msg.vy,
+                   msg.vz, msg.yaw, msg.yaw_rate)
+
+
+_OFFBOARD_FRAMES = (
+    mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+    mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
+)
+"""Frames of SET_POSITION_TARGET_LOCAL_NED PX4 follows."""
+_BODY_FRAMES = (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
+_OFFSET_FRAMES = (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
 
 
 class Mode(enum.Enum):
@@ -509,7 +540,12 @@ class Autopilot:
         self._takeoff_target_z = 0.0
         self._rtl_phase = ""
         self._last_offboard_sp = -math.inf
-        self._offboard_sp: mavlink.MAVLink_set_position_target_local_ned_message | None = None
+        self._offboard_sp: OffboardTarget | None = None
+        self._sp_due: float | None = None
+        """The time [s] of an offboard setpoint taken since ``_sp`` was last made: ``_sp``
+        is made of it when next asked for (``setpoint``), as it would have been then, or
+        earlier by whatever makes it anew first (``_update_setpoint``). Setpoints come
+        faster than the physics steps; only the last before a step counts."""
         self.last_gcs_heartbeat = -math.inf
         self.counters = {"commands": 0, "setpoints": 0, "foreign": 0, "refused_arming": 0,
                          "refused_signing": 0}
@@ -572,6 +608,37 @@ class Autopilot:
             if handler is not None:
                 handler(msg, addr)
 
+    def take_setpoint(self, data: bytes, addr: Hashable, now: float) -> bool:
+        """The lean lane of ``receive_datagram`` for its commonest datagram, one unsigned
+        SET_POSITION_TARGET_LOCAL_NED frame (``setpoint_frame``): the same counters and
+        state, without a message object. False (nothing done) for any other datagram, and
+        where a signature would be checked: ``receive_datagram``'s turn."""
+        codec = self.codec
+        sg = codec.signing
+        if sg is not None and sg.key is not None:
+            return False
+        frame = setpoint_frame(data)
+        if frame is None:
+            return False
+        st = codec.stats
+        st.rx_datagrams += 1
+        st.rx_bytes += len(data)
+        st.rx_messages += 1
+        if codec.rejected:
+            codec.rejected = []
+        self.now = now
+        (_, x, y, z, vx, vy, vz, _, _, _, yaw, yaw_rate, type_mask, target_system,
+         target_component, coordinate_frame) = frame[3]
+        self._take_offboard(target_system, target_component, coordinate_frame,
+                            OffboardTarget(type_mask, coordinate_frame, x, y, z, vx, vy, vz,
+                                           yaw, yaw_rate))
+        return True
+
+    @property
+    def has_output(self) -> bool:
+        """Datagrams wait for ``datagrams_to_send``."""
+        return bool(self._out)
+
     def receive_message(self, msg: mavlink.MAVLink_message, addr: Hashable, now: float) -> None:
         """Handle an already decoded message (in-memory pairing)."""
         self.now = now
@@ -602,6 +669,8 @@ class Autopilot:
         return min(self._next_due.values(), default=math.inf)
 
     def setpoint(self) -> Setpoint:
+        if self._sp_due is not None:
+            self._make_setpoint(self._sp_due)
         return self._sp
 
     def fail(self, now: float) -> None:
@@ -1206,19 +1275,23 @@ class Autopilot:
             self._request_mode(mode)
 
     def _on_set_position_target(self, msg, addr) -> None:
-        if not self._for_me(msg.target_system, msg.target_component):
+        self._take_offboard(msg.target_system, msg.target_component, msg.coordinate_frame,
+                            msg)
+
+    def _take_offboard(self, target_system: int, target_component: int,
+                       coordinate_frame: int, target) -> None:
+        """An offboard setpoint arrived (``target``: the message, or its OffboardTarget)."""
+        if not self._for_me(target_system, target_component):
             return
-        if msg.coordinate_frame not in (
-            mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
-            mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED,
-        ):
+        if coordinate_frame not in _OFFBOARD_FRAMES:
             self.counters["foreign"] += 1
             return
         self.counters["setpoints"] += 1
         self._last_offboard_sp = self.now
-        self._offboard_sp = msg
+        self._offboard_sp = target if type(target) is OffboardTarget else \
+            OffboardTarget.of(target)
         if self.mode is Mode.OFFBOARD:
-            self._update_setpoint()
+            self._sp_due = self.now
 
     # --- parameters -------------------------------------------------------------------
 
@@ -1486,35 +1559,39 @@ class Autopilot:
         return Setpoint(vel=_ZERO3, pos=pos, yaw=self._hold_yaw, vel_limits=limits)
 
     def _update_setpoint(self) -> None:
+        self._make_setpoint(self.now)
+
+    def _make_setpoint(self, now: float) -> None:
+        """``_sp`` from the mode's setpoint, arming and the takeoff ramp at ``now``."""
+        self._sp_due = None
         sp = self._mode_setpoint()
         sp.motors_on = (self.armed and not self.failed
                         and self.takeoff_state >= TakeoffState.RAMPUP)
         if self.takeoff_state is TakeoffState.RAMPUP:
-            sp.vel_limits[1] *= self._ramp(self.now)
+            sp.vel_limits[1] *= self._ramp(now)
         if not sp.motors_on:
             sp.pos = _NAN3
             sp.vel = _ZERO3
         self._sp = sp
 
-    def _offboard_setpoint(self, sp: Setpoint, msg) -> None:
+    def _offboard_setpoint(self, sp: Setpoint, msg: OffboardTarget) -> None:
         tm = msg.type_mask
         frame = msg.coordinate_frame
-        yaw_now = self._sense.yaw
-        body = frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED)
-        c, s = math.cos(yaw_now), math.sin(yaw_now)
-
-        def rot(x: float, y: float) -> tuple[float, float]:
-            return (c * x - s * y, s * x + c * y) if body else (x, y)
-
+        body = frame in _BODY_FRAMES
+        if body:
+            yaw_now = self._sense.yaw
+            c, s = math.cos(yaw_now), math.sin(yaw_now)
         vel = _ZERO3
         if not tm & TM_VEL:
-            vx, vy = rot(msg.vx, msg.vy)
+            vx, vy = (c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy) if body else \
+                (msg.vx, msg.vy)
             vel = np.array([vx, vy, msg.vz], dtype=float)
         pos = _NAN3
         if not tm & TM_POS:
-            px, py = rot(msg.x, msg.y)
+            px, py = (c * msg.x - s * msg.y, s * msg.x + c * msg.y) if body else \
+                (msg.x, msg.y)
             pos = np.array([px, py, msg.z], dtype=float)
-            if frame in (mavlink.MAV_FRAME_LOCAL_OFFSET_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+            if frame in _OFFSET_FRAMES:
                 pos += self._sense.pos
         sp.vel, sp.pos = vel, pos
         if not tm & TM_YAW:

@@ -110,6 +110,10 @@ IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0
 """Parameters of the idealised vehicle (``px4_quirks=False``): no spool-up, no takeoff
 ramp, home fixed at boot (its land detector is instant, too)."""
 _DRIFT = estimator.DriftParams()
+LEAN_RX = True
+"""Whether a vehicle takes a datagram of one unsigned SET_POSITION_TARGET_LOCAL_NED by its
+lean lane (``Autopilot.take_setpoint``: the same state as ``receive_datagram``, without a
+message object; tests/test_sitl_lean_rx.py); False: every datagram is decoded."""
 
 
 @dataclass
@@ -344,6 +348,8 @@ class Fleet:
         self.outbox: list[tuple[int, bytes, Hashable | None]] = []
         """Datagrams (vehicle index, bytes, addr) sent while no sockets are open."""
         self.dropped = {"loss": 0, "cut": 0}
+        self.lean_rx = LEAN_RX
+        """Whether a datagram of one unsigned setpoint takes ``Autopilot.take_setpoint``."""
         self._task: asyncio.Task | None = None
         self._t0 = 0.0
         self._cpu0 = 0.0
@@ -501,15 +507,17 @@ class Fleet:
         pos[:, 2] += self.height_bias(now)
         vel[:, 2] += estimator.bias_rate(self.drift, now, self.drift_params)
         roll, pitch = physics.attitude(self.state)
-        ground = self.state.on_ground
-        yaw = self.state.yaw
-        acc_h, acc_v = self.pos_accuracy
+        # Python floats and bools of every row at once (the values float() and bool() give).
+        yaw = self.state.yaw.tolist()
+        ground = self.state.on_ground.tolist()
+        roll, pitch = roll.tolist(), pitch.tolist()
+        acc_h, acc_v = (a.tolist() for a in self.pos_accuracy)
         for i, ap in enumerate(aps):
-            ap.update(now, Sense(pos=pos[i], vel=vel[i], yaw=float(yaw[i]), roll=float(roll[i]),
-                                 pitch=float(pitch[i]), on_ground=bool(ground[i]),
-                                 pos_horiz_accuracy=float(acc_h[i]),
-                                 pos_vert_accuracy=float(acc_v[i])))
-            self._log_events(i)
+            ap.update(now, Sense(pos=pos[i], vel=vel[i], yaw=yaw[i], roll=roll[i],
+                                 pitch=pitch[i], on_ground=ground[i],
+                                 pos_horiz_accuracy=acc_h[i], pos_vert_accuracy=acc_v[i]))
+            if ap.events:
+                self._log_events(i)
         self._put_positions(pos, vel)
         for i in range(len(aps)):
             self._flush(i, now)
@@ -598,6 +606,12 @@ class Fleet:
                 return
             self.outbox.extend((i, data, addr) for data, addr in out)
             return
+        if not self.faults[i].any_link_fault:  # what _through_link does then, directly
+            send = ep.sendto
+            for data, addr in out:
+                for dest in (ep.peers if addr is None else (addr,)):
+                    send(data, dest)
+            return
         for data, addr in out:
             for dest in (ep.peers if addr is None else (addr,)):
                 self._outbound(i, ep, data, dest, t)
@@ -643,6 +657,9 @@ class Fleet:
         self._through_link(i, t, ep.sendto, data, dest)
 
     def _inbound(self, i: int, ep: _Endpoint, data: bytes, addr: Hashable) -> None:
+        if not self.faults[i].any_link_fault:  # what _through_link does then, directly
+            self._deliver(i, ep, data, addr)
+            return
         self._through_link(i, None, self._deliver, i, ep, data, addr)
 
     def receive(self, i: int, data: bytes, addr: Hashable = "memory") -> None:
@@ -656,13 +673,20 @@ class Fleet:
 
     def _deliver(self, i: int, ep: _Endpoint | None, data: bytes, addr) -> None:
         ap = self.autopilots[i]
-        good_before = ap.codec.stats.rx_messages
         now = self.vehicle_now()
-        ap.receive_datagram(data, addr, now)
-        if ep is not None and ap.codec.stats.rx_messages > good_before:
-            ep.learn(addr)
-        self._log_events(i)
-        self._flush(i, now)
+        if self.lean_rx and ap.take_setpoint(data, addr, now):
+            # The commonest datagram, one setpoint: a good message, no answer, no event.
+            if ep is not None:
+                ep.learn(addr)
+        else:
+            good_before = ap.codec.stats.rx_messages
+            ap.receive_datagram(data, addr, now)
+            if ep is not None and ap.codec.stats.rx_messages > good_before:
+                ep.learn(addr)
+        if ap.events:
+            self._log_events(i)
+        if ap.has_output:
+            self._flush(i, now)
 
     # --- reporting --------------------------------------------------------------------
 

@@ -38,7 +38,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from .signing import Signing
 
 __all__ = ["FAST_TYPES", "POSITION_FRAME", "SETPOINT_FRAME", "Codec", "CodecStats",
-           "encode_positions", "frame_crcs", "mavlink"]
+           "encode_positions", "frame_crcs", "mavlink", "setpoint_frame"]
 
 _crc16 = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (C), or None without fastcrc: then there is no fast path."""
@@ -188,6 +188,35 @@ def encode_positions(seq: np.ndarray, sysid: np.ndarray, compid: np.ndarray,
     ok = fits & (raw[:, 34:38] != 0).any(axis=1)
     f["crc"] = frame_crcs(f, _LPN_CLS.crc_extra)
     return f, ok
+
+
+_SPT_ID = _SPT.id
+_SPT_FAST = FAST_TYPES.get(_SPT_ID)
+
+
+def setpoint_frame(data: bytes) -> tuple | None:
+    """The lean lane of a vehicle's commonest datagram, one unsigned MAVLink 2
+    SET_POSITION_TARGET_LOCAL_NED frame: ``(sysid, compid, seq, fields)``, the fields in
+    wire order (``MAVLink_set_position_target_local_ned_message.ordered_fieldnames``) as
+    ``Codec.decode`` would set them, without building a message object; None for any
+    other datagram (several frames, a signed one, MAVLink 1, a bad CRC), and without
+    fastcrc. Nothing is counted and no signature is checked: the caller counts the
+    datagram as ``decode`` would, and takes this lane only where ``decode`` would check
+    no signature."""
+    n = len(data)
+    if (_SPT_FAST is None or n < 12 or n - 12 != data[1] or data[0] != 253 or data[2]
+            or data[7] != _SPT_ID or data[8] or data[9]):
+        return None
+    mlen = n - 12
+    if _crc16(_SPT_FAST.extra, _crc16(data[1:10 + mlen])) != data[n - 2] | data[n - 1] << 8:
+        return None
+    payload = data[10:10 + mlen]
+    size = _SPT_FAST.size
+    if mlen < size:
+        payload += bytes(size - mlen)
+    elif mlen > size:
+        payload = payload[:size]
+    return data[5], data[6], data[4], _SPT_FAST.unpack(payload)
 
 
 @dataclass
