@@ -44,7 +44,9 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from operator import attrgetter
 
 import numpy as np
 
@@ -78,9 +80,40 @@ RTT_HISTORY = 100_000
 """Round trips kept for the run's statistics (a day at one request a second)."""
 
 
+_by_rtt = attrgetter("rtt")
+
+
 def ns(t: float) -> int:
     """Commander time [s] as a TIMESYNC timestamp [ns]."""
     return int(round(t * 1e9))
+
+
+def fit_line(x: Sequence[float], y: Sequence[float]) -> tuple[float, float]:
+    """(slope, intercept) of the least-squares line y = intercept + slope x through two
+    or more points not all at one x (``np.polyfit(x, y, 1)``), from the sums about the
+    means: an offset of 1e9 s does not swamp a drift of 50 ppm. A window is a few points
+    and every answer refits it, so this is plain Python, not an array library's call."""
+    n = len(x)
+    xm, ym = math.fsum(x) / n, math.fsum(y) / n
+    sxx = sxy = 0.0
+    for xi, yi in zip(x, y, strict=True):
+        dx = xi - xm
+        sxx += dx * dx
+        sxy += dx * (yi - ym)
+    slope = sxy / sxx
+    return slope, ym - slope * xm
+
+
+def quantile(values: Iterable[float], q: float) -> float:
+    """The ``q`` quantile (0..1) of one or more values, interpolated linearly between the
+    two nearest ranks (``np.quantile``'s default method, and its arithmetic)."""
+    a = sorted(values)
+    h = (len(a) - 1) * q
+    lo = math.floor(h)
+    hi = min(lo + 1, len(a) - 1)
+    g = h - lo
+    d = a[hi] - a[lo]
+    return a[hi] - d * (1.0 - g) if g >= 0.5 else a[lo] + d * g
 
 
 @dataclass(frozen=True)
@@ -199,7 +232,7 @@ class TimeSync:
     def _consistent(self, ex: Exchange) -> bool:
         """The exchange's offset bracket meets the current best one's, carried to its
         time by the drift."""
-        best = min(self.exchanges, key=lambda e: e.rtt)
+        best = min(self.exchanges, key=_by_rtt)
         shift = self.drift * (ex.t - best.t)
         return (ex.low <= best.high + shift + JUMP_TOLERANCE
                 and best.low + shift <= ex.high + JUMP_TOLERANCE)
@@ -210,16 +243,16 @@ class TimeSync:
         fast = [e for e in self.recent if e.rtt <= 2.0 * least + DRIFT_RTT_SLACK]
         if len(fast) < 4 or fast[-1].t - fast[0].t < DRIFT_SPAN:
             return  # keep the last estimate until there is enough to fit
-        t = np.array([e.t for e in fast])
-        o = np.array([e.offset for e in fast])
-        slope, icpt = np.polyfit(t - t[0], o, 1)
-        resid = np.abs(o - (icpt + slope * (t - t[0]))).max()
-        if resid > DRIFT_FIT + 2.0 * min(e.rtt for e in fast) or abs(slope) > MAX_DRIFT:
+        x = [e.t - fast[0].t for e in fast]
+        o = [e.offset for e in fast]
+        slope, icpt = fit_line(x, o)
+        resid = max(abs(oi - (icpt + slope * xi)) for xi, oi in zip(x, o, strict=True))
+        if resid > DRIFT_FIT + 2.0 * least or abs(slope) > MAX_DRIFT:
             self.drift = 0.0  # not a line: the clock jumped; fit again from here
             self.recent.clear()
             self.recent.append(fast[-1])
         else:
-            self.drift = float(slope)
+            self.drift = slope
 
     @property
     def rate(self) -> float:
@@ -231,9 +264,9 @@ class TimeSync:
         return self.offset + self.drift * (t - self.t_ref)
 
     def _estimate(self) -> None:
-        best = min(self.exchanges, key=lambda e: e.rtt)
+        best = min(self.exchanges, key=_by_rtt)
         self.offset, self.best_rtt, self.t_ref = best.offset, best.rtt, best.t
-        self.rtt = float(np.percentile([e.rtt for e in self.exchanges], RTT_QUANTILE))
+        self.rtt = quantile([e.rtt for e in self.exchanges], RTT_QUANTILE / 100.0)
 
     def reset(self) -> None:
         """Forget the estimate (the vehicle restarted: its clock began again); requests
