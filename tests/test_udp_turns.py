@@ -14,6 +14,7 @@ datagrams per turn and visits, not seconds.
 from __future__ import annotations
 
 import asyncio
+import itertools
 import socket
 
 from commander.dialect import Codec
@@ -180,14 +181,11 @@ async def test_the_loop_watches_one_descriptor_for_every_socket(udp_ports):
     assert len(loop._selector.get_map()) == watched
 
 
-async def test_sockets_are_watched_one_by_one_without_a_nestable_selector(udp_ports,
+async def test_sockets_are_watched_one_by_one_without_epoll(udp_ports,
                                                                          monkeypatch):
-    """A platform whose selector has no descriptor of its own: each socket is watched
-    by the loop, with the same reads."""
-    import selectors
-
-    monkeypatch.setattr(transport_module.selectors, "DefaultSelector",
-                        selectors.SelectSelector)
+    """A platform without epoll: each socket is watched by the loop, with the same
+    reads."""
+    monkeypatch.setattr(transport_module, "EPOLL", False)
     base = udp_ports(SOCKETS)
     loop = asyncio.get_running_loop()
     watched = len(loop._selector.get_map())
@@ -220,3 +218,41 @@ async def _send_and_read(tr: Transport, base: int) -> None:
     finally:
         sock.close()
 
+
+
+async def test_sockets_not_reached_in_a_turn_come_first_in_the_next(udp_ports, monkeypatch):
+    """A budget smaller than the sockets with a backlog: a turn reads the budget, one
+    datagram per socket, and the next turn starts with the sockets the first did not
+    reach, so every socket is read once in two turns."""
+    monkeypatch.setattr(transport_module, "UDP_TURN_BUDGET", SOCKETS // 2)
+    base = udp_ports(SOCKETS)
+    loop = asyncio.get_running_loop()
+    tr = Transport(urls.parse_all([f"udpin://127.0.0.1:{base}+{SOCKETS}"]),
+                   Station(mav_factory()), clock=loop.time)
+    await tr.open()
+    turns: list[list[int]] = []
+
+    def snapshot() -> None:  # runs at the start of each turn: what the last one read
+        turns.append([c.stats.rx_datagrams for c in tr.conns])
+        if len(turns) < 8:
+            loop.call_soon(snapshot)
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for j in range(SOCKETS):
+            tx = Codec(1 + j, 1)
+            for k in range(4):
+                sock.sendto(tx.encode(tx.mav.heartbeat_encode(2, 12, 0, k, 3)),
+                            ("127.0.0.1", base + j))
+        loop.call_soon(snapshot)  # all queued before the loop reads any
+        while len(turns) < 8:
+            await asyncio.sleep(0)
+    finally:
+        sock.close()
+        tr.close()
+    reads = [[b - a for a, b in zip(x, y, strict=True)] for x, y in itertools.pairwise(turns)]
+    busy = [r for r in reads if any(r)]
+    assert len(busy) >= 2
+    assert all(sum(r) <= SOCKETS // 2 and max(r) <= 1 for r in busy)
+    first_two = [a + b for a, b in zip(busy[0], busy[1], strict=True)]
+    assert first_two == [1] * SOCKETS

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import math
-import selectors
+import select
 import socket
 from collections import deque
 from collections.abc import Callable
@@ -134,16 +134,20 @@ the same bytes as one ``encode`` per setpoint, tests/test_lean_rx.py) after its 
 messages; False: one message object and one encode per setpoint, in the links' order.
 Signed traffic always takes the per-message path."""
 
+EPOLL = True
+"""Read the UDP sockets through one epoll where there is one (False: each socket watched
+by the event loop, as on platforms without epoll)."""
+
 UDP_DRAIN = 64
 """Datagrams read from one socket per turn of the loop beyond the first, at most."""
 
 UDP_TURN_BUDGET = 512
-"""Datagrams the UDP sockets together read per turn of the loop beyond one each: each
-ready socket is read up to ``1 + min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` times
-(``Transport.drain_share``), round by round (``_UdpReader``). One socket flooded is still
-read dry (its share is UDP_DRAIN); a thousand sockets each with a backlog are read one
-datagram each per turn, so a turn stays short and the timers (control ticks, command
-retries, the phases' waits) run between turns. With every socket drained up to UDP_DRAIN,
+"""Datagrams the UDP sockets together read per turn of the loop, at most (``_UdpReader``);
+each ready socket is read up to ``1 + min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` times
+(``Transport.drain_share``), round by round. One socket flooded is still read dry (its
+share is UDP_DRAIN); a thousand sockets each with a backlog are read one datagram each
+over two turns, so a turn stays short and the timers (control ticks, command retries,
+the phases' waits) run between turns. With every socket drained up to UDP_DRAIN,
 a commander that fell behind at 1,000 vehicles read its sockets in turns of 15-35 s, one
 network after another, and vehicles whose sockets came late in a turn looked silent for
 seconds (preflight failed on "no recent position")."""
@@ -204,47 +208,48 @@ class _UdpReader:
     asyncio reads a UDP socket with one callback per ready socket per turn of the loop
     (a handle scheduled, run, and one datagram read): with a socket per vehicle, about
     5 of the 25 us a position datagram cost the commander (254 sockets, 8,800 datagrams
-    a second, measured on a 2-core machine). Here the sockets are
-    registered in one selector (epoll, kqueue) whose own descriptor the loop watches:
-    when any socket is ready the loop calls ``ready`` once, which reads the ready sockets
-    in rounds, one datagram from each per round, ``1 + drain_share`` rounds at most: the
-    turn stays short (``UDP_TURN_BUDGET``), one flooded socket is read up to UDP_DRAIN
-    deep, and a thousand backed-up sockets are each read once, in the order the kernel
-    found them ready (a socket read last in one turn comes first in the next). Where the
-    selector cannot be nested (no descriptor of its own), each socket is watched by the
-    loop itself."""
+    a second, measured on a 2-core machine). Here the sockets are registered in one
+    epoll whose own descriptor the loop watches: when any socket is ready the loop calls
+    ``ready`` once, which reads the ready sockets in rounds, one datagram from each per
+    round: at most ``1 + drain_share`` rounds, and at most ``UDP_TURN_BUDGET`` datagrams
+    in all. So a turn of the loop stays short whatever the backlog (a control tick due
+    waits for one turn), one flooded socket is read up to UDP_DRAIN deep, and of a
+    thousand backed-up sockets each is read in turn: epoll hands out the ready sockets in
+    the order they became ready and puts those it handed out at the back, so the sockets
+    not reached in one turn come first in the next. Without epoll (not Linux) each socket
+    is watched by the loop itself, read ``1 + drain_share`` deep per turn."""
 
     def __init__(self, transport: Transport, loop: asyncio.AbstractEventLoop):
         self.t = transport
         self.loop = loop
-        self.sel: selectors.BaseSelector | None = selectors.DefaultSelector()
-        try:
-            fd = self.sel.fileno()
-        except (AttributeError, NotImplementedError):
-            fd = -1
-        if fd < 0:
-            self.sel.close()
-            self.sel = None
-        else:
-            loop.add_reader(fd, self.ready)
-        self.count = 0
+        self.ep = select.epoll() if hasattr(select, "epoll") and EPOLL else None
+        if self.ep is not None:
+            loop.add_reader(self.ep.fileno(), self.ready)
+        self.by_fd: dict[int, _UdpConn] = {}
+
+    @property
+    def count(self) -> int:
+        return len(self.by_fd)
 
     def add(self, conn: _UdpConn) -> None:
         assert conn.sock is not None
-        if self.sel is not None:
-            self.sel.register(conn.sock, selectors.EVENT_READ, conn)
+        fd = conn.sock.fileno()
+        self.by_fd[fd] = conn
+        if self.ep is not None:
+            self.ep.register(fd, select.EPOLLIN)
         else:
-            self.loop.add_reader(conn.sock.fileno(), self._read_one, conn)
-        self.count += 1
+            self.loop.add_reader(fd, self._read_one, conn)
 
     def remove(self, conn: _UdpConn) -> None:
         if conn.sock is None:
             return
-        if self.sel is not None:
-            self.sel.unregister(conn.sock)
+        fd = conn.sock.fileno()
+        if self.by_fd.pop(fd, None) is None:
+            return
+        if self.ep is not None:
+            self.ep.unregister(fd)
         else:
-            self.loop.remove_reader(conn.sock.fileno())
-        self.count -= 1
+            self.loop.remove_reader(fd)
 
     def _read_one(self, conn: _UdpConn) -> None:
         for _ in range(1 + self.t.drain_share):
@@ -252,23 +257,26 @@ class _UdpReader:
                 return
 
     def ready(self) -> None:
-        sel = self.sel
-        if sel is None:
-            return
+        budget = UDP_TURN_BUDGET
+        by_fd = self.by_fd
         for _ in range(1 + self.t.drain_share):
-            events = sel.select(0)
+            ep = self.ep
+            if ep is None or budget <= 0:  # closed by what a datagram set off
+                return
+            events = ep.poll(0, budget)
             if not events:
                 return
-            for key, _ in events:
-                key.data.read()
-            if self.sel is None:  # a datagram closed the transport
-                return
+            budget -= len(events)
+            for fd, _ in events:
+                conn = by_fd.get(fd)
+                if conn is not None:
+                    conn.read()
 
     def close(self) -> None:
-        if self.sel is not None:
-            self.loop.remove_reader(self.sel.fileno())
-            self.sel.close()
-            self.sel = None
+        if self.ep is not None:
+            self.loop.remove_reader(self.ep.fileno())
+            self.ep.close()
+            self.ep = None
 
 
 class _StreamConn(_Conn):
