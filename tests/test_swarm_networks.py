@@ -182,9 +182,23 @@ def mission_home():
     return DEFAULT_HOME
 
 
-async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path):
+async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path, monkeypatch):
+    import gc
+
+    from commander.swarm.run import SwarmRun
+
+    frozen: list[int] = []
+    fly = SwarmRun.fly_mission
+
+    async def counted(self):
+        frozen.append(gc.get_freeze_count())
+        return await fly(self)
+
+    monkeypatch.setattr(SwarmRun, "fly_mission", counted)
     _, res, fleet = await fly_on_networks(tmp_path, 6, 2, networks=2)
     assert res.outcome == "completed", res.reason
+    # The mission loop ran with the heap of connect and preflight frozen, given back after.
+    assert frozen[0] > 1000 and gc.get_freeze_count() == 0
     assert [ap.sysid for ap in fleet.autopilots] == [1, 2, 3, 1, 2, 3]
     summary = json.loads((res.run_dir / "summary.json").read_text())
     names = [v["name"] for v in summary["vehicles"]]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import math
 import signal
 import time
@@ -137,6 +138,23 @@ class Departure:
     why: str
     command: str | None
 
+
+
+@contextlib.contextmanager
+def steady_heap():
+    """The mission loop with what is alive at its start left out of the garbage
+    collector's passes (``gc.freeze``), given back to it afterwards.
+
+    The links, the telemetry views and the run's records of connect and preflight are
+    long-lived, and a full pass of the collector visits every one of them: at 1,000
+    vehicles that was a 172 ms stop of the event loop, two control ticks late. Frozen,
+    a pass visits only what the loop itself made since."""
+    gc.collect()
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 class SwarmRun:
     """One mission flown over MAVLink."""
@@ -718,7 +736,8 @@ class SwarmRun:
             await phases.refresh_home(self, t_arm)
             await phases.takeoff(self)
             await phases.start_offboard(self)
-            arrived = await self.fly_mission()
+            with steady_heap():
+                arrived = await self.fly_mission()
             if arrived:
                 outcome, reason = self._arrived_outcome()
             else:
