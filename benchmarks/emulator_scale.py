@@ -21,7 +21,9 @@ Target: 100 vehicles at 50 Hz in real time using <= 60 % of one core.
 The load of a large flight without the commander. ``--lean`` boots the emulator with the
 streams the commander asks a large fleet for (``LEAN_RATES``: LOCAL_POSITION_NED at
 ``--position-rate``, HEARTBEAT, SYS_STATUS, EXTENDED_SYS_STATE and ESTIMATOR_STATUS at
-1 Hz, the rest off; ``commander.swarm.phases.LEAN_STREAMS``). ``--setpoints HZ`` makes the
+1 Hz, the rest off; ``commander.swarm.phases.LEAN_STREAMS``); the vehicles' own TIMESYNC
+requests are left at the emulator's rate unless ``--vehicle-timesync HZ`` sets it, and
+``--answer-timesync`` answers them as the commander does. ``--setpoints HZ`` makes the
 listener also talk to every vehicle as the commander does, from the port it listens on:
 a velocity setpoint (SET_POSITION_TARGET_LOCAL_NED, velocity only) to every vehicle at HZ,
 a TIMESYNC request to each at 1 Hz (spread over the setpoint rounds) and the ground
@@ -64,6 +66,7 @@ from sitl.fleet import network_layout, network_sizes
 
 LPN = 32  # LOCAL_POSITION_NED
 HEARTBEAT = 0
+TIMESYNC = 111
 ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 OFFBOARD_MAIN = 6
 """PX4's OFFBOARD main mode (``custom_mode`` bits 16..23)."""
@@ -98,6 +101,9 @@ class Counting(asyncio.DatagramProtocol):
         self.state: dict[Vehicle, tuple[bool, int]] = {}
         """(armed, PX4 main mode) of each vehicle's last HEARTBEAT."""
         self.transport: asyncio.DatagramTransport | None = None
+        self.answer: Codec | None = None
+        """Answer the vehicle's TIMESYNC requests with this encoder (as the commander)."""
+        self.answered = 0
 
     def connection_made(self, transport) -> None:
         self.transport = transport
@@ -116,6 +122,15 @@ class Counting(asyncio.DatagramProtocol):
         elif msg_id == HEARTBEAT and len(data) >= 19 and data[6] == 1:
             # payload: custom_mode (u32, main mode in byte 2), type, autopilot, base_mode
             self.state[(self.network, data[5])] = (bool(data[16] & ARMED), data[12])
+        elif msg_id == TIMESYNC and self.answer is not None and self.transport is not None:
+            # payload: tc1, ts1 (int64 each), trailing zeros trimmed
+            payload = data[10:10 + data[1]].ljust(16, b"\0")
+            if not any(payload[:8]):
+                c = self.answer
+                ts1 = int.from_bytes(payload[8:16], "little", signed=True)
+                self.transport.sendto(c.encode(c.mav.timesync_encode(
+                    time.monotonic_ns(), ts1)), addr)
+                self.answered += 1
 
 
 def fleet_layout(n: int, networks: int | None = None) -> list[Vehicle]:
@@ -240,7 +255,9 @@ class Load:
 async def measure(n: int, seconds: float, warmup: float, networks: int | None = None,
                   start_timeout: float = 60.0, *, emulators: int = 1, lean: bool = False,
                   position_rate: float = 10.0, setpoints: float | None = None,
-                  fly: bool = False, sim_rate: float | None = None) -> dict:
+                  fly: bool = False, sim_rate: float | None = None,
+                  vehicle_timesync: float | None = None, answer_timesync: bool = False
+                  ) -> dict:
     """Run the emulator with ``n`` vehicles; the window opens ``warmup`` s after every
     vehicle has been heard (RuntimeError naming the silent ones after ``start_timeout``)."""
     layout = fleet_layout(n, networks)
@@ -257,12 +274,16 @@ async def measure(n: int, seconds: float, warmup: float, networks: int | None = 
             local_addr=("127.0.0.1", base + i))
         transports.append(t)
         listeners.append(proto)
+        if answer_timesync:
+            proto.answer = Codec(GCS_SYSID, GCS_COMPID)
     extra = []
     if lean:
         for name, hz in {"LOCAL_POSITION_NED": position_rate, **LEAN_RATES}.items():
             extra += ["--rate", f"{name}={hz:g}"]
     if sim_rate is not None:
         extra += ["--sim-rate", f"{sim_rate:g}"]
+    if vehicle_timesync is not None:
+        extra += ["--rate", f"TIMESYNC={vehicle_timesync:g}"]
     shares = emulator_shares(n, emulators, networks)
     procs, stats_files = [], []
     for start, count, nets in shares:
@@ -293,6 +314,7 @@ async def measure(n: int, seconds: float, warmup: float, networks: int | None = 
         commanding[0] = False
         window[0] = True
         sent0 = Counter(load.sent) if load is not None else Counter()
+        answered0 = sum(ls.answered for ls in listeners)
         t0 = time.perf_counter()
         cpu0 = time.process_time()
         emu0 = [process_cpu(p.pid) for p in procs]
@@ -303,6 +325,7 @@ async def measure(n: int, seconds: float, warmup: float, networks: int | None = 
         listener_cpu = (time.process_time() - cpu0) / elapsed
         sent = {k: (v - sent0[k]) / elapsed for k, v in load.sent.items()} \
             if load is not None else {}
+        sent["timesync_answers"] = (sum(ls.answered for ls in listeners) - answered0) / elapsed
     finally:
         if sender is not None:
             sender.cancel()
@@ -367,6 +390,11 @@ async def main() -> None:
                     help="with --setpoints: arm and switch to OFFBOARD during the warm-up")
     ap.add_argument("--sim-rate", type=float, default=None, metavar="HZ",
                     help="the emulator's physics rate (default: its own, 50)")
+    ap.add_argument("--vehicle-timesync", type=float, default=None, metavar="HZ",
+                    help="the vehicles' own TIMESYNC stream (default: the emulator's, PX4's "
+                         "10 Hz; 0 = off; an emulator without that stream takes no value)")
+    ap.add_argument("--answer-timesync", action="store_true",
+                    help="answer the vehicles' TIMESYNC requests, as the commander does")
     ap.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
     args = ap.parse_args()
     if args.fly and not args.setpoints:
@@ -387,7 +415,9 @@ async def main() -> None:
         r = await measure(n, args.seconds, args.warmup, args.networks,
                           emulators=args.emulators, lean=args.lean,
                           position_rate=args.position_rate, setpoints=args.setpoints,
-                          fly=args.fly, sim_rate=args.sim_rate)
+                          fly=args.fly, sim_rate=args.sim_rate,
+                          vehicle_timesync=args.vehicle_timesync,
+                          answer_timesync=args.answer_timesync)
         rows.append(r)
         per = " + ".join(f"{100 * c:.1f}" for c in r["cpu_share_per_process"])
         print(f"{n:>8} {r['networks']:>8} {r['lpn_hz_min']:>10.1f} {r['lpn_hz_median']:>13.1f} "

@@ -269,8 +269,14 @@ DEFAULT_RATES: dict[str, float] = {
     "HOME_POSITION": 0.5,
     "GPS_GLOBAL_ORIGIN": 0.2,
     "ESTIMATOR_STATUS": 1.0,
+    "TIMESYNC": 10.0,
 }
-"""Telemetry stream rates [Hz] by message name."""
+"""Telemetry stream rates [Hz] by message name. TIMESYNC is the vehicle's own requests
+(``tc1 = 0``, ``ts1`` its time since boot [ns]), which PX4 v1.15's onboard link streams at
+10 Hz for the ground station to answer (``Autopilot._timesync_request``)."""
+TIMESYNC_PENDING = 32
+"""Requests of the vehicle's own TIMESYNC stream an answer is still taken for (the
+newest): 3.2 s at PX4's 10 Hz."""
 
 
 ESTIMATOR_AIDING = (
@@ -548,7 +554,11 @@ class Autopilot:
         faster than the physics steps; only the last before a step counts."""
         self.last_gcs_heartbeat = -math.inf
         self.counters = {"commands": 0, "setpoints": 0, "foreign": 0, "refused_arming": 0,
-                         "refused_signing": 0}
+                         "refused_signing": 0, "timesync_answers": 0}
+        self._timesync_sent: dict[int, float] = {}
+        """``ts1`` [ns] of the vehicle's pending TIMESYNC requests -> when sent [s]."""
+        self.timesync_rtt = math.nan
+        """[s] from the vehicle's last answered TIMESYNC request to its answer."""
         self._out: list[tuple[bytes, Hashable | None]] = []
         self.defer_position = False
         """The owner encodes the LOCAL_POSITION_NED stream of all its vehicles at once
@@ -576,6 +586,7 @@ class Autopilot:
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: self._gps_global_origin,
             mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._estimator_status,
+            mavlink.MAVLINK_MSG_ID_TIMESYNC: self._timesync_request,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, Hashable], None]] = {
@@ -946,13 +957,33 @@ class Autopilot:
         if msg.type == mavlink.MAV_TYPE_GCS:
             self.last_gcs_heartbeat = self.now
 
+    def _timesync_request(self) -> mavlink.MAVLink_message:
+        """The vehicle's own TIMESYNC request, as PX4's TIMESYNC stream sends it: ``tc1``
+        0, ``ts1`` the time since boot [ns] (on the clock of ``time_boot_ms``), to every
+        system. Its answer is taken by ``_on_timesync``."""
+        ts1 = int(round(self.time_boot() * 1e9))
+        sent = self._timesync_sent
+        sent[ts1] = self.now
+        if len(sent) > TIMESYNC_PENDING:
+            del sent[next(iter(sent))]
+        return self._mav.timesync_encode(0, ts1)
+
     def _on_timesync(self, msg, addr) -> None:
         """As PX4's ``MavlinkTimesync``: a request (``tc1 == 0``) is answered to its sender
         with ``ts1`` echoed and ``tc1`` = time since boot [ns], on the clock of
         ``time_boot_ms``, so that a ground station's offset maps the telemetry's stamps onto
-        its own clock; targeted at the requester where the dialect has the fields. The
-        emulator sends no requests of its own (PX4 does so in onboard mode only)."""
-        if msg.tc1 != 0 or getattr(msg, "target_system", 0) not in (0, self.sysid):
+        its own clock; targeted at the requester where the dialect has the fields. An
+        answer to one of the vehicle's own requests (``tc1 != 0``, its ``ts1`` echoed) is
+        counted (``timesync_answers``) with its round trip (``timesync_rtt``); PX4 fits its
+        offset to the ground station's clock from these, which the emulator does not
+        model (its stamps stay on its own clock)."""
+        if getattr(msg, "target_system", 0) not in (0, self.sysid):
+            return
+        if msg.tc1 != 0:
+            sent = self._timesync_sent.pop(msg.ts1, None)
+            if sent is not None:
+                self.counters["timesync_answers"] += 1
+                self.timesync_rtt = self.now - sent
             return
         tc1 = max(int(round(self._timesync_clock() * 1e9)), 1)  # 0 would read as a request
         reply = self._mav.timesync_encode(tc1, msg.ts1)
