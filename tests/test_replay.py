@@ -2,7 +2,10 @@
 
 tests/data/replay_flight/ is a short flight (3 vehicles, ~5 s of mission) flown by
 ``swarm run`` on the bundled emulator. Replaying it with unchanged code must give exactly
-the setpoints the flight sent. ANY deliberate change to the control law (tick, game,
+the setpoints the flight sent: bit for bit on the kind of CPU it was recorded on, and to
+``FLOAT_NOISE`` on another (numpy's vectorised ``exp`` gives other last bits with AVX-512
+than with AVX2: 1e-17 m/s seen on an AMD EPYC for a flight recorded on AVX-512). ANY
+deliberate change to the control law (tick, game,
 solvers, avoidance, controller, formation, or a default they read) makes
 ``test_committed_flight_replays_exactly`` fail BY DESIGN: check that the change was meant,
 then re-record the flight with
@@ -31,6 +34,9 @@ from commander.replay import REPLAY_TOLERANCE, ReplayError, load_record, replay
 DATA = Path(__file__).parent / "data"
 FLIGHT = DATA / "replay_flight"
 MISSION = DATA / "replay_3.yaml"
+FLOAT_NOISE = 1e-12
+"""[m/s] Largest replay difference taken as the CPU's rounding, not a change of the law (a
+changed gain moves the setpoints by more than 1e-3)."""
 RECORDED_FILES = ("mission.yaml", "ticks.npz", "telemetry.csv", "events.jsonl", "summary.json")
 RERECORD = ("the control law's setpoints changed against the recorded flight in "
             "tests/data/replay_flight/. If the change to the control law is deliberate, "
@@ -50,7 +56,7 @@ def test_committed_flight_replays_exactly():
     assert len(record.t) > 50 and record.n == 3
     report = replay(record)
     per_vehicle = {v["sysid"]: (v["max"], v["first_divergence_t"]) for v in report.vehicles}
-    assert report.max == 0.0, f"{RERECORD}\n{report.table()}\n{per_vehicle}"
+    assert report.max <= FLOAT_NOISE, f"{RERECORD}\n{report.table()}\n{per_vehicle}"
     assert report.first_divergence_t is None, RERECORD
     assert all(v["ticks"] == len(record.t) for v in report.vehicles)
 
@@ -66,7 +72,7 @@ def test_replay_detects_a_changed_gain():
                if v["sysid"] in report.first_divergence_sysids)
     assert report.overrides == {"eta2": 2.0 * record.mission.game.eta2}
     # The record is not consumed: the unchanged law still replays to zero afterwards.
-    assert replay(record).max == 0.0
+    assert replay(record).max <= FLOAT_NOISE
 
 
 def test_replay_detects_a_different_solver_stream():
@@ -77,7 +83,8 @@ def test_replay_detects_a_different_solver_stream():
     record.rng.random()
     report = replay(record)
     assert report.diverged and record.t[0] <= report.first_divergence_t < record.t[-1]
-    assert replay(load_record(FLIGHT)).max == 0.0  # the stream as recorded: no divergence
+    # The stream as recorded: no divergence.
+    assert replay(load_record(FLIGHT)).max <= FLOAT_NOISE
 
 
 def test_csv_source_is_approximate():
@@ -94,7 +101,7 @@ def test_cli_replay_writes_report_and_figures(flight: Path, capsys):
     out = capsys.readouterr().out
     assert "no divergence" in out and "sysid" in out
     rep = json.loads((flight / "replay.json").read_text())
-    assert rep["exact"] and rep["max"] == 0.0 and rep["first_divergence_t"] is None
+    assert rep["exact"] and rep["max"] <= FLOAT_NOISE and rep["first_divergence_t"] is None
     assert [v["sysid"] for v in rep["vehicles"]] == [1, 2, 3]
     assert rep["tolerance"] == REPLAY_TOLERANCE
     for name in ("trajectories.png", "formation_error.png", "separation.png"):
