@@ -299,9 +299,14 @@ async def test_transport_arms_one_timer_at_the_stations_deadline():
     tr._received(FakeConn(), ack, ("vehicle", 1))
     await waiter  # completed by the CommandFinished event, no error
     assert pc.error is None and waiter.done()
-    # The retry is gone: the one timer is back on the heartbeat, once the loop has read
-    # the datagrams ready now (one full re-arm per batch, not per answer).
+    # The retry is gone, but an answer re-arms from the answering vehicle only: the one
+    # timer stays armed for the retry, fires early, sends nothing, and is then re-armed in
+    # full, on the heartbeat.
     await asyncio.sleep(0)
+    assert [h.when for h in loop.armed()] == [pytest.approx(t0 + 0.45)]
+    n_sent = len(sent)
+    assert loop.fire() == pytest.approx(t0 + 0.45)
+    assert len(sent) == n_sent
     assert [h.when for h in loop.armed()] == [pytest.approx(t0 + 0.5)]
     events = tr.take_events()
     assert [type(e) for e in events] == [VehicleHeard, CommandFinished]

@@ -62,11 +62,21 @@ EARLIER_ONLY_EVENTS = frozenset({VehicleHeard, VehicleReturned, ModeChanged, Arm
                                  VehicleRebooted})
 """Events of a received message after which no deadline is later than before: at most the
 receiving vehicle's own (a first TIMESYNC request due at once) and the staleness check
-move earlier. After others (a command answered) the timer is re-armed in full."""
+move earlier."""
+LOCAL_EVENTS = EARLIER_ONLY_EVENTS | {CommandFinished}
+"""Events after which only the receiving vehicles' deadlines moved: the timer is re-armed
+from theirs (``_rearm_earlier``). A command answered takes its retry deadline away (the
+timer, armed for it, then fires early, finds nothing due and is re-armed in full) and may
+send the vehicle's next command (its deadline is the vehicle's). After others the timer is
+re-armed in full, once the loop has read what is ready: at a thousand vehicles answering
+connect's commands, a full re-arm per turn of the loop visited every vehicle each time."""
+WAITER_PERIOD = 0.02
+"""[s, loop time] between two checks of the waiters' predicates after datagrams: a phase
+sees what it waits for at most this much later."""
 EVENT_BACKLOG = 4096
+"""Events kept for the orchestration; the oldest go first when nobody takes them."""
 PROVISION_RETRY = 1.0
 """[s, commander time] between two SETUP_SIGNING sent to one vehicle still unsigned."""
-"""Events kept for the orchestration; the oldest go first when nobody takes them."""
 
 
 class TimerLoop(Protocol):
@@ -141,7 +151,7 @@ by the event loop, as on platforms without epoll)."""
 UDP_DRAIN = 64
 """Datagrams read from one socket per turn of the loop beyond the first, at most."""
 
-UDP_TURN_BUDGET = 512
+UDP_TURN_BUDGET = 128
 """Datagrams the UDP sockets together read per turn of the loop, at most (``_UdpReader``);
 each ready socket is read up to ``1 + min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` times
 (``Transport.drain_share``), round by round. One socket flooded is still read dry (its
@@ -348,6 +358,8 @@ class Transport:
         """The full re-arm due once the loop has read the datagrams ready now."""
         self._waiter_check: asyncio.Handle | None = None
         """The waiters' check due once the loop has read the datagrams ready now."""
+        self._waiters_checked = -math.inf
+        """[s, loop time] of the last check of the waiters after datagrams."""
         self._commands: dict[tuple[int, int], list[tuple[PendingCommand, asyncio.Future]]] = {}
         """Awaited commands by (vehicle id, MAV_CMD): completed by CommandFinished."""
         self.events: deque[LinkEvent] = deque(maxlen=EVENT_BACKLOG)
@@ -387,12 +399,12 @@ class Transport:
         loop = asyncio.get_running_loop()
         if self._loop is None:
             self._loop = loop
-        if self._udp is None:
-            self._udp = _UdpReader(self, loop)
         try:
             for ep, net in zip(self.endpoints, self.networks, strict=True):
                 if ep.kind in ("udpin", "udpout"):
                     conn = _UdpConn(self, ep, net, await self._udp_socket(loop, ep))
+                    if self._udp is None:
+                        self._udp = _UdpReader(self, loop)
                     self._udp.add(conn)
                 elif ep.kind == "tcpout":
                     reader, writer = await asyncio.open_connection(ep.host, ep.port)
@@ -404,7 +416,7 @@ class Transport:
             self.close()
             raise ConnectionStringError(f"cannot open {ep}: {e.strerror or e}") from e
         self._open = True
-        udp = self._udp.count
+        udp = self._udp.count if self._udp is not None else 0
         self.drain_share = min(UDP_DRAIN, UDP_TURN_BUDGET // max(udp, 1))
         self._rearm()
 
@@ -525,7 +537,7 @@ class Transport:
             # early, finds nothing due, and is re-armed at the new deadline.
             kinds: set[type] = set()
             if self._process_events(kinds):
-                if kinds <= EARLIER_ONLY_EVENTS:
+                if kinds <= LOCAL_EVENTS:
                     self._rearm_earlier(touched)
                 else:
                     # Once the loop has read the datagrams ready now, not per answer: a
@@ -562,10 +574,11 @@ class Transport:
         self.lost_connections.append(str(conn.endpoint))
 
     def _check_waiters_soon(self) -> None:
-        """Check the waiters once the loop has read what is ready now: once per batch of
-        datagrams, not per message. A predicate that visits every vehicle, checked on each
-        of a thousand vehicles' messages, would cost more than the messages themselves and
-        back the sockets up until datagrams are lost."""
+        """Check the waiters once the loop has read what is ready now, and at most once
+        per ``WAITER_PERIOD``: not per message, nor per turn of the loop. A predicate that
+        visits every vehicle, checked on each of a thousand vehicles' messages, would cost
+        more than the messages themselves and back the sockets up until datagrams are
+        lost; checked on every turn (128 datagrams) it was as costly as the turn."""
         if self._waiter_check is not None:
             return
         try:
@@ -573,10 +586,13 @@ class Transport:
         except RuntimeError:  # driven by hand, outside a loop
             self._check_waiters()
             return
-        self._waiter_check = loop.call_soon(self._run_waiter_check)
+        at = self._waiters_checked + WAITER_PERIOD
+        self._waiter_check = (loop.call_soon(self._run_waiter_check) if loop.time() >= at
+                              else loop.call_at(at, self._run_waiter_check))
 
     def _run_waiter_check(self) -> None:
         self._waiter_check = None
+        self._waiters_checked = asyncio.get_running_loop().time()
         self._check_waiters()
 
     def _check_waiters(self) -> None:
