@@ -302,8 +302,9 @@ def test_the_emulators_answer_does_not_run_ahead_of_a_late_physics_step():
     rx = Codec(GCS_SYSTEM_ID, GCS_COMPONENT_ID)
     for now, expect in ((1.03, 1.03), (1.5, 1.04)):  # in time; 0.48 s late: one step at most
         ap.receive_datagram(tx.encode(tx.mav.timesync_encode(0, 42)), "gcs", now)
+        # The answer; the vehicle's own requests (its TIMESYNC stream) have tc1 = 0.
         (reply,) = [m for data, _ in ap.datagrams_to_send() for m in rx.decode(data)
-                    if m.get_type() == "TIMESYNC"]
+                    if m.get_type() == "TIMESYNC" and m.tc1 != 0]
         assert reply.ts1 == 42 and reply.tc1 == ns(expect - ap.boot_time)
 
 
