@@ -245,20 +245,40 @@ MAX_SYSID = 254
 """System ids a MAVLink network has for vehicles (255 is the ground station's)."""
 STREAMS = {"LOCAL_POSITION_NED": None, "GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 10.0,
            "EXTENDED_SYS_STATE": 2.0, "HEARTBEAT": 1.0, "SYS_STATUS": 1.0,
-           "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.2}
+           "BATTERY_STATUS": 0.5, "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.2,
+           "ESTIMATOR_STATUS": 1.0, "TIMESYNC": 10.0}
 """What each emulated vehicle sends per second (``sitl.autopilot.DEFAULT_RATES``), with
 LOCAL_POSITION_NED at the rate the commander asks for (None here)."""
-LEAN = ("GLOBAL_POSITION_INT", "ATTITUDE", "BATTERY_STATUS")
-"""The streams the commander turns off from ``LEAN_FROM`` vehicles on (LOCAL_POSITION_NED
-then comes at the control rate)."""
+LEAN_RATES = {"LOCAL_POSITION_NED": None, "EXTENDED_SYS_STATE": 1.0, "HEARTBEAT": 1.0,
+              "SYS_STATUS": 1.0, "ESTIMATOR_STATUS": 1.0}
+"""What a vehicle of a large fleet sends once connect has asked for the lean set
+(``commander.swarm.phases.LEAN_STREAMS``), LOCAL_POSITION_NED at the control rate."""
+LEAN = ("GLOBAL_POSITION_INT", "ATTITUDE", "BATTERY_STATUS", "TIMESYNC")
+"""The streams a fleet of ``LEAN_FROM`` vehicles or more boots without, as the commander
+would ask (``commander.swarm.phases.LEAN_STREAMS``; LOCAL_POSITION_NED then comes at the
+control rate; TIMESYNC: the vehicle's own requests). The home position and the origin the
+commander asks for while connecting, once each."""
 
 
 def telemetry(sysid: int, rate: float, seconds: float, lean: bool = False) -> list[bytes]:
     """One vehicle's telemetry datagrams (one frame each, as the emulator sends them) for
     ``seconds``, in time order; ``lean``: what the commander asks a large fleet for."""
     c = Codec(sysid, 1)
-    m = c.mav
-    build = {
+    build = _builders(c.mav, sysid)
+    events = []
+    for name, hz in (LEAN_RATES if lean else STREAMS).items():
+        hz = (rate if lean else max(rate, 20.0)) if hz is None else hz
+        k = 0
+        while k / hz < seconds:
+            events.append((k / hz, name))
+            k += 1
+    events.sort()
+    return [c.encode(build[name](int(1000 * t) + 5000)) for t, name in events]
+
+
+def _builders(m: mavlink.MAVLink, sysid: int = 0) -> dict:
+    """Each stream's message at a given time_boot_ms [ms], with plausible values."""
+    return {
         "LOCAL_POSITION_NED": lambda ms: m.local_position_ned_encode(
             ms, 1.0 + sysid, 2.0, -2.0, 0.5, 0.01, -0.02),
         "GLOBAL_POSITION_INT": lambda ms: m.global_position_int_encode(
@@ -273,18 +293,10 @@ def telemetry(sysid: int, rate: float, seconds: float, lean: bool = False) -> li
         "HOME_POSITION": lambda ms: m.home_position_encode(
             473977420, 85455940, 490000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
         "GPS_GLOBAL_ORIGIN": lambda ms: m.gps_global_origin_encode(473977420, 85455940, 490000),
+        "ESTIMATOR_STATUS": lambda ms: m.estimator_status_encode(
+            ms * 1000, 0x3FF, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1),
+        "TIMESYNC": lambda ms: m.timesync_encode(0, ms * 1_000_000),
     }
-    events = []
-    for name, hz in STREAMS.items():
-        if lean and name in LEAN:
-            continue
-        hz = (rate if lean else max(rate, 20.0)) if hz is None else hz
-        k = 0
-        while k / hz < seconds:
-            events.append((k / hz, name))
-            k += 1
-    events.sort()
-    return [c.encode(build[name](int(1000 * t) + 5000)) for t, name in events]
 
 
 async def budget(n: int, rate: float, solver: str, seconds: float = 2.0) -> dict:
@@ -426,19 +438,7 @@ def decode_limit(rate: float, repeats: int = 20000) -> list[dict]:
 
 def sample_messages(m: mavlink.MAVLink) -> dict[str, mavlink.MAVLink_message]:
     """One message of each stream of ``STREAMS``, with plausible values."""
-    return {
-        "LOCAL_POSITION_NED": m.local_position_ned_encode(5000, 1.0, 2.0, -2.0, 0.5, 0.01, 0),
-        "GLOBAL_POSITION_INT": m.global_position_int_encode(
-            5000, 473977420, 85455940, 490000, 2000, 50, 1, -2, 9000),
-        "ATTITUDE": m.attitude_encode(5000, 0.01, 0.02, 0.0, 0.0, 0.0, 0.0),
-        "EXTENDED_SYS_STATE": m.extended_sys_state_encode(0, 2),
-        "HEARTBEAT": m.heartbeat_encode(2, 12, 157, 393216, 4),
-        "SYS_STATUS": m.sys_status_encode(1, 1, 1, 100, 16000, -1, 90, 0, 0, 0, 0, 0, 0),
-        "BATTERY_STATUS": m.battery_status_encode(0, 1, 1, 2500, [4000] * 10, -1, -1, -1, 90),
-        "HOME_POSITION": m.home_position_encode(
-            473977420, 85455940, 490000, 0, 0, 0, [1, 0, 0, 0], 0, 0, 0),
-        "GPS_GLOBAL_ORIGIN": m.gps_global_origin_encode(473977420, 85455940, 490000),
-    }
+    return {name: build(5000) for name, build in _builders(m).items()}
 
 
 async def main() -> None:

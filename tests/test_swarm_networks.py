@@ -237,7 +237,7 @@ async def test_a_large_fleet_asks_only_for_the_streams_the_commander_reads(tmp_p
     assert run.lean and res.outcome == "completed", res.reason
     off = (mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mavlink.MAVLINK_MSG_ID_ATTITUDE,
            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS, mavlink.MAVLINK_MSG_ID_HOME_POSITION,
-           mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN)
+           mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN, mavlink.MAVLINK_MSG_ID_TIMESYNC)
     slow = (mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink.MAVLINK_MSG_ID_SYS_STATUS)
     for ap in fleet.autopilots:
         assert ap._intervals[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] == pytest.approx(0.1)

@@ -56,7 +56,8 @@ LEAN_STREAMS = {mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.0,
                 mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.0,
                 HOME_ID: 0.0, ORIGIN_ID: 0.0,
                 mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
-                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0}
+                mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+                mavlink.MAVLINK_MSG_ID_TIMESYNC: 0.0}
 """Stream rates [Hz] a large fleet is asked for (``SwarmRun.lean``; 0 = stop): nothing of
 the commander reads the first three (the battery comes from SYS_STATUS), and at 1,000
 vehicles they were 22,000 of the 45,000 messages a second the ground station decoded; the
@@ -64,7 +65,12 @@ home position and the frame origin it asks for when it builds the frame (``conne
 ``fresh_origins``), so their streams are messages for nothing (PX4 v1.15's onboard link:
 0.5 and 1 Hz); the landed state and the system status at 1 Hz (PX4's onboard link: 5 Hz
 each, the emulator 2 and 1 Hz): a landing or a pre-arm change is seen up to a second
-later, and 1,000 vehicles send 9,000 messages a second fewer than at PX4's rates."""
+later, and 1,000 vehicles send 9,000 messages a second fewer than at PX4's rates; and
+the vehicle's own TIMESYNC requests stopped (PX4's onboard link: 10 Hz, each answered: at
+1,000 vehicles 10,000 requests and 10,000 answers a second). The commander's clock estimate
+comes from its own requests, which the vehicle still answers (PX4 answers every request
+whatever its stream's rate). PX4 uses its own estimate to convert the timestamps of
+incoming sensor data (vision, odometry), which this commander does not send."""
 PID_PARAMS = tuple(VELOCITY_PID)
 """PX4's velocity-PID parameters, read from every vehicle before flight."""
 PARAM_TIMEOUT = 2.0
