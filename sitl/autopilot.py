@@ -94,7 +94,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from commander.dialect.codec import Codec, mavlink, setpoint_frame
+from commander.dialect.codec import Codec, encode_fields, mavlink, setpoint_frame, timesync_frame
 from commander.dialect.constants import (
     ACCEPTED,
     AUTOPILOT_COMPONENT_ID,
@@ -132,6 +132,7 @@ from commander.dialect.signing import (
 )
 
 _LPN_ID = mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+_TIMESYNC_ID = mavlink.MAVLINK_MSG_ID_TIMESYNC
 _ZERO3 = np.zeros(3)
 _ZERO3.flags.writeable = False
 _NAN3 = np.full(3, np.nan)
@@ -142,7 +143,7 @@ vectors are replaced, never written into, once made (``Autopilot._mode_setpoint`
 
 class OffboardTarget(NamedTuple):
     """The fields of the last SET_POSITION_TARGET_LOCAL_NED the offboard setpoint is made of
-    (the message's, by the same names), however it arrived (``Autopilot.take_setpoint``)."""
+    (the message's, by the same names), however it arrived (``Autopilot.take_lean``)."""
 
     type_mask: int
     coordinate_frame: int
@@ -565,6 +566,9 @@ class Autopilot:
         (``sitl.fleet``): ``update`` then takes the frame's place and sequence number
         (``deferred_position``) and the owner fills it in (``put_position``) before it
         takes the datagrams. Signed frames are always encoded here."""
+        self.lean_tx = True
+        """The TIMESYNC stream's frames are made without a message object
+        (``encode_fields``: the same bytes); False: by its builder, as every stream."""
         self.deferred_position: tuple[int, int, int] | None = None
         """(place in the queue, sequence number, time_boot_ms) of the position frame the
         owner is to fill in, or None."""
@@ -619,18 +623,22 @@ class Autopilot:
             if handler is not None:
                 handler(msg, addr)
 
-    def take_setpoint(self, data: bytes, addr: Hashable, now: float) -> bool:
-        """The lean lane of ``receive_datagram`` for its commonest datagram, one unsigned
-        SET_POSITION_TARGET_LOCAL_NED frame (``setpoint_frame``): the same counters and
-        state, without a message object. False (nothing done) for any other datagram, and
-        where a signature would be checked: ``receive_datagram``'s turn."""
+    def take_lean(self, data: bytes, addr: Hashable, now: float) -> bool:
+        """The lean lane of ``receive_datagram`` for its commonest datagrams, one unsigned
+        SET_POSITION_TARGET_LOCAL_NED or TIMESYNC frame (``setpoint_frame``,
+        ``timesync_frame``): the same counters, state and answers, without a message
+        object. False (nothing done) for any other datagram, and where a signature would
+        be checked: ``receive_datagram``'s turn."""
         codec = self.codec
         sg = codec.signing
         if sg is not None and sg.key is not None:
             return False
         frame = setpoint_frame(data)
+        timesync = None
         if frame is None:
-            return False
+            timesync = timesync_frame(data)
+            if timesync is None:
+                return False
         st = codec.stats
         st.rx_datagrams += 1
         st.rx_bytes += len(data)
@@ -638,6 +646,10 @@ class Autopilot:
         if codec.rejected:
             codec.rejected = []
         self.now = now
+        if timesync is not None:
+            src_system, src_component, _, (tc1, ts1) = timesync
+            self._take_timesync(tc1, ts1, 0, src_system, src_component, addr)
+            return True
         (_, x, y, z, vx, vy, vz, _, _, _, yaw, yaw_rate, type_mask, target_system,
          target_component, coordinate_frame) = frame[3]
         self._take_offboard(target_system, target_component, coordinate_frame,
@@ -784,6 +796,14 @@ class Autopilot:
                 self._next_due[msg_id] = nxt if nxt > now else now + interval
                 if msg_id == _LPN_ID and self.defer_position and not self.signing.active:
                     self._defer_position()
+                elif msg_id == _TIMESYNC_ID and self.lean_tx:
+                    # One request in every few updates of every vehicle: its frame made
+                    # without a message object (the same bytes as ``_send``).
+                    ts1 = self._timesync_stamp()
+                    frame = encode_fields(self.codec, _TIMESYNC_ID, (0, ts1))
+                    self._out.append((frame, None) if frame is not None else
+                                     (self.codec.encode(self._mav.timesync_encode(0, ts1)),
+                                      None))
                 else:
                     self._send(self._builders[msg_id]())
 
@@ -961,12 +981,16 @@ class Autopilot:
         """The vehicle's own TIMESYNC request, as PX4's TIMESYNC stream sends it: ``tc1``
         0, ``ts1`` the time since boot [ns] (on the clock of ``time_boot_ms``), to every
         system. Its answer is taken by ``_on_timesync``."""
+        return self._mav.timesync_encode(0, self._timesync_stamp())
+
+    def _timesync_stamp(self) -> int:
+        """``ts1`` [ns] of a request of the vehicle's sent now, kept as pending."""
         ts1 = int(round(self.time_boot() * 1e9))
         sent = self._timesync_sent
         sent[ts1] = self.now
         if len(sent) > TIMESYNC_PENDING:
             del sent[next(iter(sent))]
-        return self._mav.timesync_encode(0, ts1)
+        return ts1
 
     def _on_timesync(self, msg, addr) -> None:
         """As PX4's ``MavlinkTimesync``: a request (``tc1 == 0``) is answered to its sender
@@ -977,19 +1001,24 @@ class Autopilot:
         counted (``timesync_answers``) with its round trip (``timesync_rtt``); PX4 fits its
         offset to the ground station's clock from these, which the emulator does not
         model (its stamps stay on its own clock)."""
-        if getattr(msg, "target_system", 0) not in (0, self.sysid):
+        self._take_timesync(msg.tc1, msg.ts1, getattr(msg, "target_system", 0),
+                            msg.get_srcSystem(), msg.get_srcComponent(), addr)
+
+    def _take_timesync(self, tc1: int, ts1: int, target_system: int, src_system: int,
+                       src_component: int, addr: Hashable) -> None:
+        if target_system not in (0, self.sysid):
             return
-        if msg.tc1 != 0:
-            sent = self._timesync_sent.pop(msg.ts1, None)
+        if tc1 != 0:
+            sent = self._timesync_sent.pop(ts1, None)
             if sent is not None:
                 self.counters["timesync_answers"] += 1
                 self.timesync_rtt = self.now - sent
             return
         tc1 = max(int(round(self._timesync_clock() * 1e9)), 1)  # 0 would read as a request
-        reply = self._mav.timesync_encode(tc1, msg.ts1)
+        reply = self._mav.timesync_encode(tc1, ts1)
         if hasattr(reply, "target_system"):
-            reply.target_system = msg.get_srcSystem()
-            reply.target_component = msg.get_srcComponent()
+            reply.target_system = src_system
+            reply.target_component = src_component
         self._send(reply, addr)
 
     def _timesync_clock(self) -> float:

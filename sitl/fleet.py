@@ -111,9 +111,10 @@ IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0
 ramp, home fixed at boot (its land detector is instant, too)."""
 _DRIFT = estimator.DriftParams()
 LEAN_RX = True
-"""Whether a vehicle takes a datagram of one unsigned SET_POSITION_TARGET_LOCAL_NED by its
-lean lane (``Autopilot.take_setpoint``: the same state as ``receive_datagram``, without a
-message object; tests/test_sitl_lean_rx.py); False: every datagram is decoded."""
+"""Whether a vehicle takes a datagram of one unsigned SET_POSITION_TARGET_LOCAL_NED or
+TIMESYNC by its lean lane (``Autopilot.take_lean``: the same state and answers as
+``receive_datagram``, without a message object; tests/test_sitl_lean_rx.py); False: every
+datagram is decoded."""
 
 
 @dataclass
@@ -349,7 +350,8 @@ class Fleet:
         """Datagrams (vehicle index, bytes, addr) sent while no sockets are open."""
         self.dropped = {"loss": 0, "cut": 0}
         self.lean_rx = LEAN_RX
-        """Whether a datagram of one unsigned setpoint takes ``Autopilot.take_setpoint``."""
+        """Whether a datagram of one unsigned setpoint or TIMESYNC takes
+        ``Autopilot.take_lean``."""
         self._task: asyncio.Task | None = None
         self._t0 = 0.0
         self._cpu0 = 0.0
@@ -674,8 +676,8 @@ class Fleet:
     def _deliver(self, i: int, ep: _Endpoint | None, data: bytes, addr) -> None:
         ap = self.autopilots[i]
         now = self.vehicle_now()
-        if self.lean_rx and ap.take_setpoint(data, addr, now):
-            # The commonest datagram, one setpoint: a good message, no answer, no event.
+        if self.lean_rx and ap.take_lean(data, addr, now):
+            # The commonest datagrams, one setpoint or TIMESYNC: a good message, no event.
             if ep is not None:
                 ep.learn(addr)
         else:

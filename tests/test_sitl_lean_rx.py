@@ -1,6 +1,7 @@
-"""The emulator's lean receive lane for setpoints (``Autopilot.take_setpoint``,
-``setpoint_frame``) and its late-made setpoint (``Autopilot._sp_due``) leave exactly the
-state the per-message path leaves.
+"""The emulator's lean lanes for setpoints and TIMESYNC (``Autopilot.take_lean``,
+``setpoint_frame``, ``timesync_frame``; the TIMESYNC stream's frames by ``encode_fields``)
+and its late-made setpoint (``Autopilot._sp_due``) leave exactly the state the
+per-message path leaves.
 
 Two fleets in lockstep (no sockets, no clock) take the same datagrams at the same times,
 one with the lane and one without; after every datagram and every tick the whole state of
@@ -10,7 +11,8 @@ treats specially: the commander's vectorised setpoints, setpoints with a yaw, po
 setpoints in every frame PX4 follows, setpoints for another vehicle or component, in a
 frame PX4 ignores, trimmed by MAVLink 2, two in one datagram, with a bad CRC or cut short,
 signed ones for a vehicle with a key, and the commands that arm a vehicle and make it fly
-offboard in between.
+offboard in between; the ground station's TIMESYNC requests, its answers to the vehicles'
+own requests (and answers to requests never made, twice, trimmed), as they came.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import numpy as np
 import pytest
 
 import sitl.fleet as fleet_module
-from commander.dialect.codec import Codec, mavlink, setpoint_frame
+from commander.dialect.codec import Codec, encode_fields, mavlink, setpoint_frame, timesync_frame
 from commander.dialect.constants import TM_ACCEL, TM_POS, TM_VEL, TM_YAW, TM_YAW_RATE
 from commander.dialect.signing import PX4_UNSIGNED_ALLOWED, Signing
 from sitl.autopilot import Autopilot, OffboardTarget
@@ -69,7 +71,8 @@ def same(a, b, path: str = "") -> None:
 
 def autopilot_state(ap: Autopilot) -> dict:
     d = {k: v for k, v in vars(ap).items()
-         if k not in ("codec", "_mav", "signing", "config", "_builders", "_handlers")}
+         if k not in ("codec", "_mav", "signing", "config", "_builders", "_handlers",
+                      "lean_tx")}
     st = ap.codec.stats
     d["codec"] = (vars(st), ap._mav.seq, [(m.get_type(), r) for m, r in ap.codec.rejected])
     d["signing"] = (ap.signing.key, ap.signing.rejected_total())
@@ -171,10 +174,37 @@ def script(g: Ground, sysids: list[int], rng: np.random.Generator, k: int,
     return out
 
 
+def timesync_answers(g: Ground, outbox: list, k: int) -> list[tuple[int, bytes]]:
+    """The ground station's answers to the vehicles' TIMESYNC requests of the last tick
+    (signed for a vehicle that signs), some twice, some to a request never made, some
+    left out."""
+    out = []
+    for i, data, _ in outbox:
+        if data[7] != mavlink.MAVLINK_MSG_ID_TIMESYNC:
+            continue
+        signed = bool(data[2] & mavlink.MAVLINK_IFLAG_SIGNED)
+        payload = data[10:10 + data[1]].ljust(16, b"\0")
+        if any(payload[:8]):
+            continue  # an answer of the vehicle's
+        ts1 = int.from_bytes(payload[8:16], "little", signed=True)
+        if (k + i) % 9 == 0:
+            continue
+        tc1 = 5_000_000 + k if (k + i) % 4 else 1  # 1: a payload trimmed to 9 bytes
+        answer = g.msg(lambda m, tc1=tc1, ts1=ts1: m.timesync_encode(tc1, ts1), signed)
+        out.append((i, answer))
+        if (k + i) % 5 == 0:
+            out.append((i, answer))
+        if (k + i) % 7 == 0:
+            out.append((i, g.msg(lambda m, ts1=ts1: m.timesync_encode(3, ts1 + 1), signed)))
+    return out
+
+
 def _fleet(count: int, lean: bool, keyed: set[int]) -> Fleet:
     fleet = Fleet(FleetConfig(count=count, networks=2, rate=10.0, seed=7,
                               ready_after=4.0))
     fleet.lean_rx = lean
+    for ap in fleet.autopilots:
+        ap.lean_tx = lean
     for i in keyed:
         fleet.autopilots[i].signing.set_key(KEY)
     return fleet
@@ -202,18 +232,22 @@ def test_two_fleets_with_and_without_the_lane_hold_the_same_state(monkeypatch, k
     g_normal, g_lean = Ground(), Ground()
     rng_normal, rng_lean = np.random.default_rng(1), np.random.default_rng(1)
     taken = 0
+    answers: list[tuple[int, bytes]] = []
     for k in range(110):  # 11 s: ready, armed, offboard, flying
-        a = script(g_normal, sysids, rng_normal, k, keyed)
-        b = script(g_lean, sysids, rng_lean, k, keyed)
+        a = answers + script(g_normal, sysids, rng_normal, k, keyed)
+        b = answers + script(g_lean, sysids, rng_lean, k, keyed)
         assert a == b
         for (i, data), _ in zip(a, b, strict=True):
-            taken += setpoint_frame(data) is not None and i not in keyed
+            taken += (setpoint_frame(data) is not None or timesync_frame(data) is not None) \
+                and i not in keyed
             normal.receive(i, data)
             lean.receive(i, data)
             same_fleets(normal, lean, f"round {k}, vehicle {i}, {data[:12].hex()}")
         normal.tick(0.1)
         lean.tick(0.1)
         same_fleets(normal, lean, f"tick {k}")
+        answers = timesync_answers(g_normal, normal.outbox, k)
+        assert answers == timesync_answers(g_lean, lean.outbox, k)
         normal.outbox.clear()
         lean.outbox.clear()
     flying = [ap for ap in lean.autopilots if ap.mode.name == "OFFBOARD" and not ap.landed]
@@ -222,6 +256,8 @@ def test_two_fleets_with_and_without_the_lane_hold_the_same_state(monkeypatch, k
     st = lean.autopilots[0].codec.stats
     assert st.rx_bad > 0 and st.rx_truncated > 0 and lean.autopilots[0].counters["foreign"] > 0
     assert all(isinstance(ap._offboard_sp, OffboardTarget) for ap in lean.autopilots)
+    assert all(ap.counters["timesync_answers"] > 50 for ap in lean.autopilots), \
+        [(ap.counters, ap.signing.rejected_total()) for ap in lean.autopilots]
 
 
 def test_the_lane_takes_only_one_whole_unsigned_setpoint():
@@ -236,6 +272,24 @@ def test_the_lane_takes_only_one_whole_unsigned_setpoint():
     for data in (one + one, one[:-1], bytes(bad), g.sp(3, signed=True),
                  g.msg(lambda m: m.heartbeat_encode(6, 8, 0, 0, 4))):
         assert setpoint_frame(data) is None
+    ts = g.msg(lambda m: m.timesync_encode(0, 123))
+    assert timesync_frame(ts)[3] == (0, 123) and len(ts) < 12 + 16  # trimmed
+    for data in (ts + ts, ts[:-1], one, g.msg(lambda m: m.timesync_encode(0, 5), True)):
+        assert timesync_frame(data) is None
+
+
+def test_encode_fields_is_encode_byte_for_byte():
+    a, b = Codec(7, 1), Codec(7, 1)
+    for ts1 in (0, 1, 123456789, 2**40 + 5, -7, 2**63 - 1):
+        for tc1 in (0, 1, -1, 2**62):
+            assert encode_fields(b, mavlink.MAVLINK_MSG_ID_TIMESYNC, (tc1, ts1)) == \
+                a.encode(a.mav.timesync_encode(tc1, ts1))
+    assert vars(a.stats) == vars(b.stats) and a.mav.seq == b.mav.seq
+    assert encode_fields(b, mavlink.MAVLINK_MSG_ID_TIMESYNC, (0, 2**64)) is None
+    assert encode_fields(b, mavlink.MAVLINK_MSG_ID_STATUSTEXT, (1, b"x")) is None
+    signed = Codec(7, 1, signing=Signing(KEY, lambda: 1.8e9))
+    assert encode_fields(signed, mavlink.MAVLINK_MSG_ID_TIMESYNC, (0, 1)) is None
+    assert signed.mav.seq == 0 and signed.stats.tx_messages == 0
 
 
 def test_a_setpoint_made_late_is_the_one_made_on_arrival():

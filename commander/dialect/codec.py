@@ -38,7 +38,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from .signing import Signing
 
 __all__ = ["FAST_TYPES", "POSITION_FRAME", "SETPOINT_FRAME", "Codec", "CodecStats",
-           "encode_positions", "frame_crcs", "mavlink", "setpoint_frame"]
+           "encode_fields", "encode_positions", "frame_crcs", "mavlink", "setpoint_frame",
+           "timesync_frame"]
 
 _crc16 = getattr(mavlink, "mcrf4xx", None)
 """fastcrc's CRC-16/MCRF4XX (C), or None without fastcrc: then there is no fast path."""
@@ -217,6 +218,58 @@ def setpoint_frame(data: bytes) -> tuple | None:
     elif mlen > size:
         payload = payload[:size]
     return data[5], data[6], data[4], _SPT_FAST.unpack(payload)
+
+
+_TIMESYNC_FAST = FAST_TYPES.get(mavlink.MAVLINK_MSG_ID_TIMESYNC)
+
+
+def timesync_frame(data: bytes) -> tuple | None:
+    """``setpoint_frame`` for one unsigned MAVLink 2 TIMESYNC frame: ``(sysid, compid,
+    seq, fields)``, the fields in wire order; None for any other datagram."""
+    n = len(data)
+    fast = _TIMESYNC_FAST
+    if (fast is None or n < 12 or n - 12 != data[1] or data[0] != 253 or data[2]
+            or data[7] != mavlink.MAVLINK_MSG_ID_TIMESYNC or data[8] or data[9]):
+        return None
+    mlen = n - 12
+    if _crc16(fast.extra, _crc16(data[1:10 + mlen])) != data[n - 2] | data[n - 1] << 8:
+        return None
+    payload = data[10:10 + mlen]
+    if mlen < fast.size:
+        payload += bytes(fast.size - mlen)
+    elif mlen > fast.size:
+        payload = payload[:fast.size]
+    return data[5], data[6], data[4], fast.unpack(payload)
+
+
+def encode_fields(codec: Codec, msg_id: int, fields: tuple) -> bytes | None:
+    """The frame ``codec.encode`` makes of an unsigned message of ``FAST_TYPES`` whose
+    fields are ``fields`` in wire order, with the codec's next sequence number (advanced,
+    and counted, as ``encode`` does), without a message object; None (nothing done)
+    where ``encode`` would take another way: a type outside ``FAST_TYPES``, signing
+    active, fields that do not pack."""
+    fast = FAST_TYPES.get(msg_id)
+    sg = codec.signing
+    if fast is None or (sg is not None and sg.active):
+        return None
+    try:
+        payload = fast.pack(*fields)
+    except (struct.error, TypeError):
+        return None
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
+        plen -= 1
+    payload = payload[:plen]
+    mav = codec._mav
+    head = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                        msg_id & 0xFFFF, msg_id >> 16)
+    crc = _crc16(fast.extra, _crc16(payload, _crc16(head[1:])))
+    buf = head + payload + bytes((crc & 0xFF, crc >> 8))
+    mav.seq = (mav.seq + 1) & 0xFF
+    st = codec.stats
+    st.tx_messages += 1
+    st.tx_bytes += len(buf)
+    return buf
 
 
 @dataclass
