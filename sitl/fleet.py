@@ -353,6 +353,8 @@ class Fleet:
         """Whether a datagram of one unsigned setpoint or TIMESYNC takes
         ``Autopilot.take_lean``."""
         self._task: asyncio.Task | None = None
+        self._loop_time: Callable[[], float] | None = None
+        """The running loop's ``time`` while started (``_clock_now``)."""
         self._t0 = 0.0
         self._cpu0 = 0.0
         self._wall0 = 0.0
@@ -377,10 +379,15 @@ class Fleet:
         return min(self.now(), self.sim_time + 1.0 / self.config.rate)
 
     def _clock_now(self) -> float:
-        return self._clock() if self._clock is not None else asyncio.get_running_loop().time()
+        if self._clock is not None:
+            return self._clock()
+        # The running loop's clock, looked up once per start: read for every datagram.
+        loop_time = self._loop_time
+        return loop_time() if loop_time is not None else asyncio.get_running_loop().time()
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
+        self._loop_time = loop.time
         cfg = self.config
         n = cfg.count
         _, listen = cfg.ports()
@@ -424,6 +431,7 @@ class Fleet:
             if ep.transport is not None:
                 ep.transport.close()
         self.endpoints = []
+        self._loop_time = None
 
     async def __aenter__(self) -> Fleet:
         await self.start()
@@ -687,7 +695,7 @@ class Fleet:
                 ep.learn(addr)
         if ap.events:
             self._log_events(i)
-        if ap.has_output:
+        if ap._out:  # has_output, without a property call per datagram
             self._flush(i, now)
 
     # --- reporting --------------------------------------------------------------------
