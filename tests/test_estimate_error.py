@@ -166,11 +166,15 @@ def test_bias_is_gauss_markov_with_rms_sigma_and_correlation_time_tau():
 
 
 # A run of the fleet before the estimate error existed (seed 11, gusts, default noise,
-# vehicle 0 arms and takes off, 3 s hover): the estimate and the truth it produced.
+# vehicle 0 arms and takes off, 3 s hover): the estimate and the truth it produced. Bit for
+# bit on the kind of CPU they were recorded on (AVX-512); numpy's vectorised exp rounds
+# otherwise on another (2.2e-16 m apart on an AMD EPYC), hence BEFORE_ATOL.
 BEFORE_SENSE = np.array([[0.04652310898145033, -0.02290668976519277, -3.0408655187079607],
                          [-0.07195965277228449, -0.08315433778103842, 0.6620161359288725]])
 BEFORE_TRUTH = np.array([[0.056060925656899185, -0.016379253583614233, -2.502748329091045],
                          [-0.01838346015182062, 1.9798616463485508, 0.0]])
+BEFORE_ATOL = 1e-12
+"""[m] The CPU's rounding, not a change of the flight."""
 
 
 def _flown(faults=None) -> Harness:
@@ -183,22 +187,24 @@ def _flown(faults=None) -> Harness:
 
 def test_a_fleet_without_the_fault_repeats_its_earlier_runs_bit_for_bit():
     h = _flown()
-    np.testing.assert_array_equal(np.array([ap._sense.pos for ap in h.fleet.autopilots]),
-                                  BEFORE_SENSE)
-    np.testing.assert_array_equal(h.fleet.state.pos, BEFORE_TRUTH)
+    np.testing.assert_allclose(np.array([ap._sense.pos for ap in h.fleet.autopilots]),
+                               BEFORE_SENSE, rtol=0, atol=BEFORE_ATOL)
+    np.testing.assert_allclose(h.fleet.state.pos, BEFORE_TRUTH, rtol=0, atol=BEFORE_ATOL)
     assert (h.fleet.estimate_bias() == 0).all()
     # The fault on one vehicle leaves the other's estimate and truth, and the physics'
     # random stream, exactly as they were.
     g = _flown([VehicleFaults(), VehicleFaults(estimate_error=0.3)])
-    np.testing.assert_array_equal(g.fleet.autopilots[0]._sense.pos, BEFORE_SENSE[0])
-    np.testing.assert_array_equal(g.fleet.state.pos[0], BEFORE_TRUTH[0])
+    np.testing.assert_array_equal(g.fleet.autopilots[0]._sense.pos,
+                                  h.fleet.autopilots[0]._sense.pos)
+    np.testing.assert_array_equal(g.fleet.state.pos[0], h.fleet.state.pos[0])
     assert g.fleet._rng.bit_generator.state == h.fleet._rng.bit_generator.state
     # The faulty one stands on the ground: truth unchanged, estimate off by the bias.
-    np.testing.assert_array_equal(g.fleet.state.pos[1], BEFORE_TRUTH[1])
+    np.testing.assert_array_equal(g.fleet.state.pos[1], h.fleet.state.pos[1])
     bias = g.fleet.estimate_bias()[1]
     assert 0 < np.hypot(*bias) < 1.5
     np.testing.assert_allclose(g.fleet.autopilots[1]._sense.pos,
-                               BEFORE_SENSE[1] + [bias[0], bias[1], 0.0], atol=1e-12)
+                               h.fleet.autopilots[1]._sense.pos + np.array([*bias, 0.0]),
+                               atol=1e-12)
 
 
 def test_the_estimate_carries_the_bias_and_the_vehicle_controls_on_it():
