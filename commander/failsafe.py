@@ -113,6 +113,8 @@ class Action:
 
     @property
     def sysid(self) -> int:
+        """The vehicle's number in a fleet numbered 1..N (the in-process simulator); a run
+        over MAVLink names it by its system id, ``SwarmRun.sysids[index]``."""
         return self.index + 1
 
 

@@ -120,6 +120,8 @@ class FormationControl:
         self.method = method
         self.rng = rng
         self.n = mission.n
+        self.names: list[str] | None = None
+        """How the tick's events name each vehicle (None: by its number, 1..N)."""
         self.dt = mission.dt
         self.game_params = mission.game_params()
         self.avoidance = mission.avoidance_params()
@@ -207,7 +209,8 @@ class FormationControl:
         events: list[str] = []
         newly_lost = self._was_active & ~active
         for i in np.flatnonzero(newly_lost):
-            events.append(f"vehicle {i + 1} leaves the formation")
+            name = self.names[i] if self.names is not None else str(i + 1)
+            events.append(f"vehicle {name} leaves the formation")
         if self.structure.update(t, positions, active):
             self._warm = None
             if self.structure.stage != self._stage:

@@ -217,6 +217,47 @@ async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path, m
     assert ids == {1, 2, 3, 257, 258, 259}
 
 
+
+async def test_a_vehicle_leaving_on_the_second_network_is_named_by_its_own_id(tmp_path,
+                                                                              monkeypatch):
+    """A pilot takes vehicle 1:2 (vehicle id 258, the fifth of six) mid-mission: every
+    message and the summary name it 1:2, not by its place in the fleet (5, or 1:5 as its
+    index + 1 would be read as a vehicle id)."""
+    from commander.swarm.run import SwarmRun
+    from sitl.autopilot import Mode
+
+    fleets = []
+    fly = SwarmRun.fly_mission
+
+    async def taken_over(self):
+        fleet = fleets[0]
+        loop = asyncio.get_running_loop()
+        loop.call_later(0.5, lambda: fleet.autopilots[4].pilot_takeover(fleet.now(),
+                                                                       Mode.POSCTL))
+        return await fly(self)
+
+    monkeypatch.setattr(SwarmRun, "fly_mission", taken_over)
+    start = Fleet.start
+
+    async def keep(self):
+        fleets.append(self)
+        return await start(self)
+
+    monkeypatch.setattr(Fleet, "start", keep)
+    _, res, fleet = await fly_on_networks(tmp_path, 6, 2, networks=2)
+    assert fleet.autopilots[4].sysid == 2  # network 1 (3 + 3 vehicles)
+    events = [json.loads(line) for line in
+              (res.run_dir / "events.jsonl").read_text().splitlines()]
+    gone = [e for e in events if e["event"] == "failsafe"]
+    assert len(gone) == 1, gone
+    assert gone[0]["sysid"] == 258
+    assert gone[0]["text"].startswith("vehicle 1:2: left OFFBOARD for POSCTL")
+    assert "vehicle 1:2 leaves the formation" in [e["text"] for e in events
+                                                   if e["event"] == "formation"]
+    summary = json.loads((res.run_dir / "summary.json").read_text())
+    left = {v["name"]: v["left_formation"] for v in summary["vehicles"]}
+    assert left["1:2"] is not None and all(left[k] is None for k in left if k != "1:2"), left
+
 async def test_a_large_fleet_asks_only_for_the_streams_the_commander_reads(tmp_path,
                                                                           monkeypatch):
     # LEAN_FROM is 255 vehicles; lowered here so that six vehicles take the same path.

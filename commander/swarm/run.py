@@ -506,9 +506,10 @@ class SwarmRun:
                                     self._listening_since)
         links = self.links()
         for a in decision.actions:
+            sysid = self.sysids[a.index]  # not a.sysid: several networks, or ids not 1..N
             was = Status(self.status[a.index])
             self.status[a.index] = a.status
-            self.why[a.sysid] = a.reason
+            self.why[sysid] = a.reason
             lk = links[a.index]
             lk.stop_stream()
             if a.command == "land":
@@ -517,17 +518,17 @@ class SwarmRun:
                 lk.rtl(now)
             elif a.command == "hold":
                 lk.set_mode("HOLD", now)
-            if a.sysid not in self.departures:
-                self.departures[a.sysid] = Departure(now - self.mission_t0, a.status, a.reason,
-                                                     a.command)
+            if sysid not in self.departures:
+                self.departures[sysid] = Departure(now - self.mission_t0, a.status, a.reason,
+                                                   a.command)
             then = f"-> {a.command}" if a.command else (
                 "-> left to PX4" if a.status in (Status.RELEASED, Status.LOST) else "")
             kind = "lost" if a.status == Status.LOST else (
                 "down" if a.status == Status.DOWN else "failsafe")
-            text = f"vehicle {vehicle_name(a.sysid)}: {a.reason} {then}".rstrip()
+            text = f"vehicle {vehicle_name(sysid)}: {a.reason} {then}".rstrip()
             if was == Status.FORMATION:
                 text += ", dropped from the formation"
-            self.event(kind, text, sysid=a.sysid, status=a.status.name.lower(),
+            self.event(kind, text, sysid=sysid, status=a.status.name.lower(),
                        action=a.command)
         if decision.abort:
             raise PhaseFailed("mission", decision.abort)
@@ -550,6 +551,7 @@ class SwarmRun:
         rng = np.random.default_rng(np.random.SeedSequence(
             m.simulation.seed if self.opt.seed is None else self.opt.seed).spawn(4)[3])
         control = FormationControl(m, self.method, rng)
+        control.names = [vehicle_name(s) for s in self.sysids]
         self.recorder.begin_control(self.method, rng)
         dt = control.dt
         loop = asyncio.get_running_loop()
