@@ -195,10 +195,32 @@ async def test_six_vehicles_on_two_networks_with_the_same_system_ids(tmp_path, m
         return await fly(self)
 
     monkeypatch.setattr(SwarmRun, "fly_mission", counted)
+    from commander.tick import FormationControl
+
+    ticks: list[tuple[str, int]] = []
+    step = FormationControl.step
+
+    def seen(self, t, positions, *a, **kw):
+        ticks.append((runs[-1].phase if runs else "", len(positions)))
+        return step(self, t, positions, *a, **kw)
+
+    runs: list[SwarmRun] = []
+    init = SwarmRun.__init__
+
+    def kept(self, *a, **kw):
+        init(self, *a, **kw)
+        runs.append(self)
+
+    monkeypatch.setattr(FormationControl, "step", seen)
+    monkeypatch.setattr(SwarmRun, "__init__", kept)
     _, res, fleet = await fly_on_networks(tmp_path, 6, 2, networks=2)
     assert res.outcome == "completed", res.reason
     # The mission loop ran with the heap of connect and preflight frozen, given back after.
     assert frozen[0] > 1000 and gc.get_freeze_count() == 0
+    # Before connecting, two ticks of the whole fleet loaded the kernels the mission's
+    # first tick meets.
+    assert ticks[:2] == [("setup", 6), ("setup", 6)]
+    assert {p for p, _ in ticks[2:]} == {"mission"}
     assert [ap.sysid for ap in fleet.autopilots] == [1, 2, 3, 1, 2, 3]
     summary = json.loads((res.run_dir / "summary.json").read_text())
     names = [v["name"] for v in summary["vehicles"]]

@@ -22,7 +22,6 @@ from ..arrival import ArrivalJudge
 from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
 from ..dialect.signing import Signing
 from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
-from ..game import FormationGame
 from ..link import urls
 from ..link.events import LINK_NOTICES, LandedStateChanged, VehicleHeard
 from ..link.mirror import Mirror
@@ -40,7 +39,6 @@ from ..link.timesync import TIMESYNC_INTERVAL
 from ..link.transport import Transport, mav_factory
 from ..mission import Mission
 from ..record import Recorder, TickRecord, run_dir_name
-from ..solvers import solve
 from ..tick import FormationControl, StationLag
 from . import phases
 from .display import Display, FleetSnapshot
@@ -412,17 +410,20 @@ class SwarmRun:
         return [[url] for url in cfg.connect_urls()]
 
     def _warm_up(self) -> None:
-        """Solve one small game before any vehicle is connected: the first solve of a
-        process loads the compiled solver (a fraction of a second), which must not happen
-        inside the first control tick."""
+        """Fly two control ticks of the whole fleet, on a throwaway control law, before any
+        vehicle is connected: the first tick of a process loads the compiled kernels it
+        meets (the solver, the game's pair search, the prediction, the safety filter:
+        240 ms at 1,000 vehicles, where a two-vehicle game met only some), which must not
+        happen inside the first control tick of the mission."""
         m = self.mission
-        k = min(self.n, 2)
-        pos = m.initial_positions()[:k]
+        n = self.n
+        pos = m.initial_positions().copy()
+        pos[:, 2] = -self.altitude()
         control = FormationControl(m, self.method, np.random.default_rng(0))
-        game = FormationGame(pos, np.zeros((k, 3)), pos, m.obstacle_set(),
-                             dt=control.dt, params=control.game_params)
-        solve(game, self.method, np.random.default_rng(0), **control.options)
-        game.nash_gap(np.zeros((k, 3)))
+        active = np.ones(n, dtype=bool)
+        for k in range(2):
+            control.step(k * control.dt, pos, active, None, velocities=np.zeros((n, 3)),
+                         age=np.zeros(n), uplink=np.zeros(n))
 
     async def setup(self) -> None:
         loop = asyncio.get_running_loop()
