@@ -26,6 +26,11 @@ with p99 jitter < 5 ms. ``--display table`` draws the live fleet table as in a t
 the commander (this process) under cProfile and writes its statistics to FILE.N (one per
 fleet size; ``python -m pstats``), and prints the share of the commander's CPU time spent
 decoding, in the link's state machines, solving, encoding and sending.
+
+``--budget`` measures the commander's CPU per second of flight without sockets or an
+emulator; ``--receive`` its CPU per datagram received over real sockets, one per vehicle,
+from a sender process (nothing else to do); ``--decode-limit`` the frames per second one
+core decodes.
 """
 
 from __future__ import annotations
@@ -394,6 +399,71 @@ async def _budget_pass(n: int, rate: float, solver: str, seconds: float,
             "load_average": os.getloadavg()}
 
 
+def _send_telemetry(base: int, n: int, rate: float, seconds: float, ready, go) -> None:
+    """A sender process: vehicle i's telemetry (``telemetry``, the lean set from
+    ``LEAN_FROM`` vehicles on) from its own socket to port base + i, in real time."""
+    import socket
+
+    socks = []
+    for _ in range(n):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        s.bind(("127.0.0.1", 0))
+        socks.append(s)
+    streams = [telemetry(1 + i % MAX_SYSID, rate, seconds, n >= LEAN_FROM) for i in range(n)]
+    per = [len(st) / seconds for st in streams]
+    ready.set()
+    go.wait()
+    t0 = time.perf_counter()
+    idx = [0] * n
+    while (t := time.perf_counter() - t0) < seconds:
+        for i in range(n):
+            stop = min(len(streams[i]), int(t * per[i]) + 1)
+            for data in streams[i][idx[i]:stop]:
+                socks[i].sendto(data, ("127.0.0.1", base + i))
+            idx[i] = stop
+        time.sleep(0.005)
+
+
+async def receive_cost(n: int, rate: float, seconds: float = 6.0) -> dict:
+    """The commander's CPU per datagram received over real UDP sockets, one per vehicle as
+    from PX4 instances, with nothing else to do: a sender process sends each vehicle's
+    telemetry at ``rate`` (``telemetry``) to the transport's sockets; counted over the
+    window after the first second (every vehicle heard by then: the lean lane's case)."""
+    import multiprocessing
+
+    from commander.link.transport import Transport, mav_factory
+    from commander.link.urls import parse
+
+    base = free_port_base(n)
+    station = Station(mav_factory(), timesync_interval=None)
+    station.expect(sorted({1 + i % MAX_SYSID for i in range(n)}))
+    t_start = time.monotonic()
+    tr = Transport(parse(f"udpin://127.0.0.1:{base}+{n}"), station,
+                   clock=lambda: time.monotonic() - t_start)
+    await tr.open()
+    ctx = multiprocessing.get_context("spawn")
+    ready, go = ctx.Event(), ctx.Event()
+    proc = ctx.Process(target=_send_telemetry, args=(base, n, rate, seconds + 1.0, ready, go))
+    proc.start()
+    try:
+        while not ready.is_set():
+            await asyncio.sleep(0.05)
+        go.set()
+        await asyncio.sleep(1.0)
+        d0 = sum(c.stats.rx_datagrams for c in tr.conns)
+        c0, w0 = time.process_time(), time.perf_counter()
+        await asyncio.sleep(seconds - 1.0)
+        d1 = sum(c.stats.rx_datagrams for c in tr.conns)
+        c1, w1 = time.process_time(), time.perf_counter()
+    finally:
+        proc.join()
+        tr.close()
+    return {"vehicles": n, "rate": rate, "datagrams_per_s": (d1 - d0) / (w1 - w0),
+            "cpu_share": (c1 - c0) / (w1 - w0),
+            "us_per_datagram": 1e6 * (c1 - c0) / max(d1 - d0, 1),
+            "load_average": os.getloadavg()}
+
+
 def decode_limit(rate: float, repeats: int = 20000) -> list[dict]:
     """Frames per CPU second one core decodes, per message type of the emulator's mix
     (``STREAMS``), unsigned and signed: pymavlink's ``parse_buffer`` alone (no CRC-free
@@ -461,6 +531,9 @@ async def main() -> None:
                     help="the emulator's physics and autopilot rate (default 50)")
     ap.add_argument("--stale-timeout", type=float, default=None, metavar="S",
                     help="the mission's safety.stale_timeout (default: the mission default)")
+    ap.add_argument("--receive", action="store_true",
+                    help="no emulator: the commander's CPU per datagram received over real "
+                         "sockets (one per vehicle), a sender process sending at --rate")
     ap.add_argument("--decode-limit", action="store_true",
                     help="frames per CPU second one core decodes, by message type")
     ap.add_argument("--no-lean", action="store_true",
@@ -486,6 +559,18 @@ async def main() -> None:
                 + "   (vehicles per core, decoding alone on the fast path: "
                 f"{1 / sum(r['hz'] / r['codec_fast'] for r in mix):.0f})")
         print("load average", " ".join(f"{x:.2f}" for x in os.getloadavg()))
+        if args.json:
+            Path(args.json).write_text(json.dumps(rows, indent=1))
+        return
+    if args.receive:
+        print(f"{'vehicles':>8} {'datagrams/s':>11} {'CPU %':>6} {'us/datagram':>11}")
+        rows = []
+        for n in args.sizes:
+            r = await receive_cost(n, args.rate, min(args.seconds, 6.0))
+            rows.append(r)
+            print(f"{n:>8} {r['datagrams_per_s']:>11.0f} {100 * r['cpu_share']:>6.1f} "
+                  f"{r['us_per_datagram']:>11.1f}   load "
+                  + " ".join(f"{x:.2f}" for x in r["load_average"]), flush=True)
         if args.json:
             Path(args.json).write_text(json.dumps(rows, indent=1))
         return
