@@ -183,10 +183,13 @@ def test_command_retries_then_times_out():
     p.run(0.5)
     lk = p.station.links[1]
     pc = lk.arm(p.now)
-    assert p.run(5.0, until=lambda: pc.done)
+    t0 = p.now
+    assert p.run(10.0, until=lambda: pc.done)
     assert isinstance(pc.error, CommandTimeout)
     cmds = [m for m in p.sent if m.get_type() == "COMMAND_LONG"]
     assert [m.confirmation for m in cmds] == [0, 1, 2, 3, 4]
+    # The waits: 0.5 s, then doubled up to 2 s (0.5 + 1 + 2 + 2 + 2 = 7.5 s in all).
+    assert p.now - t0 == pytest.approx(7.5, abs=0.1)
     assert lk.counters.command_retries == 4 and lk.counters.command_timeouts == 1
     assert pc.attempts == 5
 

@@ -107,7 +107,7 @@ def test_a_command_that_is_never_answered_finishes_as_a_timeout_event():
     p.run(0.5)
     drain(p.station)
     pc = p.station.links[1].arm(p.now)
-    assert p.run(5.0, until=lambda: pc.done)
+    assert p.run(10.0, until=lambda: pc.done)
     (done,) = [e for e in drain(p.station) if isinstance(e, CommandFinished)]
     assert done.result is None and done.error is pc.error
     assert isinstance(done.error, CommandTimeout)
@@ -139,21 +139,24 @@ def test_requests_about_several_messages_take_turns_and_each_keeps_its_retries()
     sent = [m for m in lk.messages_to_send() if m.get_type() == "COMMAND_LONG"]
     assert [(m.command, m.param1) for m in sent] == [(interval, lpn)]
     assert not first.done and not second.done
-    # The first goes unanswered: retried, then it times out; only then the second goes.
-    for k, t in enumerate((0.25, 0.5)):
+    # The first goes unanswered: retried (after 0.2 s, then 0.4 s), then it times out
+    # (0.8 s later); only then the second goes.
+    for k, t in enumerate((0.25, 0.7)):
         lk.handle_timer(t)
         (m,) = lk.messages_to_send()
         assert (m.param1, m.confirmation) == (lpn, k + 1)
-    lk.handle_timer(0.75)
+    lk.handle_timer(1.45)
+    assert not first.done and lk.messages_to_send() == []
+    lk.handle_timer(1.5)
     assert isinstance(first.error, CommandTimeout)
     (m,) = lk.messages_to_send()
     assert (m.command, m.param1, m.confirmation) == (interval, est, 0)
     # Its ACK finishes it; a third request then goes out at once.
-    third = lk.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0.0, now=0.8)
+    third = lk.set_message_interval(mavlink.MAVLINK_MSG_ID_ATTITUDE, 0.0, now=1.6)
     assert lk.messages_to_send() == []
     for msg in vehicle_messages(lambda mav: mav.command_ack_encode(
             interval, ACCEPTED, 0, 0, GCS_SYSTEM_ID, GCS_COMPONENT_ID)):
-        lk.receive(msg, 0.8)
+        lk.receive(msg, 1.6)
     assert second.done and second.error is None and not third.done
     (m,) = [m for m in lk.messages_to_send() if m.get_type() == "COMMAND_LONG"]
     assert (m.param1, m.param2) == (mavlink.MAVLINK_MSG_ID_ATTITUDE, -1)
@@ -291,7 +294,9 @@ async def test_transport_arms_one_timer_at_the_stations_deadline():
 
     assert loop.fire() == pytest.approx(t0 + 0.25)
     assert sent[-1].get_type() == "COMMAND_LONG" and sent[-1].confirmation == 1
-    assert [h.when for h in loop.armed()] == [pytest.approx(t0 + 0.45)]
+    # The retry waits twice as long (0.8 commander s, to loop + 0.65): the heartbeat is
+    # due first.
+    assert [h.when for h in loop.armed()] == [pytest.approx(t0 + 0.5)]
 
     loop.t = t0 + 0.3
     ack = vehicle_messages(lambda mav: mav.command_ack_encode(
@@ -299,14 +304,8 @@ async def test_transport_arms_one_timer_at_the_stations_deadline():
     tr._received(FakeConn(), ack, ("vehicle", 1))
     await waiter  # completed by the CommandFinished event, no error
     assert pc.error is None and waiter.done()
-    # The retry is gone, but an answer re-arms from the answering vehicle only: the one
-    # timer stays armed for the retry, fires early, sends nothing, and is then re-armed in
-    # full, on the heartbeat.
+    # The retry is gone; the one timer stays on the heartbeat.
     await asyncio.sleep(0)
-    assert [h.when for h in loop.armed()] == [pytest.approx(t0 + 0.45)]
-    n_sent = len(sent)
-    assert loop.fire() == pytest.approx(t0 + 0.45)
-    assert len(sent) == n_sent
     assert [h.when for h in loop.armed()] == [pytest.approx(t0 + 0.5)]
     events = tr.take_events()
     assert [type(e) for e in events] == [VehicleHeard, CommandFinished]
@@ -333,10 +332,12 @@ async def test_transport_timer_runs_retries_to_a_timeout_at_exact_deadlines():
     pc = station.link(1).arm(tr.clock())
     waiter = asyncio.ensure_future(tr.run(pc))
     await asyncio.sleep(0)
-    fired = [loop.fire() - t0 for _ in range(3)]
-    assert fired == pytest.approx([0.2, 0.4, 0.6])
+    fired = [loop.fire() - t0 for _ in range(4)]
+    # Each retry waits twice as long as the one before: 0.2, then 0.4, then 0.8 s (the
+    # station's heartbeat at 1 s between).
+    assert fired == pytest.approx([0.2, 0.6, 1.0, 1.4])
     with pytest.raises(CommandTimeout, match="not acknowledged after 3 tries"):
         await waiter
     (ev,) = [e for e in tr.take_events() if isinstance(e, CommandFinished)]
-    assert ev.t == pytest.approx(0.6) and isinstance(ev.error, CommandTimeout)
+    assert ev.t == pytest.approx(1.4) and isinstance(ev.error, CommandTimeout)
     tr.close()

@@ -135,6 +135,16 @@ def describe_source(source: Hashable) -> str:
 
 # --- state ------------------------------------------------------------------------------
 
+
+RETRY_BACKOFF = 2.0
+"""A command's wait for its ACK grows by this factor with each retry (``_send_command``)."""
+RETRY_WAIT_MAX = 2.0
+"""[s] The longest wait between two tries of a command (or its own timeout, if longer).
+With the defaults (0.5 s, 4 retries) a command is given up after 0.5 + 1 + 2 + 2 + 2 =
+7.5 s. A fixed 0.5 s gave 2.5 s: at 1,000 vehicles a commander that fell seconds behind
+its sockets while connecting retried every command every half second, each retry
+answered by another ACK to read, and all 1,000 arm commands ran out of tries although
+every vehicle had armed."""
 @dataclass
 class Telemetry:
     """What the ground knows of one vehicle; every group carries its receive time [s]."""
@@ -857,7 +867,11 @@ class VehicleLink:
         self._out.append(self._mav.command_long_encode(
             self.target, self.compid, pc.command, min(pc.attempts, 255), *pc.params))
         pc.attempts += 1
-        pc.deadline = now + pc.timeout
+        # Each retry waits twice as long as the one before (RETRY_BACKOFF), up to
+        # RETRY_WAIT_MAX: a lost datagram is retried as soon as before, but a station or
+        # link that has fallen behind is not flooded with retries and their answers.
+        wait = pc.timeout * RETRY_BACKOFF ** (pc.attempts - 1)
+        pc.deadline = now + min(wait, max(pc.timeout, RETRY_WAIT_MAX))
 
     def arm(self, now: float) -> PendingCommand:
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now)
