@@ -701,9 +701,11 @@ class Transport:
 
     def _on_timer(self) -> None:
         # Retries, setpoint repeats, heartbeats, staleness; new commands and setpoints
-        # went out at once through flush().
+        # went out at once through flush(). The deadline the timer was armed for is due
+        # now, whatever the rounding of its conversion to the loop's clock and back.
+        due = self._timer_at
         self._timer, self._timer_at = None, math.inf
-        self.station.handle_timer(self.clock())
+        self.station.handle_timer(max(self.clock(), due))
         self.flush()
         self._check_waiters()
 
