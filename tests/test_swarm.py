@@ -250,9 +250,14 @@ def test_a_stall_of_the_commander_itself_does_not_lose_the_vehicles(tmp_path, mo
 
     real_step = tick.FormationControl.step
     stalled = []
+    controls: list = []
 
     def slow_first_step(self, t, positions, active, others=None, **latency):
-        if not stalled:
+        if self not in controls:
+            controls.append(self)
+        # The mission's control law is the second: the first is the warm-up's, flown
+        # before any vehicle is connected.
+        if not stalled and controls.index(self) == 1:
             stalled.append(t)
             time.sleep(1.0 / SPEED)  # ~1 s of commander time, as a cold solver once did
         return real_step(self, t, positions, active, others, **latency)
