@@ -156,8 +156,9 @@ UDP_TURN_BUDGET = 128
 each ready socket is read up to ``1 + min(UDP_DRAIN, UDP_TURN_BUDGET // sockets)`` times
 (``Transport.drain_share``), round by round. One socket flooded is still read dry (its
 share is UDP_DRAIN); a thousand sockets each with a backlog are read one datagram each
-over two turns, so a turn stays short and the timers (control ticks, command retries,
-the phases' waits) run between turns. With every socket drained up to UDP_DRAIN,
+over eight turns, so a turn stays short (128 datagrams are 2-4 ms of the commander's
+time, where a control tick may start 25 ms late at most) and the timers (control ticks,
+command retries, the phases' waits) run between turns. With every socket drained up to UDP_DRAIN,
 a commander that fell behind at 1,000 vehicles read its sockets in turns of 15-35 s, one
 network after another, and vehicles whose sockets came late in a turn looked silent for
 seconds (preflight failed on "no recent position")."""
