@@ -58,7 +58,7 @@ from commander.mission import parse_mission
 from commander.swarm import Display, RunOptions, SwarmRun, free_port_base
 from commander.swarm.run import LEAN_FROM
 from commander.tick import FormationControl
-from sitl.fleet import network_sizes
+from sitl.fleet import emulator_shares, network_sizes
 
 
 def grid_mission(n: int, seconds: float, solver: str, rate: float = 50.0,
@@ -155,20 +155,6 @@ class Accounting:
         for cls, name, orig in reversed(self._saved):
             setattr(cls, name, orig)
         self._saved = []
-
-
-def emulator_shares(n: int, emulators: int) -> list[tuple[int, int, int]]:
-    """(first vehicle, vehicles, networks) of each emulator process: the fleet's MAVLink
-    networks (``network_sizes``, 254 vehicles at most each) dealt out in order, whole
-    networks per process."""
-    sizes = network_sizes(n)
-    emulators = max(1, min(emulators, len(sizes)))
-    out, start = [], 0
-    for j in range(emulators):
-        mine = sizes[j * len(sizes) // emulators:(j + 1) * len(sizes) // emulators]
-        out.append((start, sum(mine), len(mine)))
-        start += sum(mine)
-    return out
 
 
 async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet",

@@ -62,7 +62,7 @@ from commander.dialect.codec import Codec, mavlink
 from commander.dialect.constants import TM_ACCEL, TM_POS, TM_YAW, TM_YAW_RATE
 from commander.link.ids import vehicle_id, vehicle_name
 from commander.swarm import free_port_base
-from sitl.fleet import network_layout, network_sizes
+from sitl.fleet import emulator_shares, network_layout
 
 LPN = 32  # LOCAL_POSITION_NED
 HEARTBEAT = 0
@@ -156,20 +156,6 @@ def process_cpu(pid: int) -> float | None:
     except OSError:
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def emulator_shares(n: int, emulators: int, networks: int | None = None
-                    ) -> list[tuple[int, int, int]]:
-    """(first vehicle, vehicles, networks) of each emulator process: the fleet's MAVLink
-    networks dealt out in order, whole networks per process (as commander_scale)."""
-    sizes = network_sizes(n, networks)
-    emulators = max(1, min(emulators, len(sizes)))
-    out, start = [], 0
-    for j in range(emulators):
-        mine = sizes[j * len(sizes) // emulators:(j + 1) * len(sizes) // emulators]
-        out.append((start, sum(mine), len(mine)))
-        start += sum(mine)
-    return out
 
 
 class Load:

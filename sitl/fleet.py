@@ -105,6 +105,23 @@ def network_layout(count: int, networks: int | None = None) -> list[tuple[int, i
     """(network, system id) of each vehicle index, by ``network_sizes``."""
     return [(k, 1 + j) for k, size in enumerate(network_sizes(count, networks))
             for j in range(size)]
+
+
+def emulator_shares(count: int, processes: int, networks: int | None = None
+                    ) -> list[tuple[int, int, int]]:
+    """(first vehicle, vehicles, networks) of each of ``processes`` emulator processes
+    serving one fleet: its networks (``network_sizes``) dealt out in order, whole networks
+    per process (at most one process per network)."""
+    sizes = network_sizes(count, networks)
+    processes = max(1, min(processes, len(sizes)))
+    out, start = [], 0
+    for j in range(processes):
+        mine = sizes[j * len(sizes) // processes:(j + 1) * len(sizes) // processes]
+        out.append((start, sum(mine), len(mine)))
+        start += sum(mine)
+    return out
+
+
 IDEAL_PARAMS: dict[str, float] = {"COM_SPOOLUP_TIME": 0.0, "MPC_TKO_RAMP_T": 0.0,
                                   "COM_HOME_EN": 0}
 """Parameters of the idealised vehicle (``px4_quirks=False``): no spool-up, no takeoff

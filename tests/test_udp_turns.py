@@ -165,27 +165,21 @@ async def test_commands_awaited_together_are_flushed_once(monkeypatch):
 
 
 async def test_the_loop_watches_one_descriptor_for_every_socket(udp_ports):
-    """The sockets are read through one selector the loop watches, not one callback per
+    """The sockets are read through one epoll the loop watches, not one callback per
     socket per turn; what arrives on each still reaches its own connection."""
-    base = udp_ports(SOCKETS)
-    loop = asyncio.get_running_loop()
-    watched = len(loop._selector.get_map())
-    tr = Transport(urls.parse_all([f"udpin://127.0.0.1:{base}+{SOCKETS}"]),
-                   Station(mav_factory()), clock=loop.time)
-    await tr.open()
-    try:
-        assert len(loop._selector.get_map()) == watched + 1
-        await _send_and_read(tr, base)
-    finally:
-        tr.close()
-    assert len(loop._selector.get_map()) == watched
+    await _watched_and_read(udp_ports, 1)
 
 
-async def test_sockets_are_watched_one_by_one_without_epoll(udp_ports,
-                                                                         monkeypatch):
+async def test_sockets_are_watched_one_by_one_without_epoll(udp_ports, monkeypatch):
     """A platform without epoll: each socket is watched by the loop, with the same
     reads."""
     monkeypatch.setattr(transport_module, "EPOLL", False)
+    await _watched_and_read(udp_ports, SOCKETS)
+
+
+async def _watched_and_read(udp_ports, descriptors: int) -> None:
+    """Open SOCKETS sockets: the loop watches ``descriptors`` more, every socket's
+    datagrams reach its connection, and closing gives the descriptors back."""
     base = udp_ports(SOCKETS)
     loop = asyncio.get_running_loop()
     watched = len(loop._selector.get_map())
@@ -193,7 +187,7 @@ async def test_sockets_are_watched_one_by_one_without_epoll(udp_ports,
                    Station(mav_factory()), clock=loop.time)
     await tr.open()
     try:
-        assert len(loop._selector.get_map()) == watched + SOCKETS
+        assert len(loop._selector.get_map()) == watched + descriptors
         await _send_and_read(tr, base)
     finally:
         tr.close()

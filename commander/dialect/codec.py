@@ -204,32 +204,16 @@ def setpoint_frame(data: bytes) -> tuple | None:
     fastcrc. Nothing is counted and no signature is checked: the caller counts the
     datagram as ``decode`` would, and takes this lane only where ``decode`` would check
     no signature."""
+    return _one_frame(data, _SPT_ID, _SPT_FAST)
+
+
+def _one_frame(data: bytes, msg_id: int, fast: _Fast | None) -> tuple | None:
+    """``(sysid, compid, seq, fields)`` of a datagram that is exactly one unsigned MAVLink 2
+    frame of ``msg_id`` with a good CRC, its payload unpacked by ``fast`` (zero-padded where
+    MAVLink 2 trimmed it, extensions beyond it dropped); None for anything else."""
     n = len(data)
-    if (_SPT_FAST is None or n < 12 or n - 12 != data[1] or data[0] != 253 or data[2]
-            or data[7] != _SPT_ID or data[8] or data[9]):
-        return None
-    mlen = n - 12
-    if _crc16(_SPT_FAST.extra, _crc16(data[1:10 + mlen])) != data[n - 2] | data[n - 1] << 8:
-        return None
-    payload = data[10:10 + mlen]
-    size = _SPT_FAST.size
-    if mlen < size:
-        payload += bytes(size - mlen)
-    elif mlen > size:
-        payload = payload[:size]
-    return data[5], data[6], data[4], _SPT_FAST.unpack(payload)
-
-
-_TIMESYNC_FAST = FAST_TYPES.get(mavlink.MAVLINK_MSG_ID_TIMESYNC)
-
-
-def timesync_frame(data: bytes) -> tuple | None:
-    """``setpoint_frame`` for one unsigned MAVLink 2 TIMESYNC frame: ``(sysid, compid,
-    seq, fields)``, the fields in wire order; None for any other datagram."""
-    n = len(data)
-    fast = _TIMESYNC_FAST
     if (fast is None or n < 12 or n - 12 != data[1] or data[0] != 253 or data[2]
-            or data[7] != mavlink.MAVLINK_MSG_ID_TIMESYNC or data[8] or data[9]):
+            or data[7] != msg_id or data[8] or data[9]):
         return None
     mlen = n - 12
     if _crc16(fast.extra, _crc16(data[1:10 + mlen])) != data[n - 2] | data[n - 1] << 8:
@@ -240,6 +224,15 @@ def timesync_frame(data: bytes) -> tuple | None:
     elif mlen > fast.size:
         payload = payload[:fast.size]
     return data[5], data[6], data[4], fast.unpack(payload)
+
+
+_TIMESYNC_FAST = FAST_TYPES.get(mavlink.MAVLINK_MSG_ID_TIMESYNC)
+
+
+def timesync_frame(data: bytes) -> tuple | None:
+    """``setpoint_frame`` for one unsigned MAVLink 2 TIMESYNC frame: ``(sysid, compid,
+    seq, fields)``, the fields in wire order; None for any other datagram."""
+    return _one_frame(data, mavlink.MAVLINK_MSG_ID_TIMESYNC, _TIMESYNC_FAST)
 
 
 def encode_fields(codec: Codec, msg_id: int, fields: tuple) -> bytes | None:
@@ -479,22 +472,12 @@ class Codec:
         message object; None for any other datagram, for a bad CRC, or where ``decode``
         would check a signature. Nothing is counted: a caller that takes the frame this way
         calls ``count_position``, one that does not gives the datagram to ``decode``."""
-        n = len(data)
-        if (self._stream or _LPN is None or n < 12 or n - 12 != data[1] or data[0] != 253
-                or data[2] or data[7] != _LPN_ID or data[8] or data[9]):
+        if self._stream:
             return None
         sg = self.signing
         if sg is not None and sg.key is not None:
             return None
-        mlen = n - 12
-        if _crc16(_LPN.extra, _crc16(data[1:10 + mlen])) != data[n - 2] | data[n - 1] << 8:
-            return None
-        payload = data[10:10 + mlen]
-        if mlen < _LPN.size:
-            payload += bytes(_LPN.size - mlen)
-        elif mlen > _LPN.size:
-            payload = payload[:_LPN.size]
-        return data[5], data[6], data[4], _LPN.unpack(payload)
+        return _one_frame(data, _LPN_ID, _LPN)
 
     def count_position(self, data: bytes) -> None:
         """Count a datagram taken by ``position_frame`` as ``decode`` would have."""
