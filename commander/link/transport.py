@@ -70,6 +70,9 @@ timer, armed for it, then fires early, finds nothing due and is re-armed in full
 send the vehicle's next command (its deadline is the vehicle's). After others the timer is
 re-armed in full, once the loop has read what is ready: at a thousand vehicles answering
 connect's commands, a full re-arm per turn of the loop visited every vehicle each time."""
+TIMER_ROUNDING = 1e-9
+"""[s] How far the commander's clock may fall short of the deadline the timer was armed for
+when it fires and the deadline is still run."""
 WAITER_PERIOD = 0.02
 """[s, loop time] between two checks of the waiters' predicates after datagrams: a phase
 sees what it waits for at most this much later."""
@@ -703,10 +706,12 @@ class Transport:
     def _on_timer(self) -> None:
         # Retries, setpoint repeats, heartbeats, staleness; new commands and setpoints
         # went out at once through flush(). The deadline the timer was armed for is due
-        # now, whatever the rounding of its conversion to the loop's clock and back.
+        # now, if the clock misses it by no more than the rounding of its conversion to
+        # the loop's clock and back (a clock that stands still is not moved on).
         due = self._timer_at
         self._timer, self._timer_at = None, math.inf
-        self.station.handle_timer(max(self.clock(), due))
+        now = self.clock()
+        self.station.handle_timer(due if 0.0 < due - now <= TIMER_ROUNDING else now)
         self.flush()
         self._check_waiters()
 
