@@ -110,6 +110,30 @@ def test_the_station_keys_vehicles_by_network_and_system_id():
     assert station.unknown_systems == {vehicle_id(2, 1): 1}
 
 
+
+def test_the_mission_loop_starts_without_a_full_collection():
+    """Entering the mission loop freezes the heap without collecting it first: a full pass
+    of the collector is a stop of the event loop as long as the heap is large (half a
+    second with three million objects), just as the vehicles wait for setpoints."""
+    import gc
+
+    from commander.swarm.run import steady_heap
+
+    passes: list[int] = []
+
+    def seen(phase, info):
+        if phase == "start":
+            passes.append(info["generation"])
+
+    gc.callbacks.append(seen)
+    try:
+        with steady_heap():
+            frozen = gc.get_freeze_count()
+    finally:
+        gc.callbacks.remove(seen)
+    assert 2 not in passes
+    assert frozen > 0 and gc.get_freeze_count() == 0
+
 async def test_the_transport_routes_by_network():
     station = Station(mav_factory())
     station.expect([vehicle_id(0, 1), vehicle_id(1, 1)])

@@ -146,8 +146,10 @@ def steady_heap():
     The links, the telemetry views and the run's records of connect and preflight are
     long-lived, and a full pass of the collector visits every one of them: at 1,000
     vehicles that was a 172 ms stop of the event loop, two control ticks late. Frozen,
-    a pass visits only what the loop itself made since."""
-    gc.collect()
+    a pass visits only what the loop itself made since. Nothing is collected first: that
+    would be the same stop, at the moment the vehicles have just switched to OFFBOARD and
+    wait for setpoints (and half a second in a process holding three million objects);
+    what garbage there is waits for the end of the mission."""
     gc.freeze()
     try:
         yield
