@@ -245,6 +245,24 @@ def encode_fields(codec: Codec, msg_id: int, fields: tuple) -> bytes | None:
     sg = codec.signing
     if fast is None or (sg is not None and sg.active):
         return None
+    mav = codec._mav
+    frame = _unsigned_frame(mav, msg_id, fast, fields)
+    if frame is None:
+        return None
+    buf = frame[0]
+    mav.seq = (mav.seq + 1) & 0xFF
+    st = codec.stats
+    st.tx_messages += 1
+    st.tx_bytes += len(buf)
+    return buf
+
+
+
+def _unsigned_frame(mav: mavlink.MAVLink, msg_id: int, fast: _Fast, fields: tuple
+                    ) -> tuple[bytes, bytes, int] | None:
+    """(frame, payload, CRC) of an unsigned MAVLink 2 frame of ``fields`` in wire order,
+    at ``mav``'s sequence number (not advanced), the payload trimmed as MAVLink 2 trims
+    it; None if the fields do not pack."""
     try:
         payload = fast.pack(*fields)
     except (struct.error, TypeError):
@@ -253,17 +271,10 @@ def encode_fields(codec: Codec, msg_id: int, fields: tuple) -> bytes | None:
     while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
         plen -= 1
     payload = payload[:plen]
-    mav = codec._mav
     head = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
                         msg_id & 0xFFFF, msg_id >> 16)
     crc = _crc16(fast.extra, _crc16(payload, _crc16(head[1:])))
-    buf = head + payload + bytes((crc & 0xFF, crc >> 8))
-    mav.seq = (mav.seq + 1) & 0xFF
-    st = codec.stats
-    st.tx_messages += 1
-    st.tx_bytes += len(buf)
-    return buf
-
+    return head + payload + bytes((crc & 0xFF, crc >> 8)), payload, crc
 
 @dataclass
 class CodecStats:
@@ -372,22 +383,14 @@ class Codec:
         """What pymavlink's ``pack`` makes of an unsigned frame (and leaves on ``msg``:
         header, payload, buffer, CRC); None if the fields do not pack (pymavlink then
         raises as it always did)."""
-        try:
-            payload = fast.pack(*fast.fields(msg))
-        except (struct.error, TypeError):
-            return None
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trims trailing zeros
-            plen -= 1
-        payload = payload[:plen]
         mav = self._mav
         msg_id = msg._header.msgId
-        msg._header = mavlink.MAVLink_header(msg_id, 0, 0, plen, mav.seq, mav.srcSystem,
-                                             mav.srcComponent)
-        head = _HEADER.pack(253, plen, 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
-                            msg_id & 0xFFFF, msg_id >> 16)
-        crc = _crc16(fast.extra, _crc16(payload, _crc16(head[1:])))
-        buf = head + payload + bytes((crc & 0xFF, crc >> 8))
+        frame = _unsigned_frame(mav, msg_id, fast, fast.fields(msg))
+        if frame is None:
+            return None
+        buf, payload, crc = frame
+        msg._header = mavlink.MAVLink_header(msg_id, 0, 0, len(payload), mav.seq,
+                                             mav.srcSystem, mav.srcComponent)
         msg._payload = payload
         msg._crc = crc
         msg._msgbuf = bytearray(buf)
