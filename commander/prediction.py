@@ -64,7 +64,6 @@ from __future__ import annotations
 
 import math
 import os
-from collections import deque
 
 import numpy as np
 
@@ -223,12 +222,67 @@ _margins_kernel = jit(_margins)
 _bridge_kernel = jit(_bridge)
 _lag_apply_kernel = jit(_lag_apply)
 _filter_kernel = jit(_filter)
+
+
+def _plan(t, age, z_p, z_v, active, p, v, t_est, gain, gate, uplink, times, fs, sv, k,
+          radius, half, extra, tau, p_out, v_out, hs, ex, margin, info):
+    """:meth:`Predictor.plan`'s first part for the lag, by the kernels above in the order
+    of ``update``, ``predict_state`` and ``safety_margin``: the filter step into the state
+    p, v, t_est in place, the bridge into p_out, v_out (N, 3) and the flight times under
+    the setpoints still acting into hs (K', N) with ex = (-hs) / tau beside them (numpy's
+    exp is taken outside), the margins into margin (N,). ``active`` (N,) bool, or (0,) for
+    all; ``times`` (K,) the send times of the remembered setpoints, K >= 1. info receives
+    [resets, first, K']. False (nothing done): an uplink is not finite."""
+    n = p.shape[0]
+    for i in range(n):
+        if not math.isfinite(uplink[i]):
+            return False
+    f_p, f_v, f_t, _, _, resets = _filter_kernel(t, age, z_p, z_v, active, p, v, t_est,
+                                                 gain, gate)
+    p[:] = f_p
+    v[:] = f_v
+    t_est[:] = f_t
+    k_all = times.shape[0]
+    ends = np.empty(k_all)
+    for r in range(k_all - 1):
+        ends[r] = times[r + 1]
+    ends[k_all - 1] = np.inf
+    b_p, b_v, b_hs, first = _bridge_kernel(t, uplink, p, v, t_est, times, ends)
+    p_out[:] = b_p
+    v_out[:] = b_v
+    rows = b_hs.shape[0]
+    for r in range(rows):
+        for i in range(n):
+            h = b_hs[r, i]
+            hs[r, i] = h
+            ex[r, i] = -h / tau
+    _margins_kernel(t, uplink, t_est, fs, sv, k, radius, half, active, extra, margin)
+    info[0] = resets
+    info[1] = first
+    info[2] = rows
+    return True
+
+
+def _lag_rows(p, v, us, hs, decay, rows, tau):
+    """``_lag_apply`` of the setpoints us[r] for r < rows in turn, in place."""
+    for r in range(rows):
+        _lag_apply_kernel(p, v, us[r], hs[r], decay[r], tau)
+
+
+_plan_kernel = jit(_plan)
+_lag_rows_kernel = jit(_lag_rows)
 _NO_ACTIVE = np.zeros(0, dtype=bool)
 _NO_EXTRA = np.zeros(0)
 
 
 def _f64(a: object, shape: tuple[int, ...]) -> bool:
     return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
+
+
+def _c64(a: object, shape: tuple[int, ...]) -> bool:
+    """A C-contiguous float64 array of ``shape`` (what the compiled plan reads)."""
+    return (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
+            and a.flags.c_contiguous)
 
 
 def _per_vehicle(x: object, n: int) -> np.ndarray:
@@ -306,7 +360,14 @@ class Predictor:
         self.sigma_p, self.sigma_v = sigma_p, sigma_v
         self.gain, self.filtered_sigma = kalman_gain(sigma_p, sigma_v, dt)
         self._keep = max(2, math.ceil(max_lead / dt) + 2)
-        self._sent: deque[tuple[float, np.ndarray]] = deque()
+        # The setpoints sent, oldest first: rows r0..r1 of a ring of twice the _keep
+        # remembered (moved to the front when it is full).
+        self._ring_t = np.empty(2 * self._keep)  # send times
+        self._ring_u = np.empty((2 * self._keep, n, 3))  # setpoints
+        self._r0 = self._r1 = 0
+        self._hs = np.empty((self._keep, n))  # plan's flight times under each setpoint
+        self._ex = np.empty((self._keep, n))  # and their decays
+        self._info = np.zeros(3, dtype=np.int64)
         self._sched: tuple[np.ndarray, np.ndarray] | None = None  # _schedule() until sent()
         self._p = np.full((n, 3), np.nan)  # (N, 3) estimate at the sample instant
         self._v = np.zeros((n, 3))  # (N, 3) last measured velocity
@@ -318,10 +379,21 @@ class Predictor:
 
     def sent(self, t: float, v_cmd: np.ndarray) -> None:
         """The setpoints ``v_cmd`` (N, 3) went out at tick time ``t``."""
-        self._sent.append((float(t), np.array(v_cmd, dtype=float)))
-        while len(self._sent) > self._keep:
-            self._sent.popleft()
+        r0, r1 = self._r0, self._r1
+        if r1 == self._ring_t.shape[0]:
+            m = r1 - r0
+            self._ring_t[:m] = self._ring_t[r0:r1]
+            self._ring_u[:m] = self._ring_u[r0:r1]
+            r0, r1 = 0, m
+        self._ring_t[r1] = float(t)
+        self._ring_u[r1] = v_cmd
+        r1 += 1
+        self._r0, self._r1 = max(r0, r1 - self._keep), r1
         self._sched = None
+
+    def _setpoint(self, k: int) -> np.ndarray:
+        """The k-th remembered setpoint (N, 3), oldest first (read it, do not write)."""
+        return self._ring_u[self._r0 + k]
 
     def update(self, t: float, positions: np.ndarray, velocities: np.ndarray,
                age: np.ndarray, active: np.ndarray | None = None,
@@ -379,7 +451,7 @@ class Predictor:
         t0 = t_s - h
         applied = np.zeros((self.n, 3))  # (N, 3) integral of the applied setpoint
         covered = np.zeros(self.n)  # (N,) part of the interval with a known setpoint [s]
-        if self._sent and np.count_nonzero(step):
+        if self._r1 > self._r0 and np.count_nonzero(step):
             times, ends = self._schedule()
             # Only the setpoints acting somewhere in some vehicle's interval.
             first = int(np.searchsorted(ends, float((t0 - up)[step].min()), "right"))
@@ -388,7 +460,7 @@ class Predictor:
                 lo = np.maximum(t0, times[k] + up)
                 hi = np.minimum(t_s, ends[k] + up)
                 w = np.where(step, np.maximum(hi - lo, 0.0), 0.0)
-                applied += self._sent[k][1] * w[:, None]
+                applied += self._setpoint(k) * w[:, None]
                 covered += w
         v_mean = 0.5 * (self._v + z_v)  # (N, 3)
         # Where no setpoint is known the vehicle is taken to hold the integrator.
@@ -411,7 +483,7 @@ class Predictor:
         ascending (the last: inf): setpoint k acts on [times[k] + uplink, ends[k] +
         uplink)."""
         if self._sched is None:  # built once per setpoint sent (read-only)
-            times = np.array([s for s, _ in self._sent])
+            times = self._ring_t[self._r0:self._r1].copy()
             ends = np.empty_like(times)  # np.append(times[1:], np.inf)
             ends[:-1] = times[1:]
             ends[-1:] = np.inf
@@ -439,8 +511,8 @@ class Predictor:
         velocity loop's integrator (zeros for the lag, which has none)."""
         uplink = _per_vehicle(uplink, self.n)
         self._uplink = uplink.copy()
-        if (ACCEL and self._sent and self.n and self.model.is_lag and isinstance(t, float | int)
-                and math.isfinite(t) and uplink.flags.c_contiguous
+        if (ACCEL and self._r1 > self._r0 and self.n and self.model.is_lag
+                and isinstance(t, float | int) and math.isfinite(t) and uplink.flags.c_contiguous
                 and bool(np.isfinite(uplink).all())):
             return self._predict_lag_compiled(float(t), uplink)
         t_eff = t + uplink  # (N,)
@@ -448,7 +520,7 @@ class Predictor:
         v = self._v.copy()
         i = self._i.copy()
         start = np.where(np.isfinite(self._t), self._t, t_eff)  # never sampled: no bridge
-        if not self._sent:
+        if self._r1 == self._r0:
             return p + v * np.maximum(t_eff - start, 0.0)[:, None], v, i
         times, ends = self._schedule()
         # Only the setpoints still acting after the oldest sample instant matter (the rest
@@ -460,7 +532,7 @@ class Predictor:
             lo = np.maximum(start, times[k] + uplink)
             hi = np.minimum(t_eff, ends[k] + uplink)
             h = np.maximum(hi - lo, 0.0)
-            p, v, i = self.model.step(p, v, i, self._sent[k][1], h)
+            p, v, i = self.model.step(p, v, i, self._setpoint(k), h)
         return p, v, i
 
     def _predict_lag_compiled(self, t: float, uplink: np.ndarray
@@ -472,8 +544,52 @@ class Predictor:
         tau = float(self.model.tau)
         decay = np.exp(-hs / tau)  # (K', N), elementwise as lag_step's
         for r in range(hs.shape[0]):
-            _lag_apply_kernel(p, v, self._sent[first + r][1], hs[r], decay[r], tau)
+            _lag_apply_kernel(p, v, self._setpoint(first + r), hs[r], decay[r], tau)
         return p, v, self._i.copy()
+
+    def plan(self, t: float, positions: np.ndarray, velocities: np.ndarray, age: np.ndarray,
+             active: np.ndarray | None, uplink: np.ndarray, radius: float, half: float,
+             extra: np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """A control tick's use of the predictor in one call: ``update(t, positions,
+        velocities, age, active, uplink)``, then ``predict_state(t, uplink)`` and
+        ``safety_margin(t, uplink, radius, half, active, extra)`` -> (p, v, I, margin),
+        the same bits. For the lag with setpoints remembered and C-contiguous float64
+        arrays it runs compiled (:func:`_plan_kernel`, numpy's exp, :func:`_lag_rows_kernel`);
+        otherwise it makes those three calls."""
+        n = self.n
+        if (ACCEL and self._r1 > self._r0 and n and self.model.is_lag
+                and isinstance(t, float | int) and math.isfinite(t)
+                and _c64(positions, (n, 3)) and _c64(velocities, (n, 3))
+                and _c64(age, (n,)) and _c64(uplink, (n,))
+                and (active is None or (type(active) is np.ndarray
+                                        and active.dtype == np.bool_
+                                        and active.shape == (n,)
+                                        and active.flags.c_contiguous))
+                and (extra is None or _c64(extra, (n,)))):
+            p = np.empty((n, 3))
+            v = np.empty((n, 3))
+            margin = np.empty(n)
+            tau = float(self.model.tau)
+            info = self._info
+            if _plan_kernel(float(t), age, positions, velocities,
+                            _NO_ACTIVE if active is None else active, self._p, self._v,
+                            self._t, float(self.gain), float(RESET_GATE), uplink,
+                            self._ring_t[self._r0:self._r1], float(self.filtered_sigma),
+                            float(self.sigma_v), SIGMA_K, float(radius), float(half),
+                            _NO_EXTRA if extra is None else extra, tau, p, v, self._hs,
+                            self._ex, margin, info):
+                resets, first, rows = info.tolist()
+                self.resets += resets
+                self._uplink = uplink.copy()
+                decay = self._ex[:rows]
+                np.exp(decay, out=decay)  # elementwise as lag_step's
+                _lag_rows_kernel(p, v, self._ring_u[self._r0 + first:self._r1], self._hs,
+                                 self._ex, rows, tau)
+                return p, v, self._i.copy(), margin
+        self.update(t, positions, velocities, age, active, uplink)
+        p, v, i = self.predict_state(t, uplink)
+        return p, v, i, self.safety_margin(t, uplink, radius, half, active, extra)
 
     def lead(self, t: float, uplink: np.ndarray) -> np.ndarray:
         """How far ahead of the newest sample the prediction reaches [s], (N,)."""

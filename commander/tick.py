@@ -227,8 +227,12 @@ class FormationControl:
         if self.compensate:
             age = zeros if age is None else np.asarray(age, dtype=float)
             vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
-            self.predictor.update(t, positions, vel, age, active, uplink)
-            p_hat, v_hat, i_hat = self.predictor.predict_state(t, uplink)
+            # The safety filter keeps min_separation, or contact plus both margins if larger.
+            min_sep = self.controller.params.min_separation
+            extra = (accuracy_margin(accuracy, self.pos_noise)
+                     if accuracy is not None and self.use_accuracy else None)
+            p_hat, v_hat, i_hat, margin = self.predictor.plan(
+                t, positions, vel, age, active, uplink, self.radius, 0.5 * min_sep, extra)
             everyone = bool(active.all())  # then the np.where below would copy
             if self.predictor.model.is_lag or velocities is None:
                 i_hat = None  # no integrator, or no measured velocity to estimate it from
@@ -236,12 +240,6 @@ class FormationControl:
                 i_hat = np.where(active[:, None], i_hat, 0.0)
             if not everyone:
                 p_hat = np.where(active[:, None], p_hat, positions)
-            # The safety filter keeps min_separation, or contact plus both margins if larger.
-            min_sep = self.controller.params.min_separation
-            extra = (accuracy_margin(accuracy, self.pos_noise)
-                     if accuracy is not None and self.use_accuracy else None)
-            margin = self.predictor.safety_margin(t, uplink, self.radius, 0.5 * min_sep,
-                                                  None if everyone else active, extra)
         else:  # the newest sample taken as the present, flying the last command
             p_hat, v_hat, margin = np.asarray(positions, dtype=float), None, None
             i_hat = None
