@@ -169,6 +169,41 @@ def _columns(obstacles: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
     return hit
 
 
+_NO_NEAR = np.zeros((0, 0), dtype=bool)
+_NO_CODES = np.zeros(0, dtype=np.int64)
+_NO_PACKED = np.zeros((0, PACKED_WIDTH))
+
+
+def _carve(fb: np.ndarray, ib: np.ndarray, n: int, p: int, ko: int) -> tuple:
+    """The arrays of a compiled set-up as views of its buffers (the layout of
+    ``kernels.game_setup``): (a, c, k, free, dp, pdp, oprm, oprm_g, pairs, pi, pj, pptr,
+    pdst, veh, col, optr, okind, ov, okind_g, coupled)."""
+    w = PACKED_WIDTH
+    o1 = n
+    o2 = o1 + 3 * n
+    o3 = o2 + n
+    o4 = o3 + 3 * n
+    o5 = o4 + 3 * p
+    o6 = o5 + 6 * p
+    o7 = o6 + w * ko
+    j1 = 2 * p
+    j2 = j1 + p
+    j3 = j2 + p
+    j4 = j3 + n + 1
+    j5 = j4 + 2 * p
+    j6 = j5 + ko
+    j7 = j6 + ko
+    j8 = j7 + n + 1
+    j9 = j8 + ko
+    j10 = j9 + ko
+    j11 = j10 + ko
+    return (fb[:o1], fb[o1:o2].reshape(n, 3), fb[o2:o3], fb[o3:o4].reshape(n, 3),
+            fb[o4:o5].reshape(p, 3), fb[o5:o6].reshape(2 * p, 3), fb[o6:o7].reshape(ko, w),
+            fb[o7:o7 + w * ko].reshape(ko, w), ib[:j1].reshape(p, 2), ib[j1:j2], ib[j2:j3],
+            ib[j3:j4], ib[j4:j5], ib[j5:j6], ib[j6:j7], ib[j7:j8], ib[j8:j9], ib[j9:j10],
+            ib[j10:j11], ib[j11:j11 + n])
+
+
 class _ResponseView:
     """Precomputed indices to evaluate J_i(y_i, v_-i) for a subset of vehicles.
 
@@ -250,16 +285,47 @@ class FormationGame:
         self.slots = slot
         self.weights = w
         self.obstacles = as_obstacle_set(obstacles)
+        self._full_view: _ResponseView | None = None
+        if ACCEL and vp.flags.c_contiguous and self._set_up_compiled():
+            return
         self._build_own()
         self._build_pairs()
         self._build_obstacles()
-        self._full_view: _ResponseView | None = None
 
     # -- construction ---------------------------------------------------------------------
     # What the per-vehicle tick needs of the game of the whole swarm (the closed-form
     # responses, which vehicles are coupled, the game of those) is built here; the arrays
     # that only evaluating it needs (the pair differences, the near obstacles' shape table,
     # the own constants) are built on first use (``_Lazy``), with the same values.
+    def _set_up_compiled(self) -> bool:
+        """The whole set-up and the game's tables in one compiled call
+        (``kernels.game_setup``), with the values of ``_build_own``, ``_build_pairs``,
+        ``_build_obstacles`` and ``tables`` on the compiled path; -> False (nothing set)
+        where the pairs need the k-d tree."""
+        prm, n = self.params, self.n
+        c_ = np.ascontiguousarray  # (one compiled signature: C-contiguous arrays)
+        pos = c_(self.positions)
+        self.interaction_radius = prm.d_sep + 2.0 * prm.v_max * self.dt
+        if prm.eta4 > 0.0 and prm.d_obs > 0.0 and len(self.obstacles) and n:
+            dist, _ = self.obstacles.distance(self.positions)  # (N, K) in obstacles.order
+            near = c_(dist <= prm.d_obs + prm.v_max * self.dt + 1e-9)
+            codes, packed = _columns(self.obstacles)
+        else:
+            near, codes, packed = _NO_NEAR, _NO_CODES, _NO_PACKED
+        fb, ib, p, ko = kernels.game_setup(
+            pos, self.velocities, c_(self.slots), c_(self.weights), float(max(n, 1)),
+            prm.eta1, prm.eta2, self.dt, prm.v_max,
+            prm.eta3 > 0.0 and prm.d_sep > 0.0 and n > 1, self.interaction_radius,
+            kernels.PAIRS_BRUTE_MAX, near, codes, packed, len(KINDS))
+        if p < 0:
+            return False
+        (self._own_a, self._own_c, self._own_k, self._free, dp, pdp, oprm, oprm_g, self.pairs,
+         pi, pj, pptr, pdst, veh, col, optr, okind, ov, okind_g, self._cpl) = _carve(
+            fb, ib, n, p, ko)
+        self._near = (veh, col)
+        self._csr = (pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g, pos)
+        return True
+
     def _build_own(self) -> None:
         """own_i(v) = a_i |v - c_i|^2 + k_i (expanded once: two quadratics in v_i)."""
         prm, dt, n = self.params, self.dt, self.n
@@ -372,6 +438,13 @@ class FormationGame:
         numpy code below, the reference, with the same values."""
         n = self.n
         prm = self.params
+        csr = self.__dict__.get("_csr")
+        if csr is not None:  # made by the compiled set-up
+            pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g, pos = csr
+            return GameTables(self._own_a, self._own_c, self._own_k, self._own_ksum, pptr,
+                              pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g,
+                              pos, np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3,
+                                             prm.eta4]))
         own = dict(a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
                    ksum=self._own_ksum, pos=np.ascontiguousarray(self.positions),
                    sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
@@ -429,6 +502,9 @@ class FormationGame:
         """Vehicles with a pair or an obstacle within reach this tick, (N,) bool. The cost
         of any other vehicle is its own quadratic alone, whatever the others do, so its
         best response is :meth:`free_response`, exactly."""
+        cpl = self.__dict__.get("_cpl")
+        if cpl is not None:  # the compiled set-up's
+            return cpl != 0
         out = self.near_obstacle
         out[self.pairs.reshape(-1)] = True
         return out
@@ -460,19 +536,24 @@ class FormationGame:
             if veh.size:
                 codes, packed = _columns(self.obstacles)
             else:
-                codes, packed = np.zeros(0, dtype=np.int64), np.zeros((0, PACKED_WIDTH))
-            (sub.positions, sub.velocities, sub.slots, sub.weights, sub._own_a, sub._own_c,
-             sub._own_k, sub.pairs, sveh, scol, pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm,
-             ov, okind_g, oprm_g) = kernels.subgame_tables(
+                codes, packed = _NO_CODES, _NO_PACKED
+            fb, ib, p, ko = kernels.subgame_setup(
                 idx, c_(self.positions), c_(self.velocities), c_(self.slots), c_(self.weights),
                 wscale, c_(self.pairs), c_(veh), c_(col), codes, packed, prm.eta1, prm.eta2,
-                self.dt, len(KINDS))
+                self.dt, prm.v_max, len(KINDS))
+            (sub._own_a, sub._own_c, sub._own_k, sub._free, dp, pdp, oprm, oprm_g, sub.pairs,
+             pi, pj, pptr, pdst, sveh, scol, optr, okind, ov, okind_g, sub._cpl) = _carve(
+                fb, ib, m, p, ko)
+            at = fb.shape[0] - 10 * m
+            sub.positions = fb[at:at + 3 * m].reshape(m, 3)
+            sub.velocities = fb[at + 3 * m:at + 6 * m].reshape(m, 3)
+            sub.slots = fb[at + 6 * m:at + 9 * m].reshape(m, 3)
+            sub.weights = fb[at + 9 * m:]
             sub._near = (sveh, scol)
             sub.tables = GameTables(
-                a=sub._own_a, c=sub._own_c, k=sub._own_k, ksum=sub._own_ksum, pptr=pptr,
-                pdst=pdst, pdp=pdp, pi=pi, pj=pj, dp=dp, optr=optr, okind=okind, oprm=oprm,
-                ov=ov, okind_g=okind_g, oprm_g=oprm_g, pos=sub.positions,
-                sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
+                sub._own_a, sub._own_c, sub._own_k, sub._own_ksum, pptr, pdst, pdp, pi, pj,
+                dp, optr, okind, oprm, ov, okind_g, oprm_g, sub.positions,
+                np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
             return sub
         sub.positions, sub.velocities = self.positions[idx], self.velocities[idx]
         sub.slots, sub.weights = self.slots[idx], self.weights[idx] * wscale
@@ -495,6 +576,9 @@ class FormationGame:
         The own cost is an isotropic quadratic, so projecting its unconstrained minimiser
         onto the ball is exact.
         """
+        free = self.__dict__.get("_free")
+        if free is not None:  # the compiled set-up's (project_rows of _own_c)
+            return free.copy()
         return self.project(self._own_c)
 
     # -- population evaluation ------------------------------------------------------------
@@ -692,7 +776,12 @@ class FormationGame:
         """
         if self.n == 0:
             return 0.0
-        v = self.project(np.asarray(v, dtype=float).reshape(self.n, 3))
+        v = np.asarray(v, dtype=float).reshape(self.n, 3)
+        if ACCEL and v.flags.c_contiguous and self._own_c.flags.c_contiguous:
+            # projection, closed form, pair base and best responses in one compiled call
+            gap = kernels.nash_gap_kernel(v, int(steps), self.params.v_max, self.tables)
+            return max(0.0, float(gap))
+        v = self.project(v)
         if ACCEL:
             return self._best_response_compiled(v, self.free_response(), steps)[1]
         y = self.best_response(v, steps=steps)

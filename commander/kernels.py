@@ -887,6 +887,27 @@ def project_rows(v, vmax, out):
 
 
 @jit
+def nash_gap_kernel(v, steps, vmax, g):
+    """``FormationGame.nash_gap`` on the compiled path in one call: the profile v (N, 3),
+    C-contiguous, projected (``project_rows``), the closed-form responses (``project_rows``
+    of g.c, ``free_response``), the pair base of the projected profile
+    (``GameTables.pair_base``), then ``best_response_kernel``; -> its gap."""
+    n = v.shape[0]
+    vp, y0, out = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    c, pdp, pdst, dt = g.c, g.pdp, g.pdst, g.sc[0]
+    for i in range(n):
+        vp[i, 0], vp[i, 1], vp[i, 2] = _ball(v[i, 0], v[i, 1], v[i, 2], vmax)
+        y0[i, 0], y0[i, 1], y0[i, 2] = _ball(c[i, 0], c[i, 1], c[i, 2], vmax)
+    pbase = np.empty(pdp.shape)
+    for e in range(pdst.shape[0]):
+        j = pdst[e]
+        pbase[e, 0] = pdp[e, 0] - dt * vp[j, 0]
+        pbase[e, 1] = pdp[e, 1] - dt * vp[j, 1]
+        pbase[e, 2] = pdp[e, 2] - dt * vp[j, 2]
+    return best_response_kernel(vp, y0, steps, vmax, out, g, pbase)
+
+
+@jit
 def own_terms(pos, vel, slots, w, n, e1, e2, dt, a, c, k):
     """``FormationGame._build_own``: the own quadratic a_i |v - c_i|^2 + k_i of every
     vehicle into a (N,), c (N, 3), k (N,), from positions, previous commands and slots
@@ -1038,14 +1059,28 @@ def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
     (counting sorts here): directed pairs by source (the i-end of every pair, then the
     j-end), obstacle entries grouped by kind, and those again by vehicle.
     -> (pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g)."""
+    p, ko = pi.shape[0], veh.shape[0]
+    pptr, optr = np.empty(n + 1, dtype=np.int64), np.empty(n + 1, dtype=np.int64)
+    pdst, pdp, dp = np.empty(2 * p, dtype=np.int64), np.empty((2 * p, 3)), np.empty((p, 3))
+    okind, oprm = np.empty(ko, dtype=np.int64), np.empty((ko, prm.shape[1]))
+    ov, okind_g = np.empty(ko, dtype=np.int64), np.empty(ko, dtype=np.int64)
+    oprm_g = np.empty((ko, prm.shape[1]))
+    _csr_fill(n, pi, pj, pos, veh, code, prm, kinds, pptr, pdst, pdp, dp, optr, okind, oprm,
+              ov, okind_g, oprm_g)
+    return pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g
+
+
+@jit
+def _csr_fill(n, pi, pj, pos, veh, code, prm, kinds, pptr, pdst, pdp, dp, optr, okind, oprm,
+              ov, okind_g, oprm_g):
+    """``game_csr`` into the given arrays (of its results' shapes)."""
     p = pi.shape[0]
-    dp = np.empty((p, 3))
     for e in range(p):
         u, w = pi[e], pj[e]
         dp[e, 0] = pos[u, 0] - pos[w, 0]
         dp[e, 1] = pos[u, 1] - pos[w, 1]
         dp[e, 2] = pos[u, 2] - pos[w, 2]
-    pptr = np.zeros(n + 1, dtype=np.int64)
+    pptr[:] = 0
     for e in range(p):
         pptr[pi[e] + 1] += 1
         pptr[pj[e] + 1] += 1
@@ -1054,8 +1089,6 @@ def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
     fill = np.empty(n, dtype=np.int64)
     for i in range(n):
         fill[i] = pptr[i]
-    pdst = np.empty(2 * p, dtype=np.int64)
-    pdp = np.empty((2 * p, 3))
     for e in range(p):
         s = fill[pi[e]]
         fill[pi[e]] = s + 1
@@ -1072,9 +1105,6 @@ def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
         kptr[code[o] + 1] += 1
     for q in range(kinds):
         kptr[q + 1] += kptr[q]
-    ov = np.empty(ko, dtype=np.int64)
-    okind_g = np.empty(ko, dtype=np.int64)
-    oprm_g = np.empty((ko, prm.shape[1]))
     for o in range(ko):
         s = kptr[code[o]]
         kptr[code[o]] = s + 1
@@ -1082,22 +1112,207 @@ def game_csr(n, pi, pj, pos, veh, code, prm, kinds):
         okind_g[s] = code[o]
         for q in range(prm.shape[1]):
             oprm_g[s, q] = prm[o, q]
-    optr = np.zeros(n + 1, dtype=np.int64)
+    optr[:] = 0
     for o in range(ko):
         optr[ov[o] + 1] += 1
     for i in range(n):
         optr[i + 1] += optr[i]
     for i in range(n):
         fill[i] = optr[i]
-    okind = np.empty(ko, dtype=np.int64)
-    oprm = np.empty((ko, prm.shape[1]))
     for o in range(ko):
         s = fill[ov[o]]
         fill[ov[o]] = s + 1
         okind[s] = okind_g[o]
         for q in range(prm.shape[1]):
             oprm[s, q] = oprm_g[o, q]
-    return pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g
+
+
+# The set-up of a game in one call (``FormationGame.__init__`` and ``subgame`` on the
+# compiled path): every array it makes lives in one float64 and one int64 buffer, which
+# the game slices into its arrays (``commander.game._carve``): numba boxes each array it
+# returns at about a microsecond apiece, a slice costs a fifth of that. Layout, in order:
+# float64 a (N), c (N, 3), k (N), free (N, 3), dp (P, 3), pdp (2P, 3), oprm (Ko, W),
+# oprm_g (Ko, W) [a subgame: then its pos, vel, slots (N, 3) and weights (N)]; int64
+# pairs (P, 2), pi (P), pj (P), pptr (N+1), pdst (2P), veh (Ko), col (Ko), optr (N+1),
+# okind (Ko), ov (Ko), okind_g (Ko), coupled (N) (1 where a pair or an obstacle is in
+# reach).
+
+
+def setup_sizes(n: int, p: int, ko: int, w: int) -> tuple[int, int]:
+    """Lengths of the float64 and int64 buffers of a set-up (the layout above)."""
+    return 8 * n + 9 * p + 2 * w * ko, 6 * p + 5 * ko + 3 * n + 2
+
+
+@jit
+def _setup_views(fb, ib, n, p, ko, wd):
+    """The arrays of the layout above as views of fb, ib."""
+    o = 0
+    a = fb[o:o + n]
+    o += n
+    c = fb[o:o + 3 * n].reshape((n, 3))
+    o += 3 * n
+    k = fb[o:o + n]
+    o += n
+    free = fb[o:o + 3 * n].reshape((n, 3))
+    o += 3 * n
+    dp = fb[o:o + 3 * p].reshape((p, 3))
+    o += 3 * p
+    pdp = fb[o:o + 6 * p].reshape((2 * p, 3))
+    o += 6 * p
+    oprm = fb[o:o + wd * ko].reshape((ko, wd))
+    o += wd * ko
+    oprm_g = fb[o:o + wd * ko].reshape((ko, wd))
+    j = 0
+    pairs = ib[j:j + 2 * p].reshape((p, 2))
+    j += 2 * p
+    pi = ib[j:j + p]
+    j += p
+    pj = ib[j:j + p]
+    j += p
+    pptr = ib[j:j + n + 1]
+    j += n + 1
+    pdst = ib[j:j + 2 * p]
+    j += 2 * p
+    veh = ib[j:j + ko]
+    j += ko
+    col = ib[j:j + ko]
+    j += ko
+    optr = ib[j:j + n + 1]
+    j += n + 1
+    okind = ib[j:j + ko]
+    j += ko
+    ov = ib[j:j + ko]
+    j += ko
+    okind_g = ib[j:j + ko]
+    j += ko
+    cpl = ib[j:j + n]
+    return (a, c, k, free, dp, pdp, oprm, oprm_g, pairs, pi, pj, pptr, pdst, veh, col, optr,
+            okind, ov, okind_g, cpl)
+
+
+@jit
+def _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh, ncol, ko,
+                codes, packed, kinds):
+    """Fill the layout above for a game of positions pos (N, 3): the own quadratic
+    (``own_terms``) and its projected centre (``project_rows``), the pairs pbuf[:p], the
+    near entries (nveh[:ko], ncol[:ko]) with each column's kind code and packed row, and
+    the tables (``game_csr``)."""
+    n = pos.shape[0]
+    wd = packed.shape[1]
+    (a, c, k, free, dp, pdp, oprm, oprm_g, pairs, pi, pj, pptr, pdst, veh, col, optr, okind,
+     ov, okind_g, cpl) = _setup_views(fb, ib, n, p, ko, wd)
+    own_terms(pos, vel, slots, w, nf, e1, e2, dt, a, c, k)
+    for i in range(n):
+        free[i, 0], free[i, 1], free[i, 2] = _ball(c[i, 0], c[i, 1], c[i, 2], vmax)
+        cpl[i] = 0
+    for e in range(p):
+        u, v = pbuf[e, 0], pbuf[e, 1]
+        pairs[e, 0], pairs[e, 1] = u, v
+        pi[e], pj[e] = u, v
+        cpl[u] = 1
+        cpl[v] = 1
+    code = np.empty(ko, dtype=np.int64)
+    prm = np.empty((ko, wd))
+    for o in range(ko):
+        i, j = nveh[o], ncol[o]
+        veh[o], col[o] = i, j
+        code[o] = codes[j]
+        for q in range(wd):
+            prm[o, q] = packed[j, q]
+        cpl[i] = 1
+    _csr_fill(n, pi, pj, pos, veh, code, prm, kinds, pptr, pdst, pdp, dp, optr, okind, oprm,
+              ov, okind_g, oprm_g)
+
+
+@jit
+def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, pairs_on, r, brute_max, near,
+               codes, packed, kinds):
+    """``FormationGame.__init__``'s set-up and its ``GameTables`` in one pass (the layout
+    above): the pairs as ``_build_pairs`` finds them on the compiled path (``pairs_on``:
+    the separation term is on and N > 1; ``no_pair_within``, else ``pairs_within`` up to
+    ``brute_max`` vehicles), the near (vehicle, column) entries of the mask near (N, K)
+    (``dist <= reach``) in ``np.nonzero``'s order. -> (fb, ib, P, Ko); P = -1 (and empty
+    buffers) where the pairs need the k-d tree."""
+    n = pos.shape[0]
+    p = 0
+    pbuf = np.empty((0, 2), dtype=np.int64)
+    if pairs_on and not no_pair_within(pos, r):
+        if n > brute_max:
+            return np.empty(0), np.empty(0, dtype=np.int64), -1, 0
+        pbuf = np.empty((n * (n - 1) // 2, 2), dtype=np.int64)
+        p = pairs_within(pos, r, pbuf)
+        if p < 0:
+            return np.empty(0), np.empty(0, dtype=np.int64), -1, 0
+    ko = 0
+    for i in range(near.shape[0]):
+        for j in range(near.shape[1]):
+            if near[i, j]:
+                ko += 1
+    nveh, ncol = np.empty(ko, dtype=np.int64), np.empty(ko, dtype=np.int64)
+    ko = 0
+    for i in range(near.shape[0]):
+        for j in range(near.shape[1]):
+            if near[i, j]:
+                nveh[ko], ncol[ko] = i, j
+                ko += 1
+    wd = packed.shape[1]
+    fb = np.empty(8 * n + 9 * p + 2 * wd * ko)
+    ib = np.empty(6 * p + 5 * ko + 3 * n + 2, dtype=np.int64)
+    _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh, ncol, ko,
+                codes, packed, kinds)
+    return fb, ib, p, ko
+
+
+@jit
+def subgame_setup(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, packed, e1, e2,
+                  dt, vmax, kinds):
+    """``FormationGame.subgame`` of the vehicles idx (strictly increasing) and its
+    ``GameTables`` in one pass (the layout above, the subgame's positions, previous
+    commands, slots and weights w[idx] * wscale after the float64 part): the pairs (P, 2)
+    and near (vehicle, column) entries veh, col of the game renumbered and kept where both
+    ends are in idx. -> (fb, ib, P, Ko)."""
+    m = idx.shape[0]
+    n = pos.shape[0]
+    local = np.full(n, -1, dtype=np.int64)
+    for r in range(m):
+        local[idx[r]] = r
+    count = 0
+    for e in range(pairs.shape[0]):
+        if local[pairs[e, 0]] >= 0 and local[pairs[e, 1]] >= 0:
+            count += 1
+    sub = np.empty((count, 2), dtype=np.int64)
+    count = 0
+    for e in range(pairs.shape[0]):
+        u, v = local[pairs[e, 0]], local[pairs[e, 1]]
+        if u >= 0 and v >= 0:
+            sub[count, 0], sub[count, 1] = u, v
+            count += 1
+    ko = 0
+    for o in range(veh.shape[0]):
+        if local[veh[o]] >= 0:
+            ko += 1
+    sveh, scol = np.empty(ko, dtype=np.int64), np.empty(ko, dtype=np.int64)
+    ko = 0
+    for o in range(veh.shape[0]):
+        if local[veh[o]] >= 0:
+            sveh[ko], scol[ko] = local[veh[o]], col[o]
+            ko += 1
+    wd = packed.shape[1]
+    nf, ni = 8 * m + 9 * count + 2 * wd * ko, 6 * count + 5 * ko + 3 * m + 2
+    fb = np.empty(nf + 10 * m)
+    ib = np.empty(ni, dtype=np.int64)
+    sp = fb[nf:nf + 3 * m].reshape((m, 3))
+    sv = fb[nf + 3 * m:nf + 6 * m].reshape((m, 3))
+    ss = fb[nf + 6 * m:nf + 9 * m].reshape((m, 3))
+    sw = fb[nf + 9 * m:nf + 10 * m]
+    for r in range(m):
+        i = idx[r]
+        for d in range(3):
+            sp[r, d], sv[r, d], ss[r, d] = pos[i, d], vel[i, d], slots[i, d]
+        sw[r] = w[i] * wscale
+    _setup_fill(fb, ib, sp, sv, ss, sw, float(max(m, 1)), e1, e2, dt, vmax, sub, count,
+                sveh, scol, ko, codes, packed, kinds)
+    return fb, ib, count, ko
 
 
 @jit
