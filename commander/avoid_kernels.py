@@ -424,6 +424,25 @@ def blend_kernel(p, vf, vo, v_prev, on, alpha, beta, smoothing, keep, v_max, fen
 
 
 @_jit
+def blend_check_kernel(p, vf, vo, v_prev, on, alpha, beta, smoothing, keep, v_max, fence,
+                       horizon, out, clamped, v, idx, margin, speed_bound, min_sep,
+                       clearance, dist, near, a_s, b_s, decay, acc):
+    """``blend_kernel`` into out, clamped, then ``cbf_fast_kernel`` of out as the nominal
+    command, in one call (``Controller.step``'s common tick; the fence (2, 3) or (0, 3)
+    serves both). acc (6,) receives cbf_fast_kernel's five, then the number of vehicles
+    clamped. Returns cbf_fast_kernel's answer (out and clamped are filled either way)."""
+    blend_kernel(p, vf, vo, v_prev, on, alpha, beta, smoothing, keep, v_max, fence, horizon,
+                 out, clamped)
+    count = 0
+    for i in range(clamped.shape[0]):
+        if clamped[i]:
+            count += 1
+    acc[5] = count
+    return cbf_fast_kernel(p, v, out, idx, margin, speed_bound, min_sep, clearance, dist,
+                           near, fence, a_s, b_s, decay, acc)
+
+
+@_jit
 def pair_rows_kernel(p, v, i, j, margin, min_sep, a_s, push2, den, n_out, h0_out, vn_out,
                      keep):
     """``cbf._pair_rows`` after the k-d tree, for the lag: of the pairs (i, j) (E,) in the

@@ -34,11 +34,11 @@ from typing import Literal
 import numpy as np
 from scipy.spatial import cKDTree
 
-from commander import avoid_kernels
+from commander import avoid_kernels, cbf
 from commander.avoidance import sat
 from commander.cbf import CbfReport, cbf_filter
 from commander.dialect.px4 import VELOCITY_PID
-from commander.obstacles import ObstacleSet
+from commander.obstacles import ObstacleSet, as_obstacle_set
 from commander.params import check, param
 from commander.response import ResponseModel, lag, px4
 
@@ -312,6 +312,10 @@ class Controller:
                        np.array([np.asarray(params.geofence[0], dtype=float),
                                  np.asarray(params.geofence[1], dtype=float)]))
         """The fence as (lo, hi) rows, (2, 3), or (0, 3) without one."""
+        self._fast = (params.safety_filter == "cbf" and params.min_separation > 0.0
+                      and self.model.is_lag)
+        """The cbf filter's fast path can be tried with the blend (:meth:`_step_fast`)."""
+        self._coef: cbf._Model | None = None  # the filter's look-ahead coefficients
         self.reset(n)
 
     def reset(self, n: int) -> None:
@@ -348,6 +352,11 @@ class Controller:
 
         Returns the velocity setpoints v_cmd (N, 3) [m/s, NED]; zero for inactive vehicles.
         """
+        if self._fast and avoid_kernels.ACCEL and (fixed is None or len(fixed[0]) == 0):
+            v = self._step_fast(positions, v_formation, v_obs, active, velocities, margin,
+                                obstacles)
+            if v is not None:
+                return v
         prm = self.params
         p = np.asarray(positions, dtype=float).reshape(self.n, 3)
         vf = np.asarray(v_formation, dtype=float).reshape(self.n, 3)
@@ -401,3 +410,69 @@ class Controller:
         self.interventions += self.last_interventions
         self.v_prev = v.copy()
         return v
+
+    def _step_fast(self, positions: np.ndarray, v_formation: np.ndarray, v_obs: np.ndarray,
+                   active: np.ndarray | None, velocities: np.ndarray | None,
+                   margin: np.ndarray | None, obstacles: ObstacleSet | None
+                   ) -> np.ndarray | None:
+        """:meth:`step` of a tick whose blended command meets every barrier row (the cbf
+        filter's fast path, lag model, no fixed points) in one compiled call,
+        ``avoid_kernels.blend_check_kernel``: the same command, counters and report as
+        ``cbf_filter`` gives there. None (nothing changed): take the general path."""
+        n = self.n
+        p = _c64(positions, (n, 3))
+        on = (np.ones(n, dtype=bool) if active is None
+              else np.ascontiguousarray(np.asarray(active, dtype=bool).reshape(n)))
+        idx = on.nonzero()[0]
+        if idx.size == 0 or idx.size > cbf._KERNEL_VEHICLES:
+            return None
+        prm = self.params
+        coef = self._coef
+        if coef is None:
+            coef = self._coef = cbf._model_instants(
+                cbf._lookahead_key((prm.dt, prm.lookahead)), float(self.model.tau),
+                float(prm.barrier_rate))
+        vel = self.v_prev if velocities is None else velocities
+        mg = np.zeros(n) if margin is None else _c64(margin, (n,))
+        if obstacles is not None and len(obstacles) > 0:
+            dist, near = as_obstacle_set(obstacles).distance(p if idx.size == n else p[idx])
+            dist, near = np.ascontiguousarray(dist), np.ascontiguousarray(near)
+        else:
+            dist, near = np.zeros((idx.size, 0)), np.zeros((idx.size, 0, 3))
+        v = np.empty((n, 3))
+        clamped = np.empty(n, dtype=bool)
+        acc = np.empty(6)
+        fits = avoid_kernels.blend_check_kernel(
+            p, _c64(v_formation, (n, 3)), _c64(v_obs, (n, 3)),
+            np.ascontiguousarray(self.v_prev, dtype=float), on, prm.alpha, 1.0 - prm.alpha,
+            prm.smoothing, 1.0 - prm.smoothing, prm.v_max, self._fence, prm.lookahead, v,
+            clamped, _c64(vel, (n, 3)), idx, mg, cbf._SPEED_BOUND * prm.v_max,
+            float(prm.min_separation), float(0.5 * prm.min_separation + prm.obstacle_margin),
+            dist, near, coef.a, coef.b, coef.decay, acc)
+        violated, active_rows, infeasible, gap, rows, n_clamped = acc.tolist()
+        if not fits or violated or gap == 0.0:
+            return None
+        if idx.size < n:
+            v[~on] = 0.0  # as cbf_filter zeroes them (+0, whatever the fence clip gave)
+        report = CbfReport(changed=np.zeros(n, dtype=bool), status="no candidates")
+        if rows:
+            report.status = "fast path"
+            report.constraints = int(rows) * coef.a.size
+            report.active_constraints = int(active_rows)
+            report.infeasible = int(infeasible)
+            report.min_predicted_gap = gap
+        self.last_report = report
+        self.infeasible_ticks += int(report.infeasible > 0)
+        self.last_geofence_clamps = int(n_clamped)
+        self.geofence_clamps += self.last_geofence_clamps
+        self.last_interventions = 0
+        self.v_prev = v.copy()
+        return v
+
+
+def _c64(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """``a`` as a C-contiguous float64 array of ``shape`` (itself when it is one)."""
+    if (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
+            and a.flags.c_contiguous):
+        return a
+    return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(shape))

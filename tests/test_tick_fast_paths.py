@@ -88,3 +88,53 @@ def test_the_setpoint_ring_keeps_the_newest():
         assert times.tolist() == [0.05 * j for j in range(k + 1 - m, k + 1)]
         assert [pred._setpoint(j)[0, 0] for j in range(m)] == list(
             map(float, range(k + 1 - m, k + 1)))
+
+
+def _report_fields(report) -> tuple:
+    return (report.interventions, report.constraints, report.active_constraints,
+            report.qp_solved, report.infeasible, report.min_predicted_gap,
+            report.qp_vehicles, report.qp_rounds, report.status, report.budget_exhausted,
+            report.changed.tobytes())
+
+
+@pytest.mark.parametrize("accel", [True, False])
+def test_the_controllers_fused_fast_step_is_the_general_one(accel, monkeypatch):
+    """Controller.step through the fused blend and fast check (Controller._step_fast)
+    against the general path (blend, then cbf_filter): the same commands, report and
+    counters, over close and far vehicles, obstacles, a fence, margins, measured and
+    absent velocities and inactive vehicles (the ticks that need a programme included)."""
+    from commander import avoid_kernels
+    from commander.controller import Controller, ControllerParams
+    from commander.obstacles import Cylinder, ObstacleSet, Sphere
+
+    monkeypatch.setattr(avoid_kernels, "ACCEL", accel)
+    rng = np.random.default_rng(8)
+    fence = ((-1.0, -1.0, -6.0), (9.0, 9.0, 0.0))
+    obs = ObstacleSet([Sphere((2.0, 2.0, -2.0), 0.4), Cylinder((6.0, 3.0), 0.3, -5.0, 0.0)])
+    kinds = {"fast": 0, "programme": 0}
+    for trial in range(24):
+        n = int(rng.integers(1, 14))
+        prm = ControllerParams(geofence=fence if trial % 3 else None)
+        fused, ref = Controller(n, prm), Controller(n, prm)
+        ref._fast = False
+        spread = 8.0 if trial % 2 else 2.0
+        for k in range(8):
+            p = rng.uniform(0.0, spread, (n, 3)) - np.array([0.0, 0.0, spread])
+            vf = rng.uniform(-1.2, 1.2, (n, 3))
+            vo = rng.uniform(-1.2, 1.2, (n, 3))
+            vf[rng.random((n, 3)) < 0.2] = -0.0
+            active = (rng.random(n) > 0.2) if k % 3 else None
+            kw = {"velocities": None if k % 2 else rng.uniform(-1.0, 1.0, (n, 3)),
+                  "margin": None if k % 4 == 1 else rng.uniform(0.0, 0.2, n),
+                  "obstacles": obs if trial % 4 else None}
+            a = fused.step(p, vf, vo, active, **kw)
+            b = ref.step(p, vf, vo, active, **kw)
+            assert a.tobytes() == b.tobytes()
+            assert fused.v_prev.tobytes() == ref.v_prev.tobytes()
+            assert _report_fields(fused.last_report) == _report_fields(ref.last_report)
+            for name in ("interventions", "last_interventions", "geofence_clamps",
+                         "last_geofence_clamps", "infeasible_ticks", "qp_solves",
+                         "qp_budget_ticks"):
+                assert getattr(fused, name) == getattr(ref, name), name
+            kinds["programme" if ref.last_report.qp_solved else "fast"] += 1
+    assert kinds["fast"] > 20 and kinds["programme"] > 5
