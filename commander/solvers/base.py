@@ -70,6 +70,15 @@ def raw_words(bit_generator: np.random.BitGenerator, count: int,
     return out
 
 
+@functools.lru_cache(maxsize=256)
+def _iota(n: int) -> np.ndarray:
+    """``np.arange(n)``, made once per length and read-only (the solvers' column indices,
+    which a solver built every tick only reads)."""
+    out = np.arange(n)
+    out.flags.writeable = False
+    return out
+
+
 BLOCK_WORDS = 1 << 20
 """Random numbers per draw block (about): a block holds as many generations as fit."""
 
@@ -293,13 +302,14 @@ class PopulationSolver(Solver):
                          compute_gap=compute_gap)
         self.per_vehicle = self.mode == "per-vehicle"
         self.g = self.n if self.per_vehicle else 1
-        self.cols = np.arange(self.n)  # (N,) vehicle column of X[order, cols]
-        self.gcols = np.arange(self.g)  # (G,) column of F[order, gcols]
+        self.cols = _iota(self.n)  # (N,) vehicle column of X[order, cols]
+        self.gcols = _iota(self.g)  # (G,) column of F[order, gcols]
         if self.per_vehicle:
             r = 4 if rounds is None else int(rounds)
             self.rounds = max(1, min(r, max(self.iterations, 1)))
-            start = self.warm if self.warm is not None else game.project(game.velocities)
-            self.context = start.copy()  # (N, 3) what the others play
+            # (N, 3) what the others play (project gives a new array)
+            self.context = (self.warm.copy() if self.warm is not None
+                            else game.project(game.velocities))
         else:
             if rounds not in (None, 1):
                 raise ValueError("rounds applies to per-vehicle mode only")

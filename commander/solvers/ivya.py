@@ -45,6 +45,7 @@ and ``solve()`` (a block at a time) give the same bits.
 from __future__ import annotations
 
 import functools
+import threading
 
 import numpy as np
 
@@ -118,6 +119,21 @@ def logistic_step(c: np.ndarray) -> np.ndarray:
     """One logistic step; a state that fell onto 0 or 1 in floating point is re-seeded."""
     c = MU * c * (1.0 - c)
     return np.where((c > 1e-12) & (c < 1.0 - 1e-12), c, _RESEED)
+
+
+_NO_WARM = np.zeros((0, 3))
+_LOCAL = threading.local()
+
+
+def _words_buffer(count: int) -> np.ndarray:
+    """This thread's buffer of raw words for ``IvyaC.solve`` (uint64, >= count): one
+    solve's words are used up when it returns, and a fresh array of hundreds of
+    kilobytes costs its page faults at every tick."""
+    buf = getattr(_LOCAL, "words", None)
+    if buf is None or buf.shape[0] < count:
+        buf = np.empty(max(count, 1 << 15), dtype=np.uint64)
+        _LOCAL.words = buf
+    return buf
 
 
 @functools.lru_cache(maxsize=64)
@@ -317,25 +333,35 @@ class IvyaC(PopulationSolver):
         if plan is None:
             return super().solve()
         blocks, bptr, raw_at = plan
-        m, n = self.m, self.n
+        m, n, rounds = self.m, self.n, self.rounds
         self._started = True
         self._round_end = self._gens[0]
         lead = 4 * m * n  # _init: random((m, n)), then random((m, n, 3))
-        raw = raw_words(self.rng.bit_generator, lead + raw_at)
+        raw = raw_words(self.rng.bit_generator, lead + raw_at, _words_buffer(lead + raw_at))
         self.X, self.F, self.C = np.empty((m, n, 3)), np.empty((m, n)), np.empty((m, n, 3))
         hb = np.empty((self.iterations, n))
-        ctx = np.empty((self.rounds + 1, n, 3))
+        ctx = np.empty((rounds + 1, n, 3))
         ctx[0] = self.context
-        pot = np.empty(self.rounds + 1)
-        warm = np.zeros((0, 3)) if self.warm is None else self.warm
+        pot = np.empty(rounds + 1)
+        warm = _NO_WARM if self.warm is None else self.warm
         hits = kern.ivya_c_solve(raw, raw[lead:].view(np.uint32), warm, self.X, self.F,
                                  self.C, blocks, bptr, self.p_chaos, self.span, self.vmax, hb,
                                  self.game.tables, ctx, pot)
-        self.nfev += m + 1  # the first population, the start's Phi
-        self._profiles.append(self.context)
-        self._potentials.append(float(pot[0]))
-        self._finish_rounds(hb, ctx, [float(f) for f in pot[1:]], int(hits))
-        return self.result()
+        # What _finish_rounds and result() make of it, in fewer steps: the contexts are
+        # rows of ctx (this solve's own array), their Phi the list of pot.
+        self.history[:] = hb.sum(axis=1)
+        self.nfev += (m + 1 + int(hits) + self.iterations * m + (rounds - 1) * m
+                      + rounds)  # the first population and the start's Phi, the rounds
+        profiles = [self.context, *ctx[1:]]
+        potentials = pot.tolist()
+        self._profiles += profiles
+        self._potentials += potentials
+        self.context = profiles[-1]
+        self.nit = self.iterations
+        self._round = rounds
+        k = int(pot.argmin())  # np.argmin(potentials)
+        return self._result(profiles[k], potentials[k], self.history[: self.nit], rounds=rounds,
+                            round_potential=pot)
 
     def _hits(self, hw: np.ndarray) -> int:
         """Chaotic perturbations in the chaos-test words hw (T, M): rows 1.. whose uniform
