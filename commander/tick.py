@@ -208,7 +208,8 @@ class FormationControl:
         n = self.n
         events: list[str] = []
         newly_lost = self._was_active & ~active
-        for i in np.flatnonzero(newly_lost):
+        any_lost = bool(np.count_nonzero(newly_lost))
+        for i in np.flatnonzero(newly_lost) if any_lost else ():
             name = self.names[i] if self.names is not None else str(i + 1)
             events.append(f"vehicle {name} leaves the formation")
         if self.structure.update(t, positions, active):
@@ -217,15 +218,17 @@ class FormationControl:
                 self._stage = self.structure.stage
                 spec = self.structure.schedule.stages[self._stage].spec
                 events.append(f"formation {self._stage}: {spec.shape}")
-        if newly_lost.any():
+        if any_lost:
             self.v_prev = np.where(active[:, None], self.v_prev, 0.0)
             self._warm = None
         self._was_active = active.copy()
+        idx = active.nonzero()[0]  # np.flatnonzero's
+        everyone = idx.size == n  # then the np.where and the indexing below would copy
 
-        zeros = np.zeros(n)
-        uplink = zeros if uplink is None or not self.compensate else np.asarray(uplink, float)
+        uplink = (np.zeros(n) if uplink is None or not self.compensate
+                  else np.asarray(uplink, float))
         if self.compensate:
-            age = zeros if age is None else np.asarray(age, dtype=float)
+            age = np.zeros(n) if age is None else np.asarray(age, dtype=float)
             vel = self.v_prev if velocities is None else np.asarray(velocities, dtype=float)
             # The safety filter keeps min_separation, or contact plus both margins if larger.
             min_sep = self.controller.params.min_separation
@@ -233,7 +236,6 @@ class FormationControl:
                      if accuracy is not None and self.use_accuracy else None)
             p_hat, v_hat, i_hat, margin = self.predictor.plan(
                 t, positions, vel, age, active, uplink, self.radius, 0.5 * min_sep, extra)
-            everyone = bool(active.all())  # then the np.where below would copy
             if self.predictor.model.is_lag or velocities is None:
                 i_hat = None  # no integrator, or no measured velocity to estimate it from
             elif not everyone:
@@ -248,44 +250,61 @@ class FormationControl:
         slots_next = self.structure.slots(t + self.dt)  # (N, 3)
         slot_velocity = (slots_next - slots_now) / self.dt  # (N, 3)
         slots_next = slots_next + slot_velocity * uplink[:, None]
-        idx = np.flatnonzero(active)
-        vf = np.full((n, 3), np.nan)
-        vo = np.full((n, 3), np.nan)
-        out = TickOutput(v_cmd=np.zeros((n, 3)), v_formation=vf, v_obs=vo,
-                         slots_next=slots_next, events=events, predicted=p_hat, margin=margin)
         obstacles = self.obstacles_with(others)
+        fun = nit = nfev = nash_gap = solver_ms = math.nan
+        # The blend's inputs: NaN -> 0 (nan_to_num) of v_formation and v_obs, which are
+        # the rows of the active vehicles, NaN elsewhere.
+        vf_blend = vo_blend = None
         if idx.size:
             game = FormationGame(p_hat[idx], self.v_prev[idx], slots_next[idx],
                                  obstacles, dt=self.dt, params=self.game_params)
             warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
                                   and self._warm.shape[0] == idx.size) else None
-            ff = slot_velocity[idx] if self.avoidance.feedforward else None  # (n, 3)
+            feed = self.avoidance.feedforward
+            ff = slot_velocity[idx] if feed else None  # (n, 3)
             extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()
             if self.decouple:
-                x, out.nit, out.nfev = solve_decoupled(game, self.method, self.rng, warm,
-                                                       **self.options)
-                out.fun = float(game.fitness(x[None])[0])
+                x, nit, nfev = solve_decoupled(game, self.method, self.rng, warm,
+                                               **self.options)
+                fun = float(game.fitness(x[None])[0])
             else:
                 res = solve(game, self.method, self.rng, warm_start=warm, **self.options,
                             **extra)
-                x, out.fun, out.nit, out.nfev = res.x, float(res.fun), res.nit, res.nfev
-            out.solver_ms = (time.perf_counter() - t0) * 1e3
-            self._warm = np.asarray(x, dtype=float)
-            vf[idx] = self._warm
+                x, fun, nit, nfev = res.x, float(res.fun), res.nit, res.nfev
+            solver_ms = (time.perf_counter() - t0) * 1e3
+            self._warm = warm_now = np.asarray(x, dtype=float)
             if self.gap_every and self.ticks % self.gap_every == 0:
-                out.nash_gap = float(game.nash_gap(self._warm))
-            if self.uses_game:
-                vo[idx] = movf(p_hat[idx], slots_next[idx], obstacles,
-                               self.avoidance, vehicle_radius=self.radius, slot_velocity=ff)
+                nash_gap = float(game.nash_gap(warm_now))
+            if self.uses_game:  # movf reads its arrays only: no copies for all vehicles
+                v_obs = movf(p_hat if everyone else p_hat[idx],
+                             slots_next if everyone else slots_next[idx], obstacles,
+                             self.avoidance, vehicle_radius=self.radius,
+                             slot_velocity=slot_velocity if everyone and feed else ff)
             else:
-                vo[idx] = self._warm
-        v_cmd = self.controller.step(p_hat, nan_to_num(vf), nan_to_num(vo), active,
+                v_obs = warm_now
+            if everyone and warm_now.shape == (n, 3) and v_obs.shape == (n, 3):
+                vf = warm_now.copy()
+                vo = v_obs if self.uses_game else warm_now.copy()  # movf's is new
+                if math.isfinite(float(warm_now.sum()) + float(v_obs.sum())):
+                    vf_blend, vo_blend = warm_now, v_obs  # read only by the controller
+            else:
+                vf = np.full((n, 3), np.nan)
+                vo = np.full((n, 3), np.nan)
+                vf[idx] = warm_now
+                vo[idx] = v_obs
+        else:
+            vf = np.full((n, 3), np.nan)
+            vo = np.full((n, 3), np.nan)
+        if vf_blend is None:
+            vf_blend, vo_blend = nan_to_num(vf), nan_to_num(vo)
+        v_cmd = self.controller.step(p_hat, vf_blend, vo_blend, active,
                                      fixed=others, velocities=v_hat, margin=margin,
                                      obstacles=obstacles, integrator=i_hat)
         self.v_prev = v_cmd
         self.predictor.sent(t, v_cmd)
-        out.v_cmd = v_cmd
-        out.interventions = self.controller.last_interventions
         self.ticks += 1
-        return out
+        return TickOutput(v_cmd=v_cmd, v_formation=vf, v_obs=vo, slots_next=slots_next,
+                          predicted=p_hat, margin=margin, fun=fun, nit=nit, nfev=nfev,
+                          nash_gap=nash_gap, solver_ms=solver_ms,
+                          interventions=self.controller.last_interventions, events=events)
