@@ -601,8 +601,10 @@ class FormationGame:
         m = pop.shape[0]
         if ACCEL:
             out = np.empty(m)
-            kernels.potential_kernel(np.ascontiguousarray(pop).reshape(m, self.n, 3), out,
-                                     self.tables)
+            t = self.tables
+            kernels.potential_arrays(np.ascontiguousarray(pop).reshape(m, self.n, 3), out,
+                                     t.a, t.c, t.ksum, t.pi, t.pj, t.dp, t.ov, t.okind_g,
+                                     t.oprm_g, t.pos, t.sc)
             return out
         diff = pop - self._own_c
         out = (diff * diff).reshape(m, -1) @ self._own_a3 + self._own_ksum  # (M,)
@@ -779,7 +781,10 @@ class FormationGame:
         v = np.asarray(v, dtype=float).reshape(self.n, 3)
         if ACCEL and v.flags.c_contiguous and self._own_c.flags.c_contiguous:
             # projection, closed form, pair base and best responses in one compiled call
-            gap = kernels.nash_gap_kernel(v, int(steps), self.params.v_max, self.tables)
+            t = self.tables
+            gap = kernels.nash_gap_kernel(v, int(steps), self.params.v_max, t.a, t.c, t.k,
+                                          t.pptr, t.pdst, t.pdp, t.optr, t.okind, t.oprm,
+                                          t.pos, t.sc)
             return max(0.0, float(gap))
         v = self.project(v)
         if ACCEL:

@@ -263,6 +263,14 @@ def potential_kernel(pop, out, g):
 
 
 @jit
+def potential_arrays(pop, out, a, c, ksum, pi, pj, dp, ov, okind_g, oprm_g, pos, sc):
+    """``potential_kernel`` on the GameTables fields it reads, passed one by one
+    (``best_response_arrays``)."""
+    for m in range(pop.shape[0]):
+        out[m] = potential_row(pop, m, a, c, ksum, pi, pj, dp, ov, okind_g, oprm_g, pos, sc)
+
+
+@jit
 def _refine1(i, vi0, vi1, vi2, b0, b1, b2, steps, vmax, a, c, k, pptr, pbase, optr, okind,
              oprm, pos, sc):
     """Best response of one coupled vehicle, as ``FormationGame._refine``: projected descent
@@ -355,8 +363,16 @@ def best_response_kernel(v, y0, steps, vmax, out, g, pbase) -> float:
     is then exact); else ``_refine1``, vehicle by vehicle, so each vehicle stops on its
     own once it makes no progress.
     """
-    a, c, k, pptr, optr, okind, oprm, pos, sc = (g.a, g.c, g.k, g.pptr, g.optr, g.okind,
-                                                g.oprm, g.pos, g.sc)
+    return best_response_arrays(v, y0, steps, vmax, out, g.a, g.c, g.k, g.pptr, g.optr,
+                                g.okind, g.oprm, g.pos, g.sc, pbase)
+
+
+@jit
+def best_response_arrays(v, y0, steps, vmax, out, a, c, k, pptr, optr, okind, oprm, pos, sc,
+                         pbase) -> float:
+    """``best_response_kernel`` on the GameTables fields it reads, passed one by one (a
+    NamedTuple argument costs numba several microseconds per call to type and unbox,
+    separate arrays a fifth of it)."""
     gap = 0.0
     p0, p1, p2, fj = np.empty(2), np.empty(2), np.empty(2), np.empty(2)  # y0 and v of i
     rows = np.arange(2)
@@ -887,14 +903,15 @@ def project_rows(v, vmax, out):
 
 
 @jit
-def nash_gap_kernel(v, steps, vmax, g):
+def nash_gap_kernel(v, steps, vmax, a, c, k, pptr, pdst, pdp, optr, okind, oprm, pos, sc):
     """``FormationGame.nash_gap`` on the compiled path in one call: the profile v (N, 3),
     C-contiguous, projected (``project_rows``), the closed-form responses (``project_rows``
-    of g.c, ``free_response``), the pair base of the projected profile
-    (``GameTables.pair_base``), then ``best_response_kernel``; -> its gap."""
+    of c, ``free_response``), the pair base of the projected profile
+    (``GameTables.pair_base``), then ``best_response_kernel``; -> its gap. The GameTables
+    fields it reads are passed one by one (``best_response_arrays``)."""
     n = v.shape[0]
     vp, y0, out = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-    c, pdp, pdst, dt = g.c, g.pdp, g.pdst, g.sc[0]
+    dt = sc[0]
     for i in range(n):
         vp[i, 0], vp[i, 1], vp[i, 2] = _ball(v[i, 0], v[i, 1], v[i, 2], vmax)
         y0[i, 0], y0[i, 1], y0[i, 2] = _ball(c[i, 0], c[i, 1], c[i, 2], vmax)
@@ -904,7 +921,8 @@ def nash_gap_kernel(v, steps, vmax, g):
         pbase[e, 0] = pdp[e, 0] - dt * vp[j, 0]
         pbase[e, 1] = pdp[e, 1] - dt * vp[j, 1]
         pbase[e, 2] = pdp[e, 2] - dt * vp[j, 2]
-    return best_response_kernel(vp, y0, steps, vmax, out, g, pbase)
+    return best_response_arrays(vp, y0, steps, vmax, out, a, c, k, pptr, optr, okind, oprm,
+                                pos, sc, pbase)
 
 
 @jit
