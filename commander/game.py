@@ -169,9 +169,12 @@ def _columns(obstacles: ObstacleSet) -> tuple[np.ndarray, np.ndarray]:
     return hit
 
 
-_NO_NEAR = np.zeros((0, 0), dtype=bool)
+_NO_DIST = np.zeros((0, 0))
+_NO_DIST.flags.writeable = False
 _NO_CODES = np.zeros(0, dtype=np.int64)
 _NO_PACKED = np.zeros((0, PACKED_WIDTH))
+_NO_ROWS = np.zeros((0, 3))
+_NO_PAIRS = np.zeros((0, 2), dtype=np.int64)
 
 
 def _carve(fb: np.ndarray, ib: np.ndarray, n: int, p: int, ko: int) -> tuple:
@@ -179,6 +182,8 @@ def _carve(fb: np.ndarray, ib: np.ndarray, n: int, p: int, ko: int) -> tuple:
     ``kernels.game_setup``): (a, c, k, free, dp, pdp, oprm, oprm_g, pairs, pi, pj, pptr,
     pdst, veh, col, optr, okind, ov, okind_g, coupled)."""
     w = PACKED_WIDTH
+    if p == 0 or ko == 0:  # (the empty arrays shared: nothing is ever written into them)
+        return _carve_sparse(fb, ib, n, p, ko)
     o1 = n
     o2 = o1 + 3 * n
     o3 = o2 + n
@@ -202,6 +207,44 @@ def _carve(fb: np.ndarray, ib: np.ndarray, n: int, p: int, ko: int) -> tuple:
             fb[o7:o7 + w * ko].reshape(ko, w), ib[:j1].reshape(p, 2), ib[j1:j2], ib[j2:j3],
             ib[j3:j4], ib[j4:j5], ib[j5:j6], ib[j6:j7], ib[j7:j8], ib[j8:j9], ib[j9:j10],
             ib[j10:j11], ib[j11:j11 + n])
+
+
+def _carve_sparse(fb: np.ndarray, ib: np.ndarray, n: int, p: int, ko: int) -> tuple:
+    """``_carve`` without pairs or without near obstacles (most ticks): their arrays are
+    the shared empty ones."""
+    w = PACKED_WIDTH
+    o3, o4 = 5 * n, 8 * n
+    a, c, k, free = fb[:n], fb[n:4 * n].reshape(n, 3), fb[4 * n:o3], fb[o3:o4].reshape(n, 3)
+    if p:
+        o5, o6 = o4 + 3 * p, o4 + 9 * p
+        dp, pdp = fb[o4:o5].reshape(p, 3), fb[o5:o6].reshape(2 * p, 3)
+        j1, j2, j3 = 2 * p, 3 * p, 4 * p
+        pairs, pi, pj = ib[:j1].reshape(p, 2), ib[j1:j2], ib[j2:j3]
+    else:
+        o6 = o4
+        dp = pdp = _NO_ROWS
+        pairs, pi, pj = _NO_PAIRS, _NO_CODES, _NO_CODES
+        j3 = 0
+    j4 = j3 + n + 1
+    pptr = ib[j3:j4]
+    j5 = j4 + 2 * p
+    pdst = ib[j4:j5] if p else _NO_CODES
+    if ko:
+        o7 = o6 + w * ko
+        oprm, oprm_g = fb[o6:o7].reshape(ko, w), fb[o7:o7 + w * ko].reshape(ko, w)
+        j6, j7 = j5 + ko, j5 + 2 * ko
+        veh, col = ib[j5:j6], ib[j6:j7]
+        j8 = j7 + n + 1
+        optr = ib[j7:j8]
+        j9, j10, j11 = j8 + ko, j8 + 2 * ko, j8 + 3 * ko
+        okind, ov, okind_g = ib[j8:j9], ib[j9:j10], ib[j10:j11]
+    else:
+        oprm = oprm_g = _NO_PACKED
+        veh = col = okind = ov = okind_g = _NO_CODES
+        j11 = j5 + n + 1
+        optr = ib[j5:j11]
+    return (a, c, k, free, dp, pdp, oprm, oprm_g, pairs, pi, pj, pptr, pdst, veh, col, optr,
+            okind, ov, okind_g, ib[j11:j11 + n])
 
 
 class _ResponseView:
@@ -306,17 +349,21 @@ class FormationGame:
         c_ = np.ascontiguousarray  # (one compiled signature: C-contiguous arrays)
         pos = c_(self.positions)
         self.interaction_radius = prm.d_sep + 2.0 * prm.v_max * self.dt
+        reach = prm.d_obs + prm.v_max * self.dt + 1e-9
         if prm.eta4 > 0.0 and prm.d_obs > 0.0 and len(self.obstacles) and n:
             dist, _ = self.obstacles.distance(self.positions)  # (N, K) in obstacles.order
-            near = c_(dist <= prm.d_obs + prm.v_max * self.dt + 1e-9)
+            if not dist.flags.c_contiguous or dist.flags.writeable:
+                # (one compiled signature: the read-only C-contiguous answers of distance)
+                dist = np.array(dist, order="C")
+                dist.flags.writeable = False
             codes, packed = _columns(self.obstacles)
         else:
-            near, codes, packed = _NO_NEAR, _NO_CODES, _NO_PACKED
+            dist, codes, packed = _NO_DIST, _NO_CODES, _NO_PACKED
         fb, ib, p, ko = kernels.game_setup(
             pos, self.velocities, c_(self.slots), c_(self.weights), float(max(n, 1)),
             prm.eta1, prm.eta2, self.dt, prm.v_max,
             prm.eta3 > 0.0 and prm.d_sep > 0.0 and n > 1, self.interaction_radius,
-            kernels.PAIRS_BRUTE_MAX, near, codes, packed, len(KINDS))
+            kernels.PAIRS_BRUTE_MAX, dist, reach, codes, packed, len(KINDS))
         if p < 0:
             return False
         (self._own_a, self._own_c, self._own_k, self._free, dp, pdp, oprm, oprm_g, self.pairs,

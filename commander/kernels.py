@@ -1243,13 +1243,13 @@ def _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh,
 
 
 @jit
-def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, pairs_on, r, brute_max, near,
-               codes, packed, kinds):
+def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, pairs_on, r, brute_max, dist,
+               reach, codes, packed, kinds):
     """``FormationGame.__init__``'s set-up and its ``GameTables`` in one pass (the layout
     above): the pairs as ``_build_pairs`` finds them on the compiled path (``pairs_on``:
     the separation term is on and N > 1; ``no_pair_within``, else ``pairs_within`` up to
-    ``brute_max`` vehicles), the near (vehicle, column) entries of the mask near (N, K)
-    (``dist <= reach``) in ``np.nonzero``'s order. -> (fb, ib, P, Ko); P = -1 (and empty
+    ``brute_max`` vehicles), the near (vehicle, column) entries, ``dist <= reach`` of the
+    signed distances dist (N, K), in ``np.nonzero``'s order. -> (fb, ib, P, Ko); P = -1 (and empty
     buffers) where the pairs need the k-d tree."""
     n = pos.shape[0]
     p = 0
@@ -1262,15 +1262,15 @@ def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, pairs_on, r, brute_max,
         if p < 0:
             return np.empty(0), np.empty(0, dtype=np.int64), -1, 0
     ko = 0
-    for i in range(near.shape[0]):
-        for j in range(near.shape[1]):
-            if near[i, j]:
+    for i in range(dist.shape[0]):
+        for j in range(dist.shape[1]):
+            if dist[i, j] <= reach:
                 ko += 1
     nveh, ncol = np.empty(ko, dtype=np.int64), np.empty(ko, dtype=np.int64)
     ko = 0
-    for i in range(near.shape[0]):
-        for j in range(near.shape[1]):
-            if near[i, j]:
+    for i in range(dist.shape[0]):
+        for j in range(dist.shape[1]):
+            if dist[i, j] <= reach:
                 nveh[ko], ncol[ko] = i, j
                 ko += 1
     wd = packed.shape[1]

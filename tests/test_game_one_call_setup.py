@@ -67,7 +67,7 @@ def test_set_up_defers_to_the_tree(monkeypatch):
     monkeypatch.setattr(game_module, "ACCEL", True)
     fb, _, count, _ = kernels.game_setup(
         p, v, p, np.ones(3), 3.0, prm.eta1, prm.eta2, 0.05, prm.v_max, True, r,
-        kernels.PAIRS_BRUTE_MAX, game_module._NO_NEAR, game_module._NO_CODES,
+        kernels.PAIRS_BRUTE_MAX, game_module._NO_DIST, 1.0, game_module._NO_CODES,
         game_module._NO_PACKED, len(game_module.KINDS))
     assert count == -1 and fb.size == 0
     gc = FormationGame(p, v, p, [], params=prm)
