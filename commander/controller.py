@@ -421,8 +421,13 @@ class Controller:
         ``cbf_filter`` gives there. None (nothing changed): take the general path."""
         n = self.n
         p = _c64(positions, (n, 3))
-        on = (np.ones(n, dtype=bool) if active is None
-              else np.ascontiguousarray(np.asarray(active, dtype=bool).reshape(n)))
+        if active is None:
+            on = np.ones(n, dtype=bool)
+        elif (type(active) is np.ndarray and active.dtype is _B1 and active.shape == (n,)
+              and active.flags.c_contiguous):
+            on = active
+        else:
+            on = np.ascontiguousarray(np.asarray(active, dtype=bool).reshape(n))
         idx = on.nonzero()[0]
         if idx.size == 0 or idx.size > cbf._KERNEL_VEHICLES:
             return None
@@ -470,9 +475,13 @@ class Controller:
         return v
 
 
+_F8 = np.dtype(np.float64)
+_B1 = np.dtype(np.bool_)
+
+
 def _c64(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """``a`` as a C-contiguous float64 array of ``shape`` (itself when it is one)."""
-    if (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
+    if (type(a) is np.ndarray and a.dtype is _F8 and a.shape == shape
             and a.flags.c_contiguous):
         return a
     return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(shape))

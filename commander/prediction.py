@@ -279,9 +279,15 @@ def _f64(a: object, shape: tuple[int, ...]) -> bool:
     return type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
 
 
-def _c64(a: object, shape: tuple[int, ...]) -> bool:
-    """A C-contiguous float64 array of ``shape`` (what the compiled plan reads)."""
-    return (type(a) is np.ndarray and a.dtype == np.float64 and a.shape == shape
+_F8 = np.dtype(np.float64)
+_B1 = np.dtype(np.bool_)
+
+
+def _c64(a: object, shape: tuple[int, ...], dtype: np.dtype = _F8) -> bool:
+    """A C-contiguous array of ``shape`` and the native ``dtype`` (what the compiled plan
+    reads; the dtype by identity, the cheap test: another instance takes the general
+    path)."""
+    return (type(a) is np.ndarray and a.dtype is dtype and a.shape == shape
             and a.flags.c_contiguous)
 
 
@@ -562,10 +568,7 @@ class Predictor:
                 and isinstance(t, float | int) and math.isfinite(t)
                 and _c64(positions, (n, 3)) and _c64(velocities, (n, 3))
                 and _c64(age, (n,)) and _c64(uplink, (n,))
-                and (active is None or (type(active) is np.ndarray
-                                        and active.dtype == np.bool_
-                                        and active.shape == (n,)
-                                        and active.flags.c_contiguous))
+                and (active is None or _c64(active, (n,), _B1))
                 and (extra is None or _c64(extra, (n,)))):
             p = np.empty((n, 3))
             v = np.empty((n, 3))

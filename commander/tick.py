@@ -261,7 +261,8 @@ class FormationControl:
             warm = self._warm if (self.mission.solver.warm_start and self._warm is not None
                                   and self._warm.shape[0] == idx.size) else None
             feed = self.avoidance.feedforward
-            ff = slot_velocity[idx] if feed else None  # (n, 3)
+            # (n, 3); movf reads slot_velocity itself when every vehicle is active
+            ff = slot_velocity[idx] if feed and (self.needs_avoidance or not everyone) else None
             extra = {"slot_velocity": ff} if self.needs_avoidance else {}
             t0 = time.perf_counter()
             if self.decouple:
@@ -286,7 +287,8 @@ class FormationControl:
             if everyone and warm_now.shape == (n, 3) and v_obs.shape == (n, 3):
                 vf = warm_now.copy()
                 vo = v_obs if self.uses_game else warm_now.copy()  # movf's is new
-                if math.isfinite(float(warm_now.sum()) + float(v_obs.sum())):
+                # Finite (an overflow of the squares only costs the check below).
+                if math.isfinite(np.vdot(warm_now, warm_now) + np.vdot(v_obs, v_obs)):
                     vf_blend, vo_blend = warm_now, v_obs  # read only by the controller
             else:
                 vf = np.full((n, 3), np.nan)
