@@ -423,8 +423,8 @@ class Controller:
         p = _c64(positions, (n, 3))
         if active is None:
             on = np.ones(n, dtype=bool)
-        elif (type(active) is np.ndarray and active.dtype is _B1 and active.shape == (n,)
-              and active.flags.c_contiguous):
+        elif (type(active) is np.ndarray and (active.dtype is _B1 or active.dtype == _B1)
+              and active.shape == (n,) and active.flags.c_contiguous):
             on = active
         else:
             on = np.ascontiguousarray(np.asarray(active, dtype=bool).reshape(n))
@@ -481,7 +481,7 @@ _B1 = np.dtype(np.bool_)
 
 def _c64(a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     """``a`` as a C-contiguous float64 array of ``shape`` (itself when it is one)."""
-    if (type(a) is np.ndarray and a.dtype is _F8 and a.shape == shape
+    if (type(a) is np.ndarray and (a.dtype is _F8 or a.dtype == _F8) and a.shape == shape
             and a.flags.c_contiguous):
         return a
     return np.ascontiguousarray(np.asarray(a, dtype=float).reshape(shape))

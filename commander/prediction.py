@@ -285,10 +285,10 @@ _B1 = np.dtype(np.bool_)
 
 def _c64(a: object, shape: tuple[int, ...], dtype: np.dtype = _F8) -> bool:
     """A C-contiguous array of ``shape`` and the native ``dtype`` (what the compiled plan
-    reads; the dtype by identity, the cheap test: another instance takes the general
-    path)."""
-    return (type(a) is np.ndarray and a.dtype is dtype and a.shape == shape
-            and a.flags.c_contiguous)
+    reads; the dtype by identity first, the cheap test, then by value: an unpickled
+    array's is another instance)."""
+    return (type(a) is np.ndarray and (a.dtype is dtype or a.dtype == dtype)
+            and a.shape == shape and a.flags.c_contiguous)
 
 
 def _per_vehicle(x: object, n: int) -> np.ndarray:

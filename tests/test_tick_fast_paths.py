@@ -3,6 +3,8 @@ the calls they replace, compiled and by numpy."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 
@@ -74,7 +76,12 @@ def test_plan_runs_compiled_for_the_lag(monkeypatch):
     assert not calls  # no setpoint yet: the separate calls
     pred.sent(0.0, z)
     pred.plan(0.05, z, z, np.zeros(n), None, np.full(n, 0.03), 0.15, 0.25)
-    assert calls
+    assert len(calls) == 1
+    # Arrays that crossed a pickle (their dtype another instance) take it as well.
+    z, age, up, on = pickle.loads(pickle.dumps((z, np.zeros(n), np.full(n, 0.03),
+                                                 np.ones(n, bool))))
+    pred.plan(0.1, z, z, age, on, up, 0.15, 0.25)
+    assert len(calls) == 2
 
 
 def test_the_setpoint_ring_keeps_the_newest():
