@@ -926,6 +926,52 @@ def nash_gap_kernel(v, steps, vmax, a, c, k, pptr, pdst, pdp, optr, okind, oprm,
 
 
 @jit
+def _pairwise_sum(a, lo, n):
+    """a[lo:lo + n].sum() as numpy sums a contiguous float64 run (pairwise_sum: a plain
+    loop below 8, eight accumulators up to 128, halves split at a multiple of 8 above),
+    without the 0.0 the reduction starts from."""
+    if n < 8:
+        res = -0.0
+        for i in range(n):
+            res += a[lo + i]
+        return res
+    if n <= 128:
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        while i < n - (n % 8):
+            r0 += a[lo + i]
+            r1 += a[lo + i + 1]
+            r2 += a[lo + i + 2]
+            r3 += a[lo + i + 3]
+            r4 += a[lo + i + 4]
+            r5 += a[lo + i + 5]
+            r6 += a[lo + i + 6]
+            r7 += a[lo + i + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _pairwise_sum(a, lo, n2) + _pairwise_sum(a, lo + n2, n - n2)
+
+
+@jit
+def row_sums(x, out):
+    """out[t] = x[t].sum() for every row of x (T, K), C-contiguous: ``x.sum(axis=1)`` in
+    numpy's order (0.0 + the pairwise sum of the row; tests/test_game_one_call_setup.py
+    holds the two equal), without numpy's reduction machinery, which costs tens of
+    microseconds on a (100, K) array right after a search has filled the caches."""
+    k = x.shape[1]
+    flat = x.reshape(-1)
+    for t in range(x.shape[0]):
+        out[t] = 0.0 + _pairwise_sum(flat, t * k, k)
+
+
+@jit
 def own_terms(pos, vel, slots, w, n, e1, e2, dt, a, c, k):
     """``FormationGame._build_own``: the own quadratic a_i |v - c_i|^2 + k_i of every
     vehicle into a (N,), c (N, 3), k (N,), from positions, previous commands and slots

@@ -75,3 +75,19 @@ def test_set_up_defers_to_the_tree(monkeypatch):
     gn = _build(monkeypatch, False, p, v, p, [], prm, None)
     assert same(gc.pairs, gn.pairs) and same(gc.coupled, gn.coupled)
     assert same(gc.free_response(), gn.free_response())
+
+
+def test_row_sums_are_numpys():
+    """kernels.row_sums (the solvers' history) sums each row in numpy's order, bit for
+    bit: below 8, up to 128 and above, with -0.0, infinities and NaN."""
+    rng = np.random.default_rng(0)
+    for k in [*range(0, 140), 200, 255, 256, 257, 300, 513, 1000]:
+        for t in (0, 1, 3, 100):
+            x = rng.normal(size=(t, k)) * np.exp(rng.normal(size=(t, k)) * 8)
+            if t > 2 and k:
+                x[0, :] = -0.0
+                x[1, rng.integers(k)] = np.inf
+                x[2, rng.integers(k)] = np.nan
+            out = np.empty(t)
+            kernels.row_sums(x, out)
+            assert same(out, x.sum(axis=1)), (t, k)

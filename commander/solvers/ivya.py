@@ -307,7 +307,7 @@ class IvyaC(PopulationSolver):
         """The driver's state after every round has run: history, evaluations, the
         contexts ctx[1:] and their Phi."""
         m = self.m
-        self.history[:] = hb.sum(axis=1)
+        kern.row_sums(hb, self.history)  # hb.sum(axis=1), compiled
         self.nfev += hits + self.iterations * m + (self.rounds - 1) * m + self.rounds
         contexts = [x.copy() for x in ctx[1:]]
         self._profiles += contexts
@@ -349,7 +349,7 @@ class IvyaC(PopulationSolver):
                                  self.game.tables, ctx, pot)
         # What _finish_rounds and result() make of it, in fewer steps: the contexts are
         # rows of ctx (this solve's own array), their Phi the list of pot.
-        self.history[:] = hb.sum(axis=1)
+        kern.row_sums(hb, self.history)  # hb.sum(axis=1), compiled
         self.nfev += (m + 1 + int(hits) + self.iterations * m + (rounds - 1) * m
                       + rounds)  # the first population and the start's Phi, the rounds
         profiles = [self.context, *ctx[1:]]
