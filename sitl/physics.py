@@ -399,6 +399,157 @@ def step(
     return state if yaw else replace(state, yaw=start.yaw)
 
 
+def step_pieces(
+    state: State,
+    cmd: Command,
+    vel_sps: list[np.ndarray],
+    durations: list[float],
+    params: PhysicsParams,
+    rng: np.random.Generator,
+    snap: int = -1,
+    accel: bool | None = None,
+) -> tuple[State, State | None]:
+    """Several :func:`step` calls with ``yaw=False`` one after the other, in one pass:
+    piece ``p`` flies ``replace(cmd, vel_sp=vel_sps[p])`` for ``durations[p]`` (> 0)
+    seconds. Returns the state after the last piece and the state before piece ``snap``
+    (after the last for ``snap`` = len(durations); None for ``snap`` < 0).
+
+    The same states, bit for bit, and the same draws from ``rng`` in the same order as
+    those calls (:func:`step_pieces_reference`); ``accel`` as in :func:`step`. The
+    compiled path takes the speed limits and loop gains of ``params`` (``cmd.vel_limits``
+    and ``cmd.loop_gains`` None) and float64 ndarrays of the documented shapes; anything
+    else goes piece by piece through :func:`step`."""
+    if (ACCEL if accel is None else accel) and _kernel.AVAILABLE:
+        fast = _pieces_compiled(state, cmd, vel_sps, durations, params, rng, snap)
+        if fast is not None:
+            return fast
+    return step_pieces_reference(state, cmd, vel_sps, durations, params, rng, snap, accel)
+
+
+def step_pieces_reference(
+    state: State,
+    cmd: Command,
+    vel_sps: list[np.ndarray],
+    durations: list[float],
+    params: PhysicsParams,
+    rng: np.random.Generator,
+    snap: int = -1,
+    accel: bool | None = False,
+) -> tuple[State, State | None]:
+    """:func:`step_pieces` as the :func:`step` calls it stands for (``accel`` False: the
+    numpy reference)."""
+    before = None
+    for p, (v, d) in enumerate(zip(vel_sps, durations, strict=True)):
+        if p == snap:
+            before = state
+        state = step(state, replace(cmd, vel_sp=v), d, params, rng, accel, yaw=False)
+    if snap == len(durations):
+        before = state
+    return state, before
+
+
+def _pieces_compiled(
+    state: State, cmd: Command, vel_sps: list[np.ndarray], durations: list[float],
+    params: PhysicsParams, rng: np.random.Generator, snap: int,
+) -> tuple[State, State | None] | None:
+    """:func:`step_pieces` by ``physics_kernel.advance_pieces``, or None (nothing drawn)
+    when an argument is not what it takes (or the pieces fly more than four setpoints).
+    Each piece's substeps, their length and the gusts' coefficients are :func:`step`'s
+    and :func:`_step_compiled`'s, for the same floats; the gusts' draws of every piece are
+    made at once (the same stream)."""
+    n = state.pos.shape[0]
+    v3 = (n, 3)
+    px4 = params.velocity_loop == "px4"
+    # As in _step_compiled: what was checked of the last command and state holds still.
+    if not (cmd is _CHECKED_PIECES[0][0] and _CHECKED_PIECES[0][1] == (n, px4)):
+        if not (cmd.vel_limits is None and (not px4 or cmd.loop_gains is None)
+                and _is_f64(cmd.pos_sp, v3) and type(cmd.motors_on) is np.ndarray
+                and cmd.motors_on.dtype == np.bool_ and cmd.motors_on.shape == (n,)):
+            return None
+        _CHECKED_PIECES[0] = (cmd, (n, px4))
+    gust, vel_int = state.gust, state.vel_int
+    fresh_gust, fresh_int = gust.shape != v3, px4 and vel_int.shape != v3
+    if type(state) is not State:
+        return None
+    if not (state is _CHECKED[0][0] and _CHECKED[0][1] == px4) and not (
+        _all_f64((state.pos, state.vel), v3)
+        and _all_f64((state.yaw, state.ground_z), (n,))
+        and (fresh_gust or _is_f64(gust, v3))
+        and (not px4 or ((fresh_int or _is_f64(vel_int, v3)) and _is_f64(state.acc, v3)))
+    ):
+        return None
+    if not durations:
+        return state, (state if snap == 0 else None)
+    # The setpoints, each once in a row of pieces flying it (sp0 to sp3 of the kernel).
+    sps: list[np.ndarray] = []
+    which: list[int] = []
+    for v in vel_sps:
+        if not sps or v is not sps[-1]:
+            if len(sps) == 4 or not _is_f64(v, v3):
+                return None
+            sps.append(v)
+        which.append(len(sps) - 1)
+    key = (*durations, *which)
+    hit = _PIECES.get(key)
+    if hit is None or hit[0] is not params:
+        gusts = params.gust_sigma > 0.0
+        rows = []
+        total = 0
+        for dt, j in zip(durations, which, strict=True):
+            k = max(1, math.ceil(dt / params.max_substep))  # as in step
+            h = dt / k
+            if gusts:  # as in _step_compiled, for the same scalars
+                decay = np.exp(-h / params.gust_tau)
+                rows.append((k, h, decay, params.gust_sigma * np.sqrt(1.0 - decay**2), j))
+            else:
+                rows.append((k, h, 0.0, 0.0, j))
+            total += k
+        if len(_PIECES) > 256:
+            _PIECES.clear()
+        hit = _PIECES[key] = (params, np.array(rows, dtype=float), total if gusts else 0)
+    pieces, total = hit[1], hit[2]
+    noise = rng.standard_normal((total, n, 3)) if total else _kernel.NO_NOISE
+    sps.extend(sps[-1:] * (4 - len(sps)))
+    c = np.ascontiguousarray
+    zeros = _zeros(n)
+    if fresh_gust:
+        gust = np.zeros(v3)
+    if fresh_int:
+        vel_int = np.zeros(v3)
+    out = _kernel.advance_pieces(
+        c(state.pos), c(state.vel), c(gust), c(state.acc) if px4 else zeros,
+        c(vel_int) if px4 else zeros, c(state.ground_z), c(sps[0]), c(sps[1]), c(sps[2]),
+        c(sps[3]), c(cmd.pos_sp), c(cmd.motors_on), pieces, noise, int(snap),
+        _packed(params))
+    # Without gusts the gust state is unchanged, the same array, as in _step_compiled
+    # (zeros made above for a state without one); with the lag so is the integrator.
+    after = _new_state(out[0], out[1], state.yaw, out[2], state.ground_z,
+                       out[3] if total else gust, out[4] if px4 else vel_int)
+    before = None
+    if snap == 0:
+        before = state
+    elif snap > 0:
+        before = _new_state(out[5], out[6], state.yaw, out[7], state.ground_z,
+                            out[8] if total else gust, out[9] if px4 else vel_int)
+    _CHECKED[0] = (after, px4)
+    return after, before
+
+
+_PIECES: dict[tuple, tuple[PhysicsParams, np.ndarray, int]] = {}
+"""``_pieces_compiled``'s pieces array (and its number of gust draws) per durations and
+setpoints of the pieces, for one params object: ticks of one length repeat them."""
+
+
+def _zeros(n: int) -> np.ndarray:
+    """(N, 3) zeros, kept per N: the acceleration and integrator ``advance_pieces`` is
+    given with the lag (which reads neither; the kernel never writes its inputs)."""
+    hit = _ZEROS.get(n)
+    if hit is None:
+        hit = _ZEROS[n] = np.zeros((n, 3))
+    return hit
+
+
+_ZEROS: dict[int, np.ndarray] = {}
 _F64 = np.dtype(np.float64)
 _NO_LIMITS = np.empty((0, 3))
 _NO_GAINS = np.empty((0, 6))
@@ -519,7 +670,10 @@ def _step_compiled(
 
 _CHECKED: list = [(None, None), (None, None)]
 """What ``_step_compiled`` has checked: the last state it returned with its 'px4' loop
-flag, and the last command it took with its (n, 'px4' loop flag)."""
+flag, and the last command it took with its (n, 'px4' loop flag). ``_pieces_compiled``
+shares the first (its states pass the same checks)."""
+_CHECKED_PIECES: list = [(None, None)]
+"""The last command ``_pieces_compiled`` took, with its (n, 'px4' loop flag)."""
 
 
 def _new_state(pos, vel, yaw, acc, ground_z, gust, vel_int) -> State:
@@ -535,11 +689,12 @@ def _new_state(pos, vel, yaw, acc, ground_z, gust, vel_int) -> State:
 def measure(
     state: State, params: PhysicsParams, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Position and velocity as the positioning system reports them, each (N, 3)."""
-    n = state.n
-    pos = state.pos + params.pos_noise * rng.standard_normal((n, 3))
-    vel = state.vel + params.vel_noise * rng.standard_normal((n, 3))
-    return pos, vel
+    """Position and velocity as the positioning system reports them, each (N, 3).
+
+    The position's N x 3 normal draws come first, then the velocity's: both are drawn in
+    one call, which is the same stream as one call each."""
+    z = rng.standard_normal((2, state.pos.shape[0], 3))
+    return state.pos + params.pos_noise * z[0], state.vel + params.vel_noise * z[1]
 
 
 def attitude(state: State) -> tuple[np.ndarray, np.ndarray]:

@@ -102,6 +102,14 @@ def _insert(buf_i, buf_p, c, i, p):
 
 
 @_jit_inline
+def _near(dx, dy, radius):
+    """``hypot(dx, dy) < radius``, the reference's ``np.hypot``, tried only when each
+    offset is below ``radius``: ``hypot`` is at least each of them (a faithfully rounded
+    value above ``|dx|``, which is a float, is not below it), so the test is the same."""
+    return abs(dx) < radius and abs(dy) < radius and math.hypot(dx, dy) < radius
+
+
+@_jit_inline
 def _finite3(pos, i):
     return math.isfinite(pos[i, 0]) and math.isfinite(pos[i, 1]) and math.isfinite(pos[i, 2])
 
@@ -125,9 +133,9 @@ def _downwash(pos, active, radius, depth, accel, order, buf_i, buf_p, out):
             for i in range(n):
                 if active[i]:
                     dz = pos[j, 2] - pos[i, 2]
-                    if dz > 0.0 and dz < depth:
-                        if math.hypot(pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1]) < radius:
-                            s += accel * (1.0 - dz / depth)
+                    if dz > 0.0 and dz < depth and _near(pos[j, 0] - pos[i, 0],
+                                                         pos[j, 1] - pos[i, 1], radius):
+                        s += accel * (1.0 - dz / depth)
             out[j] = s
         return
     m = 0
@@ -145,9 +153,9 @@ def _downwash(pos, active, radius, depth, accel, order, buf_i, buf_p, out):
         for a in range(m):
             i = cand[a]
             dz = pos[j, 2] - pos[i, 2]
-            if dz > 0.0 and dz < depth:
-                if math.hypot(pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1]) < radius:
-                    s += accel * (1.0 - dz / depth)
+            if dz > 0.0 and dz < depth and _near(pos[j, 0] - pos[i, 0], pos[j, 1] - pos[i, 1],
+                                                 radius):
+                s += accel * (1.0 - dz / depth)
         out[j] = s
 
 
@@ -224,9 +232,9 @@ def _downwash_grid(pos, cand, radius, depth, accel, buf_i, buf_p, out):
                 i = head[gx * ny + gy]
                 while i >= 0:
                     dz = zj - pos[i, 2]
-                    if dz > 0.0 and dz < depth:
-                        if math.hypot(xj - pos[i, 0], yj - pos[i, 1]) < radius:
-                            c = _insert(buf_i, buf_p, c, i, accel * (1.0 - dz / depth))
+                    if dz > 0.0 and dz < depth and _near(xj - pos[i, 0], yj - pos[i, 1],
+                                                         radius):
+                        c = _insert(buf_i, buf_p, c, i, accel * (1.0 - dz / depth))
                     i = nxt[i]
         s = 0.0
         for b in range(c):
@@ -252,6 +260,8 @@ WIND, GAINS, VEL_LIM, ACC_LIM, VEL_TAU, DRAG, DOWNWASH, YAW_P, YAW_RATE_MAX = (
 # 2 / P, and the horizontal, upward and downward acceleration limits.
 PX4, PX4_P, PX4_I, PX4_D, PX4_ARW, PX4_ACC = 19, 20, 23, 26, 29, 30
 NO_NOISE = np.empty((0, 0, 3))
+_NO_LIMITS_K = np.empty((0, 3))
+_NO_GAINS_K = np.empty((0, 6))
 
 
 @_jit
@@ -273,18 +283,89 @@ def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits,
     px4 = coef[PX4] > 0.0
     acc = acc0.copy() if px4 else np.zeros((n, 3))
     vint = int0.copy() if px4 else int0
+    gust = gust0.copy() if gusts else gust0
+    _substeps(pos, vel, acc, gust, vint, ground_z, vel_sp, pos_sp, on, limits, loop_gains,
+              noise, 0, k, h, decay, gust_c, coef, _scratch(n))
+    any_yaw_sp = False
+    for i in range(yaw_sp.shape[0]):
+        if math.isfinite(yaw_sp[i]):
+            any_yaw_sp = True
+            break
+    return pos, vel, acc, gust, vint, any_yaw_sp
+
+
+@_jit
+def _scratch(n):
+    """Work arrays of :func:`_substeps` for ``n`` vehicles."""
+    return (np.empty(n, dtype=np.bool_), np.empty(n), np.empty(n, dtype=np.int64),
+            np.empty(n, dtype=np.int64), np.empty(n))
+
+
+@_jit
+def advance_pieces(pos0, vel0, gust0, acc0, int0, ground_z, sp0, sp1, sp2, sp3, pos_sp, on,
+                   pieces, noise, snap, coef):
+    """Consecutive calls of :func:`advance` in one: piece ``p`` is ``k = pieces[p, 0]``
+    substeps of ``h = pieces[p, 1]`` seconds under the velocity setpoint ``sp<j>`` (N, 3),
+    ``j = pieces[p, 4]`` (0 to 3), with ``decay = pieces[p, 2]`` and ``gust_c =
+    pieces[p, 3]`` of its gusts;
+    ``pos_sp`` and ``on`` are those of every piece, and the speed limits and loop gains
+    those of ``coef``. ``noise`` (sum of k, N, 3): every piece's gust draws one after the
+    other, or (0, 0, 3) without gusts; ``acc0`` and ``int0`` as in :func:`advance`, (N, 3)
+    each (zeros for the lag).
+
+    Returns ``out`` (10, N, 3): pos, vel, acc, gust and integrator after the last piece,
+    then the same before piece ``snap`` (after the last one for ``snap`` = P; not set for
+    ``snap`` < 0). The same bits as the pieces one by one: each call of ``advance`` starts
+    from the state the one before returned, and reads ``acc0`` only in the 'px4' loop."""
+    n = pos0.shape[0]
+    gusts = noise.shape[0] > 0
+    px4 = coef[PX4] > 0.0
+    out = np.empty((10, n, 3))
+    pos, vel, acc, gust, vint = out[0], out[1], out[2], out[3], out[4]
+    pos[:] = pos0
+    vel[:] = vel0
+    if px4:
+        acc[:] = acc0
+        vint[:] = int0
+    else:
+        acc[:] = 0.0
+        vint[:] = 0.0
+    gust[:] = gust0
+    scratch = _scratch(n)
+    s0 = 0
+    n_pieces = pieces.shape[0]
+    for p in range(n_pieces):
+        if p == snap:
+            out[5:10] = out[0:5]
+        k = int(pieces[p, 0])
+        j = pieces[p, 4]
+        vel_sp = sp0 if j == 0.0 else sp1 if j == 1.0 else sp2 if j == 2.0 else sp3
+        _substeps(pos, vel, acc, gust, vint, ground_z, vel_sp, pos_sp, on, _NO_LIMITS_K,
+                  _NO_GAINS_K, noise, s0 if gusts else 0, k, pieces[p, 1], pieces[p, 2],
+                  pieces[p, 3], coef, scratch)
+        if gusts:
+            s0 += k
+    if snap == n_pieces:
+        out[5:10] = out[0:5]
+    return out
+
+
+@_jit
+def _substeps(pos, vel, acc, gust, vint, ground_z, vel_sp, pos_sp, on, limits, loop_gains,
+              noise, s0, k, h, decay, gust_c, coef, scratch):
+    """``k`` substeps of :func:`advance` in place on ``pos``, ``vel``, ``acc``, ``gust``
+    (only with gusts: then ``noise[s0:s0 + k]`` are their draws) and ``vint`` (only in
+    the 'px4' loop)."""
+    n = pos.shape[0]
+    gusts = noise.shape[0] > 0
+    px4 = coef[PX4] > 0.0
     kp = coef[PX4_P:PX4_P + 3].copy()
     ki = coef[PX4_I:PX4_I + 3].copy()
     kd = coef[PX4_D:PX4_D + 3].copy()
     arw = coef[PX4_ARW]
     per_vehicle = loop_gains.shape[0] > 0
     a_hor4, a_up4, a_dn4 = coef[PX4_ACC], coef[PX4_ACC + 1], coef[PX4_ACC + 2]
-    gust = gust0.copy() if gusts else gust0
-    active = np.empty(n, dtype=np.bool_)
-    push = np.empty(n)
-    order = np.empty(n, dtype=np.int64)
-    buf_i = np.empty(n, dtype=np.int64)
-    buf_p = np.empty(n)
+    active, push, order, buf_i, buf_p = scratch
     has_limits = limits.shape[0] > 0
     wind = coef[WIND:WIND + 3]
     gains = coef[GAINS:GAINS + 3]
@@ -302,9 +383,9 @@ def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits,
             vx, vy, vz = vel[i, 0], vel[i, 1], vel[i, 2]
             # Gusts and drag.
             if gusts:
-                gx = gust[i, 0] * decay + gust_c * noise[s, i, 0]
-                gy = gust[i, 1] * decay + gust_c * noise[s, i, 1]
-                gz = gust[i, 2] * decay + gust_c * noise[s, i, 2]
+                gx = gust[i, 0] * decay + gust_c * noise[s0 + s, i, 0]
+                gy = gust[i, 1] * decay + gust_c * noise[s0 + s, i, 1]
+                gz = gust[i, 2] * decay + gust_c * noise[s0 + s, i, 2]
                 gust[i, 0] = gx
                 gust[i, 1] = gy
                 gust[i, 2] = gz
@@ -413,12 +494,6 @@ def advance(pos0, vel0, gust0, acc0, int0, ground_z, vel_sp, pos_sp, on, limits,
             pos[i, 0], pos[i, 1], pos[i, 2] = px, py, pz
             vel[i, 0], vel[i, 1], vel[i, 2] = vx, vy, vz
             acc[i, 0], acc[i, 1], acc[i, 2] = ax, ay, az
-    any_yaw_sp = False
-    for i in range(yaw_sp.shape[0]):
-        if math.isfinite(yaw_sp[i]):
-            any_yaw_sp = True
-            break
-    return pos, vel, acc, gust, vint, any_yaw_sp
 
 
 @_jit
