@@ -80,6 +80,12 @@ from sitl import estimator, physics
 __all__ = ["SimRun", "load_mission", "simulate", "simulate_batch"]
 
 _EPS_T = 1e-9
+_STEADY = True
+"""Take the steady ticks' shortcuts in :func:`simulate` (False: every tick runs the general
+bookkeeping; the runs are the same bit for bit, which the tests check). A tick is steady
+when every sample got through, no vehicle has left the formation or been dropped and the
+mission has no false landings; its physics takes one ``physics.step_pieces`` call when no
+vehicle's autopilot can change mode during it (:meth:`_Autopilots.quiet`)."""
 
 
 @dataclass
@@ -254,6 +260,23 @@ def simulate(
         for k in ("fun", "nit", "nfev", "nash_gap", "solver_ms", "warm_started", "interventions",
                   "qp_solved", "infeasible", "lost")
     }
+    (st_fun, st_nit, st_nfev, st_gap, st_ms, st_warm, st_interventions, st_qp, st_infeasible,
+     st_lost) = stats.values()
+
+    # A steady tick (module doc of _STEADY): every sample got through, no vehicle has left
+    # or been dropped, and no false landing is due. Then nothing is stale (every sample is
+    # ``delay`` old), every vehicle is active, none is newly out, none is an obstacle.
+    steady_ok = (_STEADY and not any_false_landing
+                 and not bool((fresh_age > stale_timeout + _EPS_T).any()))
+    first_drop = float(drop_time.min()) if n else math.inf
+    all_in = True  # no vehicle has left and the last tick's were all active
+    no_cuts = cuts_of.vehicle.size == 0
+    # With no station lag every setpoint leaves at its tick time, each lag seen is 0 and
+    # so is their median: the uplink is the link delay on every tick.
+    no_lag = lag_hi <= lag_lo and lag_lo == 0.0
+    held_seen: physics.State | None = None  # the sample held_down is (lazily) made from
+    offboard = vehicles.offboard_command()  # the command of a tick without failsafes
+    snap_at = meas_frac if delay > _EPS_T else math.nan  # the sample instant in a tick
     events: list[tuple[float, str]] = []
     judge = ArrivalJudge(n, dt, mission.arrival_rule(), leader.arrival_time)
     dropped_params = mission.dropped_obstacle_params()
@@ -275,14 +298,14 @@ def simulate(
         if seen_bias is not None:
             meas_p[:, :2] += seen_bias
         # A sample taken while a vehicle's link is down never arrives: keep the last one.
-        fresh = cuts_of.up(t - delay, everyone)  # (N,)
+        fresh = everyone if no_cuts else cuts_of.up(t - delay, everyone)  # (N,)
         if fresh is everyone:  # every sample got through (the same values, fewer passes)
             held_p = meas_p
             if seen_bias is not None:
                 held_bias = seen_bias.copy()
                 rec_bias.append(held_bias)
             held_v = meas_v
-            held_down = seen.on_ground
+            held_down, held_seen = None, seen  # seen.on_ground, made when needed
             sample_t = np.full(n, t - delay)
             age = fresh_age  # (N,) [s] of the data at t
         else:
@@ -291,92 +314,107 @@ def simulate(
                 held_bias = np.where(fresh[:, None], seen_bias, held_bias)
                 rec_bias.append(held_bias)
             held_v = np.where(fresh[:, None], meas_v, held_v)
+            if held_down is None:
+                held_down = held_seen.on_ground
             held_down = np.where(fresh, seen.on_ground, held_down)
             sample_t = np.where(fresh, t - delay, sample_t)
             age = np.where(fresh, delay, t - sample_t)  # (N,) [s] of the data at t
         meas_p, meas_v = held_p, held_v
 
-        stale = ~left & (age > stale_timeout + _EPS_T)
-        if any_false_landing:
-            landed = ~left & (sample_t >= false_landing - _EPS_T)
-            stale_or_landed = stale | landed
+        if steady_ok and all_in and fresh is everyone and t < first_drop:
+            # Nothing is stale, has landed or leaves: every vehicle is active.
+            active = np.ones(n, dtype=bool)
+            newly_any = False
         else:
-            landed = stale_or_landed = stale
-        if stale_or_landed.any():
-            events.extend((t, f"vehicle {i + 1}: no data for {age[i]:.2f} s, out of the "
-                              "formation") for i in np.flatnonzero(stale))
+            stale = ~left & (age > stale_timeout + _EPS_T)
             if any_false_landing:
-                events.extend((t, f"vehicle {i + 1} reports landed in the air, out of the "
-                                  "formation") for i in np.flatnonzero(landed & ~stale))
-            left |= stale_or_landed
-        active = (t < drop_time) & ~left  # (N,)
-        newly = was_active & ~active
-        told = newly & (t >= drop_time)  # dropped by the ground station: land in place
-        if np.any(told):
-            vehicles.land(told, meas_p)
-        was_active = active
+                landed = ~left & (sample_t >= false_landing - _EPS_T)
+                stale_or_landed = stale | landed
+            else:
+                landed = stale_or_landed = stale
+            if stale_or_landed.any():
+                events.extend((t, f"vehicle {i + 1}: no data for {age[i]:.2f} s, out of the "
+                                  "formation") for i in np.flatnonzero(stale))
+                if any_false_landing:
+                    events.extend((t, f"vehicle {i + 1} reports landed in the air, out of the "
+                                      "formation") for i in np.flatnonzero(landed & ~stale))
+                left |= stale_or_landed
+            active = (t < drop_time) & ~left  # (N,)
+            newly = was_active & ~active
+            told = newly & (t >= drop_time)  # dropped by the ground station: land in place
+            if np.any(told):
+                vehicles.land(told, meas_p)
+            was_active = active
 
+            newly_any = bool(np.any(newly))
+            all_in = not left.any() and bool(active.all())
         # -- the control tick, the same law the ground station flies -------------------------
         # The tick seeds the solver with the last solution unless the formation or the set
         # of vehicles changed (then the old profile belongs to another game).
         warm_started = int(
-            mission.solver.warm_start and solved_before and not np.any(newly)
+            mission.solver.warm_start and solved_before and not newly_any
             and int(schedule.index_at(t)) == stage
         )
         # Vehicles that left are still in the air until they touch down: obstacles.
-        flying = ~active & ~held_down
         others = None
-        if flying.any():
-            others = dropped_obstacles(meas_p[flying], meas_v[flying], age[flying],
-                                       dropped_params)
+        if not all_in:  # else every vehicle is active: none is an obstacle
+            if held_down is None:
+                held_down = held_seen.on_ground
+            flying = ~active & ~held_down
+            if flying.any():
+                others = dropped_obstacles(meas_p[flying], meas_v[flying], age[flying],
+                                           dropped_params)
         # The sample is ``age`` old and the setpoint acts ``delay`` after it is sent.
         out = control.step(t, meas_p, active, others, velocities=meas_v,
-                           age=age, uplink=np.full(n, delay + lag_seen.estimate()),
+                           age=age, uplink=np.full(n, delay + (0.0 if no_lag else
+                                                               lag_seen.estimate())),
                            accuracy=accuracy)
-        events.extend((t, e) for e in out.events)
+        if out.events:
+            events.extend((t, e) for e in out.events)
         stage = control.structure.stage
         v_cmd, vf, vo = out.v_cmd, out.v_formation, out.v_obs
-        idx = np.flatnonzero(active)
+        any_active = bool(active.any())
         gap = out.nash_gap
         fun, nit, nfev, ms = out.fun, out.nit, out.nfev, out.solver_ms
-        warm_started = warm_started if idx.size else 0
-        solved_before = bool(idx.size)
+        warm_started = warm_started if any_active else 0
+        solved_before = any_active
 
         # (N,) bool; nothing else draws from rng_link, and no draw is below a loss of 0.
         received = rng_link.random(n) >= sim.packet_loss if sim.packet_loss > 0.0 else everyone
         lag = lag_lo if lag_hi <= lag_lo else float(rng_lag.uniform(lag_lo, lag_hi))
         send = max(t + lag, last_send)  # one tick's setpoints leave after the previous ones
         last_send = send
-        lag_seen.add(send - t)
+        if not no_lag:
+            lag_seen.add(send - t)
         # Sent only to the formation; nothing crosses a link that is down.
-        delivered = received & active & cuts_of.up(send, everyone)
+        if all_in and no_cuts:  # every vehicle active, every link up: received's values
+            delivered = received
+        else:
+            delivered = received & active & cuts_of.up(send, everyone)
         in_flight.append((send + delay, v_cmd.copy(), delivered))
 
         # -- record the tick (true state at t) ----------------------------------------------
         slots_now = control.slots(t)  # (N, 3) P_i(t)
         rec_t.append(t)
         rec_pos.append(state.pos.copy())
-        rec_slots.append(slots_now if active.all() else np.where(active[:, None], slots_now,
-                                                                   np.nan))
-        rec_active.append(active.copy())
+        rec_slots.append(slots_now if all_in or active.all()
+                         else np.where(active[:, None], slots_now, np.nan))
+        rec_active.append(active if all_in else active.copy())  # a steady tick's is new
         rec_cmd.append(v_cmd)
         rec_vf.append(vf)
         rec_vo.append(vo)
         rec_meas.append(meas_p)
         report = control.controller.last_report  # the cbf filter's (None: projection)
-        for key, val in (
-            ("fun", fun),
-            ("nit", nit),
-            ("nfev", nfev),
-            ("nash_gap", gap),
-            ("solver_ms", ms),
-            ("warm_started", warm_started),
-            ("interventions", out.interventions),
-            ("qp_solved", int(report is not None and report.qp_solved)),
-            ("infeasible", 0 if report is None else int(report.infeasible)),
-            ("lost", 0 if received is everyone else int((~received).sum())),
-        ):
-            stats[key].append(val)
+        st_fun.append(fun)
+        st_nit.append(nit)
+        st_nfev.append(nfev)
+        st_gap.append(gap)
+        st_ms.append(ms)
+        st_warm.append(warm_started)
+        st_interventions.append(out.interventions)
+        st_qp.append(int(report is not None and report.qp_solved))
+        st_infeasible.append(0 if report is None else int(report.infeasible))
+        st_lost.append(0 if received is everyone else int((~received).sum()))
 
         # -- end of mission ----------------------------------------------------------------
         err_seen = norm(meas_p - slots_now)  # np.linalg.norm(..., axis=-1)'s bits
@@ -388,6 +426,42 @@ def simulate(
             break
 
         # -- physics over [t, t + dt], piecewise at setpoint arrivals and sample instants --
+        if _STEADY and vehicles.quiet(t + dt + _EPS_T):
+            # Every vehicle flies its setpoint through the tick and no failsafe is due:
+            # the loop below without the autopilots' no-ops, its pieces in one call.
+            cuts = {t + dt}
+            lo, hi = t - _EPS_T, t + dt - _EPS_T
+            for a, _, _ in in_flight:
+                if lo <= a < hi:
+                    cuts.add(a)
+            sample = t + snap_at  # NaN without a delay
+            if sample == sample:
+                cuts.add(sample)
+            now = t
+            sps: list[np.ndarray] = []
+            durations: list[float] = []
+            snap, snap_k = -1, 0
+            for cut in sorted(cuts):
+                while in_flight and in_flight[0][0] <= now + _EPS_T:
+                    at, v_new, got = in_flight.popleft()
+                    setpoint = (v_new if got is everyone or got.all()
+                                else np.where(got[:, None], v_new, setpoint))
+                    vehicles.received(got, at)
+                if abs(now - sample) < _EPS_T:  # (a later one replaces it, as below)
+                    snap, snap_k = len(durations), int(round((now + delay) / dt))
+                    bias_snapshots[snap_k] = bias
+                if cut - now > _EPS_T:
+                    sps.append(setpoint)
+                    durations.append(cut - now)
+                    if bias is not None:
+                        bias = estimator.advance_position_error(bias, cut - now, error_sigma,
+                                                                error_tau, rng_estimate)
+                now = cut
+            state, before = physics.step_pieces(state, offboard, sps, durations, pp, rng_phys,
+                                                snap)
+            if before is not None:
+                snapshots[snap_k] = before
+            continue
         heading = leader.heading_at(t)
         cuts = sorted(
             {t + dt}
@@ -566,6 +640,8 @@ class _Autopilots:
         self.last_sp = np.zeros(n)  # arrival of the last setpoint [s]
         self.failsafe_since = np.full(n, np.inf)
         self.disarm_at = false_landing + _px4_default("COM_DISARM_LAND")
+        self._disarm_min = float(self.disarm_at.min()) if n else math.inf
+        self._offboard = True  # every vehicle is in OFFBOARD (mode all 0)
         self.of_loss_t = _px4_default("COM_OF_LOSS_T")
         self.fail_act_t = _px4_default("COM_FAIL_ACT_T")
         # What stays the same until a mode changes or a setpoint arrives: the deadlines
@@ -595,6 +671,7 @@ class _Autopilots:
         self.mode[which] = LAND
         self.landing[which] = where[which]
         self.landing[which, 2] = self.ground_z[which]
+        self._offboard = not self.mode.any()
 
     def _deadlines(self) -> np.ndarray:
         """(N,) the next instant each vehicle's mode changes by itself (inf: never)."""
@@ -610,6 +687,28 @@ class _Autopilots:
         """The earliest of :meth:`_deadlines`."""
         self._deadlines()
         return self._dl_min
+
+    def quiet(self, t1: float) -> bool:
+        """True when every vehicle is in offboard and none changes mode by itself before
+        ``t1`` (its earliest deadline is later): until then :meth:`advance` changes
+        nothing, :meth:`switch_times` is empty and :meth:`command` is the setpoint as it
+        is, whatever setpoints arrive meanwhile (an arrival only moves a timeout on).
+        Computed without the deadlines array: in offboard they are the offboard-loss
+        timeouts and the disarm times, and the earliest of ``last_sp + of_loss_t`` is the
+        earliest ``last_sp`` plus ``of_loss_t`` (a rounded sum is monotonic)."""
+        if not self._offboard:
+            return False
+        if self._dl is not None:
+            return self._dl_min > t1
+        return min(float(self.last_sp.min()) + self.of_loss_t, self._disarm_min) > t1
+
+    def offboard_command(self) -> physics.Command:
+        """:meth:`command` with every vehicle in offboard, ``vel_sp`` left to the caller
+        (``physics.step_pieces`` sets it per piece); the heading is not set (the
+        simulation's physics leaves the yaw alone)."""
+        return physics.Command(vel_sp=self._nan3, pos_sp=self._nan3,
+                               yaw_sp=np.full(self.n, np.nan), yaw_rate_sp=self._zeros,
+                               motors_on=self._on)
 
     def switch_times(self, t0: float, t1: float) -> set[float]:
         """The instants in (t0, t1) at which a mode may change (physics is cut there)."""
@@ -639,6 +738,7 @@ class _Autopilots:
         self.landing[act] = pos[act]
         self.landing[act, 2] = self.ground_z[act]
         self.mode[off] = OFF
+        self._offboard = not self.mode.any()
         for which, what in ((timeout, "no offboard setpoint, hold"),
                             (act, "failsafe action, land"), (off, "disarmed in the air")):
             events.extend((now, f"vehicle {i + 1}: {what}") for i in np.flatnonzero(which))
