@@ -417,8 +417,9 @@ def step_pieces(
     The same states, bit for bit, and the same draws from ``rng`` in the same order as
     those calls (:func:`step_pieces_reference`); ``accel`` as in :func:`step`. The
     compiled path takes the speed limits and loop gains of ``params`` (``cmd.vel_limits``
-    and ``cmd.loop_gains`` None) and float64 ndarrays of the documented shapes; anything
-    else goes piece by piece through :func:`step`."""
+    and ``cmd.loop_gains`` None), float64 ndarrays of the documented shapes and pieces
+    whose setpoint changes at most three times; anything else goes piece by piece
+    through :func:`step`."""
     if (ACCEL if accel is None else accel) and _kernel.AVAILABLE:
         fast = _pieces_compiled(state, cmd, vel_sps, durations, params, rng, snap)
         if fast is not None:
