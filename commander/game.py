@@ -361,7 +361,7 @@ class FormationGame:
             dist, codes, packed = _NO_DIST, _NO_CODES, _NO_PACKED
         fb, ib, p, ko = kernels.game_setup(
             pos, self.velocities, c_(self.slots), c_(self.weights), float(max(n, 1)),
-            prm.eta1, prm.eta2, self.dt, prm.v_max,
+            prm.eta1, prm.eta2, self.dt, prm.v_max, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4,
             prm.eta3 > 0.0 and prm.d_sep > 0.0 and n > 1, self.interaction_radius,
             kernels.PAIRS_BRUTE_MAX, dist, reach, codes, packed, len(KINDS))
         if p < 0:
@@ -370,7 +370,10 @@ class FormationGame:
          pi, pj, pptr, pdst, veh, col, optr, okind, ov, okind_g, self._cpl) = _carve(
             fb, ib, n, p, ko)
         self._near = (veh, col)
-        self._csr = (pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g, pos)
+        at = 8 * n + 9 * p + 2 * PACKED_WIDTH * ko  # [ksum, dt, d_sep, d_obs, eta3, eta4]
+        self._own_ksum = float(fb[at])
+        self._csr = (pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g, pos,
+                     fb[at + 1:at + 6])
         return True
 
     def _build_own(self) -> None:
@@ -487,11 +490,7 @@ class FormationGame:
         prm = self.params
         csr = self.__dict__.get("_csr")
         if csr is not None:  # made by the compiled set-up
-            pptr, pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g, pos = csr
-            return GameTables(self._own_a, self._own_c, self._own_k, self._own_ksum, pptr,
-                              pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g,
-                              pos, np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3,
-                                             prm.eta4]))
+            return GameTables(self._own_a, self._own_c, self._own_k, self._own_ksum, *csr)
         own = dict(a=self._own_a, c=np.ascontiguousarray(self._own_c), k=self._own_k,
                    ksum=self._own_ksum, pos=np.ascontiguousarray(self.positions),
                    sc=np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
@@ -565,17 +564,6 @@ class FormationGame:
         idx = np.asarray(idx, dtype=int)
         m = idx.size
         wscale = m / max(self.n, 1)
-        if m > 1 and not np.all(idx[1:] > idx[:-1]):  # not strictly increasing: build anew
-            return FormationGame(self.positions[idx], self.velocities[idx], self.slots[idx],
-                                 self.obstacles, dt=self.dt, params=self.params,
-                                 weights=self.weights[idx] * wscale)
-        # The pairs and near obstacles of vehicles idx are this game's among them (the
-        # same positions, the same tests), renumbered: no k-d tree or distance again.
-        sub = FormationGame.__new__(FormationGame)
-        sub.n, sub.dt, sub.params = m, self.dt, self.params
-        sub.obstacles = self.obstacles
-        sub.interaction_radius = self.interaction_radius
-        sub._full_view = None
         veh, col = self._near
         if ACCEL:  # the same arrays, and the subgame's tables, from one compiled pass
             prm = self.params
@@ -587,11 +575,17 @@ class FormationGame:
             fb, ib, p, ko = kernels.subgame_setup(
                 idx, c_(self.positions), c_(self.velocities), c_(self.slots), c_(self.weights),
                 wscale, c_(self.pairs), c_(veh), c_(col), codes, packed, prm.eta1, prm.eta2,
-                self.dt, prm.v_max, len(KINDS))
+                self.dt, prm.v_max, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4, len(KINDS))
+            if p < 0:  # not strictly increasing: build anew
+                return self._subgame_anew(idx, wscale)
+            sub = self._subgame_shell(m)
             (sub._own_a, sub._own_c, sub._own_k, sub._free, dp, pdp, oprm, oprm_g, sub.pairs,
              pi, pj, pptr, pdst, sveh, scol, optr, okind, ov, okind_g, sub._cpl) = _carve(
                 fb, ib, m, p, ko)
-            at = fb.shape[0] - 10 * m
+            at = 8 * m + 9 * p + 2 * PACKED_WIDTH * ko  # [ksum, dt, d_sep, d_obs, eta3, eta4]
+            sub._own_ksum = float(fb[at])
+            sc = fb[at + 1:at + 6]
+            at += 6
             sub.positions = fb[at:at + 3 * m].reshape(m, 3)
             sub.velocities = fb[at + 3 * m:at + 6 * m].reshape(m, 3)
             sub.slots = fb[at + 6 * m:at + 9 * m].reshape(m, 3)
@@ -599,9 +593,11 @@ class FormationGame:
             sub._near = (sveh, scol)
             sub.tables = GameTables(
                 sub._own_a, sub._own_c, sub._own_k, sub._own_ksum, pptr, pdst, pdp, pi, pj,
-                dp, optr, okind, oprm, ov, okind_g, oprm_g, sub.positions,
-                np.array([self.dt, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4]))
+                dp, optr, okind, oprm, ov, okind_g, oprm_g, sub.positions, sc)
             return sub
+        if m > 1 and not np.all(idx[1:] > idx[:-1]):  # not strictly increasing: build anew
+            return self._subgame_anew(idx, wscale)
+        sub = self._subgame_shell(m)
         sub.positions, sub.velocities = self.positions[idx], self.velocities[idx]
         sub.slots, sub.weights = self.slots[idx], self.weights[idx] * wscale
         sub._build_own()
@@ -611,6 +607,23 @@ class FormationGame:
         sub.pairs = pairs[(pairs >= 0).all(axis=1)].reshape(-1, 2)
         keep = local[veh] >= 0
         sub._near = (local[veh[keep]], col[keep])
+        return sub
+
+    def _subgame_anew(self, idx: np.ndarray, wscale: float) -> FormationGame:
+        """``subgame`` of an index array that is not strictly increasing: built anew."""
+        return FormationGame(self.positions[idx], self.velocities[idx], self.slots[idx],
+                             self.obstacles, dt=self.dt, params=self.params,
+                             weights=self.weights[idx] * wscale)
+
+    def _subgame_shell(self, m: int) -> FormationGame:
+        """A subgame of m vehicles with this game's scalars, its arrays still to set. The
+        pairs and near obstacles of its vehicles are this game's among them (the same
+        positions, the same tests), renumbered: no k-d tree or distance again."""
+        sub = FormationGame.__new__(FormationGame)
+        sub.n, sub.dt, sub.params = m, self.dt, self.params
+        sub.obstacles = self.obstacles
+        sub.interaction_radius = self.interaction_radius
+        sub._full_view = None
         return sub
 
     def project(self, v: np.ndarray) -> np.ndarray:

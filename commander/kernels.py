@@ -926,37 +926,69 @@ def nash_gap_kernel(v, steps, vmax, a, c, k, pptr, pdst, pdp, optr, okind, oprm,
 
 
 @jit
-def _pairwise_sum(a, lo, n):
-    """a[lo:lo + n].sum() as numpy sums a contiguous float64 run (pairwise_sum: a plain
-    loop below 8, eight accumulators up to 128, halves split at a multiple of 8 above),
-    without the 0.0 the reduction starts from."""
+def _pairwise_block(a, lo, n):
+    """numpy's pairwise_sum of a[lo:lo + n] for n <= 128: a plain loop below 8, else eight
+    accumulators combined as a tree, then the rest in order."""
     if n < 8:
         res = -0.0
         for i in range(n):
             res += a[lo + i]
         return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - (n % 8):
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@jit
+def _pairwise_sum(a, lo, n):
+    """a[lo:lo + n].sum() as numpy sums a contiguous float64 run (``_pairwise_block`` up
+    to 128; above, the halves split at a multiple of 8, summed and added), without the
+    0.0 the reduction starts from. The halving is walked with an explicit stack: numba's
+    disk cache does not survive a recursive function (a cached caller crashed on load)."""
     if n <= 128:
-        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-        i = 8
-        while i < n - (n % 8):
-            r0 += a[lo + i]
-            r1 += a[lo + i + 1]
-            r2 += a[lo + i + 2]
-            r3 += a[lo + i + 3]
-            r4 += a[lo + i + 4]
-            r5 += a[lo + i + 5]
-            r6 += a[lo + i + 6]
-            r7 += a[lo + i + 7]
-            i += 8
-        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[lo + i]
-            i += 1
-        return res
-    n2 = n // 2
-    n2 -= n2 % 8
-    return _pairwise_sum(a, lo, n2) + _pairwise_sum(a, lo + n2, n - n2)
+        return _pairwise_block(a, lo, n)
+    los, ns = np.empty(64, dtype=np.int64), np.empty(64, dtype=np.int64)
+    state = np.empty(64, dtype=np.int64)
+    vals = np.empty(64)
+    top, nv = 0, 0
+    los[0], ns[0], state[0] = lo, n, 0
+    while top >= 0:
+        m = ns[top]
+        if m <= 128:
+            vals[nv] = _pairwise_block(a, los[top], m)
+            nv += 1
+            top -= 1
+            continue
+        half = m // 2
+        half -= half % 8
+        if state[top] == 0:  # the first half
+            state[top] = 1
+            los[top + 1], ns[top + 1], state[top + 1] = los[top], half, 0
+            top += 1
+        elif state[top] == 1:  # the second half
+            state[top] = 2
+            los[top + 1], ns[top + 1], state[top + 1] = los[top] + half, m - half, 0
+            top += 1
+        else:  # both summed: first + second
+            vals[nv - 2] = vals[nv - 2] + vals[nv - 1]
+            nv -= 1
+            top -= 1
+    return vals[0]
 
 
 @jit
@@ -1196,15 +1228,12 @@ def _csr_fill(n, pi, pj, pos, veh, code, prm, kinds, pptr, pdst, pdp, dp, optr, 
 # the game slices into its arrays (``commander.game._carve``): numba boxes each array it
 # returns at about a microsecond apiece, a slice costs a fifth of that. Layout, in order:
 # float64 a (N), c (N, 3), k (N), free (N, 3), dp (P, 3), pdp (2P, 3), oprm (Ko, W),
-# oprm_g (Ko, W) [a subgame: then its pos, vel, slots (N, 3) and weights (N)]; int64
+# oprm_g (Ko, W), then [ksum, dt, d_sep, d_obs, eta3, eta4] (ksum = k.sum() in numpy's
+# order, ``_pairwise_sum``) [a subgame: then its pos, vel, slots (N, 3) and weights (N)];
+# int64
 # pairs (P, 2), pi (P), pj (P), pptr (N+1), pdst (2P), veh (Ko), col (Ko), optr (N+1),
 # okind (Ko), ov (Ko), okind_g (Ko), coupled (N) (1 where a pair or an obstacle is in
 # reach).
-
-
-def setup_sizes(n: int, p: int, ko: int, w: int) -> tuple[int, int]:
-    """Lengths of the float64 and int64 buffers of a set-up (the layout above)."""
-    return 8 * n + 9 * p + 2 * w * ko, 6 * p + 5 * ko + 3 * n + 2
 
 
 @jit
@@ -1255,8 +1284,8 @@ def _setup_views(fb, ib, n, p, ko, wd):
 
 
 @jit
-def _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh, ncol, ko,
-                codes, packed, kinds):
+def _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, d_sep, d_obs, e3, e4, pbuf,
+                p, nveh, ncol, ko, codes, packed, kinds):
     """Fill the layout above for a game of positions pos (N, 3): the own quadratic
     (``own_terms``) and its projected centre (``project_rows``), the pairs pbuf[:p], the
     near entries (nveh[:ko], ncol[:ko]) with each column's kind code and packed row, and
@@ -1266,6 +1295,9 @@ def _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh,
     (a, c, k, free, dp, pdp, oprm, oprm_g, pairs, pi, pj, pptr, pdst, veh, col, optr, okind,
      ov, okind_g, cpl) = _setup_views(fb, ib, n, p, ko, wd)
     own_terms(pos, vel, slots, w, nf, e1, e2, dt, a, c, k)
+    o = 8 * n + 9 * p + 2 * wd * ko
+    fb[o] = 0.0 + _pairwise_sum(k, 0, n)  # k.sum(), as numpy sums it
+    fb[o + 1], fb[o + 2], fb[o + 3], fb[o + 4], fb[o + 5] = dt, d_sep, d_obs, e3, e4
     for i in range(n):
         free[i, 0], free[i, 1], free[i, 2] = _ball(c[i, 0], c[i, 1], c[i, 2], vmax)
         cpl[i] = 0
@@ -1289,8 +1321,8 @@ def _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh,
 
 
 @jit
-def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, pairs_on, r, brute_max, dist,
-               reach, codes, packed, kinds):
+def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, d_sep, d_obs, e3, e4, pairs_on, r,
+               brute_max, dist, reach, codes, packed, kinds):
     """``FormationGame.__init__``'s set-up and its ``GameTables`` in one pass (the layout
     above): the pairs as ``_build_pairs`` finds them on the compiled path (``pairs_on``:
     the separation term is on and N > 1; ``no_pair_within``, else ``pairs_within`` up to
@@ -1320,23 +1352,27 @@ def game_setup(pos, vel, slots, w, nf, e1, e2, dt, vmax, pairs_on, r, brute_max,
                 nveh[ko], ncol[ko] = i, j
                 ko += 1
     wd = packed.shape[1]
-    fb = np.empty(8 * n + 9 * p + 2 * wd * ko)
+    fb = np.empty(8 * n + 9 * p + 2 * wd * ko + 6)
     ib = np.empty(6 * p + 5 * ko + 3 * n + 2, dtype=np.int64)
-    _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, pbuf, p, nveh, ncol, ko,
-                codes, packed, kinds)
+    _setup_fill(fb, ib, pos, vel, slots, w, nf, e1, e2, dt, vmax, d_sep, d_obs, e3, e4, pbuf,
+                p, nveh, ncol, ko, codes, packed, kinds)
     return fb, ib, p, ko
 
 
 @jit
 def subgame_setup(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, packed, e1, e2,
-                  dt, vmax, kinds):
+                  dt, vmax, d_sep, d_obs, e3, e4, kinds):
     """``FormationGame.subgame`` of the vehicles idx (strictly increasing) and its
     ``GameTables`` in one pass (the layout above, the subgame's positions, previous
     commands, slots and weights w[idx] * wscale after the float64 part): the pairs (P, 2)
     and near (vehicle, column) entries veh, col of the game renumbered and kept where both
-    ends are in idx. -> (fb, ib, P, Ko)."""
+    ends are in idx. -> (fb, ib, P, Ko); P = -1 (and empty buffers) if idx is not strictly
+    increasing."""
     m = idx.shape[0]
     n = pos.shape[0]
+    for r in range(1, m):
+        if not idx[r] > idx[r - 1]:
+            return np.empty(0), np.empty(0, dtype=np.int64), -1, 0
     local = np.full(n, -1, dtype=np.int64)
     for r in range(m):
         local[idx[r]] = r
@@ -1362,7 +1398,7 @@ def subgame_setup(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, packe
             sveh[ko], scol[ko] = local[veh[o]], col[o]
             ko += 1
     wd = packed.shape[1]
-    nf, ni = 8 * m + 9 * count + 2 * wd * ko, 6 * count + 5 * ko + 3 * m + 2
+    nf, ni = 8 * m + 9 * count + 2 * wd * ko + 6, 6 * count + 5 * ko + 3 * m + 2
     fb = np.empty(nf + 10 * m)
     ib = np.empty(ni, dtype=np.int64)
     sp = fb[nf:nf + 3 * m].reshape((m, 3))
@@ -1374,8 +1410,8 @@ def subgame_setup(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, packe
         for d in range(3):
             sp[r, d], sv[r, d], ss[r, d] = pos[i, d], vel[i, d], slots[i, d]
         sw[r] = w[i] * wscale
-    _setup_fill(fb, ib, sp, sv, ss, sw, float(max(m, 1)), e1, e2, dt, vmax, sub, count,
-                sveh, scol, ko, codes, packed, kinds)
+    _setup_fill(fb, ib, sp, sv, ss, sw, float(max(m, 1)), e1, e2, dt, vmax, d_sep, d_obs, e3,
+                e4, sub, count, sveh, scol, ko, codes, packed, kinds)
     return fb, ib, count, ko
 
 

@@ -34,6 +34,13 @@ def test_free_response_and_coupled_equal_numpy_path(monkeypatch, seed):
         sc, sn = gc.subgame(idx), gn.subgame(idx)
         assert same(sc.free_response(), sn.free_response())
         assert same(sc.coupled, sn.coupled)
+        assert same(gc.tables.ksum, gn.tables.ksum) and same(sc.tables.ksum, sn.tables.ksum)
+        if idx.size > 1:  # not increasing: built anew, the same game
+            sr = _build(monkeypatch, True, p, v, s, obs, prm, w).subgame(idx[::-1])
+            monkeypatch.setattr(game_module, "ACCEL", False)
+            sm = gn.subgame(idx[::-1])
+            monkeypatch.setattr(game_module, "ACCEL", True)
+            assert same(sr.tables.c, sm.tables.c) and same(sr.pairs, sm.pairs)
 
 
 @pytest.mark.parametrize("seed", [0, 2])
@@ -66,7 +73,8 @@ def test_set_up_defers_to_the_tree(monkeypatch):
     v = rng.normal(0.0, 0.5, (3, 3))
     monkeypatch.setattr(game_module, "ACCEL", True)
     fb, _, count, _ = kernels.game_setup(
-        p, v, p, np.ones(3), 3.0, prm.eta1, prm.eta2, 0.05, prm.v_max, True, r,
+        p, v, p, np.ones(3), 3.0, prm.eta1, prm.eta2, 0.05, prm.v_max, prm.d_sep, prm.d_obs,
+        prm.eta3, prm.eta4, True, r,
         kernels.PAIRS_BRUTE_MAX, game_module._NO_DIST, 1.0, game_module._NO_CODES,
         game_module._NO_PACKED, len(game_module.KINDS))
     assert count == -1 and fb.size == 0
