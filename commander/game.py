@@ -573,7 +573,7 @@ class FormationGame:
             else:
                 codes, packed = _NO_CODES, _NO_PACKED
             fb, ib, p, ko = kernels.subgame_setup(
-                idx, c_(self.positions), c_(self.velocities), c_(self.slots), c_(self.weights),
+                c_(idx), c_(self.positions), c_(self.velocities), c_(self.slots), c_(self.weights),
                 wscale, c_(self.pairs), c_(veh), c_(col), codes, packed, prm.eta1, prm.eta2,
                 self.dt, prm.v_max, prm.d_sep, prm.d_obs, prm.eta3, prm.eta4, len(KINDS))
             if p < 0:  # not strictly increasing: build anew

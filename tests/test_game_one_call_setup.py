@@ -99,3 +99,22 @@ def test_row_sums_are_numpys():
             out = np.empty(t)
             kernels.row_sums(x, out)
             assert same(out, x.sum(axis=1)), (t, k)
+
+
+def test_one_call_kernels_see_c_contiguous_arrays_only(monkeypatch):
+    """One compiled signature each: the set-up, subgame, potential and gap kernels are
+    handed C-contiguous arrays only (another layout would compile mid-flight)."""
+    monkeypatch.setattr(game_module, "ACCEL", True)
+    for p, v, s, obs, prm, w in games(4):
+        g = FormationGame(p, v, s, obs, dt=0.05, params=prm, weights=w)
+        sub = g.subgame(np.flatnonzero(g.coupled))
+        x = g.free_response()
+        g.fitness(x[None])
+        g.nash_gap(x)
+        if sub.n:
+            sub.nash_gap(sub.free_response())
+    for kernel in (kernels.game_setup, kernels.subgame_setup, kernels.potential_arrays,
+                   kernels.nash_gap_kernel):
+        assert kernel.signatures
+        for sig in kernel.signatures:
+            assert all(t.layout == "C" for t in sig if hasattr(t, "layout")), sig
