@@ -191,15 +191,19 @@ def slot_positions(
 
     leader_pos (..., 3), heading (...), offsets (N, 3) -> (..., N, 3).
     """
+    return np.asarray(leader_pos, dtype=float)[..., None, :] + rotated_offsets(heading, offsets)
+
+
+def rotated_offsets(heading: np.ndarray | float, offsets: np.ndarray) -> np.ndarray:
+    """``R_z(psi) r_i``, the slots relative to the leader: heading (...), offsets (N, 3)
+    -> (..., N, 3). :func:`slot_positions` adds the leader's position to it."""
     psi = np.asarray(heading, dtype=float)
     if psi.ndim == 0:  # one pose (every control tick): the same numbers, fewer arrays
         c, s = float(np.cos(psi)), float(np.sin(psi))  # numpy's, as rotation_z
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     else:
         rot = rotation_z(psi)  # (..., 3, 3)
-    return np.asarray(leader_pos, dtype=float)[..., None, :] + np.einsum(
-        "...ab,nb->...na", rot, np.asarray(offsets, dtype=float)
-    )
+    return np.einsum("...ab,nb->...na", rot, np.asarray(offsets, dtype=float))
 
 
 def assign_slots(
@@ -313,6 +317,17 @@ class LeaderPath:
         idx = bisect.bisect_right(self._cum_list, s) - 1
         return s, min(max(idx, 0), len(self._dirs) - 1)
 
+    def _position(self, s: float, idx: int) -> np.ndarray:
+        """The position (3,) at arc length ``s`` on segment ``idx``."""
+        return self.waypoints[idx] + self._dirs[idx] * (s - self._cum_list[idx])
+
+    def position_heading(self, t: float) -> tuple[np.ndarray, float]:
+        """``pose(t)``'s position (3,) and heading for one time ``t``, the same values,
+        without the velocity or a :class:`LeaderPose`."""
+        s, idx = self._segment(float(t))
+        psi = self._psi_list[idx] if self.heading is None else float(self.heading)
+        return self._position(s, idx), psi
+
     def heading_at(self, t: float) -> float:
         """``float(self.pose(t).heading)`` for one time ``t``."""
         if self.heading is not None:
@@ -324,7 +339,7 @@ class LeaderPath:
         if isinstance(t, float | int):  # one time: the same values in fewer passes
             t = float(t)
             s, idx = self._segment(t)
-            pos = self.waypoints[idx] + self._dirs[idx] * (s - self._cum_list[idx])
+            pos = self._position(s, idx)
             moving = self.start_delay <= t < self.arrival_time
             vel = self._dirs[idx] * self.speed if moving else np.zeros(3)
             psi = (self._psi[idx] if self.heading is None
@@ -400,6 +415,9 @@ class VirtualStructure:
         # Slots of the last few scalar times, for the current assignment: a control tick
         # asks for t and t + dt, the next tick for t + dt again, the recorder for t.
         self._recent: dict[float, np.ndarray] = {}
+        # R_z(psi) r_i of the current assignment by heading: the heading changes only
+        # from one leg of the leader's path to the next, the leader's position every tick.
+        self._turned: dict[tuple[float, float], np.ndarray] = {}
 
     def update(self, t: float, positions: np.ndarray, active: np.ndarray | None = None) -> bool:
         """Reassign if the formation or the active set changed at ``t``; True if it did.
@@ -413,6 +431,7 @@ class VirtualStructure:
             return False
         self.stage, self.active = stage, act.copy()
         self._recent.clear()
+        self._turned.clear()
         self.offsets = np.full((self.n, 3), np.nan)
         n_act = int(act.sum())
         if n_act:
@@ -429,14 +448,21 @@ class VirtualStructure:
 
         For a scalar ``t`` the array is read-only: it is kept for the next few calls at
         the same time."""
-        if np.ndim(t) != 0:
+        if not isinstance(t, float | int) and np.ndim(t) != 0:
             pose = self.leader.pose(t)
             return slot_positions(pose.pos, pose.heading, self.offsets)
         key = float(t)
         out = self._recent.get(key)
         if out is None:
-            pose = self.leader.pose(key)
-            out = slot_positions(pose.pos, pose.heading, self.offsets)
+            # slot_positions(pose.pos, pose.heading, offsets), its rotation kept by heading
+            pos, psi = self.leader.position_heading(key)
+            heading = (psi, math.copysign(1.0, psi))  # -0.0 == 0.0, but sin(-0.0) is -0.0
+            turned = self._turned.get(heading)
+            if turned is None:
+                if len(self._turned) >= 8:
+                    self._turned.clear()
+                turned = self._turned[heading] = rotated_offsets(psi, self.offsets)
+            out = pos + turned
             out.flags.writeable = False
             if len(self._recent) >= 4:
                 self._recent.pop(next(iter(self._recent)))

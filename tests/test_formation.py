@@ -212,3 +212,38 @@ def test_scalar_slots_are_the_batch_slots_bit_for_bit_and_kept_read_only():
         assert vs.slots(float(t)) is one  # asked again: the kept array
         with pytest.raises(ValueError):
             one[0, 0] = 0.0  # callers cannot change what later calls return
+
+
+def _bytes_equal(a: np.ndarray, b: np.ndarray) -> bool:
+    """Equal to the bit: signed zeros and NaNs included."""
+    return a.shape == b.shape and a.tobytes() == b.tobytes()
+
+
+@pytest.mark.parametrize("heading", [None, 0.7])
+def test_scalar_slots_keep_each_headings_rotation_and_give_the_poses_bits(heading):
+    # Two legs whose headings are -0.0 and 0.0 (equal as keys, not as rotations: sin(-0.0)
+    # is -0.0), then a turn; a reassignment and a dropout in between.
+    lp = LeaderPath(np.array([[0.0, 0.0, -1.0], [3.0, -0.0, -1.0], [6.0, 0.0, -1.0],
+                              [6.0, 4.0, -2.0]]), speed=1.0, heading=heading)
+    if heading is None:
+        assert [math.copysign(1.0, p) for p in lp._psi_list[:2]] == [-1.0, 1.0]
+    # Offsets of -0.0 show which zero the rotation had.
+    signed = tuple((-0.0, -0.0, -0.0) if i % 2 else (float(i), -0.0, 0.0) for i in range(8))
+    sched = FormationSchedule((FormationStage(FormationSpec(shape="grid", spacing=1.0), 0.0),
+                               FormationStage(FormationSpec(shape="custom", spacing=1.0,
+                                                            offsets=signed), 1.0)))
+    vs = VirtualStructure(lp, sched, 6)
+    active = np.ones(6, dtype=bool)
+    seen = 0
+    for t in np.arange(0.0, 14.0, 0.05):
+        if abs(t - 9.0) < 1e-9:
+            active = active.copy()
+            active[2] = False
+        vs.update(float(t), vs.slots(float(t)) if vs.stage is not None else
+                  np.zeros((6, 3)), active)
+        for when in (float(t), float(t) + 0.05):
+            pose = lp.pose(when)
+            want = slot_positions(pose.pos, pose.heading, vs.offsets)
+            assert _bytes_equal(vs.slots(when), want), when
+            seen += 1
+    assert seen == 2 * 280 and vs.reassignments == 3
