@@ -64,12 +64,15 @@ PARTS = {  # part of the loop -> (file, function) whose cumulative time it is
     "Nash gap": [("commander/game.py", "nash_gap")],
     "avoider": [("commander/avoidance.py", "movf")],
     "safety filter": [("commander/controller.py", "step")],
-    "prediction": [("commander/prediction.py", name)
-                   for name in ("update", "predict", "uncertainty", "lead", "sent")],
+    "prediction": [("commander/prediction.py", name)  # plan: the three of a tick in one
+                   for name in ("update", "predict", "predict_state", "safety_margin",
+                                "uncertainty", "lead", "sent", "plan")],
     "slots": [("commander/formation.py", "slots")],
-    "physics": [("sitl/physics.py", "step"), ("sitl/physics.py", "measure")],
+    "physics": [("sitl/physics.py", "step"), ("sitl/physics.py", "step_pieces"),
+                ("sitl/physics.py", "measure")],
     "autopilots": [("commander/sim.py", name)
-                   for name in ("advance", "command", "switch_times", "received", "land")],
+                   for name in ("advance", "command", "switch_times", "received", "land",
+                                "quiet")],
     "arrival": [("commander/arrival.py", "update")],
 }
 OWN = {  # part of the loop -> (file, function) whose own time (callees excluded) it is
@@ -86,15 +89,26 @@ def breakdown(mission, method: str, overrides: dict) -> dict[str, float]:
     prof.disable()
     stats = pstats.Stats(prof).stats  # (file, line, name) -> (cc, nc, tt, ct, callers)
     ticks = len(run.t)
+
+    def part_of(key: tuple) -> str | None:
+        path, _, name = key
+        path = path.replace("\\", "/")
+        for part, keys in PARTS.items():
+            if any(path.endswith(f) and name == n for f, n in keys):
+                return part
+        return None
+
     cum: dict[str, float] = {}
     total = 0.0
-    for (path, _, name), (_, _, tt, ct, _) in stats.items():
+    for key, (_, _, tt, ct, callers) in stats.items():
+        path, _, name = key
         path = path.replace("\\", "/")
         if name == "simulate" and path.endswith("commander/sim.py"):
             total = ct
-        for part, keys in PARTS.items():
-            if any(path.endswith(f) and name == n for f, n in keys):
-                cum[part] = cum.get(part, 0.0) + ct
+        part = part_of(key)
+        if part is not None:  # less what a function of the same part called it for
+            inner = sum(c[3] for k, c in callers.items() if part_of(k) == part)
+            cum[part] = cum.get(part, 0.0) + ct - inner
         for part, (f, n) in OWN.items():
             if path.endswith(f) and name == n:
                 cum[part] = cum.get(part, 0.0) + tt
