@@ -34,9 +34,10 @@ Why the evaluation is shaped the way it is (2000 evaluations per tick on a 2-cor
   of them. The numpy code stays as the reference path (and the fallback); the tests hold
   the two to rounding. The Nash gap of a 20-vehicle tick costs ~0.2 ms compiled
   (1.8 ms in numpy), so it can be computed every tick.
-* The set-up is compiled too (``kernels.own_terms``, ``game_csr``, ``subgame_tables``,
-  ``project_rows``), with the numpy set-up's operations in its order and the same bytes
-  (tests/test_game_setup_kernels.py): a per-vehicle tick builds two games (the swarm's and
+* The set-up is compiled too (``kernels.game_setup`` and ``subgame_setup``, one call
+  each, on ``own_terms``, ``game_csr`` and ``project_rows``), with the numpy set-up's
+  operations in its order and the same bytes (tests/test_game_setup_kernels.py,
+  tests/test_game_one_call_setup.py): a per-vehicle tick builds two games (the swarm's and
   that of its coupled vehicles) and solves one, and at N = 20 the set-up, not the search,
   was most of it. What only evaluation needs (pair differences, the near obstacles' shape
   table, the own constants) is built on first use.

@@ -1415,62 +1415,6 @@ def subgame_setup(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, packe
     return fb, ib, count, ko
 
 
-@jit
-def subgame_tables(idx, pos, vel, slots, w, wscale, pairs, veh, col, codes, packed, e1, e2,
-                   dt, kinds):
-    """``FormationGame.subgame`` of the vehicles idx (strictly increasing) and its
-    ``GameTables`` in one pass: their rows of pos, vel, slots (N, 3), their weights
-    w[idx] * wscale, the own quadratic (``own_terms``), the pairs (P, 2) and near
-    (vehicle, column) entries veh, col of the game renumbered and kept where both ends
-    are in idx, and their tables (``game_csr``, with each column's kind code and packed
-    row from codes, packed). -> (pos, vel, slots, w, a, c, k, pairs, veh, col, pptr,
-    pdst, pdp, pi, pj, dp, optr, okind, oprm, ov, okind_g, oprm_g)."""
-    m = idx.shape[0]
-    n = pos.shape[0]
-    sp, sv, ss = np.empty((m, 3)), np.empty((m, 3)), np.empty((m, 3))
-    sw = np.empty(m)
-    local = np.full(n, -1, dtype=np.int64)
-    for r in range(m):
-        i = idx[r]
-        local[i] = r
-        for d in range(3):
-            sp[r, d], sv[r, d], ss[r, d] = pos[i, d], vel[i, d], slots[i, d]
-        sw[r] = w[i] * wscale
-    a, c, k = np.empty(m), np.empty((m, 3)), np.empty(m)
-    own_terms(sp, sv, ss, sw, float(max(m, 1)), e1, e2, dt, a, c, k)
-    count = 0
-    for e in range(pairs.shape[0]):
-        if local[pairs[e, 0]] >= 0 and local[pairs[e, 1]] >= 0:
-            count += 1
-    sub = np.empty((count, 2), dtype=np.int64)
-    count = 0
-    for e in range(pairs.shape[0]):
-        u, v = local[pairs[e, 0]], local[pairs[e, 1]]
-        if u >= 0 and v >= 0:
-            sub[count, 0], sub[count, 1] = u, v
-            count += 1
-    count = 0
-    for o in range(veh.shape[0]):
-        if local[veh[o]] >= 0:
-            count += 1
-    sveh, scol = np.empty(count, dtype=np.int64), np.empty(count, dtype=np.int64)
-    code = np.empty(count, dtype=np.int64)
-    prm = np.empty((count, packed.shape[1]))
-    count = 0
-    for o in range(veh.shape[0]):
-        if local[veh[o]] >= 0:
-            sveh[count], scol[count] = local[veh[o]], col[o]
-            code[count] = codes[col[o]]
-            for q in range(packed.shape[1]):
-                prm[count, q] = packed[col[o], q]
-            count += 1
-    pi, pj = sub[:, 0].copy(), sub[:, 1].copy()
-    pptr, pdst, pdp, dp, optr, okind, oprm, ov, okind_g, oprm_g = game_csr(
-        m, pi, pj, sp, sveh, code, prm, kinds)
-    return (sp, sv, ss, sw, a, c, k, sub, sveh, scol, pptr, pdst, pdp, pi, pj, dp, optr,
-            okind, oprm, ov, okind_g, oprm_g)
-
-
 def _key_cache_on_shapes() -> None:
     """Make numba's disk cache of every kernel here stale when ``commander.obstacles``
     changes, not only this file.

@@ -113,7 +113,7 @@ def test_set_up_kernels_see_c_contiguous_arrays_only(monkeypatch):
         g = FormationGame(p, v, s, obs, dt=0.05, params=prm, weights=w)
         g.subgame(np.flatnonzero(g.coupled)).tables  # noqa: B018 - built for its kernels
         g.tables  # noqa: B018
-    for kernel in (kernels.own_terms, kernels.game_csr, kernels.subgame_tables):
+    for kernel in (kernels.own_terms, kernels.game_csr):
         for sig in kernel.signatures:
             assert all(t.layout == "C" for t in sig if hasattr(t, "layout")), sig
 
