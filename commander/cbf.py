@@ -817,13 +817,21 @@ def _fast_check(p: np.ndarray, v: np.ndarray, u: np.ndarray, idx: np.ndarray,
     violated, active, infeasible, gap, rows = acc.tolist()
     if violated or gap == 0.0:
         return False
+    fast_report(report, rows, active, infeasible, gap, coef)
+    return True
+
+
+def fast_report(report: CbfReport, rows: float, active: float, infeasible: float,
+                gap: float, coef: _Model) -> None:
+    """Fill ``report`` as the numpy path does when the fast check passed: its candidate
+    rows (none: ``report`` stays as it is), the active and infeasible ones and the least
+    predicted gap, as the check's kernel counted them."""
     if rows:
         report.status = "fast path"
         report.constraints = int(rows) * coef.a.size
         report.active_constraints = int(active)
         report.infeasible = int(infeasible)
         report.min_predicted_gap = gap
-    return True
 
 
 def _fence_array(geofence: Fence | None) -> np.ndarray:

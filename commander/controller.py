@@ -460,12 +460,7 @@ class Controller:
         if idx.size < n:
             v[~on] = 0.0  # as cbf_filter zeroes them (+0, whatever the fence clip gave)
         report = CbfReport(changed=np.zeros(n, dtype=bool), status="no candidates")
-        if rows:
-            report.status = "fast path"
-            report.constraints = int(rows) * coef.a.size
-            report.active_constraints = int(active_rows)
-            report.infeasible = int(infeasible)
-            report.min_predicted_gap = gap
+        cbf.fast_report(report, rows, active_rows, infeasible, gap, coef)
         self.last_report = report
         self.infeasible_ticks += int(report.infeasible > 0)
         self.last_geofence_clamps = int(n_clamped)
