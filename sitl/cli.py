@@ -21,6 +21,12 @@ for debugging only.
 ``--key FILE``: every vehicle starts with that MAVLink 2 signing key (as PX4 with the key
 on its SD card): it signs what it sends and refuses unsigned or wrongly signed commands and
 setpoints. Without it the vehicles take a key by SETUP_SIGNING (``swarm run --provision``).
+
+``--uplink-rate HZ`` (with ``--uplink-queue N``, default 256): the vehicles together take
+in at most HZ datagrams per simulated second from the ground side, the rest waiting in one
+queue of N (the overflow dropped), as a saturated emulator or a shared radio does: flying
+1,000 emulated vehicles on a busy 2-core machine did this by accident, and commands ran out
+of tries. Default: unlimited.
 """
 
 from __future__ import annotations
@@ -45,6 +51,26 @@ from .physics import PhysicsParams
 
 _DEFAULTS = FleetConfig()
 _PHYS = PhysicsParams()
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number (got {text!r})") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be > 0 (got {text})")
+    return value
+
+
+def _queue_size(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number (got {text!r})") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (got {value})")
+    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -120,6 +146,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--latency", type=float, default=0.0, help="one-way latency [s]")
     g.add_argument("--jitter", type=float, default=0.0, help="latency jitter sigma [s]")
     g.add_argument("--duplicate", type=float, default=0.0, help="duplicated datagram share")
+    g.add_argument("--uplink-rate", type=_positive_float, default=None, metavar="HZ",
+                   help="datagrams per second of simulated time the vehicles take in from "
+                        "the ground side, all vehicles and sockets together (one slow "
+                        "receiver: a saturated emulator, a shared radio); the rest wait "
+                        "their turn (default: unlimited)")
+    g.add_argument("--uplink-queue", type=_queue_size, default=_DEFAULTS.uplink_queue,
+                   metavar="N",
+                   help="datagrams that may wait for --uplink-rate; beyond N they are "
+                        f"dropped, as by a full socket buffer (default {_DEFAULTS.uplink_queue})")
     g.add_argument("--cut", action="append", default=[], metavar="VEH:T1:T2",
                    help="cut the link of vehicles VEH (index, list or 'all') from T1 to T2 [s]")
     g.add_argument("--fail", action="append", default=[], metavar="VEH:T",
@@ -263,7 +298,9 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                       speed=speed, rates=rates, params=params, physics=phys, faults=faults,
                       seed=args.seed, px4_quirks=not args.ideal, ready_after=args.ready_after,
                       baro_drift_max=args.baro_drift, land_detect_extra=land_delay,
-                      networks=networks, rate=args.sim_rate)
+                      networks=networks, rate=args.sim_rate,
+                      uplink_rate=getattr(args, "uplink_rate", None),
+                      uplink_queue=getattr(args, "uplink_queue", _DEFAULTS.uplink_queue))
     if getattr(args, "key", None):
         try:
             cfg.signing_key = load_key(args.key)
@@ -319,6 +356,12 @@ async def main(cfg: FleetConfig, duration: float | None = None, stats_file: str 
             "stopped at t=%.1f s: %d ticks, %d overruns, %d malformed datagrams dropped, "
             "%d frames refused by signing", stats["sim_time"], stats["ticks"],
             stats["overruns"], bad, refused)
+        up = stats["uplink"]
+        if up["rate"] is not None:
+            logging.getLogger("sitl").info(
+                "uplink at %g datagrams/s: %d delivered, %d dropped at a full queue of %d "
+                "(at most %d waiting), longest wait %.2f s", up["rate"], up["delivered"],
+                up["dropped"], up["queue"], up["max_queued"], up["max_wait_s"])
         if stats_file:
             with open(stats_file, "w", encoding="utf-8") as f:
                 json.dump(stats, f, indent=1)

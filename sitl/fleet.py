@@ -39,6 +39,12 @@ With ``signing_key`` every vehicle starts with that MAVLink 2 signing key (PX4 w
 on its SD card); without it they start with none and take one by SETUP_SIGNING (the
 autopilot holds PX4's rules). Signing timestamps follow the Unix clock, as PX4's follow its
 real-time clock, so they agree with the ground station's.
+
+With ``uplink_rate`` the vehicles' side takes in the ground station's datagrams at most at
+that rate (per second of simulated time, the whole fleet together), through one FIFO of
+``uplink_queue`` datagrams (``_Uplink``): a saturated emulator, companion router, shared
+telemetry radio or busy autopilot's socket buffer, where commands wait and the overflow is
+lost (``dropped["queue"]``). Default: no such limit.
 """
 
 from __future__ import annotations
@@ -48,6 +54,7 @@ import copy
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 
@@ -191,6 +198,13 @@ class FleetConfig:
     signing_key: bytes | None = None
     """MAVLink 2 signing key (32 bytes) every vehicle starts with; None: no signing until a
     SETUP_SIGNING provides one."""
+    uplink_rate: float | None = None
+    """Datagrams per second of simulated time the whole fleet takes in from the ground side
+    (all vehicles and sockets together: one shared bottleneck, as one busy process or one
+    radio; ``_Uplink``); None: unlimited."""
+    uplink_queue: int = 256
+    """Datagrams that may wait for the ``uplink_rate`` service; beyond it they are dropped
+    (drop-tail, as a full socket buffer), counted in ``Fleet.dropped["queue"]``."""
 
     def drift_params(self) -> estimator.DriftParams:
         if not self.px4_quirks:
@@ -259,6 +273,8 @@ class _Endpoint(asyncio.DatagramProtocol):
         self.peers: list[tuple[str, int]] = [remote]
         self.transport: asyncio.DatagramTransport | None = None
         self.errors = 0
+        self.uplink = fleet._uplink
+        """The fleet's rate-limited intake (``uplink_rate``), or None: straight through."""
 
     @property
     def local_port(self) -> int:
@@ -269,6 +285,9 @@ class _Endpoint(asyncio.DatagramProtocol):
         self.transport = transport
 
     def datagram_received(self, data: bytes, addr) -> None:
+        if self.uplink is not None:  # the one check of the unlimited (default) path
+            self.uplink.arrive(self, data, addr)
+            return
         for i in self.indices:
             self.fleet._inbound(i, self, data, addr)
 
@@ -284,6 +303,128 @@ class _Endpoint(asyncio.DatagramProtocol):
     def sendto(self, data: bytes, addr) -> None:
         if self.transport is not None and not self.transport.is_closing():
             self.transport.sendto(data, addr)
+
+
+_UPLINK_EPS = 1e-9
+"""Slack [s, simulated] when judging a queued datagram due: the loop may wake a timer
+a clock resolution early."""
+
+
+class _Uplink:
+    """The vehicles' side taking in the ground station's datagrams at a limited rate.
+
+    Models a receiving side slower than the sender: a saturated emulator or companion
+    router, a shared telemetry radio, the socket buffer of a busy autopilot. Flying 1,000
+    emulated vehicles on a busy 2-core machine, the emulator processes took in the ground
+    station's datagrams much more slowly than they came, so commands were answered seconds
+    late, every retry added to the backlog, and every arm command ran out of tries; this
+    reproduces that on purpose, at a rate of its own.
+
+    One server for the whole fleet (every socket), first come first served: a datagram
+    arriving at an empty queue and a free server is handed on at once; otherwise it waits
+    in a FIFO of ``capacity`` datagrams (beyond that it is dropped, counted in
+    ``Fleet.dropped["queue"]``), and the server hands one on every ``1 / rate`` simulated
+    seconds, ``rate * speed`` per wall second. The wait is the datagram's added latency.
+    Service times are due-time arithmetic on the fleet's clock (``Fleet.now``): a timer
+    of the event loop wakes the server, which hands on every datagram due by then, each at
+    its nominal time, so a late wake-up neither slows the service down nor lets it run
+    ahead of the rate (no credit is saved while idle). Handing on is ``Fleet._inbound``:
+    the per-vehicle link faults and delivery come after this bottleneck."""
+
+    def __init__(self, fleet: Fleet, rate: float, capacity: int):
+        if not (math.isfinite(rate) and rate > 0):
+            raise ValueError(f"uplink_rate: must be > 0 datagrams/s (got {rate})")
+        if capacity < 1:
+            raise ValueError(f"uplink_queue: must be >= 1 datagram (got {capacity})")
+        self.fleet = fleet
+        self.rate = float(rate)
+        self.capacity = int(capacity)
+        self.interval = 1.0 / self.rate
+        """Service time of one datagram [s, simulated]."""
+        self.queue: deque[tuple[float, _Endpoint, bytes, Hashable]] = deque()
+        """Waiting datagrams: (arrival time [s, simulated], endpoint, bytes, sender)."""
+        self.free_at = -math.inf
+        """When the server can hand on the next datagram [s, simulated]."""
+        self.served_at = 0.0
+        """Nominal time the datagram being handed on (or the last one) was served at."""
+        self.delivered = 0
+        self.dropped = 0
+        self.max_queued = 0
+        self.max_wait = 0.0
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._timer: asyncio.TimerHandle | None = None
+
+    def open(self, loop: asyncio.AbstractEventLoop) -> None:
+        self._loop = loop
+
+    def close(self) -> None:
+        """Discard what waits and cancel the timer: nothing is handed on after this."""
+        if self._timer is not None:
+            self._timer.cancel()
+            self._timer = None
+        self.queue.clear()
+        self._loop = None
+
+    def arrive(self, ep: _Endpoint, data: bytes, addr: Hashable) -> None:
+        if self._loop is None:  # closed
+            return
+        now = self.fleet.now()
+        queue = self.queue
+        if queue:
+            if self.free_at <= now + _UPLINK_EPS:
+                self._serve_due(now)  # a late timer: serve what is due before judging room
+        if not queue and self.free_at <= now + _UPLINK_EPS:
+            self._serve(max(now, self.free_at), now, ep, data, addr)
+            return
+        if len(queue) >= self.capacity:
+            self.dropped += 1
+            self.fleet.dropped["queue"] += 1
+            if self.dropped == 1:
+                log.warning("uplink: queue of %d datagrams full at t=%.2f (%g datagrams/s); "
+                            "dropping what arrives until it drains", self.capacity, now,
+                            self.rate)
+            return
+        queue.append((now, ep, data, addr))
+        if len(queue) > self.max_queued:
+            self.max_queued = len(queue)
+        if self._timer is None:
+            self._arm(now)
+
+    def _serve(self, at: float, arrived: float, ep: _Endpoint, data: bytes,
+               addr: Hashable) -> None:
+        self.served_at = at
+        self.free_at = at + self.interval
+        self.delivered += 1
+        if at - arrived > self.max_wait:
+            self.max_wait = at - arrived
+        fleet = self.fleet
+        for i in ep.indices:
+            fleet._inbound(i, ep, data, addr)
+
+    def _serve_due(self, now: float) -> None:
+        queue = self.queue
+        while queue and self.free_at <= now + _UPLINK_EPS and self._loop is not None:
+            arrived, ep, data, addr = queue.popleft()
+            self._serve(max(self.free_at, arrived), arrived, ep, data, addr)
+
+    def _arm(self, now: float) -> None:
+        assert self._loop is not None
+        delay = max(0.0, (self.free_at - now) / self.fleet.config.speed)
+        self._timer = self._loop.call_later(delay, self._wake)
+
+    def _wake(self) -> None:
+        self._timer = None
+        if self._loop is None:
+            return
+        now = self.fleet.now()
+        self._serve_due(now)
+        if self.queue and self._timer is None and self._loop is not None:
+            self._arm(now)
+
+    def stats(self) -> dict:
+        return {"rate": self.rate, "queue": self.capacity, "delivered": self.delivered,
+                "dropped": self.dropped, "queued": len(self.queue),
+                "max_queued": self.max_queued, "max_wait_s": self.max_wait}
 
 
 class Fleet:
@@ -365,7 +506,13 @@ class Fleet:
         self.overruns = 0
         self.outbox: list[tuple[int, bytes, Hashable | None]] = []
         """Datagrams (vehicle index, bytes, addr) sent while no sockets are open."""
-        self.dropped = {"loss": 0, "cut": 0}
+        self.dropped = {"loss": 0, "cut": 0, "queue": 0}
+        """Datagrams lost: to ``loss`` and ``cut`` link faults, and to a full uplink queue
+        (``queue``, with ``uplink_rate``)."""
+        self._uplink = (None if config.uplink_rate is None else
+                        _Uplink(self, config.uplink_rate, config.uplink_queue))
+        """The rate-limited intake of datagrams from the sockets (``uplink_rate``); None:
+        unlimited, datagrams go straight to ``_inbound``."""
         self.lean_rx = LEAN_RX
         """Whether a datagram of one unsigned setpoint or TIMESYNC takes
         ``Autopilot.take_lean``."""
@@ -429,6 +576,8 @@ class Fleet:
             for i in ep.indices:
                 self._endpoint_of[i] = ep
         self.warm_up()
+        if self._uplink is not None:
+            self._uplink.open(loop)
         self._t0 = self._clock_now() - self.sim_time / cfg.speed
         self._cpu0 = time.process_time()
         self._wall0 = time.perf_counter()
@@ -444,6 +593,8 @@ class Fleet:
                 await task
             except asyncio.CancelledError:
                 pass
+        if self._uplink is not None:
+            self._uplink.close()  # what waits is discarded, no service after stop
         for ep in self.endpoints:
             if ep.transport is not None:
                 ep.transport.close()
@@ -692,7 +843,8 @@ class Fleet:
     def receive(self, i: int, data: bytes, addr: Hashable = "memory") -> None:
         """Hand vehicle i a datagram without sockets (lockstep use); replies go to outbox.
 
-        A cut link (``cut``, ``lose_link``) drops it, as over UDP."""
+        A cut link (``cut``, ``lose_link``) drops it, as over UDP. Not rate-limited: the
+        ``uplink_rate`` bottleneck sits at the sockets, so this path ignores it."""
         if self.faults[i].link_cut(self.sim_time):
             self.dropped["cut"] += 1
             return
@@ -734,4 +886,17 @@ class Fleet:
                 "estimate_bias": [round(float(c), 3) for c in self._position_error[i]],
             })
         return {"sim_time": self.sim_time, "ticks": self.ticks, "overruns": self.overruns,
-                "dropped": dict(self.dropped), "vehicles": vehicles}
+                "dropped": dict(self.dropped), "uplink": self.uplink_stats(),
+                "vehicles": vehicles}
+
+    def uplink_stats(self) -> dict:
+        """The ``uplink_rate`` bottleneck's counters, present whether it is on or not:
+        ``rate`` (datagrams per simulated second; None = off, unlimited), ``queue`` (its
+        capacity), ``delivered`` and ``dropped`` (datagrams handed on to the vehicles and
+        dropped at a full queue, since the fleet was made), ``queued`` (waiting now),
+        ``max_queued`` and ``max_wait_s`` (the longest wait, in simulated seconds: the
+        largest latency it added). Off, every counter is 0: datagrams bypass it."""
+        if self._uplink is None:
+            return {"rate": None, "queue": self.config.uplink_queue, "delivered": 0,
+                    "dropped": 0, "queued": 0, "max_queued": 0, "max_wait_s": 0.0}
+        return self._uplink.stats()
