@@ -70,6 +70,7 @@ from .events import (
     VehicleStale,
 )
 from .ids import NETWORK_STRIDE, split_vehicle_id, vehicle_id, vehicle_list, vehicle_name
+from .pacing import INITIAL_WINDOW, RTO_MAX, Pacer
 from .params import decode_param_value, encode_param_id
 from .timesync import TimeSync, ns
 
@@ -109,6 +110,19 @@ QUEUED_COMMANDS = frozenset({mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
 names only the command, so one of a kind is in flight per vehicle: a request about another
 message waits its turn (and gets its retries) instead of superseding the one in flight; a
 second request about the same message still supersedes the first."""
+URGENT_COMMANDS = frozenset({mavlink.MAV_CMD_NAV_LAND, mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                             mavlink.MAV_CMD_DO_SET_MODE})
+"""Commands that never wait for the station's window (``commander.link.pacing``): they
+bring a vehicle down or hold it; so does a disarm (COMPONENT_ARM_DISARM with param1 0)."""
+
+
+def is_urgent(req: object) -> bool:
+    if not isinstance(req, PendingCommand):
+        return False
+    return req.command in URGENT_COMMANDS or (
+        req.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and req.params[0] == 0.0)
+
+
 REBOOT_BACK = 2.0
 """[s] a time_boot_ms this much older than the newest accepted is a restart candidate,
 not a reordered datagram."""
@@ -265,10 +279,30 @@ class PendingCommand:
     timeout: float
     retries: int
     attempts: int = 0
-    deadline: float = 0.0
+    deadline: float = math.inf
+    """[s] when the answer is given up on and the command retried (inf until sent)."""
     done: bool = False
     result: int | None = None
     error: CommandError | None = None
+    slot: bool = False
+    """Holds a place in the station's window (``commander.link.pacing``)."""
+    t_last: float = math.nan
+    """[s] when it was last sent."""
+    base: float = math.nan
+    """[s] the wait for the first try's answer, which the retries' waits grow from."""
+
+
+@dataclass
+class ParamRead:
+    """One PARAM_REQUEST_READ waiting for its PARAM_VALUE (or its deadline)."""
+
+    sysid: int
+    name: str
+    attempts: int = 0
+    deadline: float = math.inf
+    done: bool = False
+    slot: bool = False
+    t_last: float = math.nan
 
 
 @dataclass
@@ -462,6 +496,9 @@ class VehicleLink:
 
     view: tuple[FleetView, int] | None = None
     """(fleet view, row) this link also writes its telemetry into, if any."""
+    pacer: Pacer | None = None
+    """The station's window of requests in flight (``commander.link.pacing``), shared by
+    its links; None (a link on its own): every request goes out at once."""
 
     def __init__(self, sysid: int, mav: mavlink.MAVLink, *,
                  compid: int = AUTOPILOT_COMPONENT_ID, command_timeout: float = 0.5,
@@ -514,6 +551,12 @@ class VehicleLink:
         self._text_chunks: dict[int, dict[int, str]] = {}
         self.params_asked: dict[str, float] = {}
         """When each parameter was last asked for [s]."""
+        self._param_reads: dict[str, ParamRead] = {}
+        """Parameter reads waiting for their value, sent or waiting for the window."""
+        self.backoff = 1.0
+        """Factor on the first wait for an answer (``_first_wait``) while this vehicle
+        leaves requests unanswered: doubled by each, back to 1 by an answer to a first
+        try (``commander.link.pacing``)."""
         self._handlers: dict[str, Callable[[mavlink.MAVLink_message, float], None]] = {
             "HEARTBEAT": self._on_heartbeat,
             "LOCAL_POSITION_NED": self._on_local_position,
@@ -731,6 +774,8 @@ class VehicleLink:
         self.telemetry.params[name] = value
         self.telemetry.t_params[name] = now
         self.counters.param_values += 1
+        if self._param_reads:
+            self._end_param_read(name, now, answered=True)
 
     def _on_global_position(self, msg, now: float) -> None:
         self.telemetry.global_position = (msg.lat * 1e-7, msg.lon * 1e-7, msg.alt * 1e-3,
@@ -770,10 +815,14 @@ class VehicleLink:
         if getattr(msg, "target_system", 0) not in (0, GCS_SYSTEM_ID):
             return  # an ACK for another ground station
         pc = self._pending.get(msg.command)
-        if pc is None:
-            return
+        if pc is None or pc.attempts == 0:
+            return  # none in flight (one waiting for the window was not sent yet)
+        if pc.attempts == 1:
+            self.backoff = 1.0
         if msg.result == IN_PROGRESS:
             pc.deadline = now + max(self.command_timeout, 3.0)
+            if self.pacer is not None:
+                self.pacer.finish(pc, now, answered=True)  # answered; the rest takes long
             return
         del self._pending[msg.command]
         if msg.result == ACCEPTED:
@@ -826,6 +875,8 @@ class VehicleLink:
     def _finish(self, pc: PendingCommand, result: int | None, error: CommandError | None,
                 now: float) -> None:
         pc.done, pc.result, pc.error = True, result, error
+        if self.pacer is not None:
+            self.pacer.finish(pc, now, answered=result is not None)
         self.events.append(CommandFinished(self.sysid, pc.command, result, error, now))
 
     # --- commands ---------------------------------------------------------------------
@@ -852,7 +903,7 @@ class VehicleLink:
             del self._pending[command]
             self._finish(old, None, superseded, now)
         self._pending[command] = pc
-        self._send_command(pc, now)
+        self._submit(pc, now)
         return pc
 
     def _next_queued(self, command: int, now: float) -> None:
@@ -861,17 +912,54 @@ class VehicleLink:
         if queue:
             pc = queue.popleft()
             self._pending[command] = pc
-            self._send_command(pc, now)
+            self._submit(pc, now)
+
+    def _submit(self, req: PendingCommand | ParamRead, now: float) -> None:
+        """Send a new request now, or when the station's window has room for it (what
+        lands, holds or disarms a vehicle: now, ``URGENT_COMMANDS``)."""
+        if self.pacer is None or self.pacer.take(self, req, urgent=is_urgent(req)):
+            self._start(req, now)
+
+    def _start(self, req: PendingCommand | ParamRead, now: float) -> None:
+        """A request's first send (``Pacer`` calls it for one that waited)."""
+        if isinstance(req, ParamRead):
+            self._send_param_read(req, now)
+        else:
+            self._send_command(req, now)
+
+    def _first_wait(self, timeout: float) -> float:
+        """[s] the wait for an answer to a first try: ``timeout``, or the station's
+        measured round trip with its spread if that is longer (``Pacer.rto``), times this
+        vehicle's ``backoff``, at most ``RTO_MAX`` (or ``timeout``). Without a station's
+        pacer: ``timeout``."""
+        if self.pacer is None:
+            return timeout
+        return max(timeout, min(RTO_MAX, self.pacer.rto(timeout) * self.backoff))
+
+    def _unanswered(self, req: PendingCommand | ParamRead, now: float) -> None:
+        """``req``'s wait ran out: this vehicle's next first waits are longer, and if it
+        was heard since ``req`` went out (alive, the answer not come), the station's
+        window is cut."""
+        if self.pacer is None:
+            return
+        self.backoff = min(self.backoff * 2.0, 64.0)
+        if self.t_heard > req.t_last:
+            self.pacer.lost(req, now)
 
     def _send_command(self, pc: PendingCommand, now: float) -> None:
         self._out.append(self._mav.command_long_encode(
             self.target, self.compid, pc.command, min(pc.attempts, 255), *pc.params))
         pc.attempts += 1
+        pc.t_last = now
         # Each retry waits twice as long as the one before (RETRY_BACKOFF), up to
         # RETRY_WAIT_MAX: a lost datagram is retried as soon as before, but a station or
-        # link that has fallen behind is not flooded with retries and their answers.
-        wait = pc.timeout * RETRY_BACKOFF ** (pc.attempts - 1)
-        pc.deadline = now + min(wait, max(pc.timeout, RETRY_WAIT_MAX))
+        # link that has fallen behind is not flooded with retries and their answers. The
+        # first wait follows the round trips measured (``_first_wait``).
+        if pc.attempts == 1:
+            pc.base = self._first_wait(pc.timeout)
+        base = pc.base
+        wait = base * RETRY_BACKOFF ** (pc.attempts - 1)
+        pc.deadline = now + min(wait, max(base, RETRY_WAIT_MAX))
 
     def arm(self, now: float) -> PendingCommand:
         return self.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, now=now)
@@ -907,13 +995,44 @@ class VehicleLink:
 
     def request_params(self, names: Iterable[str], now: float) -> None:
         """Ask the vehicle for each named parameter (PARAM_REQUEST_READ by name,
-        ``param_index`` -1); the answers land in ``telemetry.params``. Unanswered requests
-        are not retried here: the caller asks again for what ``missing_params`` names."""
+        ``param_index`` -1); the answers land in ``telemetry.params``. A read waits its
+        turn in the station's window and holds its place until the value comes or its
+        wait (``_first_wait`` of the command timeout) runs out; a name already being read
+        is not asked again. Unanswered requests are not retried here: the caller asks
+        again for what ``missing_params`` names (``params_reading``: still being read)."""
         for name in names:
-            self._out.append(self._mav.param_request_read_encode(
-                self.target, self.compid, encode_param_id(name), -1))
-            self.counters.param_requests += 1
+            if name in self._param_reads:
+                continue
+            req = self._param_reads[name] = ParamRead(self.sysid, name)
             self.params_asked[name] = now
+            self._submit(req, now)
+
+    def _send_param_read(self, req: ParamRead, now: float) -> None:
+        self._out.append(self._mav.param_request_read_encode(
+            self.target, self.compid, encode_param_id(req.name), -1))
+        self.counters.param_requests += 1
+        req.attempts += 1
+        req.t_last = now
+        req.deadline = now + self._first_wait(self.command_timeout)
+
+    def params_reading(self, names: Iterable[str] | None = None) -> bool:
+        """Some of ``names`` (None: any) is being read (sent, or waiting to be)."""
+        if names is None:
+            return bool(self._param_reads)
+        return any(n in self._param_reads for n in names)
+
+    def _end_param_read(self, name: str, now: float, answered: bool,
+                        lost: bool = False) -> None:
+        req = self._param_reads.pop(name, None)
+        if req is None:
+            return
+        req.done = True
+        if answered and req.attempts == 1:
+            self.backoff = 1.0
+        if lost:
+            self._unanswered(req, now)
+        if self.pacer is not None:
+            self.pacer.finish(req, now, answered)
 
     def missing_params(self, names: Iterable[str], since: float = -math.inf) -> list[str]:
         """Those of ``names`` with no value received at or after ``since`` [s]."""
@@ -961,12 +1080,15 @@ class VehicleLink:
         if self._out:
             return -math.inf
         t = min((pc.deadline for pc in self._pending.values()), default=math.inf)
+        if self._param_reads:
+            t = min(t, *(r.deadline for r in self._param_reads.values()))
         t = min(t, self._ts_next)
         return min(t, self._sp_next) if self.streaming else t
 
     def handle_timer(self, now: float) -> None:
         for cmd, pc in list(self._pending.items()):
             if now >= pc.deadline:
+                self._unanswered(pc, now)
                 if pc.attempts > pc.retries:
                     del self._pending[cmd]
                     self.counters.command_timeouts += 1
@@ -976,6 +1098,9 @@ class VehicleLink:
                 else:
                     self.counters.command_retries += 1
                     self._send_command(pc, now)
+        if self._param_reads:
+            for name in [n for n, r in self._param_reads.items() if now >= r.deadline]:
+                self._end_param_read(name, now, answered=False, lost=True)
         if now >= self._ts_next:
             assert self.timesync_interval is not None
             due = self._ts_next
@@ -1020,6 +1145,8 @@ class VehicleLink:
         for cmd, queue in self._queued.items():
             while queue:
                 self._finish(queue.popleft(), None, CommandFailed(self.sysid, cmd, why), now)
+        for name in list(self._param_reads):
+            self._end_param_read(name, now, answered=False)
 
 
 class Station:
@@ -1031,12 +1158,15 @@ class Station:
 
     def __init__(self, mav: mavlink.MAVLink, *, heartbeat_rate: float = 1.0,
                  stale_timeout: float = math.inf, route_timeout: float | None = None,
-                 **link_options):
+                 command_window: int | None = INITIAL_WINDOW, **link_options):
         """``stale_timeout`` [s]: a vehicle heard from nothing for this long is reported
         :class:`~commander.link.events.VehicleStale` (inf: never). ``route_timeout`` [s]:
         silence of a vehicle's pinned route before another may take over (default: the
         stale timeout if finite, else ``ROUTE_TIMEOUT``; see ``VehicleLink.admit``).
-        ``link_options`` go to every ``VehicleLink`` (e.g. ``timesync_interval``)."""
+        ``command_window``: the requests in flight at first across all vehicles, then paced
+        to how fast they are answered (``commander.link.pacing``); None: every request
+        goes out at once. ``link_options`` go to every ``VehicleLink`` (e.g.
+        ``timesync_interval``)."""
         if route_timeout is None:
             route_timeout = stale_timeout if math.isfinite(stale_timeout) else ROUTE_TIMEOUT
         self.route_timeout = route_timeout
@@ -1055,12 +1185,15 @@ class Station:
         self.expected: set[int] | None = None
         """If set, only these system ids get links; others are counted in unknown_systems."""
         self.view: FleetView | None = None
+        self.pacer: Pacer | None = Pacer(command_window) if command_window else None
+        """The window of requests in flight across the links (``commander.link.pacing``)."""
 
     def link(self, sysid: int) -> VehicleLink:
         lk = self.links.get(sysid)
         if lk is None:
             lk = self.links[sysid] = VehicleLink(sysid, self._mav, events=self._events,
                                                  **self._link_options)
+            lk.pacer = self.pacer
             if self.view is not None and sysid in self.view.index:
                 lk.view = (self.view, self.view.index[sysid])
         return lk
@@ -1158,6 +1291,8 @@ class Station:
     def messages_to_send(self, now: float) -> list[tuple[mavlink.MAVLink_message, int | None]]:
         """Due messages, each with its target vehicle id (None: every connection)."""
         out = self._heartbeat(now)
+        if self.pacer is not None:
+            self.pacer.released.clear()  # every link's output is taken here
         for sysid, lk in self.links.items():
             out.extend((m, sysid) for m in lk.messages_to_send())
         return out
@@ -1168,6 +1303,8 @@ class Station:
         vehicle ids, (setpoint, vehicle id) pairs), each list in the order due, for a
         caller that encodes the fleet's setpoints at once (``Codec.encode_setpoints``)."""
         out = self._heartbeat(now)
+        if self.pacer is not None:
+            self.pacer.released.clear()  # every link's output is taken here
         sps: list[tuple[Setpoint, int]] = []
         for sysid, lk in self.links.items():
             if lk._out:

@@ -526,6 +526,12 @@ class Transport:
     def _settle(self, touched: list, answer: bool, msgs: bool) -> None:
         """After the messages of a datagram (``msgs``: there were any): answer at once what
         wants it, take the events, move the timer, check the waiters."""
+        pacer = self.station.pacer
+        if pacer is not None and pacer.released:
+            # An answer freed places in the station's window: the requests that waited
+            # for them (other vehicles' commands) go out now, as an answer would.
+            touched = touched + pacer.take_released()
+            answer = True
         if answer:
             # A message that wants an answer at once (the vehicle's TIMESYNC request: a
             # late answer would be read as link delay; a command's ACK, after which the
@@ -855,6 +861,7 @@ class Transport:
             "param_values": sum(lk.counters.param_values for lk in self.station.links.values()),
             "bad_params": sum(lk.counters.rx_bad_params for lk in self.station.links.values()),
             "signing": self.signing_stats(),
+            "pacing": None if self.station.pacer is None else self.station.pacer.stats(),
         }
 
     def signing_stats(self) -> dict:

@@ -166,11 +166,14 @@ async def connect(run: SwarmRun) -> None:
         else:
             lk.set_message_interval(LPN_ID, run.position_rate(), now)
         lk.set_message_interval(ESTIMATOR_ID, ESTIMATOR_RATE, now)
+    # Asked after every vehicle's commands, so that in the station's window
+    # (commander.link.pacing) they do not wait behind a thousand vehicles' parameters.
+    for lk in run.links():
         lk.request_params(PID_PARAMS, now)  # answered while preflight waits for PX4
     run.transport.flush()
     ok = await run.wait(lambda: all(lk.telemetry.frame_origin() is not None
                                     and math.isfinite(lk.telemetry.t_position)
-                                    for lk in run.links()), 5.0, "connect")
+                                    for lk in run.links()), 5.0, "connect", paced=True)
     if not ok:
         bad = [lk.sysid for lk in run.links() if lk.telemetry.frame_origin() is None
                or not math.isfinite(lk.telemetry.t_position)]
@@ -194,7 +197,7 @@ async def fresh_origins(run: SwarmRun, since: float, phase: str) -> bool:
         lk.request_message(ORIGIN_ID, now)
     run.transport.flush()
     return await run.wait(lambda: all(lk.telemetry.t_home > since for lk in run.links()),
-                          3.0, phase)
+                          3.0, phase, paced=True)
 
 
 def build_frame(run: SwarmRun, warn: bool = True) -> None:
@@ -252,12 +255,19 @@ def estimate_check(run: SwarmRun) -> None:
 
 async def read_velocity_pid(run: SwarmRun) -> None:
     """Have every vehicle's velocity-PID parameters (asked for at connect): ask again for
-    what is missing, ``PARAM_TRIES`` times within ``PARAM_TIMEOUT``, and go on without
-    what still is."""
+    what is missing, ``PARAM_TRIES`` times, and go on without what still is. Each round
+    waits until its reads are answered or given up (a read waits for its answer as long
+    as the link's round trips say, ``VehicleLink.request_params``), at most
+    ``PARAM_TIMEOUT / PARAM_TRIES`` or that wait, if longer, of the vehicles' time: time
+    the reads wait in the station's window (``commander.link.pacing``) is not counted,
+    so a slow fleet's parameters are read late, not missed."""
     assert run.transport is not None
 
     def missing() -> list[VehicleLink]:
         return [lk for lk in run.links() if lk.missing_params(PID_PARAMS)]
+
+    def settled() -> bool:
+        return not any(lk.params_reading(PID_PARAMS) for lk in missing())
 
     for _ in range(PARAM_TRIES):
         if not missing():
@@ -266,7 +276,11 @@ async def read_velocity_pid(run: SwarmRun) -> None:
         for lk in missing():
             lk.request_params(lk.missing_params(PID_PARAMS), now)
         run.transport.flush()
-        await run.wait(lambda: not missing(), PARAM_TIMEOUT / PARAM_TRIES, "preflight")
+        pacer = run.station.pacer if run.station is not None else None
+        wait = PARAM_TIMEOUT / PARAM_TRIES
+        if pacer is not None:  # as long as one read may wait for its answer, at least
+            wait = max(wait, pacer.rto(wait))
+        await run.wait(settled, wait, "preflight", paced=True)
 
 
 def velocity_pid(lk: VehicleLink | None) -> dict[str, float | None] | None:

@@ -294,10 +294,18 @@ class SwarmRun:
             self.touchdowns[ev.sysid].append(ev.t)
 
     async def wait(self, pred: Callable[[], bool], timeout: float, phase: str,
-                   progress: Callable[[], tuple[int, int]] | None = None) -> bool:
-        """Wait for ``pred`` (commander seconds), showing progress, aborting on a signal."""
+                   progress: Callable[[], tuple[int, int]] | None = None,
+                   paced: bool = False) -> bool:
+        """Wait for ``pred`` (commander seconds), showing progress, aborting on a signal.
+
+        ``paced``: what is awaited are answers to requests, and the ``timeout`` runs only
+        while none of the station's requests waits for its window
+        (``commander.link.pacing``): time the station itself holds requests back is not
+        the vehicles' delay. A slow fleet is then waited for, not failed."""
         assert self.transport is not None
         deadline = self.now() + timeout
+        pacer = self.station.pacer if paced and self.station is not None else None
+        t_seen = self.now()
 
         def settled() -> bool:
             self.take_link_events()
@@ -309,6 +317,11 @@ class SwarmRun:
             self.take_link_events()
             if pred():
                 return True
+            if pacer is not None:
+                t = self.now()
+                if pacer.waiting:
+                    deadline += t - t_seen
+                t_seen = t
             if self.now() >= deadline:
                 return False
             if progress is not None:
