@@ -423,16 +423,31 @@ async def preflight(run: SwarmRun) -> None:
 # --- arm and take off ------------------------------------------------------------------
 
 async def arm(run: SwarmRun) -> None:
-    """Arm every vehicle; 'temporarily rejected' is retried until ``safety.arm_timeout``."""
+    """Arm every vehicle; 'temporarily rejected' is retried until ``safety.arm_timeout``.
+
+    PX4 disarms a vehicle that does not take off within COM_DISARM_PRFLT (10 s) of arming:
+    a fleet slow to answer (its commands paced, ``commander.link.pacing``) can see its
+    first vehicles disarm before its last are armed. Those are armed again, once each,
+    within the same ``safety.arm_timeout``, and said so; one disarmed a second time fails
+    the phase (that may be a person disarming it)."""
     assert run.transport is not None
     run.phase = "arm"
     t0 = run.now()
     deadline = t0 + run.mission.safety.arm_timeout
     todo = run.links()
     said: set[int] = set()
+    seen_armed: set[int] = set()
+    rearmed: set[int] = set()
+
+    def look() -> None:
+        run.take_link_events()  # armed_at: also a vehicle armed and disarmed since
+        seen_armed.update(s for s, t in run.armed_at.items() if t >= t0)
+        seen_armed.update(lk.sysid for lk in run.links() if lk.telemetry.armed)
+
     while todo:
         now = run.now()
         res = await run.transport.run_all([lk.arm(now) for lk in todo])
+        look()
         again, hard = [], []
         for lk in todo:
             err = res.get(lk.sysid)
@@ -445,20 +460,49 @@ async def arm(run: SwarmRun) -> None:
             if lk.sysid not in said:
                 said.add(lk.sysid)
                 run.event("arm", f"{refusal(lk, e, t0)}; retrying", sysid=lk.sysid)
-        todo = [lk for lk, _ in again]
+        accepted = [lk for lk in todo if res.get(lk.sysid) is None]
+        # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK).
+        def shown(accepted: list[VehicleLink] = accepted) -> bool:
+            look()
+            return all(lk.telemetry.armed for lk in accepted)
+
+        await run.wait(shown, 3.0, "arm")
+        never = [lk.sysid for lk in accepted if lk.sysid not in seen_armed]
+        if never:
+            raise PhaseFailed("arm", f"vehicle(s) {vehicle_list(never)} acknowledged but never "
+                              "reported armed"
+                              + "".join(px4_says(lk, t0) for lk in run.links()
+                                        if lk.sysid in never))
+        lapsed = [lk for lk in run.links()
+                  if lk.sysid in seen_armed and not lk.telemetry.armed]
+        twice = [lk.sysid for lk in lapsed if lk.sysid in rearmed]
+        if twice:
+            raise PhaseFailed("arm", f"vehicle(s) {vehicle_list(twice)} disarmed again after "
+                              "being armed twice (PX4's auto-disarm without takeoff, "
+                              "COM_DISARM_PRFLT, or someone disarming them): not armed a "
+                              "third time" + "".join(px4_says(lk, t0) for lk in lapsed
+                                                     if lk.sysid in twice))
+        if lapsed:
+            rearmed.update(lk.sysid for lk in lapsed)
+            seen_armed.difference_update(lk.sysid for lk in lapsed)
+            run.event("arm", f"vehicle(s) {vehicle_list([lk.sysid for lk in lapsed])} "
+                      "disarmed by PX4 before the whole fleet was armed (no takeoff within "
+                      "COM_DISARM_PRFLT); arming them again",
+                      sysids=[lk.sysid for lk in lapsed])
+        todo = [lk for lk, _ in again] + lapsed
         if todo and run.now() >= deadline:
-            raise PhaseFailed("arm", refusals(
-                again, t0, f" for {run.mission.safety.arm_timeout:g} s"))
-        if todo:
+            if again:
+                raise PhaseFailed("arm", refusals(
+                    again, t0, f" for {run.mission.safety.arm_timeout:g} s"))
+            raise PhaseFailed("arm", f"vehicle(s) {vehicle_list([lk.sysid for lk in lapsed])} "
+                              "disarmed by PX4 (no takeoff within COM_DISARM_PRFLT) while "
+                              "the fleet was being armed, for "
+                              f"{run.mission.safety.arm_timeout:g} s: the vehicles answer "
+                              "too slowly to arm them all within PX4's auto-disarm time")
+        if again and not lapsed:
             await run.wait(lambda: False, 0.5, "arm")
-    # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK).
-    if not await run.wait(lambda: all(lk.telemetry.armed for lk in run.links()), 3.0, "arm"):
-        bad = [lk.sysid for lk in run.links() if not lk.telemetry.armed]
-        raise PhaseFailed("arm", f"vehicle(s) {vehicle_list(bad)} acknowledged but never "
-                          "reported armed"
-                          + "".join(px4_says(lk, t0) for lk in run.links()
-                                    if lk.sysid in bad))
-    run.event("arm", "all vehicles armed")
+    run.event("arm", "all vehicles armed"
+              + (f" ({len(rearmed)} armed again after PX4 disarmed them)" if rearmed else ""))
 
 
 async def refresh_home(run: SwarmRun, since: float) -> None:

@@ -23,8 +23,9 @@ from ..dialect import DEFAULT_HOME, GeoPoint, mavlink
 from ..dialect.signing import Signing
 from ..failsafe import FleetState, Status, dropped_obstacles, failsafe_actions, still_flying
 from ..link import urls
-from ..link.events import LINK_NOTICES, LandedStateChanged, VehicleHeard
+from ..link.events import LINK_NOTICES, ArmedChanged, LandedStateChanged, VehicleHeard
 from ..link.mirror import Mirror
+from ..link.pacing import INITIAL_WINDOW
 from ..link.protocol import (
     CommandError,
     FleetView,
@@ -46,6 +47,10 @@ from .emulator import emulator_config, free_port_base
 from .phases import PhaseFailed
 from .summary import EXIT_CODES, write_summary
 
+PACED_WAIT_MAX = 60.0
+"""[s] a phase waits at most this much longer than its timeout for answers held back by
+the station's window (``SwarmRun.wait``): 16,000 connect requests of a thousand vehicles
+through a link that answers 500 a second take 32 s."""
 LEAN_FROM = MAX_VEHICLES + 1
 """From this many vehicles (more than one MAVLink network holds) the ground station asks
 only for what it reads: LOCAL_POSITION_NED at the control rate and no GLOBAL_POSITION_INT,
@@ -112,6 +117,10 @@ class RunOptions:
     """Send the key by SETUP_SIGNING to vehicles heard unsigned (PX4 without a key takes
     the first key on any link, unsigned, while disarmed). The bundled emulator then starts
     without a key."""
+    command_window: int | None = INITIAL_WINDOW
+    """Requests (commands, parameter reads) in flight at first across the fleet, then
+    paced to how fast the vehicles answer (``commander.link.pacing``); None: every
+    request goes out at once (as before the window; for comparisons)."""
 
 
 @dataclass
@@ -227,10 +236,14 @@ class SwarmRun:
         self.safety = mission.safety_settings()
         self.dropped_params = mission.dropped_obstacle_params()
         self.touchdowns: dict[int, list[float]] = {s: [] for s in self.sysids}
+        self.armed_at: dict[int, float] = {}
+        """By vehicle id: when it was last reported armed (the heartbeat's flag turning on),
+        seen however briefly (``phases.arm``: PX4 disarming it before the fleet is armed)."""
         """By system id: the commander times PX4 reported the vehicle ON_GROUND after
         another landed state (the link's LandedStateChanged events)."""
         self._link_handlers: dict[type, Callable[[Any], None]] = {
             LandedStateChanged: self._landed_state_changed,
+            ArmedChanged: self._armed_changed,
             **dict.fromkeys(LINK_NOTICES, lambda ev: self.event("link", ev.text, sysid=ev.sysid)),
         }
         """What the run does with the link's events; the rest it leaves: commands complete
@@ -289,6 +302,10 @@ class SwarmRun:
         return {m for m, p in self._lean_asks.get(sysid, {}).items()
                 if not p.done or p.result == mavlink.MAV_RESULT_ACCEPTED}
 
+    def _armed_changed(self, ev: ArmedChanged) -> None:
+        if ev.armed:
+            self.armed_at[ev.sysid] = ev.t
+
     def _landed_state_changed(self, ev: LandedStateChanged) -> None:
         if ev.new == mavlink.MAV_LANDED_STATE_ON_GROUND and ev.sysid in self.touchdowns:
             self.touchdowns[ev.sysid].append(ev.t)
@@ -301,9 +318,11 @@ class SwarmRun:
         ``paced``: what is awaited are answers to requests, and the ``timeout`` runs only
         while none of the station's requests waits for its window
         (``commander.link.pacing``): time the station itself holds requests back is not
-        the vehicles' delay. A slow fleet is then waited for, not failed."""
+        the vehicles' delay. A slow fleet is then waited for, not failed, up to
+        ``PACED_WAIT_MAX`` longer (a link that cannot carry even the window fails)."""
         assert self.transport is not None
         deadline = self.now() + timeout
+        latest = deadline + PACED_WAIT_MAX
         pacer = self.station.pacer if paced and self.station is not None else None
         t_seen = self.now()
 
@@ -320,7 +339,7 @@ class SwarmRun:
             if pacer is not None:
                 t = self.now()
                 if pacer.waiting:
-                    deadline += t - t_seen
+                    deadline = min(latest, deadline + t - t_seen)
                 t_seen = t
             if self.now() >= deadline:
                 return False
@@ -469,7 +488,8 @@ class SwarmRun:
             endpoints.extend(eps)
             networks.extend([k] * len(eps))
         extra = {"setpoint_rate": self.lean_setpoint_rate()} if self.lean else {}
-        self.station = Station(mav_factory(), timesync_interval=TIMESYNC_INTERVAL, **extra)
+        self.station = Station(mav_factory(), timesync_interval=TIMESYNC_INTERVAL,
+                               command_window=self.opt.command_window, **extra)
         self.view = self.station.expect(self.sysids)
         if self.opt.key is not None:
             # Signing timestamps count real time (MAVLink: 10 us since 2015), whatever the
