@@ -53,6 +53,7 @@ import numpy as np
 
 from commander.dialect.codec import Codec, mavlink
 from commander.link import transport
+from commander.link.pacing import INITIAL_WINDOW
 from commander.link.protocol import Station, VehicleLink
 from commander.mission import parse_mission
 from commander.swarm import Display, RunOptions, SwarmRun, free_port_base
@@ -159,7 +160,8 @@ class Accounting:
 
 async def one(n: int, seconds: float, solver: str, out: Path, display: str = "quiet",
               rate: float = 50.0, profile: str | None = None, emulators: int = 1,
-              sim_rate: float = 50.0, stale_timeout: float | None = None) -> dict:
+              sim_rate: float = 50.0, stale_timeout: float | None = None,
+              command_window: int | None = INITIAL_WINDOW) -> dict:
     mission = parse_mission(grid_mission(n, seconds, solver, rate, stale_timeout),
                             source=f"scale_{n}")
     base = free_port_base(n)
@@ -188,7 +190,8 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
             k0 += size
     connect = groups[0] if len(groups) == 1 else groups
     run = SwarmRun(mission, RunOptions(connect=connect, display="quiet", out_dir=out,
-                                       plots=False, connect_timeout=30.0),
+                                       plots=False, connect_timeout=30.0,
+                                       command_window=command_window),
                    display=table_display() if display == "table" else None)
     prof = cProfile.Profile() if profile else None
     acct = Accounting()
@@ -223,6 +226,9 @@ async def one(n: int, seconds: float, solver: str, out: Path, display: str = "qu
         "emulators": len(procs), "networks": len(groups),
         "emulator_overruns": emu["overruns"], "sim_rate": sim_rate,
         "rx_messages_per_s": result.summary["link"].get("rx_messages", 0) / wall,
+        "command_retries": result.summary["link"].get("command_retries", 0),
+        "command_timeouts": result.summary["link"].get("command_timeouts", 0),
+        "pacing": result.summary["link"].get("pacing"),
         "setpoints_sent": result.summary["link"]["setpoints"], "setpoints_received": received,
         "display": display, "draws": run.display.draws, "rate": rate,
         "load_average": os.getloadavg(),
@@ -515,6 +521,9 @@ async def main() -> None:
                          "ceil(N/254) MAVLink networks, dealt out to them whole")
     ap.add_argument("--sim-rate", type=float, default=50.0, metavar="HZ",
                     help="the emulator's physics and autopilot rate (default 50)")
+    ap.add_argument("--command-window", type=int, default=INITIAL_WINDOW, metavar="N",
+                    help="the station's requests in flight at first (commander.link.pacing; "
+                         f"default {INITIAL_WINDOW}; 0: unpaced, every request at once)")
     ap.add_argument("--stale-timeout", type=float, default=None, metavar="S",
                     help="the mission's safety.stale_timeout (default: the mission default)")
     ap.add_argument("--receive", action="store_true",
@@ -583,7 +592,8 @@ async def main() -> None:
         out.mkdir(parents=True, exist_ok=True)
         for n in args.sizes:
             r = await one(n, args.seconds, args.solver, out, args.display, args.rate,
-                          args.profile, args.emulators, args.sim_rate, args.stale_timeout)
+                          args.profile, args.emulators, args.sim_rate, args.stale_timeout,
+                          args.command_window or None)
             rows.append(r)
             print(f"{n:>8} {r['solver']:>9} {r['setpoint_hz_min']:>9.1f} "
                   f"{r['setpoint_hz_median']:>9.1f} {r['jitter_ms_p50']:>10.2f} "
@@ -597,6 +607,14 @@ async def main() -> None:
                   f"overruns); commander received {r['rx_messages_per_s']:.0f} messages/s; "
                   f"setpoints sent {r['setpoints_sent']}, received "
                   f"{r['setpoints_received']}", flush=True)
+            pc = r["pacing"]
+            print(f"         commands retried {r['command_retries']}, timed out "
+                  f"{r['command_timeouts']}; " + (
+                      "unpaced" if pc is None else
+                      f"window {pc['window']:g} (smallest {pc['smallest_window']:g}, "
+                      f"{pc['cuts']} cuts, at most {pc['max_in_flight']} in flight and "
+                      f"{pc['max_waiting']} waiting), round trip {pc['rtt_ms']} ms "
+                      f"(at most {pc['max_rtt_ms']:g})"), flush=True)
             lp = r["mission_loop"]
             if lp:
                 parts = lp["parts"]

@@ -297,3 +297,19 @@ def test_the_pacer_alone_grows_only_a_window_that_is_used():
         assert p.take(None, r)
         p.finish(r, 0.001, answered=True)
     assert p.window == 8  # one in flight at a time: never more needed
+
+
+def test_commands_go_before_the_parameter_reads_that_wait():
+    st = station(n=20)
+    for lk in st.links.values():
+        lk.request_params([f"P_{k}" for k in range(6)], 0.0)  # 120 reads, 32 sent
+    sent(st)
+    for lk in st.links.values():
+        lk.request_message(242, 0.01)  # HOME_POSITION, asked after the reads
+    assert sent(st, 0.01) == []
+    assert st.pacer.holding(low=False) and st.pacer.holding()
+    # As places free, the commands take them first, whatever was asked before them.
+    st.receive(param_value(1, "P_0"), 0.02)
+    st.receive(param_value(1, "P_1"), 0.02)
+    out = sent(st, 0.02)
+    assert out and {kind for kind, _ in out} == {"COMMAND_LONG"}

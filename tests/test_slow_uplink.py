@@ -14,6 +14,7 @@ paced, the fleet is armed, every parameter read, with few retries and no backlog
 from __future__ import annotations
 
 import asyncio
+import json
 from pathlib import Path
 
 import pytest
@@ -40,13 +41,14 @@ def mission():
     })
 
 
-async def preflight_and_arm(out: Path, window: int | None) -> dict:
+async def preflight_and_arm(out: Path, window: int | None, params: dict | None = None) -> dict:
     # The vehicles' own TIMESYNC requests off (as a large fleet asks, LEAN_STREAMS): the
     # ground's answers to them would take the uplink alone.
     rates = {**DEFAULT_RATES, "LOCAL_POSITION_NED": 20.0, "TIMESYNC": 0.0}
     run = SwarmRun(mission(), RunOptions(
         display="quiet", out_dir=out, plots=False, command_window=window,
-        emulator={"uplink_rate": UPLINK, "uplink_queue": 100_000, "rates": rates}))
+        emulator={"uplink_rate": UPLINK, "uplink_queue": 100_000, "rates": rates,
+                  "params": params or {}}))
     outcome = "armed"
     try:
         await run.setup()
@@ -58,6 +60,8 @@ async def preflight_and_arm(out: Path, window: int | None) -> dict:
     except phases.PhaseFailed as e:
         outcome, armed, uplink = str(e), [], run.fleet.uplink_stats()
     finally:
+        events = [json.loads(x) for x in (run.recorder.dir / "events.jsonl")
+                  .read_text().splitlines()]
         stats = run.transport.stats()
         pid = [lk.sysid for lk in run.links() if not lk.missing_params(phases.PID_PARAMS)]
         await phases.land(run, run.links())  # on the ground: disarmed
@@ -66,7 +70,7 @@ async def preflight_and_arm(out: Path, window: int | None) -> dict:
         await run.fleet.stop()
     return {"outcome": outcome, "armed": armed, "pid": pid, "uplink": uplink,
             "retries": stats["command_retries"], "timeouts": stats["command_timeouts"],
-            "pacing": stats["pacing"], "disarmed": disarmed}
+            "pacing": stats["pacing"], "disarmed": disarmed, "events": events}
 
 
 @pytest.fixture(scope="module")
@@ -103,3 +107,20 @@ def test_unpaced_the_slow_side_is_flooded_as_it_was_at_a_thousand_vehicles(runs)
     assert fast["uplink"]["max_wait_s"] > 2.0 * paced["uplink"]["max_wait_s"]
     assert fast["uplink"]["queued"] > max(4 * N, 3 * paced["uplink"]["queued"]), fast["uplink"]
     assert fast["disarmed"]
+
+
+def test_vehicles_px4_disarms_while_a_slow_fleet_arms_are_armed_again_once(tmp_path):
+    """PX4 disarms a vehicle that does not take off within COM_DISARM_PRFLT of arming;
+    here 1 s, shorter than arming 32 vehicles through the slow uplink takes. The first
+    vehicles armed are disarmed before the last are; they are armed again, said so, and
+    one disarmed a second time fails the phase naming the reason, instead of flying on
+    with disarmed vehicles or reporting them as never armed."""
+    r = asyncio.run(preflight_and_arm(tmp_path, 32, {"COM_DISARM_PRFLT": 1.0}))
+    again = [e for e in r["events"] if e["event"] == "arm"
+             and "disarmed by PX4 before the whole fleet was armed" in e["text"]]
+    assert again, [e["text"] for e in r["events"]][-5:]
+    assert "COM_DISARM_PRFLT" in again[0]["text"] and again[0]["sysids"]
+    assert r["outcome"].startswith("arm: vehicle(s) ") and (
+        "disarmed again after being armed twice" in r["outcome"]), r["outcome"]
+    assert "never reported armed" not in r["outcome"]
+    assert r["disarmed"]

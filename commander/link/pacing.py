@@ -10,8 +10,9 @@ another answer to read), and every arm command ran out of tries although the veh
 were only slow. The same happens wherever the vehicles' side takes in less than the ground
 sends: a shared telemetry radio, a saturated companion router, a busy autopilot.
 
-So requests wait their turn at the station (``Pacer.waiting``, in the order asked) and go
-out while fewer than ``window`` are unanswered, as TCP paces a connection:
+So requests wait their turn at the station (``Pacer.waiting``, in the order asked, the
+commands before the parameter reads) and go out while fewer than ``window`` are
+unanswered, as TCP paces a connection:
 
 - the window starts at ``INITIAL_WINDOW``, grows by one per answer while below
   ``threshold`` (doubling per round trip: 32 to 1,024 in five round trips) and by
@@ -86,7 +87,10 @@ class Pacer:
         """Slow start below, one per round trip above (TCP's ssthresh)."""
         self.in_flight = 0
         self.waiting: deque[tuple[Starter, Request]] = deque()
-        """Requests asked for and not sent yet, oldest first, with their links."""
+        """Commands asked for and not sent yet, oldest first, with their links."""
+        self.waiting_low: deque[tuple[Starter, Request]] = deque()
+        """Requests that go after every waiting command (parameter reads): a thousand
+        vehicles' parameters must not hold back the commands the phases wait for."""
         self.released: list[Any] = []
         """Links a waiting request was sent on since the last ``take_released``: their
         output is due now (the driver sends it after an answer, ``Transport._settle``)."""
@@ -105,19 +109,27 @@ class Pacer:
 
     # --- sending --------------------------------------------------------------------
 
-    def take(self, link: Starter, req: Request, urgent: bool = False) -> bool:
+    def take(self, link: Starter, req: Request, urgent: bool = False,
+             low: bool = False) -> bool:
         """A place in the window for ``req`` now (True: the caller sends it), else it waits
         its turn and the pacer sends it (``link._start``) when a place frees. ``urgent``
         (landing, holding, disarming): sent now whatever the window, ahead of every
-        request waiting; it still counts as in flight."""
-        if urgent or (not self.waiting and self.in_flight < self.window):
+        request waiting; it still counts as in flight. ``low`` (a parameter read): after
+        every command waiting."""
+        ahead = self.waiting or (low and self.waiting_low)
+        if urgent or (not ahead and self.in_flight < self.window):
             self._hold(req)
             return True
-        self.waiting.append((link, req))
+        (self.waiting_low if low else self.waiting).append((link, req))
         self.queued += 1
-        if len(self.waiting) > self.max_waiting:
-            self.max_waiting = len(self.waiting)
+        held = len(self.waiting) + len(self.waiting_low)
+        if held > self.max_waiting:
+            self.max_waiting = held
         return False
+
+    def holding(self, low: bool = True) -> bool:
+        """Requests wait for the window: commands, or (``low``) any request."""
+        return bool(self.waiting) or (low and bool(self.waiting_low))
 
     def _hold(self, req: Request) -> None:
         req.slot = True
@@ -127,14 +139,14 @@ class Pacer:
             self.max_in_flight = self.in_flight
 
     def _dispatch(self, now: float) -> None:
-        waiting = self.waiting
-        while waiting and self.in_flight < self.window:
-            link, req = waiting.popleft()
-            if req.done:
-                continue  # superseded or failed while it waited
-            self._hold(req)
-            link._start(req, now)
-            self.released.append(link)
+        for waiting in (self.waiting, self.waiting_low):
+            while waiting and self.in_flight < self.window:
+                link, req = waiting.popleft()
+                if req.done:
+                    continue  # superseded or failed while it waited
+                self._hold(req)
+                link._start(req, now)
+                self.released.append(link)
 
     def take_released(self) -> list[Any]:
         out, self.released = self.released, []

@@ -917,7 +917,8 @@ class VehicleLink:
     def _submit(self, req: PendingCommand | ParamRead, now: float) -> None:
         """Send a new request now, or when the station's window has room for it (what
         lands, holds or disarms a vehicle: now, ``URGENT_COMMANDS``)."""
-        if self.pacer is None or self.pacer.take(self, req, urgent=is_urgent(req)):
+        if self.pacer is None or self.pacer.take(self, req, urgent=is_urgent(req),
+                                                 low=isinstance(req, ParamRead)):
             self._start(req, now)
 
     def _start(self, req: PendingCommand | ParamRead, now: float) -> None:

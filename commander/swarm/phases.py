@@ -22,6 +22,7 @@ What real PX4 does that these phases allow for (and the bundled emulator reprodu
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Iterable
 from typing import TYPE_CHECKING
@@ -88,6 +89,10 @@ DISARM_AFTER_LANDED = 5.0
 (PX4 itself disarms COM_DISARM_LAND = 2 s after the detection)."""
 DESCENT_SPEED = 0.5
 """[m/s] assumed descent speed when budgeting a landing (PX4: MPC_LAND_SPEED 0.7)."""
+PACED_WAIT_MAX = 60.0
+"""[s] a phase waits at most this much longer than its timeout for answers held back by
+the station's window (``SwarmRun.wait``): 16,000 connect requests of a thousand vehicles
+through a link that answers 500 a second take 32 s."""
 
 
 class PhaseFailed(Exception):
@@ -95,6 +100,16 @@ class PhaseFailed(Exception):
         self.phase = phase
         self.reason = reason
         super().__init__(f"{phase}: {reason}")
+
+
+def pacing_said(run: SwarmRun) -> str:
+    """The station's window in a few words, for a phase that failed on slow answers."""
+    p = run.station.pacer if run.station is not None else None
+    if p is None:
+        return "requests unpaced"
+    rtt = "none measured" if p.srtt is None else f"{p.srtt:.1f} s"
+    return (f"round trip {rtt}, window {p.window:.0f} requests, "
+            f"{len(p.waiting) + len(p.waiting_low)} waiting")
 
 
 def px4_says(lk: VehicleLink, t0: float) -> str:
@@ -260,7 +275,8 @@ async def read_velocity_pid(run: SwarmRun) -> None:
     as the link's round trips say, ``VehicleLink.request_params``), at most
     ``PARAM_TIMEOUT / PARAM_TRIES`` or that wait, if longer, of the vehicles' time: time
     the reads wait in the station's window (``commander.link.pacing``) is not counted,
-    so a slow fleet's parameters are read late, not missed."""
+    so a slow fleet's parameters are read late, not missed; all rounds together end
+    within ``PARAM_TIMEOUT + PACED_WAIT_MAX``."""
     assert run.transport is not None
 
     def missing() -> list[VehicleLink]:
@@ -269,8 +285,9 @@ async def read_velocity_pid(run: SwarmRun) -> None:
     def settled() -> bool:
         return not any(lk.params_reading(PID_PARAMS) for lk in missing())
 
+    until = run.now() + PARAM_TIMEOUT + PACED_WAIT_MAX  # all rounds together
     for _ in range(PARAM_TRIES):
-        if not missing():
+        if not missing() or run.now() >= until:
             return
         now = run.now()
         for lk in missing():
@@ -280,7 +297,7 @@ async def read_velocity_pid(run: SwarmRun) -> None:
         wait = PARAM_TIMEOUT / PARAM_TRIES
         if pacer is not None:  # as long as one read may wait for its answer, at least
             wait = max(wait, pacer.rto(wait))
-        await run.wait(settled, wait, "preflight", paced=True)
+        await run.wait(settled, wait, "preflight", paced=True, params=True, until=until)
 
 
 def velocity_pid(lk: VehicleLink | None) -> dict[str, float | None] | None:
@@ -297,7 +314,7 @@ def _gains(values: dict[str, float | None]) -> str:
     return ", ".join(f"{name} {values[name]:g}" for name in PID_PARAMS)
 
 
-def velocity_pid_check(run: SwarmRun) -> None:
+def velocity_pid_check(run: SwarmRun, waited: float = PARAM_TIMEOUT) -> None:
     """Say which vehicles did not tell their velocity-PID gains, and how the others' gains
     compare with what the mission models: with ``controller.vehicle_model: px4``, which
     vehicles fly other gains than its beliefs (``controller.xy_vel_p_acc`` ...); with
@@ -308,7 +325,7 @@ def velocity_pid_check(run: SwarmRun) -> None:
     silent = [s for s in run.sysids if s not in read]
     if silent:
         run.event("preflight", f"vehicle(s) {vehicle_list(silent)} did not send their velocity PID "
-                  f"parameters ({', '.join(PID_PARAMS)}) within {PARAM_TIMEOUT:g} s; flying "
+                  f"parameters ({', '.join(PID_PARAMS)}) within {waited:.3g} s; flying "
                   "on without them", sysids=silent)
     if not read:
         return
@@ -415,8 +432,9 @@ async def preflight(run: SwarmRun) -> None:
                   + " sent no fresh home position; the frame uses the one heard before")
     build_frame(run)
     estimate_check(run)
+    t_pid = run.now()
     await read_velocity_pid(run)
-    velocity_pid_check(run)
+    velocity_pid_check(run, max(PARAM_TIMEOUT, run.now() - t_pid))
     run.event("preflight", "all vehicles ready")
 
 
@@ -446,7 +464,18 @@ async def arm(run: SwarmRun) -> None:
 
     while todo:
         now = run.now()
-        res = await run.transport.run_all([lk.arm(now) for lk in todo])
+        pcs = [lk.arm(now) for lk in todo]
+        try:
+            # Bounded by the phase's own time: a fleet answering so slowly that its arm
+            # commands are still being paced at arm_timeout fails (and is disarmed).
+            res = await asyncio.wait_for(run.transport.run_all(pcs),
+                                         max(0.0, deadline - now) / run.opt.speed)
+        except TimeoutError:
+            late = [pc.sysid for pc in pcs if not pc.done]
+            raise PhaseFailed("arm", f"vehicle(s) {vehicle_list(late)} had not answered the arm "
+                              f"command after {run.mission.safety.arm_timeout:g} s (of "
+                              f"{run.n}; the vehicles answer too slowly: "
+                              f"{pacing_said(run)})") from None
         look()
         again, hard = [], []
         for lk in todo:

@@ -47,10 +47,6 @@ from .emulator import emulator_config, free_port_base
 from .phases import PhaseFailed
 from .summary import EXIT_CODES, write_summary
 
-PACED_WAIT_MAX = 60.0
-"""[s] a phase waits at most this much longer than its timeout for answers held back by
-the station's window (``SwarmRun.wait``): 16,000 connect requests of a thousand vehicles
-through a link that answers 500 a second take 32 s."""
 LEAN_FROM = MAX_VEHICLES + 1
 """From this many vehicles (more than one MAVLink network holds) the ground station asks
 only for what it reads: LOCAL_POSITION_NED at the control rate and no GLOBAL_POSITION_INT,
@@ -312,17 +308,20 @@ class SwarmRun:
 
     async def wait(self, pred: Callable[[], bool], timeout: float, phase: str,
                    progress: Callable[[], tuple[int, int]] | None = None,
-                   paced: bool = False) -> bool:
+                   paced: bool = False, params: bool = False,
+                   until: float = math.inf) -> bool:
         """Wait for ``pred`` (commander seconds), showing progress, aborting on a signal.
 
         ``paced``: what is awaited are answers to requests, and the ``timeout`` runs only
         while none of the station's requests waits for its window
         (``commander.link.pacing``): time the station itself holds requests back is not
         the vehicles' delay. A slow fleet is then waited for, not failed, up to
-        ``PACED_WAIT_MAX`` longer (a link that cannot carry even the window fails)."""
+        ``phases.PACED_WAIT_MAX`` longer (a link that cannot carry even the window fails), and
+        never past ``until``. What counts is commands held back; with ``params``, the
+        parameter reads too (they go after every command)."""
         assert self.transport is not None
         deadline = self.now() + timeout
-        latest = deadline + PACED_WAIT_MAX
+        latest = min(until, deadline + phases.PACED_WAIT_MAX)
         pacer = self.station.pacer if paced and self.station is not None else None
         t_seen = self.now()
 
@@ -338,8 +337,8 @@ class SwarmRun:
                 return True
             if pacer is not None:
                 t = self.now()
-                if pacer.waiting:
-                    deadline = min(latest, deadline + t - t_seen)
+                if pacer.holding(low=params):
+                    deadline = max(deadline, min(latest, deadline + t - t_seen))
                 t_seen = t
             if self.now() >= deadline:
                 return False
