@@ -120,7 +120,14 @@ def test_vehicles_px4_disarms_while_a_slow_fleet_arms_are_armed_again_once(tmp_p
              and "disarmed by PX4 before the whole fleet was armed" in e["text"]]
     assert again, [e["text"] for e in r["events"]][-5:]
     assert "COM_DISARM_PRFLT" in again[0]["text"] and again[0]["sysids"]
-    assert r["outcome"].startswith("arm: vehicle(s) ") and (
-        "disarmed again after being armed twice" in r["outcome"]), r["outcome"]
+    # Armed again they are armed at the end, or one that lapsed twice is named: which of
+    # the two depends on how fast the second round went (1 s is short).
+    if r["outcome"] == "armed":
+        assert r["armed"] == list(range(1, N + 1))
+        done = [e for e in r["events"] if e["text"].startswith("all vehicles armed")]
+        assert done and "armed again after PX4 disarmed them" in done[0]["text"]
+    else:
+        assert r["outcome"].startswith("arm: vehicle(s) ") and (
+            "disarmed again after being armed twice" in r["outcome"]), r["outcome"]
     assert "never reported armed" not in r["outcome"]
     assert r["disarmed"]

@@ -490,10 +490,11 @@ async def arm(run: SwarmRun) -> None:
                 said.add(lk.sysid)
                 run.event("arm", f"{refusal(lk, e, t0)}; retrying", sysid=lk.sysid)
         accepted = [lk for lk in todo if res.get(lk.sysid) is None]
-        # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK).
+        # PX4 shows the armed flag with the next heartbeat (up to ~1 s after the ACK);
+        # one that showed it and was disarmed since counts as shown (it lapsed).
         def shown(accepted: list[VehicleLink] = accepted) -> bool:
             look()
-            return all(lk.telemetry.armed for lk in accepted)
+            return all(lk.sysid in seen_armed for lk in accepted)
 
         await run.wait(shown, 3.0, "arm")
         never = [lk.sysid for lk in accepted if lk.sysid not in seen_armed]
