@@ -153,6 +153,7 @@ def test_losses_cut_the_window_once_per_round_and_never_below_the_minimum():
     assert st.pacer.cuts == 1
     assert st.pacer.window == INITIAL_WINDOW / 2
     assert st.links[1].backoff == 2.0
+    assert st.pacer.rto(0.5) == pytest.approx(1.0)  # no round trip measured: backed off
     # A command's own retries keep their schedule (0.5, 1, 2, 2, 2 s: 7.5 s in all).
     assert st.links[1]._pending[ARM].deadline == pytest.approx(1.5)
     # Their retries, sent at the cut, time out too: a second cut, one for them all.

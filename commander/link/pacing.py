@@ -23,13 +23,14 @@ unanswered, as TCP paces a connection:
 - the first wait for an answer is ``rto``: the smoothed round trip plus four times its
   deviation (Jacobson/Karels, round trips measured on requests answered on their first
   try only, Karn's rule), never less than the request's own timeout and at most
-  ``RTO_MAX``. Each vehicle's link doubles it after each of its requests unanswered, until
-  one is answered on its first try (``VehicleLink.backoff``): on a link slower than the
-  first wait every request would otherwise be retried before its answer comes, and a
-  retried request's answer is no measure (TCP's backed-off timer, RFC 6298 5.5, 5.7);
-  per vehicle, so that one vehicle that does not answer slows only itself;
-- a loss cuts the window only if its vehicle was heard after the request went out (it
-  is alive, its answer did not come): a vehicle that went silent is not congestion.
+  ``RTO_MAX``. Each cut doubles it until a round trip is measured again (``backoff``),
+  and each vehicle's link doubles it for its own next requests after each it left
+  unanswered (``VehicleLink.backoff``): on a link slower than the first wait every
+  request would otherwise be retried before its answer comes, and a retried request's
+  answer is no measure (TCP's backed-off timer, RFC 6298 5.5, 5.7);
+- a loss cuts the window (and backs its waits off) only if its vehicle was heard after
+  the request went out (it is alive, its answer did not come): a vehicle that went
+  silent is not congestion, and slows only itself.
 
 On a link that answers in milliseconds nothing changes (the 0.5 s floor); on a slow one a
 request is not declared lost while its answer is merely late.
@@ -97,6 +98,13 @@ class Pacer:
         self.srtt: float | None = None
         """[s] smoothed round trip of first-try answers; None before the first."""
         self.rttvar = 0.0
+        self.backoff = 1.0
+        """Factor on the first wait, doubled by each cut and back to 1 with the next round
+        trip measured: when every request's answer comes after its first wait, every one
+        is retried, a retried request's answer is no measure (Karn), and without this the
+        wait would never grow (TCP's backed-off timer, RFC 6298 5.5, 5.7). Seen at 1,000
+        vehicles on a saturated emulator host: 89 cuts, no round trip measured, the window
+        at its minimum and 9,996 requests waiting at arm_timeout."""
         self._t_cut = -math.inf
         # What the run reports (``stats``).
         self.sent = 0
@@ -178,6 +186,7 @@ class Pacer:
             return
         self._t_cut = now
         self.cuts += 1
+        self.backoff = min(self.backoff * 2.0, 64.0)
         self.threshold = max(float(self.min_window), min(self.window, self.in_flight) / 2.0)
         self.window = max(float(self.min_window), min(self.window, self.threshold))
         self.min_seen_window = min(self.min_seen_window, self.window)
@@ -186,6 +195,7 @@ class Pacer:
         if not math.isfinite(rtt) or rtt < 0.0:
             return
         self.max_rtt = max(self.max_rtt, rtt)
+        self.backoff = 1.0
         if self.srtt is None:
             self.srtt, self.rttvar = rtt, rtt / 2.0
             return
@@ -195,13 +205,14 @@ class Pacer:
     def rto(self, floor: float) -> float:
         """[s] the first wait for an answer: ``floor`` (the request's own timeout) until a
         round trip is measured, then the smoothed round trip plus four deviations, not
-        below ``floor``, at most ``RTO_MAX`` (or ``floor``, if that is longer)."""
-        if self.srtt is None:
-            return floor
-        return max(floor, min(RTO_MAX, self.srtt + 4.0 * self.rttvar))
+        below ``floor``; times ``backoff``; at most ``RTO_MAX`` (or ``floor``, if that is
+        longer)."""
+        base = floor if self.srtt is None else max(floor, self.srtt + 4.0 * self.rttvar)
+        return max(floor, min(RTO_MAX, base * self.backoff))
 
     def stats(self) -> dict:
-        return {"window": round(self.window, 1), "smallest_window": round(self.min_seen_window, 1),
+        return {"window": round(self.window, 1), "backoff": self.backoff,
+                "smallest_window": round(self.min_seen_window, 1),
                 "cuts": self.cuts, "sent": self.sent, "waited": self.queued,
                 "max_in_flight": self.max_in_flight, "max_waiting": self.max_waiting,
                 "rtt_ms": None if self.srtt is None else round(self.srtt * 1e3, 1),
